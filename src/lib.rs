@@ -13,6 +13,7 @@
 //! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
 //! * [`trajectory`]: the quartic point-to-point family and its baselines.
 
+pub mod cli;
 pub mod dynamics;
 pub mod field;
 pub mod robot;

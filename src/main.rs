@@ -1,3 +1,5 @@
-fn main() {
-    println!("jouleplan");
+//! The `jouleplan` binary: see `jouleplan --help`.
+
+fn main() -> std::process::ExitCode {
+    jouleplan::cli::main()
 }

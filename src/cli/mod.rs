@@ -1,0 +1,63 @@
+//! The `jouleplan` command line: thin wrappers over the numeric core.
+//!
+//! Every command reads its inputs, calls the core and prints JSON or a table. Bad input ends the
+//! process with a one-line `error: ...` message on stderr and exit status 2; other failures
+//! (I/O) exit with status 1.
+
+mod dynamics;
+mod io;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Energy-optimal point-to-point trajectories for robots with unknown dynamics.
+#[derive(Debug, Parser)]
+#[command(name = "jouleplan", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    Dynamics(dynamics::DynamicsArgs),
+}
+
+/// A failure to report: `Input` for bad input (exit 2), `Other` for everything else (exit 1).
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}")]
+    Other(String),
+}
+
+impl CliError {
+    pub fn input(msg: impl std::fmt::Display) -> Self {
+        Self::Input(msg.to_string())
+    }
+
+    pub fn other(msg: impl std::fmt::Display) -> Self {
+        Self::Other(msg.to_string())
+    }
+}
+
+/// Parses the arguments and runs the command.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Dynamics(args) => dynamics::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            let code = match err {
+                CliError::Input(_) => 2,
+                CliError::Other(_) => 1,
+            };
+            eprintln!("error: {}", err.to_string().replace('\n', " "));
+            ExitCode::from(code)
+        }
+    }
+}
