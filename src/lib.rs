@@ -16,4 +16,5 @@
 pub mod cli;
 pub mod dynamics;
 pub mod field;
+pub mod identify;
 pub mod robot;

@@ -1,0 +1,264 @@
+//! Dynamics identification from logged samples (the paper's steps 1 and 3).
+//!
+//! Identifiers learn `tau^ = f(q, qd, qdd)` from data alone and, once fitted, are used through
+//! the [`InverseDynamics`](crate::dynamics::InverseDynamics) trait like the ground truth.
+//!
+//! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
+
+pub mod physical;
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::dynamics::InverseDynamics;
+
+/// Errors of identification.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum IdentifyError {
+    #[error("the data has {got} joints, the robot has {expected}")]
+    JointCount { got: usize, expected: usize },
+    #[error("{got} samples are too few: at least {need} are needed")]
+    TooFewSamples { got: usize, need: usize },
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+    #[error("invalid model: {0}")]
+    Invalid(String),
+    #[error("invalid setting {name}: {reason}")]
+    InvalidSetting { name: String, reason: String },
+    #[error("training was cancelled")]
+    Cancelled,
+}
+
+/// A borrowed set of samples: row-major `len x dof` arrays.
+#[derive(Debug, Clone, Copy)]
+pub struct Samples<'a> {
+    dof: usize,
+    q: &'a [f64],
+    qd: &'a [f64],
+    qdd: &'a [f64],
+    tau: &'a [f64],
+}
+
+impl<'a> Samples<'a> {
+    /// A view over row-major arrays of equal length, a multiple of `dof`.
+    pub fn new(
+        dof: usize,
+        q: &'a [f64],
+        qd: &'a [f64],
+        qdd: &'a [f64],
+        tau: &'a [f64],
+    ) -> Result<Self, IdentifyError> {
+        let len = q.len();
+        if dof == 0 || len % dof != 0 || qd.len() != len || qdd.len() != len || tau.len() != len {
+            return Err(IdentifyError::Invalid(format!(
+                "sample arrays of lengths {}, {}, {}, {} do not form rows of {dof} joints",
+                q.len(),
+                qd.len(),
+                qdd.len(),
+                tau.len()
+            )));
+        }
+        Ok(Self {
+            dof,
+            q,
+            qd,
+            qdd,
+            tau,
+        })
+    }
+
+    pub fn dof(&self) -> usize {
+        self.dof
+    }
+
+    pub fn len(&self) -> usize {
+        self.q.len() / self.dof
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.q.is_empty()
+    }
+
+    /// Sample `i` as `(q, qd, qdd, tau)`.
+    pub fn row(&self, i: usize) -> (&'a [f64], &'a [f64], &'a [f64], &'a [f64]) {
+        let r = i * self.dof..(i + 1) * self.dof;
+        (
+            &self.q[r.clone()],
+            &self.qd[r.clone()],
+            &self.qdd[r.clone()],
+            &self.tau[r],
+        )
+    }
+
+    pub(crate) fn check_dof(&self, expected: usize) -> Result<(), IdentifyError> {
+        if self.dof == expected {
+            Ok(())
+        } else {
+            Err(IdentifyError::JointCount {
+                got: self.dof,
+                expected,
+            })
+        }
+    }
+}
+
+/// Owned samples gathered from a subset of rows (a split part).
+#[derive(Debug, Clone, Default)]
+pub struct SampleSet {
+    pub dof: usize,
+    pub q: Vec<f64>,
+    pub qd: Vec<f64>,
+    pub qdd: Vec<f64>,
+    pub tau: Vec<f64>,
+}
+
+impl SampleSet {
+    /// The rows `indices` of `samples`, in that order.
+    pub fn gather(samples: &Samples<'_>, indices: &[usize]) -> Self {
+        let mut set = Self {
+            dof: samples.dof,
+            ..Self::default()
+        };
+        for &i in indices {
+            let (q, qd, qdd, tau) = samples.row(i);
+            set.q.extend_from_slice(q);
+            set.qd.extend_from_slice(qd);
+            set.qdd.extend_from_slice(qdd);
+            set.tau.extend_from_slice(tau);
+        }
+        set
+    }
+
+    /// A view of the set.
+    pub fn view(&self) -> Samples<'_> {
+        Samples {
+            dof: self.dof,
+            q: &self.q,
+            qd: &self.qd,
+            qdd: &self.qdd,
+            tau: &self.tau,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        if self.dof == 0 {
+            0
+        } else {
+            self.q.len() / self.dof
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The paper's 0.8 / 0.1 / 0.1 split into training, validation and test sets.
+#[derive(Debug, Clone)]
+pub struct Split {
+    pub train: SampleSet,
+    pub validation: SampleSet,
+    pub test: SampleSet,
+}
+
+impl Split {
+    /// Shuffles the rows with `seed` and splits them 0.8 / 0.1 / 0.1 (each part non-empty).
+    pub fn new(samples: &Samples<'_>, seed: u64) -> Result<Self, IdentifyError> {
+        let n = samples.len();
+        if n < 10 {
+            return Err(IdentifyError::TooFewSamples { got: n, need: 10 });
+        }
+        let mut idx: Vec<usize> = (0..n).collect();
+        idx.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+        let n_train = (n * 8) / 10;
+        let n_val = (n - n_train) / 2;
+        Ok(Self {
+            train: SampleSet::gather(samples, &idx[..n_train]),
+            validation: SampleSet::gather(samples, &idx[n_train..n_train + n_val]),
+            test: SampleSet::gather(samples, &idx[n_train + n_val..]),
+        })
+    }
+}
+
+/// Torque prediction errors on one set, N*m.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Errors {
+    /// Root-mean-square error over all joints and samples.
+    pub rmse: f64,
+    /// RMSE per joint.
+    pub rmse_per_joint: Vec<f64>,
+    /// `rmse / std(tau)` over all joints (std of the set's torques, pooled).
+    pub relative: f64,
+    /// Per-joint RMSE relative to that joint's torque standard deviation.
+    pub relative_per_joint: Vec<f64>,
+}
+
+impl Errors {
+    /// Errors of `model` on `samples`.
+    pub fn of(model: &dyn InverseDynamics, samples: &Samples<'_>) -> Self {
+        let n = samples.dof();
+        let m = samples.len().max(1) as f64;
+        let mut tau = vec![0.0; n];
+        let mut sse = vec![0.0; n];
+        let mut sum = vec![0.0; n];
+        let mut sum2 = vec![0.0; n];
+        for s in 0..samples.len() {
+            let (q, qd, qdd, measured) = samples.row(s);
+            model.inverse_dynamics(q, qd, qdd, &mut tau);
+            for i in 0..n {
+                let e = tau[i] - measured[i];
+                sse[i] += e * e;
+                sum[i] += measured[i];
+                sum2[i] += measured[i] * measured[i];
+            }
+        }
+        let var: Vec<f64> = (0..n)
+            .map(|i| (sum2[i] / m - (sum[i] / m).powi(2)).max(0.0))
+            .collect();
+        let rmse_per_joint: Vec<f64> = sse.iter().map(|s| (s / m).sqrt()).collect();
+        let rmse = (sse.iter().sum::<f64>() / (m * n as f64)).sqrt();
+        let pooled_std = (var.iter().sum::<f64>() / n as f64).sqrt();
+        let relative_per_joint = rmse_per_joint
+            .iter()
+            .zip(&var)
+            .map(|(r, v)| if *v > 0.0 { r / v.sqrt() } else { f64::NAN })
+            .collect();
+        Self {
+            rmse,
+            rmse_per_joint,
+            relative: if pooled_std > 0.0 {
+                rmse / pooled_std
+            } else {
+                f64::NAN
+            },
+            relative_per_joint,
+        }
+    }
+}
+
+/// The paper's Table 2 row: errors on the three parts of the split.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub train: Errors,
+    pub validation: Errors,
+    pub test: Errors,
+    /// Wall time of training, s.
+    pub training_time_s: f64,
+}
+
+impl Metrics {
+    pub fn of(model: &dyn InverseDynamics, split: &Split, training_time_s: f64) -> Self {
+        Self {
+            train: Errors::of(model, &split.train.view()),
+            validation: Errors::of(model, &split.validation.view()),
+            test: Errors::of(model, &split.test.view()),
+            training_time_s,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
