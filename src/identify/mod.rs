@@ -3,9 +3,11 @@
 //! Identifiers learn `tau^ = f(q, qd, qdd)` from data alone and, once fitted, are used through
 //! the [`InverseDynamics`](crate::dynamics::InverseDynamics) trait like the ground truth.
 //!
+//! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
 
 pub mod physical;
+pub mod rbf;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
