@@ -6,8 +6,10 @@
 //! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
 
+pub mod model;
 pub mod physical;
 pub mod rbf;
+pub mod train;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -192,10 +194,11 @@ pub struct Errors {
     pub rmse: f64,
     /// RMSE per joint.
     pub rmse_per_joint: Vec<f64>,
-    /// `rmse / std(tau)` over all joints (std of the set's torques, pooled).
-    pub relative: f64,
+    /// `rmse / std(tau)` over all joints (std of the set's torques, pooled); `None` when the
+    /// torques do not vary.
+    pub relative: Option<f64>,
     /// Per-joint RMSE relative to that joint's torque standard deviation.
-    pub relative_per_joint: Vec<f64>,
+    pub relative_per_joint: Vec<Option<f64>>,
 }
 
 impl Errors {
@@ -226,7 +229,7 @@ impl Errors {
         let relative_per_joint = rmse_per_joint
             .iter()
             .zip(&var)
-            .map(|(r, v)| if *v > 0.0 { r / v.sqrt() } else { f64::NAN })
+            .map(|(r, v)| (*v > 0.0).then(|| r / v.sqrt()))
             .collect();
         Self {
             rmse,

@@ -94,7 +94,7 @@ fn errors_are_zero_for_the_truth_and_relative_to_std() {
     let truth = RigidBodyModel::new(&robot).unwrap();
     let e = Errors::of(&truth, &data.view());
     assert_eq!(e.rmse, 0.0);
-    assert!(e.relative_per_joint.iter().all(|r| *r == 0.0));
+    assert!(e.relative_per_joint.iter().all(|r| *r == Some(0.0)));
 }
 
 mod rbf_tests {

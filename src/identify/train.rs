@@ -1,0 +1,583 @@
+//! Training the RBF identifier with IWOA (or WOA): the paper's (12)-(13).
+//!
+//! Two encodings of a whale:
+//!
+//! * [`Encoding::Hybrid`] (default): the whale carries the nonlinear part of the three networks,
+//!   `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 lambda]`: neuron
+//!   counts, a spread scale and a kernel mix per network and the ridge regularisation. Centres
+//!   are the first `n` points of a farthest-point ordering of the training inputs (so each prefix
+//!   covers the data); neuron j's spread is `s` times the distance to its nearest fellow centre;
+//!   a fraction `mix` of the neurons is Gaussian, the rest inverse multiquadric. For each whale
+//!   the output weights, which enter (8) linearly, are solved exactly by ridge least squares on
+//!   the training set ([`rbf::fit_output_weights`]); the whale's fitness is the validation RMSE,
+//!   so validation picks among candidates (training error alone would always prefer the largest,
+//!   least regularised network). The test set is only reported.
+//! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
+//!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
+//!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
+//!   weights make this search slow and poor.
+//!
+//! Training stops at the iteration budget, after `patience` iterations without improvement, at
+//! the time budget, or when cancelled.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::rbf::{self, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure};
+use super::{IdentifyError, Samples, SampleSet};
+use crate::dynamics::InverseDynamics;
+use crate::optim::{self, Algorithm, Bounds, Iwoa, LambdaSchedule, Objective, Settings, Woa};
+
+/// How a whale encodes the networks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoding {
+    /// Nonlinear structure in the whale, output weights by least squares.
+    #[default]
+    Hybrid,
+    /// Everything in the whale (the paper's (12)).
+    Full,
+}
+
+/// Which swarm optimiser trains the networks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Swarm {
+    Iwoa,
+    Woa,
+}
+
+/// Settings of RBF training, resolved (every field set).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RbfSettings {
+    pub optimizer: Swarm,
+    pub encoding: Encoding,
+    /// Whales `Q`.
+    pub population: usize,
+    /// Iteration budget `Tmax`.
+    pub iterations: usize,
+    /// Singer map parameter (IWOA).
+    pub mu: f64,
+    /// IWOA's learning-target schedule.
+    pub lambda_schedule: LambdaSchedule,
+    /// Hybrid: largest neuron counts `[M, C, G]`; full: the fixed counts.
+    pub neurons: [usize; 3],
+    /// Whether the Coulomb-friction extension is part of the model.
+    pub friction: bool,
+    /// Stop after this many iterations without improvement (0 = never).
+    pub patience: usize,
+    /// Full encoding: samples per fitness evaluation (0 = the whole training set).
+    pub batch_size: usize,
+    /// Wall-time budget, s (0 = none).
+    pub time_budget_s: f64,
+    pub seed: u64,
+}
+
+impl RbfSettings {
+    /// The service's default: trains on the 2000-sample reference dataset in well under a minute.
+    pub fn default_preset(optimizer: Swarm) -> Self {
+        Self {
+            optimizer,
+            encoding: Encoding::Hybrid,
+            population: 16,
+            iterations: 30,
+            mu: 1.03,
+            lambda_schedule: LambdaSchedule::AsPrinted,
+            neurons: [24, 24, 120],
+            friction: true,
+            patience: 0,
+            batch_size: 0,
+            time_budget_s: 0.0,
+            seed: 0,
+        }
+    }
+
+    /// The paper's settings: `Q = 200`, `Tmax = 400`, `mu = 1.03`.
+    pub fn paper_preset(optimizer: Swarm) -> Self {
+        Self {
+            population: 200,
+            iterations: 400,
+            ..Self::default_preset(optimizer)
+        }
+    }
+
+    /// Checks every field, naming the offending one.
+    pub fn validate(&self) -> Result<(), IdentifyError> {
+        let bad = |name: &str, reason: String| {
+            Err(IdentifyError::InvalidSetting {
+                name: name.into(),
+                reason,
+            })
+        };
+        if !(4..=10_000).contains(&self.population) {
+            return bad("population", format!("must be 4 to 10000, got {}", self.population));
+        }
+        if !(1..=100_000).contains(&self.iterations) {
+            return bad("iterations", format!("must be 1 to 100000, got {}", self.iterations));
+        }
+        if !(0.9..=1.08).contains(&self.mu) {
+            return bad("mu", format!("the Singer map is chaotic for 0.9 <= mu <= 1.08, got {}", self.mu));
+        }
+        for (i, &n) in self.neurons.iter().enumerate() {
+            if !(1..=rbf::MAX_NEURONS).contains(&n) {
+                return bad(
+                    &format!("neurons[{i}]"),
+                    format!("must be 1 to {}, got {n}", rbf::MAX_NEURONS),
+                );
+            }
+        }
+        if !(self.time_budget_s.is_finite() && self.time_budget_s >= 0.0) {
+            return bad("time_budget_s", format!("must be finite and >= 0, got {}", self.time_budget_s));
+        }
+        Ok(())
+    }
+
+    fn algorithm(&self) -> Result<Algorithm, IdentifyError> {
+        let setting = |e: optim::OptimError| IdentifyError::InvalidSetting {
+            name: "mu".into(),
+            reason: e.to_string(),
+        };
+        Ok(match self.optimizer {
+            Swarm::Woa => Algorithm::Woa(Woa::default()),
+            Swarm::Iwoa => Algorithm::Iwoa(
+                Iwoa::default()
+                    .with_mu(self.mu)
+                    .map_err(setting)?
+                    .with_lambda(self.lambda_schedule),
+            ),
+        })
+    }
+}
+
+/// Progress of a training run, for a terminal or a job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrainingProgress {
+    pub iteration: usize,
+    pub total: usize,
+    /// Best fitness so far, expressed as an RMSE in N*m (validation for hybrid, training for full).
+    pub best_error: f64,
+    pub evaluations: u64,
+    pub elapsed_s: f64,
+}
+
+/// The outcome of RBF training.
+#[derive(Debug, Clone)]
+pub struct RbfTraining {
+    pub model: RbfModel,
+    /// Best fitness (RMSE, N*m) after each iteration.
+    pub history: Vec<f64>,
+    pub evaluations: u64,
+    pub iterations: usize,
+    pub termination: optim::Termination,
+}
+
+/// Training inputs shared by all whales.
+struct Prepared<'a> {
+    dof: usize,
+    norm: Normalisation,
+    train: Samples<'a>,
+    validation: Samples<'a>,
+    /// Normalised training inputs: `x_q` rows and `[x_q, x_v]` rows.
+    xq: Vec<f64>,
+    xc: Vec<f64>,
+    order_q: Vec<usize>,
+    order_c: Vec<usize>,
+    friction: bool,
+}
+
+impl<'a> Prepared<'a> {
+    fn new(
+        norm: Normalisation,
+        train: Samples<'a>,
+        validation: Samples<'a>,
+        max_q: usize,
+        max_c: usize,
+        friction: bool,
+    ) -> Self {
+        let n = train.dof();
+        let s = train.len();
+        let mut xq = vec![0.0; s * n];
+        let mut xc = vec![0.0; s * 2 * n];
+        for i in 0..s {
+            let (q, qd, _, _) = train.row(i);
+            norm.apply(q, qd, &mut xq[i * n..(i + 1) * n], &mut xc[i * 2 * n..(i + 1) * 2 * n]);
+        }
+        let (order_q, _) = rbf::farthest_point_order(&xq, n, max_q);
+        let (order_c, _) = rbf::farthest_point_order(&xc, 2 * n, max_c);
+        Self {
+            dof: n,
+            norm,
+            train,
+            validation,
+            xq,
+            xc,
+            order_q,
+            order_c,
+            friction,
+        }
+    }
+
+    fn layer(&self, c_space: bool, count: usize, log_scale: f64, mix: f64) -> HiddenLayer {
+        let (points, dim, order) = if c_space {
+            (&self.xc, 2 * self.dof, &self.order_c)
+        } else {
+            (&self.xq, self.dof, &self.order_q)
+        };
+        let count = count.clamp(1, order.len().max(1)).min(order.len());
+        let centres: Vec<f64> = order[..count]
+            .iter()
+            .flat_map(|&i| points[i * dim..(i + 1) * dim].iter().copied())
+            .collect();
+        let scale = log_scale.exp();
+        let spreads = (0..count)
+            .map(|j| {
+                let cj = &centres[j * dim..(j + 1) * dim];
+                let nearest = (0..count)
+                    .filter(|&k| k != j)
+                    .map(|k| {
+                        let ck = &centres[k * dim..(k + 1) * dim];
+                        cj.iter().zip(ck).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+                    .sqrt();
+                // A lone centre spans the unit box.
+                let d = if nearest.is_finite() { nearest } else { (dim as f64).sqrt() };
+                scale * d.max(1e-3)
+            })
+            .collect();
+        // Golden-ratio sequence: the kernel types are spread evenly over the ordering.
+        let kernels = (0..count)
+            .map(|j| {
+                let h = ((j + 1) as f64 * 0.618_033_988_749_895).fract();
+                if h < mix { Kernel::Gaussian } else { Kernel::InverseMultiquadric }
+            })
+            .collect();
+        HiddenLayer {
+            dim,
+            centres,
+            spreads,
+            kernels,
+        }
+    }
+}
+
+/// Hybrid encoding: `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 l]`.
+struct HybridObjective<'a> {
+    prep: Prepared<'a>,
+    max: [usize; 3],
+}
+
+impl HybridObjective<'_> {
+    const DIM: usize = 10;
+
+    fn bounds(&self) -> Result<Bounds, IdentifyError> {
+        let mut lo = vec![0.5; 3];
+        let mut hi: Vec<f64> = self.max.iter().map(|&m| m as f64 + 0.499).collect();
+        lo.extend([0.5f64.ln(); 3]);
+        hi.extend([8.0f64.ln(); 3]);
+        lo.extend([0.0; 3]);
+        hi.extend([1.0; 3]);
+        lo.push(-10.0);
+        hi.push(-2.0);
+        Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))
+    }
+
+    fn decode(&self, x: &[f64]) -> (Structure, f64) {
+        let count = |v: f64, max: usize| (v.round() as usize).clamp(1, max);
+        let structure = Structure {
+            m: self.prep.layer(false, count(x[0], self.max[0]), x[3], x[6]),
+            c: self.prep.layer(true, count(x[1], self.max[1]), x[4], x[7]),
+            g: self.prep.layer(false, count(x[2], self.max[2]), x[5], x[8]),
+            friction: self.prep.friction,
+        };
+        (structure, 10f64.powf(x[9]))
+    }
+
+    fn fit(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
+        let (structure, lambda) = self.decode(x);
+        rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda)
+    }
+}
+
+impl Objective for HybridObjective<'_> {
+    fn dim(&self) -> usize {
+        Self::DIM
+    }
+
+    fn value(&self, x: &[f64]) -> f64 {
+        match self.fit(x) {
+            Ok(model) => rmse(&model, &self.prep.validation),
+            Err(_) => f64::INFINITY,
+        }
+    }
+}
+
+/// Full encoding: fixed counts; per network centres, log spreads, kernel indices, weights.
+struct FullObjective<'a> {
+    prep: Prepared<'a>,
+    counts: [usize; 3],
+    weight_bound: f64,
+    batch: SampleSet,
+}
+
+impl FullObjective<'_> {
+    fn outputs(&self) -> [usize; 3] {
+        let n = self.prep.dof;
+        [rbf::tri_len(n), n * n, n]
+    }
+
+    fn dims(&self) -> [usize; 3] {
+        [self.prep.dof, 2 * self.prep.dof, self.prep.dof]
+    }
+
+    fn bounds(&self) -> Result<Bounds, IdentifyError> {
+        let (mut lo, mut hi) = (Vec::new(), Vec::new());
+        for net in 0..3 {
+            let (n, d, o) = (self.counts[net], self.dims()[net], self.outputs()[net]);
+            lo.extend(std::iter::repeat_n(-1.2, n * d));
+            hi.extend(std::iter::repeat_n(1.2, n * d));
+            lo.extend(std::iter::repeat_n(0.05f64.ln(), n));
+            hi.extend(std::iter::repeat_n(3.0f64.ln(), n));
+            lo.extend(std::iter::repeat_n(0.0, n));
+            hi.extend(std::iter::repeat_n(Kernel::ALL.len() as f64 - 1e-9, n));
+            lo.extend(std::iter::repeat_n(-self.weight_bound, (n + 1) * o));
+            hi.extend(std::iter::repeat_n(self.weight_bound, (n + 1) * o));
+        }
+        if self.prep.friction {
+            let nn = self.prep.dof * self.prep.dof;
+            lo.extend(std::iter::repeat_n(-self.weight_bound, nn));
+            hi.extend(std::iter::repeat_n(self.weight_bound, nn));
+        }
+        Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))
+    }
+
+    fn decode(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
+        let mut at = 0;
+        let mut take = |len: usize| {
+            let s = &x[at..at + len];
+            at += len;
+            s
+        };
+        let mut layers = Vec::new();
+        let mut weights = Vec::new();
+        for net in 0..3 {
+            let (n, d, o) = (self.counts[net], self.dims()[net], self.outputs()[net]);
+            let centres = take(n * d).to_vec();
+            let spreads = take(n).iter().map(|v| v.exp()).collect();
+            let kernels = take(n)
+                .iter()
+                .map(|v| Kernel::ALL[(v.floor().max(0.0) as usize).min(Kernel::ALL.len() - 1)])
+                .collect();
+            layers.push(HiddenLayer {
+                dim: d,
+                centres,
+                spreads,
+                kernels,
+            });
+            weights.push(take((n + 1) * o).to_vec());
+        }
+        let friction = if self.prep.friction {
+            take(self.prep.dof * self.prep.dof).to_vec()
+        } else {
+            Vec::new()
+        };
+        let mut layers = layers.into_iter();
+        let mut weights = weights.into_iter();
+        let mut next = || (layers.next().unwrap_or_else(empty_layer), weights.next().unwrap_or_default());
+        let (m_layer, m_weights) = next();
+        let (c_layer, c_weights) = next();
+        let (g_layer, g_weights) = next();
+        RbfModel::try_from(RbfParams {
+            dof: self.prep.dof,
+            normalisation: self.prep.norm.clone(),
+            m_layer,
+            c_layer,
+            g_layer,
+            m_weights,
+            c_weights,
+            g_weights,
+            friction,
+        })
+    }
+
+    fn dimension(&self) -> usize {
+        let mut total = 0;
+        for net in 0..3 {
+            let (n, d, o) = (self.counts[net], self.dims()[net], self.outputs()[net]);
+            total += n * d + 2 * n + (n + 1) * o;
+        }
+        if self.prep.friction {
+            total += self.prep.dof * self.prep.dof;
+        }
+        total
+    }
+}
+
+fn empty_layer() -> HiddenLayer {
+    HiddenLayer {
+        dim: 1,
+        centres: Vec::new(),
+        spreads: Vec::new(),
+        kernels: Vec::new(),
+    }
+}
+
+impl Objective for FullObjective<'_> {
+    fn dim(&self) -> usize {
+        self.dimension()
+    }
+
+    fn value(&self, x: &[f64]) -> f64 {
+        match self.decode(x) {
+            Ok(model) => rmse(&model, &self.batch.view()),
+            Err(_) => f64::INFINITY,
+        }
+    }
+}
+
+/// RMSE of a model over all joints and samples, N*m.
+pub fn rmse(model: &dyn InverseDynamics, samples: &Samples<'_>) -> f64 {
+    let n = samples.dof();
+    let mut tau = vec![0.0; n];
+    let mut sse = 0.0;
+    for s in 0..samples.len() {
+        let (q, qd, qdd, measured) = samples.row(s);
+        model.inverse_dynamics(q, qd, qdd, &mut tau);
+        for i in 0..n {
+            let e = tau[i] - measured[i];
+            sse += e * e;
+        }
+    }
+    let value = (sse / (samples.len().max(1) * n) as f64).sqrt();
+    if value.is_finite() { value } else { f64::INFINITY }
+}
+
+/// Velocity scale per joint: the rating when the robot has one, else the data's largest |qd|.
+pub fn velocity_scales(ratings: &[Option<f64>], samples: &Samples<'_>) -> Vec<f64> {
+    let n = samples.dof();
+    let mut largest = vec![0.0f64; n];
+    for s in 0..samples.len() {
+        let (_, qd, _, _) = samples.row(s);
+        for i in 0..n {
+            largest[i] = largest[i].max(qd[i].abs());
+        }
+    }
+    (0..n)
+        .map(|i| match ratings.get(i).copied().flatten() {
+            Some(r) => r,
+            None if largest[i] > 0.0 => largest[i],
+            None => 1.0,
+        })
+        .collect()
+}
+
+/// Trains an RBF model on `train`, choosing among candidates with `validation`.
+pub fn train_rbf(
+    norm: Normalisation,
+    train: Samples<'_>,
+    validation: Samples<'_>,
+    settings: &RbfSettings,
+    observer: &mut dyn FnMut(&TrainingProgress),
+    cancel: Option<&AtomicBool>,
+) -> Result<RbfTraining, IdentifyError> {
+    settings.validate()?;
+    let n = train.dof();
+    if train.len() < 2 || validation.is_empty() {
+        return Err(IdentifyError::TooFewSamples {
+            got: train.len() + validation.len(),
+            need: 10,
+        });
+    }
+    let mut opt_settings = Settings::new(settings.population, settings.iterations)
+        .map_err(|e| IdentifyError::InvalidSetting {
+            name: "population".into(),
+            reason: e.to_string(),
+        })?
+        .with_seed(settings.seed);
+    if settings.time_budget_s > 0.0 {
+        opt_settings = opt_settings
+            .with_time_budget(Duration::from_secs_f64(settings.time_budget_s))
+            .map_err(|e| IdentifyError::InvalidSetting {
+                name: "time_budget_s".into(),
+                reason: e.to_string(),
+            })?;
+    }
+    let algorithm = settings.algorithm()?;
+    let stop = AtomicBool::new(false);
+    let mut best_seen = f64::INFINITY;
+    let mut since_improvement = 0usize;
+    let patience = settings.patience;
+    let mut watch = |p: &optim::Progress| {
+        observer(&TrainingProgress {
+            iteration: p.iteration,
+            total: p.max_iterations,
+            best_error: p.best_value,
+            evaluations: p.evaluations,
+            elapsed_s: p.elapsed.as_secs_f64(),
+        });
+        if p.best_value < best_seen * (1.0 - 1e-9) {
+            best_seen = p.best_value;
+            since_improvement = 0;
+        } else {
+            since_improvement += 1;
+        }
+        let cancelled = cancel.is_some_and(|c| c.load(Ordering::Relaxed));
+        if cancelled || (patience > 0 && since_improvement >= patience) {
+            stop.store(true, Ordering::Relaxed);
+        }
+    };
+    let neurons = settings.neurons;
+    let result;
+    let model = match settings.encoding {
+        Encoding::Hybrid => {
+            let prep = Prepared::new(
+                norm,
+                train,
+                validation,
+                neurons[0].max(neurons[2]),
+                neurons[1],
+                settings.friction,
+            );
+            let objective = HybridObjective { prep, max: neurons };
+            let bounds = objective.bounds()?;
+            result = optim::minimize(&algorithm, &objective, &bounds, &opt_settings, &mut watch, Some(&stop))
+                .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
+            objective.fit(&result.best_x)?
+        }
+        Encoding::Full => {
+            let prep = Prepared::new(norm, train, validation, 1, 1, settings.friction);
+            let batch_len = if settings.batch_size == 0 {
+                train.len()
+            } else {
+                settings.batch_size.min(train.len())
+            };
+            let indices: Vec<usize> = (0..batch_len).map(|i| i * train.len() / batch_len).collect();
+            let batch = SampleSet::gather(&train, &indices);
+            let weight_bound = batch.tau.iter().fold(1.0f64, |m, t| m.max(t.abs()));
+            let objective = FullObjective {
+                prep,
+                counts: neurons,
+                weight_bound,
+                batch,
+            };
+            let bounds = objective.bounds()?;
+            result = optim::minimize(&algorithm, &objective, &bounds, &opt_settings, &mut watch, Some(&stop))
+                .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
+            objective.decode(&result.best_x)?
+        }
+    };
+    if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
+        return Err(IdentifyError::Cancelled);
+    }
+    debug_assert_eq!(model.dof(), n);
+    Ok(RbfTraining {
+        model,
+        history: result.history,
+        evaluations: result.evaluations,
+        iterations: result.iterations,
+        termination: result.termination,
+    })
+}
