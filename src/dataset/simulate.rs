@@ -1,0 +1,644 @@
+//! Excitation trajectories and simulated identification datasets.
+//!
+//! # Excitation trajectory
+//!
+//! Every joint follows a finite Fourier series (Swevers, Ganseman, Tükel, De Schutter and
+//! Van Brussel, "Optimal robot excitation and identification", IEEE T-RA 13(5), 1997):
+//!
+//! ```text
+//! q_i(t)   = q_i0 + Σ_{l=1..L} (a_il/(ω_f l)) sin(ω_f l t) - (b_il/(ω_f l)) cos(ω_f l t)
+//! qd_i(t)  =        Σ_{l=1..L} a_il cos(ω_f l t) + b_il sin(ω_f l t)
+//! qdd_i(t) =        Σ_{l=1..L} ω_f l (b_il cos(ω_f l t) - a_il sin(ω_f l t))
+//! ```
+//!
+//! so `qd` and `qdd` are the exact derivatives of `q`.
+//!
+//! **Base frequency.** The record lasts `T = samples · period` and holds an integer number
+//! `cycles` of base periods: `ω_f = 2π · cycles / T`, so the sampled excitation is exactly
+//! periodic over the record. By default `cycles = max(1, samples / (8 L))` (integer division),
+//! which puts the highest harmonic `L · cycles / T` at or below a quarter of the Nyquist
+//! frequency `1 / (2 period)` (at least 8 samples per period of the fastest harmonic). For the
+//! defaults (2000 samples at 0.25 s, a 500 s record, L = 5) that is 50 cycles of 10 s: a 0.1 Hz
+//! base frequency and harmonics up to 0.5 Hz, as in Swevers et al., against a Nyquist
+//! frequency of 2 Hz. An explicit `cycles` must keep the highest harmonic strictly below
+//! Nyquist (`2 · L · cycles < samples`).
+//!
+//! **Coefficients and scaling.** All `a_il`, `b_il` are drawn uniformly from `[-1, 1)` (joint
+//! by joint, harmonic by harmonic, `a` before `b`), then each joint's series is scaled by the
+//! largest factor `s_i` and offset by `q_i0` such that, with the safety factor `κ`
+//! ([`SimulationConfig::safety`], default 0.9) and `lo = q_min + margin`, `hi = q_max - margin`:
+//!
+//! * `q_i(t)` stays within `c ± κ (hi - lo)/2` around the centre `c = (lo + hi)/2`;
+//! * `|qd_i(t)| ≤ κ qd_max` and `|qdd_i(t)| ≤ κ qdd_max` where those limits are given.
+//!
+//! The extrema are taken on a dense grid over one base period (256 L points) and then
+//! enlarged by the interpolation bound `max|f''| δ²/8` (grid step `δ`; `max|f''|` bounded by
+//! `Σ_l |c_l| (ω_f l)^k`), so the bounds hold for the continuous trajectory, not only at the
+//! samples; the binding limit is reached up to that small slack times `κ`.
+//!
+//! # Simulated dataset
+//!
+//! [`simulate`] samples the trajectory at `t = 0, period, 2·period, ...`, computes the torques
+//! from the noise-free state with the caller's closure, then adds Gaussian noise (Box–Muller)
+//! to the torques (σ = `noise_tau`) and to the *recorded* positions (σ = `noise_q`); the
+//! recorded `qd`/`qdd` are the analytic noise-free ones ([`DerivativeSource::Analytic`]) unless
+//! [`SimulationConfig::estimate_derivatives`] asks for finite-difference estimates from the
+//! recorded (noisy) positions, as a real logger would provide. All random draws come from one
+//! `ChaCha8Rng` seeded with [`SimulationConfig::seed`], in a fixed order: the coefficients
+//! first, then for each sample the torque noise of joints 1..N followed by the position noise
+//! of joints 1..N. Noise is drawn even when a σ is zero (and then not added), so one seed
+//! always gives the same excitation and the same noise realisations.
+
+use std::f64::consts::TAU;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Dataset, DatasetError, DerivativeSource, Location, MIN_SAMPLES, Parts};
+
+/// Per-joint limits the excitation must respect (built by the caller from the robot).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExcitationLimits {
+    q_min: Vec<f64>,
+    q_max: Vec<f64>,
+    qd_max: Option<Vec<f64>>,
+    qdd_max: Option<Vec<f64>>,
+}
+
+fn invalid_limits(joint: Option<usize>, reason: impl Into<String>) -> DatasetError {
+    DatasetError::InvalidLimits {
+        joint,
+        reason: reason.into(),
+    }
+}
+
+impl ExcitationLimits {
+    /// Position limits `q_min < q_max` (rad) per joint, and optional velocity (rad/s) and
+    /// acceleration (rad/s²) limits, each `> 0`. All finite, all of the same length ≥ 1.
+    pub fn new(
+        q_min: Vec<f64>,
+        q_max: Vec<f64>,
+        qd_max: Option<Vec<f64>>,
+        qdd_max: Option<Vec<f64>>,
+    ) -> Result<Self, DatasetError> {
+        let n = q_min.len();
+        if n == 0 {
+            return Err(invalid_limits(None, "no joints"));
+        }
+        let lengths = [
+            ("q_max", Some(q_max.len())),
+            ("qd_max", qd_max.as_ref().map(Vec::len)),
+            ("qdd_max", qdd_max.as_ref().map(Vec::len)),
+        ];
+        for (name, len) in lengths {
+            if let Some(len) = len.filter(|&len| len != n) {
+                return Err(invalid_limits(
+                    None,
+                    format!("{name} has {len} values but q_min has {n}"),
+                ));
+            }
+        }
+        for j in 0..n {
+            let (lo, hi) = (q_min[j], q_max[j]);
+            if !lo.is_finite() || !hi.is_finite() || lo >= hi {
+                return Err(invalid_limits(
+                    Some(j),
+                    format!("position limits [{lo}, {hi}] must be finite with q_min < q_max"),
+                ));
+            }
+            for (name, limits) in [("qd_max", &qd_max), ("qdd_max", &qdd_max)] {
+                if let Some(v) = limits.as_ref().map(|l| l[j])
+                    && !(v.is_finite() && v > 0.0)
+                {
+                    return Err(invalid_limits(
+                        Some(j),
+                        format!("{name} = {v} must be finite and positive"),
+                    ));
+                }
+            }
+        }
+        Ok(ExcitationLimits {
+            q_min,
+            q_max,
+            qd_max,
+            qdd_max,
+        })
+    }
+
+    /// Number of joints.
+    pub fn joints(&self) -> usize {
+        self.q_min.len()
+    }
+
+    /// Lower position limits (rad).
+    pub fn q_min(&self) -> &[f64] {
+        &self.q_min
+    }
+
+    /// Upper position limits (rad).
+    pub fn q_max(&self) -> &[f64] {
+        &self.q_max
+    }
+
+    /// Velocity limits (rad/s), if any.
+    pub fn qd_max(&self) -> Option<&[f64]> {
+        self.qd_max.as_deref()
+    }
+
+    /// Acceleration limits (rad/s²), if any.
+    pub fn qdd_max(&self) -> Option<&[f64]> {
+        self.qdd_max.as_deref()
+    }
+}
+
+/// Settings of [`simulate`] and [`ExcitationTrajectory::generate`]; checked by
+/// [`SimulationConfig::validate`] (which both call).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulationConfig {
+    /// Number of samples (≥ [`MIN_SAMPLES`]); default 2000.
+    pub samples: usize,
+    /// Sampling period (s, finite, > 0); default 0.25.
+    pub period: f64,
+    /// Harmonics `L` per joint (≥ 1); default 5.
+    pub harmonics: usize,
+    /// Base periods in the record; `None` (default) for `max(1, samples / (8 L))` (see the
+    /// module documentation). With `Some`, `2 · L · cycles < samples` is required.
+    pub cycles: Option<usize>,
+    /// Torque noise σ (N·m, finite, ≥ 0); default 0.
+    pub noise_tau: f64,
+    /// Position noise σ on the recorded positions (rad, finite, ≥ 0); default 0.
+    pub noise_q: f64,
+    /// Seed of the random generator; default 0.
+    pub seed: u64,
+    /// Safety factor `κ` in (0, 1] applied to every limit; default 0.9.
+    pub safety: f64,
+    /// Distance (rad, finite, ≥ 0) kept from each position limit before the safety factor
+    /// applies; default 0.
+    pub margin: f64,
+    /// Record finite-difference estimates of `qd`/`qdd` from the recorded positions instead
+    /// of the analytic values; default `false`.
+    pub estimate_derivatives: bool,
+}
+
+impl Default for SimulationConfig {
+    fn default() -> Self {
+        SimulationConfig {
+            samples: 2000,
+            period: 0.25,
+            harmonics: 5,
+            cycles: None,
+            noise_tau: 0.0,
+            noise_q: 0.0,
+            seed: 0,
+            safety: 0.9,
+            margin: 0.0,
+            estimate_derivatives: false,
+        }
+    }
+}
+
+fn invalid_config(field: &'static str, value: impl ToString, reason: &str) -> DatasetError {
+    DatasetError::InvalidConfig {
+        field,
+        value: value.to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+impl SimulationConfig {
+    /// Checks every setting (see the field documentation).
+    pub fn validate(&self) -> Result<(), DatasetError> {
+        if self.samples < MIN_SAMPLES {
+            return Err(invalid_config(
+                "samples",
+                self.samples,
+                &format!("at least {MIN_SAMPLES} are required"),
+            ));
+        }
+        if !(self.period.is_finite() && self.period > 0.0) {
+            return Err(invalid_config(
+                "period",
+                self.period,
+                "must be finite and positive",
+            ));
+        }
+        if !(self.samples as f64 * self.period).is_finite() {
+            return Err(invalid_config(
+                "period",
+                self.period,
+                "the record length overflows",
+            ));
+        }
+        if self.harmonics == 0 {
+            return Err(invalid_config(
+                "harmonics",
+                0,
+                "at least one harmonic is required",
+            ));
+        }
+        if let Some(cycles) = self.cycles
+            && cycles == 0
+        {
+            return Err(invalid_config(
+                "cycles",
+                0,
+                "at least one cycle is required",
+            ));
+        }
+        let cycles = self.cycles();
+        if self
+            .harmonics
+            .checked_mul(cycles)
+            .and_then(|x| x.checked_mul(2))
+            .is_none_or(|x| x >= self.samples)
+        {
+            return Err(invalid_config(
+                if self.cycles.is_some() {
+                    "cycles"
+                } else {
+                    "harmonics"
+                },
+                if self.cycles.is_some() {
+                    cycles
+                } else {
+                    self.harmonics
+                },
+                &format!(
+                    "the highest harmonic ({} × {cycles} cycles in {} samples) must stay below the \
+                     Nyquist frequency (2 · harmonics · cycles < samples)",
+                    self.harmonics, self.samples
+                ),
+            ));
+        }
+        for (field, sigma) in [("noise_tau", self.noise_tau), ("noise_q", self.noise_q)] {
+            if !(sigma.is_finite() && sigma >= 0.0) {
+                return Err(invalid_config(
+                    field,
+                    sigma,
+                    "must be finite and non-negative",
+                ));
+            }
+        }
+        if !(self.safety > 0.0 && self.safety <= 1.0) {
+            return Err(invalid_config("safety", self.safety, "must be in (0, 1]"));
+        }
+        if !(self.margin.is_finite() && self.margin >= 0.0) {
+            return Err(invalid_config(
+                "margin",
+                self.margin,
+                "must be finite and non-negative",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The number of base periods in the record (explicit or default).
+    pub fn cycles(&self) -> usize {
+        self.cycles
+            .unwrap_or_else(|| (self.samples / (8 * self.harmonics.max(1))).max(1))
+    }
+
+    /// Base angular frequency `ω_f = 2π · cycles / (samples · period)` (rad/s).
+    pub fn base_angular_frequency(&self) -> f64 {
+        TAU * self.cycles() as f64 / (self.samples as f64 * self.period)
+    }
+}
+
+/// A finite-Fourier-series excitation trajectory (see the module documentation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExcitationTrajectory {
+    omega: f64,
+    harmonics: usize,
+    offsets: Vec<f64>,
+    /// joints × harmonics, row-major.
+    a: Vec<f64>,
+    /// joints × harmonics, row-major.
+    b: Vec<f64>,
+}
+
+/// Extremes of one joint's unscaled series (offset 0), valid for the continuous trajectory.
+struct SeriesBounds {
+    /// Centre of the position range.
+    mid: f64,
+    /// Half-width of the position range.
+    half_range: f64,
+    /// Bound on |qd|.
+    qd: f64,
+    /// Bound on |qdd|.
+    qdd: f64,
+}
+
+impl ExcitationTrajectory {
+    /// A trajectory from explicit coefficients: base angular frequency `omega` (rad/s, finite
+    /// and positive), one offset `q_i0` per joint, and `a`, `b` as joints × harmonics
+    /// row-major (`a.len() == b.len() == offsets.len() · L`, L ≥ 1), all finite.
+    pub fn from_coefficients(
+        omega: f64,
+        offsets: Vec<f64>,
+        a: Vec<f64>,
+        b: Vec<f64>,
+    ) -> Result<Self, DatasetError> {
+        let n = offsets.len();
+        if !(omega.is_finite() && omega > 0.0) {
+            return Err(invalid_limits(
+                None,
+                format!("base frequency {omega} must be finite and positive"),
+            ));
+        }
+        if n == 0 || a.is_empty() || !a.len().is_multiple_of(n) || b.len() != a.len() {
+            return Err(invalid_limits(
+                None,
+                format!(
+                    "coefficients must be joints × harmonics: {n} offsets, {} a, {} b",
+                    a.len(),
+                    b.len()
+                ),
+            ));
+        }
+        if let Some(k) = offsets
+            .iter()
+            .chain(&a)
+            .chain(&b)
+            .position(|v| !v.is_finite())
+        {
+            let j = if k < n {
+                k
+            } else {
+                ((k - n) % a.len()) / (a.len() / n)
+            };
+            return Err(invalid_limits(Some(j), "coefficients must be finite"));
+        }
+        Ok(ExcitationTrajectory {
+            omega,
+            harmonics: a.len() / n,
+            offsets,
+            a,
+            b,
+        })
+    }
+
+    /// Random coefficients from `config.seed`, scaled to `limits` (see the module
+    /// documentation). [`simulate`] uses the same trajectory for the same limits and config.
+    pub fn generate(
+        limits: &ExcitationLimits,
+        config: &SimulationConfig,
+    ) -> Result<Self, DatasetError> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        Self::generate_with(limits, config, &mut rng)
+    }
+
+    /// [`generate`](Self::generate) drawing from `rng` (config already validated).
+    fn generate_with(
+        limits: &ExcitationLimits,
+        config: &SimulationConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self, DatasetError> {
+        let n = limits.joints();
+        let l = config.harmonics;
+        let omega = config.base_angular_frequency();
+        let mut a = Vec::with_capacity(n * l);
+        let mut b = Vec::with_capacity(n * l);
+        for _ in 0..n {
+            for _ in 0..l {
+                a.push(rng.random_range(-1.0..1.0));
+                b.push(rng.random_range(-1.0..1.0));
+            }
+        }
+        let mut offsets = vec![0.0; n];
+        for j in 0..n {
+            let lo = limits.q_min[j] + config.margin;
+            let hi = limits.q_max[j] - config.margin;
+            if lo >= hi {
+                return Err(invalid_limits(
+                    Some(j),
+                    format!(
+                        "the position range [{}, {}] is not wider than twice the margin {}",
+                        limits.q_min[j], limits.q_max[j], config.margin
+                    ),
+                ));
+            }
+            let (aj, bj) = (&a[j * l..(j + 1) * l], &b[j * l..(j + 1) * l]);
+            let bounds = series_bounds(omega, aj, bj);
+            let kappa = config.safety;
+            let mut scale = kappa * 0.5 * (hi - lo) / bounds.half_range;
+            if let Some(qd_max) = limits.qd_max() {
+                scale = scale.min(kappa * qd_max[j] / bounds.qd);
+            }
+            if let Some(qdd_max) = limits.qdd_max() {
+                scale = scale.min(kappa * qdd_max[j] / bounds.qdd);
+            }
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err(invalid_limits(
+                    Some(j),
+                    format!("degenerate excitation (scale factor {scale})"),
+                ));
+            }
+            for v in a[j * l..(j + 1) * l]
+                .iter_mut()
+                .chain(&mut b[j * l..(j + 1) * l])
+            {
+                *v *= scale;
+            }
+            offsets[j] = 0.5 * (lo + hi) - scale * bounds.mid;
+        }
+        Self::from_coefficients(omega, offsets, a, b)
+    }
+
+    /// Number of joints.
+    pub fn joints(&self) -> usize {
+        self.offsets.len()
+    }
+
+    /// Number of harmonics `L`.
+    pub fn harmonics(&self) -> usize {
+        self.harmonics
+    }
+
+    /// Base angular frequency `ω_f` (rad/s).
+    pub fn base_angular_frequency(&self) -> f64 {
+        self.omega
+    }
+
+    /// Base period `2π / ω_f` (s): the trajectory is periodic with it.
+    pub fn base_period(&self) -> f64 {
+        TAU / self.omega
+    }
+
+    /// The offsets `q_i0` (rad).
+    pub fn offsets(&self) -> &[f64] {
+        &self.offsets
+    }
+
+    /// Joint `j`'s coefficients `(a_j1..a_jL, b_j1..b_jL)` (rad/s). Panics if `j >= joints()`.
+    pub fn coefficients(&self, j: usize) -> (&[f64], &[f64]) {
+        let r = j * self.harmonics..(j + 1) * self.harmonics;
+        (&self.a[r.clone()], &self.b[r])
+    }
+
+    /// Writes position, velocity and acceleration at time `t` into `q`, `qd`, `qdd`.
+    ///
+    /// # Panics
+    ///
+    /// If a slice's length differs from [`joints`](Self::joints).
+    pub fn eval(&self, t: f64, q: &mut [f64], qd: &mut [f64], qdd: &mut [f64]) {
+        let n = self.joints();
+        assert!(
+            q.len() == n && qd.len() == n && qdd.len() == n,
+            "ExcitationTrajectory::eval: slices must have {n} elements"
+        );
+        for j in 0..n {
+            let (aj, bj) = self.coefficients(j);
+            let (mut p, mut v, mut acc) = (self.offsets[j], 0.0, 0.0);
+            for (k, (&a, &b)) in aj.iter().zip(bj).enumerate() {
+                let w = self.omega * (k + 1) as f64;
+                let (s, c) = (w * t).sin_cos();
+                p += (a * s - b * c) / w;
+                v += a * c + b * s;
+                acc += w * (b * c - a * s);
+            }
+            q[j] = p;
+            qd[j] = v;
+            qdd[j] = acc;
+        }
+    }
+}
+
+/// Bounds of the unscaled series `Σ (a/w) sin(wt) - (b/w) cos(wt)` with `w = ω l`.
+fn series_bounds(omega: f64, a: &[f64], b: &[f64]) -> SeriesBounds {
+    let l = a.len();
+    let points = 256 * l;
+    let delta = TAU / omega / points as f64;
+    let (mut p_min, mut p_max, mut v_max, mut acc_max) =
+        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, 0.0f64);
+    for i in 0..points {
+        let t = i as f64 * delta;
+        let (mut p, mut v, mut acc) = (0.0, 0.0, 0.0);
+        for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
+            let w = omega * (k + 1) as f64;
+            let (s, c) = (w * t).sin_cos();
+            p += (a * s - b * c) / w;
+            v += a * c + b * s;
+            acc += w * (b * c - a * s);
+        }
+        p_min = p_min.min(p);
+        p_max = p_max.max(p);
+        v_max = v_max.max(v.abs());
+        acc_max = acc_max.max(acc.abs());
+    }
+    // |d^m/dt^m of harmonic l| ≤ r_l w^(m-1) with r_l = hypot(a, b): bounds on the second
+    // derivative of q, qd and qdd give the slack of the grid extrema (max|f''| δ²/8).
+    let derivative_bound = |m: i32| -> f64 {
+        a.iter()
+            .zip(b)
+            .enumerate()
+            .map(|(k, (&a, &b))| a.hypot(b) * (omega * (k + 1) as f64).powi(m - 1))
+            .sum()
+    };
+    let slack = delta * delta / 8.0;
+    SeriesBounds {
+        mid: 0.5 * (p_max + p_min),
+        half_range: 0.5 * (p_max - p_min) + derivative_bound(2) * slack,
+        qd: v_max + derivative_bound(3) * slack,
+        qdd: acc_max + derivative_bound(4) * slack,
+    }
+}
+
+/// Standard normal draws by the Box–Muller transform; the second value of each pair is kept
+/// for the next call.
+#[derive(Default)]
+struct Gaussian {
+    spare: Option<f64>,
+}
+
+impl Gaussian {
+    fn sample(&mut self, rng: &mut ChaCha8Rng) -> f64 {
+        if let Some(z) = self.spare.take() {
+            return z;
+        }
+        // u1 in (0, 1] so that ln(u1) is finite.
+        let u1 = 1.0 - rng.random::<f64>();
+        let u2 = rng.random::<f64>();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (TAU * u2).sin_cos();
+        self.spare = Some(r * s);
+        r * c
+    }
+}
+
+/// Simulates an identification dataset: the excitation of [`ExcitationTrajectory::generate`]
+/// sampled at `t = k · period`, torques from `torque(q, qd, qdd, tau_out)` at the noise-free
+/// state, then noise (see the module documentation).
+///
+/// The torque buffer is filled with NaN before each call, so a closure that leaves a joint
+/// unwritten (or returns a non-finite torque) makes a [`DatasetError::NonFinite`] error naming
+/// the sample and joint.
+pub fn simulate<F>(
+    limits: &ExcitationLimits,
+    config: &SimulationConfig,
+    mut torque: F,
+) -> Result<Dataset, DatasetError>
+where
+    F: FnMut(&[f64], &[f64], &[f64], &mut [f64]),
+{
+    config.validate()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let trajectory = ExcitationTrajectory::generate_with(limits, config, &mut rng)?;
+    let n = limits.joints();
+    let m = config.samples;
+    let t: Vec<f64> = (0..m).map(|k| k as f64 * config.period).collect();
+    let (mut q, mut qd, mut qdd) = (vec![0.0; m * n], vec![0.0; m * n], vec![0.0; m * n]);
+    let mut tau = vec![f64::NAN; m * n];
+    for (k, &tk) in t.iter().enumerate() {
+        let r = k * n..(k + 1) * n;
+        trajectory.eval(
+            tk,
+            &mut q[r.clone()],
+            &mut qd[r.clone()],
+            &mut qdd[r.clone()],
+        );
+        torque(
+            &q[r.clone()],
+            &qd[r.clone()],
+            &qdd[r.clone()],
+            &mut tau[r.clone()],
+        );
+        if let Some(j) = tau[r].iter().position(|v| !v.is_finite()) {
+            return Err(DatasetError::NonFinite {
+                at: Location::Sample {
+                    sample: k,
+                    quantity: "tau",
+                    joint: Some(j),
+                },
+                value: tau[k * n + j].to_string(),
+            });
+        }
+    }
+    let mut gaussian = Gaussian::default();
+    for k in 0..m {
+        for (sigma, values) in [(config.noise_tau, &mut tau), (config.noise_q, &mut q)] {
+            for v in &mut values[k * n..(k + 1) * n] {
+                let z = gaussian.sample(&mut rng);
+                if sigma > 0.0 {
+                    *v += sigma * z;
+                }
+            }
+        }
+    }
+    let (qd, qdd) = if config.estimate_derivatives {
+        (None, None)
+    } else {
+        (Some(qd), Some(qdd))
+    };
+    Dataset::build(
+        Parts {
+            joints: n,
+            t,
+            q,
+            qd,
+            qdd,
+            tau,
+        },
+        DerivativeSource::Analytic,
+    )
+}
