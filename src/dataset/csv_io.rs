@@ -361,7 +361,7 @@ mod tests {
     use crate::dataset::tests::sample_dataset;
     use crate::dataset::{MIN_SAMPLES, Signal};
 
-    /// A valid CSV with `rows` samples of 2 joints, header `header` (default order).
+    /// A valid CSV with `rows` samples of 2 joints (t, q1, q2, tau1, tau2).
     fn csv_text(rows: usize) -> String {
         let mut s = String::from("t,q1,q2,tau1,tau2\n");
         for k in 0..rows {

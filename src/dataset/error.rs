@@ -283,6 +283,16 @@ pub enum DatasetError {
         /// samples × joints.
         expected: usize,
     },
+    /// A sample range outside the dataset ([`Dataset::slice`](super::Dataset::slice)).
+    #[error("sample range {start}..{end} is not within the dataset's {len} samples")]
+    InvalidRange {
+        /// Range start.
+        start: usize,
+        /// Range end (exclusive).
+        end: usize,
+        /// The dataset's sample count.
+        len: usize,
+    },
     /// An optional JSON field (`qd`, `qdd`) given for some samples but not for others.
     #[error(
         "samples[{sample}].{field} is {}, but it is {} in samples[0]; {field} must be given for all samples or for none",

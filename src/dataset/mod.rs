@@ -461,10 +461,10 @@ impl Dataset {
     /// re-estimated). Fails if the range is out of bounds or shorter than [`MIN_SAMPLES`].
     pub fn slice(&self, range: Range<usize>) -> Result<Dataset, DatasetError> {
         if range.start > range.end || range.end > self.len() {
-            return Err(DatasetError::InvalidConfig {
-                field: "range",
-                value: format!("{range:?}"),
-                reason: format!("not within the dataset's {} samples", self.len()),
+            return Err(DatasetError::InvalidRange {
+                start: range.start,
+                end: range.end,
+                len: self.len(),
             });
         }
         if range.len() < MIN_SAMPLES {
@@ -1026,7 +1026,18 @@ pub(crate) mod tests {
             d.slice(2..11),
             Err(DatasetError::TooFewSamples { found: 9, .. })
         ));
-        assert!(d.slice(5..13).is_err());
+        let e = d.slice(5..13).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DatasetError::InvalidRange {
+                    start: 5,
+                    end: 13,
+                    len: 12
+                }
+            ),
+            "{e:?}"
+        );
     }
 
     #[test]

@@ -642,3 +642,454 @@ where
         DerivativeSource::Analytic,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> ExcitationLimits {
+        ExcitationLimits::new(
+            vec![-2.0, -1.0, 0.5],
+            vec![2.0, 2.5, 1.5],
+            Some(vec![1.0, 0.8, 2.0]),
+            Some(vec![3.0, 2.0, 0.5]),
+        )
+        .unwrap()
+    }
+
+    fn config() -> SimulationConfig {
+        SimulationConfig {
+            samples: 400,
+            period: 0.05,
+            harmonics: 4,
+            seed: 7,
+            ..SimulationConfig::default()
+        }
+    }
+
+    /// A smooth, state-dependent stand-in for the inverse dynamics.
+    fn torque(q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        for j in 0..q.len() {
+            tau[j] = 2.0 * qdd[j] + 0.3 * qd[j] + 9.81 * q[j].sin() + 0.1 * (j as f64);
+        }
+    }
+
+    /// Max over a dense grid of |value| / limit for each constraint, asserting they hold.
+    fn check_limits(
+        traj: &ExcitationTrajectory,
+        limits: &ExcitationLimits,
+        config: &SimulationConfig,
+    ) -> f64 {
+        let n = traj.joints();
+        let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let duration = config.samples as f64 * config.period;
+        let points = 50_000;
+        let mut worst: f64 = 0.0;
+        for i in 0..=points {
+            let t = duration * i as f64 / points as f64;
+            traj.eval(t, &mut q, &mut qd, &mut qdd);
+            for j in 0..n {
+                let lo = limits.q_min()[j] + config.margin;
+                let hi = limits.q_max()[j] - config.margin;
+                let c = 0.5 * (lo + hi);
+                let w = 0.5 * (hi - lo);
+                assert!(
+                    q[j] >= lo && q[j] <= hi,
+                    "q{} = {} outside [{lo}, {hi}] at t = {t}",
+                    j + 1,
+                    q[j]
+                );
+                let mut ratio = (q[j] - c).abs() / w;
+                if let Some(v) = limits.qd_max() {
+                    assert!(qd[j].abs() <= v[j], "qd{} = {} at t = {t}", j + 1, qd[j]);
+                    ratio = ratio.max(qd[j].abs() / v[j]);
+                }
+                if let Some(a) = limits.qdd_max() {
+                    assert!(qdd[j].abs() <= a[j], "qdd{} = {} at t = {t}", j + 1, qdd[j]);
+                    ratio = ratio.max(qdd[j].abs() / a[j]);
+                }
+                // With the safety factor, no constraint may exceed κ.
+                assert!(
+                    ratio <= config.safety * (1.0 + 1e-12),
+                    "ratio {ratio} joint {j} t {t}"
+                );
+                worst = worst.max(ratio);
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn limits_are_respected_on_a_dense_grid_and_the_motion_is_rich() {
+        let cfg = config();
+        let lim = limits();
+        let traj = ExcitationTrajectory::generate(&lim, &cfg).unwrap();
+        let worst = check_limits(&traj, &lim, &cfg);
+        // The binding constraint is reached up to the small grid slack.
+        assert!(worst > 0.97 * cfg.safety, "worst {worst}");
+        // Position limits only, a margin, a different seed and more harmonics.
+        let lim = ExcitationLimits::new(vec![-3.0, 0.0], vec![1.0, 0.3], None, None).unwrap();
+        let cfg = SimulationConfig {
+            harmonics: 6,
+            margin: 0.05,
+            seed: 99,
+            ..config()
+        };
+        let traj = ExcitationTrajectory::generate(&lim, &cfg).unwrap();
+        assert!(check_limits(&traj, &lim, &cfg) > 0.97 * cfg.safety);
+    }
+
+    #[test]
+    fn base_frequency_and_periodicity() {
+        let cfg = SimulationConfig::default();
+        assert_eq!(cfg.cycles(), 50);
+        assert!((cfg.base_angular_frequency() - TAU / 10.0).abs() < 1e-15);
+        let cfg = config();
+        assert_eq!(cfg.cycles(), 400 / 32);
+        let traj = ExcitationTrajectory::generate(&limits(), &cfg).unwrap();
+        assert!((traj.base_period() - 400.0 * 0.05 / 12.0).abs() < 1e-12);
+        let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
+        let (mut x, mut y) = ([0.0; 3], [0.0; 3]);
+        traj.eval(0.37, &mut a, &mut x, &mut y);
+        traj.eval(0.37 + traj.base_period(), &mut b, &mut x, &mut y);
+        for j in 0..3 {
+            assert!((a[j] - b[j]).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn derivatives_are_exact() {
+        let traj = ExcitationTrajectory::generate(&limits(), &config()).unwrap();
+        let n = traj.joints();
+        let h = 1e-5;
+        let eval = |t: f64| {
+            let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+            traj.eval(t, &mut q, &mut qd, &mut qdd);
+            (q, qd, qdd)
+        };
+        for i in 0..200 {
+            let t = i as f64 * 0.1013;
+            let (_, qd, qdd) = eval(t);
+            let (qp, qdp, _) = eval(t + h);
+            let (qm, qdm, _) = eval(t - h);
+            for j in 0..n {
+                let fd_v = (qp[j] - qm[j]) / (2.0 * h);
+                let fd_a = (qdp[j] - qdm[j]) / (2.0 * h);
+                assert!(
+                    (fd_v - qd[j]).abs() < 1e-6,
+                    "qd t={t} j={j}: {fd_v} vs {}",
+                    qd[j]
+                );
+                assert!(
+                    (fd_a - qdd[j]).abs() < 1e-6,
+                    "qdd t={t} j={j}: {fd_a} vs {}",
+                    qdd[j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn zero_noise_gives_the_closure_torque_exactly() {
+        let cfg = config();
+        let d = simulate(&limits(), &cfg, torque).unwrap();
+        assert_eq!(d.len(), 400);
+        assert_eq!(d.joints(), 3);
+        assert_eq!(d.qd_source(), DerivativeSource::Analytic);
+        assert_eq!(d.qdd_source(), DerivativeSource::Analytic);
+        assert!(d.summary().derivatives.starts_with("qd, qdd analytic"));
+        let traj = ExcitationTrajectory::generate(&limits(), &cfg).unwrap();
+        let mut expected = [0.0; 3];
+        let (mut q, mut qd, mut qdd) = ([0.0; 3], [0.0; 3], [0.0; 3]);
+        for (k, s) in d.samples().enumerate() {
+            assert_eq!(s.t, k as f64 * 0.05);
+            traj.eval(s.t, &mut q, &mut qd, &mut qdd);
+            assert_eq!((s.q, s.qd, s.qdd), (&q[..], &qd[..], &qdd[..]));
+            torque(s.q, s.qd, s.qdd, &mut expected);
+            assert_eq!(s.tau, &expected[..]);
+        }
+    }
+
+    #[test]
+    fn same_seed_same_dataset_different_seed_different() {
+        let cfg = SimulationConfig {
+            noise_tau: 0.1,
+            noise_q: 1e-3,
+            ..config()
+        };
+        let a = simulate(&limits(), &cfg, torque).unwrap();
+        let b = simulate(&limits(), &cfg, torque).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(a.fingerprint(), b.fingerprint());
+        let c = simulate(
+            &limits(),
+            &SimulationConfig {
+                seed: 8,
+                ..cfg.clone()
+            },
+            torque,
+        )
+        .unwrap();
+        assert_ne!(a.fingerprint(), c.fingerprint());
+        assert_ne!(a.q_flat(), c.q_flat());
+        assert_ne!(a.tau_flat(), c.tau_flat());
+    }
+
+    fn mean_std(v: &[f64]) -> (f64, f64) {
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64;
+        (mean, var.sqrt())
+    }
+
+    #[test]
+    fn noise_has_the_requested_sigma() {
+        let base = SimulationConfig {
+            samples: 3000,
+            period: 0.05,
+            harmonics: 4,
+            seed: 3,
+            ..Default::default()
+        };
+        let clean = simulate(&limits(), &base, torque).unwrap();
+        let (s_tau, s_q) = (0.5, 0.01);
+        let noisy = simulate(
+            &limits(),
+            &SimulationConfig {
+                noise_tau: s_tau,
+                noise_q: s_q,
+                ..base
+            },
+            torque,
+        )
+        .unwrap();
+        let dtau: Vec<f64> = noisy
+            .tau_flat()
+            .iter()
+            .zip(clean.tau_flat())
+            .map(|(a, b)| a - b)
+            .collect();
+        let dq: Vec<f64> = noisy
+            .q_flat()
+            .iter()
+            .zip(clean.q_flat())
+            .map(|(a, b)| a - b)
+            .collect();
+        // 9000 draws each: the std estimate is within ~0.75 % (1σ); allow 5 %.
+        for (d, sigma) in [(&dtau, s_tau), (&dq, s_q)] {
+            let (mean, std) = mean_std(d);
+            assert!((std / sigma - 1.0).abs() < 0.05, "std {std} vs {sigma}");
+            assert!(
+                mean.abs() < 4.0 * sigma / (d.len() as f64).sqrt(),
+                "mean {mean}"
+            );
+            // Gaussian: about 68.3 % within one σ.
+            let inside = d.iter().filter(|x| x.abs() < sigma).count() as f64 / d.len() as f64;
+            assert!((inside - 0.6827).abs() < 0.02, "inside {inside}");
+        }
+        // Derivatives stay analytic and noise-free.
+        assert_eq!(noisy.qd_flat(), clean.qd_flat());
+        assert_eq!(noisy.qdd_flat(), clean.qdd_flat());
+        // The torque and position noises are independent.
+        let corr = dtau.iter().zip(&dq).map(|(a, b)| a * b).sum::<f64>()
+            / (dtau.len() as f64 * s_tau * s_q);
+        assert!(corr.abs() < 0.05, "correlation {corr}");
+    }
+
+    #[test]
+    fn estimated_derivatives_option() {
+        let cfg = SimulationConfig {
+            estimate_derivatives: true,
+            ..config()
+        };
+        let est = simulate(&limits(), &cfg, torque).unwrap();
+        let exact = simulate(&limits(), &config(), torque).unwrap();
+        assert!(est.qd_source().is_estimated());
+        assert!(est.summary().derivatives.contains("estimated"));
+        assert_eq!(est.tau_flat(), exact.tau_flat());
+        // 12 base periods with 4 harmonics over 400 samples: ≥ 8 samples per fastest period.
+        let rel = |a: &[f64], b: &[f64]| {
+            let err = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+            let norm = b.iter().map(|y| y * y).sum::<f64>();
+            (err / norm).sqrt()
+        };
+        assert!(rel(est.qd_flat(), exact.qd_flat()) < 0.05);
+        assert!(rel(est.qdd_flat(), exact.qdd_flat()) < 0.2);
+    }
+
+    #[test]
+    fn bad_torque_closure_is_reported() {
+        let e = simulate(&limits(), &config(), |_, _, _, tau: &mut [f64]| {
+            tau[0] = 1.0;
+            tau[2] = 1.0;
+        })
+        .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DatasetError::NonFinite {
+                    at: Location::Sample {
+                        sample: 0,
+                        quantity: "tau",
+                        joint: Some(1)
+                    },
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+        assert!(e.to_string().contains("sample 0 (0-based), tau[1]"), "{e}");
+    }
+
+    #[test]
+    fn invalid_configs() {
+        let bad = [
+            SimulationConfig {
+                samples: 9,
+                ..config()
+            },
+            SimulationConfig {
+                period: 0.0,
+                ..config()
+            },
+            SimulationConfig {
+                period: f64::NAN,
+                ..config()
+            },
+            SimulationConfig {
+                harmonics: 0,
+                ..config()
+            },
+            SimulationConfig {
+                cycles: Some(0),
+                ..config()
+            },
+            SimulationConfig {
+                cycles: Some(50),
+                ..config()
+            },
+            SimulationConfig {
+                samples: 10,
+                harmonics: 5,
+                ..config()
+            },
+            SimulationConfig {
+                noise_tau: -1.0,
+                ..config()
+            },
+            SimulationConfig {
+                noise_q: f64::INFINITY,
+                ..config()
+            },
+            SimulationConfig {
+                safety: 1.5,
+                ..config()
+            },
+            SimulationConfig {
+                margin: -0.1,
+                ..config()
+            },
+        ];
+        for cfg in bad {
+            let e = simulate(&limits(), &cfg, torque).unwrap_err();
+            assert!(
+                matches!(e, DatasetError::InvalidConfig { .. }),
+                "{cfg:?}: {e:?}"
+            );
+        }
+        assert!(SimulationConfig::default().validate().is_ok());
+        // Explicit cycles just below Nyquist are fine: 2 · 4 · 49 = 392 < 400.
+        assert!(
+            SimulationConfig {
+                cycles: Some(49),
+                ..config()
+            }
+            .validate()
+            .is_ok()
+        );
+        // A margin eating the whole range.
+        let e = simulate(
+            &limits(),
+            &SimulationConfig {
+                margin: 0.5,
+                ..config()
+            },
+            torque,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, DatasetError::InvalidLimits { joint: Some(2), .. }),
+            "{e:?}"
+        );
+        assert!(e.to_string().contains("joint q3"), "{e}");
+    }
+
+    #[test]
+    fn invalid_limits() {
+        let e = ExcitationLimits::new(vec![], vec![], None, None).unwrap_err();
+        assert!(matches!(e, DatasetError::InvalidLimits { joint: None, .. }));
+        let e = ExcitationLimits::new(vec![0.0, 0.0], vec![1.0], None, None).unwrap_err();
+        assert!(
+            e.to_string().contains("q_max has 1 values but q_min has 2"),
+            "{e}"
+        );
+        let e = ExcitationLimits::new(vec![0.0, 1.0], vec![1.0, 1.0], None, None).unwrap_err();
+        assert!(matches!(
+            e,
+            DatasetError::InvalidLimits { joint: Some(1), .. }
+        ));
+        let e = ExcitationLimits::new(vec![0.0], vec![1.0], Some(vec![0.0]), None).unwrap_err();
+        assert!(e.to_string().contains("qd_max = 0"), "{e}");
+        let e =
+            ExcitationLimits::new(vec![0.0], vec![1.0], None, Some(vec![f64::NAN])).unwrap_err();
+        assert!(e.to_string().contains("qdd_max"), "{e}");
+        let e =
+            ExcitationLimits::new(vec![0.0], vec![1.0], Some(vec![1.0, 2.0]), None).unwrap_err();
+        assert!(matches!(e, DatasetError::InvalidLimits { joint: None, .. }));
+        let e = ExcitationTrajectory::from_coefficients(
+            1.0,
+            vec![0.0, 0.0],
+            vec![1.0; 4],
+            vec![1.0; 3],
+        )
+        .unwrap_err();
+        assert!(matches!(e, DatasetError::InvalidLimits { .. }));
+        let mut b = vec![1.0; 4];
+        b[3] = f64::NAN;
+        let e = ExcitationTrajectory::from_coefficients(1.0, vec![0.0, 0.0], vec![1.0; 4], b)
+            .unwrap_err();
+        assert!(
+            matches!(e, DatasetError::InvalidLimits { joint: Some(1), .. }),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn default_record_at_full_size_is_fast_and_valid() {
+        let lim = ExcitationLimits::new(
+            vec![-3.0; 6],
+            vec![3.0; 6],
+            Some(vec![2.0; 6]),
+            Some(vec![5.0; 6]),
+        )
+        .unwrap();
+        let d = simulate(
+            &lim,
+            &SimulationConfig {
+                noise_tau: 0.2,
+                ..Default::default()
+            },
+            torque,
+        )
+        .unwrap();
+        assert_eq!((d.len(), d.joints()), (2000, 6));
+        assert_eq!(d.t()[1999], 1999.0 * 0.25);
+        let s = d.summary();
+        for j in 0..6 {
+            assert!(s.q[j].min >= -2.7 - 1e-9 && s.q[j].max <= 2.7 + 1e-9);
+            assert!(s.qd[j].max <= 1.8 + 1e-9 && s.qdd[j].max <= 4.5 + 1e-9);
+        }
+        // Round trip through CSV of a simulated dataset.
+        let back = crate::dataset::parse_csv(&crate::dataset::to_csv(&d), Some(6)).unwrap();
+        assert_eq!(back.fingerprint(), d.fingerprint());
+    }
+}
