@@ -1,19 +1,22 @@
 //! # jouleplan
 //!
 //! Energy-optimal point-to-point joint trajectories for industrial robots whose dynamics
-//! parameters are unknown (see `PAPER.md` of the reference material and the README).
+//! parameters are unknown (see the README and the method's description in `PAPER.md` of the
+//! reference material).
 //!
-//! The numeric core is organised as one module per concept and knows nothing of HTTP, async
-//! runtimes or storage:
+//! The numeric core is one module per concept and knows nothing of HTTP, async runtimes or
+//! storage:
 //!
 //! * [`robot`]: the validated robot description (D-H kinematics, limits, drives, optional
 //!   known dynamics);
 //! * [`dynamics`]: forward kinematics and the recursive Newton-Euler ground truth;
 //! * [`dataset`]: logged samples, their CSV/JSON formats and the excitation simulator;
-//! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
-//! * [`trajectory`]: the quartic point-to-point family and its baselines.
+//! * [`identify`]: RBF, BP and physical identifiers trained from datasets;
+//!
+//! The [`cli`] is a thin layer over the core.
 
 pub mod cli;
+pub mod dataset;
 pub mod dynamics;
 pub mod field;
 pub mod identify;

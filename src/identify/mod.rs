@@ -9,7 +9,6 @@
 pub mod model;
 pub mod physical;
 pub mod rbf;
-pub mod train;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -234,11 +233,7 @@ impl Errors {
         Self {
             rmse,
             rmse_per_joint,
-            relative: if pooled_std > 0.0 {
-                rmse / pooled_std
-            } else {
-                f64::NAN
-            },
+            relative: (pooled_std > 0.0).then(|| rmse / pooled_std),
             relative_per_joint,
         }
     }

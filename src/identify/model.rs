@@ -38,7 +38,12 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 4] = [Method::IwoaRbf, Method::WoaRbf, Method::Bp, Method::Physical];
+    pub const ALL: [Method; 4] = [
+        Method::IwoaRbf,
+        Method::WoaRbf,
+        Method::Bp,
+        Method::Physical,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -63,7 +68,9 @@ impl FromStr for Method {
         Method::ALL
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown method {s:?}: expected iwoa-rbf, woa-rbf, bp or physical"))
+            .ok_or_else(|| {
+                format!("unknown method {s:?}: expected iwoa-rbf, woa-rbf, bp or physical")
+            })
     }
 }
 
