@@ -26,9 +26,13 @@ pub fn write_output(path: Option<&Path>, text: &str) -> Result<(), CliError> {
             .map_err(|e| CliError::other(format!("cannot write {}: {e}", p.display()))),
         _ => {
             let mut out = std::io::stdout().lock();
-            out.write_all(text.as_bytes())
-                .and_then(|()| out.flush())
-                .map_err(|e| CliError::other(format!("cannot write to stdout: {e}")))
+            match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+                // A reader that stopped early (`| head`) is not an error.
+                Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+                    Err(CliError::other(format!("cannot write to stdout: {e}")))
+                }
+                _ => Ok(()),
+            }
         }
     }
 }

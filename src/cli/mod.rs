@@ -6,6 +6,7 @@
 
 mod dynamics;
 mod io;
+mod simulate;
 
 use std::process::ExitCode;
 
@@ -22,6 +23,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     Dynamics(dynamics::DynamicsArgs),
+    Simulate(simulate::SimulateArgs),
 }
 
 /// A failure to report: `Input` for bad input (exit 2), `Other` for everything else (exit 1).
@@ -48,6 +50,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dynamics(args) => dynamics::run(&args),
+        Command::Simulate(args) => simulate::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -340,4 +340,12 @@ pub enum DatasetError {
         /// Why.
         reason: String,
     },
+    /// The robot has no known dynamics, so it cannot be simulated.
+    #[error(
+        "robot {robot:?} has no known_dynamics: only a robot with masses and inertias can be simulated"
+    )]
+    NoKnownDynamics {
+        /// The robot's name.
+        robot: String,
+    },
 }

@@ -104,7 +104,9 @@ use serde::Serialize;
 pub use csv_io::{parse_csv, to_csv, write_csv};
 pub use error::{Column, DatasetError, Location};
 pub use json_io::{parse_json, to_json, write_json};
-pub use simulate::{ExcitationLimits, ExcitationTrajectory, SimulationConfig, simulate};
+pub use simulate::{
+    ExcitationLimits, ExcitationTrajectory, SimulationConfig, simulate, simulate_robot,
+};
 
 /// The minimum number of samples of a [`Dataset`]. Ten samples are enough for the three-point
 /// differentiation stencils and far fewer than any identification needs, so the limit only

@@ -643,6 +643,28 @@ where
     )
 }
 
+/// Simulates the identification experiment on a robot with known dynamics: an excitation
+/// trajectory inside its position limits and velocity/acceleration ratings, torques from the
+/// ground-truth Newton-Euler model (armature and friction included).
+pub fn simulate_robot(
+    robot: &crate::robot::Robot,
+    config: &SimulationConfig,
+) -> Result<Dataset, DatasetError> {
+    let model =
+        crate::dynamics::RigidBodyModel::new(robot).map_err(|_| DatasetError::NoKnownDynamics {
+            robot: robot.name().to_owned(),
+        })?;
+    let (q_min, q_max) = robot.position_limits();
+    let ratings = |f: fn(&crate::robot::JointLimits) -> Option<f64>| -> Option<Vec<f64>> {
+        robot.joints().iter().map(|j| f(&j.limits)).collect()
+    };
+    let limits =
+        ExcitationLimits::new(q_min, q_max, ratings(|l| l.qd_max), ratings(|l| l.qdd_max))?;
+    simulate(&limits, config, |q, qd, qdd, tau| {
+        model.torque(q, qd, qdd, tau)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
