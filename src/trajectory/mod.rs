@@ -197,19 +197,12 @@ impl Trajectory {
         } else {
             None
         };
-        for (i, j) in self.joints.iter().enumerate() {
-            match rest {
-                Some(at) => {
-                    q[i] = j.position(at);
-                    qd[i] = 0.0;
-                    qdd[i] = 0.0;
-                }
-                None => {
-                    q[i] = j.position(t);
-                    qd[i] = j.velocity(t);
-                    qdd[i] = j.acceleration(t);
-                }
-            }
+        let outs = q.iter_mut().zip(qd.iter_mut()).zip(qdd.iter_mut());
+        for (j, ((q, qd), qdd)) in self.joints.iter().zip(outs) {
+            (*q, *qd, *qdd) = match rest {
+                Some(at) => (j.position(at), 0.0, 0.0),
+                None => j.eval(t),
+            };
         }
         Ok(())
     }

@@ -44,8 +44,9 @@ pub enum Family {
 ///
 /// Evaluation is valid for every `t` (it is a polynomial); members of the quartic and quintic
 /// families additionally return *exactly* `q0`, `q1` and `0.0` for position and velocity at
-/// `t = 0` and `t = tf` (and, for the quintic, `0.0` acceleration there). Velocities that are
-/// mathematically zero are returned as `+0.0`, never `-0.0`.
+/// `t = 0` and `t = tf` (and, for the quintic, `0.0` acceleration there); their velocities
+/// are `+0.0`, never `-0.0`, wherever they are mathematically zero. A [`Family::General`]
+/// polynomial has `q(0) = e` and `qd(0) = d` exactly, nothing is guaranteed at its far end.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "Vec<f64>", into = "Vec<f64>")]
 pub struct JointPolynomial {

@@ -349,8 +349,18 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             if min_gap > 1e-3 {
                 assert_eq!(found.len(), inside.len(), "{rs:?} vs {found:?}");
-                for (x, r) in found.as_slice().iter().zip(&inside) {
-                    assert!((x - r).abs() < 1e-9, "{x} vs {r}");
+                for (x, &r) in found.as_slice().iter().zip(&inside) {
+                    // Rounded coefficients move a root by up to ~ eps sum|c_i r^i| / |p'(r)|.
+                    let scale: f64 = c
+                        .iter()
+                        .enumerate()
+                        .map(|(i, ci)| ci.abs() * r.abs().powi((c.len() - 1 - i) as i32))
+                        .sum();
+                    let cond = scale / horner_derivative(&c, r, 1).abs();
+                    assert!(
+                        (x - r).abs() <= 1e-14 + 256.0 * f64::EPSILON * cond,
+                        "{x} vs {r}"
+                    );
                 }
             }
         }
