@@ -12,6 +12,7 @@
 //! * [`dynamics`]: forward kinematics and the recursive Newton-Euler ground truth;
 //! * [`dataset`]: logged samples, their CSV/JSON formats and the excitation simulator;
 //! * [`identify`]: RBF, BP and physical identifiers trained from datasets;
+//! * [`trajectory`]: the quartic point-to-point family, its baselines and exact limits;
 //!
 //! The [`cli`] is a thin layer over the core.
 
@@ -21,3 +22,4 @@ pub mod dynamics;
 pub mod field;
 pub mod identify;
 pub mod robot;
+pub mod trajectory;
