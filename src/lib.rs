@@ -19,6 +19,7 @@
 pub mod cli;
 pub mod dataset;
 pub mod dynamics;
+pub mod energy;
 pub mod field;
 pub mod identify;
 pub mod robot;

@@ -1,0 +1,372 @@
+//! Energy of a joint trajectory under a dynamics model: the paper's (2)-(3) and (26).
+//!
+//! Three power models, per joint i, with joint torque `tau_i` and velocity `qd_i`:
+//!
+//! * [`EnergyModel::Paper`] (default): `p_i = (U_i D_i / K_i) |tau_i|`, the paper's (2) with the
+//!   absolute value (signed torque would let energy go negative, which no drive delivers; see
+//!   the ambiguity notes of `PAPER.md`). `U D / K` is supply voltage times motor current per
+//!   joint torque, so `p` is the electrical power drawn at full supply voltage.
+//! * [`EnergyModel::Mechanical`]: positive mechanical power `max(tau_i qd_i, 0)`; braking is free
+//!   and recovers nothing.
+//! * [`EnergyModel::Electrical`]: mechanical power plus copper losses,
+//!   `P_i = tau_i qd_i + R_i (D_i tau_i / K_i)^2`; when `P_i < 0` the drive regenerates and
+//!   `eta P_i` counts (eta = regeneration efficiency, 0 = none, so negative power is then free).
+//!   Needs each drive's winding resistance.
+//!
+//! The energy is `E = sum_i integral_0^Tf p_i dt`, integrated by composite Gauss-Legendre
+//! quadrature ([`Quadrature`]): the integrand has kinks where a torque changes sign, so many
+//! short panels of a few nodes each converge much faster than one high-order rule.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::dynamics::InverseDynamics;
+use crate::robot::Robot;
+use crate::trajectory::Trajectory;
+
+/// Errors of energy evaluation.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum EnergyError {
+    #[error("the electrical energy model needs joints[{joint}].drive.resistance")]
+    MissingResistance { joint: usize },
+    #[error("regeneration efficiency must be within [0, 1], got {0}")]
+    Regeneration(f64),
+    #[error("the trajectory has {got} joints, the model {expected}")]
+    JointCount { got: usize, expected: usize },
+}
+
+/// How joint torque and velocity become power.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case", tag = "name")]
+pub enum EnergyModel {
+    /// `(U D / K) |tau|`.
+    #[default]
+    Paper,
+    /// `max(tau qd, 0)`.
+    Mechanical,
+    /// `tau qd + R (D tau / K)^2`, negative power scaled by `regeneration`.
+    Electrical {
+        #[serde(default)]
+        regeneration: f64,
+    },
+}
+
+impl EnergyModel {
+    /// The model's name as the API and CLI spell it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            EnergyModel::Paper => "paper",
+            EnergyModel::Mechanical => "mechanical",
+            EnergyModel::Electrical { .. } => "electrical",
+        }
+    }
+
+    /// Parses `paper`, `mechanical` or `electrical` (no regeneration).
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(EnergyModel::Paper),
+            "mechanical" => Some(EnergyModel::Mechanical),
+            "electrical" => Some(EnergyModel::Electrical { regeneration: 0.0 }),
+            _ => None,
+        }
+    }
+}
+
+/// A power model bound to a robot's drives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PowerModel {
+    model: EnergyModel,
+    /// `U D / K` per joint.
+    factor: Vec<f64>,
+    /// `D / K` per joint (current per joint torque).
+    current_per_torque: Vec<f64>,
+    resistance: Vec<f64>,
+}
+
+impl PowerModel {
+    pub fn new(robot: &Robot, model: EnergyModel) -> Result<Self, EnergyError> {
+        let joints = robot.joints();
+        let mut resistance = vec![0.0; joints.len()];
+        if let EnergyModel::Electrical { regeneration } = model {
+            if !(0.0..=1.0).contains(&regeneration) {
+                return Err(EnergyError::Regeneration(regeneration));
+            }
+            for (i, j) in joints.iter().enumerate() {
+                resistance[i] = j
+                    .drive
+                    .resistance
+                    .ok_or(EnergyError::MissingResistance { joint: i })?;
+            }
+        }
+        Ok(Self {
+            model,
+            factor: joints.iter().map(|j| j.drive.power_factor()).collect(),
+            current_per_torque: joints
+                .iter()
+                .map(|j| j.drive.transmission / j.drive.torque_constant)
+                .collect(),
+            resistance,
+        })
+    }
+
+    pub fn model(&self) -> EnergyModel {
+        self.model
+    }
+
+    pub fn dof(&self) -> usize {
+        self.factor.len()
+    }
+
+    /// Power of joint `i`, W.
+    #[inline]
+    pub fn power(&self, i: usize, tau: f64, qd: f64) -> f64 {
+        match self.model {
+            EnergyModel::Paper => self.factor[i] * tau.abs(),
+            EnergyModel::Mechanical => (tau * qd).max(0.0),
+            EnergyModel::Electrical { regeneration } => {
+                let current = self.current_per_torque[i] * tau;
+                let p = tau * qd + self.resistance[i] * current * current;
+                if p >= 0.0 { p } else { regeneration * p }
+            }
+        }
+    }
+}
+
+/// Composite Gauss-Legendre nodes and weights on `[0, 1]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Quadrature {
+    /// Nodes in (0, 1), increasing.
+    pub nodes: Vec<f64>,
+    /// Weights summing to 1.
+    pub weights: Vec<f64>,
+}
+
+impl Quadrature {
+    /// `panels` equal panels of a `points`-point Gauss-Legendre rule (1 to 5 points).
+    pub fn composite(panels: usize, points: usize) -> Self {
+        let (x, w): (&[f64], &[f64]) = match points.clamp(1, 5) {
+            1 => (&[0.0], &[2.0]),
+            2 => (
+                &[-0.577_350_269_189_625_8, 0.577_350_269_189_625_8],
+                &[1.0, 1.0],
+            ),
+            3 => (
+                &[-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4],
+                &[
+                    0.555_555_555_555_555_6,
+                    0.888_888_888_888_888_9,
+                    0.555_555_555_555_555_6,
+                ],
+            ),
+            4 => (
+                &[
+                    -0.861_136_311_594_052_6,
+                    -0.339_981_043_584_856_3,
+                    0.339_981_043_584_856_3,
+                    0.861_136_311_594_052_6,
+                ],
+                &[
+                    0.347_854_845_137_453_9,
+                    0.652_145_154_862_546_1,
+                    0.652_145_154_862_546_1,
+                    0.347_854_845_137_453_9,
+                ],
+            ),
+            _ => (
+                &[
+                    -0.906_179_845_938_664,
+                    -0.538_469_310_105_683_1,
+                    0.0,
+                    0.538_469_310_105_683_1,
+                    0.906_179_845_938_664,
+                ],
+                &[
+                    0.236_926_885_056_189_1,
+                    0.478_628_670_499_366_5,
+                    0.568_888_888_888_888_9,
+                    0.478_628_670_499_366_5,
+                    0.236_926_885_056_189_1,
+                ],
+            ),
+        };
+        let panels = panels.max(1);
+        let h = 1.0 / panels as f64;
+        let mut nodes = Vec::with_capacity(panels * x.len());
+        let mut weights = Vec::with_capacity(panels * x.len());
+        for p in 0..panels {
+            let a = p as f64 * h;
+            for (xi, wi) in x.iter().zip(w) {
+                nodes.push(a + 0.5 * h * (xi + 1.0));
+                weights.push(0.5 * h * wi);
+            }
+        }
+        Self { nodes, weights }
+    }
+
+    /// The rule used for reported energies: 400 panels of 4 points (1600 evaluations).
+    pub fn reporting() -> Self {
+        Self::composite(400, 4)
+    }
+
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+}
+
+/// Energy of one trajectory, J, in total and per joint, with peak torques.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnergyReport {
+    pub total_j: f64,
+    pub per_joint_j: Vec<f64>,
+    /// Largest |tau| per joint seen at the quadrature nodes, N*m.
+    pub peak_tau: Vec<f64>,
+}
+
+/// Integrates the energy of `trajectory` under `dynamics` with the rule `quadrature`.
+pub fn energy(
+    trajectory: &Trajectory,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    quadrature: &Quadrature,
+) -> Result<EnergyReport, EnergyError> {
+    let n = trajectory.dof();
+    if dynamics.dof() != n || power.dof() != n {
+        return Err(EnergyError::JointCount {
+            got: n,
+            expected: dynamics.dof(),
+        });
+    }
+    let tf = trajectory.duration;
+    let (mut q, mut qd, mut qdd, mut tau) =
+        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let mut per_joint = vec![0.0; n];
+    let mut peak = vec![0.0f64; n];
+    for (x, w) in quadrature.nodes.iter().zip(&quadrature.weights) {
+        let t = x * tf;
+        // Nodes are inside (0, Tf), where evaluation cannot fail for a valid trajectory.
+        if trajectory.eval(t, &mut q, &mut qd, &mut qdd).is_err() {
+            continue;
+        }
+        dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+        for i in 0..n {
+            per_joint[i] += w * tf * power.power(i, tau[i], qd[i]);
+            peak[i] = peak[i].max(tau[i].abs());
+        }
+    }
+    Ok(EnergyReport {
+        total_j: per_joint.iter().sum(),
+        per_joint_j: per_joint,
+        peak_tau: peak,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::RigidBodyModel;
+
+    const FIXTURE: &str = include_str!("../fixtures/robots/food-robot-6dof.json");
+
+    #[test]
+    fn quadrature_integrates_polynomials_exactly() {
+        let rule = Quadrature::composite(3, 4);
+        assert!((rule.weights.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        // A 4-point rule is exact for degree 7 on each panel.
+        let integral: f64 = rule
+            .nodes
+            .iter()
+            .zip(&rule.weights)
+            .map(|(x, w)| w * x.powi(7))
+            .sum();
+        assert!((integral - 1.0 / 8.0).abs() < 1e-15);
+    }
+
+    /// Dense trapezoid integration with 10 000 points: the accuracy yardstick.
+    fn dense(traj: &Trajectory, dynamics: &dyn InverseDynamics, power: &PowerModel) -> f64 {
+        let n = traj.dof();
+        let (mut q, mut qd, mut qdd, mut tau) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let m = 10_000;
+        let h = traj.duration / (m - 1) as f64;
+        let mut total = 0.0;
+        for s in 0..m {
+            let t = (s as f64 * h).min(traj.duration);
+            traj.eval(t, &mut q, &mut qd, &mut qdd).unwrap();
+            dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+            let p: f64 = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
+            total += if s == 0 || s == m - 1 {
+                0.5 * p * h
+            } else {
+                p * h
+            };
+        }
+        total
+    }
+
+    #[test]
+    fn reported_energy_matches_dense_integration() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let model = RigidBodyModel::new(&robot).unwrap();
+        let q0 = [0.0, 0.2, -0.3, -0.5, 0.3, -1.0];
+        let q1 = [1.2, 1.0, 0.2, 0.8, 1.2, 2.0];
+        let tf = 3.0;
+        // A quartic that overshoots (velocity changes sign: friction steps mid-motion).
+        let k: Vec<f64> = q0
+            .iter()
+            .zip(&q1)
+            .map(|(a, b)| 5.0 * (b - a) / (tf * tf))
+            .collect();
+        let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+        for model_kind in [EnergyModel::Paper, EnergyModel::Mechanical] {
+            let power = PowerModel::new(&robot, model_kind).unwrap();
+            let e = energy(&traj, &model, &power, &Quadrature::reporting()).unwrap();
+            let d = dense(&traj, &model, &power);
+            assert!(
+                ((e.total_j - d) / d).abs() < 1e-3,
+                "{model_kind:?}: {} vs dense {d}",
+                e.total_j
+            );
+        }
+    }
+
+    #[test]
+    fn electrical_model_needs_resistance_and_bounds_regeneration() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let err =
+            PowerModel::new(&robot, EnergyModel::Electrical { regeneration: 0.0 }).unwrap_err();
+        assert_eq!(err, EnergyError::MissingResistance { joint: 0 });
+        let text = FIXTURE
+            .replace(
+                "\"torque_constant\": 0.12",
+                "\"torque_constant\": 0.12, \"resistance\": 0.5",
+            )
+            .replace(
+                "\"torque_constant\": 0.1\n",
+                "\"torque_constant\": 0.1, \"resistance\": 0.5\n",
+            )
+            .replace(
+                "\"torque_constant\": 0.06",
+                "\"torque_constant\": 0.06, \"resistance\": 0.8",
+            )
+            .replace(
+                "\"torque_constant\": 0.05",
+                "\"torque_constant\": 0.05, \"resistance\": 1.0",
+            );
+        let robot = Robot::from_json(&text).unwrap();
+        assert!(robot.joints().iter().all(|j| j.drive.resistance.is_some()));
+        let p = PowerModel::new(&robot, EnergyModel::Electrical { regeneration: 0.5 }).unwrap();
+        // Braking: negative mechanical power larger than the copper loss is half recovered.
+        let tau: f64 = -10.0;
+        let current = 0.01 / 0.12 * tau;
+        let expected = 0.5 * (tau * 2.0 + 0.5 * current * current);
+        assert!((p.power(0, tau, 2.0) - expected).abs() < 1e-12);
+        assert!(PowerModel::new(&robot, EnergyModel::Electrical { regeneration: 1.5 }).is_err());
+        // The paper's model: (U D / K) |tau|.
+        let paper = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
+        assert!((paper.power(0, -10.0, 1.0) - 4.0 * 10.0).abs() < 1e-12);
+    }
+}
