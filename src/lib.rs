@@ -12,3 +12,6 @@
 //! * [`dataset`]: logged samples, their CSV/JSON formats and the excitation simulator;
 //! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
 //! * [`trajectory`]: the quartic point-to-point family and its baselines.
+
+pub mod optim;
+pub mod plot;

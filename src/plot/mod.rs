@@ -1,0 +1,210 @@
+//! SVG figures with plotters (SVG backend only, no font files: text is written as SVG `<text>`
+//! elements and rendered by the viewer).
+//!
+//! [`convergence_svg`] draws the paper's Figure 2: for each benchmark function a panel with the
+//! mean best value per iteration of every algorithm, on a logarithmic y axis.
+
+use plotters::prelude::*;
+use thiserror::Error;
+
+use crate::optim::{BenchEntry, BenchReport};
+
+/// Smallest value drawn on a logarithmic axis: values `<= 0` (an exact optimum) and smaller
+/// positive values are drawn at this floor.
+pub const LOG_FLOOR: f64 = 1e-300;
+
+/// Why a figure could not be drawn.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum PlotError {
+    /// The report has nothing to draw.
+    #[error("the benchmark report has no entries")]
+    EmptyReport,
+    /// plotters failed.
+    #[error("drawing failed: {0}")]
+    Drawing(String),
+}
+
+fn drawing<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Drawing(e.to_string())
+}
+
+/// Width and height of one panel in pixels.
+const PANEL: (u32, u32) = (640, 480);
+
+/// Colours of the series, in entry order within a panel.
+const COLOURS: [RGBColor; 6] = [BLUE, RED, MAGENTA, GREEN, BLACK, CYAN];
+
+/// A value as drawn on the log axis.
+fn floor(v: f64) -> f64 {
+    if v.is_nan() || v < LOG_FLOOR {
+        LOG_FLOOR
+    } else {
+        v
+    }
+}
+
+/// The convergence curves of a benchmark report as an SVG document: one panel per function
+/// (two per row), log-scale y (mean best value, values `<= 0` clamped to [`LOG_FLOOR`]), x the
+/// iteration (0 = initial population), one line per algorithm with a legend.
+pub fn convergence_svg(report: &BenchReport) -> Result<String, PlotError> {
+    let mut functions = Vec::new();
+    for e in &report.entries {
+        if !functions.contains(&e.function) {
+            functions.push(e.function);
+        }
+    }
+    if functions.is_empty() {
+        return Err(PlotError::EmptyReport);
+    }
+    let cols = functions.len().min(2);
+    let rows = functions.len().div_ceil(cols);
+    let size = (PANEL.0 * cols as u32, PANEL.1 * rows as u32);
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(drawing)?;
+        let panels = root.split_evenly((rows, cols));
+        for (panel, &function) in panels.iter().zip(&functions) {
+            let entries: Vec<&BenchEntry> = report
+                .entries
+                .iter()
+                .filter(|e| e.function == function)
+                .collect();
+            let title = format!(
+                "{} (dim {}, {} runs)",
+                function.title(),
+                report.config.dim,
+                report.config.runs
+            );
+            draw_panel(panel, &title, &entries)?;
+        }
+        root.present().map_err(drawing)?;
+    }
+    Ok(svg)
+}
+
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    entries: &[&BenchEntry],
+) -> Result<(), PlotError>
+where
+    DB::ErrorType: 'static,
+{
+    let last = entries.iter().map(|e| e.curve.len()).max().unwrap_or(1);
+    let x_max = (last.saturating_sub(1)).max(1) as f64;
+    let values = entries
+        .iter()
+        .flat_map(|e| e.curve.iter().map(|&v| floor(v)));
+    let (mut lo, mut hi) = values.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+        (lo.min(v), if v.is_finite() { hi.max(v) } else { hi })
+    });
+    if !lo.is_finite() || hi <= 0.0 {
+        (lo, hi) = (LOG_FLOOR, 1.0);
+    }
+    // A decade of room on each side (and a non-empty range).
+    lo = (lo / 10.0).max(LOG_FLOOR);
+    hi = (hi * 10.0).min(f64::MAX);
+    if lo >= hi {
+        hi = lo * 10.0;
+    }
+
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..x_max, (lo..hi).log_scale())
+        .map_err(drawing)?;
+    chart
+        .configure_mesh()
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 16))
+        .x_desc("iteration")
+        .y_desc("mean best value")
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .draw()
+        .map_err(drawing)?;
+    for (k, e) in entries.iter().enumerate() {
+        let colour = COLOURS[k % COLOURS.len()];
+        chart
+            .draw_series(LineSeries::new(
+                e.curve
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| (i as f64, floor(v).min(hi))),
+                colour.stroke_width(2),
+            ))
+            .map_err(drawing)?
+            .label(e.algorithm.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(drawing)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::{BenchConfig, TestFunction, run_benchmark};
+
+    #[test]
+    fn svg_has_titles_and_legend() {
+        let config = BenchConfig {
+            functions: vec![TestFunction::Sphere, TestFunction::Griewank],
+            dim: 3,
+            population: 6,
+            iterations: 8,
+            runs: 2,
+            seed: 1,
+        };
+        let report = run_benchmark(&config).unwrap();
+        let svg = convergence_svg(&report).unwrap();
+        if std::env::var_os("JOULEPLAN_DUMP_SVG").is_some() {
+            println!("{svg}");
+        }
+        assert!(svg.starts_with("<svg"), "{}", &svg[..svg.len().min(80)]);
+        assert!(svg.trim_end().ends_with("</svg>"));
+        for needle in [
+            "Sphere (dim 3, 2 runs)",
+            "Griewank (dim 3, 2 runs)",
+            "iteration",
+            "mean best value",
+            // plotters writes each text on its own line: `<text ...>\nTEXT\n</text>`.
+            "\nWOA\n</text>",
+            "\nIWOA\n</text>",
+            "\nIWOA-norm\n</text>",
+            "\nCS\n</text>",
+        ] {
+            assert!(svg.contains(needle), "missing {needle}");
+        }
+        assert!(svg.matches("<polyline").count() >= 8);
+    }
+
+    #[test]
+    fn empty_report_and_zero_values() {
+        let mut report = run_benchmark(&BenchConfig {
+            functions: vec![TestFunction::Sphere],
+            dim: 2,
+            population: 4,
+            iterations: 3,
+            runs: 1,
+            seed: 0,
+        })
+        .unwrap();
+        for e in &mut report.entries {
+            e.curve.iter_mut().for_each(|v| *v = 0.0);
+        }
+        assert!(convergence_svg(&report).is_ok());
+        report.entries.clear();
+        assert_eq!(convergence_svg(&report), Err(PlotError::EmptyReport));
+    }
+}
