@@ -12,7 +12,10 @@
 //! * [`dynamics`]: forward kinematics and the recursive Newton-Euler ground truth;
 //! * [`dataset`]: logged samples, their CSV/JSON formats and the excitation simulator;
 //! * [`identify`]: RBF, BP and physical identifiers trained from datasets;
+//! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
 //! * [`trajectory`]: the quartic point-to-point family, its baselines and exact limits;
+//!
+//! * [`plot`]: SVG figures.
 //!
 //! The [`cli`] is a thin layer over the core.
 
@@ -22,5 +25,7 @@ pub mod dynamics;
 pub mod energy;
 pub mod field;
 pub mod identify;
+pub mod optim;
+pub mod plot;
 pub mod robot;
 pub mod trajectory;

@@ -9,6 +9,7 @@
 pub mod model;
 pub mod physical;
 pub mod rbf;
+pub mod train;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
