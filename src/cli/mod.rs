@@ -7,6 +7,7 @@
 mod dynamics;
 mod io;
 mod simulate;
+mod train;
 
 use std::process::ExitCode;
 
@@ -24,6 +25,8 @@ pub struct Cli {
 enum Command {
     Dynamics(dynamics::DynamicsArgs),
     Simulate(simulate::SimulateArgs),
+    Train(train::TrainArgs),
+    Predict(train::PredictArgs),
 }
 
 /// A failure to report: `Input` for bad input (exit 2), `Other` for everything else (exit 1).
@@ -51,6 +54,8 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Dynamics(args) => dynamics::run(&args),
         Command::Simulate(args) => simulate::run(&args),
+        Command::Train(args) => train::run(&args),
+        Command::Predict(args) => train::predict(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

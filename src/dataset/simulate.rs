@@ -15,7 +15,11 @@
 //!
 //! **Base frequency.** The record lasts `T = samples · period` and holds an integer number
 //! `cycles` of base periods: `ω_f = 2π · cycles / T`, so the sampled excitation is exactly
-//! periodic over the record. By default `cycles = max(1, samples / (8 L))` (integer division),
+//! periodic over the record. Joint 1 uses `cycles`; joint j > 1 uses the (j-1)-th prime below
+//! `cycles` (or `cycles` itself when there are too few), so that the joints' cycle counts have
+//! no common divisor and the *joint vector* repeats only after the whole record. A single base
+//! frequency for all joints would make the state at `t` and `t + T / cycles` identical, and a
+//! random training/test split of such a record would test on copies of training samples. By default `cycles = max(1, samples / (8 L))` (integer division),
 //! which puts the highest harmonic `L · cycles / T` at or below a quarter of the Nyquist
 //! frequency `1 / (2 period)` (at least 8 samples per period of the fastest harmonic). For the
 //! defaults (2000 samples at 0.25 s, a 500 s record, L = 5) that is 50 cycles of 10 s: a 0.1 Hz
@@ -298,16 +302,43 @@ impl SimulationConfig {
             .unwrap_or_else(|| (self.samples / (8 * self.harmonics.max(1))).max(1))
     }
 
-    /// Base angular frequency `ω_f = 2π · cycles / (samples · period)` (rad/s).
+    /// Base angular frequency `ω_f = 2π · cycles / (samples · period)` (rad/s) of joint 1.
     pub fn base_angular_frequency(&self) -> f64 {
         TAU * self.cycles() as f64 / (self.samples as f64 * self.period)
+    }
+
+    /// Cycle count per joint: `cycles`, then the primes below it in descending order (then
+    /// `cycles` again when those run out), so the counts have no common divisor.
+    pub fn joint_cycles(&self, joints: usize) -> Vec<usize> {
+        let c = self.cycles();
+        let is_prime = |m: usize| m >= 2 && (2..).take_while(|d| d * d <= m).all(|d| m % d != 0);
+        let mut primes = (2..c).rev().filter(|&m| is_prime(m));
+        (0..joints)
+            .map(|j| {
+                if j == 0 {
+                    c
+                } else {
+                    primes.next().unwrap_or(c)
+                }
+            })
+            .collect()
+    }
+
+    /// Base angular frequency per joint (rad/s), from [`joint_cycles`](Self::joint_cycles).
+    pub fn joint_angular_frequencies(&self, joints: usize) -> Vec<f64> {
+        let record = self.samples as f64 * self.period;
+        self.joint_cycles(joints)
+            .into_iter()
+            .map(|c| TAU * c as f64 / record)
+            .collect()
     }
 }
 
 /// A finite-Fourier-series excitation trajectory (see the module documentation).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExcitationTrajectory {
-    omega: f64,
+    /// Base angular frequency per joint.
+    omega: Vec<f64>,
     harmonics: usize,
     offsets: Vec<f64>,
     /// joints × harmonics, row-major.
@@ -338,11 +369,29 @@ impl ExcitationTrajectory {
         a: Vec<f64>,
         b: Vec<f64>,
     ) -> Result<Self, DatasetError> {
+        let omegas = vec![omega; offsets.len()];
+        Self::from_joint_coefficients(omegas, offsets, a, b)
+    }
+
+    /// Like [`from_coefficients`](Self::from_coefficients) with a base angular frequency per
+    /// joint.
+    pub fn from_joint_coefficients(
+        omega: Vec<f64>,
+        offsets: Vec<f64>,
+        a: Vec<f64>,
+        b: Vec<f64>,
+    ) -> Result<Self, DatasetError> {
         let n = offsets.len();
-        if !(omega.is_finite() && omega > 0.0) {
+        if omega.len() != n {
             return Err(invalid_limits(
                 None,
-                format!("base frequency {omega} must be finite and positive"),
+                format!("{} base frequencies for {n} joints", omega.len()),
+            ));
+        }
+        if let Some(w) = omega.iter().find(|w| !(w.is_finite() && **w > 0.0)) {
+            return Err(invalid_limits(
+                None,
+                format!("base frequency {w} must be finite and positive"),
             ));
         }
         if n == 0 || a.is_empty() || !a.len().is_multiple_of(n) || b.len() != a.len() {
@@ -396,7 +445,7 @@ impl ExcitationTrajectory {
     ) -> Result<Self, DatasetError> {
         let n = limits.joints();
         let l = config.harmonics;
-        let omega = config.base_angular_frequency();
+        let omegas = config.joint_angular_frequencies(n);
         let mut a = Vec::with_capacity(n * l);
         let mut b = Vec::with_capacity(n * l);
         for _ in 0..n {
@@ -419,7 +468,7 @@ impl ExcitationTrajectory {
                 ));
             }
             let (aj, bj) = (&a[j * l..(j + 1) * l], &b[j * l..(j + 1) * l]);
-            let bounds = series_bounds(omega, aj, bj);
+            let bounds = series_bounds(omegas[j], aj, bj);
             let kappa = config.safety;
             let mut scale = kappa * 0.5 * (hi - lo) / bounds.half_range;
             if let Some(qd_max) = limits.qd_max() {
@@ -442,7 +491,7 @@ impl ExcitationTrajectory {
             }
             offsets[j] = 0.5 * (lo + hi) - scale * bounds.mid;
         }
-        Self::from_coefficients(omega, offsets, a, b)
+        Self::from_joint_coefficients(omegas, offsets, a, b)
     }
 
     /// Number of joints.
@@ -455,14 +504,19 @@ impl ExcitationTrajectory {
         self.harmonics
     }
 
-    /// Base angular frequency `ω_f` (rad/s).
+    /// Joint 1's base angular frequency `ω_f` (rad/s).
     pub fn base_angular_frequency(&self) -> f64 {
-        self.omega
+        self.omega[0]
     }
 
-    /// Base period `2π / ω_f` (s): the trajectory is periodic with it.
+    /// Base angular frequency of every joint (rad/s).
+    pub fn joint_angular_frequencies(&self) -> &[f64] {
+        &self.omega
+    }
+
+    /// Joint 1's base period `2π / ω_f` (s): that joint's motion is periodic with it.
     pub fn base_period(&self) -> f64 {
-        TAU / self.omega
+        TAU / self.omega[0]
     }
 
     /// The offsets `q_i0` (rad).
@@ -491,7 +545,7 @@ impl ExcitationTrajectory {
             let (aj, bj) = self.coefficients(j);
             let (mut p, mut v, mut acc) = (self.offsets[j], 0.0, 0.0);
             for (k, (&a, &b)) in aj.iter().zip(bj).enumerate() {
-                let w = self.omega * (k + 1) as f64;
+                let w = self.omega[j] * (k + 1) as f64;
                 let (s, c) = (w * t).sin_cos();
                 p += (a * s - b * c) / w;
                 v += a * c + b * s;
@@ -765,18 +819,67 @@ mod tests {
     fn base_frequency_and_periodicity() {
         let cfg = SimulationConfig::default();
         assert_eq!(cfg.cycles(), 50);
+        assert_eq!(cfg.joint_cycles(6), vec![50, 47, 43, 41, 37, 31]);
         assert!((cfg.base_angular_frequency() - TAU / 10.0).abs() < 1e-15);
         let cfg = config();
         assert_eq!(cfg.cycles(), 400 / 32);
+        assert_eq!(cfg.joint_cycles(3), vec![12, 11, 7]);
         let traj = ExcitationTrajectory::generate(&limits(), &cfg).unwrap();
         assert!((traj.base_period() - 400.0 * 0.05 / 12.0).abs() < 1e-12);
+        let record = 400.0 * 0.05;
         let (mut a, mut b) = ([0.0; 3], [0.0; 3]);
         let (mut x, mut y) = ([0.0; 3], [0.0; 3]);
         traj.eval(0.37, &mut a, &mut x, &mut y);
+        // Each joint repeats with its own period; the whole vector only after the record.
+        for j in 0..3 {
+            let period = TAU / traj.joint_angular_frequencies()[j];
+            traj.eval(0.37 + period, &mut b, &mut x, &mut y);
+            assert!((a[j] - b[j]).abs() < 1e-9);
+        }
         traj.eval(0.37 + traj.base_period(), &mut b, &mut x, &mut y);
+        assert!(
+            (1..3).any(|j| (a[j] - b[j]).abs() > 1e-3),
+            "the state must not repeat"
+        );
+        traj.eval(0.37 + record, &mut b, &mut x, &mut y);
         for j in 0..3 {
             assert!((a[j] - b[j]).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn default_record_has_no_repeated_states() {
+        // A repeated state would leak training samples into a random test split.
+        let lim = ExcitationLimits::new(
+            vec![-1.0; 6],
+            vec![1.0; 6],
+            Some(vec![2.0; 6]),
+            Some(vec![5.0; 6]),
+        )
+        .unwrap();
+        let cfg = SimulationConfig::default();
+        let traj = ExcitationTrajectory::generate(&lim, &cfg).unwrap();
+        let mut states: Vec<[f64; 6]> = (0..cfg.samples)
+            .map(|i| {
+                let (mut q, mut qd, mut qdd) = ([0.0; 6], [0.0; 6], [0.0; 6]);
+                traj.eval(i as f64 * cfg.period, &mut q, &mut qd, &mut qdd);
+                q
+            })
+            .collect();
+        states.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let closest = states
+            .windows(2)
+            .map(|w| {
+                w[0].iter()
+                    .zip(&w[1])
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f64::max)
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            closest > 1e-6,
+            "two samples share a configuration (distance {closest})"
+        );
     }
 
     #[test]

@@ -4,10 +4,13 @@
 //! the [`InverseDynamics`](crate::dynamics::InverseDynamics) trait like the ground truth.
 //!
 //! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
+//! * [`train`]: IWOA/WOA training of the RBF networks (hybrid and full encodings);
+//! * [`pipeline`]: one entry point for every method, producing a [`model::ModelDocument`];
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
 
 pub mod model;
 pub mod physical;
+pub mod pipeline;
 pub mod rbf;
 pub mod train;
 

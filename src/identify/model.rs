@@ -83,7 +83,8 @@ pub enum ModelBody {
 }
 
 impl ModelBody {
-    fn as_dynamics(&self) -> &dyn InverseDynamics {
+    /// The model as dynamics.
+    pub fn as_dynamics(&self) -> &dyn InverseDynamics {
         match self {
             ModelBody::Rbf(m) => m,
             ModelBody::Physical(m) => m,

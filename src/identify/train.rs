@@ -26,7 +26,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::rbf::{self, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure};
-use super::{IdentifyError, Samples, SampleSet};
+use super::{IdentifyError, SampleSet, Samples};
 use crate::dynamics::InverseDynamics;
 use crate::optim::{self, Algorithm, Bounds, Iwoa, LambdaSchedule, Objective, Settings, Woa};
 
@@ -113,13 +113,25 @@ impl RbfSettings {
             })
         };
         if !(4..=10_000).contains(&self.population) {
-            return bad("population", format!("must be 4 to 10000, got {}", self.population));
+            return bad(
+                "population",
+                format!("must be 4 to 10000, got {}", self.population),
+            );
         }
         if !(1..=100_000).contains(&self.iterations) {
-            return bad("iterations", format!("must be 1 to 100000, got {}", self.iterations));
+            return bad(
+                "iterations",
+                format!("must be 1 to 100000, got {}", self.iterations),
+            );
         }
         if !(0.9..=1.08).contains(&self.mu) {
-            return bad("mu", format!("the Singer map is chaotic for 0.9 <= mu <= 1.08, got {}", self.mu));
+            return bad(
+                "mu",
+                format!(
+                    "the Singer map is chaotic for 0.9 <= mu <= 1.08, got {}",
+                    self.mu
+                ),
+            );
         }
         for (i, &n) in self.neurons.iter().enumerate() {
             if !(1..=rbf::MAX_NEURONS).contains(&n) {
@@ -130,7 +142,10 @@ impl RbfSettings {
             }
         }
         if !(self.time_budget_s.is_finite() && self.time_budget_s >= 0.0) {
-            return bad("time_budget_s", format!("must be finite and >= 0, got {}", self.time_budget_s));
+            return bad(
+                "time_budget_s",
+                format!("must be finite and >= 0, got {}", self.time_budget_s),
+            );
         }
         Ok(())
     }
@@ -203,7 +218,12 @@ impl<'a> Prepared<'a> {
         let mut xc = vec![0.0; s * 2 * n];
         for i in 0..s {
             let (q, qd, _, _) = train.row(i);
-            norm.apply(q, qd, &mut xq[i * n..(i + 1) * n], &mut xc[i * 2 * n..(i + 1) * 2 * n]);
+            norm.apply(
+                q,
+                qd,
+                &mut xq[i * n..(i + 1) * n],
+                &mut xc[i * 2 * n..(i + 1) * 2 * n],
+            );
         }
         let (order_q, _) = rbf::farthest_point_order(&xq, n, max_q);
         let (order_c, _) = rbf::farthest_point_order(&xc, 2 * n, max_c);
@@ -239,12 +259,19 @@ impl<'a> Prepared<'a> {
                     .filter(|&k| k != j)
                     .map(|k| {
                         let ck = &centres[k * dim..(k + 1) * dim];
-                        cj.iter().zip(ck).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()
+                        cj.iter()
+                            .zip(ck)
+                            .map(|(a, b)| (a - b) * (a - b))
+                            .sum::<f64>()
                     })
                     .fold(f64::INFINITY, f64::min)
                     .sqrt();
                 // A lone centre spans the unit box.
-                let d = if nearest.is_finite() { nearest } else { (dim as f64).sqrt() };
+                let d = if nearest.is_finite() {
+                    nearest
+                } else {
+                    (dim as f64).sqrt()
+                };
                 scale * d.max(1e-3)
             })
             .collect();
@@ -252,7 +279,11 @@ impl<'a> Prepared<'a> {
         let kernels = (0..count)
             .map(|j| {
                 let h = ((j + 1) as f64 * 0.618_033_988_749_895).fract();
-                if h < mix { Kernel::Gaussian } else { Kernel::InverseMultiquadric }
+                if h < mix {
+                    Kernel::Gaussian
+                } else {
+                    Kernel::InverseMultiquadric
+                }
             })
             .collect();
         HiddenLayer {
@@ -386,7 +417,12 @@ impl FullObjective<'_> {
         };
         let mut layers = layers.into_iter();
         let mut weights = weights.into_iter();
-        let mut next = || (layers.next().unwrap_or_else(empty_layer), weights.next().unwrap_or_default());
+        let mut next = || {
+            (
+                layers.next().unwrap_or_else(empty_layer),
+                weights.next().unwrap_or_default(),
+            )
+        };
         let (m_layer, m_weights) = next();
         let (c_layer, c_weights) = next();
         let (g_layer, g_weights) = next();
@@ -452,7 +488,11 @@ pub fn rmse(model: &dyn InverseDynamics, samples: &Samples<'_>) -> f64 {
         }
     }
     let value = (sse / (samples.len().max(1) * n) as f64).sqrt();
-    if value.is_finite() { value } else { f64::INFINITY }
+    if value.is_finite() {
+        value
+    } else {
+        f64::INFINITY
+    }
 }
 
 /// Velocity scale per joint: the rating when the robot has one, else the data's largest |qd|.
@@ -543,8 +583,15 @@ pub fn train_rbf(
             );
             let objective = HybridObjective { prep, max: neurons };
             let bounds = objective.bounds()?;
-            result = optim::minimize(&algorithm, &objective, &bounds, &opt_settings, &mut watch, Some(&stop))
-                .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
+            result = optim::minimize(
+                &algorithm,
+                &objective,
+                &bounds,
+                &opt_settings,
+                &mut watch,
+                Some(&stop),
+            )
+            .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
             objective.fit(&result.best_x)?
         }
         Encoding::Full => {
@@ -554,7 +601,9 @@ pub fn train_rbf(
             } else {
                 settings.batch_size.min(train.len())
             };
-            let indices: Vec<usize> = (0..batch_len).map(|i| i * train.len() / batch_len).collect();
+            let indices: Vec<usize> = (0..batch_len)
+                .map(|i| i * train.len() / batch_len)
+                .collect();
             let batch = SampleSet::gather(&train, &indices);
             let weight_bound = batch.tau.iter().fold(1.0f64, |m, t| m.max(t.abs()));
             let objective = FullObjective {
@@ -564,8 +613,15 @@ pub fn train_rbf(
                 batch,
             };
             let bounds = objective.bounds()?;
-            result = optim::minimize(&algorithm, &objective, &bounds, &opt_settings, &mut watch, Some(&stop))
-                .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
+            result = optim::minimize(
+                &algorithm,
+                &objective,
+                &bounds,
+                &opt_settings,
+                &mut watch,
+                Some(&stop),
+            )
+            .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
             objective.decode(&result.best_x)?
         }
     };

@@ -1,0 +1,211 @@
+//! `jouleplan train` and `jouleplan predict`: identification from a dataset file.
+
+use std::io::{BufRead, BufWriter, IsTerminal, Write};
+use std::path::PathBuf;
+
+use clap::Args;
+use serde::Deserialize;
+
+use super::{CliError, io};
+use crate::dataset;
+use crate::dynamics::InverseDynamics;
+use crate::identify::model::{Method, ModelDocument};
+use crate::identify::pipeline::{self, Preset, TrainingRequest};
+use crate::identify::{Errors, Metrics};
+
+/// Trains a dynamics identifier on a dataset and prints the paper's Table 2 row.
+///
+/// The dataset (CSV or JSON, by extension) is split 0.8 / 0.1 / 0.1 into training, validation
+/// and test sets with the seed. Methods: `iwoa-rbf` (the paper's RBF networks trained by IWOA),
+/// `woa-rbf` (plain WOA), `bp` (a backpropagation MLP) and `physical` (classical
+/// linear-in-parameters least squares on the D-H kinematics).
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  jouleplan simulate --robot fixtures/robots/food-robot-6dof.json -o data.csv\n  jouleplan train --robot fixtures/robots/food-robot-6dof.json --dataset data.csv -o model.json"
+)]
+pub struct TrainArgs {
+    /// Robot description (JSON); only its kinematics and limits are used.
+    #[arg(long, value_name = "FILE")]
+    robot: PathBuf,
+    /// Dataset file (.csv or .json).
+    #[arg(long, value_name = "FILE")]
+    dataset: PathBuf,
+    /// Identification method: iwoa-rbf, woa-rbf, bp or physical.
+    #[arg(long, default_value = "iwoa-rbf")]
+    method: Method,
+    /// Budget preset: default or paper (Q = 200, Tmax = 400, mu = 1.03).
+    #[arg(long, default_value = "default", value_parser = parse_preset)]
+    preset: Preset,
+    /// Seed of the split and of training.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Override the preset's population (whales).
+    #[arg(long)]
+    population: Option<usize>,
+    /// Override the preset's iteration budget.
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Stop after this many seconds of training.
+    #[arg(long, value_name = "SECONDS")]
+    time_budget: Option<f64>,
+    /// Write the model document here.
+    #[arg(short = 'o', long, value_name = "FILE")]
+    output: Option<PathBuf>,
+    /// Print the metrics as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_preset(s: &str) -> Result<Preset, String> {
+    match s {
+        "default" => Ok(Preset::Default),
+        "paper" => Ok(Preset::Paper),
+        _ => Err(format!("unknown preset {s:?}: expected default or paper")),
+    }
+}
+
+pub fn run(args: &TrainArgs) -> Result<(), CliError> {
+    let robot = io::load_robot(&args.robot)?;
+    let data = dataset::load(&args.dataset, Some(robot.dof()))
+        .map_err(|e| CliError::input(format!("{}: {e}", args.dataset.display())))?;
+    let request = TrainingRequest {
+        method: Some(args.method),
+        preset: args.preset,
+        seed: args.seed,
+        population: args.population,
+        iterations: args.iterations,
+        time_budget_s: args.time_budget,
+        ..TrainingRequest::default()
+    };
+    let terminal = std::io::stderr().is_terminal();
+    let mut progress = |p: &crate::identify::train::TrainingProgress| {
+        if terminal {
+            eprint!(
+                "\riteration {:>4}/{:<4} best RMSE {:>10.4e} N*m  {:>6.1} s",
+                p.iteration, p.total, p.best_error, p.elapsed_s
+            );
+        }
+    };
+    let doc =
+        pipeline::train(&robot, &data, &request, &mut progress, None).map_err(CliError::input)?;
+    if terminal {
+        eprintln!();
+    }
+    if let Some(path) = &args.output {
+        io::write_output(Some(path), &doc.to_json())?;
+    }
+    let text = if args.json {
+        serde_json::to_string_pretty(&serde_json::json!({
+            "method": doc.method,
+            "metrics": doc.metrics,
+            "training": { "iterations": doc.training.iterations, "evaluations": doc.training.evaluations,
+                          "termination": doc.training.termination },
+        }))
+        .map_err(CliError::other)?
+            + "\n"
+    } else {
+        table_row(&doc)
+    };
+    io::write_output(None, &text)
+}
+
+/// The paper's Table 2 row for one model, as text.
+pub fn table_row(doc: &ModelDocument) -> String {
+    let m: &Metrics = &doc.metrics;
+    let mut out = format!(
+        "method {}  training {:.2} s, {} iterations, {} evaluations, stopped: {}\n",
+        doc.method,
+        m.training_time_s,
+        doc.training.iterations,
+        doc.training.evaluations,
+        doc.training.termination
+    );
+    out += &format!(
+        "{:<11} {:>12} {:>10}  per-joint RMSE (N*m)\n",
+        "set", "RMSE (N*m)", "relative"
+    );
+    for (name, e) in [
+        ("train", &m.train),
+        ("validation", &m.validation),
+        ("test", &m.test),
+    ] {
+        out += &format!(
+            "{:<11} {:>12.4e} {:>9.3} %  {}\n",
+            name,
+            e.rmse,
+            relative(e) * 100.0,
+            joints(e)
+        );
+    }
+    out
+}
+
+fn relative(e: &Errors) -> f64 {
+    e.relative.unwrap_or(f64::NAN)
+}
+
+fn joints(e: &Errors) -> String {
+    e.rmse_per_joint
+        .iter()
+        .map(|v| format!("{v:.3e}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Predicts joint torques with a trained model.
+///
+/// Reads JSON lines `{"q": [...], "qd": [...], "qdd": [...]}` from stdin and writes
+/// `{"tau": [...]}` per line, like `jouleplan dynamics` does with the ground truth.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// Model document written by `jouleplan train`.
+    #[arg(long, value_name = "FILE")]
+    model: PathBuf,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateLine {
+    q: Vec<f64>,
+    qd: Vec<f64>,
+    qdd: Vec<f64>,
+    #[serde(default, rename = "t")]
+    _t: Option<f64>,
+    #[serde(default, rename = "tau")]
+    _tau: Option<Vec<f64>>,
+}
+
+pub fn predict(args: &PredictArgs) -> Result<(), CliError> {
+    let text = io::read_text(&args.model)?;
+    let model = ModelDocument::from_json(&text)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.model.display())))?;
+    let n = model.dof();
+    let mut out = BufWriter::new(std::io::stdout().lock());
+    let mut tau = vec![0.0; n];
+    for (index, line) in std::io::stdin().lock().lines().enumerate() {
+        let number = index + 1;
+        let line =
+            line.map_err(|e| CliError::other(format!("line {number}: cannot read stdin: {e}")))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let s: StateLine = serde_json::from_str(&line)
+            .map_err(|e| CliError::input(format!("line {number}: {e}")))?;
+        for (name, v) in [("q", &s.q), ("qd", &s.qd), ("qdd", &s.qdd)] {
+            if v.len() != n {
+                return Err(CliError::input(format!(
+                    "line {number}: {name} has {} entries, the model has {n} joints",
+                    v.len()
+                )));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(CliError::input(format!(
+                    "line {number}: {name}[{i}] is not finite"
+                )));
+            }
+        }
+        model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
+        writeln!(out, "{}", serde_json::json!({ "tau": tau })).map_err(CliError::other)?;
+    }
+    out.flush().map_err(CliError::other)
+}

@@ -1,0 +1,192 @@
+//! One entry point for every identification method: split the dataset, train, measure.
+//!
+//! [`TrainingRequest`] is what the CLI and the API accept (every field optional: a method, a
+//! preset, a seed and overrides); [`train`] returns the [`ModelDocument`] with the paper's
+//! Table 2 row in its metrics.
+
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use super::model::{FORMAT, Method, ModelBody, ModelDocument, TrainingSummary, VERSION};
+use super::physical::PhysicalModel;
+use super::rbf::Normalisation;
+use super::train::{self, Encoding, RbfSettings, Swarm, TrainingProgress};
+use super::{IdentifyError, Metrics, Samples, Split};
+use crate::dataset::Dataset;
+use crate::optim::LambdaSchedule;
+use crate::robot::Robot;
+
+/// A budget preset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Small: a service trains in well under a minute.
+    #[default]
+    Default,
+    /// The paper's `Q = 200`, `Tmax = 400`, `mu = 1.03`.
+    Paper,
+}
+
+/// What to train: a method, a preset, a seed and optional overrides of the preset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingRequest {
+    /// Default `iwoa-rbf`.
+    pub method: Option<Method>,
+    pub preset: Preset,
+    /// Seed of the split and of every random draw of training.
+    pub seed: u64,
+    /// Whales (RBF methods).
+    pub population: Option<usize>,
+    /// Iteration budget (RBF methods).
+    pub iterations: Option<usize>,
+    /// Singer map parameter (IWOA).
+    pub mu: Option<f64>,
+    /// IWOA's learning-target schedule: `as_printed` or `normalised`.
+    pub lambda_schedule: Option<LambdaSchedule>,
+    /// `hybrid` (default) or `full`.
+    pub encoding: Option<Encoding>,
+    /// Neuron counts `[M, C, G]` (upper bounds for hybrid, fixed for full).
+    pub neurons: Option<[usize; 3]>,
+    /// Coulomb-friction extension of the RBF model (default true).
+    pub friction: Option<bool>,
+    /// Stop after this many iterations without improvement.
+    pub patience: Option<usize>,
+    /// Full encoding: samples per fitness evaluation.
+    pub batch_size: Option<usize>,
+    /// Wall-time budget, s.
+    pub time_budget_s: Option<f64>,
+}
+
+impl TrainingRequest {
+    pub fn method(&self) -> Method {
+        self.method.unwrap_or(Method::IwoaRbf)
+    }
+
+    /// The RBF settings this request resolves to.
+    pub fn rbf_settings(&self) -> Result<RbfSettings, IdentifyError> {
+        let swarm = match self.method() {
+            Method::WoaRbf => Swarm::Woa,
+            _ => Swarm::Iwoa,
+        };
+        let base = match self.preset {
+            Preset::Default => RbfSettings::default_preset(swarm),
+            Preset::Paper => RbfSettings::paper_preset(swarm),
+        };
+        let s = RbfSettings {
+            population: self.population.unwrap_or(base.population),
+            iterations: self.iterations.unwrap_or(base.iterations),
+            mu: self.mu.unwrap_or(base.mu),
+            lambda_schedule: self.lambda_schedule.unwrap_or(base.lambda_schedule),
+            encoding: self.encoding.unwrap_or(base.encoding),
+            neurons: self.neurons.unwrap_or(match self.encoding {
+                Some(Encoding::Full) => [4, 4, 8],
+                _ => base.neurons,
+            }),
+            friction: self.friction.unwrap_or(base.friction),
+            patience: self.patience.unwrap_or(base.patience),
+            batch_size: self.batch_size.unwrap_or(base.batch_size),
+            time_budget_s: self.time_budget_s.unwrap_or(base.time_budget_s),
+            seed: self.seed,
+            ..base
+        };
+        s.validate()?;
+        Ok(s)
+    }
+}
+
+/// Trains the requested identifier on `dataset` (recorded from `robot`).
+///
+/// The dataset is split 0.8 / 0.1 / 0.1 with the request's seed; `observer` sees progress;
+/// setting `cancel` stops training within one optimiser iteration.
+pub fn train(
+    robot: &Robot,
+    dataset: &Dataset,
+    request: &TrainingRequest,
+    observer: &mut dyn FnMut(&TrainingProgress),
+    cancel: Option<&AtomicBool>,
+) -> Result<ModelDocument, IdentifyError> {
+    let n = robot.dof();
+    if dataset.joints() != n {
+        return Err(IdentifyError::JointCount {
+            got: dataset.joints(),
+            expected: n,
+        });
+    }
+    let samples = Samples::new(
+        n,
+        dataset.q_flat(),
+        dataset.qd_flat(),
+        dataset.qdd_flat(),
+        dataset.tau_flat(),
+    )?;
+    let split = Split::new(&samples, request.seed)?;
+    let method = request.method();
+    let started = Instant::now();
+    let (body, settings, summary) = match method {
+        Method::Physical => {
+            let model = PhysicalModel::fit(robot, &split.train.view())?;
+            let summary = TrainingSummary {
+                iterations: 1,
+                evaluations: 1,
+                termination: "solved".into(),
+                history: Vec::new(),
+            };
+            (ModelBody::Physical(model), serde_json::json!({}), summary)
+        }
+        Method::IwoaRbf | Method::WoaRbf => {
+            let settings = request.rbf_settings()?;
+            let (q_min, q_max) = robot.position_limits();
+            let ratings: Vec<Option<f64>> =
+                robot.joints().iter().map(|j| j.limits.qd_max).collect();
+            let scales = train::velocity_scales(&ratings, &split.train.view());
+            let norm = Normalisation::new(&q_min, &q_max, &scales);
+            let result = train::train_rbf(
+                norm,
+                split.train.view(),
+                split.validation.view(),
+                &settings,
+                observer,
+                cancel,
+            )?;
+            let termination = match result.termination {
+                crate::optim::Termination::Cancelled => "patience".to_owned(),
+                other => serde_json::to_value(other)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_owned))
+                    .unwrap_or_default(),
+            };
+            let summary = TrainingSummary {
+                iterations: result.iterations,
+                evaluations: result.evaluations,
+                termination,
+                history: result.history,
+            };
+            let settings = serde_json::to_value(&settings).unwrap_or_default();
+            (ModelBody::Rbf(result.model), settings, summary)
+        }
+        Method::Bp => {
+            return Err(IdentifyError::InvalidSetting {
+                name: "method".into(),
+                reason: "bp is not available in this build".into(),
+            });
+        }
+    };
+    let elapsed = started.elapsed().as_secs_f64();
+    let doc = ModelDocument {
+        format: FORMAT.into(),
+        version: VERSION,
+        method,
+        dof: n,
+        robot: robot.name().to_owned(),
+        seed: request.seed,
+        dataset_fingerprint: dataset.fingerprint(),
+        settings,
+        metrics: Metrics::of(body.as_dynamics(), &split, elapsed),
+        training: summary,
+        model: body,
+    };
+    Ok(doc)
+}
