@@ -1,6 +1,6 @@
 //! Random draws shared by the solvers: uniforms in open intervals, standard normals by the
-//! Box–Muller transform (so no `rand_distr` dependency), and the gamma function needed by
-//! Mantegna's Lévy-flight scale.
+//! polar form of the Box–Muller transform (so no `rand_distr` dependency), and the gamma
+//! function needed by Mantegna's Lévy-flight scale.
 //!
 //! Every draw comes from one [`ChaCha8Rng`] per run, sequentially, so a seed fixes a run.
 
@@ -24,12 +24,13 @@ pub(crate) fn uniform_open(rng: &mut ChaCha8Rng) -> f64 {
     }
 }
 
-/// Standard normal variates by the Box–Muller transform.
+/// Standard normal variates by the polar (Marsaglia) form of the Box–Muller transform.
 ///
-/// Each pair of uniforms `u1 in (0, 1]`, `u2 in [0, 1)` gives two independent normals
-/// `sqrt(-2 ln u1) cos(2 pi u2)` and `sqrt(-2 ln u1) sin(2 pi u2)`; the second is kept for the
-/// next call. The cache lives in the sampler, which belongs to one run, so the sequence is fixed
-/// by the seed.
+/// Draw `u, v` uniformly in `(-1, 1)` until `0 < s = u^2 + v^2 < 1` (accepted with probability
+/// pi/4); then `u m` and `v m` with `m = sqrt(-2 ln s / s)` are two independent standard
+/// normals. This is Box–Muller with the angle taken from the point `(u, v)` instead of a sine
+/// and cosine, about twice as fast. The second variate is kept for the next call; the cache
+/// lives in the sampler, which belongs to one run, so the sequence is fixed by the seed.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Normal {
     spare: Option<f64>,
@@ -41,12 +42,16 @@ impl Normal {
         if let Some(z) = self.spare.take() {
             return z;
         }
-        let u1 = 1.0 - rng.random::<f64>();
-        let u2 = rng.random::<f64>();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-        self.spare = Some(r * s);
-        r * c
+        loop {
+            let u = 2.0 * rng.random::<f64>() - 1.0;
+            let v = 2.0 * rng.random::<f64>() - 1.0;
+            let s = u * u + v * v;
+            if s > 0.0 && s < 1.0 {
+                let m = (-2.0 * s.ln() / s).sqrt();
+                self.spare = Some(v * m);
+                return u * m;
+            }
+        }
     }
 }
 

@@ -2,7 +2,9 @@
 //! elements and rendered by the viewer).
 //!
 //! [`convergence_svg`] draws the paper's Figure 2: for each benchmark function a panel with the
-//! mean best value per iteration of every algorithm, on a logarithmic y axis.
+//! mean best value per iteration of every algorithm, on a logarithmic y axis. The log axis is
+//! drawn as `log10(value)` on a linear axis labelled in powers of ten, because plotters' own
+//! log axis drops every tick below about 2.2e-16 and optimiser curves reach 1e-80.
 
 use plotters::prelude::*;
 use thiserror::Error;
@@ -34,17 +36,28 @@ const PANEL: (u32, u32) = (640, 480);
 /// Colours of the series, in entry order within a panel.
 const COLOURS: [RGBColor; 6] = [BLUE, RED, MAGENTA, GREEN, BLACK, CYAN];
 
-/// A value as drawn on the log axis.
-fn floor(v: f64) -> f64 {
+/// `log10` of a value clamped below at [`LOG_FLOOR`] (NaN is drawn at the floor, `+inf` at the
+/// largest finite value).
+fn log10_floored(v: f64) -> f64 {
     if v.is_nan() || v < LOG_FLOOR {
-        LOG_FLOOR
+        LOG_FLOOR.log10()
     } else {
-        v
+        v.min(f64::MAX).log10()
+    }
+}
+
+/// Tick label of the exponent `e`: `1e-20` at integers, `3.2e-5` in between.
+fn power_of_ten(e: f64) -> String {
+    if (e - e.round()).abs() < 1e-9 {
+        format!("1e{}", e.round() as i64)
+    } else {
+        format!("{:.1e}", 10f64.powf(e))
     }
 }
 
 /// The convergence curves of a benchmark report as an SVG document: one panel per function
-/// (two per row), log-scale y (mean best value, values `<= 0` clamped to [`LOG_FLOOR`]), x the
+/// (two per row), log-scale y (mean best value; values below [`LOG_FLOOR`], including exact
+/// zeros, are drawn at the floor), x the
 /// iteration (0 = initial population), one line per algorithm with a legend.
 pub fn convergence_svg(report: &BenchReport) -> Result<String, PlotError> {
     let mut functions = Vec::new();
@@ -93,20 +106,21 @@ where
 {
     let last = entries.iter().map(|e| e.curve.len()).max().unwrap_or(1);
     let x_max = (last.saturating_sub(1)).max(1) as f64;
-    let values = entries
+    // Exponents: values are drawn as log10 on a linear axis labelled in powers of ten.
+    let exps = entries
         .iter()
-        .flat_map(|e| e.curve.iter().map(|&v| floor(v)));
-    let (mut lo, mut hi) = values.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
-        (lo.min(v), if v.is_finite() { hi.max(v) } else { hi })
+        .flat_map(|e| e.curve.iter().map(|&v| log10_floored(v)));
+    let (lo, hi) = exps.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
     });
-    if !lo.is_finite() || hi <= 0.0 {
-        (lo, hi) = (LOG_FLOOR, 1.0);
-    }
-    // A decade of room on each side (and a non-empty range).
-    lo = (lo / 10.0).max(LOG_FLOOR);
-    hi = (hi * 10.0).min(f64::MAX);
-    if lo >= hi {
-        hi = lo * 10.0;
+    let (mut lo, mut hi) = if lo.is_finite() && hi.is_finite() {
+        (lo.floor(), hi.ceil())
+    } else {
+        (LOG_FLOOR.log10(), 0.0)
+    };
+    if hi - lo < 1.0 {
+        lo -= 1.0;
+        hi += 1.0;
     }
 
     let mut chart = ChartBuilder::on(area)
@@ -114,15 +128,16 @@ where
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(0f64..x_max, (lo..hi).log_scale())
+        .build_cartesian_2d(0f64..x_max, lo..hi)
         .map_err(drawing)?;
     chart
         .configure_mesh()
         .label_style(("sans-serif", 14))
         .axis_desc_style(("sans-serif", 16))
         .x_desc("iteration")
-        .y_desc("mean best value")
-        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .y_desc("mean best value (log scale)")
+        .y_labels(10)
+        .y_label_formatter(&|v| power_of_ten(*v))
         .x_label_formatter(&|v| format!("{v:.0}"))
         .draw()
         .map_err(drawing)?;
@@ -133,7 +148,7 @@ where
                 e.curve
                     .iter()
                     .enumerate()
-                    .map(|(i, &v)| (i as f64, floor(v).min(hi))),
+                    .map(|(i, &v)| (i as f64, log10_floored(v).min(hi))),
                 colour.stroke_width(2),
             ))
             .map_err(drawing)?
@@ -142,7 +157,7 @@ where
     }
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
+        .position(SeriesLabelPosition::LowerLeft)
         .label_font(("sans-serif", 15))
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
@@ -177,7 +192,7 @@ mod tests {
             "Sphere (dim 3, 2 runs)",
             "Griewank (dim 3, 2 runs)",
             "iteration",
-            "mean best value",
+            "mean best value (log scale)",
             // plotters writes each text on its own line: `<text ...>\nTEXT\n</text>`.
             "\nWOA\n</text>",
             "\nIWOA\n</text>",
