@@ -24,7 +24,7 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::driver::{Settings, Solver, State, StepContext, evaluate};
+use super::driver::{Solver, State, StepContext, evaluate};
 use super::random::uniform;
 use super::{Bounds, Objective, OptimError};
 
@@ -161,10 +161,6 @@ impl Solver for Woa {
 
     fn initialise(&self, _ws: &mut (), bounds: &Bounds, rng: &mut ChaCha8Rng, pop: &mut [f64]) {
         uniform_population(bounds, rng, pop);
-    }
-
-    fn check(&self, _settings: &Settings) -> Result<(), OptimError> {
-        Ok(())
     }
 
     fn step<O: Objective + ?Sized>(
