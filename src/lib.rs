@@ -19,6 +19,8 @@
 //!
 //! The [`cli`] is a thin layer over the core.
 
+#![allow(clippy::needless_range_loop)] // index loops read like the equations they implement
+
 pub mod cli;
 pub mod dataset;
 pub mod dynamics;

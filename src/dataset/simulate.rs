@@ -311,7 +311,12 @@ impl SimulationConfig {
     /// `cycles` again when those run out), so the counts have no common divisor.
     pub fn joint_cycles(&self, joints: usize) -> Vec<usize> {
         let c = self.cycles();
-        let is_prime = |m: usize| m >= 2 && (2..).take_while(|d| d * d <= m).all(|d| m % d != 0);
+        let is_prime = |m: usize| {
+            m >= 2
+                && (2..)
+                    .take_while(|d| d * d <= m)
+                    .all(|d| !m.is_multiple_of(d))
+        };
         let mut primes = (2..c).rev().filter(|&m| is_prime(m));
         (0..joints)
             .map(|j| {

@@ -59,7 +59,7 @@ impl<'a> Samples<'a> {
         tau: &'a [f64],
     ) -> Result<Self, IdentifyError> {
         let len = q.len();
-        if dof == 0 || len % dof != 0 || qd.len() != len || qdd.len() != len || tau.len() != len {
+        if dof == 0 || !len.is_multiple_of(dof) || qd.len() != len || qdd.len() != len || tau.len() != len {
             return Err(IdentifyError::Invalid(format!(
                 "sample arrays of lengths {}, {}, {}, {} do not form rows of {dof} joints",
                 q.len(),
@@ -151,11 +151,7 @@ impl SampleSet {
     }
 
     pub fn len(&self) -> usize {
-        if self.dof == 0 {
-            0
-        } else {
-            self.q.len() / self.dof
-        }
+        self.q.len().checked_div(self.dof).unwrap_or(0)
     }
 
     pub fn is_empty(&self) -> bool {

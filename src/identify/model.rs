@@ -78,7 +78,7 @@ impl FromStr for Method {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", content = "params", rename_all = "snake_case")]
 pub enum ModelBody {
-    Rbf(RbfModel),
+    Rbf(Box<RbfModel>),
     Physical(PhysicalModel),
 }
 
@@ -86,7 +86,7 @@ impl ModelBody {
     /// The model as dynamics.
     pub fn as_dynamics(&self) -> &dyn InverseDynamics {
         match self {
-            ModelBody::Rbf(m) => m,
+            ModelBody::Rbf(m) => m.as_ref(),
             ModelBody::Physical(m) => m,
         }
     }

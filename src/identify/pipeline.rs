@@ -165,7 +165,7 @@ pub fn train(
                 history: result.history,
             };
             let settings = serde_json::to_value(&settings).unwrap_or_default();
-            (ModelBody::Rbf(result.model), settings, summary)
+            (ModelBody::Rbf(Box::new(result.model)), settings, summary)
         }
         Method::Bp => {
             return Err(IdentifyError::InvalidSetting {
