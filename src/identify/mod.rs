@@ -5,6 +5,7 @@
 //!
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
 
+pub mod mlp;
 pub mod physical;
 
 use rand::SeedableRng;
