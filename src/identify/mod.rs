@@ -6,8 +6,10 @@
 //! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
 //! * [`train`]: IWOA/WOA training of the RBF networks (hybrid and full encodings);
 //! * [`pipeline`]: one entry point for every method, producing a [`model::ModelDocument`];
+//! * [`mlp`]: the BP baseline, a multilayer perceptron trained by backpropagation (Adam);
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
 
+pub mod mlp;
 pub mod model;
 pub mod physical;
 pub mod pipeline;
@@ -59,7 +61,12 @@ impl<'a> Samples<'a> {
         tau: &'a [f64],
     ) -> Result<Self, IdentifyError> {
         let len = q.len();
-        if dof == 0 || !len.is_multiple_of(dof) || qd.len() != len || qdd.len() != len || tau.len() != len {
+        if dof == 0
+            || !len.is_multiple_of(dof)
+            || qd.len() != len
+            || qdd.len() != len
+            || tau.len() != len
+        {
             return Err(IdentifyError::Invalid(format!(
                 "sample arrays of lengths {}, {}, {}, {} do not form rows of {dof} joints",
                 q.len(),

@@ -13,6 +13,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use super::mlp::MlpModel;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, Metrics};
@@ -79,6 +80,7 @@ impl FromStr for Method {
 #[serde(tag = "kind", content = "params", rename_all = "snake_case")]
 pub enum ModelBody {
     Rbf(Box<RbfModel>),
+    Mlp(Box<MlpModel>),
     Physical(PhysicalModel),
 }
 
@@ -87,6 +89,7 @@ impl ModelBody {
     pub fn as_dynamics(&self) -> &dyn InverseDynamics {
         match self {
             ModelBody::Rbf(m) => m.as_ref(),
+            ModelBody::Mlp(m) => m.as_ref(),
             ModelBody::Physical(m) => m,
         }
     }

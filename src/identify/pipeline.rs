@@ -4,11 +4,13 @@
 //! preset, a seed and overrides); [`train`] returns the [`ModelDocument`] with the paper's
 //! Table 2 row in its metrics.
 
-use std::sync::atomic::AtomicBool;
-use std::time::Instant;
+use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+use super::mlp::{self, MlpProgress, MlpSettings};
 use super::model::{FORMAT, Method, ModelBody, ModelDocument, TrainingSummary, VERSION};
 use super::physical::PhysicalModel;
 use super::rbf::Normalisation;
@@ -40,7 +42,7 @@ pub struct TrainingRequest {
     pub seed: u64,
     /// Whales (RBF methods).
     pub population: Option<usize>,
-    /// Iteration budget (RBF methods).
+    /// Iteration budget (RBF methods) or epoch limit (BP).
     pub iterations: Option<usize>,
     /// Singer map parameter (IWOA).
     pub mu: Option<f64>,
@@ -63,6 +65,27 @@ pub struct TrainingRequest {
 impl TrainingRequest {
     pub fn method(&self) -> Method {
         self.method.unwrap_or(Method::IwoaRbf)
+    }
+
+    /// The BP settings this request resolves to (`iterations` caps the epochs).
+    pub fn mlp_settings(&self) -> Result<MlpSettings, IdentifyError> {
+        let base = match self.preset {
+            Preset::Default => MlpSettings::default_preset(),
+            Preset::Paper => MlpSettings::paper_preset(),
+        };
+        let s = MlpSettings {
+            epochs: self.iterations.unwrap_or(base.epochs),
+            patience: self.patience.or(base.patience),
+            time_budget: self
+                .time_budget_s
+                .filter(|t| t.is_finite() && *t > 0.0)
+                .map(Duration::from_secs_f64)
+                .or(base.time_budget),
+            seed: self.seed,
+            ..base
+        };
+        s.validate()?;
+        Ok(s)
     }
 
     /// The RBF settings this request resolves to.
@@ -168,10 +191,36 @@ pub fn train(
             (ModelBody::Rbf(Box::new(result.model)), settings, summary)
         }
         Method::Bp => {
-            return Err(IdentifyError::InvalidSetting {
-                name: "method".into(),
-                reason: "bp is not available in this build".into(),
-            });
+            let settings = request.mlp_settings()?;
+            let mut epochs_run = 0;
+            let model = mlp::fit(
+                &split.train.view(),
+                &split.validation.view(),
+                &settings,
+                &mut |p: MlpProgress| {
+                    epochs_run = p.epoch;
+                    observer(&TrainingProgress {
+                        iteration: p.epoch,
+                        total: p.epochs,
+                        best_error: p.best_validation_rmse,
+                        evaluations: p.epoch as u64,
+                        elapsed_s: started.elapsed().as_secs_f64(),
+                    });
+                    if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
+                        ControlFlow::Break(())
+                    } else {
+                        ControlFlow::Continue(())
+                    }
+                },
+            )?;
+            let summary = TrainingSummary {
+                iterations: epochs_run,
+                evaluations: epochs_run as u64,
+                termination: "best_validation".into(),
+                history: Vec::new(),
+            };
+            let settings = serde_json::to_value(&settings).unwrap_or_default();
+            (ModelBody::Mlp(Box::new(model)), settings, summary)
         }
     };
     let elapsed = started.elapsed().as_secs_f64();
