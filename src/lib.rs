@@ -28,6 +28,7 @@ pub mod energy;
 pub mod field;
 pub mod identify;
 pub mod optim;
+pub mod planner;
 pub mod plot;
 pub mod robot;
 pub mod trajectory;

@@ -1,0 +1,571 @@
+//! Energy-optimal point-to-point planning: the paper's steps 4 and 5, (14)-(26).
+//!
+//! Each joint moves along the quartic `q(t) = a t^4 + b t^3 + k t^2 + q0` with zero end
+//! velocities ([`crate::trajectory`]); the free parameters `K = [k_1 .. k_n]` (and the duration
+//! `Tf` when a range is given) are chosen by IWOA (or WOA, Cuckoo Search) to minimise the energy
+//! predicted by a dynamics model ([`crate::energy`]), optionally plus `time_weight * Tf`.
+//!
+//! **Constraints are met by construction where they have closed forms.** For a duration `Tf`
+//! the values of `k_i` that keep joint i inside its position limits and velocity and
+//! acceleration ratings over the whole motion form an interval ([`trajectory::feasible_k`]); the
+//! optimiser searches a unit coordinate `s_i in [0, 1]` mapped onto it, so every candidate is
+//! kinematically feasible and the boundary (where the optimum often lies) is reached exactly.
+//! With a free duration the lower end of the range is raised to the shortest duration the
+//! ratings allow ([`trajectory::shortest_feasible_duration_joints`]). Torque ratings depend on
+//! the dynamics, so they are a penalty during the search and a hard check of the result on a
+//! dense grid: a plan that breaks a torque rating is never returned as feasible.
+//!
+//! The search integrates energy with a coarse composite Gauss-Legendre rule; the reported
+//! energy uses [`Quadrature::reporting`] (1600 nodes), which agrees with a 10 000-point dense
+//! integration to well within 0.1 %.
+
+mod objective;
+#[cfg(test)]
+mod tests;
+
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::dynamics::InverseDynamics;
+use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
+use crate::field::FieldPath;
+use crate::optim::{self, Algorithm, Bounds, Cuckoo, Iwoa, Objective, Settings, Woa};
+use crate::robot::Robot;
+use crate::trajectory::{self, JointLimits1D, Trajectory};
+
+use objective::PlanObjective;
+
+/// Why a plan could not be made.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum PlanError {
+    /// A request field is invalid.
+    #[error("{field}: {reason}")]
+    Invalid { field: FieldPath, reason: String },
+    /// No member of the family satisfies the limits; `shortest_duration_s` says what would.
+    #[error("{reason}")]
+    Infeasible {
+        reason: String,
+        shortest_duration_s: Option<f64>,
+    },
+    #[error(transparent)]
+    Energy(#[from] EnergyError),
+    #[error("planning was cancelled")]
+    Cancelled,
+}
+
+impl PlanError {
+    fn invalid(field: FieldPath, reason: impl Into<String>) -> Self {
+        Self::Invalid {
+            field,
+            reason: reason.into(),
+        }
+    }
+}
+
+/// The duration: fixed, or a range searched together with K.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DurationSpec {
+    Fixed(f64),
+    Range(f64, f64),
+}
+
+/// The optimiser of the search.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AlgorithmName {
+    #[default]
+    Iwoa,
+    Woa,
+    Cuckoo,
+}
+
+impl AlgorithmName {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "iwoa" => Some(Self::Iwoa),
+            "woa" => Some(Self::Woa),
+            "cuckoo" => Some(Self::Cuckoo),
+            _ => None,
+        }
+    }
+}
+
+/// Optimiser settings of a plan request (every field has a default).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimizerSpec {
+    pub algorithm: AlgorithmName,
+    /// Whales (nests) `Q`.
+    pub population: usize,
+    /// Iterations `Tmax`.
+    pub iterations: usize,
+    pub seed: u64,
+    /// Singer map parameter (IWOA).
+    pub mu: f64,
+}
+
+impl Default for OptimizerSpec {
+    /// The service default: fast (milliseconds) and within 1 % of the paper settings' energy.
+    fn default() -> Self {
+        Self {
+            algorithm: AlgorithmName::Iwoa,
+            population: 20,
+            iterations: 40,
+            seed: 0,
+            mu: 1.03,
+        }
+    }
+}
+
+impl OptimizerSpec {
+    /// The paper's settings: `Q = 200`, `Tmax = 400`, `mu = 1.03`.
+    pub fn paper() -> Self {
+        Self {
+            population: 200,
+            iterations: 400,
+            ..Self::default()
+        }
+    }
+}
+
+/// A planning task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanRequest {
+    /// Start configuration, rad.
+    pub start: Vec<f64>,
+    /// Goal configuration, rad.
+    pub goal: Vec<f64>,
+    pub duration: DurationSpec,
+    pub energy_model: EnergyModel,
+    pub optimizer: OptimizerSpec,
+    /// Sample the plan every this many seconds in the output (none if `None`).
+    pub sample_period_s: Option<f64>,
+    /// Joules per second of move time added to the objective when the duration is free.
+    pub time_weight: f64,
+}
+
+/// Peak magnitudes per joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Peaks {
+    /// max |qd|, rad/s (exact).
+    pub qd: Vec<f64>,
+    /// max |qdd|, rad/s^2 (exact).
+    pub qdd: Vec<f64>,
+    /// max |tau|, N*m (dense grid).
+    pub tau: Vec<f64>,
+}
+
+/// Distance from each peak to its limit (positive = inside); `None` where there is no rating.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Margins {
+    /// Smallest distance of the position to either limit, rad.
+    pub position: Vec<f64>,
+    pub qd: Vec<Option<f64>>,
+    pub qdd: Vec<Option<f64>>,
+    pub tau: Vec<Option<f64>>,
+}
+
+/// Energy, peaks and limit margins of one trajectory under one model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Assessment {
+    pub energy_j: f64,
+    pub energy_per_joint_j: Vec<f64>,
+    pub peaks: Peaks,
+    pub margins: Margins,
+    /// Every limit respected.
+    pub within_limits: bool,
+    /// Human-readable list of the limits broken.
+    pub violations: Vec<String>,
+}
+
+/// A baseline trajectory of the same duration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Baseline {
+    pub polynomials: Vec<Vec<f64>>,
+    #[serde(flatten)]
+    pub assessment: Assessment,
+}
+
+/// The cubic and quintic baselines.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Baselines {
+    pub cubic: Baseline,
+    pub quintic: Baseline,
+}
+
+/// Energy saved relative to each baseline, percent of the baseline's energy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Savings {
+    pub vs_cubic: f64,
+    pub vs_quintic: f64,
+}
+
+/// How the search went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SolverReport {
+    pub algorithm: AlgorithmName,
+    pub population: usize,
+    pub iterations: usize,
+    pub seed: u64,
+    pub evaluations: u64,
+    pub termination: optim::Termination,
+    pub solve_time_s: f64,
+    /// Best objective value (J) after each iteration.
+    pub history: Vec<f64>,
+}
+
+/// One output sample of a plan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanSample {
+    pub t: f64,
+    pub q: Vec<f64>,
+    pub qd: Vec<f64>,
+    pub qdd: Vec<f64>,
+    pub tau: Vec<f64>,
+    /// Total power, W.
+    pub power: f64,
+}
+
+/// An energy-optimal plan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub duration_s: f64,
+    /// Per joint the coefficients, highest power first: `[a, b, k, d, e]`.
+    pub polynomials: Vec<Vec<f64>>,
+    pub energy_model: EnergyModel,
+    /// Predicted energy, J.
+    pub energy_j: f64,
+    pub energy_per_joint_j: Vec<f64>,
+    pub peaks: Peaks,
+    pub margins: Margins,
+    pub baselines: Baselines,
+    pub saving_percent: Savings,
+    pub solver: SolverReport,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<Vec<PlanSample>>,
+}
+
+impl Plan {
+    /// The planned trajectory.
+    pub fn trajectory(&self) -> Result<Trajectory, trajectory::TrajectoryError> {
+        let joints = self
+            .polynomials
+            .iter()
+            .map(|c| trajectory::JointPolynomial::from_coefficients(c))
+            .collect::<Result<Vec<_>, _>>()?;
+        Trajectory::new(self.duration_s, joints)
+    }
+}
+
+/// The smallest number of samples a plan's output may be asked for, and the largest.
+pub const MAX_SAMPLES: usize = 100_000;
+
+fn limits_1d(robot: &Robot) -> Vec<JointLimits1D> {
+    robot
+        .joints()
+        .iter()
+        .map(|j| JointLimits1D {
+            q_min: j.limits.q_min,
+            q_max: j.limits.q_max,
+            qd_max: j.limits.qd_max,
+            qdd_max: j.limits.qdd_max,
+        })
+        .collect()
+}
+
+fn check_request(robot: &Robot, dynamics: &dyn InverseDynamics, req: &PlanRequest) -> Result<(), PlanError> {
+    let robot_err = |e: crate::robot::RobotError| PlanError::invalid(e.field().clone(), e.to_string().split_once(": ").map(|(_, r)| r.to_owned()).unwrap_or_default());
+    robot.check_configuration(&FieldPath::key("start"), &req.start).map_err(robot_err)?;
+    robot.check_configuration(&FieldPath::key("goal"), &req.goal).map_err(robot_err)?;
+    if dynamics.dof() != robot.dof() {
+        return Err(PlanError::invalid(
+            FieldPath::key("dynamics"),
+            format!("the model has {} joints, the robot {}", dynamics.dof(), robot.dof()),
+        ));
+    }
+    let duration_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
+    match req.duration {
+        DurationSpec::Fixed(t) if !duration_ok(t) => {
+            return Err(PlanError::invalid(
+                FieldPath::key("duration_s"),
+                format!("must be a finite number of seconds in (0, 3600], got {t}"),
+            ));
+        }
+        DurationSpec::Range(a, b) if !(duration_ok(a) && duration_ok(b) && a < b) => {
+            return Err(PlanError::invalid(
+                FieldPath::key("duration_range_s"),
+                format!("must be [min, max] with 0 < min < max <= 3600 s, got [{a}, {b}]"),
+            ));
+        }
+        _ => {}
+    }
+    let o = &req.optimizer;
+    let opt = FieldPath::key("optimizer");
+    if !(2..=10_000).contains(&o.population) || (o.algorithm == AlgorithmName::Iwoa && o.population < 4) {
+        return Err(PlanError::invalid(
+            opt.at("population"),
+            format!("must be 4 to 10000 (2 for woa/cuckoo), got {}", o.population),
+        ));
+    }
+    if !(1..=100_000).contains(&o.iterations) {
+        return Err(PlanError::invalid(opt.at("iterations"), format!("must be 1 to 100000, got {}", o.iterations)));
+    }
+    if !(0.9..=1.08).contains(&o.mu) {
+        return Err(PlanError::invalid(opt.at("mu"), format!("must be within [0.9, 1.08], got {}", o.mu)));
+    }
+    if let Some(p) = req.sample_period_s {
+        let tmax = match req.duration {
+            DurationSpec::Fixed(t) => t,
+            DurationSpec::Range(_, b) => b,
+        };
+        if !(p.is_finite() && p > 0.0) || tmax / p > MAX_SAMPLES as f64 {
+            return Err(PlanError::invalid(
+                FieldPath::key("sample_period_s"),
+                format!("must be positive and give at most {MAX_SAMPLES} samples, got {p}"),
+            ));
+        }
+    }
+    if !(req.time_weight.is_finite() && req.time_weight >= 0.0) {
+        return Err(PlanError::invalid(
+            FieldPath::key("time_weight"),
+            format!("must be finite and non-negative, got {}", req.time_weight),
+        ));
+    }
+    Ok(())
+}
+
+fn algorithm(o: &OptimizerSpec) -> Result<Algorithm, PlanError> {
+    Ok(match o.algorithm {
+        AlgorithmName::Iwoa => Algorithm::Iwoa(
+            Iwoa::default()
+                .with_mu(o.mu)
+                .map_err(|e| PlanError::invalid(FieldPath::key("optimizer").at("mu"), e.to_string()))?,
+        ),
+        AlgorithmName::Woa => Algorithm::Woa(Woa::default()),
+        AlgorithmName::Cuckoo => Algorithm::Cuckoo(Cuckoo::default()),
+    })
+}
+
+/// Plans an energy-optimal motion from `start` to `goal` under `dynamics`.
+pub fn plan(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &PlanRequest,
+    cancel: Option<&AtomicBool>,
+) -> Result<Plan, PlanError> {
+    check_request(robot, dynamics, req)?;
+    let started = Instant::now();
+    let power = PowerModel::new(robot, req.energy_model)?;
+    let limits = limits_1d(robot);
+    let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, &limits)
+        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    let (t_lo, t_hi) = match req.duration {
+        DurationSpec::Fixed(t) => (t, t),
+        // Just above the shortest duration, where every joint's interval is non-empty.
+        DurationSpec::Range(a, b) => (a.max(shortest * (1.0 + 1e-9)), b),
+    };
+    if t_hi < shortest || !shortest.is_finite() {
+        return Err(PlanError::Infeasible {
+            reason: format!(
+                "no quartic move from start to goal within {t_hi} s respects the velocity and \
+                 acceleration ratings: the shortest feasible duration is {shortest:.6} s"
+            ),
+            shortest_duration_s: shortest.is_finite().then_some(shortest),
+        });
+    }
+    let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
+    let objective = PlanObjective::new(
+        dynamics,
+        &power,
+        &req.start,
+        &req.goal,
+        &limits,
+        (t_lo, t_hi),
+        &tau_max,
+        req.time_weight,
+        Quadrature::composite(16, 3),
+    );
+    let bounds = Bounds::new(vec![0.0; objective.dim()], vec![1.0; objective.dim()])
+        .map_err(|e| PlanError::invalid(FieldPath::key("start"), e.to_string()))?;
+    let o = &req.optimizer;
+    let settings = Settings::new(o.population, o.iterations)
+        .map_err(|e| PlanError::invalid(FieldPath::key("optimizer"), e.to_string()))?
+        .with_seed(o.seed);
+    let alg = algorithm(o)?;
+    let result = optim::minimize(&alg, &objective, &bounds, &settings, &mut optim::NoopObserver, cancel)
+        .map_err(|e| PlanError::invalid(FieldPath::key("optimizer"), e.to_string()))?;
+    if result.termination == optim::Termination::Cancelled {
+        return Err(PlanError::Cancelled);
+    }
+    let best = objective.trajectory(&result.best_x).ok_or_else(|| PlanError::Infeasible {
+        reason: "the search found no trajectory".into(),
+        shortest_duration_s: Some(shortest),
+    })?;
+    let quad = Quadrature::reporting();
+    let assessment = assess(robot, dynamics, &power, &best, &quad)?;
+    if !assessment.within_limits {
+        return Err(PlanError::Infeasible {
+            reason: format!(
+                "no plan within the ratings was found: {}",
+                assessment.violations.join("; ")
+            ),
+            shortest_duration_s: Some(shortest),
+        });
+    }
+    let tf = best.duration;
+    let cubic = Trajectory::cubic(&req.start, &req.goal, tf)
+        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    let quintic = Trajectory::quintic(&req.start, &req.goal, tf)
+        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
+        Ok(Baseline {
+            polynomials: coefficients(t),
+            assessment: assess(robot, dynamics, &power, t, &quad)?,
+        })
+    };
+    let baselines = Baselines {
+        cubic: baseline(&cubic)?,
+        quintic: baseline(&quintic)?,
+    };
+    let saving = |b: &Baseline| 100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j;
+    let saving_percent = Savings {
+        vs_cubic: saving(&baselines.cubic),
+        vs_quintic: saving(&baselines.quintic),
+    };
+    let samples = req
+        .sample_period_s
+        .map(|p| sample(&best, dynamics, &power, p));
+    Ok(Plan {
+        duration_s: tf,
+        polynomials: coefficients(&best),
+        energy_model: req.energy_model,
+        energy_j: assessment.energy_j,
+        energy_per_joint_j: assessment.energy_per_joint_j,
+        peaks: assessment.peaks,
+        margins: assessment.margins,
+        baselines,
+        saving_percent,
+        solver: SolverReport {
+            algorithm: o.algorithm,
+            population: o.population,
+            iterations: result.iterations,
+            seed: o.seed,
+            evaluations: result.evaluations,
+            termination: result.termination,
+            solve_time_s: started.elapsed().as_secs_f64(),
+            history: result.history,
+        },
+        samples,
+    })
+}
+
+fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {
+    t.joints.iter().map(|j| j.coefficients().to_vec()).collect()
+}
+
+/// Energy, exact kinematic peaks, torque peaks on a dense grid and limit margins of a trajectory.
+pub fn assess(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    traj: &Trajectory,
+    quadrature: &Quadrature,
+) -> Result<Assessment, PlanError> {
+    let n = robot.dof();
+    if traj.dof() != n {
+        return Err(PlanError::invalid(
+            FieldPath::key("polynomials"),
+            format!("{} joints, the robot has {n}", traj.dof()),
+        ));
+    }
+    let e = energy::energy(traj, dynamics, power, quadrature)?;
+    let extrema = traj.extrema();
+    // Torque peaks: the quadrature nodes plus a uniform grid including both end points.
+    let mut peak_tau = e.peak_tau.clone();
+    let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let grid = 2000;
+    for s in 0..=grid {
+        let t = traj.duration * s as f64 / grid as f64;
+        if traj.eval(t, &mut q, &mut qd, &mut qdd).is_ok() {
+            dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+            for i in 0..n {
+                peak_tau[i] = peak_tau[i].max(tau[i].abs());
+            }
+        }
+    }
+    let mut violations = Vec::new();
+    let tol = 1e-9;
+    let mut margins = Margins {
+        position: Vec::new(),
+        qd: Vec::new(),
+        qdd: Vec::new(),
+        tau: Vec::new(),
+    };
+    for (i, (j, x)) in robot.joints().iter().zip(&extrema).enumerate() {
+        let l = &j.limits;
+        let pm = (x.position.min.value - l.q_min).min(l.q_max - x.position.max.value);
+        margins.position.push(pm);
+        if pm < -tol * (1.0 + l.q_max.abs().max(l.q_min.abs())) {
+            violations.push(format!(
+                "joint {} position [{:.6}, {:.6}] rad leaves [{}, {}]",
+                j.name, x.position.min.value, x.position.max.value, l.q_min, l.q_max
+            ));
+        }
+        let mut rate = |peak: f64, limit: Option<f64>, what: &str, unit: &str, out: &mut Vec<Option<f64>>| {
+            let m = limit.map(|lim| lim - peak);
+            if let (Some(lim), Some(m)) = (limit, m)
+                && m < -tol * lim
+            {
+                violations.push(format!("joint {} peak {what} {peak:.6} {unit} exceeds {lim} {unit}", j.name));
+            }
+            out.push(m);
+        };
+        rate(x.velocity.max_abs(), l.qd_max, "|qd|", "rad/s", &mut margins.qd);
+        rate(x.acceleration.max_abs(), l.qdd_max, "|qdd|", "rad/s^2", &mut margins.qdd);
+        rate(peak_tau[i], l.tau_max, "|tau|", "N*m", &mut margins.tau);
+    }
+    Ok(Assessment {
+        energy_j: e.total_j,
+        energy_per_joint_j: e.per_joint_j,
+        peaks: Peaks {
+            qd: extrema.iter().map(|x| x.velocity.max_abs()).collect(),
+            qdd: extrema.iter().map(|x| x.acceleration.max_abs()).collect(),
+            tau: peak_tau,
+        },
+        within_limits: violations.is_empty(),
+        margins,
+        violations,
+    })
+}
+
+/// Samples `t, q, qd, qdd, tau, power` every `period` seconds, both end points included.
+pub fn sample(traj: &Trajectory, dynamics: &dyn InverseDynamics, power: &PowerModel, period: f64) -> Vec<PlanSample> {
+    let n = traj.dof();
+    let steps = (traj.duration / period).floor() as usize;
+    let mut times: Vec<f64> = (0..=steps).map(|s| s as f64 * period).collect();
+    if times.last().is_some_and(|t| traj.duration - t > 1e-12 * traj.duration) {
+        times.push(traj.duration);
+    }
+    times
+        .into_iter()
+        .map(|t| {
+            let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+            let t = t.min(traj.duration);
+            // Inside [0, Tf] by construction.
+            let _ = traj.eval(t, &mut q, &mut qd, &mut qdd);
+            dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+            let p = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
+            PlanSample {
+                t,
+                q,
+                qd,
+                qdd,
+                tau,
+                power: p,
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,194 @@
+use super::*;
+use crate::dynamics::RigidBodyModel;
+
+const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
+
+fn setup() -> (Robot, RigidBodyModel) {
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let model = RigidBodyModel::new(&robot).unwrap();
+    (robot, model)
+}
+
+fn request(duration: DurationSpec) -> PlanRequest {
+    PlanRequest {
+        start: vec![0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+        goal: vec![1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+        duration,
+        energy_model: EnergyModel::Paper,
+        optimizer: OptimizerSpec {
+            population: 12,
+            iterations: 15,
+            ..OptimizerSpec::default()
+        },
+        sample_period_s: Some(0.5),
+        time_weight: 0.0,
+    }
+}
+
+#[test]
+fn plan_meets_boundary_conditions_and_limits() {
+    let (robot, model) = setup();
+    let req = request(DurationSpec::Fixed(3.0));
+    let plan = plan(&robot, &model, &req, None).unwrap();
+    let traj = plan.trajectory().unwrap();
+    let (mut q, mut qd, mut qdd) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    traj.eval(0.0, &mut q, &mut qd, &mut qdd).unwrap();
+    assert_eq!(q, req.start);
+    assert!(qd.iter().all(|v| *v == 0.0));
+    traj.eval(3.0, &mut q, &mut qd, &mut qdd).unwrap();
+    for (a, b) in q.iter().zip(&req.goal) {
+        assert!((a - b).abs() < 1e-12);
+    }
+    assert!(qd.iter().all(|v| *v == 0.0), "end velocities exactly zero: {qd:?}");
+    assert!(plan.margins.position.iter().all(|m| *m >= -1e-12));
+    assert!(plan.margins.qd.iter().all(|m| m.unwrap() >= -1e-9));
+    assert!(plan.margins.tau.iter().all(|m| m.unwrap() >= 0.0));
+    let samples = plan.samples.as_ref().unwrap();
+    assert_eq!(samples.len(), 7);
+    assert_eq!(samples.last().unwrap().t, 3.0);
+    assert!(plan.energy_j > 0.0 && plan.energy_j.is_finite());
+    // The optimum is no worse than the cubic, a member of the family, under the same model.
+    assert!(plan.energy_j <= plan.baselines.cubic.assessment.energy_j * (1.0 + 1e-9));
+}
+
+#[test]
+fn same_seed_same_plan() {
+    let (robot, model) = setup();
+    let req = request(DurationSpec::Fixed(3.0));
+    let a = plan(&robot, &model, &req, None).unwrap();
+    let b = plan(&robot, &model, &req, None).unwrap();
+    assert_eq!(a.polynomials, b.polynomials);
+    assert_eq!(a.energy_j, b.energy_j);
+    let mut other = req.clone();
+    other.optimizer.seed = 99;
+    let c = plan(&robot, &model, &other, None).unwrap();
+    assert_ne!(a.polynomials, c.polynomials);
+}
+
+#[test]
+fn too_short_a_duration_is_rejected_with_the_shortest_feasible() {
+    let (robot, model) = setup();
+    let err = plan(&robot, &model, &request(DurationSpec::Fixed(0.5)), None).unwrap_err();
+    let PlanError::Infeasible { shortest_duration_s: Some(shortest), reason } = err else {
+        panic!("expected infeasible, got {err:?}");
+    };
+    assert!(reason.contains("shortest feasible duration"), "{reason}");
+    assert!(shortest > 0.5);
+    // Just above it a plan exists, and in a free range the duration is never shorter.
+    plan(&robot, &model, &request(DurationSpec::Fixed(shortest * 1.001)), None).unwrap();
+    let free = plan(&robot, &model, &request(DurationSpec::Range(0.5, 4.0)), None).unwrap();
+    assert!(free.duration_s >= shortest && free.duration_s <= 4.0);
+}
+
+#[test]
+fn torque_ratings_are_never_broken() {
+    let text = FIXTURE.replace("\"tau_max\": 200.0", "\"tau_max\": 20.0");
+    let robot = Robot::from_json(&text).unwrap();
+    let model = RigidBodyModel::new(&robot).unwrap();
+    let err = plan(&robot, &model, &request(DurationSpec::Fixed(3.0)), None).unwrap_err();
+    assert!(matches!(err, PlanError::Infeasible { .. }), "{err:?}");
+    assert!(err.to_string().contains("|tau|"), "{err}");
+}
+
+#[test]
+fn bad_requests_name_the_field() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(3.0));
+    req.goal[4] = -0.5;
+    let err = plan(&robot, &model, &req, None).unwrap_err();
+    let PlanError::Invalid { field, .. } = &err else { panic!("{err:?}") };
+    assert_eq!(field.json_pointer(), "/goal/4");
+    let mut req = request(DurationSpec::Fixed(f64::NAN));
+    assert!(matches!(plan(&robot, &model, &req, None), Err(PlanError::Invalid { .. })));
+    req.duration = DurationSpec::Range(3.0, 2.0);
+    let err = plan(&robot, &model, &req, None).unwrap_err();
+    assert!(err.to_string().starts_with("duration_range_s"), "{err}");
+    let mut req = request(DurationSpec::Fixed(3.0));
+    req.optimizer.population = 2;
+    let err = plan(&robot, &model, &req, None).unwrap_err();
+    assert!(err.to_string().starts_with("optimizer.population"), "{err}");
+}
+
+/// An independent search of the family: coordinate-wise golden-section polishing from several
+/// starts of the exact (reporting-rule) energy over the unit box.
+fn polished_optimum(robot: &Robot, model: &RigidBodyModel, req: &PlanRequest) -> f64 {
+    let power = PowerModel::new(robot, req.energy_model).unwrap();
+    let limits = limits_1d(robot);
+    let DurationSpec::Fixed(tf) = req.duration else { unreachable!() };
+    let iv: Vec<(f64, f64)> = (0..6)
+        .map(|i| trajectory::feasible_k(req.start[i], req.goal[i], tf, &limits[i]).unwrap())
+        .collect();
+    let quad = Quadrature::composite(100, 4);
+    let energy_of = |s: &[f64]| -> f64 {
+        let k: Vec<f64> = s.iter().zip(&iv).map(|(u, r)| trajectory::k_from_unit(*u, *r)).collect();
+        let t = Trajectory::quartic(&req.start, &req.goal, &k, tf).unwrap();
+        energy::energy(&t, model, &power, &quad).unwrap().total_j
+    };
+    let mut best = f64::INFINITY;
+    for start in [0.0, 0.25, 0.5, 0.75, 1.0] {
+        let mut s = vec![start; 6];
+        for _sweep in 0..6 {
+            for i in 0..6 {
+                let (mut a, mut b) = (0.0f64, 1.0f64);
+                let g = 0.618_033_988_749_895;
+                for _ in 0..40 {
+                    let (c, d) = (b - g * (b - a), a + g * (b - a));
+                    let mut sc = s.clone();
+                    sc[i] = c;
+                    let mut sd = s.clone();
+                    sd[i] = d;
+                    if energy_of(&sc) < energy_of(&sd) { b = d } else { a = c }
+                }
+                // Compare the interior optimum with both ends of the interval.
+                let mut cand = s.clone();
+                let mut best_v = f64::INFINITY;
+                for v in [0.0, 0.5 * (a + b), 1.0] {
+                    cand[i] = v;
+                    let e = energy_of(&cand);
+                    if e < best_v {
+                        best_v = e;
+                        s[i] = v;
+                    }
+                }
+            }
+        }
+        best = best.min(energy_of(&s));
+    }
+    best
+}
+
+#[test]
+fn known_dynamics_plan_is_within_half_a_percent_of_the_family_optimum() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(3.0));
+    req.optimizer.population = 30;
+    req.optimizer.iterations = 60;
+    req.sample_period_s = None;
+    let planned = plan(&robot, &model, &req, None).unwrap();
+    let optimum = polished_optimum(&robot, &model, &req);
+    assert!(
+        planned.energy_j <= optimum * 1.005,
+        "planned {} J vs independent optimum {optimum} J",
+        planned.energy_j
+    );
+}
+
+#[test]
+fn reported_energy_agrees_with_dense_integration() {
+    let (robot, model) = setup();
+    let req = request(DurationSpec::Fixed(3.0));
+    let planned = plan(&robot, &model, &req, None).unwrap();
+    let traj = planned.trajectory().unwrap();
+    let power = PowerModel::new(&robot, req.energy_model).unwrap();
+    let n = 10_000;
+    let h = traj.duration / (n - 1) as f64;
+    let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    let mut dense = 0.0;
+    for s in 0..n {
+        traj.eval((s as f64 * h).min(traj.duration), &mut q, &mut qd, &mut qdd).unwrap();
+        model.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+        let p: f64 = (0..6).map(|i| power.power(i, tau[i], qd[i])).sum();
+        dense += if s == 0 || s == n - 1 { 0.5 * h * p } else { h * p };
+    }
+    assert!(((planned.energy_j - dense) / dense).abs() < 1e-3, "{} vs {dense}", planned.energy_j);
+}
