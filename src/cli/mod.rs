@@ -2,10 +2,15 @@
 //!
 //! Every command reads its inputs, calls the core and prints JSON or a table. Bad input ends the
 //! process with a one-line `error: ...` message on stderr and exit status 2; other failures
-//! (I/O) exit with status 1.
+//! (I/O) exit with status 1. With no command, `jouleplan` runs `jouleplan serve` with its
+//! defaults (and `JOULEPLAN_*` environment variables), so `cargo run --release` starts the
+//! service.
 
 mod dynamics;
+mod healthcheck;
 mod io;
+mod openapi;
+mod serve;
 
 use std::process::ExitCode;
 
@@ -15,13 +20,17 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "jouleplan", version, about, long_about = None)]
 pub struct Cli {
+    /// The command; `serve` when absent.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Subcommand)]
 enum Command {
     Dynamics(dynamics::DynamicsArgs),
+    Serve(serve::ServeArgs),
+    Openapi(openapi::OpenapiArgs),
+    Healthcheck(healthcheck::HealthcheckArgs),
 }
 
 /// A failure to report: `Input` for bad input (exit 2), `Other` for everything else (exit 1).
@@ -47,7 +56,11 @@ impl CliError {
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Dynamics(args) => dynamics::run(&args),
+        Some(Command::Dynamics(args)) => dynamics::run(&args),
+        Some(Command::Serve(args)) => serve::run(args),
+        None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),
+        Some(Command::Openapi(args)) => openapi::run(&args),
+        Some(Command::Healthcheck(args)) => healthcheck::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

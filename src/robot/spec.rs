@@ -4,6 +4,9 @@
 //! turns one into a validated [`Robot`](super::Robot). Units are SI throughout (m, rad, kg,
 //! kg*m^2, s, N*m, V, N*m/A, ohm).
 //!
+//! They derive `utoipa::ToSchema`, a compile-time schema annotation (no HTTP), so the service's
+//! OpenAPI document describes exactly the type the core reads.
+//!
 //! ```json
 //! {
 //!   "name": "food-robot-6dof",
@@ -24,9 +27,10 @@
 //! ```
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 /// A robot description as a document.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RobotSpec {
     /// A human-readable name (the service's ids are separate).
@@ -51,7 +55,7 @@ fn default_gravity() -> [f64; 3] {
 /// One revolute joint: its standard (distal) D-H row, limits and drive.
 ///
 /// `T_i = Rz(q_i + offset) Tz(d) Tx(a) Rx(alpha)`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct JointSpec {
     /// Optional joint name (default `j1`, `j2`, ...).
@@ -84,7 +88,7 @@ pub struct JointSpec {
 }
 
 /// The paper's power-model constants of one drive, `p = U D tau / K` (2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DriveSpec {
     /// Supply voltage `U`, V.
@@ -99,14 +103,14 @@ pub struct DriveSpec {
 }
 
 /// Known inertial and friction parameters, one entry per joint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct KnownDynamicsSpec {
     pub links: Vec<LinkSpec>,
 }
 
 /// Link i is the body carried by joint i, described in D-H frame i (at its distal end).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LinkSpec {
     /// Mass, kg.

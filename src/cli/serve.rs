@@ -1,0 +1,287 @@
+//! `jouleplan serve`: runs the HTTP service (also what `jouleplan` with no command does).
+//!
+//! Every flag has an environment variable (`JOULEPLAN_*`), for containers. The service stops on
+//! SIGINT or SIGTERM after the requests in flight have been answered.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::{Args, FromArgMatches, ValueEnum};
+use tracing_subscriber::EnvFilter;
+
+use super::CliError;
+use crate::service::{self, AppConfig, AppState};
+use crate::store::{SqliteStore, Store};
+
+/// Runs the HTTP API (the default command).
+#[derive(Debug, Clone, Args)]
+#[command(
+    after_help = "Examples:\n  jouleplan serve\n  jouleplan serve --addr 0.0.0.0:8080 --db /data/jouleplan.sqlite3 --api-key \"$KEY\" --log-format json\n\nLog verbosity: RUST_LOG (default info), e.g. RUST_LOG=jouleplan=debug,tower_http=debug."
+)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "JOULEPLAN_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// SQLite database file (created with its directory); `:memory:` for a throw-away store.
+    #[arg(
+        long,
+        env = "JOULEPLAN_DB",
+        default_value = "./data/jouleplan.sqlite3",
+        value_name = "PATH"
+    )]
+    pub db: PathBuf,
+    /// Planning jobs run at once [default: number of cores].
+    #[arg(long, env = "JOULEPLAN_PLAN_WORKERS", value_parser = clap::value_parser!(u16).range(1..))]
+    pub plan_workers: Option<u16>,
+    /// Identification (training) jobs run at once.
+    #[arg(long, env = "JOULEPLAN_TRAIN_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    pub train_workers: u16,
+    /// Largest request body: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB).
+    #[arg(long, env = "JOULEPLAN_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
+    pub body_limit: usize,
+    /// Longest a request may take before it is answered 503: seconds, or with a unit (ms, s, min).
+    #[arg(long, env = "JOULEPLAN_REQUEST_TIMEOUT", default_value = "30s", value_parser = parse_duration)]
+    pub request_timeout: Duration,
+    /// An accepted API key for /v1 (repeat for several; the variable takes a comma-separated
+    /// list). Without keys /v1 is open.
+    #[arg(
+        long = "api-key",
+        env = "JOULEPLAN_API_KEYS",
+        value_name = "KEY",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub api_keys: Vec<String>,
+    /// Log format.
+    #[arg(long, env = "JOULEPLAN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+/// How logs are written to stderr.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line, with the request's span fields (request id) on each event.
+    Json,
+}
+
+impl ServeArgs {
+    /// The arguments of `jouleplan` run without a command: defaults, overridden by the
+    /// `JOULEPLAN_*` environment variables.
+    pub fn from_env_and_defaults() -> Result<Self, CliError> {
+        let command = <Self as Args>::augment_args(clap::Command::new("serve"));
+        let matches = command
+            .try_get_matches_from(["serve"])
+            .map_err(|e| CliError::input(e.to_string().trim()))?;
+        Self::from_arg_matches(&matches).map_err(|e| CliError::input(e.to_string().trim()))
+    }
+
+    /// The app's settings from these arguments.
+    pub fn app_config(&self) -> Result<AppConfig, CliError> {
+        let mut api_keys = Vec::with_capacity(self.api_keys.len());
+        for key in &self.api_keys {
+            let key = key.trim();
+            if key.is_empty() {
+                return Err(CliError::input("an API key must not be empty"));
+            }
+            if !key.bytes().all(|b| b.is_ascii_graphic()) {
+                return Err(CliError::input(
+                    "an API key must be printable ASCII without spaces",
+                ));
+            }
+            api_keys.push(key.to_owned());
+        }
+        if self.request_timeout.is_zero() {
+            return Err(CliError::input("--request-timeout must be positive"));
+        }
+        let defaults = AppConfig::default();
+        Ok(AppConfig {
+            api_keys,
+            body_limit: self.body_limit,
+            request_timeout: self.request_timeout,
+            plan_workers: self.plan_workers.map_or(defaults.plan_workers, usize::from),
+            train_workers: usize::from(self.train_workers),
+        })
+    }
+}
+
+pub fn run(args: ServeArgs) -> Result<(), CliError> {
+    init_logging(args.log_format);
+    let config = args.app_config()?;
+    let store = open_store(&args.db)?;
+    let interrupted = store
+        .fail_interrupted_jobs("interrupted: the service stopped while the job ran")
+        .map_err(CliError::other)?;
+    if interrupted > 0 {
+        tracing::warn!(
+            jobs = interrupted,
+            "marked jobs of the previous run as failed"
+        );
+    }
+    service::seed_defaults(store.as_ref()).map_err(CliError::other)?;
+    tracing::info!(
+        db = %args.db.display(),
+        api_keys = config.api_keys.len(),
+        body_limit = config.body_limit,
+        request_timeout_s = config.request_timeout.as_secs_f64(),
+        plan_workers = config.plan_workers,
+        train_workers = config.train_workers,
+        "starting"
+    );
+    let state = AppState::new(store, config);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::other(format!("cannot start the async runtime: {e}")))?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.addr)
+            .await
+            .map_err(|e| CliError::other(format!("cannot listen on {}: {e}", args.addr)))?;
+        let local = listener.local_addr().unwrap_or(args.addr);
+        tracing::info!(addr = %local, "listening on http://{local} (docs at /docs)");
+        let upkeep = service::spawn_metrics_upkeep();
+        let served =
+            service::serve(listener, service::app(state), service::shutdown_signal()).await;
+        upkeep.abort();
+        served.map_err(|e| CliError::other(format!("the server failed: {e}")))?;
+        tracing::info!("stopped");
+        Ok(())
+    })
+}
+
+fn open_store(db: &Path) -> Result<Arc<dyn Store>, CliError> {
+    let store = if db == Path::new(":memory:") {
+        SqliteStore::in_memory()
+    } else {
+        SqliteStore::open(db)
+    };
+    store
+        .map(|s| Arc::new(s) as Arc<dyn Store>)
+        .map_err(CliError::other)
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    // A second initialisation (none in practice) keeps the first subscriber.
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .with_span_list(false)
+            .try_init(),
+    };
+}
+
+/// Parses `16MiB`, `512kB`, `1048576`, ... into bytes.
+fn parse_size(text: &str) -> Result<usize, String> {
+    let text = text.trim();
+    let split = text
+        .find(|c: char| !c.is_ascii_digit() && c != '.')
+        .unwrap_or(text.len());
+    let (number, unit) = text.split_at(split);
+    let number: f64 = number
+        .parse()
+        .map_err(|_| format!("{text:?} is not a size such as 16MiB or 1048576"))?;
+    let factor = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "k" | "kb" => 1e3,
+        "kib" => 1024.0,
+        "m" | "mb" => 1e6,
+        "mib" => 1024.0 * 1024.0,
+        "g" | "gb" => 1e9,
+        "gib" => 1024.0 * 1024.0 * 1024.0,
+        other => {
+            return Err(format!(
+                "unknown size unit {other:?}: use KiB, MiB, GiB, kB, MB or GB"
+            ));
+        }
+    };
+    let bytes = (number * factor).round();
+    if bytes < 1.0 || bytes > usize::MAX as f64 {
+        return Err(format!("{text:?} is not a usable size"));
+    }
+    Ok(bytes as usize)
+}
+
+/// Parses `30`, `30s`, `500ms`, `2min` into a duration.
+fn parse_duration(text: &str) -> Result<Duration, String> {
+    let text = text.trim();
+    let split = text
+        .find(|c: char| !c.is_ascii_digit() && c != '.')
+        .unwrap_or(text.len());
+    let (number, unit) = text.split_at(split);
+    let number: f64 = number
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration such as 30s or 500ms"))?;
+    let seconds = match unit.trim() {
+        "" | "s" => number,
+        "ms" => number / 1e3,
+        "m" | "min" => number * 60.0,
+        other => return Err(format!("unknown duration unit {other:?}: use ms, s or min")),
+    };
+    Duration::try_from_secs_f64(seconds).map_err(|e| format!("{text:?}: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_sizes() {
+        assert_eq!(parse_size("16MiB"), Ok(16 * 1024 * 1024));
+        assert_eq!(parse_size("1048576"), Ok(1_048_576));
+        assert_eq!(parse_size("2 kB"), Ok(2000));
+        assert_eq!(parse_size("1.5KiB"), Ok(1536));
+        assert!(parse_size("0").is_err());
+        assert!(parse_size("ten").is_err());
+        assert!(parse_size("3 parsecs").is_err());
+    }
+
+    #[test]
+    fn parses_durations() {
+        assert_eq!(parse_duration("30"), Ok(Duration::from_secs(30)));
+        assert_eq!(parse_duration("30s"), Ok(Duration::from_secs(30)));
+        assert_eq!(parse_duration("250ms"), Ok(Duration::from_millis(250)));
+        assert_eq!(parse_duration("2min"), Ok(Duration::from_secs(120)));
+        assert!(parse_duration("-1s").is_err());
+        assert!(parse_duration("1h").is_err());
+    }
+
+    #[test]
+    fn defaults_without_arguments() {
+        // Only meaningful when no JOULEPLAN_* variable is set in the test's environment.
+        if std::env::vars().any(|(k, _)| k.starts_with("JOULEPLAN_")) {
+            return;
+        }
+        let args = ServeArgs::from_env_and_defaults().unwrap();
+        assert_eq!(args.addr, "127.0.0.1:8080".parse().unwrap());
+        assert_eq!(args.db, PathBuf::from("./data/jouleplan.sqlite3"));
+        let config = args.app_config().unwrap();
+        assert_eq!(config.body_limit, 16 * 1024 * 1024);
+        assert_eq!(config.request_timeout, Duration::from_secs(30));
+        assert!(config.api_keys.is_empty());
+        assert_eq!(config.train_workers, 1);
+    }
+
+    #[test]
+    fn api_keys_come_repeated_or_comma_separated() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let w = Wrapper::try_parse_from(["x", "--api-key", "a", "--api-key", "b,c"]).unwrap();
+        assert_eq!(w.serve.app_config().unwrap().api_keys, ["a", "b", "c"]);
+        let w = Wrapper::try_parse_from(["x", "--api-key", " "]).unwrap();
+        assert!(w.serve.app_config().is_err());
+    }
+}

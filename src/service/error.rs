@@ -1,0 +1,319 @@
+//! The service's one error type, [`ApiError`], and its RFC 9457 problem-details rendering.
+//!
+//! Every error response of the service is `application/problem+json`:
+//!
+//! ```json
+//! {"type": "urn:jouleplan:problem:invalid-field", "title": "Invalid field value", "status": 422,
+//!  "detail": "joints[3].q_max: must be greater than q_min (0.5 rad), got 0.2 rad",
+//!  "field": "/robot/joints/3/q_max"}
+//! ```
+//!
+//! `type` is a URN naming the kind of problem (stable, for clients to branch on), or
+//! `about:blank` for plain HTTP conditions (no such route, method not allowed); `field` is an
+//! RFC 6901 JSON pointer into the request body when one field is at fault. Internal errors log
+//! their cause and tell the client only that something failed, with the request id to quote.
+//!
+//! [`problem_for_plain_errors`] turns the few error responses produced outside the handlers
+//! (axum's 404 and 405, tower-http's 413 and timeout) into the same format, so no plain-text
+//! error ever leaves the service.
+
+use axum::body::Body;
+use axum::extract::Request;
+use axum::http::header::{ALLOW, CONTENT_TYPE, WWW_AUTHENTICATE};
+use axum::http::{HeaderValue, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::robot::RobotError;
+use crate::store::StoreError;
+
+/// The media type of every error body.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// An RFC 9457 problem-details document: the body of every error response.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(example = json!({
+    "type": "urn:jouleplan:problem:invalid-field",
+    "title": "Invalid field value",
+    "status": 422,
+    "detail": "joints[3].q_max: must be greater than q_min (0.5 rad), got 0.2 rad",
+    "field": "/robot/joints/3/q_max"
+}))]
+pub struct Problem {
+    /// The kind of problem: `urn:jouleplan:problem:<name>` or `about:blank`. Names:
+    /// `malformed-json`, `invalid-body`, `invalid-field`, `invalid-parameter`,
+    /// `unsupported-media-type`, `payload-too-large`, `not-found`, `conflict`, `unauthorized`,
+    /// `timeout`, `unavailable`, `internal`.
+    #[serde(rename = "type")]
+    pub problem_type: String,
+    /// A short summary of the kind of problem.
+    pub title: String,
+    /// The HTTP status code.
+    pub status: u16,
+    /// What went wrong in this occurrence, for a person.
+    pub detail: String,
+    /// The offending field of the request body, as an RFC 6901 JSON pointer (`/robot/joints/3/q_max`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+}
+
+/// Why a request failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ApiError {
+    /// The body is not JSON (syntax error, truncated, NaN, ...).
+    #[error("{0}")]
+    MalformedJson(String),
+    /// The body is JSON but not of the expected shape (wrong type, unknown or missing field).
+    #[error("{detail}")]
+    InvalidBody {
+        detail: String,
+        field: Option<String>,
+    },
+    /// A field has a value the model rejects.
+    #[error("{detail}")]
+    InvalidField { detail: String, field: String },
+    /// A path or query parameter is malformed.
+    #[error("{0}")]
+    InvalidParameter(String),
+    /// The body is not `application/json`.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// The body exceeds the configured limit (bytes, when known).
+    #[error("the request body is larger than the limit")]
+    PayloadTooLarge { limit: Option<usize> },
+    /// A resource does not exist.
+    #[error("{what} {id:?} does not exist")]
+    NotFound { what: &'static str, id: String },
+    /// No route matches the path.
+    #[error("no route {0}")]
+    NoRoute(String),
+    /// The route exists but not with this method.
+    #[error("method {method} is not allowed here")]
+    MethodNotAllowed {
+        method: Method,
+        allow: Option<HeaderValue>,
+    },
+    /// The request clashes with the current state (duplicate id, ...).
+    #[error("{0}")]
+    Conflict(String),
+    /// Missing or wrong API key.
+    #[error("{detail}")]
+    Unauthorized { detail: String, invalid_token: bool },
+    /// The request took longer than the configured timeout (seconds).
+    #[error("the request did not complete within {0} s")]
+    Timeout(f64),
+    /// A dependency (the store) is not available.
+    #[error("{0}")]
+    Unavailable(String),
+    /// Another HTTP error without a more specific kind.
+    #[error("{1}")]
+    Http(StatusCode, String),
+    /// A bug or an infrastructure failure. The text is logged, never sent.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ApiError {
+    /// The status code of this error.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            Self::MalformedJson(_) | Self::InvalidParameter(_) => StatusCode::BAD_REQUEST,
+            Self::InvalidBody { .. } | Self::InvalidField { .. } => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
+            Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Self::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            Self::NotFound { .. } | Self::NoRoute(_) => StatusCode::NOT_FOUND,
+            Self::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
+            Self::Conflict(_) => StatusCode::CONFLICT,
+            Self::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
+            Self::Timeout(_) | Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            Self::Http(status, _) => *status,
+            Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The problem-details document of this error.
+    pub fn problem(&self) -> Problem {
+        let status = self.status();
+        let (name, title) = match self {
+            Self::MalformedJson(_) => ("malformed-json", "Malformed JSON"),
+            Self::InvalidBody { .. } => ("invalid-body", "Request body does not match the schema"),
+            Self::InvalidField { .. } => ("invalid-field", "Invalid field value"),
+            Self::InvalidParameter(_) => ("invalid-parameter", "Invalid parameter"),
+            Self::UnsupportedMediaType(_) => ("unsupported-media-type", "Unsupported media type"),
+            Self::PayloadTooLarge { .. } => ("payload-too-large", "Request body too large"),
+            Self::NotFound { .. } => ("not-found", "Resource not found"),
+            Self::Conflict(_) => ("conflict", "Conflict"),
+            Self::Unauthorized { .. } => ("unauthorized", "Authentication required"),
+            Self::Timeout(_) => ("timeout", "Request timed out"),
+            Self::Unavailable(_) => ("unavailable", "Service unavailable"),
+            Self::Internal(_) => ("internal", "Internal server error"),
+            Self::NoRoute(_) | Self::MethodNotAllowed { .. } | Self::Http(..) => {
+                ("", status.canonical_reason().unwrap_or("Error"))
+            }
+        };
+        let problem_type = if name.is_empty() {
+            "about:blank".to_owned()
+        } else {
+            format!("urn:jouleplan:problem:{name}")
+        };
+        let detail = match self {
+            Self::PayloadTooLarge { limit: Some(limit) } => {
+                format!("the request body is larger than the limit of {limit} bytes")
+            }
+            Self::NoRoute(path) => format!("no route matches {path}"),
+            Self::MethodNotAllowed { method, allow } => match allow
+                .as_ref()
+                .and_then(|a| a.to_str().ok())
+                .filter(|a| !a.is_empty())
+            {
+                Some(allow) => format!("method {method} is not allowed here; allowed: {allow}"),
+                None => format!("method {method} is not allowed here"),
+            },
+            Self::Internal(_) => "an internal error occurred; quote the x-request-id response \
+                                  header when reporting it"
+                .to_owned(),
+            other => other.to_string(),
+        };
+        let field = match self {
+            Self::InvalidBody { field, .. } => field.clone(),
+            Self::InvalidField { field, .. } => Some(field.clone()),
+            _ => None,
+        };
+        Problem {
+            problem_type,
+            title: title.to_owned(),
+            status: status.as_u16(),
+            detail,
+            field,
+        }
+    }
+
+    /// A robot document rejected by the core; `prefix` is the pointer of the document in the
+    /// request body (`/robot`).
+    pub fn robot(err: &RobotError, prefix: &str) -> Self {
+        Self::InvalidField {
+            detail: err.to_string(),
+            field: format!("{prefix}{}", err.field().json_pointer()),
+        }
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound { what, id } => Self::NotFound { what, id },
+            StoreError::Conflict(detail) => Self::Conflict(detail),
+            StoreError::Backend(cause) => Self::Internal(cause),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        if let Self::Internal(cause) = &self {
+            tracing::error!(%cause, "internal error");
+        } else if status.is_server_error() {
+            tracing::warn!(error = %self, "request failed");
+        }
+        let body = serde_json::to_vec(&self.problem()).unwrap_or_else(|_| {
+            br#"{"type":"about:blank","title":"Error","status":500,"detail":"error"}"#.to_vec()
+        });
+        let mut response = (status, body).into_response();
+        let headers = response.headers_mut();
+        headers.insert(CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        match self {
+            Self::Unauthorized { invalid_token, .. } => {
+                let value = if invalid_token {
+                    r#"Bearer realm="jouleplan", error="invalid_token""#
+                } else {
+                    r#"Bearer realm="jouleplan""#
+                };
+                headers.insert(WWW_AUTHENTICATE, HeaderValue::from_static(value));
+            }
+            Self::MethodNotAllowed {
+                allow: Some(allow), ..
+            } => {
+                headers.insert(ALLOW, allow);
+            }
+            _ => {}
+        }
+        response
+    }
+}
+
+/// What [`problem_for_plain_errors`] needs to word its details.
+#[derive(Debug, Clone, Copy)]
+pub struct PlainErrorContext {
+    pub body_limit: usize,
+    pub timeout_secs: f64,
+}
+
+/// Middleware: rewrites error responses that are not problem details yet (axum's 404 and 405,
+/// tower-http's 413 and timeout, anything else) into problem details.
+pub async fn problem_for_plain_errors(
+    context: PlainErrorContext,
+    request: Request,
+    next: Next,
+) -> Response {
+    let method = request.method().clone();
+    let path = request.uri().path().to_owned();
+    let response = next.run(request).await;
+    let status = response.status();
+    if !(status.is_client_error() || status.is_server_error()) || is_problem(&response) {
+        return response;
+    }
+    let error = match status {
+        StatusCode::NOT_FOUND => ApiError::NoRoute(path),
+        StatusCode::METHOD_NOT_ALLOWED => ApiError::MethodNotAllowed {
+            method,
+            allow: response.headers().get(ALLOW).cloned(),
+        },
+        StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge {
+            limit: Some(context.body_limit),
+        },
+        // The only plain 503 is tower-http's timeout response.
+        StatusCode::SERVICE_UNAVAILABLE => ApiError::Timeout(context.timeout_secs),
+        other => ApiError::Http(
+            other,
+            other
+                .canonical_reason()
+                .unwrap_or("the request failed")
+                .to_lowercase(),
+        ),
+    };
+    let mut rewritten = error.into_response();
+    // Keep the headers the original carried (request id, Allow, ...), except its body's.
+    for (name, value) in response.headers() {
+        if name != CONTENT_TYPE && name != axum::http::header::CONTENT_LENGTH {
+            rewritten
+                .headers_mut()
+                .entry(name)
+                .or_insert_with(|| value.clone());
+        }
+    }
+    rewritten
+}
+
+fn is_problem(response: &Response) -> bool {
+    response
+        .headers()
+        .get(CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with(PROBLEM_JSON))
+}
+
+/// The response for a handler that panicked (tower-http `CatchPanicLayer`).
+pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Response<Body> {
+    let message = panic
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(non-text panic payload)".to_owned());
+    metrics::counter!("http_panics_total").increment(1);
+    ApiError::Internal(format!("handler panicked: {message}")).into_response()
+}

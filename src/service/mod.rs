@@ -1,0 +1,325 @@
+//! The HTTP service: a thin axum layer over the numeric core and the [`store`](crate::store).
+//!
+//! [`app`] builds the whole router from an [`AppState`], so tests drive it with
+//! `tower::ServiceExt::oneshot` and no socket; [`serve`] runs it on a listener until a shutdown
+//! signal, letting in-flight requests finish. Routes are declared with `#[utoipa::path]` and
+//! registered through utoipa-axum's `OpenApiRouter`, so [`openapi`] (served at `/openapi.json`,
+//! checked into `openapi/openapi.json`) always matches the router.
+//!
+//! Around every route, outermost first: a request id (`x-request-id`, generated unless the
+//! client sent one, echoed back), a tracing span carrying it, metrics, rewriting of any plain
+//! error into problem details, panic catching (500 problem), the request timeout, and the body
+//! size limit. `/v1` also checks API keys when configured ([`auth`]).
+//!
+//! Handlers stay small: parse (the core validates), call the store through
+//! [`AppState::store`] (on the blocking pool, like CPU-heavy work will be), map errors to
+//! [`ApiError`].
+
+pub mod auth;
+pub mod error;
+pub mod extract;
+pub mod metrics;
+mod ops;
+pub mod robots;
+mod seed;
+
+#[cfg(test)]
+mod tests;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use axum::http::StatusCode;
+use axum::http::header::HeaderName;
+use axum::middleware;
+use metrics_exporter_prometheus::PrometheusHandle;
+use tokio::net::TcpListener;
+use tower::ServiceBuilder;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::{DefaultOnFailure, DefaultOnResponse, TraceLayer};
+use tracing::Level;
+use utoipa::OpenApi;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_swagger_ui::{Config as SwaggerConfig, SwaggerUi};
+
+use crate::store::{Store, StoreError};
+pub use error::{ApiError, PROBLEM_JSON, Problem};
+pub use seed::{REFERENCE_ROBOT_ID, seed_defaults};
+
+/// Settings of the app itself (the listener and database are the caller's business).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AppConfig {
+    /// Accepted bearer tokens for `/v1`; empty means no authentication.
+    pub api_keys: Vec<String>,
+    /// Largest request body, bytes.
+    pub body_limit: usize,
+    /// Longest a request may take before it is answered 503.
+    pub request_timeout: Duration,
+    /// Planning jobs run at once (used by the planner endpoints).
+    pub plan_workers: usize,
+    /// Identification (training) jobs run at once.
+    pub train_workers: usize,
+}
+
+/// The default body limit: 16 MiB, room for dataset uploads.
+pub const DEFAULT_BODY_LIMIT: usize = 16 * 1024 * 1024;
+/// The default request timeout.
+pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+impl Default for AppConfig {
+    fn default() -> Self {
+        Self {
+            api_keys: Vec::new(),
+            body_limit: DEFAULT_BODY_LIMIT,
+            request_timeout: DEFAULT_REQUEST_TIMEOUT,
+            plan_workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            train_workers: 1,
+        }
+    }
+}
+
+/// What every handler shares: the store, the configuration and the metrics handle.
+#[derive(Clone)]
+pub struct AppState {
+    store: Arc<dyn Store>,
+    config: Arc<AppConfig>,
+    metrics: PrometheusHandle,
+}
+
+impl AppState {
+    pub fn new(store: Arc<dyn Store>, config: AppConfig) -> Self {
+        Self {
+            store,
+            config: Arc::new(config),
+            metrics: metrics::handle(),
+        }
+    }
+
+    pub fn config(&self) -> &AppConfig {
+        &self.config
+    }
+
+    /// The store itself, for code that is already on a blocking thread.
+    pub fn store_handle(&self) -> Arc<dyn Store> {
+        self.store.clone()
+    }
+
+    /// Runs a store call on the blocking pool, inside the request's tracing span; `op` names
+    /// it in logs and the `store_errors_total` metric.
+    pub async fn store<T, F>(&self, op: &'static str, f: F) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        F: FnOnce(&dyn Store) -> Result<T, StoreError> + Send + 'static,
+    {
+        let store = self.store.clone();
+        let span = tracing::Span::current();
+        let joined = tokio::task::spawn_blocking(move || span.in_scope(|| f(store.as_ref()))).await;
+        match joined {
+            Ok(Ok(value)) => Ok(value),
+            Ok(Err(e)) => {
+                if let StoreError::Backend(cause) = &e {
+                    metrics::store_error(op);
+                    tracing::error!(op, %cause, "store call failed");
+                }
+                Err(e.into())
+            }
+            Err(join) => {
+                metrics::store_error(op);
+                Err(ApiError::Internal(format!(
+                    "store call {op} did not finish: {join}"
+                )))
+            }
+        }
+    }
+}
+
+/// The API description shared by the served document and the router.
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "jouleplan",
+        description = "Energy-optimal point-to-point trajectories for robots with unknown \
+                       dynamics. JSON in SI units (m, rad, kg, s, N*m). Errors are RFC 9457 \
+                       problem details (`application/problem+json`). When the server is \
+                       configured with API keys, every `/v1` call needs \
+                       `Authorization: Bearer <key>`."
+    ),
+    modifiers(&BearerAuth),
+    components(schemas(Problem)),
+    tags(
+        (name = "robots", description = "Robot descriptions"),
+        (name = "ops", description = "Health, readiness and metrics")
+    )
+)]
+struct ApiDoc;
+
+/// Adds the bearer-token security scheme referenced by the `/v1` operations.
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "api_key",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some(
+                        "An API key from the server's `--api-key` / `JOULEPLAN_API_KEYS` \
+                         (required only when the server has keys configured)",
+                    ))
+                    .build(),
+            ),
+        );
+    }
+}
+
+/// The routes with their OpenAPI description; `state` adds the API-key check to `/v1`.
+fn routes(state: Option<&AppState>) -> OpenApiRouter<AppState> {
+    let mut v1 = robots::router();
+    if let Some(state) = state {
+        v1 = v1.route_layer(middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_api_key,
+        ));
+    }
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .nest("/v1", v1)
+        .merge(ops::router())
+}
+
+/// The OpenAPI 3.1 document of the service.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    routes(None).into_openapi()
+}
+
+/// The OpenAPI document as the pretty JSON text that `openapi/openapi.json` holds.
+pub fn openapi_json() -> String {
+    let mut text = openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    text.push('\n');
+    text
+}
+
+/// The whole service as a router.
+pub fn app(state: AppState) -> Router {
+    let (router, api) = routes(Some(&state)).split_for_parts();
+    let mut document = api
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    document.push('\n');
+    let router = router
+        .route("/openapi.json", axum::routing::get(ops::openapi_document))
+        .layer(axum::Extension(ops::OpenApiDocument(document.into())))
+        .merge(SwaggerUi::new("/docs").config(SwaggerConfig::from("/openapi.json")));
+    with_middleware(router, state.config()).with_state(state)
+}
+
+/// The layers around every route (see the module documentation).
+pub(crate) fn with_middleware<S>(router: Router<S>, config: &AppConfig) -> Router<S>
+where
+    S: Clone + Send + Sync + 'static,
+{
+    let x_request_id = HeaderName::from_static("x-request-id");
+    let context = error::PlainErrorContext {
+        body_limit: config.body_limit,
+        timeout_secs: config.request_timeout.as_secs_f64(),
+    };
+    let layers = ServiceBuilder::new()
+        .layer(SetRequestIdLayer::new(
+            x_request_id.clone(),
+            MakeRequestUuid,
+        ))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(|request: &axum::http::Request<_>| {
+                    let request_id = request
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-");
+                    tracing::info_span!(
+                        "request",
+                        method = %request.method(),
+                        path = %request.uri().path(),
+                        request_id = %request_id,
+                    )
+                })
+                .on_response(DefaultOnResponse::new().level(Level::INFO))
+                .on_failure(DefaultOnFailure::new().level(Level::ERROR)),
+        )
+        .layer(PropagateRequestIdLayer::new(x_request_id))
+        .layer(middleware::from_fn(metrics::track))
+        .layer(middleware::from_fn(move |request, next| {
+            error::problem_for_plain_errors(context, request, next)
+        }))
+        .layer(CatchPanicLayer::custom(error::panic_response))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::SERVICE_UNAVAILABLE,
+            config.request_timeout,
+        ))
+        .layer(RequestBodyLimitLayer::new(config.body_limit))
+        .layer(DefaultBodyLimit::max(config.body_limit))
+        .layer(axum::Extension(extract::BodyLimit(config.body_limit)));
+    router.layer(layers)
+}
+
+/// Serves `app` on `listener` until `shutdown` resolves; in-flight requests then finish.
+pub async fn serve(
+    listener: TcpListener,
+    app: Router,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, app)
+        .with_graceful_shutdown(shutdown)
+        .await
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = terminate => {}
+    }
+    tracing::info!("shutting down: finishing in-flight requests");
+}
+
+/// Keeps the metrics histograms drained between scrapes (call once per process that serves).
+pub fn spawn_metrics_upkeep() -> tokio::task::JoinHandle<()> {
+    let handle = metrics::handle();
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tick.tick().await;
+            handle.run_upkeep();
+        }
+    })
+}

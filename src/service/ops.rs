@@ -1,0 +1,99 @@
+//! Operational endpoints: liveness, readiness, Prometheus metrics and the OpenAPI document.
+//! None of them needs an API key.
+
+use axum::body::Bytes;
+use axum::extract::State;
+use axum::http::header::CONTENT_TYPE;
+use axum::response::IntoResponse;
+use axum::{Extension, Json};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::error::{ApiError, Problem};
+
+pub(super) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+}
+
+/// The answer of the health endpoints.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    /// `ok` (alive) or `ready` (store reachable).
+    #[schema(example = "ok")]
+    pub status: String,
+    /// The service's version.
+    #[schema(example = "0.1.0")]
+    pub version: String,
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(
+    get,
+    path = "/healthz",
+    tag = "ops",
+    responses((status = 200, description = "The service is alive", body = Health))
+)]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".to_owned(),
+        version: env!("CARGO_PKG_VERSION").to_owned(),
+    })
+}
+
+/// Readiness: the store answers.
+#[utoipa::path(
+    get,
+    path = "/readyz",
+    tag = "ops",
+    responses(
+        (status = 200, description = "The service can serve requests", body = Health),
+        (status = 503, description = "The store does not answer", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
+    match state.store("ping", |s| s.ping()).await {
+        Ok(()) => Ok(Json(Health {
+            status: "ready".to_owned(),
+            version: env!("CARGO_PKG_VERSION").to_owned(),
+        })),
+        Err(e) => {
+            tracing::warn!(error = %e, "not ready");
+            Err(ApiError::Unavailable(
+                "the store does not answer".to_owned(),
+            ))
+        }
+    }
+}
+
+/// Prometheus metrics in the text exposition format.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    tag = "ops",
+    responses((status = 200, description = "Prometheus text format", body = String,
+               content_type = "text/plain; version=0.0.4"))
+)]
+pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    state.metrics.run_upkeep();
+    (
+        [(CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+        state.metrics.render(),
+    )
+}
+
+/// The OpenAPI document, rendered once when the app is built.
+#[derive(Clone)]
+pub(super) struct OpenApiDocument(pub Bytes);
+
+pub(super) async fn openapi_document(
+    Extension(OpenApiDocument(document)): Extension<OpenApiDocument>,
+) -> impl IntoResponse {
+    ([(CONTENT_TYPE, "application/json")], document)
+}

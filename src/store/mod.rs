@@ -1,0 +1,360 @@
+//! Persistence for the service: robots, identified models, plans, datasets and jobs.
+//!
+//! [`Store`] is the one interface the HTTP layer sees (as `Arc<dyn Store>`). Its methods are
+//! synchronous on purpose: the only back end is SQLite through rusqlite, which blocks, and a
+//! plain trait stays object-safe without boxing futures (`async_trait`). The service calls it
+//! through `tokio::task::spawn_blocking`, the same way it will run CPU-heavy planning, and the
+//! CLI and tests can call it directly.
+//!
+//! [`SqliteStore`] is the implementation, on a file (WAL journal, schema migrations versioned by
+//! `PRAGMA user_version`) or in memory for tests. Documents (robot specs, model documents,
+//! plans, settings, results) are stored as JSON text, so later modules define their shapes
+//! without a schema migration.
+//!
+//! Deleting a robot deletes everything that refers to it (models, plans, datasets, jobs):
+//! foreign keys with `ON DELETE CASCADE`.
+
+pub mod ids;
+mod sqlite;
+pub mod time;
+
+#[cfg(test)]
+mod tests;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::robot::RobotSpec;
+pub use ids::{InvalidRobotId, RobotId, new_id};
+pub use sqlite::SqliteStore;
+
+/// Why a store call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The thing to read, change or refer to does not exist.
+    #[error("{what} {id} does not exist")]
+    NotFound { what: &'static str, id: String },
+    /// The change clashes with what is stored (duplicate id, job already finished, ...).
+    #[error("{0}")]
+    Conflict(String),
+    /// The database failed or holds something this version cannot read.
+    #[error("store failure: {0}")]
+    Backend(String),
+}
+
+impl StoreError {
+    pub(crate) fn not_found(what: &'static str, id: impl ToString) -> Self {
+        Self::NotFound {
+            what,
+            id: id.to_string(),
+        }
+    }
+}
+
+impl From<rusqlite::Error> for StoreError {
+    fn from(e: rusqlite::Error) -> Self {
+        Self::Backend(e.to_string())
+    }
+}
+
+impl From<serde_json::Error> for StoreError {
+    fn from(e: serde_json::Error) -> Self {
+        Self::Backend(format!("stored JSON cannot be read: {e}"))
+    }
+}
+
+/// Short for `Result<T, StoreError>`.
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// A stored robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotRecord {
+    pub id: RobotId,
+    /// The validated, normalised document (`Robot::to_spec`).
+    pub spec: RobotSpec,
+    /// Version of the robot's active identified model, if any.
+    pub active_model_version: Option<i64>,
+    /// Unix ms.
+    pub created_at: i64,
+    /// Unix ms.
+    pub updated_at: i64,
+}
+
+/// A model to store: what an identification run produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewModel {
+    pub robot_id: RobotId,
+    /// How it was identified (e.g. `rbf-iwoa`).
+    pub method: String,
+    /// The model itself (weights, centres, ...).
+    pub document: Value,
+    /// Fit quality (RMSE per joint, ...).
+    pub metrics: Value,
+    /// Make it the robot's active model in the same transaction.
+    pub activate: bool,
+}
+
+/// A stored model; versions count 1, 2, ... per robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelRecord {
+    pub robot_id: RobotId,
+    pub version: i64,
+    pub method: String,
+    pub document: Value,
+    pub metrics: Value,
+    pub active: bool,
+    pub created_at: i64,
+}
+
+/// A plan to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewPlan {
+    pub robot_id: RobotId,
+    /// The planning request as the client sent it.
+    pub request: Value,
+    /// The planned trajectory and its energy.
+    pub plan: Value,
+}
+
+/// A stored plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanRecord {
+    pub id: String,
+    pub robot_id: RobotId,
+    pub request: Value,
+    pub plan: Value,
+    pub created_at: i64,
+}
+
+/// How a dataset's content is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DatasetFormat {
+    /// CSV text.
+    Csv,
+    /// JSON text.
+    Json,
+    /// Gzip-compressed CSV.
+    CsvGzip,
+    /// Gzip-compressed JSON.
+    JsonGzip,
+}
+
+impl DatasetFormat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Csv => "csv",
+            Self::Json => "json",
+            Self::CsvGzip => "csv+gzip",
+            Self::JsonGzip => "json+gzip",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        [Self::Csv, Self::Json, Self::CsvGzip, Self::JsonGzip]
+            .into_iter()
+            .find(|f| f.as_str() == text)
+    }
+}
+
+/// A dataset to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewDataset {
+    pub robot_id: RobotId,
+    /// Sample count, duration, ranges, ... (what listing shows without loading the content).
+    pub summary: Value,
+    pub format: DatasetFormat,
+    pub content: Vec<u8>,
+}
+
+/// A stored dataset without its content.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetInfo {
+    pub id: String,
+    pub robot_id: RobotId,
+    pub summary: Value,
+    pub format: DatasetFormat,
+    /// Bytes of content.
+    pub size: i64,
+    pub created_at: i64,
+}
+
+/// A stored dataset with its content.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetRecord {
+    pub info: DatasetInfo,
+    pub content: Vec<u8>,
+}
+
+/// Where a job is in its life: `queued -> running -> succeeded | failed | canceled`
+/// (a queued job may also be canceled directly).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+impl JobStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Queued => "queued",
+            Self::Running => "running",
+            Self::Succeeded => "succeeded",
+            Self::Failed => "failed",
+            Self::Canceled => "canceled",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        [
+            Self::Queued,
+            Self::Running,
+            Self::Succeeded,
+            Self::Failed,
+            Self::Canceled,
+        ]
+        .into_iter()
+        .find(|s| s.as_str() == text)
+    }
+
+    /// Whether the job has ended (no further change).
+    pub fn is_terminal(self) -> bool {
+        matches!(self, Self::Succeeded | Self::Failed | Self::Canceled)
+    }
+}
+
+/// A job to enqueue.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewJob {
+    pub robot_id: RobotId,
+    /// What to do (`identify`, `plan`, ...): the job runner's vocabulary.
+    pub kind: String,
+    pub settings: Value,
+}
+
+/// A stored job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRecord {
+    pub id: String,
+    pub robot_id: RobotId,
+    pub kind: String,
+    pub status: JobStatus,
+    pub settings: Value,
+    /// The latest progress report of a running job.
+    pub progress: Option<Value>,
+    /// What a succeeded job produced.
+    pub result: Option<Value>,
+    /// Why a job failed.
+    pub error: Option<String>,
+    /// A client asked to cancel a running job; the runner checks this and stops.
+    pub cancel_requested: bool,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    pub updated_at: i64,
+}
+
+/// How a job ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobOutcome {
+    Succeeded(Value),
+    Failed(String),
+    Canceled,
+}
+
+/// Which plans, datasets or jobs to list; all set fields must match. Newest first.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ListFilter {
+    pub robot_id: Option<RobotId>,
+    /// Jobs only.
+    pub kind: Option<String>,
+    /// Jobs only.
+    pub status: Option<JobStatus>,
+    /// At most this many (default and cap [`MAX_LIST`]).
+    pub limit: Option<u32>,
+}
+
+/// The most rows one list call returns.
+pub const MAX_LIST: u32 = 1000;
+
+impl ListFilter {
+    pub fn robot(robot_id: &RobotId) -> Self {
+        Self {
+            robot_id: Some(robot_id.clone()),
+            ..Self::default()
+        }
+    }
+
+    pub(crate) fn effective_limit(&self) -> u32 {
+        self.limit.unwrap_or(MAX_LIST).min(MAX_LIST)
+    }
+}
+
+/// Everything the service keeps. All methods are blocking; see the module documentation.
+pub trait Store: Send + Sync {
+    /// Checks that the database answers.
+    fn ping(&self) -> StoreResult<()>;
+
+    /// A small persistent key-value setting (e.g. which defaults were seeded).
+    fn get_meta(&self, key: &str) -> StoreResult<Option<String>>;
+    fn set_meta(&self, key: &str, value: &str) -> StoreResult<()>;
+
+    // Robots.
+    /// Stores a new robot; `Conflict` if the id is taken.
+    fn create_robot(&self, id: &RobotId, spec: &RobotSpec) -> StoreResult<RobotRecord>;
+    fn get_robot(&self, id: &RobotId) -> StoreResult<Option<RobotRecord>>;
+    /// All robots, by id.
+    fn list_robots(&self) -> StoreResult<Vec<RobotRecord>>;
+    fn robot_exists(&self, id: &RobotId) -> StoreResult<bool>;
+    /// Replaces a robot's document, keeping its models, plans and datasets; `NotFound` if absent.
+    fn replace_robot(&self, id: &RobotId, spec: &RobotSpec) -> StoreResult<RobotRecord>;
+    /// Deletes a robot with its models, plans, datasets and jobs; false if it did not exist.
+    fn delete_robot(&self, id: &RobotId) -> StoreResult<bool>;
+
+    // Models.
+    /// Stores a model as the robot's next version; `NotFound` if the robot does not exist.
+    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelRecord>;
+    fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>>;
+    /// The robot's models, newest version first.
+    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelRecord>>;
+    fn active_model(&self, robot_id: &RobotId) -> StoreResult<Option<ModelRecord>>;
+    /// Makes one version the active one (and no other); `NotFound` if there is no such model.
+    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelRecord>;
+    fn delete_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<bool>;
+
+    // Plans.
+    fn insert_plan(&self, plan: &NewPlan) -> StoreResult<PlanRecord>;
+    fn get_plan(&self, id: &str) -> StoreResult<Option<PlanRecord>>;
+    fn list_plans(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>>;
+    fn delete_plan(&self, id: &str) -> StoreResult<bool>;
+
+    // Datasets.
+    fn insert_dataset(&self, dataset: &NewDataset) -> StoreResult<DatasetInfo>;
+    fn get_dataset(&self, id: &str) -> StoreResult<Option<DatasetRecord>>;
+    /// Datasets without their content.
+    fn list_datasets(&self, filter: &ListFilter) -> StoreResult<Vec<DatasetInfo>>;
+    fn delete_dataset(&self, id: &str) -> StoreResult<bool>;
+
+    // Jobs.
+    /// Enqueues a job (status `queued`); `NotFound` if the robot does not exist.
+    fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord>;
+    fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>>;
+    fn list_jobs(&self, filter: &ListFilter) -> StoreResult<Vec<JobRecord>>;
+    /// Atomically takes the oldest queued job of one of `kinds` (any kind when empty) and marks
+    /// it running.
+    fn claim_next_job(&self, kinds: &[&str]) -> StoreResult<Option<JobRecord>>;
+    /// Records a running job's progress; `Conflict` unless it is running.
+    fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord>;
+    /// Ends a queued or running job; `Conflict` if it has already ended.
+    fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord>;
+    /// Cancels a queued job at once, or flags a running one for its runner to stop; an ended
+    /// job is returned unchanged.
+    fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord>;
+    /// Marks jobs left `running` by a previous process as failed; returns how many. Call at start.
+    fn fail_interrupted_jobs(&self, reason: &str) -> StoreResult<usize>;
+    fn delete_job(&self, id: &str) -> StoreResult<bool>;
+}

@@ -1,0 +1,837 @@
+//! [`Store`] on SQLite (rusqlite with SQLite compiled in).
+//!
+//! One connection behind a mutex: the service's writes are small and SQLite serialises writers
+//! anyway; reads are short. A file database runs in WAL mode (readers do not block the writer,
+//! a crash loses at most the last transaction) with foreign keys on. The schema is a list of
+//! migrations; `PRAGMA user_version` records how many have run, and [`SqliteStore::open`] runs
+//! the missing ones in order, each in its own transaction.
+
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+use std::time::Duration;
+
+use rusqlite::{Connection, OptionalExtension, TransactionBehavior, params};
+use serde_json::Value;
+
+use super::time::now_ms;
+use super::{
+    DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
+    ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId, RobotRecord, Store,
+    StoreError, StoreResult, new_id,
+};
+use crate::robot::RobotSpec;
+
+/// Schema migrations, in order; entry `i` brings the schema from version `i` to `i + 1`.
+/// Never edit a released entry: append a new one.
+const MIGRATIONS: &[&str] = &[
+    // 1: all tables of the first service release.
+    r#"
+    CREATE TABLE meta (
+        key   TEXT PRIMARY KEY,
+        value TEXT NOT NULL
+    );
+    CREATE TABLE robots (
+        id                 TEXT PRIMARY KEY,
+        spec               TEXT NOT NULL,
+        next_model_version INTEGER NOT NULL DEFAULT 1,
+        created_at         INTEGER NOT NULL,
+        updated_at         INTEGER NOT NULL
+    );
+    CREATE TABLE models (
+        robot_id   TEXT NOT NULL REFERENCES robots(id) ON DELETE CASCADE,
+        version    INTEGER NOT NULL,
+        method     TEXT NOT NULL,
+        document   TEXT NOT NULL,
+        metrics    TEXT NOT NULL,
+        active     INTEGER NOT NULL DEFAULT 0 CHECK (active IN (0, 1)),
+        created_at INTEGER NOT NULL,
+        PRIMARY KEY (robot_id, version)
+    );
+    CREATE UNIQUE INDEX models_one_active ON models(robot_id) WHERE active = 1;
+    CREATE TABLE plans (
+        id         TEXT PRIMARY KEY,
+        robot_id   TEXT NOT NULL REFERENCES robots(id) ON DELETE CASCADE,
+        request    TEXT NOT NULL,
+        plan       TEXT NOT NULL,
+        created_at INTEGER NOT NULL
+    );
+    CREATE INDEX plans_robot ON plans(robot_id, created_at);
+    CREATE TABLE datasets (
+        id         TEXT PRIMARY KEY,
+        robot_id   TEXT NOT NULL REFERENCES robots(id) ON DELETE CASCADE,
+        summary    TEXT NOT NULL,
+        format     TEXT NOT NULL,
+        content    BLOB NOT NULL,
+        created_at INTEGER NOT NULL
+    );
+    CREATE INDEX datasets_robot ON datasets(robot_id, created_at);
+    CREATE TABLE jobs (
+        id               TEXT PRIMARY KEY,
+        robot_id         TEXT NOT NULL REFERENCES robots(id) ON DELETE CASCADE,
+        kind             TEXT NOT NULL,
+        status           TEXT NOT NULL
+                         CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'canceled')),
+        settings         TEXT NOT NULL,
+        progress         TEXT,
+        result           TEXT,
+        error            TEXT,
+        cancel_requested INTEGER NOT NULL DEFAULT 0,
+        created_at       INTEGER NOT NULL,
+        started_at       INTEGER,
+        finished_at      INTEGER,
+        updated_at       INTEGER NOT NULL
+    );
+    CREATE INDEX jobs_status ON jobs(status, created_at);
+    CREATE INDEX jobs_robot ON jobs(robot_id, created_at);
+    "#,
+];
+
+/// The schema version this build writes.
+pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
+
+/// The SQLite store.
+pub struct SqliteStore {
+    conn: Mutex<Connection>,
+}
+
+impl SqliteStore {
+    /// Opens (creating the file and its directory if needed) and migrates a database file.
+    pub fn open(path: &Path) -> StoreResult<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| {
+                StoreError::Backend(format!("cannot create directory {}: {e}", dir.display()))
+            })?;
+        }
+        let conn = Connection::open(path).map_err(|e| {
+            StoreError::Backend(format!("cannot open database {}: {e}", path.display()))
+        })?;
+        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            tracing::warn!(journal_mode = %mode, "SQLite did not switch to WAL");
+        }
+        conn.pragma_update(None, "synchronous", "NORMAL")?;
+        Self::setup(conn)
+    }
+
+    /// A fresh database in memory (tests, `--db :memory:`).
+    pub fn in_memory() -> StoreResult<Self> {
+        Self::setup(Connection::open_in_memory()?)
+    }
+
+    fn setup(mut conn: Connection) -> StoreResult<Self> {
+        conn.busy_timeout(Duration::from_secs(5))?;
+        conn.pragma_update(None, "foreign_keys", "ON")?;
+        migrate(&mut conn)?;
+        Ok(Self {
+            conn: Mutex::new(conn),
+        })
+    }
+
+    /// The schema version of the open database.
+    pub fn schema_version(&self) -> StoreResult<i64> {
+        Ok(self
+            .conn()
+            .pragma_query_value(None, "user_version", |r| r.get(0))?)
+    }
+
+    pub(super) fn conn(&self) -> MutexGuard<'_, Connection> {
+        // A panic while holding the lock cannot leave a half-done transaction behind (rusqlite
+        // rolls back on drop), so a poisoned lock is still usable.
+        self.conn.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+fn migrate(conn: &mut Connection) -> StoreResult<()> {
+    let version: i64 = conn.pragma_query_value(None, "user_version", |r| r.get(0))?;
+    if version > SCHEMA_VERSION {
+        return Err(StoreError::Backend(format!(
+            "the database has schema version {version}, newer than this jouleplan's \
+             {SCHEMA_VERSION}: use a newer jouleplan"
+        )));
+    }
+    for (i, sql) in MIGRATIONS
+        .iter()
+        .enumerate()
+        .skip(usize::try_from(version).unwrap_or(0))
+    {
+        let tx = conn.transaction()?;
+        tx.execute_batch(sql)?;
+        tx.pragma_update(None, "user_version", (i + 1) as i64)?;
+        tx.commit()?;
+        tracing::info!(schema_version = i + 1, "migrated the database");
+    }
+    Ok(())
+}
+
+fn to_json(v: &impl serde::Serialize) -> StoreResult<String> {
+    Ok(serde_json::to_string(v)?)
+}
+
+fn from_json<T: serde::de::DeserializeOwned>(text: &str) -> StoreResult<T> {
+    Ok(serde_json::from_str(text)?)
+}
+
+fn opt_json(text: Option<String>) -> StoreResult<Option<Value>> {
+    text.map(|t| from_json(&t)).transpose()
+}
+
+fn robot_id(text: String) -> StoreResult<RobotId> {
+    RobotId::parse(&text).map_err(|e| StoreError::Backend(format!("stored robot id: {e}")))
+}
+
+/// Whether an error is a uniqueness (primary key) violation.
+fn is_unique_violation(e: &rusqlite::Error) -> bool {
+    matches!(
+        e,
+        rusqlite::Error::SqliteFailure(f, _)
+            if f.extended_code.get() == rusqlite::ffi::SQLITE_CONSTRAINT_PRIMARYKEY
+                || f.extended_code.get() == rusqlite::ffi::SQLITE_CONSTRAINT_UNIQUE
+    )
+}
+
+const ROBOT_SELECT: &str = "SELECT r.id, r.spec, r.created_at, r.updated_at, \
+     (SELECT m.version FROM models m WHERE m.robot_id = r.id AND m.active = 1) \
+     FROM robots r";
+
+type RobotRow = (String, String, i64, i64, Option<i64>);
+
+fn robot_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<RobotRow> {
+    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
+}
+
+fn robot_record((id, spec, created_at, updated_at, active): RobotRow) -> StoreResult<RobotRecord> {
+    Ok(RobotRecord {
+        id: robot_id(id)?,
+        spec: from_json(&spec)?,
+        active_model_version: active,
+        created_at,
+        updated_at,
+    })
+}
+
+fn get_robot(conn: &Connection, id: &RobotId) -> StoreResult<Option<RobotRecord>> {
+    conn.query_row(
+        &format!("{ROBOT_SELECT} WHERE r.id = ?1"),
+        [id.as_str()],
+        robot_row,
+    )
+    .optional()?
+    .map(robot_record)
+    .transpose()
+}
+
+fn robot_exists(conn: &Connection, id: &RobotId) -> StoreResult<bool> {
+    Ok(conn
+        .query_row("SELECT 1 FROM robots WHERE id = ?1", [id.as_str()], |_| {
+            Ok(())
+        })
+        .optional()?
+        .is_some())
+}
+
+const MODEL_SELECT: &str =
+    "SELECT robot_id, version, method, document, metrics, active, created_at FROM models";
+
+type ModelRow = (String, i64, String, String, String, bool, i64);
+
+fn model_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<ModelRow> {
+    Ok((
+        r.get(0)?,
+        r.get(1)?,
+        r.get(2)?,
+        r.get(3)?,
+        r.get(4)?,
+        r.get(5)?,
+        r.get(6)?,
+    ))
+}
+
+fn model_record(
+    (robot, version, method, document, metrics, active, created_at): ModelRow,
+) -> StoreResult<ModelRecord> {
+    Ok(ModelRecord {
+        robot_id: robot_id(robot)?,
+        version,
+        method,
+        document: from_json(&document)?,
+        metrics: from_json(&metrics)?,
+        active,
+        created_at,
+    })
+}
+
+fn get_model(conn: &Connection, robot: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
+    conn.query_row(
+        &format!("{MODEL_SELECT} WHERE robot_id = ?1 AND version = ?2"),
+        params![robot.as_str(), version],
+        model_row,
+    )
+    .optional()?
+    .map(model_record)
+    .transpose()
+}
+
+type PlanRow = (String, String, String, String, i64);
+
+fn plan_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<PlanRow> {
+    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
+}
+
+fn plan_record((id, robot, request, plan, created_at): PlanRow) -> StoreResult<PlanRecord> {
+    Ok(PlanRecord {
+        id,
+        robot_id: robot_id(robot)?,
+        request: from_json(&request)?,
+        plan: from_json(&plan)?,
+        created_at,
+    })
+}
+
+const DATASET_INFO_SELECT: &str =
+    "SELECT id, robot_id, summary, format, length(content), created_at FROM datasets";
+
+type DatasetRow = (String, String, String, String, i64, i64);
+
+fn dataset_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<DatasetRow> {
+    Ok((
+        r.get(0)?,
+        r.get(1)?,
+        r.get(2)?,
+        r.get(3)?,
+        r.get(4)?,
+        r.get(5)?,
+    ))
+}
+
+fn dataset_info(
+    (id, robot, summary, format, size, created_at): DatasetRow,
+) -> StoreResult<DatasetInfo> {
+    Ok(DatasetInfo {
+        id,
+        robot_id: robot_id(robot)?,
+        summary: from_json(&summary)?,
+        format: DatasetFormat::parse(&format)
+            .ok_or_else(|| StoreError::Backend(format!("unknown dataset format {format:?}")))?,
+        size,
+        created_at,
+    })
+}
+
+const JOB_SELECT: &str = "SELECT id, robot_id, kind, status, settings, progress, result, error, \
+     cancel_requested, created_at, started_at, finished_at, updated_at FROM jobs";
+
+struct JobRow {
+    id: String,
+    robot_id: String,
+    kind: String,
+    status: String,
+    settings: String,
+    progress: Option<String>,
+    result: Option<String>,
+    error: Option<String>,
+    cancel_requested: bool,
+    created_at: i64,
+    started_at: Option<i64>,
+    finished_at: Option<i64>,
+    updated_at: i64,
+}
+
+fn job_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<JobRow> {
+    Ok(JobRow {
+        id: r.get(0)?,
+        robot_id: r.get(1)?,
+        kind: r.get(2)?,
+        status: r.get(3)?,
+        settings: r.get(4)?,
+        progress: r.get(5)?,
+        result: r.get(6)?,
+        error: r.get(7)?,
+        cancel_requested: r.get(8)?,
+        created_at: r.get(9)?,
+        started_at: r.get(10)?,
+        finished_at: r.get(11)?,
+        updated_at: r.get(12)?,
+    })
+}
+
+fn job_record(row: JobRow) -> StoreResult<JobRecord> {
+    Ok(JobRecord {
+        status: JobStatus::parse(&row.status)
+            .ok_or_else(|| StoreError::Backend(format!("unknown job status {:?}", row.status)))?,
+        id: row.id,
+        robot_id: robot_id(row.robot_id)?,
+        kind: row.kind,
+        settings: from_json(&row.settings)?,
+        progress: opt_json(row.progress)?,
+        result: opt_json(row.result)?,
+        error: row.error,
+        cancel_requested: row.cancel_requested,
+        created_at: row.created_at,
+        started_at: row.started_at,
+        finished_at: row.finished_at,
+        updated_at: row.updated_at,
+    })
+}
+
+fn get_job(conn: &Connection, id: &str) -> StoreResult<Option<JobRecord>> {
+    conn.query_row(&format!("{JOB_SELECT} WHERE id = ?1"), [id], job_row)
+        .optional()?
+        .map(job_record)
+        .transpose()
+}
+
+fn require_job(conn: &Connection, id: &str) -> StoreResult<JobRecord> {
+    get_job(conn, id)?.ok_or_else(|| StoreError::not_found("job", id))
+}
+
+/// The filter's robot, kind, status and limit as SQL parameters.
+fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&str>, i64) {
+    (
+        filter.robot_id.as_ref().map(RobotId::as_str),
+        filter.kind.as_deref(),
+        filter.status.map(JobStatus::as_str),
+        i64::from(filter.effective_limit()),
+    )
+}
+
+impl Store for SqliteStore {
+    fn ping(&self) -> StoreResult<()> {
+        self.conn().query_row("SELECT 1", [], |_| Ok(()))?;
+        Ok(())
+    }
+
+    fn get_meta(&self, key: &str) -> StoreResult<Option<String>> {
+        Ok(self
+            .conn()
+            .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()?)
+    }
+
+    fn set_meta(&self, key: &str, value: &str) -> StoreResult<()> {
+        self.conn().execute(
+            "INSERT INTO meta (key, value) VALUES (?1, ?2) \
+             ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+            [key, value],
+        )?;
+        Ok(())
+    }
+
+    fn create_robot(&self, id: &RobotId, spec: &RobotSpec) -> StoreResult<RobotRecord> {
+        let conn = self.conn();
+        let now = now_ms();
+        let inserted = conn.execute(
+            "INSERT INTO robots (id, spec, created_at, updated_at) VALUES (?1, ?2, ?3, ?3)",
+            params![id.as_str(), to_json(spec)?, now],
+        );
+        match inserted {
+            Ok(_) => {}
+            Err(e) if is_unique_violation(&e) => {
+                return Err(StoreError::Conflict(format!("robot {id} already exists")));
+            }
+            Err(e) => return Err(e.into()),
+        }
+        get_robot(&conn, id)?.ok_or_else(|| StoreError::not_found("robot", id))
+    }
+
+    fn get_robot(&self, id: &RobotId) -> StoreResult<Option<RobotRecord>> {
+        get_robot(&self.conn(), id)
+    }
+
+    fn list_robots(&self) -> StoreResult<Vec<RobotRecord>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(&format!("{ROBOT_SELECT} ORDER BY r.id"))?;
+        let rows = stmt
+            .query_map([], robot_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(robot_record).collect()
+    }
+
+    fn robot_exists(&self, id: &RobotId) -> StoreResult<bool> {
+        robot_exists(&self.conn(), id)
+    }
+
+    fn replace_robot(&self, id: &RobotId, spec: &RobotSpec) -> StoreResult<RobotRecord> {
+        let conn = self.conn();
+        let changed = conn.execute(
+            "UPDATE robots SET spec = ?2, updated_at = ?3 WHERE id = ?1",
+            params![id.as_str(), to_json(spec)?, now_ms()],
+        )?;
+        if changed == 0 {
+            return Err(StoreError::not_found("robot", id));
+        }
+        get_robot(&conn, id)?.ok_or_else(|| StoreError::not_found("robot", id))
+    }
+
+    fn delete_robot(&self, id: &RobotId) -> StoreResult<bool> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM robots WHERE id = ?1", [id.as_str()])?
+            > 0)
+    }
+
+    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelRecord> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let version: i64 = tx
+            .query_row(
+                "UPDATE robots SET next_model_version = next_model_version + 1 WHERE id = ?1 \
+                 RETURNING next_model_version - 1",
+                [model.robot_id.as_str()],
+                |r| r.get(0),
+            )
+            .optional()?
+            .ok_or_else(|| StoreError::not_found("robot", &model.robot_id))?;
+        if model.activate {
+            tx.execute(
+                "UPDATE models SET active = 0 WHERE robot_id = ?1 AND active = 1",
+                [model.robot_id.as_str()],
+            )?;
+        }
+        tx.execute(
+            "INSERT INTO models (robot_id, version, method, document, metrics, active, created_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+            params![
+                model.robot_id.as_str(),
+                version,
+                model.method,
+                to_json(&model.document)?,
+                to_json(&model.metrics)?,
+                model.activate,
+                now_ms()
+            ],
+        )?;
+        let record = get_model(&tx, &model.robot_id, version)?
+            .ok_or_else(|| StoreError::not_found("model", version))?;
+        tx.commit()?;
+        Ok(record)
+    }
+
+    fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
+        get_model(&self.conn(), robot_id, version)
+    }
+
+    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelRecord>> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(&format!(
+            "{MODEL_SELECT} WHERE robot_id = ?1 ORDER BY version DESC"
+        ))?;
+        let rows = stmt
+            .query_map([robot_id.as_str()], model_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(model_record).collect()
+    }
+
+    fn active_model(&self, robot_id: &RobotId) -> StoreResult<Option<ModelRecord>> {
+        self.conn()
+            .query_row(
+                &format!("{MODEL_SELECT} WHERE robot_id = ?1 AND active = 1"),
+                [robot_id.as_str()],
+                model_row,
+            )
+            .optional()?
+            .map(model_record)
+            .transpose()
+    }
+
+    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelRecord> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        if get_model(&tx, robot_id, version)?.is_none() {
+            return Err(StoreError::not_found(
+                "model",
+                format!("{robot_id} version {version}"),
+            ));
+        }
+        tx.execute(
+            "UPDATE models SET active = 0 WHERE robot_id = ?1 AND active = 1",
+            [robot_id.as_str()],
+        )?;
+        tx.execute(
+            "UPDATE models SET active = 1 WHERE robot_id = ?1 AND version = ?2",
+            params![robot_id.as_str(), version],
+        )?;
+        let record = get_model(&tx, robot_id, version)?
+            .ok_or_else(|| StoreError::not_found("model", version))?;
+        tx.commit()?;
+        Ok(record)
+    }
+
+    fn delete_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<bool> {
+        Ok(self.conn().execute(
+            "DELETE FROM models WHERE robot_id = ?1 AND version = ?2",
+            params![robot_id.as_str(), version],
+        )? > 0)
+    }
+
+    fn insert_plan(&self, plan: &NewPlan) -> StoreResult<PlanRecord> {
+        let conn = self.conn();
+        if !robot_exists(&conn, &plan.robot_id)? {
+            return Err(StoreError::not_found("robot", &plan.robot_id));
+        }
+        let record = PlanRecord {
+            id: new_id("plan"),
+            robot_id: plan.robot_id.clone(),
+            request: plan.request.clone(),
+            plan: plan.plan.clone(),
+            created_at: now_ms(),
+        };
+        conn.execute(
+            "INSERT INTO plans (id, robot_id, request, plan, created_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![
+                record.id,
+                record.robot_id.as_str(),
+                to_json(&record.request)?,
+                to_json(&record.plan)?,
+                record.created_at
+            ],
+        )?;
+        Ok(record)
+    }
+
+    fn get_plan(&self, id: &str) -> StoreResult<Option<PlanRecord>> {
+        self.conn()
+            .query_row(
+                "SELECT id, robot_id, request, plan, created_at FROM plans WHERE id = ?1",
+                [id],
+                plan_row,
+            )
+            .optional()?
+            .map(plan_record)
+            .transpose()
+    }
+
+    fn list_plans(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
+        let conn = self.conn();
+        let (robot, _, _, limit) = filter_params(filter);
+        let mut stmt = conn.prepare(
+            "SELECT id, robot_id, request, plan, created_at FROM plans \
+             WHERE (?1 IS NULL OR robot_id = ?1) \
+             ORDER BY created_at DESC, rowid DESC LIMIT ?2",
+        )?;
+        let rows = stmt
+            .query_map(params![robot, limit], plan_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(plan_record).collect()
+    }
+
+    fn delete_plan(&self, id: &str) -> StoreResult<bool> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM plans WHERE id = ?1", [id])?
+            > 0)
+    }
+
+    fn insert_dataset(&self, dataset: &NewDataset) -> StoreResult<DatasetInfo> {
+        let conn = self.conn();
+        if !robot_exists(&conn, &dataset.robot_id)? {
+            return Err(StoreError::not_found("robot", &dataset.robot_id));
+        }
+        let info = DatasetInfo {
+            id: new_id("ds"),
+            robot_id: dataset.robot_id.clone(),
+            summary: dataset.summary.clone(),
+            format: dataset.format,
+            size: i64::try_from(dataset.content.len()).unwrap_or(i64::MAX),
+            created_at: now_ms(),
+        };
+        conn.execute(
+            "INSERT INTO datasets (id, robot_id, summary, format, content, created_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![
+                info.id,
+                info.robot_id.as_str(),
+                to_json(&info.summary)?,
+                info.format.as_str(),
+                dataset.content,
+                info.created_at
+            ],
+        )?;
+        Ok(info)
+    }
+
+    fn get_dataset(&self, id: &str) -> StoreResult<Option<DatasetRecord>> {
+        let conn = self.conn();
+        let Some(row) = conn
+            .query_row(
+                &format!("{DATASET_INFO_SELECT} WHERE id = ?1"),
+                [id],
+                dataset_row,
+            )
+            .optional()?
+        else {
+            return Ok(None);
+        };
+        let content: Vec<u8> =
+            conn.query_row("SELECT content FROM datasets WHERE id = ?1", [id], |r| {
+                r.get(0)
+            })?;
+        Ok(Some(DatasetRecord {
+            info: dataset_info(row)?,
+            content,
+        }))
+    }
+
+    fn list_datasets(&self, filter: &ListFilter) -> StoreResult<Vec<DatasetInfo>> {
+        let conn = self.conn();
+        let (robot, _, _, limit) = filter_params(filter);
+        let mut stmt = conn.prepare(&format!(
+            "{DATASET_INFO_SELECT} WHERE (?1 IS NULL OR robot_id = ?1) \
+             ORDER BY created_at DESC, rowid DESC LIMIT ?2"
+        ))?;
+        let rows = stmt
+            .query_map(params![robot, limit], dataset_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(dataset_info).collect()
+    }
+
+    fn delete_dataset(&self, id: &str) -> StoreResult<bool> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM datasets WHERE id = ?1", [id])?
+            > 0)
+    }
+
+    fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord> {
+        let conn = self.conn();
+        if !robot_exists(&conn, &job.robot_id)? {
+            return Err(StoreError::not_found("robot", &job.robot_id));
+        }
+        let id = new_id("job");
+        let now = now_ms();
+        conn.execute(
+            "INSERT INTO jobs (id, robot_id, kind, status, settings, created_at, updated_at) \
+             VALUES (?1, ?2, ?3, 'queued', ?4, ?5, ?5)",
+            params![
+                id,
+                job.robot_id.as_str(),
+                job.kind,
+                to_json(&job.settings)?,
+                now
+            ],
+        )?;
+        require_job(&conn, &id)
+    }
+
+    fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>> {
+        get_job(&self.conn(), id)
+    }
+
+    fn list_jobs(&self, filter: &ListFilter) -> StoreResult<Vec<JobRecord>> {
+        let conn = self.conn();
+        let (robot, kind, status, limit) = filter_params(filter);
+        let mut stmt = conn.prepare(&format!(
+            "{JOB_SELECT} WHERE (?1 IS NULL OR robot_id = ?1) AND (?2 IS NULL OR kind = ?2) \
+             AND (?3 IS NULL OR status = ?3) ORDER BY created_at DESC, rowid DESC LIMIT ?4"
+        ))?;
+        let rows = stmt
+            .query_map(params![robot, kind, status, limit], job_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(job_record).collect()
+    }
+
+    fn claim_next_job(&self, kinds: &[&str]) -> StoreResult<Option<JobRecord>> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let kinds_json = to_json(&kinds)?;
+        let id: Option<String> = tx
+            .query_row(
+                "SELECT id FROM jobs WHERE status = 'queued' \
+                 AND (json_array_length(?1) = 0 OR kind IN (SELECT value FROM json_each(?1))) \
+                 ORDER BY created_at, rowid LIMIT 1",
+                [kinds_json],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let Some(id) = id else {
+            return Ok(None);
+        };
+        let now = now_ms();
+        tx.execute(
+            "UPDATE jobs SET status = 'running', started_at = ?2, updated_at = ?2 WHERE id = ?1",
+            params![id, now],
+        )?;
+        let job = require_job(&tx, &id)?;
+        tx.commit()?;
+        Ok(Some(job))
+    }
+
+    fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord> {
+        let conn = self.conn();
+        let changed = conn.execute(
+            "UPDATE jobs SET progress = ?2, updated_at = ?3 WHERE id = ?1 AND status = 'running'",
+            params![id, to_json(progress)?, now_ms()],
+        )?;
+        let job = require_job(&conn, id)?;
+        if changed == 0 {
+            return Err(StoreError::Conflict(format!(
+                "job {id} is {}, not running",
+                job.status.as_str()
+            )));
+        }
+        Ok(job)
+    }
+
+    fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
+        let conn = self.conn();
+        let (status, result, error) = match outcome {
+            JobOutcome::Succeeded(v) => (JobStatus::Succeeded, Some(to_json(v)?), None),
+            JobOutcome::Failed(e) => (JobStatus::Failed, None, Some(e.as_str())),
+            JobOutcome::Canceled => (JobStatus::Canceled, None, None),
+        };
+        let changed = conn.execute(
+            "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
+             updated_at = ?5 WHERE id = ?1 AND status IN ('queued', 'running')",
+            params![id, status.as_str(), result, error, now_ms()],
+        )?;
+        let job = require_job(&conn, id)?;
+        if changed == 0 {
+            return Err(StoreError::Conflict(format!(
+                "job {id} has already ended ({})",
+                job.status.as_str()
+            )));
+        }
+        Ok(job)
+    }
+
+    fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let job = require_job(&tx, id)?;
+        let now = now_ms();
+        match job.status {
+            JobStatus::Queued => {
+                tx.execute(
+                    "UPDATE jobs SET status = 'canceled', cancel_requested = 1, finished_at = ?2, \
+                     updated_at = ?2 WHERE id = ?1",
+                    params![id, now],
+                )?;
+            }
+            JobStatus::Running => {
+                tx.execute(
+                    "UPDATE jobs SET cancel_requested = 1, updated_at = ?2 WHERE id = ?1",
+                    params![id, now],
+                )?;
+            }
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled => return Ok(job),
+        }
+        let job = require_job(&tx, id)?;
+        tx.commit()?;
+        Ok(job)
+    }
+
+    fn fail_interrupted_jobs(&self, reason: &str) -> StoreResult<usize> {
+        Ok(self.conn().execute(
+            "UPDATE jobs SET status = 'failed', error = ?1, finished_at = ?2, updated_at = ?2 \
+             WHERE status = 'running'",
+            params![reason, now_ms()],
+        )?)
+    }
+
+    fn delete_job(&self, id: &str) -> StoreResult<bool> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM jobs WHERE id = ?1", [id])?
+            > 0)
+    }
+}

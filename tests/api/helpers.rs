@@ -1,0 +1,155 @@
+//! [`TestApp`]: the service's router over an in-memory store, and small request helpers.
+
+use std::sync::Arc;
+
+use axum::Router;
+use axum::body::Body;
+use axum::http::{HeaderMap, Method, Request, StatusCode};
+use http_body_util::BodyExt;
+use jouleplan::service::{self, AppConfig, AppState, PROBLEM_JSON, Problem};
+use jouleplan::store::{SqliteStore, Store};
+use serde_json::Value;
+use tower::ServiceExt;
+
+pub const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
+
+/// The reference robot's document.
+pub fn robot_spec() -> Value {
+    serde_json::from_str(FIXTURE).unwrap()
+}
+
+/// A smaller valid robot (two joints, no known dynamics).
+pub fn small_robot(name: &str) -> Value {
+    let joint = |n: &str| {
+        serde_json::json!({
+            "name": n, "d": 0.1, "a": 0.3, "alpha": 0.0,
+            "q_min": -1.0, "q_max": 1.0,
+            "drive": {"voltage": 48.0, "transmission": 0.01, "torque_constant": 0.12}
+        })
+    };
+    serde_json::json!({"name": name, "joints": [joint("j1"), joint("j2")]})
+}
+
+pub struct TestApp {
+    pub router: Router,
+    pub store: Arc<dyn Store>,
+}
+
+impl TestApp {
+    /// Default configuration, seeded like a first start.
+    pub fn new() -> Self {
+        Self::with_config(AppConfig::default())
+    }
+
+    pub fn with_config(config: AppConfig) -> Self {
+        let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
+        service::seed_defaults(store.as_ref()).unwrap();
+        let router = service::app(AppState::new(store.clone(), config));
+        Self { router, store }
+    }
+
+    pub async fn send(&self, request: Request<Body>) -> TestResponse {
+        let response = self.router.clone().oneshot(request).await.unwrap();
+        let status = response.status();
+        let headers = response.headers().clone();
+        let body = response
+            .into_body()
+            .collect()
+            .await
+            .unwrap()
+            .to_bytes()
+            .to_vec();
+        TestResponse {
+            status,
+            headers,
+            body,
+        }
+    }
+
+    /// A request with an optional raw body and content type.
+    pub async fn call(
+        &self,
+        method: Method,
+        uri: &str,
+        content_type: Option<&str>,
+        body: impl Into<Body>,
+    ) -> TestResponse {
+        let mut builder = Request::builder().method(method).uri(uri);
+        if let Some(ct) = content_type {
+            builder = builder.header("content-type", ct);
+        }
+        self.send(builder.body(body.into()).unwrap()).await
+    }
+
+    pub async fn get(&self, uri: &str) -> TestResponse {
+        self.call(Method::GET, uri, None, Body::empty()).await
+    }
+
+    pub async fn delete(&self, uri: &str) -> TestResponse {
+        self.call(Method::DELETE, uri, None, Body::empty()).await
+    }
+
+    pub async fn post_json(&self, uri: &str, body: &Value) -> TestResponse {
+        self.call(
+            Method::POST,
+            uri,
+            Some("application/json"),
+            body.to_string(),
+        )
+        .await
+    }
+
+    pub async fn put_json(&self, uri: &str, body: &Value) -> TestResponse {
+        self.call(Method::PUT, uri, Some("application/json"), body.to_string())
+            .await
+    }
+
+    /// POST with a raw JSON text (for malformed bodies).
+    pub async fn post_raw(&self, uri: &str, text: &str) -> TestResponse {
+        self.call(Method::POST, uri, Some("application/json"), text.to_owned())
+            .await
+    }
+}
+
+#[derive(Debug)]
+pub struct TestResponse {
+    pub status: StatusCode,
+    pub headers: HeaderMap,
+    pub body: Vec<u8>,
+}
+
+impl TestResponse {
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers.get(name).map(|v| v.to_str().unwrap())
+    }
+
+    pub fn text(&self) -> String {
+        String::from_utf8_lossy(&self.body).into_owned()
+    }
+
+    pub fn json(&self) -> Value {
+        assert!(
+            self.header("content-type")
+                .is_some_and(|ct| ct.starts_with("application/json")),
+            "not JSON: {:?} {}",
+            self.header("content-type"),
+            self.text()
+        );
+        serde_json::from_slice(&self.body).unwrap()
+    }
+
+    /// Asserts the status and that the body is problem details; returns them.
+    pub fn problem(&self, status: u16) -> Problem {
+        assert_eq!(self.status.as_u16(), status, "{}", self.text());
+        assert_eq!(
+            self.header("content-type"),
+            Some(PROBLEM_JSON),
+            "{}",
+            self.text()
+        );
+        let problem: Problem = serde_json::from_slice(&self.body).unwrap();
+        assert_eq!(problem.status, status);
+        assert!(!problem.title.is_empty() && !problem.detail.is_empty());
+        problem
+    }
+}

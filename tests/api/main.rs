@@ -1,0 +1,10 @@
+//! The HTTP API as a client sees it: one test binary, a module per area, every test through
+//! [`helpers::TestApp`] (the real router on an in-memory store, no socket) except the ones in
+//! `server` that bind a real port or reopen a database file.
+
+mod errors;
+mod helpers;
+mod openapi;
+mod ops;
+mod robots;
+mod server;

@@ -1,0 +1,247 @@
+//! The OpenAPI document: the checked-in copy is current, the served one is the same, and it
+//! lists every response the service gives.
+
+use std::collections::BTreeSet;
+
+use axum::body::Body;
+use axum::http::{Method, Request};
+use jouleplan::service::{self, AppConfig};
+use serde_json::{Value, json};
+
+use crate::helpers::{TestApp, robot_spec, small_robot};
+
+fn checked_in() -> String {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json");
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+#[test]
+fn checked_in_document_is_current() {
+    let generated = service::openapi_json();
+    assert!(
+        generated == checked_in(),
+        "openapi/openapi.json is out of date: regenerate it with \
+         `cargo run -- openapi > openapi/openapi.json` and review the diff"
+    );
+}
+
+#[tokio::test]
+async fn served_document_is_the_checked_in_one() {
+    let app = TestApp::new();
+    let served = app.get("/openapi.json").await;
+    assert_eq!(served.status, 200);
+    assert_eq!(served.text(), service::openapi_json());
+    let doc = served.json();
+    assert_eq!(doc["openapi"], "3.1.0");
+    for path in [
+        "/v1/robots",
+        "/v1/robots/{id}",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+    ] {
+        assert!(doc["paths"].get(path).is_some(), "{path} missing");
+    }
+}
+
+fn doc() -> Value {
+    serde_json::to_value(service::openapi()).unwrap()
+}
+
+fn operations(doc: &Value) -> Vec<(String, String, Value)> {
+    let mut out = Vec::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            out.push((method.to_uppercase(), path.clone(), op.clone()));
+        }
+    }
+    out
+}
+
+#[test]
+fn every_error_response_is_a_problem_and_v1_needs_a_key() {
+    let doc = doc();
+    assert!(doc["components"]["schemas"].get("Problem").is_some());
+    assert_eq!(
+        doc["components"]["securitySchemes"]["api_key"]["scheme"],
+        "bearer"
+    );
+    for (method, path, op) in operations(&doc) {
+        let responses = op["responses"].as_object().unwrap();
+        for (status, response) in responses {
+            if status.starts_with('4') || status.starts_with('5') {
+                assert_eq!(
+                    response["content"]["application/problem+json"]["schema"]["$ref"],
+                    "#/components/schemas/Problem",
+                    "{method} {path} {status}"
+                );
+            }
+        }
+        if path.starts_with("/v1/") {
+            assert!(responses.contains_key("401"), "{method} {path}");
+            assert_eq!(op["security"], json!([{"api_key": []}]), "{method} {path}");
+            assert!(responses.contains_key("500"), "{method} {path}");
+        }
+        if op.get("requestBody").is_some() {
+            for status in ["400", "413", "415", "422"] {
+                assert!(responses.contains_key(status), "{method} {path} {status}");
+            }
+        }
+    }
+}
+
+/// Sends one request of each kind the tests know and checks that its status is documented for
+/// its operation.
+#[tokio::test]
+async fn every_status_the_service_gives_is_documented() {
+    let app = TestApp::with_config(AppConfig {
+        api_keys: vec!["key".into()],
+        body_limit: 16 * 1024,
+        ..AppConfig::default()
+    });
+    let request = |method: Method, uri: &str, key: bool, ct: Option<&str>, body: String| {
+        let mut b = Request::builder().method(method).uri(uri);
+        if key {
+            b = b.header("authorization", "Bearer key");
+        }
+        if let Some(ct) = ct {
+            b = b.header("content-type", ct);
+        }
+        b.body(Body::from(body)).unwrap()
+    };
+    let json_ct = Some("application/json");
+    let good = json!({"id": "arm", "robot": small_robot("arm")}).to_string();
+    let good_put = json!({"robot": small_robot("arm")}).to_string();
+    let mut invalid = robot_spec();
+    invalid["joints"][0]["q_max"] = json!(-5.0);
+    let invalid = json!({"robot": invalid}).to_string();
+    let huge = json!({"robot": small_robot(&"x".repeat(20_000))}).to_string();
+    let broken = "{".to_owned();
+
+    use Method as M;
+    let cases: Vec<(&str, Request<Body>)> = vec![
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, json_ct, good.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, json_ct, good.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, json_ct, broken.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, json_ct, invalid.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, json_ct, huge.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", true, Some("text/csv"), good.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::POST, "/v1/robots", false, json_ct, good.clone()),
+        ),
+        (
+            "/v1/robots",
+            request(M::GET, "/v1/robots", true, None, String::new()),
+        ),
+        (
+            "/v1/robots",
+            request(M::GET, "/v1/robots", false, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::GET, "/v1/robots/arm", true, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::GET, "/v1/robots/zzz", true, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::GET, "/v1/robots/arm", false, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", true, json_ct, good_put.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/zzz", true, json_ct, good_put.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", true, json_ct, broken.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", true, json_ct, invalid.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", true, json_ct, huge.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", true, None, good_put.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::PUT, "/v1/robots/arm", false, json_ct, good_put.clone()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::DELETE, "/v1/robots/arm", false, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::DELETE, "/v1/robots/arm", true, None, String::new()),
+        ),
+        (
+            "/v1/robots/{id}",
+            request(M::DELETE, "/v1/robots/arm", true, None, String::new()),
+        ),
+        (
+            "/healthz",
+            request(M::GET, "/healthz", false, None, String::new()),
+        ),
+        (
+            "/readyz",
+            request(M::GET, "/readyz", false, None, String::new()),
+        ),
+        (
+            "/metrics",
+            request(M::GET, "/metrics", false, None, String::new()),
+        ),
+    ];
+    let doc = doc();
+    let mut seen = BTreeSet::new();
+    for (template, req) in cases {
+        let method = req.method().as_str().to_lowercase();
+        let response = app.send(req).await;
+        let status = response.status.as_u16().to_string();
+        let documented = doc["paths"][template][&method]["responses"]
+            .get(&status)
+            .is_some();
+        assert!(
+            documented,
+            "{method} {template} answered {status}, which its OpenAPI entry does not list: {}",
+            response.text()
+        );
+        seen.insert((method, template, status));
+    }
+    // The cases above really reached every kind of status (guards against a case going stale).
+    let statuses: BTreeSet<_> = seen.iter().map(|(_, _, s)| s.as_str()).collect();
+    for s in [
+        "200", "201", "204", "400", "401", "404", "409", "413", "415", "422",
+    ] {
+        assert!(statuses.contains(s), "no case produced {s}: {seen:?}");
+    }
+}
