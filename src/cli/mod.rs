@@ -18,7 +18,14 @@ use clap::{Parser, Subcommand};
 
 /// Energy-optimal point-to-point trajectories for robots with unknown dynamics.
 #[derive(Debug, Parser)]
-#[command(name = "jouleplan", version, about, long_about = None)]
+#[command(
+    name = "jouleplan",
+    version,
+    about,
+    long_about = None,
+    after_help = "Without a command, jouleplan runs `serve` with its defaults and JOULEPLAN_* \
+                  environment variables (see `jouleplan serve --help`)."
+)]
 pub struct Cli {
     /// The command; `serve` when absent.
     #[command(subcommand)]

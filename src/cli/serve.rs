@@ -3,6 +3,7 @@
 //! Every flag has an environment variable (`JOULEPLAN_*`), for containers. The service stops on
 //! SIGINT or SIGTERM after the requests in flight have been answered.
 
+use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -167,7 +168,8 @@ fn init_logging(format: LogFormat) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal());
     // A second initialisation (none in practice) keeps the first subscriber.
     let _ = match format {
         LogFormat::Text => builder.try_init(),

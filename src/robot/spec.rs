@@ -40,6 +40,7 @@ pub struct RobotSpec {
     pub description: Option<String>,
     /// Gravity acceleration in the base frame, m/s^2. Default `[0, 0, -9.81]`.
     #[serde(default = "default_gravity")]
+    #[schema(min_items = 3, max_items = 3)]
     pub gravity: [f64; 3],
     /// One entry per joint, base to tip.
     pub joints: Vec<JointSpec>,
@@ -116,8 +117,10 @@ pub struct LinkSpec {
     /// Mass, kg.
     pub mass: f64,
     /// Centre of mass in frame i, m.
+    #[schema(min_items = 3, max_items = 3)]
     pub com: [f64; 3],
     /// Inertia about the centre of mass, axes of frame i: `[Ixx, Iyy, Izz, Ixy, Ixz, Iyz]`, kg*m^2.
+    #[schema(min_items = 6, max_items = 6)]
     pub inertia: [f64; 6],
     /// Rotor inertia reflected to the joint, kg*m^2 (added to M's diagonal).
     #[serde(default)]
