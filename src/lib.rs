@@ -14,10 +14,15 @@
 //! * [`identify`]: RBF, BP and physical identifiers trained from datasets;
 //! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
 //! * [`trajectory`]: the quartic point-to-point family, its baselines and exact limits;
-//!
+//! * [`energy`]: the paper's and two physical energy models, with accurate quadrature;
+//! * [`planner`]: the IWOA search for the energy-optimal member of the family;
 //! * [`plot`]: SVG figures.
 //!
-//! The [`cli`] is a thin layer over the core.
+//! Around the core, and not used by it:
+//!
+//! * [`store`]: persistence (SQLite) of robots, models, plans, datasets and jobs;
+//! * [`service`]: the HTTP API (axum) over the core and the store;
+//! * [`cli`]: the `jouleplan` command line, including `jouleplan serve`.
 
 #![allow(clippy::needless_range_loop)] // index loops read like the equations they implement
 
@@ -31,4 +36,6 @@ pub mod optim;
 pub mod planner;
 pub mod plot;
 pub mod robot;
+pub mod service;
+pub mod store;
 pub mod trajectory;

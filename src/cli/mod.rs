@@ -2,10 +2,15 @@
 //!
 //! Every command reads its inputs, calls the core and prints JSON or a table. Bad input ends the
 //! process with a one-line `error: ...` message on stderr and exit status 2; other failures
-//! (I/O) exit with status 1.
+//! (I/O) exit with status 1. With no command, `jouleplan` runs `jouleplan serve` with its
+//! defaults (and `JOULEPLAN_*` environment variables), so `cargo run --release` starts the
+//! service.
 
 mod dynamics;
+mod healthcheck;
 mod io;
+mod openapi;
+mod serve;
 mod simulate;
 mod train;
 
@@ -15,10 +20,18 @@ use clap::{Parser, Subcommand};
 
 /// Energy-optimal point-to-point trajectories for robots with unknown dynamics.
 #[derive(Debug, Parser)]
-#[command(name = "jouleplan", version, about, long_about = None)]
+#[command(
+    name = "jouleplan",
+    version,
+    about,
+    long_about = None,
+    after_help = "Without a command, jouleplan runs `serve` with its defaults and JOULEPLAN_* \
+                  environment variables (see `jouleplan serve --help`)."
+)]
 pub struct Cli {
+    /// The command; `serve` when absent.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -27,6 +40,9 @@ enum Command {
     Simulate(simulate::SimulateArgs),
     Train(train::TrainArgs),
     Predict(train::PredictArgs),
+    Serve(serve::ServeArgs),
+    Openapi(openapi::OpenapiArgs),
+    Healthcheck(healthcheck::HealthcheckArgs),
 }
 
 /// A failure to report: `Input` for bad input (exit 2), `Other` for everything else (exit 1).
@@ -52,10 +68,14 @@ impl CliError {
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Dynamics(args) => dynamics::run(&args),
-        Command::Simulate(args) => simulate::run(&args),
-        Command::Train(args) => train::run(&args),
-        Command::Predict(args) => train::predict(&args),
+        Some(Command::Dynamics(args)) => dynamics::run(&args),
+        Some(Command::Simulate(args)) => simulate::run(&args),
+        Some(Command::Train(args)) => train::run(&args),
+        Some(Command::Predict(args)) => train::predict(&args),
+        Some(Command::Serve(args)) => serve::run(args),
+        None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),
+        Some(Command::Openapi(args)) => openapi::run(&args),
+        Some(Command::Healthcheck(args)) => healthcheck::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
