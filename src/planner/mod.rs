@@ -276,14 +276,34 @@ fn limits_1d(robot: &Robot) -> Vec<JointLimits1D> {
         .collect()
 }
 
-fn check_request(robot: &Robot, dynamics: &dyn InverseDynamics, req: &PlanRequest) -> Result<(), PlanError> {
-    let robot_err = |e: crate::robot::RobotError| PlanError::invalid(e.field().clone(), e.to_string().split_once(": ").map(|(_, r)| r.to_owned()).unwrap_or_default());
-    robot.check_configuration(&FieldPath::key("start"), &req.start).map_err(robot_err)?;
-    robot.check_configuration(&FieldPath::key("goal"), &req.goal).map_err(robot_err)?;
+fn check_request(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &PlanRequest,
+) -> Result<(), PlanError> {
+    let robot_err = |e: crate::robot::RobotError| {
+        PlanError::invalid(
+            e.field().clone(),
+            e.to_string()
+                .split_once(": ")
+                .map(|(_, r)| r.to_owned())
+                .unwrap_or_default(),
+        )
+    };
+    robot
+        .check_configuration(&FieldPath::key("start"), &req.start)
+        .map_err(robot_err)?;
+    robot
+        .check_configuration(&FieldPath::key("goal"), &req.goal)
+        .map_err(robot_err)?;
     if dynamics.dof() != robot.dof() {
         return Err(PlanError::invalid(
             FieldPath::key("dynamics"),
-            format!("the model has {} joints, the robot {}", dynamics.dof(), robot.dof()),
+            format!(
+                "the model has {} joints, the robot {}",
+                dynamics.dof(),
+                robot.dof()
+            ),
         ));
     }
     let duration_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
@@ -304,17 +324,28 @@ fn check_request(robot: &Robot, dynamics: &dyn InverseDynamics, req: &PlanReques
     }
     let o = &req.optimizer;
     let opt = FieldPath::key("optimizer");
-    if !(2..=10_000).contains(&o.population) || (o.algorithm == AlgorithmName::Iwoa && o.population < 4) {
+    if !(2..=10_000).contains(&o.population)
+        || (o.algorithm == AlgorithmName::Iwoa && o.population < 4)
+    {
         return Err(PlanError::invalid(
             opt.at("population"),
-            format!("must be 4 to 10000 (2 for woa/cuckoo), got {}", o.population),
+            format!(
+                "must be 4 to 10000 (2 for woa/cuckoo), got {}",
+                o.population
+            ),
         ));
     }
     if !(1..=100_000).contains(&o.iterations) {
-        return Err(PlanError::invalid(opt.at("iterations"), format!("must be 1 to 100000, got {}", o.iterations)));
+        return Err(PlanError::invalid(
+            opt.at("iterations"),
+            format!("must be 1 to 100000, got {}", o.iterations),
+        ));
     }
     if !(0.9..=1.08).contains(&o.mu) {
-        return Err(PlanError::invalid(opt.at("mu"), format!("must be within [0.9, 1.08], got {}", o.mu)));
+        return Err(PlanError::invalid(
+            opt.at("mu"),
+            format!("must be within [0.9, 1.08], got {}", o.mu),
+        ));
     }
     if let Some(p) = req.sample_period_s {
         let tmax = match req.duration {
@@ -339,11 +370,9 @@ fn check_request(robot: &Robot, dynamics: &dyn InverseDynamics, req: &PlanReques
 
 fn algorithm(o: &OptimizerSpec) -> Result<Algorithm, PlanError> {
     Ok(match o.algorithm {
-        AlgorithmName::Iwoa => Algorithm::Iwoa(
-            Iwoa::default()
-                .with_mu(o.mu)
-                .map_err(|e| PlanError::invalid(FieldPath::key("optimizer").at("mu"), e.to_string()))?,
-        ),
+        AlgorithmName::Iwoa => Algorithm::Iwoa(Iwoa::default().with_mu(o.mu).map_err(|e| {
+            PlanError::invalid(FieldPath::key("optimizer").at("mu"), e.to_string())
+        })?),
         AlgorithmName::Woa => Algorithm::Woa(Woa::default()),
         AlgorithmName::Cuckoo => Algorithm::Cuckoo(Cuckoo::default()),
     })
@@ -395,15 +424,24 @@ pub fn plan(
         .map_err(|e| PlanError::invalid(FieldPath::key("optimizer"), e.to_string()))?
         .with_seed(o.seed);
     let alg = algorithm(o)?;
-    let result = optim::minimize(&alg, &objective, &bounds, &settings, &mut optim::NoopObserver, cancel)
-        .map_err(|e| PlanError::invalid(FieldPath::key("optimizer"), e.to_string()))?;
+    let result = optim::minimize(
+        &alg,
+        &objective,
+        &bounds,
+        &settings,
+        &mut optim::NoopObserver,
+        cancel,
+    )
+    .map_err(|e| PlanError::invalid(FieldPath::key("optimizer"), e.to_string()))?;
     if result.termination == optim::Termination::Cancelled {
         return Err(PlanError::Cancelled);
     }
-    let best = objective.trajectory(&result.best_x).ok_or_else(|| PlanError::Infeasible {
-        reason: "the search found no trajectory".into(),
-        shortest_duration_s: Some(shortest),
-    })?;
+    let best = objective
+        .trajectory(&result.best_x)
+        .ok_or_else(|| PlanError::Infeasible {
+            reason: "the search found no trajectory".into(),
+            shortest_duration_s: Some(shortest),
+        })?;
     let quad = Quadrature::reporting();
     let assessment = assess(robot, dynamics, &power, &best, &quad)?;
     if !assessment.within_limits {
@@ -430,7 +468,9 @@ pub fn plan(
         cubic: baseline(&cubic)?,
         quintic: baseline(&quintic)?,
     };
-    let saving = |b: &Baseline| 100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j;
+    let saving = |b: &Baseline| {
+        100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j
+    };
     let saving_percent = Savings {
         vs_cubic: saving(&baselines.cubic),
         vs_quintic: saving(&baselines.quintic),
@@ -485,7 +525,8 @@ pub fn assess(
     let extrema = traj.extrema();
     // Torque peaks: the quadrature nodes plus a uniform grid including both end points.
     let mut peak_tau = e.peak_tau.clone();
-    let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut q, mut qd, mut qdd, mut tau) =
+        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let grid = 2000;
     for s in 0..=grid {
         let t = traj.duration * s as f64 / grid as f64;
@@ -514,17 +555,33 @@ pub fn assess(
                 j.name, x.position.min.value, x.position.max.value, l.q_min, l.q_max
             ));
         }
-        let mut rate = |peak: f64, limit: Option<f64>, what: &str, unit: &str, out: &mut Vec<Option<f64>>| {
-            let m = limit.map(|lim| lim - peak);
-            if let (Some(lim), Some(m)) = (limit, m)
-                && m < -tol * lim
-            {
-                violations.push(format!("joint {} peak {what} {peak:.6} {unit} exceeds {lim} {unit}", j.name));
-            }
-            out.push(m);
-        };
-        rate(x.velocity.max_abs(), l.qd_max, "|qd|", "rad/s", &mut margins.qd);
-        rate(x.acceleration.max_abs(), l.qdd_max, "|qdd|", "rad/s^2", &mut margins.qdd);
+        let mut rate =
+            |peak: f64, limit: Option<f64>, what: &str, unit: &str, out: &mut Vec<Option<f64>>| {
+                let m = limit.map(|lim| lim - peak);
+                if let (Some(lim), Some(m)) = (limit, m)
+                    && m < -tol * lim
+                {
+                    violations.push(format!(
+                        "joint {} peak {what} {peak:.6} {unit} exceeds {lim} {unit}",
+                        j.name
+                    ));
+                }
+                out.push(m);
+            };
+        rate(
+            x.velocity.max_abs(),
+            l.qd_max,
+            "|qd|",
+            "rad/s",
+            &mut margins.qd,
+        );
+        rate(
+            x.acceleration.max_abs(),
+            l.qdd_max,
+            "|qdd|",
+            "rad/s^2",
+            &mut margins.qdd,
+        );
         rate(peak_tau[i], l.tau_max, "|tau|", "N*m", &mut margins.tau);
     }
     Ok(Assessment {
@@ -542,17 +599,26 @@ pub fn assess(
 }
 
 /// Samples `t, q, qd, qdd, tau, power` every `period` seconds, both end points included.
-pub fn sample(traj: &Trajectory, dynamics: &dyn InverseDynamics, power: &PowerModel, period: f64) -> Vec<PlanSample> {
+pub fn sample(
+    traj: &Trajectory,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    period: f64,
+) -> Vec<PlanSample> {
     let n = traj.dof();
     let steps = (traj.duration / period).floor() as usize;
     let mut times: Vec<f64> = (0..=steps).map(|s| s as f64 * period).collect();
-    if times.last().is_some_and(|t| traj.duration - t > 1e-12 * traj.duration) {
+    if times
+        .last()
+        .is_some_and(|t| traj.duration - t > 1e-12 * traj.duration)
+    {
         times.push(traj.duration);
     }
     times
         .into_iter()
         .map(|t| {
-            let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+            let (mut q, mut qd, mut qdd, mut tau) =
+                (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
             let t = t.min(traj.duration);
             // Inside [0, Tf] by construction.
             let _ = traj.eval(t, &mut q, &mut qd, &mut qdd);
@@ -568,4 +634,92 @@ pub fn sample(traj: &Trajectory, dynamics: &dyn InverseDynamics, power: &PowerMo
             }
         })
         .collect()
+}
+
+/// The plan request as a document: what the API and the CLI accept (SI units, rad, s).
+///
+/// Exactly one of `duration_s` and `duration_range_s` is given.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanSpec {
+    /// Start configuration, rad.
+    pub start: Vec<f64>,
+    /// Goal configuration, rad.
+    pub goal: Vec<f64>,
+    /// Fixed move time, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// `[min, max]` move time, s, searched together with K.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_range_s: Option<[f64; 2]>,
+    /// `paper` (default), `mechanical` or `electrical`.
+    #[serde(default = "default_energy_model")]
+    pub energy_model: String,
+    /// Regeneration efficiency of the electrical model, in [0, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub regeneration: Option<f64>,
+    #[serde(default)]
+    pub optimizer: OptimizerSpec,
+    /// Output samples every this many seconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_period_s: Option<f64>,
+    /// Joules per second of move time added to the objective (free duration only).
+    #[serde(default)]
+    pub time_weight: f64,
+}
+
+fn default_energy_model() -> String {
+    "paper".into()
+}
+
+impl PlanSpec {
+    /// The request this document describes.
+    pub fn to_request(&self) -> Result<PlanRequest, PlanError> {
+        let duration = match (self.duration_s, self.duration_range_s) {
+            (Some(t), None) => DurationSpec::Fixed(t),
+            (None, Some([a, b])) => DurationSpec::Range(a, b),
+            (Some(_), Some(_)) => {
+                return Err(PlanError::invalid(
+                    FieldPath::key("duration_range_s"),
+                    "give either duration_s or duration_range_s, not both",
+                ));
+            }
+            (None, None) => {
+                return Err(PlanError::invalid(
+                    FieldPath::key("duration_s"),
+                    "is required (or duration_range_s)",
+                ));
+            }
+        };
+        let energy_model = match (EnergyModel::parse(&self.energy_model), self.regeneration) {
+            (Some(EnergyModel::Electrical { .. }), Some(r)) => {
+                EnergyModel::Electrical { regeneration: r }
+            }
+            (Some(_), Some(_)) => {
+                return Err(PlanError::invalid(
+                    FieldPath::key("regeneration"),
+                    "applies to the electrical energy model only",
+                ));
+            }
+            (Some(m), None) => m,
+            (None, _) => {
+                return Err(PlanError::invalid(
+                    FieldPath::key("energy_model"),
+                    format!(
+                        "unknown energy model {:?}: expected paper, mechanical or electrical",
+                        self.energy_model
+                    ),
+                ));
+            }
+        };
+        Ok(PlanRequest {
+            start: self.start.clone(),
+            goal: self.goal.clone(),
+            duration,
+            energy_model,
+            optimizer: self.optimizer,
+            sample_period_s: self.sample_period_s,
+            time_weight: self.time_weight,
+        })
+    }
 }

@@ -55,7 +55,11 @@ impl<'a> PlanObjective<'a> {
             Fixed {
                 tf,
                 intervals: intervals(q0, q1, tf, limits).unwrap_or_default(),
-                basis: quad.nodes.iter().map(|x| QuarticBasis::at(x * tf, tf)).collect(),
+                basis: quad
+                    .nodes
+                    .iter()
+                    .map(|x| QuarticBasis::at(x * tf, tf))
+                    .collect(),
             }
         });
         Self {
@@ -131,8 +135,12 @@ impl Objective for PlanObjective<'_> {
         let Some(tf) = self.decode(x, &mut k) else {
             return f64::INFINITY;
         };
-        let (mut q, mut qd, mut qdd, mut tau) =
-            ([0.0; MAX_JOINTS], [0.0; MAX_JOINTS], [0.0; MAX_JOINTS], [0.0; MAX_JOINTS]);
+        let (mut q, mut qd, mut qdd, mut tau) = (
+            [0.0; MAX_JOINTS],
+            [0.0; MAX_JOINTS],
+            [0.0; MAX_JOINTS],
+            [0.0; MAX_JOINTS],
+        );
         let mut energy = 0.0;
         let mut excess = 0.0;
         for (m, (node, w)) in self.quad.nodes.iter().zip(&self.quad.weights).enumerate() {
@@ -146,7 +154,8 @@ impl Objective for PlanObjective<'_> {
                 qd[i] = b.velocity(delta, k[i]);
                 qdd[i] = b.acceleration(delta, k[i]);
             }
-            self.dynamics.inverse_dynamics(&q[..n], &qd[..n], &qdd[..n], &mut tau[..n]);
+            self.dynamics
+                .inverse_dynamics(&q[..n], &qd[..n], &qdd[..n], &mut tau[..n]);
             let dt = w * tf;
             for i in 0..n {
                 energy += dt * self.power.power(i, tau[i], qd[i]);

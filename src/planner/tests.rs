@@ -39,7 +39,10 @@ fn plan_meets_boundary_conditions_and_limits() {
     for (a, b) in q.iter().zip(&req.goal) {
         assert!((a - b).abs() < 1e-12);
     }
-    assert!(qd.iter().all(|v| *v == 0.0), "end velocities exactly zero: {qd:?}");
+    assert!(
+        qd.iter().all(|v| *v == 0.0),
+        "end velocities exactly zero: {qd:?}"
+    );
     assert!(plan.margins.position.iter().all(|m| *m >= -1e-12));
     assert!(plan.margins.qd.iter().all(|m| m.unwrap() >= -1e-9));
     assert!(plan.margins.tau.iter().all(|m| m.unwrap() >= 0.0));
@@ -69,14 +72,30 @@ fn same_seed_same_plan() {
 fn too_short_a_duration_is_rejected_with_the_shortest_feasible() {
     let (robot, model) = setup();
     let err = plan(&robot, &model, &request(DurationSpec::Fixed(0.5)), None).unwrap_err();
-    let PlanError::Infeasible { shortest_duration_s: Some(shortest), reason } = err else {
+    let PlanError::Infeasible {
+        shortest_duration_s: Some(shortest),
+        reason,
+    } = err
+    else {
         panic!("expected infeasible, got {err:?}");
     };
     assert!(reason.contains("shortest feasible duration"), "{reason}");
     assert!(shortest > 0.5);
     // Just above it a plan exists, and in a free range the duration is never shorter.
-    plan(&robot, &model, &request(DurationSpec::Fixed(shortest * 1.001)), None).unwrap();
-    let free = plan(&robot, &model, &request(DurationSpec::Range(0.5, 4.0)), None).unwrap();
+    plan(
+        &robot,
+        &model,
+        &request(DurationSpec::Fixed(shortest * 1.001)),
+        None,
+    )
+    .unwrap();
+    let free = plan(
+        &robot,
+        &model,
+        &request(DurationSpec::Range(0.5, 4.0)),
+        None,
+    )
+    .unwrap();
     assert!(free.duration_s >= shortest && free.duration_s <= 4.0);
 }
 
@@ -96,10 +115,15 @@ fn bad_requests_name_the_field() {
     let mut req = request(DurationSpec::Fixed(3.0));
     req.goal[4] = -0.5;
     let err = plan(&robot, &model, &req, None).unwrap_err();
-    let PlanError::Invalid { field, .. } = &err else { panic!("{err:?}") };
+    let PlanError::Invalid { field, .. } = &err else {
+        panic!("{err:?}")
+    };
     assert_eq!(field.json_pointer(), "/goal/4");
     let mut req = request(DurationSpec::Fixed(f64::NAN));
-    assert!(matches!(plan(&robot, &model, &req, None), Err(PlanError::Invalid { .. })));
+    assert!(matches!(
+        plan(&robot, &model, &req, None),
+        Err(PlanError::Invalid { .. })
+    ));
     req.duration = DurationSpec::Range(3.0, 2.0);
     let err = plan(&robot, &model, &req, None).unwrap_err();
     assert!(err.to_string().starts_with("duration_range_s"), "{err}");
@@ -114,13 +138,19 @@ fn bad_requests_name_the_field() {
 fn polished_optimum(robot: &Robot, model: &RigidBodyModel, req: &PlanRequest) -> f64 {
     let power = PowerModel::new(robot, req.energy_model).unwrap();
     let limits = limits_1d(robot);
-    let DurationSpec::Fixed(tf) = req.duration else { unreachable!() };
+    let DurationSpec::Fixed(tf) = req.duration else {
+        unreachable!()
+    };
     let iv: Vec<(f64, f64)> = (0..6)
         .map(|i| trajectory::feasible_k(req.start[i], req.goal[i], tf, &limits[i]).unwrap())
         .collect();
     let quad = Quadrature::composite(100, 4);
     let energy_of = |s: &[f64]| -> f64 {
-        let k: Vec<f64> = s.iter().zip(&iv).map(|(u, r)| trajectory::k_from_unit(*u, *r)).collect();
+        let k: Vec<f64> = s
+            .iter()
+            .zip(&iv)
+            .map(|(u, r)| trajectory::k_from_unit(*u, *r))
+            .collect();
         let t = Trajectory::quartic(&req.start, &req.goal, &k, tf).unwrap();
         energy::energy(&t, model, &power, &quad).unwrap().total_j
     };
@@ -137,7 +167,11 @@ fn polished_optimum(robot: &Robot, model: &RigidBodyModel, req: &PlanRequest) ->
                     sc[i] = c;
                     let mut sd = s.clone();
                     sd[i] = d;
-                    if energy_of(&sc) < energy_of(&sd) { b = d } else { a = c }
+                    if energy_of(&sc) < energy_of(&sd) {
+                        b = d
+                    } else {
+                        a = c
+                    }
                 }
                 // Compare the interior optimum with both ends of the interval.
                 let mut cand = s.clone();
@@ -182,13 +216,23 @@ fn reported_energy_agrees_with_dense_integration() {
     let power = PowerModel::new(&robot, req.energy_model).unwrap();
     let n = 10_000;
     let h = traj.duration / (n - 1) as f64;
-    let (mut q, mut qd, mut qdd, mut tau) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    let (mut q, mut qd, mut qdd, mut tau) =
+        (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
     let mut dense = 0.0;
     for s in 0..n {
-        traj.eval((s as f64 * h).min(traj.duration), &mut q, &mut qd, &mut qdd).unwrap();
+        traj.eval((s as f64 * h).min(traj.duration), &mut q, &mut qd, &mut qdd)
+            .unwrap();
         model.inverse_dynamics(&q, &qd, &qdd, &mut tau);
         let p: f64 = (0..6).map(|i| power.power(i, tau[i], qd[i])).sum();
-        dense += if s == 0 || s == n - 1 { 0.5 * h * p } else { h * p };
+        dense += if s == 0 || s == n - 1 {
+            0.5 * h * p
+        } else {
+            h * p
+        };
     }
-    assert!(((planned.energy_j - dense) / dense).abs() < 1e-3, "{} vs {dense}", planned.energy_j);
+    assert!(
+        ((planned.energy_j - dense) / dense).abs() < 1e-3,
+        "{} vs {dense}",
+        planned.energy_j
+    );
 }
