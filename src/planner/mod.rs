@@ -105,6 +105,8 @@ pub struct OptimizerSpec {
     pub seed: u64,
     /// Singer map parameter (IWOA).
     pub mu: f64,
+    /// Refine the swarm's best by coordinate-wise line searches ([`polish`]).
+    pub polish: bool,
 }
 
 impl Default for OptimizerSpec {
@@ -112,10 +114,11 @@ impl Default for OptimizerSpec {
     fn default() -> Self {
         Self {
             algorithm: AlgorithmName::Iwoa,
-            population: 20,
-            iterations: 40,
+            population: 16,
+            iterations: 25,
             seed: 0,
             mu: 1.03,
+            polish: true,
         }
     }
 }
@@ -415,7 +418,7 @@ pub fn plan(
         (t_lo, t_hi),
         &tau_max,
         req.time_weight,
-        Quadrature::composite(16, 3),
+        Quadrature::composite(SEARCH_PANELS, SEARCH_POINTS),
     );
     let bounds = Bounds::new(vec![0.0; objective.dim()], vec![1.0; objective.dim()])
         .map_err(|e| PlanError::invalid(FieldPath::key("start"), e.to_string()))?;
@@ -436,8 +439,14 @@ pub fn plan(
     if result.termination == optim::Termination::Cancelled {
         return Err(PlanError::Cancelled);
     }
+    let (best_x, polish_evaluations) = if o.polish {
+        let (x, _, evals) = polish(&objective, &result.best_x, result.best_value);
+        (x, evals)
+    } else {
+        (result.best_x.clone(), 0)
+    };
     let best = objective
-        .trajectory(&result.best_x)
+        .trajectory(&best_x)
         .ok_or_else(|| PlanError::Infeasible {
             reason: "the search found no trajectory".into(),
             shortest_duration_s: Some(shortest),
@@ -493,13 +502,100 @@ pub fn plan(
             population: o.population,
             iterations: result.iterations,
             seed: o.seed,
-            evaluations: result.evaluations,
+            evaluations: result.evaluations + polish_evaluations,
             termination: result.termination,
             solve_time_s: started.elapsed().as_secs_f64(),
             history: result.history,
         },
         samples,
     })
+}
+
+/// Panels and points per panel of the composite Gauss-Legendre rule the search integrates with
+/// (the reported energy is recomputed with [`Quadrature::reporting`]).
+const SEARCH_PANELS: usize = 12;
+const SEARCH_POINTS: usize = 3;
+
+/// Grid points per coordinate in [`polish`].
+const POLISH_GRID: usize = 6;
+/// Golden-section steps per coordinate in [`polish`].
+const POLISH_STEPS: usize = 18;
+/// Sweeps over all coordinates in [`polish`].
+const POLISH_SWEEPS: usize = 2;
+
+/// Coordinate-wise refinement of the swarm's best point in the unit box.
+///
+/// For each coordinate in turn: the best of a coarse grid over [0, 1] (both ends included, so
+/// a limit-touching optimum is found exactly) and the current value, then golden-section search
+/// in the bracket around it; a move is kept only if it lowers the value. Deterministic, and it
+/// never makes the result worse. The energy of a quartic plan is close to separable across
+/// joints (each joint's torque depends mostly on its own motion), which is why a few sweeps
+/// recover what a small swarm leaves on the table.
+pub fn polish(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f64, u64) {
+    let mut x = x0.to_vec();
+    let mut best = objective.value(&x);
+    if v0 < best {
+        best = v0;
+    }
+    let mut evals = 1u64;
+    let mut trial = x.clone();
+    let eval = |trial: &[f64], evals: &mut u64| {
+        *evals += 1;
+        objective.value(trial)
+    };
+    let golden = 0.381_966_011_250_105_2;
+    for _ in 0..POLISH_SWEEPS {
+        for i in 0..x.len() {
+            trial.copy_from_slice(&x);
+            let mut centre = x[i];
+            let mut centre_value = best;
+            for g in 0..=POLISH_GRID {
+                let u = g as f64 / POLISH_GRID as f64;
+                trial[i] = u;
+                let v = eval(&trial, &mut evals);
+                if v < centre_value {
+                    centre_value = v;
+                    centre = u;
+                }
+            }
+            let h = 1.0 / POLISH_GRID as f64;
+            let (mut a, mut b) = ((centre - h).max(0.0), (centre + h).min(1.0));
+            let mut c = a + golden * (b - a);
+            let mut d = b - golden * (b - a);
+            trial[i] = c;
+            let mut fc = eval(&trial, &mut evals);
+            trial[i] = d;
+            let mut fd = eval(&trial, &mut evals);
+            for _ in 0..POLISH_STEPS {
+                if fc < fd {
+                    b = d;
+                    d = c;
+                    fd = fc;
+                    c = a + golden * (b - a);
+                    trial[i] = c;
+                    fc = eval(&trial, &mut evals);
+                } else {
+                    a = c;
+                    c = d;
+                    fc = fd;
+                    d = b - golden * (b - a);
+                    trial[i] = d;
+                    fd = eval(&trial, &mut evals);
+                }
+            }
+            let (u, v) = if fc < fd { (c, fc) } else { (d, fd) };
+            let (u, v) = if v < centre_value {
+                (u, v)
+            } else {
+                (centre, centre_value)
+            };
+            if v < best {
+                best = v;
+                x[i] = u;
+            }
+        }
+    }
+    (x, best, evals)
 }
 
 fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {

@@ -62,10 +62,15 @@ fn same_seed_same_plan() {
     let b = plan(&robot, &model, &req, None).unwrap();
     assert_eq!(a.polynomials, b.polynomials);
     assert_eq!(a.energy_j, b.energy_j);
-    let mut other = req.clone();
-    other.optimizer.seed = 99;
-    let c = plan(&robot, &model, &other, None).unwrap();
-    assert_ne!(a.polynomials, c.polynomials);
+    // The seed drives the swarm: without the deterministic polish, seeds differ.
+    let mut raw = req.clone();
+    raw.optimizer.polish = false;
+    let c = plan(&robot, &model, &raw, None).unwrap();
+    raw.optimizer.seed = 99;
+    let d = plan(&robot, &model, &raw, None).unwrap();
+    assert_ne!(c.polynomials, d.polynomials);
+    // The polish never makes the swarm's answer worse.
+    assert!(a.energy_j <= c.energy_j * (1.0 + 1e-12));
 }
 
 #[test]
