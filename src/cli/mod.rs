@@ -6,10 +6,12 @@
 //! defaults (and `JOULEPLAN_*` environment variables), so `cargo run --release` starts the
 //! service.
 
+mod bench;
 mod dynamics;
 mod healthcheck;
 mod io;
 mod openapi;
+mod plan;
 mod serve;
 mod simulate;
 mod train;
@@ -40,6 +42,9 @@ enum Command {
     Simulate(simulate::SimulateArgs),
     Train(train::TrainArgs),
     Predict(train::PredictArgs),
+    Plan(plan::PlanArgs),
+    Evaluate(plan::EvaluateArgs),
+    BenchOptimizers(bench::BenchArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
     Healthcheck(healthcheck::HealthcheckArgs),
@@ -72,6 +77,9 @@ pub fn main() -> ExitCode {
         Some(Command::Simulate(args)) => simulate::run(&args),
         Some(Command::Train(args)) => train::run(&args),
         Some(Command::Predict(args)) => train::predict(&args),
+        Some(Command::Plan(args)) => plan::run(&args),
+        Some(Command::Evaluate(args)) => plan::evaluate(&args),
+        Some(Command::BenchOptimizers(args)) => bench::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),
         Some(Command::Openapi(args)) => openapi::run(&args),

@@ -1,0 +1,193 @@
+//! `jouleplan plan` and `jouleplan evaluate`.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use super::{CliError, io};
+use crate::dynamics::{InverseDynamics, RigidBodyModel};
+use crate::energy::{EnergyModel, PowerModel, Quadrature};
+use crate::identify::model::ModelDocument;
+use crate::planner::{self, AlgorithmName, OptimizerSpec, Plan, PlanSpec};
+
+/// Plans an energy-optimal point-to-point motion and prints the plan as JSON.
+///
+/// Each joint follows the paper's quartic with zero end velocities; IWOA (by default) picks
+/// the free parameter of every joint (and the duration, with --duration-range) to minimise the
+/// energy predicted by a trained model (--model) or by the robot's known dynamics
+/// (--known-dynamics).
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  jouleplan plan --robot fixtures/robots/food-robot-6dof.json --known-dynamics \\\n    --start 0,0.2,-0.8,-0.5,0.3,-1.0 --goal 1.2,1.0,0,0.6,1.2,1.5 --duration 3"
+)]
+pub struct PlanArgs {
+    /// Robot description (JSON).
+    #[arg(long, value_name = "FILE")]
+    robot: PathBuf,
+    /// A trained model document (from `jouleplan train`).
+    #[arg(
+        long,
+        value_name = "FILE",
+        required_unless_present = "known_dynamics",
+        conflicts_with = "known_dynamics"
+    )]
+    model: Option<PathBuf>,
+    /// Plan with the robot's known dynamics instead of a model.
+    #[arg(long)]
+    known_dynamics: bool,
+    /// Start configuration, comma-separated (rad unless --degrees).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    start: Vec<f64>,
+    /// Goal configuration, comma-separated (rad unless --degrees).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_hyphen_values = true,
+        required = true
+    )]
+    goal: Vec<f64>,
+    /// Fixed move time, s.
+    #[arg(
+        long,
+        required_unless_present = "duration_range",
+        conflicts_with = "duration_range"
+    )]
+    duration: Option<f64>,
+    /// Move-time range TMIN,TMAX (s), searched together with the trajectory.
+    #[arg(long, value_delimiter = ',', num_args = 2, value_name = "TMIN,TMAX")]
+    duration_range: Option<Vec<f64>>,
+    /// paper, mechanical or electrical.
+    #[arg(long, default_value = "paper")]
+    energy_model: String,
+    /// iwoa, woa or cuckoo.
+    #[arg(long, default_value = "iwoa")]
+    optimizer: String,
+    /// Whales.
+    #[arg(long)]
+    population: Option<usize>,
+    /// Iterations.
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Seed of the search.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Skip the coordinate polish after the swarm.
+    #[arg(long)]
+    no_polish: bool,
+    /// Include samples of t, q, qd, qdd, tau, power every this many seconds.
+    #[arg(long, value_name = "S")]
+    sample_period: Option<f64>,
+    /// Start and goal are in degrees.
+    #[arg(long)]
+    degrees: bool,
+    /// Write the plan here instead of stdout.
+    #[arg(short = 'o', long, value_name = "FILE")]
+    output: Option<PathBuf>,
+}
+
+pub fn run(args: &PlanArgs) -> Result<(), CliError> {
+    let robot = io::load_robot(&args.robot)?;
+    let dynamics: Box<dyn InverseDynamics> = if args.known_dynamics {
+        Box::new(RigidBodyModel::new(&robot).map_err(CliError::input)?)
+    } else {
+        let path = args
+            .model
+            .as_ref()
+            .ok_or_else(|| CliError::input("give --model FILE or --known-dynamics"))?;
+        let text = io::read_text(path)?;
+        Box::new(
+            ModelDocument::from_json(&text)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?,
+        )
+    };
+    let to_rad = |v: &[f64]| -> Vec<f64> {
+        if args.degrees {
+            v.iter().map(|d| d.to_radians()).collect()
+        } else {
+            v.to_vec()
+        }
+    };
+    let algorithm = AlgorithmName::parse(&args.optimizer).ok_or_else(|| {
+        CliError::input(format!(
+            "--optimizer {:?}: expected iwoa, woa or cuckoo",
+            args.optimizer
+        ))
+    })?;
+    let defaults = OptimizerSpec::default();
+    let spec = PlanSpec {
+        start: to_rad(&args.start),
+        goal: to_rad(&args.goal),
+        duration_s: args.duration,
+        duration_range_s: args.duration_range.as_ref().map(|r| [r[0], r[1]]),
+        energy_model: args.energy_model.clone(),
+        regeneration: None,
+        optimizer: OptimizerSpec {
+            algorithm,
+            population: args.population.unwrap_or(defaults.population),
+            iterations: args.iterations.unwrap_or(defaults.iterations),
+            seed: args.seed,
+            polish: !args.no_polish,
+            ..defaults
+        },
+        sample_period_s: args.sample_period,
+        time_weight: 0.0,
+    };
+    let request = spec.to_request().map_err(CliError::input)?;
+    let plan = planner::plan(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;
+    let text = serde_json::to_string_pretty(&plan).map_err(CliError::other)? + "\n";
+    io::write_output(args.output.as_deref(), &text)
+}
+
+/// Scores a plan on the robot's known dynamics (the "real" robot): true energy, peaks and
+/// limit violations. This is how a plan made from an identified model is judged.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// Robot description (JSON) with known_dynamics.
+    #[arg(long, value_name = "FILE")]
+    robot: PathBuf,
+    /// A plan written by `jouleplan plan` (or returned by the API).
+    #[arg(long, value_name = "FILE")]
+    plan: PathBuf,
+    /// paper, mechanical or electrical (default: the plan's own).
+    #[arg(long)]
+    energy_model: Option<String>,
+}
+
+pub fn evaluate(args: &EvaluateArgs) -> Result<(), CliError> {
+    let robot = io::load_robot(&args.robot)?;
+    let truth = RigidBodyModel::new(&robot).map_err(CliError::input)?;
+    let text = io::read_text(&args.plan)?;
+    let plan: Plan = serde_json::from_str(&text)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
+    let model = match &args.energy_model {
+        Some(name) => EnergyModel::parse(name).ok_or_else(|| {
+            CliError::input(format!(
+                "--energy-model {name:?}: expected paper, mechanical or electrical"
+            ))
+        })?,
+        None => plan.energy_model,
+    };
+    let traj = plan
+        .trajectory()
+        .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
+    let power = PowerModel::new(&robot, model).map_err(CliError::input)?;
+    let assessment = planner::assess(&robot, &truth, &power, &traj, &Quadrature::reporting())
+        .map_err(CliError::input)?;
+    let out = serde_json::json!({
+        "energy_model": model,
+        "duration_s": traj.duration,
+        "true_energy_j": assessment.energy_j,
+        "predicted_energy_j": plan.energy_j,
+        "prediction_error_percent": 100.0 * (plan.energy_j - assessment.energy_j) / assessment.energy_j,
+        "assessment": assessment,
+    });
+    io::write_output(
+        None,
+        &(serde_json::to_string_pretty(&out).map_err(CliError::other)? + "\n"),
+    )
+}
