@@ -16,7 +16,8 @@
 //! * [`trajectory`]: the quartic point-to-point family, its baselines and exact limits;
 //! * [`energy`]: the paper's and two physical energy models, with accurate quadrature;
 //! * [`planner`]: the IWOA search for the energy-optimal member of the family;
-//! * [`plot`]: SVG figures.
+//! * [`plot`]: SVG figures;
+//! * [`experiment`]: the paper's experiment (Tables 2 and 3, Figures 2 and 5-7) on the reference robot.
 //!
 //! Around the core, and not used by it:
 //!
@@ -30,6 +31,7 @@ pub mod cli;
 pub mod dataset;
 pub mod dynamics;
 pub mod energy;
+pub mod experiment;
 pub mod field;
 pub mod identify;
 pub mod optim;

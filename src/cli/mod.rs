@@ -12,6 +12,7 @@ mod healthcheck;
 mod io;
 mod openapi;
 mod plan;
+mod reproduce;
 mod serve;
 mod simulate;
 mod train;
@@ -45,6 +46,7 @@ enum Command {
     Plan(plan::PlanArgs),
     Evaluate(plan::EvaluateArgs),
     BenchOptimizers(bench::BenchArgs),
+    Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
     Healthcheck(healthcheck::HealthcheckArgs),
@@ -80,6 +82,7 @@ pub fn main() -> ExitCode {
         Some(Command::Plan(args)) => plan::run(&args),
         Some(Command::Evaluate(args)) => plan::evaluate(&args),
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
+        Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),
         Some(Command::Openapi(args)) => openapi::run(&args),

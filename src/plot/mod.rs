@@ -6,6 +6,10 @@
 //! drawn as `log10(value)` on a linear axis labelled in powers of ten, because plotters' own
 //! log axis drops every tick below about 2.2e-16 and optimiser curves reach 1e-80.
 
+mod series;
+
+pub use series::{Panel, Series, panels_svg};
+
 use plotters::prelude::*;
 use thiserror::Error;
 
