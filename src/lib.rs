@@ -22,6 +22,7 @@
 //! Around the core, and not used by it:
 //!
 //! * [`store`]: persistence (SQLite) of robots, models, plans, datasets and jobs;
+//! * [`jobs`]: the background runner of training jobs (bounded worker pool, restart recovery);
 //! * [`service`]: the HTTP API (axum) over the core and the store;
 //! * [`cli`]: the `jouleplan` command line, including `jouleplan serve`.
 
@@ -34,6 +35,7 @@ pub mod energy;
 pub mod experiment;
 pub mod field;
 pub mod identify;
+pub mod jobs;
 pub mod optim;
 pub mod planner;
 pub mod plot;

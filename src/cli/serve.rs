@@ -39,6 +39,9 @@ pub struct ServeArgs {
     /// Identification (training) jobs run at once.
     #[arg(long, env = "JOULEPLAN_TRAIN_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
     pub train_workers: u16,
+    /// Queued training jobs beyond which new ones are refused (429 with Retry-After).
+    #[arg(long, env = "JOULEPLAN_MAX_QUEUED_JOBS", default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
+    pub max_queued_jobs: u16,
     /// Largest request body: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB).
     #[arg(long, env = "JOULEPLAN_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
@@ -105,6 +108,7 @@ impl ServeArgs {
             request_timeout: self.request_timeout,
             plan_workers: self.plan_workers.map_or(defaults.plan_workers, usize::from),
             train_workers: usize::from(self.train_workers),
+            max_queued_jobs: usize::from(self.max_queued_jobs),
         })
     }
 }
@@ -113,15 +117,7 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
     init_logging(args.log_format);
     let config = args.app_config()?;
     let store = open_store(&args.db)?;
-    let interrupted = store
-        .fail_interrupted_jobs("interrupted: the service stopped while the job ran")
-        .map_err(CliError::other)?;
-    if interrupted > 0 {
-        tracing::warn!(
-            jobs = interrupted,
-            "marked jobs of the previous run as failed"
-        );
-    }
+    // Jobs a previous run left running are recovered by the job runner (`AppState::new`).
     service::seed_defaults(store.as_ref()).map_err(CliError::other)?;
     tracing::info!(
         db = %args.db.display(),
@@ -130,9 +126,11 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         request_timeout_s = config.request_timeout.as_secs_f64(),
         plan_workers = config.plan_workers,
         train_workers = config.train_workers,
+        max_queued_jobs = config.max_queued_jobs,
         "starting"
     );
     let state = AppState::new(store, config);
+    let jobs = state.jobs_handle();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -147,11 +145,21 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         let served =
             service::serve(listener, service::app(state), service::shutdown_signal()).await;
         upkeep.abort();
+        // Running jobs stop within one iteration and go back to the queue for the next start.
+        let stopped = tokio::task::spawn_blocking(move || jobs.shutdown(JOB_SHUTDOWN))
+            .await
+            .unwrap_or(false);
+        if !stopped {
+            tracing::warn!("a training job did not stop in time; it resumes at the next start");
+        }
         served.map_err(|e| CliError::other(format!("the server failed: {e}")))?;
         tracing::info!("stopped");
         Ok(())
     })
 }
+
+/// How long a shutdown waits for running training jobs to stop.
+const JOB_SHUTDOWN: Duration = Duration::from_secs(10);
 
 fn open_store(db: &Path) -> Result<Arc<dyn Store>, CliError> {
     let store = if db == Path::new(":memory:") {
@@ -271,6 +279,7 @@ mod tests {
         assert_eq!(config.request_timeout, Duration::from_secs(30));
         assert!(config.api_keys.is_empty());
         assert_eq!(config.train_workers, 1);
+        assert_eq!(config.max_queued_jobs, 16);
     }
 
     #[test]

@@ -7,7 +7,8 @@
 //!
 //! Metrics: `http_requests_total{method,route,status}` (counter),
 //! `http_request_duration_seconds{method,route,status}` (histogram),
-//! `store_errors_total{op}` (counter), `http_panics_total` (counter).
+//! `store_errors_total{op}` (counter), `http_panics_total` (counter); the job metrics are
+//! listed in [`crate::jobs`].
 
 use std::sync::OnceLock;
 use std::time::Instant;
@@ -22,6 +23,11 @@ const LATENCY_BUCKETS: &[f64] = &[
     0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
 ];
 
+/// Job duration buckets, seconds (training takes from milliseconds to an hour).
+const JOB_BUCKETS: &[f64] = &[
+    0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0,
+];
+
 /// The process's Prometheus handle, installing the recorder on first use.
 pub fn handle() -> PrometheusHandle {
     static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
@@ -31,6 +37,12 @@ pub fn handle() -> PrometheusHandle {
                 Matcher::Full("http_request_duration_seconds".to_owned()),
                 LATENCY_BUCKETS,
             );
+            let builder = builder.and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full("jouleplan_job_duration_seconds".to_owned()),
+                    JOB_BUCKETS,
+                )
+            });
             let installed = builder.and_then(PrometheusBuilder::install_recorder);
             match installed {
                 Ok(handle) => {

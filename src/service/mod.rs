@@ -14,6 +14,10 @@
 //! Handlers stay small: parse (the core validates), call the store through
 //! [`AppState::store`] (on the blocking pool, like CPU-heavy work will be), map errors to
 //! [`ApiError`].
+//!
+//! Training runs in the background: [`AppState`] owns the [`JobRunner`], whose workers train
+//! on their own threads ([`crate::jobs`]); the handlers of [`datasets`] and [`jobs`] only queue,
+//! show and cancel jobs.
 
 pub mod auth;
 pub mod error;
@@ -22,6 +26,9 @@ pub mod metrics;
 mod ops;
 pub mod robots;
 mod seed;
+
+pub mod datasets;
+pub mod jobs;
 
 #[cfg(test)]
 mod tests;
@@ -49,6 +56,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::{Config as SwaggerConfig, SwaggerUi};
 
+use crate::jobs::{JobRunner, RunnerConfig};
 use crate::store::{Store, StoreError};
 pub use error::{ApiError, PROBLEM_JSON, Problem};
 pub use seed::{REFERENCE_ROBOT_ID, seed_defaults};
@@ -64,8 +72,11 @@ pub struct AppConfig {
     pub request_timeout: Duration,
     /// Planning jobs run at once (used by the planner endpoints).
     pub plan_workers: usize,
-    /// Identification (training) jobs run at once.
+    /// Identification (training) jobs run at once, each on a rayon pool of this many threads;
+    /// 0 runs none by itself (tests drive the runner with `JobRunner::run_pending`).
     pub train_workers: usize,
+    /// Queued training jobs beyond which new ones are refused (429 with `Retry-After`).
+    pub max_queued_jobs: usize,
 }
 
 /// The default body limit: 16 MiB, room for dataset uploads.
@@ -81,25 +92,50 @@ impl Default for AppConfig {
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             plan_workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
             train_workers: 1,
+            max_queued_jobs: crate::jobs::DEFAULT_MAX_QUEUED,
         }
     }
 }
 
-/// What every handler shares: the store, the configuration and the metrics handle.
+/// What every handler shares: the store, the configuration, the metrics handle and the job
+/// runner.
 #[derive(Clone)]
 pub struct AppState {
     store: Arc<dyn Store>,
     config: Arc<AppConfig>,
     metrics: PrometheusHandle,
+    jobs: Arc<JobRunner>,
 }
 
 impl AppState {
+    /// The state over `store`; starts the job runner, which first recovers the jobs a previous
+    /// process left running (see [`crate::jobs`]).
     pub fn new(store: Arc<dyn Store>, config: AppConfig) -> Self {
+        let metrics = metrics::handle();
+        let jobs = Arc::new(JobRunner::start(
+            store.clone(),
+            RunnerConfig {
+                workers: config.train_workers,
+                max_queued: config.max_queued_jobs,
+                ..RunnerConfig::default()
+            },
+        ));
         Self {
             store,
             config: Arc::new(config),
-            metrics: metrics::handle(),
+            metrics,
+            jobs,
         }
+    }
+
+    /// The training-job runner.
+    pub fn jobs(&self) -> &JobRunner {
+        &self.jobs
+    }
+
+    /// The training-job runner, for blocking threads.
+    pub fn jobs_handle(&self) -> Arc<JobRunner> {
+        self.jobs.clone()
     }
 
     pub fn config(&self) -> &AppConfig {
@@ -155,6 +191,8 @@ impl AppState {
     components(schemas(Problem)),
     tags(
         (name = "robots", description = "Robot descriptions"),
+        (name = "datasets", description = "Logged samples: upload, download, train on them"),
+        (name = "jobs", description = "Background training jobs: progress, live events, cancel"),
         (name = "ops", description = "Health, readiness and metrics")
     )
 )]
@@ -183,7 +221,9 @@ impl utoipa::Modify for BearerAuth {
 
 /// The routes with their OpenAPI description; `state` adds the API-key check to `/v1`.
 fn routes(state: Option<&AppState>) -> OpenApiRouter<AppState> {
-    let mut v1 = robots::router();
+    let mut v1 = robots::router()
+        .merge(datasets::router())
+        .merge(jobs::router());
     if let Some(state) = state {
         v1 = v1.route_layer(middleware::from_fn_with_state(
             state.clone(),

@@ -188,7 +188,7 @@ pub struct DatasetRecord {
 
 /// Where a job is in its life: `queued -> running -> succeeded | failed | canceled`
 /// (a queued job may also be canceled directly).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum JobStatus {
     Queued,
@@ -357,4 +357,8 @@ pub trait Store: Send + Sync {
     /// Marks jobs left `running` by a previous process as failed; returns how many. Call at start.
     fn fail_interrupted_jobs(&self, reason: &str) -> StoreResult<usize>;
     fn delete_job(&self, id: &str) -> StoreResult<bool>;
+    /// Puts a running job back in the queue (status `queued`, start time and progress cleared,
+    /// enqueue time kept so it is taken first again); `Conflict` unless it is running. For jobs
+    /// left running by a previous process.
+    fn requeue_job(&self, id: &str) -> StoreResult<JobRecord>;
 }

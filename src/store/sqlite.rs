@@ -834,4 +834,21 @@ impl Store for SqliteStore {
             .execute("DELETE FROM jobs WHERE id = ?1", [id])?
             > 0)
     }
+
+    fn requeue_job(&self, id: &str) -> StoreResult<JobRecord> {
+        let conn = self.conn();
+        let changed = conn.execute(
+            "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
+             updated_at = ?2 WHERE id = ?1 AND status = 'running'",
+            params![id, now_ms()],
+        )?;
+        let job = require_job(&conn, id)?;
+        if changed == 0 {
+            return Err(StoreError::Conflict(format!(
+                "job {id} is {}, not running",
+                job.status.as_str()
+            )));
+        }
+        Ok(job)
+    }
 }

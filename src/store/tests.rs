@@ -349,3 +349,36 @@ fn store_is_usable_as_a_shared_trait_object() {
     }
     assert_eq!(store.list_robots().unwrap().len(), 4);
 }
+
+#[test]
+fn a_running_job_can_be_put_back_in_the_queue() {
+    let (store, rid) = store_with_robot();
+    let new = |n: i64| NewJob {
+        robot_id: rid.clone(),
+        kind: "train".into(),
+        settings: json!({"n": n}),
+    };
+    let first = store.insert_job(&new(1)).unwrap();
+    let second = store.insert_job(&new(2)).unwrap();
+    let claimed = store.claim_next_job(&["train"]).unwrap().unwrap();
+    assert_eq!(claimed.id, first.id);
+    store
+        .update_job_progress(&first.id, &json!({"iteration": 3}))
+        .unwrap();
+    let requeued = store.requeue_job(&first.id).unwrap();
+    assert_eq!(requeued.status, JobStatus::Queued);
+    assert_eq!(requeued.started_at, None);
+    assert_eq!(requeued.progress, None);
+    assert_eq!(requeued.created_at, first.created_at);
+    // It keeps its place at the head of the queue.
+    let again = store.claim_next_job(&["train"]).unwrap().unwrap();
+    assert_eq!(again.id, first.id);
+    assert!(matches!(
+        store.requeue_job(&second.id),
+        Err(StoreError::Conflict(_))
+    ));
+    assert!(matches!(
+        store.requeue_job("job_missing"),
+        Err(StoreError::NotFound { .. })
+    ));
+}

@@ -1,0 +1,1202 @@
+//! Background jobs: identifiers trained on stored datasets, off the async runtime.
+//!
+//! The paper's workflow as a service: a line controller uploads logged samples, the service
+//! trains an identifier (IWOA-RBF by default) in the background, and plans use the new model
+//! once it is ready. A training job is a row of the store's `jobs` table (kind [`TRAIN`]) whose
+//! settings are a [`TrainSettings`]; the [`JobRunner`] executes them.
+//!
+//! # Life of a job
+//!
+//! `queued -> running -> succeeded | failed | canceled` (meilisearch's task statuses). A queued
+//! job can be canceled at once; a running one gets its cancel flag raised, which
+//! [`pipeline::train`] checks after every optimiser iteration, so it ends `canceled` within
+//! one iteration. A succeeded job's model is inserted as the robot's next model version and,
+//! unless its settings say `activate: false`, made the active one in the same transaction;
+//! older versions stay. A job whose training fails or panics ends `failed` with the reason
+//! (the panic is caught; the worker carries on).
+//!
+//! # Where the work runs
+//!
+//! `workers` plain `std::thread`s take jobs from the store (oldest first) and run each inside
+//! [`rayon::ThreadPool::install`] on a dedicated rayon pool of `workers` threads: the
+//! optimisers evaluate their population with rayon, and without their own pool they would take
+//! every core of the process's global pool from the requests. So at most `workers` cores train,
+//! whatever else is running, and nothing CPU-heavy ever runs on a tokio worker thread. With
+//! `workers = 0` no thread is started and jobs run only when [`JobRunner::run_pending`] is
+//! called (deterministic tests, one-shot tools).
+//!
+//! # Bounded queue
+//!
+//! [`JobRunner::enqueue_train`] refuses a job while `max_queued` jobs are already queued
+//! ([`EnqueueError::QueueFull`], with a retry delay estimated from the running jobs' ETA), so
+//! the backlog never grows without bound.
+//!
+//! # Progress
+//!
+//! Every optimiser iteration updates the job's in-memory [`JobProgress`] and best-error history
+//! and is broadcast to subscribers ([`JobRunner::subscribe`], the server-sent events of the
+//! API). The store gets the progress at most every `persist_interval` (0.5 s by default) and
+//! once more at the end, so a fast optimiser does not turn into a stream of database writes;
+//! readers ([`JobRunner::get`]) see the fresher in-memory state while the job runs here.
+//!
+//! # Restarts
+//!
+//! The store is the queue: queued jobs survive a restart and are taken in their original
+//! order. At start, jobs left `running` by a previous process are put back in the queue, or
+//! marked failed when their settings say `"on_restart": "fail"`, or canceled when a cancel had
+//! been requested. On shutdown ([`JobRunner::shutdown`], or dropping the runner) running jobs
+//! are stopped within one iteration and handled the same way. One service process per
+//! database: a second process on the same file would take the first one's running jobs for
+//! interrupted ones.
+//!
+//! All transitions of a job (claim, cancel, finish, enqueue) happen under one lock together
+//! with the store call that records them, so a cancel can never be lost between a claim and
+//! the start of training, and a subscriber never misses the terminal event.
+//!
+//! # Metrics
+//!
+//! `jouleplan_jobs_queued` and `jouleplan_jobs_running` (gauges: queue depth and jobs in
+//! progress), `jouleplan_jobs_total{kind,outcome}` (counter; outcome `succeeded`, `failed`,
+//! `canceled`, `interrupted`), `jouleplan_jobs_rejected_total{kind,reason}` (counter: enqueue
+//! refused, reason `queue_full`) and `jouleplan_job_duration_seconds{kind,outcome}` (histogram:
+//! run time from claim to end).
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::HashMap;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use tokio::sync::broadcast;
+use utoipa::ToSchema;
+
+use crate::dataset::{self, Dataset, DatasetError};
+use crate::identify::IdentifyError;
+use crate::identify::model::ModelDocument;
+use crate::identify::pipeline::{self, TrainingRequest};
+use crate::identify::train::TrainingProgress;
+use crate::robot::Robot;
+use crate::store::{
+    DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
+    MAX_LIST, NewDataset, NewJob, NewModel, RobotId, Store, StoreError, StoreResult,
+};
+
+/// The job kind of identifier training.
+pub const TRAIN: &str = "train";
+
+/// The default of [`RunnerConfig::max_queued`].
+pub const DEFAULT_MAX_QUEUED: usize = 16;
+
+/// The default of [`RunnerConfig::persist_interval`].
+pub const DEFAULT_PERSIST_INTERVAL: Duration = Duration::from_millis(500);
+
+/// The error of a job that was running when its process stopped, with `on_restart: fail`.
+pub const INTERRUPTED: &str =
+    "interrupted: the service stopped while the job ran (its settings say on_restart: fail)";
+
+/// How long an idle worker sleeps before looking at the store again (jobs are normally handed
+/// over at once; this only picks up rows another tool inserted).
+const POLL: Duration = Duration::from_secs(1);
+
+/// Buffered events per subscriber; a slower subscriber skips progress events, never the end.
+const EVENT_BUFFER: usize = 256;
+
+/// Settings of a [`JobRunner`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunnerConfig {
+    /// Jobs trained at once, and the threads of the training rayon pool; 0 starts no thread
+    /// (jobs run in [`JobRunner::run_pending`] only).
+    pub workers: usize,
+    /// Queued jobs beyond which [`JobRunner::enqueue_train`] refuses new ones (at least 1).
+    pub max_queued: usize,
+    /// Shortest time between two progress writes of one job to the store.
+    pub persist_interval: Duration,
+}
+
+impl Default for RunnerConfig {
+    fn default() -> Self {
+        Self {
+            workers: 1,
+            max_queued: DEFAULT_MAX_QUEUED,
+            persist_interval: DEFAULT_PERSIST_INTERVAL,
+        }
+    }
+}
+
+/// What trains a model: [`PipelineTrainer`] in the service; tests substitute their own.
+pub trait Trainer: Send + Sync {
+    /// Trains on `dataset` of `robot`; must check `cancel` regularly (see [`pipeline::train`]).
+    fn train(
+        &self,
+        robot: &Robot,
+        dataset: &Dataset,
+        request: &TrainingRequest,
+        observer: &mut dyn FnMut(&TrainingProgress),
+        cancel: &AtomicBool,
+    ) -> Result<ModelDocument, IdentifyError>;
+}
+
+/// [`pipeline::train`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PipelineTrainer;
+
+impl Trainer for PipelineTrainer {
+    fn train(
+        &self,
+        robot: &Robot,
+        dataset: &Dataset,
+        request: &TrainingRequest,
+        observer: &mut dyn FnMut(&TrainingProgress),
+        cancel: &AtomicBool,
+    ) -> Result<ModelDocument, IdentifyError> {
+        pipeline::train(robot, dataset, request, observer, Some(cancel))
+    }
+}
+
+/// What to do with a job found `running` when the service starts (its process stopped).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OnRestart {
+    /// Put it back in the queue (training starts over with the same seed).
+    #[default]
+    Requeue,
+    /// Mark it failed ([`INTERRUPTED`]).
+    Fail,
+}
+
+/// The settings of a [`TRAIN`] job, as stored in the job's row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSettings {
+    /// The dataset to train on (of the job's robot).
+    pub dataset_id: String,
+    /// Method, preset, seed and overrides.
+    #[serde(default)]
+    pub training: TrainingRequest,
+    /// Make the new model the robot's active one.
+    #[serde(default = "yes")]
+    pub activate: bool,
+    #[serde(default)]
+    pub on_restart: OnRestart,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl TrainSettings {
+    /// The settings as stored: the training request without its unset (null) members.
+    pub fn to_json(&self) -> Value {
+        let mut value = serde_json::to_value(self).unwrap_or(Value::Null);
+        if let Some(Value::Object(training)) = value.get_mut("training") {
+            training.retain(|_, v| !v.is_null());
+        }
+        value
+    }
+}
+
+/// Checks that a training request resolves to valid settings for its method, naming the
+/// offending setting.
+pub fn validate_request(request: &TrainingRequest) -> Result<(), IdentifyError> {
+    use crate::identify::model::Method;
+    match request.method() {
+        Method::IwoaRbf | Method::WoaRbf => request.rbf_settings().map(drop),
+        Method::Bp => request.mlp_settings().map(drop),
+        Method::Physical => Ok(()),
+    }
+}
+
+/// A running job's latest progress report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobProgress {
+    /// Optimiser iterations (BP: epochs) completed; 0 after the initial population.
+    pub iteration: usize,
+    /// The iteration budget.
+    pub total: usize,
+    /// Best fitness so far as an RMSE, N*m (`None` while no candidate was finite).
+    pub best_error: Option<f64>,
+    /// Objective evaluations so far.
+    pub evaluations: u64,
+    /// Seconds since training started.
+    pub elapsed_s: f64,
+    /// Estimated seconds to the end of the budget (`None` before the first iteration).
+    pub eta_s: Option<f64>,
+}
+
+impl JobProgress {
+    fn of(p: &TrainingProgress, time_budget_s: Option<f64>) -> Self {
+        let mut eta = (p.iteration > 0).then(|| {
+            let per_iteration = p.elapsed_s / p.iteration as f64;
+            per_iteration * p.total.saturating_sub(p.iteration) as f64
+        });
+        if let (Some(e), Some(budget)) = (eta, time_budget_s.filter(|b| *b > 0.0)) {
+            eta = Some(e.min((budget - p.elapsed_s).max(0.0)));
+        }
+        Self {
+            iteration: p.iteration,
+            total: p.total,
+            best_error: Some(p.best_error).filter(|e| e.is_finite()),
+            evaluations: p.evaluations,
+            elapsed_s: p.elapsed_s,
+            eta_s: eta,
+        }
+    }
+}
+
+/// The `progress` column of a job: the latest report and the best error per iteration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProgressRecord {
+    pub latest: Option<JobProgress>,
+    /// Best error after the initial population and after each iteration.
+    pub history: Vec<Option<f64>>,
+}
+
+/// What a succeeded [`TRAIN`] job produced (its `result` column).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrainResult {
+    /// The stored model's version.
+    pub model_version: i64,
+    /// `iwoa-rbf`, `woa-rbf`, `bp` or `physical`.
+    pub method: String,
+    /// Whether the model was made the robot's active one.
+    pub activated: bool,
+    /// The model's metrics (the paper's Table 2 row: errors on the train, validation and test
+    /// parts of the split, training time).
+    #[schema(value_type = Object)]
+    pub metrics: Value,
+    /// Iterations (or epochs) run.
+    pub iterations: usize,
+    /// Why training stopped (`max_iterations`, `patience`, `time_budget`, `solved`, ...).
+    pub termination: String,
+}
+
+/// A job with its freshest progress: the store's record, with the in-memory progress of a job
+/// running here.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobSnapshot {
+    pub record: JobRecord,
+    pub progress: Option<JobProgress>,
+    pub history: Vec<Option<f64>>,
+}
+
+/// What subscribers of a job receive.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobEvent {
+    /// A worker took the job.
+    Started(JobRecord),
+    /// An iteration ended.
+    Progress(JobProgress),
+    /// The job ended (the last event).
+    Finished(JobRecord),
+}
+
+/// A job's state now and the events that follow (`None` when it has already ended). The event
+/// channel closes after [`JobEvent::Finished`], or without it when the runner shuts down.
+#[derive(Debug)]
+pub struct Subscription {
+    pub snapshot: JobSnapshot,
+    pub events: Option<broadcast::Receiver<JobEvent>>,
+}
+
+/// Where the data of a new job comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DatasetSource {
+    /// Stored together with the job (an upload), or not at all if the job is refused.
+    New(NewDataset),
+    /// A stored dataset of the job's robot.
+    Stored(String),
+}
+
+/// A job that [`JobRunner::enqueue_train`] accepted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Enqueued {
+    /// The dataset stored with it ([`DatasetSource::New`]).
+    pub dataset: Option<DatasetInfo>,
+    pub job: JobRecord,
+}
+
+/// Why a job was not enqueued.
+#[derive(Debug, thiserror::Error)]
+pub enum EnqueueError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// `limit` jobs are queued already.
+    #[error("{limit} jobs are queued, the most this service accepts: retry later")]
+    QueueFull { limit: usize, retry_after: Duration },
+    /// The runner is stopping.
+    #[error("the job runner is shutting down")]
+    ShuttingDown,
+}
+
+/// What [`JobRunner`] did at start with the jobs a previous process left running.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Recovery {
+    pub requeued: usize,
+    pub failed: usize,
+    pub canceled: usize,
+}
+
+/// A job queued or running in this process.
+struct Live {
+    status: JobStatus,
+    cancel: Arc<AtomicBool>,
+    /// A client asked to cancel (as opposed to a shutdown stopping the job).
+    user_cancel: bool,
+    progress: Option<JobProgress>,
+    history: Vec<Option<f64>>,
+    events: broadcast::Sender<JobEvent>,
+}
+
+impl Live {
+    fn new(status: JobStatus) -> Self {
+        Self {
+            status,
+            cancel: Arc::new(AtomicBool::new(false)),
+            user_cancel: false,
+            progress: None,
+            history: Vec::new(),
+            events: broadcast::channel(EVENT_BUFFER).0,
+        }
+    }
+}
+
+#[derive(Default)]
+struct Shared {
+    live: HashMap<String, Live>,
+    /// Jobs being executed.
+    busy: usize,
+}
+
+struct Inner {
+    store: Arc<dyn Store>,
+    config: RunnerConfig,
+    trainer: Arc<dyn Trainer>,
+    shared: Mutex<Shared>,
+    /// Signalled when a job is queued or the runner stops.
+    work: Condvar,
+    /// Signalled when a job ends.
+    idle: Condvar,
+    shutdown: AtomicBool,
+    pool: OnceLock<Result<rayon::ThreadPool, String>>,
+}
+
+/// A claimed job on its way through a worker.
+struct Claimed {
+    record: JobRecord,
+    cancel: Arc<AtomicBool>,
+}
+
+/// How an execution ended.
+enum Outcome {
+    Succeeded(TrainResult),
+    Failed(String),
+    Canceled,
+    /// Stopped by a shutdown.
+    Interrupted(OnRestart),
+}
+
+/// The training-job runner; see the module documentation.
+pub struct JobRunner {
+    inner: Arc<Inner>,
+    threads: Mutex<Vec<JoinHandle<()>>>,
+}
+
+impl std::fmt::Debug for JobRunner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("JobRunner")
+            .field("config", &self.inner.config)
+            .finish_non_exhaustive()
+    }
+}
+
+impl JobRunner {
+    /// Recovers the jobs of a previous process and starts the workers, training with
+    /// [`pipeline::train`].
+    pub fn start(store: Arc<dyn Store>, config: RunnerConfig) -> Self {
+        Self::with_trainer(store, config, Arc::new(PipelineTrainer))
+    }
+
+    /// [`start`](Self::start) with another trainer.
+    pub fn with_trainer(
+        store: Arc<dyn Store>,
+        config: RunnerConfig,
+        trainer: Arc<dyn Trainer>,
+    ) -> Self {
+        describe_metrics();
+        let inner = Arc::new(Inner {
+            store,
+            config: RunnerConfig {
+                max_queued: config.max_queued.max(1),
+                ..config
+            },
+            trainer,
+            shared: Mutex::new(Shared::default()),
+            work: Condvar::new(),
+            idle: Condvar::new(),
+            shutdown: AtomicBool::new(false),
+            pool: OnceLock::new(),
+        });
+        match inner.recover() {
+            Ok(r) if r != Recovery::default() => tracing::warn!(
+                requeued = r.requeued,
+                failed = r.failed,
+                canceled = r.canceled,
+                "recovered training jobs a previous run left running"
+            ),
+            Ok(_) => {}
+            Err(e) => tracing::error!(error = %e, "cannot recover the jobs of a previous run"),
+        }
+        inner.refresh_gauges();
+        let mut threads = Vec::new();
+        for i in 0..inner.config.workers {
+            let worker = inner.clone();
+            match std::thread::Builder::new()
+                .name(format!("jouleplan-job-{i}"))
+                .spawn(move || worker.work_loop())
+            {
+                Ok(handle) => threads.push(handle),
+                Err(e) => tracing::error!(error = %e, "cannot start a job worker"),
+            }
+        }
+        Self {
+            inner,
+            threads: Mutex::new(threads),
+        }
+    }
+
+    pub fn config(&self) -> &RunnerConfig {
+        &self.inner.config
+    }
+
+    /// Queues a training job on `dataset` (storing it first if it is new), unless the queue is
+    /// full; nothing is stored when the job is refused.
+    pub fn enqueue_train(
+        &self,
+        robot_id: &RobotId,
+        dataset: DatasetSource,
+        training: TrainingRequest,
+        activate: bool,
+        on_restart: OnRestart,
+    ) -> Result<Enqueued, EnqueueError> {
+        self.inner
+            .enqueue(robot_id, dataset, training, activate, on_restart)
+    }
+
+    /// A job with its freshest progress.
+    pub fn get(&self, id: &str) -> StoreResult<Option<JobSnapshot>> {
+        let Some(record) = self.inner.store.get_job(id)? else {
+            return Ok(None);
+        };
+        let shared = self.inner.lock();
+        Ok(Some(snapshot(record, shared.live.get(id))))
+    }
+
+    /// Jobs matching `filter`, newest first, with their freshest progress.
+    pub fn list(&self, filter: &ListFilter) -> StoreResult<Vec<JobSnapshot>> {
+        let records = self.inner.store.list_jobs(filter)?;
+        let shared = self.inner.lock();
+        Ok(records
+            .into_iter()
+            .map(|r| {
+                let live = shared.live.get(&r.id);
+                snapshot(r, live)
+            })
+            .collect())
+    }
+
+    /// Cancels a queued job at once, or asks a running one to stop (it ends `canceled` within
+    /// one iteration). `Conflict` if the job has already ended.
+    pub fn cancel(&self, id: &str) -> StoreResult<JobRecord> {
+        self.inner.cancel(id)
+    }
+
+    /// The job's state and, unless it has ended, its events from now on.
+    pub fn subscribe(&self, id: &str) -> StoreResult<Option<Subscription>> {
+        let mut shared = self.inner.lock();
+        let Some(record) = self.inner.store.get_job(id)? else {
+            return Ok(None);
+        };
+        if record.status.is_terminal() {
+            return Ok(Some(Subscription {
+                snapshot: snapshot(record, None),
+                events: None,
+            }));
+        }
+        let live = shared
+            .live
+            .entry(record.id.clone())
+            .or_insert_with(|| Live::new(record.status));
+        let events = Some(live.events.subscribe());
+        let live = shared.live.get(id);
+        Ok(Some(Subscription {
+            snapshot: snapshot(record, live),
+            events,
+        }))
+    }
+
+    /// Deletes a dataset of `robot_id` unless a queued or running job needs it (`Conflict`
+    /// naming the job); false if there is no such dataset.
+    pub fn delete_dataset(&self, robot_id: &RobotId, dataset_id: &str) -> StoreResult<bool> {
+        let _shared = self.inner.lock();
+        let store = &self.inner.store;
+        if !self.inner.owns_dataset(robot_id, dataset_id)? {
+            return Ok(false);
+        }
+        for status in [JobStatus::Running, JobStatus::Queued] {
+            let jobs = store.list_jobs(&ListFilter {
+                robot_id: Some(robot_id.clone()),
+                kind: Some(TRAIN.to_owned()),
+                status: Some(status),
+                limit: None,
+            })?;
+            if let Some(job) = jobs
+                .iter()
+                .find(|j| j.settings.get("dataset_id").and_then(Value::as_str) == Some(dataset_id))
+            {
+                return Err(StoreError::Conflict(format!(
+                    "dataset {dataset_id} is used by job {} ({}): cancel the job first",
+                    job.id,
+                    status.as_str()
+                )));
+            }
+        }
+        store.delete_dataset(dataset_id)
+    }
+
+    /// Runs queued jobs on the calling thread until none is left; returns how many ran. The
+    /// way to drive a runner with `workers = 0`.
+    pub fn run_pending(&self) -> usize {
+        let mut ran = 0;
+        loop {
+            let claimed = {
+                let mut shared = self.inner.lock();
+                if self.inner.shutdown.load(Ordering::SeqCst) {
+                    break;
+                }
+                match self.inner.claim(&mut shared) {
+                    Ok(Some(claimed)) => claimed,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::error!(error = %e, "cannot take a job from the store");
+                        break;
+                    }
+                }
+            };
+            self.inner.refresh_gauges();
+            self.inner.execute(claimed);
+            ran += 1;
+        }
+        ran
+    }
+
+    /// Waits until no job is queued or running (in this runner and in the store), at most
+    /// `timeout`; true if idle. With `workers = 0` nothing runs by itself: see
+    /// [`run_pending`](Self::run_pending).
+    pub fn wait_idle(&self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        let mut shared = self.inner.lock();
+        loop {
+            if shared.busy == 0 && shared.live.is_empty() {
+                drop(shared);
+                match self.inner.queued_count() {
+                    Ok(0) => return true,
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!(error = %e, "cannot count the queued jobs"),
+                }
+                shared = self.inner.lock();
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            let wait = (deadline - now).min(Duration::from_millis(50));
+            shared = self
+                .inner
+                .idle
+                .wait_timeout(shared, wait)
+                .map(|(guard, _)| guard)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+    }
+
+    /// Stops taking jobs, stops the running ones (within one iteration; they go back to the
+    /// queue, or fail if their settings say `on_restart: fail`) and waits up to `timeout` for
+    /// the workers to end; true if they did.
+    pub fn shutdown(&self, timeout: Duration) -> bool {
+        self.inner.begin_shutdown();
+        let deadline = Instant::now() + timeout;
+        let handles = std::mem::take(&mut *self.threads.lock().unwrap_or_else(|e| e.into_inner()));
+        let mut all = true;
+        for handle in handles {
+            while !handle.is_finished() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if handle.is_finished() {
+                let _ = handle.join();
+            } else {
+                all = false;
+            }
+        }
+        all
+    }
+}
+
+impl Drop for JobRunner {
+    fn drop(&mut self) {
+        // Do not wait here: a drop should not block; `shutdown` waits.
+        self.inner.begin_shutdown();
+    }
+}
+
+impl JobSnapshot {
+    /// A job as the store has it.
+    pub fn from_record(record: JobRecord) -> Self {
+        snapshot(record, None)
+    }
+}
+
+/// The record with the freshest progress: this process's if the job runs here, else the
+/// store's.
+fn snapshot(record: JobRecord, live: Option<&Live>) -> JobSnapshot {
+    if let Some(live) = live.filter(|l| l.progress.is_some()) {
+        return JobSnapshot {
+            progress: live.progress.clone(),
+            history: live.history.clone(),
+            record,
+        };
+    }
+    let stored: ProgressRecord = record
+        .progress
+        .as_ref()
+        .and_then(|v| serde_json::from_value(v.clone()).ok())
+        .unwrap_or_default();
+    JobSnapshot {
+        progress: stored.latest,
+        history: stored.history,
+        record,
+    }
+}
+
+/// Parses a stored dataset's content (with the robot's joint count, if given).
+pub fn parse_stored(record: &DatasetRecord, joints: Option<usize>) -> Result<Dataset, String> {
+    let text = std::str::from_utf8(&record.content)
+        .map_err(|e| format!("the stored content is not UTF-8 text: {e}"))?;
+    let parsed = match record.info.format {
+        DatasetFormat::Csv => dataset::parse_csv(text, joints),
+        DatasetFormat::Json => dataset::parse_json(text, joints),
+        DatasetFormat::CsvGzip | DatasetFormat::JsonGzip => {
+            return Err("compressed datasets are not supported by this build".to_owned());
+        }
+    };
+    parsed.map_err(|e: DatasetError| e.to_string())
+}
+
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".to_owned())
+}
+
+impl Inner {
+    fn lock(&self) -> MutexGuard<'_, Shared> {
+        // The state stays consistent across a panic (every update is a single assignment).
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Whether `dataset_id` is a stored dataset of `robot_id`.
+    fn owns_dataset(&self, robot_id: &RobotId, dataset_id: &str) -> StoreResult<bool> {
+        Ok(self
+            .store
+            .get_dataset(dataset_id)?
+            .is_some_and(|d| &d.info.robot_id == robot_id))
+    }
+
+    fn queued_filter(limit: Option<u32>) -> ListFilter {
+        ListFilter {
+            kind: Some(TRAIN.to_owned()),
+            status: Some(JobStatus::Queued),
+            limit,
+            ..ListFilter::default()
+        }
+    }
+
+    fn queued_count(&self) -> StoreResult<usize> {
+        Ok(self.store.list_jobs(&Self::queued_filter(None))?.len())
+    }
+
+    fn refresh_gauges(&self) {
+        match self.queued_count() {
+            Ok(n) => metrics::gauge!("jouleplan_jobs_queued").set(n as f64),
+            Err(e) => tracing::warn!(error = %e, "cannot count the queued jobs"),
+        }
+        let busy = self.lock().busy;
+        metrics::gauge!("jouleplan_jobs_running").set(busy as f64);
+    }
+
+    fn recover(&self) -> StoreResult<Recovery> {
+        let mut recovery = Recovery::default();
+        let running = self.store.list_jobs(&ListFilter {
+            kind: Some(TRAIN.to_owned()),
+            status: Some(JobStatus::Running),
+            limit: Some(MAX_LIST),
+            ..ListFilter::default()
+        })?;
+        for job in running {
+            let on_restart = serde_json::from_value::<TrainSettings>(job.settings.clone())
+                .map(|s| s.on_restart)
+                .unwrap_or_default();
+            if job.cancel_requested {
+                self.store.finish_job(&job.id, &JobOutcome::Canceled)?;
+                recovery.canceled += 1;
+            } else if on_restart == OnRestart::Fail {
+                self.store
+                    .finish_job(&job.id, &JobOutcome::Failed(INTERRUPTED.to_owned()))?;
+                recovery.failed += 1;
+            } else {
+                self.store.requeue_job(&job.id)?;
+                recovery.requeued += 1;
+            }
+        }
+        Ok(recovery)
+    }
+
+    fn begin_shutdown(&self) {
+        self.shutdown.store(true, Ordering::SeqCst);
+        let shared = self.lock();
+        for live in shared.live.values() {
+            if live.status == JobStatus::Running {
+                live.cancel.store(true, Ordering::SeqCst);
+            }
+        }
+        drop(shared);
+        self.work.notify_all();
+        self.idle.notify_all();
+    }
+
+    fn work_loop(&self) {
+        let mut shared = self.lock();
+        loop {
+            if self.shutdown.load(Ordering::SeqCst) {
+                break;
+            }
+            match self.claim(&mut shared) {
+                Ok(Some(claimed)) => {
+                    drop(shared);
+                    self.refresh_gauges();
+                    self.execute(claimed);
+                    shared = self.lock();
+                    continue;
+                }
+                Ok(None) => {}
+                Err(e) => tracing::error!(error = %e, "cannot take a job from the store"),
+            }
+            shared = self
+                .work
+                .wait_timeout(shared, POLL)
+                .map(|(guard, _)| guard)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+    }
+
+    /// Takes the oldest queued job; call with the lock held.
+    fn claim(&self, shared: &mut Shared) -> StoreResult<Option<Claimed>> {
+        let Some(record) = self.store.claim_next_job(&[TRAIN])? else {
+            return Ok(None);
+        };
+        let live = shared
+            .live
+            .entry(record.id.clone())
+            .or_insert_with(|| Live::new(JobStatus::Running));
+        live.status = JobStatus::Running;
+        if record.cancel_requested {
+            live.user_cancel = true;
+            live.cancel.store(true, Ordering::SeqCst);
+        }
+        let _ = live.events.send(JobEvent::Started(record.clone()));
+        let cancel = live.cancel.clone();
+        shared.busy += 1;
+        Ok(Some(Claimed { record, cancel }))
+    }
+
+    fn execute(&self, claimed: Claimed) {
+        let started = Instant::now();
+        let span = tracing::info_span!("job", id = %claimed.record.id, kind = TRAIN);
+        let _entered = span.enter();
+        tracing::info!(robot = %claimed.record.robot_id, "job started");
+        let outcome = match catch_unwind(AssertUnwindSafe(|| self.run_train(&claimed))) {
+            Ok(outcome) => outcome,
+            Err(panic) => {
+                let message = panic_message(panic.as_ref());
+                tracing::error!(panic = %message, "the training panicked");
+                Outcome::Failed(format!("the training panicked: {message}"))
+            }
+        };
+        self.finish(&claimed, outcome, started.elapsed());
+    }
+
+    fn run_train(&self, claimed: &Claimed) -> Outcome {
+        let record = &claimed.record;
+        let settings: TrainSettings = match serde_json::from_value(record.settings.clone()) {
+            Ok(s) => s,
+            Err(e) => return Outcome::Failed(format!("the job's settings cannot be read: {e}")),
+        };
+        let robot = match self.store.get_robot(&record.robot_id) {
+            Ok(Some(r)) => r,
+            Ok(None) => {
+                return Outcome::Failed(format!("robot {} no longer exists", record.robot_id));
+            }
+            Err(e) => return Outcome::Failed(format!("the store failed: {e}")),
+        };
+        let robot = match Robot::from_spec(robot.spec) {
+            Ok(r) => r,
+            Err(e) => return Outcome::Failed(format!("the robot's description is invalid: {e}")),
+        };
+        let stored = match self.store.get_dataset(&settings.dataset_id) {
+            Ok(Some(d)) if d.info.robot_id == record.robot_id => d,
+            Ok(_) => {
+                return Outcome::Failed(format!(
+                    "dataset {} of robot {} no longer exists",
+                    settings.dataset_id, record.robot_id
+                ));
+            }
+            Err(e) => return Outcome::Failed(format!("the store failed: {e}")),
+        };
+        let dataset = match parse_stored(&stored, Some(robot.dof())) {
+            Ok(d) => d,
+            Err(e) => {
+                return Outcome::Failed(format!(
+                    "dataset {} cannot be used: {e}",
+                    settings.dataset_id
+                ));
+            }
+        };
+        drop(stored);
+        let pool = match self.pool() {
+            Ok(pool) => pool,
+            Err(e) => return Outcome::Failed(e.clone()),
+        };
+        let budget = settings.training.time_budget_s;
+        let mut last_persist = None;
+        let mut observer =
+            |p: &TrainingProgress| self.observe(&record.id, p, budget, &mut last_persist);
+        let trained = pool.install(|| {
+            self.trainer.train(
+                &robot,
+                &dataset,
+                &settings.training,
+                &mut observer,
+                &claimed.cancel,
+            )
+        });
+        let user_cancel = self
+            .lock()
+            .live
+            .get(&record.id)
+            .is_some_and(|l| l.user_cancel);
+        match trained {
+            Ok(_) if user_cancel => Outcome::Canceled,
+            Ok(document) => {
+                match self.store_model(&record.robot_id, &document, settings.activate) {
+                    Ok(result) => Outcome::Succeeded(result),
+                    Err(e) => {
+                        Outcome::Failed(format!("the trained model could not be stored: {e}"))
+                    }
+                }
+            }
+            Err(IdentifyError::Cancelled) if user_cancel => Outcome::Canceled,
+            Err(IdentifyError::Cancelled) => Outcome::Interrupted(settings.on_restart),
+            Err(e) => Outcome::Failed(format!("training failed: {e}")),
+        }
+    }
+
+    fn pool(&self) -> &Result<rayon::ThreadPool, String> {
+        self.pool.get_or_init(|| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(self.config.workers.max(1))
+                .thread_name(|i| format!("jouleplan-train-{i}"))
+                .build()
+                .map_err(|e| format!("cannot start the training threads: {e}"))
+        })
+    }
+
+    fn observe(
+        &self,
+        id: &str,
+        p: &TrainingProgress,
+        time_budget_s: Option<f64>,
+        last_persist: &mut Option<Instant>,
+    ) {
+        let progress = JobProgress::of(p, time_budget_s);
+        let due = last_persist.is_none_or(|t| t.elapsed() >= self.config.persist_interval);
+        let record = {
+            let mut shared = self.lock();
+            let Some(live) = shared.live.get_mut(id) else {
+                return;
+            };
+            live.history.push(progress.best_error);
+            live.progress = Some(progress.clone());
+            let _ = live.events.send(JobEvent::Progress(progress.clone()));
+            due.then(|| ProgressRecord {
+                latest: Some(progress),
+                history: live.history.clone(),
+            })
+        };
+        if let Some(record) = record {
+            *last_persist = Some(Instant::now());
+            self.persist_progress(id, &record);
+        }
+    }
+
+    fn persist_progress(&self, id: &str, record: &ProgressRecord) {
+        let value = serde_json::to_value(record).unwrap_or(Value::Null);
+        if let Err(e) = self.store.update_job_progress(id, &value) {
+            tracing::warn!(job = id, error = %e, "cannot record the job's progress");
+        }
+    }
+
+    /// Inserts the trained model as the robot's next version.
+    fn store_model(
+        &self,
+        robot_id: &RobotId,
+        document: &ModelDocument,
+        activate: bool,
+    ) -> Result<TrainResult, String> {
+        let text = serde_json::to_string(document).map_err(|e| e.to_string())?;
+        let metrics = serde_json::to_value(&document.metrics).map_err(|e| e.to_string())?;
+        let stored = self
+            .store
+            .insert_model(&NewModel {
+                robot_id: robot_id.clone(),
+                method: document.method.name().to_owned(),
+                // `parse` gives whichever type the store keeps the document as (a JSON value,
+                // or the text itself), so this line does not change with that choice.
+                document: text.parse().map_err(|e| format!("{e}"))?,
+                metrics: metrics.clone(),
+                activate,
+            })
+            .map_err(|e| e.to_string())?;
+        Ok(TrainResult {
+            model_version: stored.version,
+            method: document.method.name().to_owned(),
+            activated: activate,
+            metrics,
+            iterations: document.training.iterations,
+            termination: document.training.termination.clone(),
+        })
+    }
+
+    fn finish(&self, claimed: &Claimed, outcome: Outcome, elapsed: Duration) {
+        let id = &claimed.record.id;
+        let mut shared = self.lock();
+        let live = shared.live.remove(id);
+        shared.busy = shared.busy.saturating_sub(1);
+        if let Some(live) = live.as_ref().filter(|l| l.progress.is_some()) {
+            self.persist_progress(
+                id,
+                &ProgressRecord {
+                    latest: live.progress.clone(),
+                    history: live.history.clone(),
+                },
+            );
+        }
+        let (label, ended) = match outcome {
+            Outcome::Succeeded(result) => {
+                let value = serde_json::to_value(&result).unwrap_or(Value::Null);
+                (
+                    "succeeded",
+                    self.store.finish_job(id, &JobOutcome::Succeeded(value)),
+                )
+            }
+            Outcome::Failed(reason) => {
+                tracing::warn!(%reason, "job failed");
+                (
+                    "failed",
+                    self.store.finish_job(id, &JobOutcome::Failed(reason)),
+                )
+            }
+            Outcome::Canceled => ("canceled", self.store.finish_job(id, &JobOutcome::Canceled)),
+            Outcome::Interrupted(OnRestart::Requeue) => ("interrupted", self.store.requeue_job(id)),
+            Outcome::Interrupted(OnRestart::Fail) => (
+                "interrupted",
+                self.store
+                    .finish_job(id, &JobOutcome::Failed(INTERRUPTED.to_owned())),
+            ),
+        };
+        match ended {
+            Ok(record) => {
+                tracing::info!(
+                    status = record.status.as_str(),
+                    elapsed_s = elapsed.as_secs_f64(),
+                    "job ended"
+                );
+                if let Some(live) = &live
+                    && record.status.is_terminal()
+                {
+                    let _ = live.events.send(JobEvent::Finished(record));
+                }
+            }
+            // The robot (and with it the job) was deleted meanwhile.
+            Err(e) => tracing::warn!(error = %e, "cannot record the end of the job"),
+        }
+        drop(shared);
+        // Dropping the sender closes the subscribers' streams after the last event.
+        drop(live);
+        metrics::counter!("jouleplan_jobs_total", "kind" => TRAIN, "outcome" => label).increment(1);
+        metrics::histogram!("jouleplan_job_duration_seconds", "kind" => TRAIN, "outcome" => label)
+            .record(elapsed.as_secs_f64());
+        self.refresh_gauges();
+        self.idle.notify_all();
+    }
+
+    fn enqueue(
+        &self,
+        robot_id: &RobotId,
+        source: DatasetSource,
+        training: TrainingRequest,
+        activate: bool,
+        on_restart: OnRestart,
+    ) -> Result<Enqueued, EnqueueError> {
+        let mut shared = self.lock();
+        if self.shutdown.load(Ordering::SeqCst) {
+            return Err(EnqueueError::ShuttingDown);
+        }
+        let limit = self.config.max_queued;
+        let queued = self
+            .store
+            .list_jobs(&Self::queued_filter(u32::try_from(limit).ok()))?
+            .len();
+        if queued >= limit {
+            metrics::counter!("jouleplan_jobs_rejected_total", "kind" => TRAIN, "reason" => "queue_full")
+                .increment(1);
+            return Err(EnqueueError::QueueFull {
+                limit,
+                retry_after: retry_after(&shared),
+            });
+        }
+        let (dataset_id, dataset) = match source {
+            DatasetSource::Stored(id) => {
+                if !self.owns_dataset(robot_id, &id)? {
+                    return Err(StoreError::not_found("dataset", id).into());
+                }
+                (id, None)
+            }
+            DatasetSource::New(new) => {
+                let info = self.store.insert_dataset(&new)?;
+                (info.id.clone(), Some(info))
+            }
+        };
+        let settings = TrainSettings {
+            dataset_id,
+            training,
+            activate,
+            on_restart,
+        };
+        let inserted = self.store.insert_job(&NewJob {
+            robot_id: robot_id.clone(),
+            kind: TRAIN.to_owned(),
+            settings: settings.to_json(),
+        });
+        let job = match inserted {
+            Ok(job) => job,
+            Err(e) => {
+                // Nothing is stored for a refused job.
+                if let Some(info) = &dataset
+                    && let Err(undo) = self.store.delete_dataset(&info.id)
+                {
+                    tracing::error!(dataset = %info.id, error = %undo, "cannot remove the dataset of a failed enqueue");
+                }
+                return Err(e.into());
+            }
+        };
+        shared
+            .live
+            .insert(job.id.clone(), Live::new(JobStatus::Queued));
+        drop(shared);
+        self.work.notify_one();
+        self.refresh_gauges();
+        Ok(Enqueued { dataset, job })
+    }
+
+    fn cancel(&self, id: &str) -> StoreResult<JobRecord> {
+        let mut shared = self.lock();
+        let before = self
+            .store
+            .get_job(id)?
+            .ok_or_else(|| StoreError::not_found("job", id))?;
+        if before.status.is_terminal() {
+            return Err(StoreError::Conflict(format!(
+                "job {id} has already ended ({})",
+                before.status.as_str()
+            )));
+        }
+        let after = self.store.request_job_cancel(id)?;
+        match after.status {
+            JobStatus::Canceled => {
+                if let Some(live) = shared.live.remove(id) {
+                    let _ = live.events.send(JobEvent::Finished(after.clone()));
+                }
+                drop(shared);
+                metrics::counter!("jouleplan_jobs_total", "kind" => TRAIN, "outcome" => "canceled")
+                    .increment(1);
+                self.refresh_gauges();
+                self.idle.notify_all();
+            }
+            JobStatus::Running => {
+                if let Some(live) = shared.live.get_mut(id) {
+                    live.user_cancel = true;
+                    live.cancel.store(true, Ordering::SeqCst);
+                }
+            }
+            _ => {
+                return Err(StoreError::Conflict(format!(
+                    "job {id} has already ended ({})",
+                    after.status.as_str()
+                )));
+            }
+        }
+        Ok(after)
+    }
+}
+
+/// When a queue slot is likely to free up: the soonest ETA of a running job, 1 s to 10 min;
+/// 10 s when no running job has an estimate yet.
+fn retry_after(shared: &Shared) -> Duration {
+    let soonest = shared
+        .live
+        .values()
+        .filter(|l| l.status == JobStatus::Running)
+        .filter_map(|l| l.progress.as_ref()?.eta_s)
+        .fold(f64::INFINITY, f64::min);
+    if soonest.is_finite() {
+        Duration::from_secs(soonest.ceil().clamp(1.0, 600.0) as u64)
+    } else {
+        Duration::from_secs(10)
+    }
+}
+
+/// Describes the metrics to the process's recorder (idempotent; a no-op without a recorder).
+fn describe_metrics() {
+    metrics::describe_gauge!(
+        "jouleplan_jobs_queued",
+        "Training jobs waiting in the queue"
+    );
+    metrics::describe_gauge!("jouleplan_jobs_running", "Training jobs being executed");
+    metrics::describe_counter!("jouleplan_jobs_total", "Ended jobs by kind and outcome");
+    metrics::describe_counter!(
+        "jouleplan_jobs_rejected_total",
+        "Jobs refused at submission by kind and reason"
+    );
+    metrics::describe_histogram!(
+        "jouleplan_job_duration_seconds",
+        metrics::Unit::Seconds,
+        "Job run time (claim to end) by kind and outcome"
+    );
+}

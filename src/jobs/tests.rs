@@ -1,0 +1,422 @@
+//! Unit tests of the job runner with scripted trainers: panics, cancellation, throttled progress
+//! writes, the bounded queue, restart recovery, shutdown and event subscriptions.
+
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use super::*;
+use crate::identify::model::Method;
+use crate::service::{REFERENCE_ROBOT_ID, seed_defaults};
+use crate::store::SqliteStore;
+
+const FIXTURE: &str = include_str!("../../fixtures/datasets/food-robot-6dof-200.csv");
+
+const LONG: Duration = Duration::from_secs(30);
+
+fn store() -> Arc<dyn Store> {
+    let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
+    seed_defaults(store.as_ref()).unwrap();
+    store
+}
+
+fn robot() -> RobotId {
+    RobotId::parse(REFERENCE_ROBOT_ID).unwrap()
+}
+
+fn upload() -> DatasetSource {
+    DatasetSource::New(NewDataset {
+        robot_id: robot(),
+        summary: serde_json::json!({}),
+        format: DatasetFormat::Csv,
+        content: FIXTURE.as_bytes().to_vec(),
+    })
+}
+
+fn request(seed: u64) -> TrainingRequest {
+    TrainingRequest {
+        method: Some(Method::Physical),
+        seed,
+        ..TrainingRequest::default()
+    }
+}
+
+fn config(workers: usize) -> RunnerConfig {
+    RunnerConfig {
+        workers,
+        ..RunnerConfig::default()
+    }
+}
+
+fn enqueue(runner: &JobRunner, seed: u64, on_restart: OnRestart) -> JobRecord {
+    runner
+        .enqueue_train(&robot(), upload(), request(seed), true, on_restart)
+        .unwrap()
+        .job
+}
+
+fn status(runner: &JobRunner, id: &str) -> JobStatus {
+    runner.get(id).unwrap().unwrap().record.status
+}
+
+fn wait_for(runner: &JobRunner, id: &str, wanted: JobStatus) {
+    let deadline = Instant::now() + LONG;
+    while status(runner, id) != wanted {
+        assert!(
+            Instant::now() < deadline,
+            "job {id} never became {wanted:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn progress(iteration: usize) -> TrainingProgress {
+    TrainingProgress {
+        iteration,
+        total: 100,
+        best_error: 10.0 / (iteration + 1) as f64,
+        evaluations: iteration as u64 * 4,
+        elapsed_s: iteration as f64 * 0.01,
+    }
+}
+
+/// Trains the physical model; panics when the seed is 1; with `until_cancel`, first reports
+/// progress every few milliseconds until cancelled.
+struct Scripted {
+    until_cancel: bool,
+}
+
+impl Trainer for Scripted {
+    fn train(
+        &self,
+        robot: &Robot,
+        dataset: &Dataset,
+        request: &TrainingRequest,
+        observer: &mut dyn FnMut(&TrainingProgress),
+        cancel: &AtomicBool,
+    ) -> Result<ModelDocument, IdentifyError> {
+        if request.seed == 1 {
+            panic!("scripted failure");
+        }
+        if self.until_cancel {
+            let mut i = 0;
+            while !cancel.load(Ordering::Relaxed) {
+                observer(&progress(i));
+                i += 1;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            return Err(IdentifyError::Cancelled);
+        }
+        PipelineTrainer.train(robot, dataset, request, observer, cancel)
+    }
+}
+
+#[test]
+fn a_panic_fails_the_job_and_the_worker_carries_on() {
+    let store = store();
+    let runner = JobRunner::with_trainer(
+        store.clone(),
+        config(1),
+        Arc::new(Scripted {
+            until_cancel: false,
+        }),
+    );
+    let bad = enqueue(&runner, 1, OnRestart::Requeue);
+    let good = enqueue(&runner, 2, OnRestart::Requeue);
+    assert!(runner.wait_idle(LONG));
+    let bad = runner.get(&bad.id).unwrap().unwrap().record;
+    assert_eq!(bad.status, JobStatus::Failed);
+    let error = bad.error.unwrap();
+    assert!(
+        error.contains("panicked") && error.contains("scripted failure"),
+        "{error}"
+    );
+    let good = runner.get(&good.id).unwrap().unwrap().record;
+    assert_eq!(good.status, JobStatus::Succeeded, "{:?}", good.error);
+    let result: TrainResult = serde_json::from_value(good.result.unwrap()).unwrap();
+    assert_eq!(result.method, "physical");
+    let active = store.active_model(&robot()).unwrap().unwrap();
+    assert_eq!(active.version, result.model_version);
+}
+
+#[test]
+fn a_cancelled_running_job_ends_canceled() {
+    let runner = JobRunner::with_trainer(
+        store(),
+        config(1),
+        Arc::new(Scripted { until_cancel: true }),
+    );
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    wait_for(&runner, &job.id, JobStatus::Running);
+    let asked = runner.cancel(&job.id).unwrap();
+    assert_eq!(asked.status, JobStatus::Running);
+    assert!(asked.cancel_requested);
+    wait_for(&runner, &job.id, JobStatus::Canceled);
+    assert!(matches!(
+        runner.cancel(&job.id),
+        Err(StoreError::Conflict(_))
+    ));
+}
+
+#[test]
+fn a_queued_job_is_canceled_at_once() {
+    let runner = JobRunner::start(store(), config(0));
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    let canceled = runner.cancel(&job.id).unwrap();
+    assert_eq!(canceled.status, JobStatus::Canceled);
+    assert_eq!(runner.run_pending(), 0);
+    assert!(runner.wait_idle(Duration::from_secs(1)));
+}
+
+/// Reports progress in two bursts and lets the test look at the store in between.
+struct Stepped {
+    at: Mutex<mpsc::Sender<usize>>,
+    go: Mutex<mpsc::Receiver<()>>,
+    pause: Duration,
+}
+
+impl Trainer for Stepped {
+    fn train(
+        &self,
+        robot: &Robot,
+        dataset: &Dataset,
+        request: &TrainingRequest,
+        observer: &mut dyn FnMut(&TrainingProgress),
+        cancel: &AtomicBool,
+    ) -> Result<ModelDocument, IdentifyError> {
+        let step = |n: usize| {
+            self.at.lock().unwrap().send(n).unwrap();
+            self.go.lock().unwrap().recv().unwrap();
+        };
+        for i in 0..=5 {
+            observer(&progress(i));
+        }
+        step(5);
+        std::thread::sleep(self.pause);
+        observer(&progress(6));
+        step(6);
+        PipelineTrainer.train(robot, dataset, request, observer, cancel)
+    }
+}
+
+#[test]
+fn progress_reaches_the_store_at_most_every_interval() {
+    let store = store();
+    let (at_tx, at) = mpsc::channel();
+    let (go, go_rx) = mpsc::channel();
+    let interval = Duration::from_millis(200);
+    let trainer = Stepped {
+        at: Mutex::new(at_tx),
+        go: Mutex::new(go_rx),
+        pause: interval + Duration::from_millis(50),
+    };
+    let runner = JobRunner::with_trainer(
+        store.clone(),
+        RunnerConfig {
+            workers: 1,
+            persist_interval: interval,
+            ..RunnerConfig::default()
+        },
+        Arc::new(trainer),
+    );
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    let stored = |id: &str| -> ProgressRecord {
+        serde_json::from_value(store.get_job(id).unwrap().unwrap().progress.unwrap()).unwrap()
+    };
+    assert_eq!(at.recv().unwrap(), 5);
+    // The first report was written at once, the next five only kept in memory.
+    assert_eq!(stored(&job.id).latest.unwrap().iteration, 0);
+    let live = runner.get(&job.id).unwrap().unwrap();
+    assert_eq!(live.progress.unwrap().iteration, 5);
+    assert_eq!(live.history.len(), 6);
+    go.send(()).unwrap();
+    assert_eq!(at.recv().unwrap(), 6);
+    assert_eq!(stored(&job.id).latest.unwrap().iteration, 6);
+    go.send(()).unwrap();
+    assert!(runner.wait_idle(LONG));
+    let done = runner.get(&job.id).unwrap().unwrap();
+    assert_eq!(done.record.status, JobStatus::Succeeded);
+    assert_eq!(done.history.len(), 7);
+    assert_eq!(done.history[0], Some(10.0));
+}
+
+#[test]
+fn a_full_queue_refuses_jobs_and_stores_nothing() {
+    let store = store();
+    let runner = JobRunner::start(
+        store.clone(),
+        RunnerConfig {
+            workers: 0,
+            max_queued: 2,
+            ..RunnerConfig::default()
+        },
+    );
+    enqueue(&runner, 2, OnRestart::Requeue);
+    enqueue(&runner, 3, OnRestart::Requeue);
+    let datasets = store.list_datasets(&ListFilter::default()).unwrap().len();
+    let refused = runner.enqueue_train(&robot(), upload(), request(4), true, OnRestart::Requeue);
+    assert!(
+        matches!(refused, Err(EnqueueError::QueueFull { limit: 2, retry_after }) if retry_after >= Duration::from_secs(1)),
+        "{refused:?}"
+    );
+    assert_eq!(
+        store.list_datasets(&ListFilter::default()).unwrap().len(),
+        datasets
+    );
+    assert_eq!(runner.run_pending(), 2);
+    // Room again.
+    enqueue(&runner, 4, OnRestart::Requeue);
+}
+
+#[test]
+fn a_restart_requeues_fails_or_cancels_the_jobs_left_running() {
+    let store = store();
+    let (requeue, fail, cancel, queued) = {
+        let runner = JobRunner::start(store.clone(), config(0));
+        let jobs = [
+            enqueue(&runner, 2, OnRestart::Requeue),
+            enqueue(&runner, 3, OnRestart::Fail),
+            enqueue(&runner, 4, OnRestart::Requeue),
+            enqueue(&runner, 5, OnRestart::Requeue),
+        ];
+        // As if a worker had taken the first three when the process died.
+        for _ in 0..3 {
+            store.claim_next_job(&[TRAIN]).unwrap().unwrap();
+        }
+        store.request_job_cancel(&jobs[2].id).unwrap();
+        let [a, b, c, d] = jobs;
+        (a, b, c, d)
+    };
+    let runner = JobRunner::start(store.clone(), config(0));
+    assert_eq!(status(&runner, &requeue.id), JobStatus::Queued);
+    let failed = runner.get(&fail.id).unwrap().unwrap().record;
+    assert_eq!(failed.status, JobStatus::Failed);
+    assert_eq!(failed.error.as_deref(), Some(INTERRUPTED));
+    assert_eq!(status(&runner, &cancel.id), JobStatus::Canceled);
+    assert_eq!(runner.run_pending(), 2);
+    // The requeued job kept its place ahead of the one queued after it.
+    let first = runner.get(&requeue.id).unwrap().unwrap().record;
+    let second = runner.get(&queued.id).unwrap().unwrap().record;
+    assert_eq!(first.status, JobStatus::Succeeded);
+    assert_eq!(second.status, JobStatus::Succeeded);
+    assert!(first.started_at <= second.started_at);
+    let versions: Vec<i64> = store
+        .list_models(&robot())
+        .unwrap()
+        .iter()
+        .map(|m| m.version)
+        .collect();
+    assert_eq!(versions.len(), 2);
+}
+
+#[test]
+fn shutdown_puts_the_running_job_back_in_the_queue() {
+    let store = store();
+    let runner = JobRunner::with_trainer(
+        store.clone(),
+        config(1),
+        Arc::new(Scripted { until_cancel: true }),
+    );
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    wait_for(&runner, &job.id, JobStatus::Running);
+    assert!(runner.shutdown(LONG));
+    let record = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(record.status, JobStatus::Queued);
+    assert!(!record.cancel_requested);
+    assert!(matches!(
+        runner.enqueue_train(&robot(), upload(), request(3), true, OnRestart::Requeue),
+        Err(EnqueueError::ShuttingDown)
+    ));
+}
+
+#[test]
+fn subscribers_see_the_start_every_iteration_and_the_end() {
+    let runner = JobRunner::start(store(), config(0));
+    let job = runner
+        .enqueue_train(
+            &robot(),
+            upload(),
+            TrainingRequest {
+                method: Some(Method::IwoaRbf),
+                population: Some(4),
+                iterations: Some(2),
+                neurons: Some([2, 2, 4]),
+                ..TrainingRequest::default()
+            },
+            false,
+            OnRestart::Requeue,
+        )
+        .unwrap()
+        .job;
+    let subscription = runner.subscribe(&job.id).unwrap().unwrap();
+    assert_eq!(subscription.snapshot.record.status, JobStatus::Queued);
+    let mut events = subscription.events.unwrap();
+    assert_eq!(runner.run_pending(), 1);
+    let mut seen = Vec::new();
+    while let Ok(event) = events.blocking_recv() {
+        seen.push(event);
+    }
+    assert!(
+        matches!(seen.first(), Some(JobEvent::Started(_))),
+        "{seen:?}"
+    );
+    let iterations: Vec<usize> = seen
+        .iter()
+        .filter_map(|e| match e {
+            JobEvent::Progress(p) => Some(p.iteration),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(iterations, [0, 1, 2]);
+    let Some(JobEvent::Finished(end)) = seen.last() else {
+        panic!("no end event: {seen:?}");
+    };
+    assert_eq!(end.status, JobStatus::Succeeded, "{:?}", end.error);
+    let result: TrainResult = serde_json::from_value(end.result.clone().unwrap()).unwrap();
+    assert!(!result.activated);
+    // A subscription to an ended job is its state alone.
+    let after = runner.subscribe(&job.id).unwrap().unwrap();
+    assert!(after.events.is_none());
+    assert_eq!(after.snapshot.history.len(), 3);
+}
+
+#[test]
+fn a_dataset_in_use_cannot_be_deleted() {
+    let store = store();
+    let runner = JobRunner::start(store.clone(), config(0));
+    let enqueued = runner
+        .enqueue_train(&robot(), upload(), request(2), true, OnRestart::Requeue)
+        .unwrap();
+    let dataset = enqueued.dataset.unwrap();
+    assert!(matches!(
+        runner.delete_dataset(&robot(), &dataset.id),
+        Err(StoreError::Conflict(_))
+    ));
+    runner.run_pending();
+    assert!(runner.delete_dataset(&robot(), &dataset.id).unwrap());
+    assert!(!runner.delete_dataset(&robot(), &dataset.id).unwrap());
+}
+
+#[test]
+fn a_failure_names_its_reason() {
+    let store = store();
+    let runner = JobRunner::start(store.clone(), config(0));
+    let job = runner
+        .enqueue_train(
+            &robot(),
+            upload(),
+            TrainingRequest {
+                method: Some(Method::IwoaRbf),
+                population: Some(0),
+                ..TrainingRequest::default()
+            },
+            true,
+            OnRestart::Requeue,
+        )
+        .unwrap()
+        .job;
+    runner.run_pending();
+    let record = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(record.status, JobStatus::Failed);
+    let error = record.error.unwrap();
+    assert!(error.contains("population"), "{error}");
+}
