@@ -38,9 +38,9 @@ use crate::dataset::{self, Dataset, DatasetError, Location};
 use crate::identify::IdentifyError;
 use crate::identify::model::Method;
 use crate::identify::pipeline::{Preset, TrainingRequest};
-use crate::jobs::{self, DatasetSource, JobSnapshot, OnRestart};
+use crate::jobs::{self, DatasetSource, EnqueueError, JobSnapshot, OnRestart};
 use crate::store::time::rfc3339;
-use crate::store::{DatasetFormat, DatasetInfo, ListFilter, NewDataset, RobotId};
+use crate::store::{DatasetFormat, DatasetInfo, ListFilter, NewDataset, RobotId, StoreError};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -846,11 +846,9 @@ pub async fn train_dataset(
     .await
     .map_err(|e| ApiError::Internal(format!("enqueue did not finish: {e}")))?
     .map_err(|e| match e {
-        jobs::EnqueueError::Store(crate::store::StoreError::NotFound { what, .. })
-            if what == "dataset" =>
-        {
-            Rejection::from(dataset_not_found(&dataset_id))
-        }
+        EnqueueError::Store(StoreError::NotFound {
+            what: "dataset", ..
+        }) => Rejection::from(dataset_not_found(&dataset_id)),
         other => Rejection::from(other),
     })?;
     let job_id = enqueued.job.id.clone();

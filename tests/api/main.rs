@@ -1,9 +1,12 @@
 //! The HTTP API as a client sees it: one test binary, a module per area, every test through
 //! [`helpers::TestApp`] (the real router on an in-memory store, no socket) except the ones in
-//! `server` that bind a real port or reopen a database file.
+//! `server` that bind a real port or reopen a database file. `jobs` and `datasets` drive the
+//! training-job runner through `jobs::JobsApp`.
 
+mod datasets;
 mod errors;
 mod helpers;
+mod jobs;
 mod openapi;
 mod ops;
 mod robots;
