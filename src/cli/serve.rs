@@ -142,8 +142,14 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         let local = listener.local_addr().unwrap_or(args.addr);
         tracing::info!(addr = %local, "listening on http://{local} (docs at /docs)");
         let upkeep = service::spawn_metrics_upkeep();
-        let served =
-            service::serve(listener, service::app(state), service::shutdown_signal()).await;
+        // On the signal the runner stops at once, so clients following a job (server-sent
+        // events) are let go and the graceful shutdown does not wait for the job to end.
+        let stopping = jobs.clone();
+        let shutdown = async move {
+            service::shutdown_signal().await;
+            stopping.begin_shutdown();
+        };
+        let served = service::serve(listener, service::app(state), shutdown).await;
         upkeep.abort();
         // Running jobs stop within one iteration and go back to the queue for the next start.
         let stopped = tokio::task::spawn_blocking(move || jobs.shutdown(JOB_SHUTDOWN))

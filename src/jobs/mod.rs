@@ -625,9 +625,16 @@ impl JobRunner {
         }
     }
 
-    /// Stops taking jobs, stops the running ones (within one iteration; they go back to the
-    /// queue, or fail if their settings say `on_restart: fail`) and waits up to `timeout` for
-    /// the workers to end; true if they did.
+    /// Stops taking jobs and tells the running ones to stop (within one iteration; they go
+    /// back to the queue, or fail if their settings say `on_restart: fail`), without waiting.
+    /// Event streams of queued jobs close now, those of running jobs when they have stopped,
+    /// so a server's graceful shutdown is not held up by clients following a job.
+    pub fn begin_shutdown(&self) {
+        self.inner.begin_shutdown();
+    }
+
+    /// [`begin_shutdown`](Self::begin_shutdown), then waits up to `timeout` for the workers to
+    /// end; true if they did.
     pub fn shutdown(&self, timeout: Duration) -> bool {
         self.inner.begin_shutdown();
         let deadline = Instant::now() + timeout;
@@ -770,12 +777,16 @@ impl Inner {
 
     fn begin_shutdown(&self) {
         self.shutdown.store(true, Ordering::SeqCst);
-        let shared = self.lock();
+        let mut shared = self.lock();
         for live in shared.live.values() {
             if live.status == JobStatus::Running {
                 live.cancel.store(true, Ordering::SeqCst);
             }
         }
+        // Dropping their senders ends the event streams of jobs that will not start here.
+        shared
+            .live
+            .retain(|_, live| live.status == JobStatus::Running);
         drop(shared);
         self.work.notify_all();
         self.idle.notify_all();
@@ -1031,18 +1042,21 @@ impl Inner {
             ),
         };
         match ended {
-            Ok(record) => {
+            Ok(record) if record.status.is_terminal() => {
                 tracing::info!(
                     status = record.status.as_str(),
                     elapsed_s = elapsed.as_secs_f64(),
                     "job ended"
                 );
-                if let Some(live) = &live
-                    && record.status.is_terminal()
-                {
+                if let Some(live) = &live {
                     let _ = live.events.send(JobEvent::Finished(record));
                 }
             }
+            Ok(record) => tracing::info!(
+                status = record.status.as_str(),
+                elapsed_s = elapsed.as_secs_f64(),
+                "job interrupted by the shutdown; it runs again at the next start"
+            ),
             // The robot (and with it the job) was deleted meanwhile.
             Err(e) => tracing::warn!(error = %e, "cannot record the end of the job"),
         }

@@ -318,10 +318,26 @@ fn shutdown_puts_the_running_job_back_in_the_queue() {
     );
     let job = enqueue(&runner, 2, OnRestart::Requeue);
     wait_for(&runner, &job.id, JobStatus::Running);
+    let waiting = enqueue(&runner, 3, OnRestart::Requeue);
+    let mut running_events = runner.subscribe(&job.id).unwrap().unwrap().events.unwrap();
+    let mut queued_events = runner
+        .subscribe(&waiting.id)
+        .unwrap()
+        .unwrap()
+        .events
+        .unwrap();
+    runner.begin_shutdown();
+    // Followers of the queued job are let go at once, those of the running one once it stops.
+    assert!(matches!(
+        queued_events.blocking_recv(),
+        Err(broadcast::error::RecvError::Closed)
+    ));
+    while running_events.blocking_recv().is_ok() {}
     assert!(runner.shutdown(LONG));
     let record = store.get_job(&job.id).unwrap().unwrap();
     assert_eq!(record.status, JobStatus::Queued);
     assert!(!record.cancel_requested);
+    assert_eq!(status(&runner, &waiting.id), JobStatus::Queued);
     assert!(matches!(
         runner.enqueue_train(&robot(), upload(), request(3), true, OnRestart::Requeue),
         Err(EnqueueError::ShuttingDown)

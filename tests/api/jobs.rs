@@ -468,3 +468,124 @@ async fn a_restart_resumes_queued_and_interrupted_jobs() {
         job(3).await["result"]["model_version"]
     );
 }
+
+/// A blocking HTTP/1.1 request with `Connection: close`; returns the status and body.
+fn http(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    ct: &str,
+    body: &str,
+) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    write!(
+        stream,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\
+         Content-Type: {ct}\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut response = String::new();
+    stream.read_to_string(&mut response).unwrap();
+    let status = response.split(' ').nth(1).unwrap().parse().unwrap();
+    let body = response
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
+    (status, body)
+}
+
+/// SIGTERM while a job runs and a client follows its events: the client is let go, the
+/// process exits promptly, and the job is back in the queue for the next start.
+#[test]
+fn sigterm_lets_followers_go_and_requeues_the_running_job() {
+    use std::io::{BufRead, BufReader, Read, Write};
+    use std::process::{Command, Stdio};
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite3");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_jouleplan"))
+        .env("JOULEPLAN_ADDR", "127.0.0.1:0")
+        .env("JOULEPLAN_DB", &db)
+        .env("JOULEPLAN_LOG_FORMAT", "json")
+        .env("RUST_LOG", "info")
+        .env_remove("JOULEPLAN_API_KEYS")
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let addr: std::net::SocketAddr = loop {
+        let line = lines.next().expect("the service ended").unwrap();
+        let Ok(event) = serde_json::from_str::<Value>(&line) else {
+            continue;
+        };
+        if let Some(addr) = event["addr"].as_str()
+            && event["message"]
+                .as_str()
+                .is_some_and(|m| m.starts_with("listening"))
+        {
+            break addr.parse().unwrap();
+        }
+    };
+    let drain = std::thread::spawn(move || lines.map_while(Result::ok).count());
+
+    let (status, body) = http(
+        addr,
+        "POST",
+        &format!("{UPLOAD}?method=iwoa-rbf&population=16&iterations=100000"),
+        "text/csv",
+        CSV,
+    );
+    assert_eq!(status, 202, "{body}");
+    let id = serde_json::from_str::<Value>(&body).unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let mut events = std::net::TcpStream::connect(addr).unwrap();
+    events
+        .set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    write!(
+        events,
+        "GET /v1/jobs/{id}/events HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut events = BufReader::new(events);
+    let mut line = String::new();
+    while !line.starts_with("event: progress") {
+        line.clear();
+        assert!(
+            events.read_line(&mut line).unwrap() > 0,
+            "no progress event"
+        );
+    }
+
+    let killed = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let asked = Instant::now();
+    let exit = loop {
+        if let Some(exit) = child.try_wait().unwrap() {
+            break exit;
+        }
+        assert!(
+            asked.elapsed() < Duration::from_secs(20),
+            "the service did not stop"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(exit.success(), "{exit:?}");
+    // The follower's stream ended (the connection is closed, no hang).
+    let mut rest = String::new();
+    events.read_to_string(&mut rest).unwrap();
+    drain.join().unwrap();
+    let store = SqliteStore::open(&db).unwrap();
+    let job = store.get_job(&id).unwrap().unwrap();
+    assert_eq!(job.status, jouleplan::store::JobStatus::Queued);
+}
