@@ -1271,7 +1271,11 @@ mod tests {
         .unwrap();
         let e = Errors::of(&model, &split.test.view());
         // Measured: 0.24 (validation 0.20, training 0.09).
-        assert!(e.relative.unwrap() < 0.3, "relative test error {:?}", e.relative);
+        assert!(
+            e.relative.unwrap() < 0.3,
+            "relative test error {:?}",
+            e.relative
+        );
         assert!(e.rmse_per_joint.iter().all(|r| r.is_finite()));
     }
 

@@ -21,7 +21,7 @@
 //! which is handled by a Schur complement so that the cost is one Gram matrix of the shared
 //! features plus small solves.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Dyn, MatrixView};
 use serde::{Deserialize, Serialize};
 
 use super::{IdentifyError, Samples};
@@ -60,6 +60,25 @@ impl Kernel {
             Kernel::InverseQuadratic => 1.0 / (1.0 + s),
         }
     }
+
+    /// `(psi(s), dpsi/ds)`.
+    #[inline]
+    pub fn eval_with_slope(self, s: f64) -> (f64, f64) {
+        match self {
+            Kernel::Gaussian => {
+                let e = (-0.5 * s).exp();
+                (e, -0.5 * e)
+            }
+            Kernel::InverseMultiquadric => {
+                let r = 1.0 / (1.0 + s).sqrt();
+                (r, -0.5 * r * r * r)
+            }
+            Kernel::InverseQuadratic => {
+                let r = 1.0 / (1.0 + s);
+                (r, -r * r)
+            }
+        }
+    }
 }
 
 /// The hidden layer of one network.
@@ -74,6 +93,10 @@ pub struct HiddenLayer {
     pub spreads: Vec<f64>,
     /// Kernel of each neuron.
     pub kernels: Vec<Kernel>,
+    /// Per-input weights `w_d >= 0`: distances are `sum_d (w_d (x_d - c_d))^2` (an anisotropic
+    /// metric; `w_d = 0` ignores input `d`). Empty means all ones.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub input_weights: Vec<f64>,
 }
 
 impl HiddenLayer {
@@ -103,10 +126,39 @@ impl HiddenLayer {
                 "{name} layer: centres must be finite and spreads positive"
             )));
         }
+        if !(self.input_weights.is_empty() || self.input_weights.len() == self.dim)
+            || self
+                .input_weights
+                .iter()
+                .any(|w| !(w.is_finite() && *w >= 0.0))
+        {
+            return Err(IdentifyError::Invalid(format!(
+                "{name} layer: input weights must be empty or {} finite values >= 0",
+                self.dim
+            )));
+        }
         Ok(())
     }
 
-    /// `out[0] = 1` (bias), `out[1 + j] = psi_j(||x - c_j||^2 / sigma_j^2)`.
+    /// Squared weighted distance of `x` to centre `c`.
+    #[inline]
+    fn dist2(&self, x: &[f64], c: &[f64]) -> f64 {
+        let mut d2 = 0.0;
+        if self.input_weights.is_empty() {
+            for (a, b) in x.iter().zip(c) {
+                let d = a - b;
+                d2 += d * d;
+            }
+        } else {
+            for ((a, b), w) in x.iter().zip(c).zip(&self.input_weights) {
+                let d = w * (a - b);
+                d2 += d * d;
+            }
+        }
+        d2
+    }
+
+    /// `out[0] = 1` (bias), `out[1 + j] = psi_j(||x - c_j||_w^2 / sigma_j^2)`.
     #[inline]
     pub fn activations(&self, x: &[f64], out: &mut [f64]) {
         out[0] = 1.0;
@@ -117,14 +169,37 @@ impl HiddenLayer {
             .zip(&self.kernels)
             .enumerate()
         {
-            let mut d2 = 0.0;
-            for (a, b) in x.iter().zip(c) {
-                let d = a - b;
-                d2 += d * d;
-            }
-            out[1 + j] = k.eval(d2 / (s * s));
+            out[1 + j] = k.eval(self.dist2(x, c) / (s * s));
         }
     }
+
+    /// Activation of neuron `j` (not the bias) and `d psi / d x_d` for every input `d`, written
+    /// into `grad[..dim]`.
+    #[inline]
+    pub fn activation_and_gradient(&self, j: usize, x: &[f64], grad: &mut [f64]) -> f64 {
+        let dim = self.dim;
+        let c = &self.centres[j * dim..(j + 1) * dim];
+        let s2 = self.spreads[j] * self.spreads[j];
+        let (a, slope) = self.kernels[j].eval_with_slope(self.dist2(x, c) / s2);
+        let f = 2.0 * slope / s2;
+        for d in 0..dim {
+            let w = self.input_weights.get(d).copied().unwrap_or(1.0);
+            grad[d] = f * w * w * (x[d] - c[d]);
+        }
+        a
+    }
+}
+
+/// How `C^(q, qd) qd` is formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Coriolis {
+    /// `C^ = RBF_C(q, qd)`, a free `n x n` network output (the paper's (6) as printed).
+    #[default]
+    Network,
+    /// `C^` from the Christoffel symbols of `M^` (`C^ qd = dM^/dt qd - 1/2 d(qd^T M^ qd)/dq`,
+    /// exact derivatives of the RBF layer) plus the `RBF_C(q, qd)` network as a residual.
+    Christoffel,
 }
 
 /// Input normalisation.
@@ -194,6 +269,8 @@ pub struct Structure {
     pub g: HiddenLayer,
     /// Whether the Coulomb-friction extension is used.
     pub friction: bool,
+    /// How `C^` is formed.
+    pub coriolis: Coriolis,
 }
 
 /// A fitted RBF dynamics model, as stored.
@@ -215,6 +292,9 @@ pub struct RbfParams {
     /// `n x n` Coulomb coefficients `F_ik` (of `sign(qd_k)` in joint i), or empty.
     #[serde(default)]
     pub friction: Vec<f64>,
+    /// How `C^` is formed (documents without the field use the free network).
+    #[serde(default)]
+    pub coriolis: Coriolis,
 }
 
 /// A fitted RBF dynamics model, ready to predict.
@@ -361,6 +441,9 @@ impl RbfModel {
     }
 }
 
+/// Entries of the largest upper triangle.
+const MAX_TRI: usize = MAX_DOF * (MAX_DOF + 1) / 2;
+
 impl InverseDynamics for RbfModel {
     fn dof(&self) -> usize {
         self.p.dof
@@ -383,25 +466,74 @@ impl InverseDynamics for RbfModel {
             }
         }
 
-        // M^ qdd
+        // M^ qdd, and for the Christoffel form dM^/dt qd - 1/2 d(qd^T M^ qd)/dq.
         let t = tri_len(n);
-        let mut up = [0.0; MAX_DOF * (MAX_DOF + 1) / 2];
-        let nh = p.m_layer.neurons() + 1;
-        p.m_layer.activations(&xq[..n], &mut a[..nh]);
-        for (j, aj) in a[..nh].iter().enumerate() {
-            for (u, w) in up[..t].iter_mut().zip(&p.m_weights[j * t..(j + 1) * t]) {
-                *u += aj * w;
+        let h = &p.m_layer;
+        let mut up = [0.0; MAX_TRI];
+        match p.coriolis {
+            Coriolis::Network => {
+                let nh = h.neurons() + 1;
+                h.activations(&xq[..n], &mut a[..nh]);
+                for (j, aj) in a[..nh].iter().enumerate() {
+                    for (u, w) in up[..t].iter_mut().zip(&p.m_weights[j * t..(j + 1) * t]) {
+                        *u += aj * w;
+                    }
+                }
+                for i in 0..n {
+                    let mut s = 0.0;
+                    for k in 0..n {
+                        s += up[self.tri[i * n + k]] * qdd[k];
+                    }
+                    tau[i] += s;
+                }
             }
-        }
-        for i in 0..n {
-            let mut s = 0.0;
-            for k in 0..n {
-                s += up[self.tri[i * n + k]] * qdd[k];
+            Coriolis::Christoffel => {
+                let mut updot = [0.0; MAX_TRI];
+                let mut rho = [0.0; MAX_TRI];
+                let mut at = 0;
+                for a in 0..n {
+                    for b in a..n {
+                        rho[at] = if a == b { 1.0 } else { 2.0 } * qd[a] * qd[b];
+                        at += 1;
+                    }
+                }
+                let half = &p.normalisation.q_half_range;
+                let mut grad = [0.0; MAX_DOF];
+                let mut extra = [0.0; MAX_DOF];
+                for (u, w) in up[..t].iter_mut().zip(&p.m_weights[..t]) {
+                    *u += w;
+                }
+                for j in 0..h.neurons() {
+                    let aj = h.activation_and_gradient(j, &xq[..n], &mut grad[..n]);
+                    let mut adot = 0.0;
+                    for d in 0..n {
+                        grad[d] /= half[d];
+                        adot += grad[d] * qd[d];
+                    }
+                    let row = &p.m_weights[(j + 1) * t..(j + 2) * t];
+                    let mut kappa = 0.0;
+                    for (((u, ud), w), r) in up.iter_mut().zip(updot.iter_mut()).zip(row).zip(&rho)
+                    {
+                        *u += aj * w;
+                        *ud += adot * w;
+                        kappa += w * r;
+                    }
+                    for d in 0..n {
+                        extra[d] -= 0.5 * grad[d] * kappa;
+                    }
+                }
+                for i in 0..n {
+                    let mut s = extra[i];
+                    for k in 0..n {
+                        let pk = self.tri[i * n + k];
+                        s += up[pk] * qdd[k] + updot[pk] * qd[k];
+                    }
+                    tau[i] += s;
+                }
             }
-            tau[i] += s;
         }
 
-        // C^ qd
+        // C^ qd (the network; a residual in the Christoffel form)
         let mut c = [0.0; MAX_DOF * MAX_DOF];
         let nh = p.c_layer.neurons() + 1;
         p.c_layer.activations(&xc[..2 * n], &mut a[..nh]);
@@ -433,41 +565,134 @@ impl InverseDynamics for RbfModel {
     }
 }
 
-/// Hidden-layer activations of every sample, computed once per structure.
-struct Features {
-    /// `S x (nM+1) n`: `a^M_j qdd_k` at column `j n + k`.
-    u: DMatrix<f64>,
-    /// `S x b`: `a^C_j qd_k` (column `j n + k`), then `a^G_j`, then `sign(qd_k)` if friction.
-    v: DMatrix<f64>,
+/// A strided read-only view (any row and column strides).
+type View<'a> = MatrixView<'a, f64, Dyn, Dyn, Dyn, Dyn>;
+
+fn view(data: &[f64], nrows: usize, ncols: usize, rstride: usize, cstride: usize) -> View<'_> {
+    View::from_slice_with_strides_generic(data, Dyn(nrows), Dyn(ncols), Dyn(rstride), Dyn(cstride))
 }
 
-fn features(structure: &Structure, norm: &Normalisation, samples: &Samples<'_>) -> Features {
-    let n = samples.dof();
-    let s_count = samples.len();
-    let (nm, nc, ng) = (
-        structure.m.neurons() + 1,
-        structure.c.neurons() + 1,
-        structure.g.neurons() + 1,
-    );
-    let b = nc * n + ng + if structure.friction { n } else { 0 };
-    let mut u = DMatrix::zeros(s_count, nm * n);
-    let mut v = DMatrix::zeros(s_count, b);
-    let mut xq = vec![0.0; n];
-    let mut xc = vec![0.0; 2 * n];
-    let mut am = vec![0.0; nm];
-    let mut ac = vec![0.0; nc];
-    let mut ag = vec![0.0; ng];
-    for s in 0..s_count {
-        let (q, qd, qdd, _) = samples.row(s);
-        norm.apply(q, qd, &mut xq, &mut xc);
-        structure.m.activations(&xq, &mut am);
-        structure.c.activations(&xc, &mut ac);
-        structure.g.activations(&xq, &mut ag);
-        for j in 0..nm {
-            for k in 0..n {
-                u[(s, j * n + k)] = am[j] * qdd[k];
+/// `a^T b` through the blocked gemm (nalgebra's `tr_mul` works dot product by dot product).
+pub fn tr_mul_fast(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let (m, k) = a.shape();
+    assert_eq!(m, b.nrows(), "tr_mul_fast: row counts differ");
+    let mut out = DMatrix::zeros(k, b.ncols());
+    if m > 0 && k > 0 {
+        // a is column-major m x k: its transpose is the same buffer with strides (m, 1).
+        let at = view(a.as_slice(), k, m, m, 1);
+        out.gemm(1.0, &at, b, 0.0);
+    }
+    out
+}
+
+/// Lower triangle (and diagonal) of `X^T X` for `X = xt^T`, where `xt` is a column-major
+/// `p x m` buffer (one column per equation): blocked so that only the lower half is computed.
+fn gram_lower(xt: &[f64], p: usize, m: usize) -> DMatrix<f64> {
+    const NB: usize = 256;
+    let mut a = DMatrix::zeros(p, p);
+    let mut i0 = 0;
+    while i0 < p {
+        let bi = NB.min(p - i0);
+        let xi = view(&xt[i0..], bi, m, 1, p);
+        let mut j0 = 0;
+        while j0 <= i0 {
+            let bj = NB.min(p - j0);
+            let xj = view(&xt[j0..], m, bj, p, 1);
+            a.view_mut((i0, j0), (bi, bj)).gemm(1.0, &xi, &xj, 0.0);
+            j0 += NB;
+        }
+        i0 += NB;
+    }
+    a
+}
+
+/// Blocked Cholesky factorisation `A = L L^T` in place; reads and writes only the lower
+/// triangle. `None` if `A` is not (numerically) positive-definite.
+pub fn cholesky_lower(mut a: DMatrix<f64>) -> Option<DMatrix<f64>> {
+    const NB: usize = 64;
+    let p = a.nrows();
+    assert_eq!(p, a.ncols(), "cholesky_lower: the matrix must be square");
+    let mut panel = Vec::new();
+    let mut k0 = 0;
+    while k0 < p {
+        let kb = NB.min(p - k0);
+        {
+            let data = a.as_mut_slice();
+            for j in k0..k0 + kb {
+                let (left, right) = data.split_at_mut(j * p);
+                let col_j = &mut right[j..p];
+                for c in k0..j {
+                    let col_c = &left[c * p + j..c * p + p];
+                    let f = col_c[0];
+                    for (x, y) in col_j.iter_mut().zip(col_c) {
+                        *x -= f * y;
+                    }
+                }
+                let d = col_j[0];
+                if !(d > 0.0 && d.is_finite()) {
+                    return None;
+                }
+                let d = d.sqrt();
+                col_j[0] = d;
+                let inv = 1.0 / d;
+                for x in &mut col_j[1..] {
+                    *x *= inv;
+                }
             }
         }
+        let r0 = k0 + kb;
+        if r0 < p {
+            let rows = p - r0;
+            panel.clear();
+            for c in k0..k0 + kb {
+                panel.extend_from_slice(&a.as_slice()[c * p + r0..c * p + p]);
+            }
+            let mut j0 = 0;
+            while j0 < rows {
+                let bj = NB.min(rows - j0);
+                let lhs = view(&panel[j0..], rows - j0, kb, 1, rows);
+                let rhs = view(&panel[j0..], kb, bj, rows, 1);
+                a.view_mut((r0 + j0, r0 + j0), (rows - j0, bj))
+                    .gemm(-1.0, &lhs, &rhs, 1.0);
+                j0 += bj;
+            }
+        }
+        k0 += kb;
+    }
+    Some(a)
+}
+
+/// Solves `L L^T x = b` in place with a factor from [`cholesky_lower`].
+fn cholesky_solve(l: &DMatrix<f64>, b: &mut DVector<f64>) {
+    l.solve_lower_triangular_mut(b);
+    l.tr_solve_lower_triangular_mut(b);
+}
+
+/// The upper-triangle pairs `(a, b)`, `a <= b`, in the order `p(a, b)` indexes them.
+fn tri_pairs(n: usize) -> Vec<(usize, usize)> {
+    (0..n).flat_map(|a| (a..n).map(move |b| (a, b))).collect()
+}
+
+/// Features shared by every joint's equation, each with its own weights: `a^C_j qd_k`
+/// (column `j n + k`), then `a^G_j`, then `sign(qd_k)` if friction. `S x b`.
+fn per_joint_features(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+) -> DMatrix<f64> {
+    let n = samples.dof();
+    let (nc, ng) = (structure.c.neurons() + 1, structure.g.neurons() + 1);
+    let b = nc * n + ng + if structure.friction { n } else { 0 };
+    let mut v = DMatrix::zeros(samples.len(), b);
+    let mut xq = vec![0.0; n];
+    let mut xc = vec![0.0; 2 * n];
+    let mut ac = vec![0.0; nc];
+    let mut ag = vec![0.0; ng];
+    for s in 0..samples.len() {
+        let (q, qd, _, _) = samples.row(s);
+        norm.apply(q, qd, &mut xq, &mut xc);
+        structure.c.activations(&xc, &mut ac);
+        structure.g.activations(&xq, &mut ag);
         for j in 0..nc {
             for k in 0..n {
                 v[(s, j * n + k)] = ac[j] * qd[k];
@@ -482,17 +707,109 @@ fn features(structure: &Structure, norm: &Normalisation, samples: &Samples<'_>) 
             }
         }
     }
-    Features { u, v }
+    v
+}
+
+/// Network form: `S x (nM+1) n` shared M-features `a^M_j qdd_k` at column `j n + k`.
+fn network_m_features(
+    layer: &HiddenLayer,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+) -> DMatrix<f64> {
+    let n = samples.dof();
+    let nm = layer.neurons() + 1;
+    let mut u = DMatrix::zeros(samples.len(), nm * n);
+    let mut xq = vec![0.0; n];
+    let mut xc = vec![0.0; 2 * n];
+    let mut am = vec![0.0; nm];
+    for s in 0..samples.len() {
+        let (q, qd, qdd, _) = samples.row(s);
+        norm.apply(q, qd, &mut xq, &mut xc);
+        layer.activations(&xq, &mut am);
+        for j in 0..nm {
+            for k in 0..n {
+                u[(s, j * n + k)] = am[j] * qdd[k];
+            }
+        }
+    }
+    u
+}
+
+/// Christoffel form: the `p x nS` buffer (column-major, column `i S + s` is joint i's equation
+/// at sample s) of the features of the M-weights `(j, p(a, b))`:
+/// `[i = a] z_jb + [i = b, a < b] z_ja - 1/2 (d a_j / d q_i) m_ab qd_a qd_b` with
+/// `z_jk = a_j qdd_k + (d a_j / dt) qd_k` and `m_ab = 1` on the diagonal, 2 off it.
+fn christoffel_features(
+    layer: &HiddenLayer,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+) -> Vec<f64> {
+    let n = samples.dof();
+    let s_count = samples.len();
+    let t = tri_len(n);
+    let nm = layer.neurons() + 1;
+    let p = nm * t;
+    let pairs = tri_pairs(n);
+    let mut xt = vec![0.0; p * n * s_count];
+    let mut xq = vec![0.0; n];
+    let mut xc = vec![0.0; 2 * n];
+    let mut grad = vec![0.0; nm * n];
+    let mut z = vec![0.0; nm * n];
+    let mut rho = vec![0.0; t];
+    for s in 0..s_count {
+        let (q, qd, qdd, _) = samples.row(s);
+        norm.apply(q, qd, &mut xq, &mut xc);
+        for (r, &(a, b)) in rho.iter_mut().zip(&pairs) {
+            *r = if a == b { 1.0 } else { 2.0 } * qd[a] * qd[b];
+        }
+        // Bias neuron: a = 1, no gradient.
+        grad[..n].fill(0.0);
+        z[..n].copy_from_slice(qdd);
+        for j in 1..nm {
+            let g = &mut grad[j * n..(j + 1) * n];
+            let aj = layer.activation_and_gradient(j - 1, &xq, g);
+            let mut adot = 0.0;
+            for d in 0..n {
+                g[d] /= norm.q_half_range[d];
+                adot += g[d] * qd[d];
+            }
+            for k in 0..n {
+                z[j * n + k] = aj * qdd[k] + adot * qd[k];
+            }
+        }
+        for i in 0..n {
+            let col = &mut xt[(i * s_count + s) * p..(i * s_count + s + 1) * p];
+            for j in 0..nm {
+                let gji = -0.5 * grad[j * n + i];
+                let zj = &z[j * n..(j + 1) * n];
+                for ((x, r), &(a, b)) in col[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
+                    let mut v = gji * r;
+                    if a == i {
+                        v += zj[b];
+                    } else if b == i {
+                        v += zj[a];
+                    }
+                    *x = v;
+                }
+            }
+        }
+    }
+    xt
 }
 
 /// Solves the output weights of `structure` by ridge least squares on `samples`:
 /// minimises `sum_s sum_i (tau^_i - tau_i)^2 + lambda S ||theta||^2` over all weights exactly.
 ///
-/// With `U` the shared M-features, `V` the per-joint features (C, G, friction) and `P_i` the map
-/// from raw M-columns `(j, k)` to the symmetric weights `(j, p(i, k))`, the normal equations are
-/// eliminated per joint (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T U P_i theta_M)`) leaving
-/// `(sum_i P_i^T S_U P_i + l) theta_M = sum_i P_i^T r_i` with the Schur complement
-/// `S_U = U^T U - U^T V (V^T V + l)^-1 V^T U`.
+/// The M-weights `theta_M` are shared by the joints' equations (M^ is symmetric, and in the
+/// Christoffel form its derivatives enter every joint); the other weights `beta_i` are per joint
+/// over shared features `V` (C-network, G, friction). With `X_i` the features of `theta_M` in
+/// joint i's equation the normal equations are eliminated per joint
+/// (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T X_i theta_M)`), leaving
+/// `(sum_i X_i^T X_i - X_i^T V (V^T V + l)^-1 V^T X_i + l) theta_M = sum_i X_i^T r_i`.
+/// In the network form `X_i = U P_i` (`U` the shared features `a^M_j qdd_k`, `P_i` the map from
+/// raw columns `(j, k)` to the symmetric weights `(j, p(i, k))`), so the Schur complement is
+/// formed once on `U`; in the Christoffel form `X_i` is dense and the Gram matrix of all
+/// `n S` equations is formed by blocked matrix products (lower half only).
 pub fn fit_output_weights(
     structure: &Structure,
     norm: &Normalisation,
@@ -512,7 +829,7 @@ pub fn fit_output_weights(
         });
     }
     let s_count = samples.len();
-    let Features { u, v } = features(structure, norm, samples);
+    let v = per_joint_features(structure, norm, samples);
     let mut y = DMatrix::zeros(s_count, n);
     for s in 0..s_count {
         let (_, _, _, tau) = samples.row(s);
@@ -521,51 +838,119 @@ pub fn fit_output_weights(
         }
     }
     let reg = lambda * s_count as f64 + 1e-12;
-    let mu = u.ncols();
     let b = v.ncols();
-
-    let mut vv = v.tr_mul(&v);
+    let mut vv = tr_mul_fast(&v, &v);
     for d in 0..b {
         vv[(d, d)] += reg;
     }
     let vv = vv
         .cholesky()
         .ok_or_else(|| IdentifyError::Numerical("V^T V is not positive-definite".into()))?;
-    let uv = u.tr_mul(&v); // mu x b
-    let uu = u.tr_mul(&u); // mu x mu
-    let uy = u.tr_mul(&y); // mu x n
-    let vy = v.tr_mul(&y); // b x n
-    let z = vv.solve(&uv.transpose()); // b x mu
+    let vy = tr_mul_fast(&v, &y); // b x n
     let zy = vv.solve(&vy); // b x n
-    let s_u = &uu - &uv * &z; // mu x mu
-    let r = &uy - &uv * &zy; // mu x n
 
     let nm = structure.m.neurons() + 1;
     let t = tri_len(n);
     let tri = tri_index(n);
     let dim_m = nm * t;
-    // Global index of raw column (j, k) for joint i.
-    let g_idx = |j: usize, i: usize, k: usize| j * t + tri[i * n + k];
-    let mut a = DMatrix::zeros(dim_m, dim_m);
-    let mut rhs = DVector::zeros(dim_m);
-    for i in 0..n {
-        for c1 in 0..mu {
-            let (j1, k1) = (c1 / n, c1 % n);
-            let g1 = g_idx(j1, i, k1);
-            rhs[g1] += r[(c1, i)];
-            for c2 in 0..mu {
-                let (j2, k2) = (c2 / n, c2 % n);
-                a[(g1, g_idx(j2, i, k2))] += s_u[(c1, c2)];
+    let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
+    // theta_M and, per joint, beta_i = zy_i - z_i theta_M with z_i = (V^T V + l)^-1 V^T X_i.
+    let (theta_m, beta) = match structure.coriolis {
+        Coriolis::Network => {
+            let u = network_m_features(&structure.m, norm, samples);
+            let mu = u.ncols();
+            let uv = tr_mul_fast(&u, &v); // mu x b
+            let uu = tr_mul_fast(&u, &u); // mu x mu
+            let uy = tr_mul_fast(&u, &y); // mu x n
+            let z = vv.solve(&uv.transpose()); // b x mu
+            let s_u = &uu - &uv * &z; // mu x mu
+            let r = &uy - &uv * &zy; // mu x n
+            // Global index of raw column (j, k) for joint i.
+            let g_idx = |j: usize, i: usize, k: usize| j * t + tri[i * n + k];
+            let mut a = DMatrix::zeros(dim_m, dim_m);
+            let mut rhs = DVector::zeros(dim_m);
+            for i in 0..n {
+                for c1 in 0..mu {
+                    let (j1, k1) = (c1 / n, c1 % n);
+                    let g1 = g_idx(j1, i, k1);
+                    rhs[g1] += r[(c1, i)];
+                    for c2 in 0..mu {
+                        let (j2, k2) = (c2 / n, c2 % n);
+                        a[(g1, g_idx(j2, i, k2))] += s_u[(c1, c2)];
+                    }
+                }
             }
+            for d in 0..dim_m {
+                a[(d, d)] += reg;
+            }
+            let l = cholesky_lower(a).ok_or_else(not_pd)?;
+            let mut theta = rhs;
+            cholesky_solve(&l, &mut theta);
+            let mut beta = zy.clone();
+            let mut p_theta = DVector::zeros(mu);
+            for i in 0..n {
+                for c in 0..mu {
+                    p_theta[c] = theta[g_idx(c / n, i, c % n)];
+                }
+                let col = zy.column(i) - &z * &p_theta;
+                beta.set_column(i, &col);
+            }
+            (theta, beta)
         }
-    }
-    for d in 0..dim_m {
-        a[(d, d)] += reg;
-    }
-    let a = a.cholesky().ok_or_else(|| {
-        IdentifyError::Numerical("reduced M system is not positive-definite".into())
-    })?;
-    let theta_m = a.solve(&rhs);
+        Coriolis::Christoffel => {
+            let t0 = std::time::Instant::now();
+            let xt = christoffel_features(&structure.m, norm, samples);
+            let t1 = t0.elapsed();
+            let p = dim_m;
+            let mut a = gram_lower(&xt, p, n * s_count);
+            let t2 = t0.elapsed();
+            // With V^T V + l = L L^T: X_i^T V (V^T V + l)^-1 V^T X_i = Q_i Q_i^T for
+            // Q_i = X_i^T V L^-T, formed by matrix products with the explicit inverse of L.
+            let l_inv = vv
+                .l()
+                .solve_lower_triangular(&DMatrix::identity(b, b))
+                .ok_or_else(not_pd)?;
+            let l_inv_t = l_inv.transpose();
+            let wy = &l_inv * &vy; // b x n: L^-1 V^T y
+            let mut rhs = DVector::zeros(p);
+            let mut qs = Vec::with_capacity(n);
+            for i in 0..n {
+                let xti = view(
+                    &xt[i * s_count * p..(i + 1) * s_count * p],
+                    p,
+                    s_count,
+                    1,
+                    p,
+                );
+                let mut xtv = DMatrix::zeros(p, b);
+                xtv.gemm(1.0, &xti, &v, 0.0);
+                let q = &xtv * &l_inv_t; // p x b
+                rhs += &xti * y.column(i) - &q * wy.column(i);
+                a.gemm(-1.0, &q, &q.transpose(), 1.0);
+                qs.push(q);
+            }
+            let t3 = t0.elapsed();
+            for d in 0..p {
+                a[(d, d)] += reg;
+            }
+            let l = cholesky_lower(a).ok_or_else(not_pd)?;
+            let mut theta = rhs;
+            cholesky_solve(&l, &mut theta);
+            if std::env::var_os("RBF_PROFILE").is_some() {
+                eprintln!(
+                    "PROFILE feat {t1:?} gram {t2:?} schur {t3:?} chol {:?} p {p} b {b}",
+                    t0.elapsed()
+                );
+            }
+            // beta_i = L^-T (L^-1 V^T y_i - Q_i^T theta).
+            let mut beta = zy.clone();
+            for (i, q) in qs.iter().enumerate() {
+                let col = &l_inv_t * (wy.column(i) - q.tr_mul(&theta));
+                beta.set_column(i, &col);
+            }
+            (theta, beta)
+        }
+    };
 
     let nc = structure.c.neurons() + 1;
     let ng = structure.g.neurons() + 1;
@@ -576,23 +961,18 @@ pub fn fit_output_weights(
     } else {
         Vec::new()
     };
-    let mut p_theta = DVector::zeros(mu);
     for i in 0..n {
-        for c in 0..mu {
-            p_theta[c] = theta_m[g_idx(c / n, i, c % n)];
-        }
-        let beta = zy.column(i) - &z * &p_theta;
         for j in 0..nc {
             for k in 0..n {
-                c_weights[j * n * n + i * n + k] = beta[j * n + k];
+                c_weights[j * n * n + i * n + k] = beta[(j * n + k, i)];
             }
         }
         for j in 0..ng {
-            g_weights[j * n + i] = beta[nc * n + j];
+            g_weights[j * n + i] = beta[(nc * n + j, i)];
         }
         if structure.friction {
             for k in 0..n {
-                friction[i * n + k] = beta[nc * n + ng + k];
+                friction[i * n + k] = beta[(nc * n + ng + k, i)];
             }
         }
     }
@@ -606,6 +986,7 @@ pub fn fit_output_weights(
         c_weights,
         g_weights,
         friction,
+        coriolis: structure.coriolis,
     })
 }
 

@@ -25,7 +25,9 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::rbf::{self, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure};
+use super::rbf::{
+    self, Coriolis, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure,
+};
 use super::{IdentifyError, SampleSet, Samples};
 use crate::dynamics::InverseDynamics;
 use crate::optim::{self, Algorithm, Bounds, Iwoa, LambdaSchedule, Objective, Settings, Woa};
@@ -67,6 +69,9 @@ pub struct RbfSettings {
     pub neurons: [usize; 3],
     /// Whether the Coulomb-friction extension is part of the model.
     pub friction: bool,
+    /// Hybrid: how `C^` is formed (the full encoding always uses the free network).
+    #[serde(default)]
+    pub coriolis: Coriolis,
     /// Stop after this many iterations without improvement (0 = never).
     pub patience: usize,
     /// Full encoding: samples per fitness evaluation (0 = the whole training set).
@@ -83,11 +88,12 @@ impl RbfSettings {
             optimizer,
             encoding: Encoding::Hybrid,
             population: 16,
-            iterations: 30,
+            iterations: 20,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
-            neurons: [24, 24, 120],
+            neurons: [64, 8, 120],
             friction: true,
+            coriolis: Coriolis::Christoffel,
             patience: 0,
             batch_size: 0,
             time_budget_s: 0.0,
@@ -198,7 +204,6 @@ struct Prepared<'a> {
     /// Normalised training inputs: `x_q` rows and `[x_q, x_v]` rows.
     xq: Vec<f64>,
     xc: Vec<f64>,
-    order_q: Vec<usize>,
     order_c: Vec<usize>,
     friction: bool,
 }
@@ -208,7 +213,6 @@ impl<'a> Prepared<'a> {
         norm: Normalisation,
         train: Samples<'a>,
         validation: Samples<'a>,
-        max_q: usize,
         max_c: usize,
         friction: bool,
     ) -> Self {
@@ -225,7 +229,6 @@ impl<'a> Prepared<'a> {
                 &mut xc[i * 2 * n..(i + 1) * 2 * n],
             );
         }
-        let (order_q, _) = rbf::farthest_point_order(&xq, n, max_q);
         let (order_c, _) = rbf::farthest_point_order(&xc, 2 * n, max_c);
         Self {
             dof: n,
@@ -234,78 +237,144 @@ impl<'a> Prepared<'a> {
             validation,
             xq,
             xc,
-            order_q,
             order_c,
             friction,
         }
     }
 
-    fn layer(&self, c_space: bool, count: usize, log_scale: f64, mix: f64) -> HiddenLayer {
-        let (points, dim, order) = if c_space {
-            (&self.xc, 2 * self.dof, &self.order_c)
-        } else {
-            (&self.xq, self.dof, &self.order_q)
-        };
-        let count = count.clamp(1, order.len().max(1)).min(order.len());
-        let centres: Vec<f64> = order[..count]
-            .iter()
-            .flat_map(|&i| points[i * dim..(i + 1) * dim].iter().copied())
-            .collect();
-        let scale = log_scale.exp();
-        let spreads = (0..count)
-            .map(|j| {
-                let cj = &centres[j * dim..(j + 1) * dim];
-                let nearest = (0..count)
-                    .filter(|&k| k != j)
-                    .map(|k| {
-                        let ck = &centres[k * dim..(k + 1) * dim];
-                        cj.iter()
-                            .zip(ck)
-                            .map(|(a, b)| (a - b) * (a - b))
-                            .sum::<f64>()
-                    })
-                    .fold(f64::INFINITY, f64::min)
-                    .sqrt();
-                // A lone centre spans the unit box.
-                let d = if nearest.is_finite() {
-                    nearest
-                } else {
-                    (dim as f64).sqrt()
-                };
-                scale * d.max(1e-3)
-            })
-            .collect();
-        // Golden-ratio sequence: the kernel types are spread evenly over the ordering.
-        let kernels = (0..count)
-            .map(|j| {
-                let h = ((j + 1) as f64 * 0.618_033_988_749_895).fract();
-                if h < mix {
-                    Kernel::Gaussian
-                } else {
-                    Kernel::InverseMultiquadric
-                }
-            })
-            .collect();
-        HiddenLayer {
+    /// The C layer: the first `count` points of the farthest-point ordering of `[x_q, x_v]`.
+    fn c_layer(&self, count: usize, log_scale: f64, mix: f64) -> HiddenLayer {
+        let dim = 2 * self.dof;
+        let count = count.min(self.order_c.len());
+        layer_from_order(
+            &self.xc,
             dim,
-            centres,
-            spreads,
-            kernels,
+            &self.order_c[..count],
+            log_scale,
+            mix,
+            Vec::new(),
+        )
+    }
+
+    /// The farthest-point ordering of the training positions under the input weights `w`.
+    fn q_order(&self, w: &[f64], count: usize) -> Vec<usize> {
+        let n = self.dof;
+        let weighted: Vec<f64> = self
+            .xq
+            .chunks_exact(n)
+            .flat_map(|x| x.iter().zip(w).map(|(a, b)| a * b))
+            .collect();
+        rbf::farthest_point_order(&weighted, n, count).0
+    }
+}
+
+/// A layer with centres `points[order]`; neuron j's spread is `exp(log_scale)` times the
+/// (weighted) distance to its nearest fellow centre; a fraction `mix` of the neurons is
+/// Gaussian, the rest inverse multiquadric.
+fn layer_from_order(
+    points: &[f64],
+    dim: usize,
+    order: &[usize],
+    log_scale: f64,
+    mix: f64,
+    input_weights: Vec<f64>,
+) -> HiddenLayer {
+    let count = order.len();
+    let centres: Vec<f64> = order
+        .iter()
+        .flat_map(|&i| points[i * dim..(i + 1) * dim].iter().copied())
+        .collect();
+    let w = |d: usize| input_weights.get(d).copied().unwrap_or(1.0);
+    let scale = log_scale.exp();
+    let spreads = (0..count)
+        .map(|j| {
+            let cj = &centres[j * dim..(j + 1) * dim];
+            let nearest = (0..count)
+                .filter(|&k| k != j)
+                .map(|k| {
+                    let ck = &centres[k * dim..(k + 1) * dim];
+                    (0..dim)
+                        .map(|d| (w(d) * (cj[d] - ck[d])).powi(2))
+                        .sum::<f64>()
+                })
+                .fold(f64::INFINITY, f64::min)
+                .sqrt();
+            // A lone centre spans the unit box.
+            let d = if nearest.is_finite() {
+                nearest
+            } else {
+                (0..dim).map(|d| w(d) * w(d)).sum::<f64>().sqrt()
+            };
+            scale * d.max(1e-3)
+        })
+        .collect();
+    // Golden-ratio sequence: the kernel types are spread evenly over the ordering.
+    let kernels = (0..count)
+        .map(|j| {
+            let h = ((j + 1) as f64 * 0.618_033_988_749_895).fract();
+            if h < mix {
+                Kernel::Gaussian
+            } else {
+                Kernel::InverseMultiquadric
+            }
+        })
+        .collect();
+    HiddenLayer {
+        dim,
+        centres,
+        spreads,
+        kernels,
+        input_weights,
+    }
+}
+
+/// Smallest input weight of the hybrid encoding (its logarithm is searched).
+const MIN_INPUT_WEIGHT: f64 = 0.01;
+
+/// Hybrid encoding: `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 l,
+/// w_1 .. w_n]`, the last `n` the input weights of the M and G layers. Its value (the fitness)
+/// is the validation RMSE of the networks with least-squares output weights.
+pub struct HybridObjective<'a> {
+    prep: Prepared<'a>,
+    max: [usize; 3],
+    coriolis: Coriolis,
+}
+
+impl<'a> HybridObjective<'a> {
+    /// The objective [`train_rbf`] minimises for the hybrid encoding (public for benchmarks).
+    pub fn new(
+        norm: Normalisation,
+        train: Samples<'a>,
+        validation: Samples<'a>,
+        settings: &RbfSettings,
+    ) -> Self {
+        let prep = Prepared::new(
+            norm,
+            train,
+            validation,
+            settings.neurons[1],
+            settings.friction,
+        );
+        HybridObjective {
+            prep,
+            max: settings.neurons,
+            coriolis: settings.coriolis,
         }
     }
 }
 
-/// Hybrid encoding: `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 l]`.
-struct HybridObjective<'a> {
-    prep: Prepared<'a>,
-    max: [usize; 3],
-}
-
 impl HybridObjective<'_> {
-    const DIM: usize = 10;
+    const BASE_DIM: usize = 10;
 
-    fn bounds(&self) -> Result<Bounds, IdentifyError> {
-        let mut lo = vec![0.5; 3];
+    fn dimension(&self) -> usize {
+        Self::BASE_DIM + self.prep.dof
+    }
+
+    /// The search box.
+    pub fn bounds(&self) -> Result<Bounds, IdentifyError> {
+        // The C network may shrink to its bias neuron (a constant viscous-friction matrix); the
+        // M network, the dominant and hardest term, keeps at least half its largest size.
+        let mut lo = vec![(self.max[0] / 2).max(1) as f64 - 0.499, -0.499, 0.5];
         let mut hi: Vec<f64> = self.max.iter().map(|&m| m as f64 + 0.499).collect();
         lo.extend([0.5f64.ln(); 3]);
         hi.extend([8.0f64.ln(); 3]);
@@ -313,21 +382,39 @@ impl HybridObjective<'_> {
         hi.extend([1.0; 3]);
         lo.push(-10.0);
         hi.push(-2.0);
+        lo.extend(std::iter::repeat_n(MIN_INPUT_WEIGHT.ln(), self.prep.dof));
+        hi.extend(std::iter::repeat_n(0.0, self.prep.dof));
         Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))
     }
 
-    fn decode(&self, x: &[f64]) -> (Structure, f64) {
-        let count = |v: f64, max: usize| (v.round() as usize).clamp(1, max);
+    /// The networks and the ridge coefficient a whale encodes.
+    pub fn decode(&self, x: &[f64]) -> (Structure, f64) {
+        let count = |v: f64, min: usize, max: usize| (v.round().max(0.0) as usize).clamp(min, max);
+        let (nm, nc, ng) = (
+            count(x[0], (self.max[0] / 2).max(1), self.max[0]),
+            count(x[1], 0, self.max[1]),
+            count(x[2], 1, self.max[2]),
+        );
+        // Log-encoded; only the ratios matter (spreads are relative to centre distances), so the
+        // largest weight is scaled to 1.
+        let raw = &x[Self::BASE_DIM..Self::BASE_DIM + self.prep.dof];
+        let top = raw.iter().fold(f64::NEG_INFINITY, |m, v| m.max(*v));
+        let w: Vec<f64> = raw.iter().map(|v| (v - top).exp()).collect();
+        let n = self.prep.dof;
+        let order = self.prep.q_order(&w, nm.max(ng));
+        let (nm, ng) = (nm.min(order.len()), ng.min(order.len()));
         let structure = Structure {
-            m: self.prep.layer(false, count(x[0], self.max[0]), x[3], x[6]),
-            c: self.prep.layer(true, count(x[1], self.max[1]), x[4], x[7]),
-            g: self.prep.layer(false, count(x[2], self.max[2]), x[5], x[8]),
+            m: layer_from_order(&self.prep.xq, n, &order[..nm], x[3], x[6], w.clone()),
+            c: self.prep.c_layer(nc, x[4], x[7]),
+            g: layer_from_order(&self.prep.xq, n, &order[..ng], x[5], x[8], w),
             friction: self.prep.friction,
+            coriolis: self.coriolis,
         };
         (structure, 10f64.powf(x[9]))
     }
 
-    fn fit(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
+    /// The model a whale encodes, output weights solved on the training set.
+    pub fn fit(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
         let (structure, lambda) = self.decode(x);
         rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda)
     }
@@ -335,7 +422,7 @@ impl HybridObjective<'_> {
 
 impl Objective for HybridObjective<'_> {
     fn dim(&self) -> usize {
-        Self::DIM
+        self.dimension()
     }
 
     fn value(&self, x: &[f64]) -> f64 {
@@ -407,6 +494,7 @@ impl FullObjective<'_> {
                 centres,
                 spreads,
                 kernels,
+                input_weights: Vec::new(),
             });
             weights.push(take((n + 1) * o).to_vec());
         }
@@ -436,6 +524,7 @@ impl FullObjective<'_> {
             c_weights,
             g_weights,
             friction,
+            coriolis: Coriolis::Network,
         })
     }
 
@@ -458,6 +547,7 @@ fn empty_layer() -> HiddenLayer {
         centres: Vec::new(),
         spreads: Vec::new(),
         kernels: Vec::new(),
+        input_weights: Vec::new(),
     }
 }
 
@@ -573,15 +663,7 @@ pub fn train_rbf(
     let result;
     let model = match settings.encoding {
         Encoding::Hybrid => {
-            let prep = Prepared::new(
-                norm,
-                train,
-                validation,
-                neurons[0].max(neurons[2]),
-                neurons[1],
-                settings.friction,
-            );
-            let objective = HybridObjective { prep, max: neurons };
+            let objective = HybridObjective::new(norm, train, validation, settings);
             let bounds = objective.bounds()?;
             result = optim::minimize(
                 &algorithm,
@@ -595,7 +677,7 @@ pub fn train_rbf(
             objective.fit(&result.best_x)?
         }
         Encoding::Full => {
-            let prep = Prepared::new(norm, train, validation, 1, 1, settings.friction);
+            let prep = Prepared::new(norm, train, validation, 1, settings.friction);
             let batch_len = if settings.batch_size == 0 {
                 train.len()
             } else {
