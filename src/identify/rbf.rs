@@ -8,18 +8,42 @@
 //! tau^_i = sum_k M^_ik(q) qdd_k + sum_k C^_ik(q, qd) qd_k + G^_i(q) [+ sum_k F_ik sign(qd_k)]
 //! ```
 //!
-//! `M^` predicts its upper triangle, so it is symmetric by construction; `C^` is a full matrix;
-//! the optional last term is a Coulomb-friction extension (documented in the README): a smooth
-//! `C^(q, qd) qd` cannot step at `qd = 0`, and every real drive has Coulomb friction.
+//! `M^` predicts its upper triangle, so it is symmetric by construction; the optional last term
+//! is a Coulomb-friction extension (documented in the README): a smooth `C^(q, qd) qd` cannot
+//! step at `qd = 0`, and every real drive has Coulomb friction.
+//!
+//! **Two forms of `C^`** ([`Coriolis`]):
+//!
+//! * [`Coriolis::Network`]: `C^ = RBF_C(q, qd)`, a free `n x n` output of its own network (the
+//!   paper's (6) read literally);
+//! * [`Coriolis::Christoffel`] (the project's extension, the training default): `C^(q, qd)` is
+//!   built from the Christoffel symbols of `M^` itself,
+//!   `C^_ik = sum_l 1/2 (dM^_ik/dq_l + dM^_il/dq_k - dM^_kl/dq_i) qd_l`, i.e.
+//!   `C^ qd = dM^/dt qd - 1/2 d(qd^T M^ qd)/dq`, with exact derivatives of the RBF layer; the
+//!   `RBF_C(q, qd)` network remains as an additive residual (with its bias neuron alone it is a
+//!   constant viscous-friction matrix). The structure `tau = M^(q) qdd + C^(q, qd) qd + G^(q)`
+//!   is unchanged, but `C^` is now consistent with `M^` (as it is for every rigid body:
+//!   `dM/dt - 2C` is skew), so the velocity terms are learnt from the same weights as the
+//!   inertia and need no parameters of their own. On the reference robot this cut the test
+//!   error by a factor of about two to three for the same data and made the fit far less
+//!   sensitive to torque noise (many fewer free weights).
+//!
+//! **Input weights.** A layer may carry per-input weights `w_d >= 0` so that distances are
+//! `sum_d (w_d (x_d - c_d))^2`: joints the function does not depend on (for a serial arm, the
+//! first joint for `M` and `G`) need not be resolved by the centres. Training searches them.
 //!
 //! Inputs are normalised: `x_q = (q - centre) / half_range` from the joint limits (so the
 //! workspace is `[-1, 1]^n`) and `x_v = qd / qd_scale` (the velocity rating, or the data's
 //! largest |qd|).
 //!
-//! The output weights enter (8) linearly. [`fit_output_weights`] solves them exactly by ridge
-//! least squares for given hidden layers; the symmetric `M^` couples the joints' equations,
-//! which is handled by a Schur complement so that the cost is one Gram matrix of the shared
-//! features plus small solves.
+//! The output weights enter (8) linearly in both forms. [`fit_output_weights`] solves them
+//! exactly by ridge least squares for given hidden layers; the M-weights are shared by all
+//! joints' equations and are kept after a Schur-complement elimination of the per-joint
+//! weights. The dense products go through nalgebra's blocked gemm (matrixmultiply) on strided
+//! views (`tr_mul` is a dot product per entry and several times slower), the Gram matrix only
+//! for its lower half, and the reduced system is factored by a blocked Cholesky
+//! ([`cholesky_lower`]). Everything is single-threaded and deterministic; the optimiser
+//! evaluates whales in parallel.
 
 use nalgebra::{DMatrix, DVector, Dyn, MatrixView};
 use serde::{Deserialize, Serialize};
@@ -572,6 +596,41 @@ fn view(data: &[f64], nrows: usize, ncols: usize, rstride: usize, cstride: usize
     View::from_slice_with_strides_generic(data, Dyn(nrows), Dyn(ncols), Dyn(rstride), Dyn(cstride))
 }
 
+/// `c = alpha a b + beta c` on strided views. nalgebra hands products with every dimension above
+/// 5 to matrixmultiply (any strides); smaller ones are done here, since nalgebra's own fallback
+/// assumes unit row strides.
+fn gemm_strided<SC>(
+    c: &mut nalgebra::Matrix<f64, Dyn, Dyn, SC>,
+    alpha: f64,
+    a: &View<'_>,
+    b: &View<'_>,
+    beta: f64,
+) where
+    SC: nalgebra::StorageMut<f64, Dyn, Dyn>,
+{
+    const SMALL: usize = 5;
+    let (m, k) = a.shape();
+    let n = b.ncols();
+    assert_eq!(
+        (k, c.nrows(), c.ncols()),
+        (b.nrows(), m, n),
+        "gemm_strided: shapes"
+    );
+    if m > SMALL && n > SMALL && k > SMALL {
+        c.gemm(alpha, a, b, beta);
+        return;
+    }
+    for j in 0..n {
+        for i in 0..m {
+            let mut s = 0.0;
+            for l in 0..k {
+                s += a[(i, l)] * b[(l, j)];
+            }
+            c[(i, j)] = alpha * s + if beta == 0.0 { 0.0 } else { beta * c[(i, j)] };
+        }
+    }
+}
+
 /// `a^T b` through the blocked gemm (nalgebra's `tr_mul` works dot product by dot product).
 pub fn tr_mul_fast(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
     let (m, k) = a.shape();
@@ -580,7 +639,8 @@ pub fn tr_mul_fast(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
     if m > 0 && k > 0 {
         // a is column-major m x k: its transpose is the same buffer with strides (m, 1).
         let at = view(a.as_slice(), k, m, m, 1);
-        out.gemm(1.0, &at, b, 0.0);
+        let bv = view(b.as_slice(), m, b.ncols(), 1, m);
+        gemm_strided(&mut out, 1.0, &at, &bv, 0.0);
     }
     out
 }
@@ -598,7 +658,7 @@ fn gram_lower(xt: &[f64], p: usize, m: usize) -> DMatrix<f64> {
         while j0 <= i0 {
             let bj = NB.min(p - j0);
             let xj = view(&xt[j0..], m, bj, p, 1);
-            a.view_mut((i0, j0), (bi, bj)).gemm(1.0, &xi, &xj, 0.0);
+            gemm_strided(&mut a.view_mut((i0, j0), (bi, bj)), 1.0, &xi, &xj, 0.0);
             j0 += NB;
         }
         i0 += NB;
@@ -652,8 +712,13 @@ pub fn cholesky_lower(mut a: DMatrix<f64>) -> Option<DMatrix<f64>> {
                 let bj = NB.min(rows - j0);
                 let lhs = view(&panel[j0..], rows - j0, kb, 1, rows);
                 let rhs = view(&panel[j0..], kb, bj, rows, 1);
-                a.view_mut((r0 + j0, r0 + j0), (rows - j0, bj))
-                    .gemm(-1.0, &lhs, &rhs, 1.0);
+                gemm_strided(
+                    &mut a.view_mut((r0 + j0, r0 + j0), (rows - j0, bj)),
+                    -1.0,
+                    &lhs,
+                    &rhs,
+                    1.0,
+                );
                 j0 += bj;
             }
         }
@@ -898,12 +963,9 @@ pub fn fit_output_weights(
             (theta, beta)
         }
         Coriolis::Christoffel => {
-            let t0 = std::time::Instant::now();
             let xt = christoffel_features(&structure.m, norm, samples);
-            let t1 = t0.elapsed();
             let p = dim_m;
             let mut a = gram_lower(&xt, p, n * s_count);
-            let t2 = t0.elapsed();
             // With V^T V + l = L L^T: X_i^T V (V^T V + l)^-1 V^T X_i = Q_i Q_i^T for
             // Q_i = X_i^T V L^-T, formed by matrix products with the explicit inverse of L.
             let l_inv = vv
@@ -923,25 +985,24 @@ pub fn fit_output_weights(
                     p,
                 );
                 let mut xtv = DMatrix::zeros(p, b);
-                xtv.gemm(1.0, &xti, &v, 0.0);
+                gemm_strided(
+                    &mut xtv,
+                    1.0,
+                    &xti,
+                    &view(v.as_slice(), s_count, b, 1, s_count),
+                    0.0,
+                );
                 let q = &xtv * &l_inv_t; // p x b
                 rhs += &xti * y.column(i) - &q * wy.column(i);
                 a.gemm(-1.0, &q, &q.transpose(), 1.0);
                 qs.push(q);
             }
-            let t3 = t0.elapsed();
             for d in 0..p {
                 a[(d, d)] += reg;
             }
             let l = cholesky_lower(a).ok_or_else(not_pd)?;
             let mut theta = rhs;
             cholesky_solve(&l, &mut theta);
-            if std::env::var_os("RBF_PROFILE").is_some() {
-                eprintln!(
-                    "PROFILE feat {t1:?} gram {t2:?} schur {t3:?} chol {:?} p {p} b {b}",
-                    t0.elapsed()
-                );
-            }
             // beta_i = L^-T (L^-1 V^T y_i - Q_i^T theta).
             let mut beta = zy.clone();
             for (i, q) in qs.iter().enumerate() {

@@ -114,6 +114,7 @@ mod rbf_tests {
             kernels: (0..order.len())
                 .map(|j| Kernel::ALL[(j * mix) % 3])
                 .collect(),
+            input_weights: Vec::new(),
         }
     }
 
@@ -121,6 +122,7 @@ mod rbf_tests {
         robot: &Robot,
         data: &SampleSet,
         counts: (usize, usize, usize),
+        coriolis: Coriolis,
     ) -> (Structure, Normalisation) {
         let n = robot.dof();
         let (lo, hi) = robot.position_limits();
@@ -146,6 +148,7 @@ mod rbf_tests {
             c: layer_from(&xc, 2 * n, counts.1, 1.5, 1),
             g: layer_from(&xq, n, counts.2, 1.5, 1),
             friction: true,
+            coriolis,
         };
         (s, norm)
     }
@@ -166,6 +169,7 @@ mod rbf_tests {
             c: layer_from(&xc, 2, 3, 1.5, 1),
             g: layer_from(&xq, 1, 16, 4.0, 0),
             friction: false,
+            coriolis: Coriolis::Network,
         };
         let model = fit_output_weights(&structure, &norm, &samples, 1e-12).unwrap();
         let mut out = [0.0];
@@ -180,11 +184,24 @@ mod rbf_tests {
 
     #[test]
     fn least_squares_weights_solve_the_normal_equations() {
-        // Tiny 2-joint problem: the gradient of the ridge objective vanishes at the solution.
+        for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
+            normal_equations_hold(coriolis, false);
+        }
+        // Input weights change the features, not the linear algebra.
+        normal_equations_hold(Coriolis::Christoffel, true);
+    }
+
+    fn normal_equations_hold(coriolis: Coriolis, weighted: bool) {
+        // Tiny problem: the gradient of the ridge objective vanishes at the solution.
         let robot_json = FIXTURE;
         let robot = Robot::from_json(robot_json).unwrap();
         let data = synthetic(&robot, 120, 9);
-        let (structure, norm) = structure_for(&robot, &data, (2, 2, 3));
+        let (mut structure, norm) = structure_for(&robot, &data, (2, 2, 3), coriolis);
+        if weighted {
+            let w = vec![0.0, 1.0, 0.7, 0.5, 0.5, 0.2];
+            structure.m.input_weights = w.clone();
+            structure.g.input_weights = w;
+        }
         let lambda = 1e-4;
         let model = fit_output_weights(&structure, &norm, &data.view(), lambda).unwrap();
         let reg = lambda * data.len() as f64 + 1e-12;
@@ -242,15 +259,22 @@ mod rbf_tests {
         }
         assert!(
             worst <= 1e-8 * scale.max(1.0),
-            "largest gradient {worst:e} (scale {scale:e})"
+            "{coriolis:?}: largest gradient {worst:e} (scale {scale:e})"
         );
     }
 
     #[test]
     fn mass_matrix_is_symmetric_and_model_round_trips() {
+        for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
+            symmetric_and_round_trips(coriolis);
+        }
+    }
+
+    fn symmetric_and_round_trips(coriolis: Coriolis) {
         let robot = Robot::from_json(FIXTURE).unwrap();
         let data = synthetic(&robot, 300, 10);
-        let (structure, norm) = structure_for(&robot, &data, (6, 6, 20));
+        let (mut structure, norm) = structure_for(&robot, &data, (6, 6, 20), coriolis);
+        structure.m.input_weights = vec![0.1, 1.0, 0.8, 0.6, 0.5, 0.3];
         let model = fit_output_weights(&structure, &norm, &data.view(), 1e-8).unwrap();
         let (q, qd, qdd, _) = data.view().row(5);
         let m = model.mass_matrix(q);
@@ -273,10 +297,189 @@ mod rbf_tests {
         assert_eq!(back, model);
         let mut tau2 = vec![0.0; 6];
         back.inverse_dynamics(q, qd, qdd, &mut tau2);
-        assert_eq!(tau, tau2);
+        assert_eq!(
+            tau.iter().map(|t| t.to_bits()).collect::<Vec<_>>(),
+            tau2.iter().map(|t| t.to_bits()).collect::<Vec<_>>()
+        );
         // A corrupted document is rejected, not trusted.
         let mut bad: serde_json::Value = serde_json::from_str(&text).unwrap();
         bad["g_weights"].as_array_mut().unwrap().pop();
         assert!(serde_json::from_value::<RbfModel>(bad).is_err());
+    }
+}
+
+mod christoffel_tests {
+    use super::*;
+    use crate::identify::rbf::*;
+    use nalgebra::DMatrix;
+
+    fn random_layer(dim: usize, count: usize, seed: u64, weights: Vec<f64>) -> HiddenLayer {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        HiddenLayer {
+            dim,
+            centres: (0..count * dim)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            spreads: (0..count).map(|_| rng.random_range(0.5..2.0)).collect(),
+            kernels: (0..count).map(|j| Kernel::ALL[j % 3]).collect(),
+            input_weights: weights,
+        }
+    }
+
+    /// A Christoffel-form model with random weights (no C residual, no friction).
+    fn random_model(seed: u64) -> RbfModel {
+        let n = 3;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let m_layer = random_layer(n, 5, seed + 1, vec![1.0, 0.5, 0.2]);
+        let c_layer = random_layer(2 * n, 0, seed + 2, Vec::new());
+        let g_layer = random_layer(n, 4, seed + 3, Vec::new());
+        let t = tri_len(n);
+        RbfModel::try_from(RbfParams {
+            dof: n,
+            normalisation: Normalisation::new(&[-1.0, -2.0, -0.5], &[1.0, 1.0, 1.5], &[1.0; 3]),
+            m_weights: (0..6 * t).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            c_weights: vec![0.0; n * n],
+            g_weights: (0..5 * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            friction: Vec::new(),
+            m_layer,
+            c_layer,
+            g_layer,
+            coriolis: Coriolis::Christoffel,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn layer_gradient_matches_finite_differences() {
+        let layer = random_layer(3, 4, 5, vec![1.0, 0.3, 0.0]);
+        let x = [0.2, -0.4, 0.7];
+        let mut g = [0.0; 3];
+        let mut a = [0.0; 5];
+        for j in 0..4 {
+            let value = layer.activation_and_gradient(j, &x, &mut g);
+            layer.activations(&x, &mut a);
+            assert_eq!(value, a[1 + j]);
+            for d in 0..3 {
+                let h = 1e-6;
+                let (mut xp, mut xm) = (x, x);
+                xp[d] += h;
+                xm[d] -= h;
+                let (mut ap, mut am) = ([0.0; 5], [0.0; 5]);
+                layer.activations(&xp, &mut ap);
+                layer.activations(&xm, &mut am);
+                let fd = (ap[1 + j] - am[1 + j]) / (2.0 * h);
+                assert!(
+                    (fd - g[d]).abs() < 1e-7,
+                    "neuron {j} input {d}: {fd} vs {}",
+                    g[d]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn christoffel_form_is_the_lagrangian_of_its_mass_matrix() {
+        // With C^ from the Christoffel symbols, qd^T (C^ qd) = 1/2 qd^T (dM^/dt) qd (dM - 2C is
+        // skew), and C^ qd vanishes with qd; dM^/dt by central differences along qd.
+        let model = random_model(11);
+        let q = [0.3, -0.2, 0.4];
+        let qd = [0.7, -1.1, 0.5];
+        let c = model.velocity_torque(&q, &qd);
+        let lhs: f64 = qd.iter().zip(&c).map(|(a, b)| a * b).sum();
+        let h = 1e-6;
+        let qp: Vec<f64> = q.iter().zip(&qd).map(|(a, v)| a + h * v).collect();
+        let qm: Vec<f64> = q.iter().zip(&qd).map(|(a, v)| a - h * v).collect();
+        let (mp, mm) = (model.mass_matrix(&qp), model.mass_matrix(&qm));
+        let mut rhs = 0.0;
+        for i in 0..3 {
+            for k in 0..3 {
+                rhs += 0.5 * qd[i] * (mp[i * 3 + k] - mm[i * 3 + k]) / (2.0 * h) * qd[k];
+            }
+        }
+        assert!(
+            (lhs - rhs).abs() < 1e-6 * (1.0 + rhs.abs()),
+            "{lhs} vs {rhs}"
+        );
+        assert!(
+            model
+                .velocity_torque(&q, &[0.0; 3])
+                .iter()
+                .all(|v| *v == 0.0)
+        );
+        // C^ qd is quadratic in qd.
+        let qd2: Vec<f64> = qd.iter().map(|v| 2.0 * v).collect();
+        let c2 = model.velocity_torque(&q, &qd2);
+        for (a, b) in c.iter().zip(&c2) {
+            assert!((4.0 * a - b).abs() < 1e-9 * (1.0 + b.abs()));
+        }
+    }
+
+    #[test]
+    fn blocked_cholesky_and_fast_products_match_nalgebra() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x = DMatrix::from_fn(300, 150, |_, _| rng.random_range(-1.0..1.0));
+        let y = DMatrix::from_fn(300, 7, |_, _| rng.random_range(-1.0..1.0));
+        let fast = tr_mul_fast(&x, &y);
+        assert!((&fast - x.tr_mul(&y)).amax() < 1e-12);
+        let mut a = tr_mul_fast(&x, &x);
+        for d in 0..150 {
+            a[(d, d)] += 1e-3;
+        }
+        let l = cholesky_lower(a.clone()).unwrap();
+        let reference = a.clone().cholesky().unwrap().unpack();
+        let mut ours = l.clone();
+        ours.fill_upper_triangle(0.0, 1);
+        assert!((&ours - &reference).amax() < 1e-10);
+        let mut indefinite = a;
+        indefinite[(100, 100)] = -1.0;
+        assert!(cholesky_lower(indefinite).is_none());
+    }
+}
+
+mod training_tests {
+    use super::*;
+    use crate::identify::rbf::Normalisation;
+    use crate::identify::train::{self, RbfSettings, Swarm};
+
+    #[test]
+    fn hybrid_training_is_deterministic_across_thread_counts() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 150, 21);
+        let split = Split::new(&data.view(), 1).unwrap();
+        let (lo, hi) = robot.position_limits();
+        let vmax: Vec<f64> = robot
+            .joints()
+            .iter()
+            .map(|j| j.limits.qd_max.unwrap_or(1.0))
+            .collect();
+        let settings = RbfSettings {
+            population: 4,
+            iterations: 2,
+            neurons: [6, 2, 8],
+            search_m_neurons: 4,
+            seed: 5,
+            ..RbfSettings::default_preset(Swarm::Iwoa)
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                train::train_rbf(
+                    Normalisation::new(&lo, &hi, &vmax),
+                    split.train.view(),
+                    split.validation.view(),
+                    &settings,
+                    &mut |_| {},
+                    None,
+                )
+                .unwrap()
+            })
+        };
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a.model, b.model);
+        assert_eq!(a.history, b.history);
+        assert!(a.history.last().unwrap().is_finite());
     }
 }

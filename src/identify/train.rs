@@ -3,15 +3,25 @@
 //! Two encodings of a whale:
 //!
 //! * [`Encoding::Hybrid`] (default): the whale carries the nonlinear part of the three networks,
-//!   `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 lambda]`: neuron
-//!   counts, a spread scale and a kernel mix per network and the ridge regularisation. Centres
-//!   are the first `n` points of a farthest-point ordering of the training inputs (so each prefix
-//!   covers the data); neuron j's spread is `s` times the distance to its nearest fellow centre;
-//!   a fraction `mix` of the neurons is Gaussian, the rest inverse multiquadric. For each whale
-//!   the output weights, which enter (8) linearly, are solved exactly by ridge least squares on
-//!   the training set ([`rbf::fit_output_weights`]); the whale's fitness is the validation RMSE,
-//!   so validation picks among candidates (training error alone would always prefer the largest,
-//!   least regularised network). The test set is only reported.
+//!   `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 lambda, w_1..w_n]`:
+//!   neuron counts, a spread scale and a kernel mix per network, the ridge regularisation and
+//!   the input weights `w` of the M and G layers (both functions of `q`; only the ratios matter,
+//!   the largest is scaled to 1, a zero ignores that joint). Centres are the first `n` points of
+//!   a farthest-point ordering of the (weighted) training inputs, so each prefix covers the
+//!   data; neuron j's spread is `s` times the weighted distance to its nearest fellow centre; a
+//!   fraction `mix` of the neurons is Gaussian, the rest inverse multiquadric. The C network
+//!   may shrink to its bias neuron (`n_C = 0`) and the M network keeps at least half its
+//!   largest size. For each whale the output weights, which enter (8) linearly, are solved
+//!   exactly by ridge least squares on the training set ([`rbf::fit_output_weights`]); the
+//!   whale's fitness is the validation RMSE, so validation picks among candidates (training
+//!   error alone would always prefer the largest, least regularised network). The test set is
+//!   only reported. By default `C^` is the Christoffel form of `M^` ([`rbf::Coriolis`]).
+//!
+//!   **Reduced search.** The Gram matrix of the Christoffel form grows with the square of the M
+//!   size, so the search runs with at most [`RbfSettings::search_m_neurons`] M-neurons; the best
+//!   whale is then refitted with its M count scaled up to the final size (same ordering,
+//!   relative spreads, kernel mix, input weights and ridge), and validation decides between the
+//!   two models.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -72,6 +82,11 @@ pub struct RbfSettings {
     /// Hybrid: how `C^` is formed (the full encoding always uses the free network).
     #[serde(default)]
     pub coriolis: Coriolis,
+    /// Hybrid: largest M network during the search (0 = `neurons[0]`). The best whale's M
+    /// network is then enlarged in proportion to `neurons[0]` and refitted; validation decides
+    /// between the two.
+    #[serde(default)]
+    pub search_m_neurons: usize,
     /// Stop after this many iterations without improvement (0 = never).
     pub patience: usize,
     /// Full encoding: samples per fitness evaluation (0 = the whole training set).
@@ -82,18 +97,20 @@ pub struct RbfSettings {
 }
 
 impl RbfSettings {
-    /// The service's default: trains on the 2000-sample reference dataset in well under a minute.
+    /// The service's default: trains on the 2000-sample reference dataset in under a minute on
+    /// two cores (Christoffel form, M searched at up to 24 neurons and refitted at up to 64).
     pub fn default_preset(optimizer: Swarm) -> Self {
         Self {
             optimizer,
             encoding: Encoding::Hybrid,
             population: 16,
-            iterations: 20,
+            iterations: 40,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
             neurons: [64, 8, 120],
             friction: true,
             coriolis: Coriolis::Christoffel,
+            search_m_neurons: 24,
             patience: 0,
             batch_size: 0,
             time_budget_s: 0.0,
@@ -328,15 +345,15 @@ fn layer_from_order(
     }
 }
 
-/// Smallest input weight of the hybrid encoding (its logarithm is searched).
-const MIN_INPUT_WEIGHT: f64 = 0.01;
-
 /// Hybrid encoding: `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 l,
 /// w_1 .. w_n]`, the last `n` the input weights of the M and G layers. Its value (the fitness)
 /// is the validation RMSE of the networks with least-squares output weights.
 pub struct HybridObjective<'a> {
     prep: Prepared<'a>,
+    /// Largest counts during the search.
     max: [usize; 3],
+    /// Largest M count of the final model.
+    final_m: usize,
     coriolis: Coriolis,
 }
 
@@ -355,9 +372,15 @@ impl<'a> HybridObjective<'a> {
             settings.neurons[1],
             settings.friction,
         );
+        let [m, c, g] = settings.neurons;
+        let search_m = match settings.search_m_neurons {
+            0 => m,
+            s => s.min(m),
+        };
         HybridObjective {
             prep,
-            max: settings.neurons,
+            max: [search_m, c, g],
+            final_m: m,
             coriolis: settings.coriolis,
         }
     }
@@ -382,24 +405,34 @@ impl HybridObjective<'_> {
         hi.extend([1.0; 3]);
         lo.push(-10.0);
         hi.push(-2.0);
-        lo.extend(std::iter::repeat_n(MIN_INPUT_WEIGHT.ln(), self.prep.dof));
-        hi.extend(std::iter::repeat_n(0.0, self.prep.dof));
+        lo.extend(std::iter::repeat_n(0.0, self.prep.dof));
+        hi.extend(std::iter::repeat_n(1.0, self.prep.dof));
         Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))
     }
 
     /// The networks and the ridge coefficient a whale encodes.
     pub fn decode(&self, x: &[f64]) -> (Structure, f64) {
+        self.decode_with(x, None)
+    }
+
+    /// As [`decode`](Self::decode), with the M count replaced by `m_count` if given.
+    fn decode_with(&self, x: &[f64], m_count: Option<usize>) -> (Structure, f64) {
         let count = |v: f64, min: usize, max: usize| (v.round().max(0.0) as usize).clamp(min, max);
         let (nm, nc, ng) = (
             count(x[0], (self.max[0] / 2).max(1), self.max[0]),
             count(x[1], 0, self.max[1]),
             count(x[2], 1, self.max[2]),
         );
-        // Log-encoded; only the ratios matter (spreads are relative to centre distances), so the
-        // largest weight is scaled to 1.
+        let nm = m_count.unwrap_or(nm);
+        // Only the ratios matter (spreads are relative to centre distances), so the largest
+        // weight is scaled to 1; a weight may reach 0 (the input is ignored).
         let raw = &x[Self::BASE_DIM..Self::BASE_DIM + self.prep.dof];
-        let top = raw.iter().fold(f64::NEG_INFINITY, |m, v| m.max(*v));
-        let w: Vec<f64> = raw.iter().map(|v| (v - top).exp()).collect();
+        let top = raw.iter().fold(0.0f64, |m, v| m.max(*v));
+        let w: Vec<f64> = if top > 1e-9 {
+            raw.iter().map(|v| (v / top).clamp(0.0, 1.0)).collect()
+        } else {
+            vec![1.0; self.prep.dof]
+        };
         let n = self.prep.dof;
         let order = self.prep.q_order(&w, nm.max(ng));
         let (nm, ng) = (nm.min(order.len()), ng.min(order.len()));
@@ -417,6 +450,29 @@ impl HybridObjective<'_> {
     pub fn fit(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
         let (structure, lambda) = self.decode(x);
         rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda)
+    }
+
+    /// The final model of the best whale: if the search used a smaller M network than the
+    /// final size, the whale's M count is scaled up in proportion and the model refitted (same
+    /// centres ordering, relative spreads, kernel mix, input weights and ridge); the one with
+    /// the lower validation RMSE is returned.
+    pub fn fit_final(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
+        let searched = self.fit(x)?;
+        if self.final_m <= self.max[0] {
+            return Ok(searched);
+        }
+        let nm = (x[0].round().max(1.0) as usize).clamp(1, self.max[0]);
+        let enlarged_m = (nm * self.final_m).div_ceil(self.max[0]).min(self.final_m);
+        let (structure, lambda) = self.decode_with(x, Some(enlarged_m));
+        match rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda) {
+            Ok(enlarged)
+                if rmse(&enlarged, &self.prep.validation)
+                    < rmse(&searched, &self.prep.validation) =>
+            {
+                Ok(enlarged)
+            }
+            _ => Ok(searched),
+        }
     }
 }
 
@@ -674,7 +730,7 @@ pub fn train_rbf(
                 Some(&stop),
             )
             .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
-            objective.fit(&result.best_x)?
+            objective.fit_final(&result.best_x)?
         }
         Encoding::Full => {
             let prep = Prepared::new(norm, train, validation, 1, settings.friction);
