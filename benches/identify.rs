@@ -41,8 +41,10 @@ fn identify(c: &mut Criterion) {
     let settings = RbfSettings::default_preset(Swarm::Iwoa);
     let objective =
         HybridObjective::new(norm, split.train.view(), split.validation.view(), &settings);
-    // The largest networks of the preset, mid-range spreads and kernel mixes, all inputs used.
-    let [m, cn, g] = settings.neurons;
+    // The largest networks a whale of the preset's search has, mid-range spreads and kernel
+    // mixes, all inputs used.
+    let [_, cn, g] = settings.neurons;
+    let m = settings.search_m_neurons;
     let mut x = vec![
         m as f64, cn as f64, g as f64, 0.7, 0.7, 0.7, 0.5, 0.5, 0.5, -8.0,
     ];

@@ -993,7 +993,7 @@ pub fn fit_output_weights(
                     0.0,
                 );
                 let q = &xtv * &l_inv_t; // p x b
-                rhs += &xti * y.column(i) - &q * wy.column(i);
+                rhs += xti * y.column(i) - &q * wy.column(i);
                 a.gemm(-1.0, &q, &q.transpose(), 1.0);
                 qs.push(q);
             }
