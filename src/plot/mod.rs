@@ -1,15 +1,21 @@
 //! SVG figures with plotters (SVG backend only, no font files: text is written as SVG `<text>`
 //! elements and rendered by the viewer).
 //!
+//! [`plan_svg`] draws a planned motion: joint positions, velocities and accelerations over
+//! time (see [`plan`]).
+//!
 //! [`convergence_svg`] draws the paper's Figure 2: for each benchmark function a panel with the
 //! mean best value per iteration of every algorithm, on a logarithmic y axis. The log axis is
 //! drawn as `log10(value)` on a linear axis labelled in powers of ten, because plotters' own
 //! log axis drops every tick below about 2.2e-16 and optimiser curves reach 1e-80.
 
+pub mod plan;
+
 use plotters::prelude::*;
 use thiserror::Error;
 
 use crate::optim::{BenchEntry, BenchReport};
+pub use plan::{plan_svg, trajectory_svg};
 
 /// Smallest value drawn on a logarithmic axis: values `<= 0` (an exact optimum) and smaller
 /// positive values are drawn at this floor.
@@ -24,9 +30,12 @@ pub enum PlotError {
     /// plotters failed.
     #[error("drawing failed: {0}")]
     Drawing(String),
+    /// The plan's polynomials do not form a trajectory.
+    #[error("the trajectory cannot be drawn: {0}")]
+    InvalidTrajectory(String),
 }
 
-fn drawing<E: std::fmt::Display>(e: E) -> PlotError {
+pub(crate) fn drawing<E: std::fmt::Display>(e: E) -> PlotError {
     PlotError::Drawing(e.to_string())
 }
 

@@ -26,6 +26,8 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::energy::EnergyError;
+use crate::planner::PlanError;
 use crate::robot::RobotError;
 use crate::store::StoreError;
 
@@ -44,8 +46,8 @@ pub const PROBLEM_JSON: &str = "application/problem+json";
 pub struct Problem {
     /// The kind of problem: `urn:jouleplan:problem:<name>` or `about:blank`. Names:
     /// `malformed-json`, `invalid-body`, `invalid-field`, `invalid-parameter`,
-    /// `unsupported-media-type`, `payload-too-large`, `not-found`, `conflict`, `unauthorized`,
-    /// `timeout`, `unavailable`, `internal`.
+    /// `unsupported-media-type`, `payload-too-large`, `not-found`, `conflict`, `no-model`,
+    /// `no-known-dynamics`, `infeasible`, `unauthorized`, `timeout`, `unavailable`, `internal`.
     #[serde(rename = "type")]
     pub problem_type: String,
     /// A short summary of the kind of problem.
@@ -57,6 +59,10 @@ pub struct Problem {
     /// The offending field of the request body, as an RFC 6901 JSON pointer (`/robot/joints/3/q_max`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub field: Option<String>,
+    /// Extension member of `infeasible` problems: the shortest move time, s, that the joints'
+    /// velocity and acceleration ratings allow from this start to this goal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shortest_duration_s: Option<f64>,
 }
 
 /// Why a request failed.
@@ -98,6 +104,22 @@ pub enum ApiError {
     /// The request clashes with the current state (duplicate id, ...).
     #[error("{0}")]
     Conflict(String),
+    /// The robot has no identified model to use (none active, or none at all).
+    #[error("{0}")]
+    NoModel(String),
+    /// The request needs the robot's known dynamics (masses and inertias), which it lacks.
+    #[error("{detail}")]
+    NoKnownDynamics {
+        detail: String,
+        field: Option<String>,
+    },
+    /// No trajectory of the family meets the limits; `shortest_duration_s` says what would.
+    #[error("{detail}")]
+    Infeasible {
+        detail: String,
+        field: Option<String>,
+        shortest_duration_s: Option<f64>,
+    },
     /// Missing or wrong API key.
     #[error("{detail}")]
     Unauthorized { detail: String, invalid_token: bool },
@@ -120,14 +142,15 @@ impl ApiError {
     pub fn status(&self) -> StatusCode {
         match self {
             Self::MalformedJson(_) | Self::InvalidParameter(_) => StatusCode::BAD_REQUEST,
-            Self::InvalidBody { .. } | Self::InvalidField { .. } => {
-                StatusCode::UNPROCESSABLE_ENTITY
-            }
+            Self::InvalidBody { .. }
+            | Self::InvalidField { .. }
+            | Self::NoKnownDynamics { .. }
+            | Self::Infeasible { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::NotFound { .. } | Self::NoRoute(_) => StatusCode::NOT_FOUND,
             Self::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
-            Self::Conflict(_) => StatusCode::CONFLICT,
+            Self::Conflict(_) | Self::NoModel(_) => StatusCode::CONFLICT,
             Self::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
             Self::Timeout(_) | Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Http(status, _) => *status,
@@ -147,6 +170,9 @@ impl ApiError {
             Self::PayloadTooLarge { .. } => ("payload-too-large", "Request body too large"),
             Self::NotFound { .. } => ("not-found", "Resource not found"),
             Self::Conflict(_) => ("conflict", "Conflict"),
+            Self::NoModel(_) => ("no-model", "No identified model"),
+            Self::NoKnownDynamics { .. } => ("no-known-dynamics", "The robot has no known dynamics"),
+            Self::Infeasible { .. } => ("infeasible", "No feasible trajectory"),
             Self::Unauthorized { .. } => ("unauthorized", "Authentication required"),
             Self::Timeout(_) => ("timeout", "Request timed out"),
             Self::Unavailable(_) => ("unavailable", "Service unavailable"),
@@ -179,8 +205,17 @@ impl ApiError {
             other => other.to_string(),
         };
         let field = match self {
-            Self::InvalidBody { field, .. } => field.clone(),
+            Self::InvalidBody { field, .. }
+            | Self::NoKnownDynamics { field, .. }
+            | Self::Infeasible { field, .. } => field.clone(),
             Self::InvalidField { field, .. } => Some(field.clone()),
+            _ => None,
+        };
+        let shortest_duration_s = match self {
+            Self::Infeasible {
+                shortest_duration_s,
+                ..
+            } => *shortest_duration_s,
             _ => None,
         };
         Problem {
@@ -189,6 +224,7 @@ impl ApiError {
             status: status.as_u16(),
             detail,
             field,
+            shortest_duration_s,
         }
     }
 
@@ -198,6 +234,67 @@ impl ApiError {
         Self::InvalidField {
             detail: err.to_string(),
             field: format!("{prefix}{}", err.field().json_pointer()),
+        }
+    }
+
+    /// This error with its field pointer put under `prefix` (a part of a larger body, such
+    /// as one task of a batch: `/tasks/3`).
+    pub fn prefixed(self, prefix: &str) -> Self {
+        let under = |field: String| format!("{prefix}{field}");
+        match self {
+            Self::InvalidBody { detail, field } => Self::InvalidBody {
+                detail,
+                field: Some(under(field.unwrap_or_default())),
+            },
+            Self::InvalidField { detail, field } => Self::InvalidField {
+                detail,
+                field: under(field),
+            },
+            Self::NoKnownDynamics { detail, field } => Self::NoKnownDynamics {
+                detail,
+                field: field.map(under),
+            },
+            Self::Infeasible {
+                detail,
+                field,
+                shortest_duration_s,
+            } => Self::Infeasible {
+                detail,
+                field: field.map(under),
+                shortest_duration_s,
+            },
+            other => other,
+        }
+    }
+
+    /// A planning error of the core; `prefix` is the pointer of the request in the body (empty
+    /// for a single plan, `/tasks/3` in a batch).
+    pub fn plan(err: &PlanError, prefix: &str) -> Self {
+        match err {
+            PlanError::Invalid { field, reason } => Self::InvalidField {
+                detail: format!("{field}: {reason}"),
+                field: format!("{prefix}{}", field.json_pointer()),
+            },
+            PlanError::Infeasible {
+                reason,
+                shortest_duration_s,
+            } => Self::Infeasible {
+                detail: reason.clone(),
+                field: None,
+                shortest_duration_s: *shortest_duration_s,
+            },
+            PlanError::Energy(e) => {
+                let field = match e {
+                    EnergyError::Regeneration(_) => "/regeneration",
+                    _ => "/energy_model",
+                };
+                Self::InvalidField {
+                    detail: e.to_string(),
+                    field: format!("{prefix}{field}"),
+                }
+            }
+            // Only a request whose client went away (or timed out) is cancelled.
+            PlanError::Cancelled => Self::Unavailable("planning was cancelled".to_owned()),
         }
     }
 }

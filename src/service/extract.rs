@@ -2,9 +2,14 @@
 //! plain-text rejections.
 //!
 //! [`ApiJson`] checks the content type (415), reads the body within the limit (413), parses it
-//! (400 for malformed JSON, with a hint when the culprit is `NaN`, `Infinity` or an overflowing
-//! number such as `1e999`) and deserialises it with `serde_path_to_error`, so a wrong type, an
-//! unknown or a missing field comes back as 422 naming the field as a JSON pointer.
+//! (400 for malformed JSON, with a hint when the culprit is `NaN` or `Infinity`) and
+//! deserialises it with `serde_path_to_error`, so a wrong type, an unknown or a missing field
+//! comes back as 422 naming the field as a JSON pointer. A number such as `1e999` is valid JSON
+//! but overflows a 64-bit float: it is 422 naming the field too (`/start/4`), the way a client
+//! that serialised a NaN or an infinity as a huge literal learns which value was bad.
+//!
+//! [`ApiQuery`] and [`ApiPath`] turn malformed query strings and path parameters into 400
+//! problems.
 
 use axum::body::Bytes;
 use axum::extract::rejection::PathRejection;
@@ -33,6 +38,23 @@ where
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let JsonBytes(bytes) = JsonBytes::from_request(req, state).await?;
+        parse_json(&bytes).map(ApiJson)
+    }
+}
+
+/// A JSON request body as bytes: content type and size checked like [`ApiJson`], not parsed
+/// (for documents kept verbatim, such as an imported model).
+#[derive(Debug, Clone)]
+pub struct JsonBytes(pub Bytes);
+
+impl<S> FromRequest<S> for JsonBytes
+where
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
         check_json_content_type(req.headers())?;
         let limit = req.extensions().get::<BodyLimit>().map(|l| l.0);
         let bytes = Bytes::from_request(req, state).await.map_err(|rejection| {
@@ -42,7 +64,7 @@ where
                 ApiError::MalformedJson(format!("the request body could not be read: {rejection}"))
             }
         })?;
-        parse_json(&bytes).map(ApiJson)
+        Ok(JsonBytes(bytes))
     }
 }
 
@@ -105,6 +127,16 @@ fn body_error(bytes: &[u8], path: &str, e: serde_json::Error) -> ApiError {
         Category::Eof if bytes.iter().all(u8::is_ascii_whitespace) => {
             ApiError::MalformedJson("the request body is empty: send a JSON document".to_owned())
         }
+        Category::Syntax if e.to_string().starts_with("number out of range") && path != "." => {
+            let at = FieldPath::parse_dotted(path);
+            ApiError::InvalidBody {
+                detail: format!(
+                    "{at}: the number is out of range{}",
+                    non_finite_hint(bytes, &e).unwrap_or("")
+                ),
+                field: Some(at.json_pointer()),
+            }
+        }
         Category::Syntax | Category::Eof | Category::Io => {
             let mut detail = format!("the request body is not valid JSON: {e}");
             if let Some(hint) = non_finite_hint(bytes, &e) {
@@ -138,6 +170,25 @@ fn non_finite_hint(bytes: &[u8], e: &serde_json::Error) -> Option<&'static str> 
         .iter()
         .any(|w| window.contains(w))
         .then_some(HINT)
+}
+
+/// A query string whose rejection is a 400 problem.
+#[derive(Debug, Clone)]
+pub struct ApiQuery<T>(pub T);
+
+impl<T, S> FromRequestParts<S> for ApiQuery<T>
+where
+    T: DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|q| ApiQuery(q.0))
+            .map_err(|e| ApiError::InvalidParameter(e.body_text()))
+    }
 }
 
 /// A path parameter whose rejection is a 400 problem.

@@ -7,7 +7,11 @@
 //!
 //! Metrics: `http_requests_total{method,route,status}` (counter),
 //! `http_request_duration_seconds{method,route,status}` (histogram),
-//! `store_errors_total{op}` (counter), `http_panics_total` (counter).
+//! `store_errors_total{op}` (counter), `http_panics_total` (counter),
+//! `jouleplan_plans_total{dynamics,outcome}` (counter: every plan request or batch task, by
+//! outcome `ok`, `invalid`, `infeasible`, `no_model`, `no_known_dynamics`, `cancelled`,
+//! `error`) and `jouleplan_plan_seconds{dynamics,outcome}` (histogram: the planner's own run
+//! time on a worker, without queueing; outcome `ok`, `invalid`, `infeasible`, `cancelled`).
 
 use std::sync::OnceLock;
 use std::time::Instant;
@@ -27,10 +31,17 @@ pub fn handle() -> PrometheusHandle {
     static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
     HANDLE
         .get_or_init(|| {
-            let builder = PrometheusBuilder::new().set_buckets_for_metric(
-                Matcher::Full("http_request_duration_seconds".to_owned()),
-                LATENCY_BUCKETS,
-            );
+            let builder = PrometheusBuilder::new()
+                .set_buckets_for_metric(
+                    Matcher::Full("http_request_duration_seconds".to_owned()),
+                    LATENCY_BUCKETS,
+                )
+                .and_then(|b| {
+                    b.set_buckets_for_metric(
+                        Matcher::Full("jouleplan_plan_seconds".to_owned()),
+                        LATENCY_BUCKETS,
+                    )
+                });
             let installed = builder.and_then(PrometheusBuilder::install_recorder);
             match installed {
                 Ok(handle) => {
@@ -59,6 +70,27 @@ fn describe() {
     );
     metrics::describe_counter!("store_errors_total", "Failed store calls by operation");
     metrics::describe_counter!("http_panics_total", "Handlers that panicked");
+    metrics::describe_counter!(
+        "jouleplan_plans_total",
+        "Plan requests (and batch tasks) by dynamics and outcome"
+    );
+    metrics::describe_histogram!(
+        "jouleplan_plan_seconds",
+        metrics::Unit::Seconds,
+        "Planner run time on a worker by dynamics and outcome"
+    );
+}
+
+/// Counts one plan request or batch task.
+pub fn plan_outcome(dynamics: &'static str, outcome: &'static str) {
+    metrics::counter!("jouleplan_plans_total", "dynamics" => dynamics, "outcome" => outcome)
+        .increment(1);
+}
+
+/// Records one run of the planner.
+pub fn plan_seconds(dynamics: &'static str, outcome: &'static str, seconds: f64) {
+    metrics::histogram!("jouleplan_plan_seconds", "dynamics" => dynamics, "outcome" => outcome)
+        .record(seconds);
 }
 
 /// Middleware: counts and times every request.

@@ -12,22 +12,36 @@
 //! size limit. `/v1` also checks API keys when configured ([`auth`]).
 //!
 //! Handlers stay small: parse (the core validates), call the store through
-//! [`AppState::store`] (on the blocking pool, like CPU-heavy work will be), map errors to
-//! [`ApiError`].
+//! [`AppState::store`] (on the blocking pool), run CPU-heavy work (planning, prediction,
+//! simulation) through [`AppState::compute`], map errors to [`ApiError`].
+//!
+//! `compute` runs the work with `spawn_blocking` behind a semaphore of `--plan-workers`
+//! permits: at most that many CPU-heavy calls run at once, later ones wait in FIFO order (the
+//! semaphore is fair) while the async threads keep answering cheap requests. A request that is
+//! dropped while its work runs (client gone, request timeout) raises the work's cancel flag,
+//! which the planner checks every iteration, so abandoned plans stop early and free their
+//! permit.
 
 pub mod auth;
+pub mod cache;
 pub mod error;
 pub mod extract;
 pub mod metrics;
+pub mod models;
 mod ops;
+pub mod plans;
+pub mod predict;
+pub mod resolve;
 pub mod robots;
 mod seed;
+pub mod simulate;
 
 #[cfg(test)]
 mod tests;
 
 use std::future::Future;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use axum::Router;
@@ -49,9 +63,11 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::{Config as SwaggerConfig, SwaggerUi};
 
-use crate::store::{Store, StoreError};
+use crate::identify::model::ModelDocument;
+use crate::store::{RobotId, Store, StoreError};
+use cache::ModelCache;
 pub use error::{ApiError, PROBLEM_JSON, Problem};
-pub use seed::{REFERENCE_ROBOT_ID, seed_defaults};
+pub use seed::{REFERENCE_MODEL, REFERENCE_ROBOT_ID, seed_defaults};
 
 /// Settings of the app itself (the listener and database are the caller's business).
 #[derive(Debug, Clone, PartialEq)]
@@ -62,7 +78,8 @@ pub struct AppConfig {
     pub body_limit: usize,
     /// Longest a request may take before it is answered 503.
     pub request_timeout: Duration,
-    /// Planning jobs run at once (used by the planner endpoints).
+    /// CPU-heavy requests (plans, predictions, simulations) run at once; see the module
+    /// documentation.
     pub plan_workers: usize,
     /// Identification (training) jobs run at once.
     pub train_workers: usize,
@@ -85,21 +102,101 @@ impl Default for AppConfig {
     }
 }
 
-/// What every handler shares: the store, the configuration and the metrics handle.
+/// What every handler shares: the store, the configuration, the metrics handle, the parsed
+/// model cache and the permits for CPU-heavy work.
 #[derive(Clone)]
 pub struct AppState {
     store: Arc<dyn Store>,
     config: Arc<AppConfig>,
     metrics: PrometheusHandle,
+    models: Arc<ModelCache>,
+    compute: Arc<tokio::sync::Semaphore>,
+}
+
+/// Raises a cancel flag when dropped: held by a request while its blocking work runs.
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
 }
 
 impl AppState {
     pub fn new(store: Arc<dyn Store>, config: AppConfig) -> Self {
+        let workers = config.plan_workers.max(1);
         Self {
             store,
             config: Arc::new(config),
             metrics: metrics::handle(),
+            models: Arc::new(ModelCache::default()),
+            compute: Arc::new(tokio::sync::Semaphore::new(workers)),
         }
+    }
+
+    /// The parsed-model cache.
+    pub fn models(&self) -> &ModelCache {
+        &self.models
+    }
+
+    /// Runs CPU-heavy work on the blocking pool once one of the `plan_workers` permits is free,
+    /// inside the request's tracing span. `f` gets a cancel flag that is raised if the request
+    /// is dropped before the work ends. A panic in `f` is a 500.
+    pub async fn compute<T, F>(&self, what: &'static str, f: F) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        F: FnOnce(&AtomicBool) -> T + Send + 'static,
+    {
+        let permit = self
+            .compute
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ApiError::Unavailable("the service is shutting down".to_owned()))?;
+        let cancel = Arc::new(AtomicBool::new(false));
+        let _guard = CancelOnDrop(cancel.clone());
+        let span = tracing::Span::current();
+        let joined = tokio::task::spawn_blocking(move || {
+            // The permit is held until the work ends, even if the request is gone.
+            let _permit = permit;
+            span.in_scope(|| f(&cancel))
+        })
+        .await;
+        joined.map_err(|e| ApiError::Internal(format!("{what} did not finish: {e}")))
+    }
+
+    /// The parsed document of one model version, from the cache or the store (`None` if there
+    /// is no such model). A stored document this build cannot read is a 409 `no-model`.
+    pub async fn model_document(
+        &self,
+        robot: &RobotId,
+        version: i64,
+    ) -> Result<Option<Arc<ModelDocument>>, ApiError> {
+        if let Some(document) = self.models.get(robot, version) {
+            return Ok(Some(document));
+        }
+        let generation = self.models.generation();
+        let rid = robot.clone();
+        let Some(record) = self
+            .store("get_model", move |s| s.get_model(&rid, version))
+            .await?
+        else {
+            return Ok(None);
+        };
+        let parsed = self
+            .compute("parse_model", move |_| {
+                ModelDocument::from_json(&record.document)
+            })
+            .await?;
+        let document = Arc::new(parsed.map_err(|e| {
+            ApiError::NoModel(format!(
+                "model version {version} of robot {robot} cannot be read by this build ({e}): \
+                 import or train it again"
+            ))
+        })?);
+        self.models
+            .insert(robot, version, document.clone(), generation);
+        Ok(Some(document))
     }
 
     pub fn config(&self) -> &AppConfig {
@@ -155,6 +252,9 @@ impl AppState {
     components(schemas(Problem)),
     tags(
         (name = "robots", description = "Robot descriptions"),
+        (name = "models", description = "Identified dynamics models: import, export, activate"),
+        (name = "plans", description = "Energy-optimal point-to-point trajectories"),
+        (name = "dynamics", description = "Torque prediction and simulated datasets"),
         (name = "ops", description = "Health, readiness and metrics")
     )
 )]
@@ -183,7 +283,11 @@ impl utoipa::Modify for BearerAuth {
 
 /// The routes with their OpenAPI description; `state` adds the API-key check to `/v1`.
 fn routes(state: Option<&AppState>) -> OpenApiRouter<AppState> {
-    let mut v1 = robots::router();
+    let mut v1 = robots::router()
+        .merge(models::router())
+        .merge(plans::router())
+        .merge(predict::router())
+        .merge(simulate::router());
     if let Some(state) = state {
         v1 = v1.route_layer(middleware::from_fn_with_state(
             state.clone(),

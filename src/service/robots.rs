@@ -126,11 +126,11 @@ fn body_id(id: &str) -> Result<RobotId, ApiError> {
 }
 
 /// A path id that is not a slug names no robot: 404, like any other unknown id.
-fn path_id(id: &str) -> Result<RobotId, ApiError> {
+pub(super) fn path_id(id: &str) -> Result<RobotId, ApiError> {
     RobotId::parse(id).map_err(|_| not_found(id))
 }
 
-fn not_found(id: &str) -> ApiError {
+pub(super) fn not_found(id: &str) -> ApiError {
     ApiError::NotFound {
         what: "robot",
         id: id.to_owned(),
@@ -297,6 +297,7 @@ pub async fn replace_robot(
         });
     }
     let spec = validated(body.robot)?;
+    let key = rid.clone();
     let record = state
         .store("replace_robot", move |s| s.replace_robot(&rid, &spec))
         .await
@@ -304,6 +305,8 @@ pub async fn replace_robot(
             ApiError::NotFound { .. } => not_found(&id),
             other => other,
         })?;
+    // The models themselves do not change, but a plan checks them against the new joints.
+    state.models().invalidate_robot(&key);
     Ok(Json(RobotView::from(record)))
 }
 
@@ -331,10 +334,13 @@ pub async fn delete_robot(
     ApiPath(id): ApiPath<String>,
 ) -> Result<StatusCode, ApiError> {
     let rid = path_id(&id)?;
-    if state
+    let key = rid.clone();
+    let deleted = state
         .store("delete_robot", move |s| s.delete_robot(&rid))
-        .await?
-    {
+        .await?;
+    // A robot registered again under this id restarts its model versions at 1.
+    state.models().invalidate_robot(&key);
+    if deleted {
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(not_found(&id))

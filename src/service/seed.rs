@@ -4,8 +4,10 @@
 //! in the store's `meta` table once done, so a step runs once per database even if the user
 //! later deletes what it created. Add new defaults as new steps with their own key.
 
+use super::models::new_model;
+use crate::identify::model::ModelDocument;
 use crate::robot::{Robot, RobotSpec};
-use crate::store::{RobotId, Store, StoreError};
+use crate::store::{NewModel, RobotId, Store, StoreError};
 
 /// The id of the reference robot registered on first start.
 pub const REFERENCE_ROBOT_ID: &str = "food-robot-6dof";
@@ -13,13 +15,21 @@ pub const REFERENCE_ROBOT_ID: &str = "food-robot-6dof";
 /// The reference robot's document (the paper's D-H table with the project's inertial values).
 const REFERENCE_ROBOT: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
 
+/// The pre-trained model of the reference robot (`fixtures/README.md` says how it is made).
+/// Everything about it (method, metrics) is read from the document itself, so regenerating the
+/// file with a changed trainer needs no code change here.
+pub const REFERENCE_MODEL: &str = include_str!("../../fixtures/models/food-robot-6dof.json");
+
 const STEP_REFERENCE_ROBOT: &str = "seed.robot.food-robot-6dof";
+const STEP_REFERENCE_MODEL: &str = "seed.model.food-robot-6dof";
 
 /// Registers the defaults a fresh store should have; returns the steps that ran.
 ///
-/// Now: the reference robot `food-robot-6dof`, when the store has no robots yet. The
-/// pre-trained model of the reference robot goes here too, as its own step (key
-/// `seed.model.food-robot-6dof`), once the identification module exists.
+/// 1. The reference robot `food-robot-6dof`, when the store has no robots yet.
+/// 2. Its pre-trained model as version 1, active, when that robot exists and has no models yet
+///    (also on a store seeded by an older build, which had no model step). If this build
+///    cannot read the embedded document, the step is logged and left undone (the service
+///    still starts; a later build retries it).
 pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError> {
     let mut ran = Vec::new();
     if store.get_meta(STEP_REFERENCE_ROBOT)?.is_none() {
@@ -32,7 +42,46 @@ pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError>
         store.set_meta(STEP_REFERENCE_ROBOT, "done")?;
         ran.push(STEP_REFERENCE_ROBOT);
     }
+    if store.get_meta(STEP_REFERENCE_MODEL)?.is_none() {
+        let id = RobotId::parse(REFERENCE_ROBOT_ID)
+            .map_err(|e| StoreError::Backend(e.to_string()))?;
+        let wanted = match store.get_robot(&id)? {
+            Some(robot) if store.list_models(&id)?.is_empty() => Some(robot),
+            _ => None,
+        };
+        match wanted.map(|robot| reference_model(&id, robot.spec.joints.len())) {
+            Some(Err(reason)) => {
+                tracing::error!(%reason, "the embedded reference model was not registered");
+                return Ok(ran);
+            }
+            Some(Ok(model)) => {
+                let info = store.insert_model(&model)?;
+                tracing::info!(
+                    robot = REFERENCE_ROBOT_ID,
+                    version = info.version,
+                    method = %info.method,
+                    "registered the reference robot's pre-trained model"
+                );
+            }
+            None => {}
+        }
+        store.set_meta(STEP_REFERENCE_MODEL, "done")?;
+        ran.push(STEP_REFERENCE_MODEL);
+    }
     Ok(ran)
+}
+
+/// The embedded reference model as a store row for robot `id` with `dof` joints, checked the
+/// way an import is.
+pub fn reference_model(id: &RobotId, dof: usize) -> Result<NewModel, String> {
+    let document = ModelDocument::from_json(REFERENCE_MODEL).map_err(|e| e.to_string())?;
+    if document.dof != dof {
+        return Err(format!(
+            "the model has {} joints, the robot {dof}",
+            document.dof
+        ));
+    }
+    new_model(id, REFERENCE_MODEL.to_owned(), &document, true).map_err(|e| e.to_string())
 }
 
 /// The reference robot's normalised document.

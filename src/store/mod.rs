@@ -84,23 +84,39 @@ pub struct RobotRecord {
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewModel {
     pub robot_id: RobotId,
-    /// How it was identified (e.g. `rbf-iwoa`).
+    /// How it was identified (e.g. `iwoa-rbf`).
     pub method: String,
-    /// The model itself (weights, centres, ...).
-    pub document: Value,
+    /// The model document (weights, centres, ...) as JSON text. Stored verbatim, so an export
+    /// gives back exactly the bytes that were imported or trained (the caller checks it).
+    pub document: String,
     /// Fit quality (RMSE per joint, ...).
     pub metrics: Value,
     /// Make it the robot's active model in the same transaction.
     pub activate: bool,
 }
 
-/// A stored model; versions count 1, 2, ... per robot.
+/// A stored model without its document (what listings show); versions count 1, 2, ... per
+/// robot and are never reused while the robot exists.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub robot_id: RobotId,
+    pub version: i64,
+    pub method: String,
+    pub metrics: Value,
+    pub active: bool,
+    /// Bytes of the document.
+    pub size: i64,
+    pub created_at: i64,
+}
+
+/// A stored model with its document.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelRecord {
     pub robot_id: RobotId,
     pub version: i64,
     pub method: String,
-    pub document: Value,
+    /// The document text exactly as stored.
+    pub document: String,
     pub metrics: Value,
     pub active: bool,
     pub created_at: i64,
@@ -317,19 +333,24 @@ pub trait Store: Send + Sync {
 
     // Models.
     /// Stores a model as the robot's next version; `NotFound` if the robot does not exist.
-    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelRecord>;
+    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelInfo>;
     fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>>;
-    /// The robot's models, newest version first.
-    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelRecord>>;
+    /// One model without its document.
+    fn get_model_info(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelInfo>>;
+    /// The robot's models without their documents, newest version first.
+    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelInfo>>;
     fn active_model(&self, robot_id: &RobotId) -> StoreResult<Option<ModelRecord>>;
     /// Makes one version the active one (and no other); `NotFound` if there is no such model.
-    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelRecord>;
+    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelInfo>;
     fn delete_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<bool>;
 
     // Plans.
     fn insert_plan(&self, plan: &NewPlan) -> StoreResult<PlanRecord>;
     fn get_plan(&self, id: &str) -> StoreResult<Option<PlanRecord>>;
     fn list_plans(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>>;
+    /// Like [`list_plans`](Self::list_plans), but each plan document without its bulky
+    /// `samples` member (for listings).
+    fn list_plan_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>>;
     fn delete_plan(&self, id: &str) -> StoreResult<bool>;
 
     // Datasets.

@@ -16,7 +16,7 @@ use serde_json::Value;
 use super::time::now_ms;
 use super::{
     DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
-    ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId, RobotRecord, Store,
+    ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId, RobotRecord, Store,
     StoreError, StoreResult, new_id,
 };
 use crate::robot::RobotSpec;
@@ -253,11 +253,57 @@ fn model_record(
         robot_id: robot_id(robot)?,
         version,
         method,
-        document: from_json(&document)?,
+        document,
         metrics: from_json(&metrics)?,
         active,
         created_at,
     })
+}
+
+const MODEL_INFO_SELECT: &str = "SELECT robot_id, version, method, metrics, active, \
+     length(CAST(document AS BLOB)), created_at FROM models";
+
+type ModelInfoRow = (String, i64, String, String, bool, i64, i64);
+
+fn model_info_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<ModelInfoRow> {
+    Ok((
+        r.get(0)?,
+        r.get(1)?,
+        r.get(2)?,
+        r.get(3)?,
+        r.get(4)?,
+        r.get(5)?,
+        r.get(6)?,
+    ))
+}
+
+fn model_info(
+    (robot, version, method, metrics, active, size, created_at): ModelInfoRow,
+) -> StoreResult<ModelInfo> {
+    Ok(ModelInfo {
+        robot_id: robot_id(robot)?,
+        version,
+        method,
+        metrics: from_json(&metrics)?,
+        active,
+        size,
+        created_at,
+    })
+}
+
+fn get_model_info(
+    conn: &Connection,
+    robot: &RobotId,
+    version: i64,
+) -> StoreResult<Option<ModelInfo>> {
+    conn.query_row(
+        &format!("{MODEL_INFO_SELECT} WHERE robot_id = ?1 AND version = ?2"),
+        params![robot.as_str(), version],
+        model_info_row,
+    )
+    .optional()?
+    .map(model_info)
+    .transpose()
 }
 
 fn get_model(conn: &Connection, robot: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
@@ -469,7 +515,7 @@ impl Store for SqliteStore {
             > 0)
     }
 
-    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelRecord> {
+    fn insert_model(&self, model: &NewModel) -> StoreResult<ModelInfo> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         let version: i64 = tx
@@ -494,31 +540,35 @@ impl Store for SqliteStore {
                 model.robot_id.as_str(),
                 version,
                 model.method,
-                to_json(&model.document)?,
+                model.document,
                 to_json(&model.metrics)?,
                 model.activate,
                 now_ms()
             ],
         )?;
-        let record = get_model(&tx, &model.robot_id, version)?
+        let info = get_model_info(&tx, &model.robot_id, version)?
             .ok_or_else(|| StoreError::not_found("model", version))?;
         tx.commit()?;
-        Ok(record)
+        Ok(info)
     }
 
     fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
         get_model(&self.conn(), robot_id, version)
     }
 
-    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelRecord>> {
+    fn get_model_info(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelInfo>> {
+        get_model_info(&self.conn(), robot_id, version)
+    }
+
+    fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelInfo>> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
-            "{MODEL_SELECT} WHERE robot_id = ?1 ORDER BY version DESC"
+            "{MODEL_INFO_SELECT} WHERE robot_id = ?1 ORDER BY version DESC"
         ))?;
         let rows = stmt
-            .query_map([robot_id.as_str()], model_row)?
+            .query_map([robot_id.as_str()], model_info_row)?
             .collect::<Result<Vec<_>, _>>()?;
-        rows.into_iter().map(model_record).collect()
+        rows.into_iter().map(model_info).collect()
     }
 
     fn active_model(&self, robot_id: &RobotId) -> StoreResult<Option<ModelRecord>> {
@@ -533,10 +583,10 @@ impl Store for SqliteStore {
             .transpose()
     }
 
-    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelRecord> {
+    fn set_active_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<ModelInfo> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
-        if get_model(&tx, robot_id, version)?.is_none() {
+        if get_model_info(&tx, robot_id, version)?.is_none() {
             return Err(StoreError::not_found(
                 "model",
                 format!("{robot_id} version {version}"),
@@ -550,10 +600,10 @@ impl Store for SqliteStore {
             "UPDATE models SET active = 1 WHERE robot_id = ?1 AND version = ?2",
             params![robot_id.as_str(), version],
         )?;
-        let record = get_model(&tx, robot_id, version)?
+        let info = get_model_info(&tx, robot_id, version)?
             .ok_or_else(|| StoreError::not_found("model", version))?;
         tx.commit()?;
-        Ok(record)
+        Ok(info)
     }
 
     fn delete_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<bool> {
@@ -606,6 +656,20 @@ impl Store for SqliteStore {
         let (robot, _, _, limit) = filter_params(filter);
         let mut stmt = conn.prepare(
             "SELECT id, robot_id, request, plan, created_at FROM plans \
+             WHERE (?1 IS NULL OR robot_id = ?1) \
+             ORDER BY created_at DESC, rowid DESC LIMIT ?2",
+        )?;
+        let rows = stmt
+            .query_map(params![robot, limit], plan_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(plan_record).collect()
+    }
+
+    fn list_plan_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
+        let conn = self.conn();
+        let (robot, _, _, limit) = filter_params(filter);
+        let mut stmt = conn.prepare(
+            "SELECT id, robot_id, request, json_remove(plan, '$.samples'), created_at FROM plans \
              WHERE (?1 IS NULL OR robot_id = ?1) \
              ORDER BY created_at DESC, rowid DESC LIMIT ?2",
         )?;

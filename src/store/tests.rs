@@ -24,7 +24,7 @@ fn model(robot: &RobotId, activate: bool) -> NewModel {
     NewModel {
         robot_id: robot.clone(),
         method: "rbf-iwoa".into(),
-        document: json!({"weights": [1.0, 2.0]}),
+        document: "{\"weights\": [1.0,  2.0]}".into(),
         metrics: json!({"rmse": [0.1]}),
         activate,
     }
@@ -123,6 +123,12 @@ fn model_versions_count_per_robot_and_one_is_active() {
     let o1 = store.insert_model(&model(&other, true)).unwrap();
     assert_eq!((m1.version, m2.version, o1.version), (1, 2, 1));
     assert!(!m1.active && m2.active);
+    // The document is kept byte for byte (spacing included); listings carry only its size.
+    let full = store.get_model(&rid, 1).unwrap().unwrap();
+    assert_eq!(full.document, model(&rid, false).document);
+    assert_eq!(m1.size, full.document.len() as i64);
+    assert_eq!(store.get_model_info(&rid, 1).unwrap(), Some(m1.clone()));
+    assert_eq!(store.get_model_info(&rid, 7).unwrap(), None);
     assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 2);
     assert_eq!(
         store.get_robot(&rid).unwrap().unwrap().active_model_version,
@@ -181,6 +187,19 @@ fn plans_insert_get_list_delete() {
         ..ListFilter::default()
     };
     assert_eq!(store.list_plans(&limited).unwrap().len(), 1);
+    // Summaries drop the samples and keep the rest.
+    let sampled = store
+        .insert_plan(&NewPlan {
+            robot_id: rid.clone(),
+            request: json!({}),
+            plan: json!({"energy_j": 4.5, "samples": [{"t": 0.0}]}),
+        })
+        .unwrap();
+    let summaries = store.list_plan_summaries(&ListFilter::robot(&rid)).unwrap();
+    assert_eq!(summaries.len(), 3);
+    assert_eq!(summaries[0].id, sampled.id);
+    assert_eq!(summaries[0].plan, json!({"energy_j": 4.5}));
+    assert_eq!(summaries[1].plan, p2.plan);
     assert!(store.delete_plan(&p1.id).unwrap());
     assert_eq!(store.get_plan(&p1.id).unwrap(), None);
     assert!(matches!(

@@ -88,7 +88,7 @@ async fn list_shows_summaries_by_id_with_the_active_model() {
         .insert_model(&NewModel {
             robot_id: rid,
             method: "rbf-iwoa".into(),
-            document: json!({}),
+            document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })
@@ -178,7 +178,7 @@ async fn delete_removes_the_robot_and_what_belongs_to_it() {
         .insert_model(&NewModel {
             robot_id: rid.clone(),
             method: "m".into(),
-            document: json!({}),
+            document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })

@@ -1,0 +1,896 @@
+//! `/v1/robots/{id}/plans`: energy-optimal point-to-point plans, stored and retrievable, with a
+//! figure, and a batch form.
+//!
+//! The body of `POST .../plans` is the planner's request document ([`PlanSpec`]: `start`,
+//! `goal`, `duration_s` or `duration_range_s`, `energy_model`, `regeneration`, `optimizer`,
+//! `sample_period_s`, `time_weight`) plus the service's `dynamics` (`model`, the default, or
+//! `known`) and `model_version` (default: the active model). Unknown fields are rejected.
+//! The answer is 200 with the plan document (the planner's [`Plan`]) plus `id`, `robot_id`,
+//! `created_at`, `dynamics` and `model_version`; the same document is stored and is what
+//! `GET .../plans/{plan_id}` returns.
+//!
+//! Errors: a field the planner rejects is 422 with that field as the pointer (`/start/4`); no
+//! feasible move is 422 `infeasible` with the `shortest_duration_s` extension member; no model
+//! for `dynamics: model` is 409 `no-model`; `dynamics: known` on a robot without masses and
+//! inertias is 422 `no-known-dynamics`.
+//!
+//! `POST .../plan-batches` plans up to [`MAX_BATCH`] tasks (each a plan body) and answers 200
+//! with one result per task, in order: `status` 200 and the stored `plan`, or the task's
+//! `problem` (its `field` pointing into the batch body, `/tasks/3/start/4`). One bad task never
+//! fails the others; only a body that is not JSON, not `{"tasks": [...]}`, or holds too many
+//! tasks fails as a whole. The batch itself is not stored, its plans are. Tasks run
+//! concurrently through the same worker permits as single plans, so a batch cannot take more
+//! than its share of the workers while others wait.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::header::CONTENT_TYPE;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use serde_json::value::RawValue;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::error::{ApiError, Problem};
+use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
+use super::metrics;
+use super::resolve::{self, DynamicsChoice, RobotContext};
+use super::robots::path_id;
+use crate::planner::{self, AlgorithmName, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec};
+use crate::store::time::rfc3339;
+use crate::store::{ListFilter, NewPlan, PlanRecord};
+use crate::trajectory::{JointPolynomial, Trajectory};
+
+pub(super) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create_plan, list_plans))
+        .routes(routes!(get_plan, delete_plan))
+        .routes(routes!(plan_plot))
+        .routes(routes!(create_plan_batch))
+}
+
+/// The most tasks one batch may hold.
+pub const MAX_BATCH: usize = 100;
+/// The most output samples one plan may ask for (`duration / sample_period_s`); a stored plan
+/// stays a few MB at most.
+pub const MAX_PLAN_SAMPLES: usize = 10_000;
+/// The default and the largest `limit` of a plan listing.
+pub const DEFAULT_LIST_LIMIT: u32 = 20;
+pub const MAX_LIST_LIMIT: u32 = 100;
+
+/// Optimiser settings of a plan; every field is optional.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerBody {
+    /// `iwoa` (default), `woa` or `cuckoo`.
+    #[schema(example = "iwoa")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub algorithm: Option<String>,
+    /// Whales (nests) `Q`, default 20.
+    #[schema(example = 20, minimum = 2, maximum = 10000)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub population: Option<usize>,
+    /// Iterations `Tmax`, default 40.
+    #[schema(example = 40, minimum = 1, maximum = 100000)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<usize>,
+    /// Seed of the search, default 0: the same request gives the same plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Singer map parameter of IWOA, default 1.03.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mu: Option<f64>,
+}
+
+/// A planning request: the planner's request document plus the dynamics to use (SI units:
+/// rad, s).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(example = json!({
+    "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+    "goal": [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+    "duration_s": 3.0
+}))]
+pub struct PlanBody {
+    /// Start configuration, rad, one entry per joint, within the position limits.
+    pub start: Vec<f64>,
+    /// Goal configuration, rad.
+    pub goal: Vec<f64>,
+    /// Fixed move time, s. Give this or `duration_range_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// `[min, max]` move time, s, searched together with the trajectory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_range_s: Option<[f64; 2]>,
+    /// `paper` (default), `mechanical` or `electrical`.
+    #[schema(example = "paper")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub energy_model: Option<String>,
+    /// Regeneration efficiency of the electrical model, in [0, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub regeneration: Option<f64>,
+    #[serde(default)]
+    pub optimizer: OptimizerBody,
+    /// Return samples of `t, q, qd, qdd, tau, power` every this many seconds (at most 10 000).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_period_s: Option<f64>,
+    /// Joules per second of move time added to the objective (free duration only), default 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_weight: Option<f64>,
+    /// `model` (default): an identified model; `known`: the robot's known dynamics.
+    #[serde(default)]
+    pub dynamics: DynamicsChoice,
+    /// The model version for `dynamics: model`; default the active one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_version: Option<i64>,
+}
+
+impl PlanBody {
+    /// The planner's request document; `prefix` is the body's pointer (`/tasks/3` in a batch).
+    pub fn to_spec(&self, prefix: &str) -> Result<PlanSpec, ApiError> {
+        let defaults = OptimizerSpec::default();
+        let o = &self.optimizer;
+        let algorithm = match o.algorithm.as_deref() {
+            None => defaults.algorithm,
+            Some(name) => AlgorithmName::parse(name).ok_or_else(|| ApiError::InvalidField {
+                detail: format!(
+                    "optimizer.algorithm: unknown algorithm {name:?}: expected iwoa, woa or cuckoo"
+                ),
+                field: format!("{prefix}/optimizer/algorithm"),
+            })?,
+        };
+        Ok(PlanSpec {
+            start: self.start.clone(),
+            goal: self.goal.clone(),
+            duration_s: self.duration_s,
+            duration_range_s: self.duration_range_s,
+            energy_model: self
+                .energy_model
+                .clone()
+                .unwrap_or_else(|| "paper".to_owned()),
+            regeneration: self.regeneration,
+            optimizer: OptimizerSpec {
+                algorithm,
+                population: o.population.unwrap_or(defaults.population),
+                iterations: o.iterations.unwrap_or(defaults.iterations),
+                seed: o.seed.unwrap_or(defaults.seed),
+                mu: o.mu.unwrap_or(defaults.mu),
+            },
+            sample_period_s: self.sample_period_s,
+            time_weight: self.time_weight.unwrap_or(0.0),
+        })
+    }
+}
+
+/// Schema of a plan as the API returns it (documentation of the planner's `Plan` document plus
+/// the service's fields).
+#[derive(ToSchema)]
+pub struct PlanDocument {
+    #[schema(example = "plan_0193c5a1f0e2_7f3a9c01d2e4b5a6")]
+    pub id: String,
+    #[schema(example = "food-robot-6dof")]
+    pub robot_id: String,
+    /// RFC 3339 UTC.
+    pub created_at: String,
+    /// The dynamics the plan was made with.
+    pub dynamics: DynamicsChoice,
+    /// The model version used (`null` for known dynamics).
+    pub model_version: Option<i64>,
+    /// Move time, s.
+    pub duration_s: f64,
+    /// Per joint the polynomial coefficients, highest power first: `[a, b, k, d, e]` of
+    /// `q(t) = a t^4 + b t^3 + k t^2 + d t + e` (rad, t in s).
+    pub polynomials: Vec<Vec<f64>>,
+    pub energy_model: PlanEnergyModel,
+    /// Predicted energy, J.
+    pub energy_j: f64,
+    pub energy_per_joint_j: Vec<f64>,
+    pub peaks: PlanPeaks,
+    pub margins: PlanMargins,
+    /// The cubic and quintic trajectories of the same duration, assessed the same way.
+    pub baselines: PlanBaselines,
+    /// Energy saved relative to each baseline, percent of the baseline's energy.
+    pub saving_percent: PlanSavings,
+    pub solver: PlanSolver,
+    /// Present when the request had `sample_period_s`.
+    pub samples: Option<Vec<PlanSample>>,
+}
+
+/// The energy model used.
+#[derive(ToSchema)]
+pub struct PlanEnergyModel {
+    /// `paper`, `mechanical` or `electrical`.
+    #[schema(example = "paper")]
+    pub name: String,
+    /// Electrical model only.
+    pub regeneration: Option<f64>,
+}
+
+/// Peak magnitudes per joint.
+#[derive(ToSchema)]
+pub struct PlanPeaks {
+    /// max |qd|, rad/s.
+    pub qd: Vec<f64>,
+    /// max |qdd|, rad/s^2.
+    pub qdd: Vec<f64>,
+    /// max |tau|, N*m.
+    pub tau: Vec<f64>,
+}
+
+/// Distance from each peak to its limit (positive: inside); `null` where there is no rating.
+#[derive(ToSchema)]
+pub struct PlanMargins {
+    /// rad.
+    pub position: Vec<f64>,
+    /// rad/s.
+    pub qd: Vec<Option<f64>>,
+    /// rad/s^2.
+    pub qdd: Vec<Option<f64>>,
+    /// N*m.
+    pub tau: Vec<Option<f64>>,
+}
+
+/// A baseline trajectory and its assessment.
+#[derive(ToSchema)]
+pub struct PlanBaseline {
+    pub polynomials: Vec<Vec<f64>>,
+    pub energy_j: f64,
+    pub energy_per_joint_j: Vec<f64>,
+    pub peaks: PlanPeaks,
+    pub margins: PlanMargins,
+    /// Every limit respected.
+    pub within_limits: bool,
+    /// The limits broken, for a person.
+    pub violations: Vec<String>,
+}
+
+/// The cubic and quintic baselines.
+#[derive(ToSchema)]
+pub struct PlanBaselines {
+    pub cubic: PlanBaseline,
+    pub quintic: PlanBaseline,
+}
+
+/// Energy saved relative to the baselines, percent.
+#[derive(ToSchema)]
+pub struct PlanSavings {
+    pub vs_cubic: f64,
+    pub vs_quintic: f64,
+}
+
+/// How the search went.
+#[derive(ToSchema)]
+pub struct PlanSolver {
+    /// `iwoa`, `woa` or `cuckoo`.
+    pub algorithm: String,
+    pub population: usize,
+    pub iterations: usize,
+    pub seed: u64,
+    pub evaluations: u64,
+    /// `max_iterations`, `target_reached`, `time_budget` or `cancelled`.
+    pub termination: String,
+    pub solve_time_s: f64,
+    /// Best objective value (J) after each iteration.
+    pub history: Vec<f64>,
+}
+
+/// One output sample.
+#[derive(ToSchema)]
+pub struct PlanSample {
+    /// s.
+    pub t: f64,
+    /// rad.
+    pub q: Vec<f64>,
+    /// rad/s.
+    pub qd: Vec<f64>,
+    /// rad/s^2.
+    pub qdd: Vec<f64>,
+    /// N*m.
+    pub tau: Vec<f64>,
+    /// Total power, W.
+    pub power: f64,
+}
+
+/// A batch of plan requests.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BatchBody {
+    /// 1 to 100 plan requests, each like the body of `POST /v1/robots/{id}/plans`.
+    #[schema(value_type = Vec<PlanBody>)]
+    pub tasks: Vec<Box<RawValue>>,
+}
+
+/// The outcome of one task of a batch.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct BatchResult {
+    /// The task's position in `tasks`, from 0.
+    pub index: usize,
+    /// 200 when planned, else the status the task alone would have got.
+    pub status: u16,
+    /// The stored plan (as `GET .../plans/{plan_id}` returns it), when planned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<PlanDocument>)]
+    pub plan: Option<Value>,
+    /// Why the task failed; `field` points into the batch body (`/tasks/3/start/4`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<Problem>,
+}
+
+/// The results of a batch, in task order.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct BatchResponse {
+    pub robot_id: String,
+    pub succeeded: usize,
+    pub failed: usize,
+    pub results: Vec<BatchResult>,
+}
+
+/// One plan in a listing.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PlanSummary {
+    pub id: String,
+    /// RFC 3339 UTC.
+    pub created_at: String,
+    /// `model` or `known`.
+    pub dynamics: Option<String>,
+    pub model_version: Option<i64>,
+    /// rad.
+    pub start: Option<Vec<f64>>,
+    /// rad.
+    pub goal: Option<Vec<f64>>,
+    /// s.
+    pub duration_s: Option<f64>,
+    /// J.
+    pub energy_j: Option<f64>,
+    /// `paper`, `mechanical` or `electrical`.
+    pub energy_model: Option<String>,
+}
+
+/// A robot's plans, newest first.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct PlanList {
+    pub robot_id: String,
+    pub plans: Vec<PlanSummary>,
+}
+
+/// Options of a plan listing.
+#[derive(Debug, Clone, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct ListParams {
+    /// At most this many plans, 1 to 100 (default 20).
+    pub limit: Option<u32>,
+}
+
+/// The plan document to return: the stored one with its id, robot and time.
+fn plan_view(record: &PlanRecord) -> Result<Value, ApiError> {
+    let Value::Object(mut map) = record.plan.clone() else {
+        return Err(ApiError::Internal(format!(
+            "stored plan {} is not an object",
+            record.id
+        )));
+    };
+    map.insert("id".into(), Value::from(record.id.clone()));
+    map.insert("robot_id".into(), Value::from(record.robot_id.to_string()));
+    map.insert("created_at".into(), Value::from(rfc3339(record.created_at)));
+    Ok(Value::Object(map))
+}
+
+fn plan_summary(record: &PlanRecord) -> PlanSummary {
+    let p = &record.plan;
+    let vector = |v: &Value, key: &str| -> Option<Vec<f64>> {
+        v.get(key)?.as_array()?.iter().map(Value::as_f64).collect()
+    };
+    PlanSummary {
+        id: record.id.clone(),
+        created_at: rfc3339(record.created_at),
+        dynamics: p.get("dynamics").and_then(Value::as_str).map(str::to_owned),
+        model_version: p.get("model_version").and_then(Value::as_i64),
+        start: vector(&record.request, "start"),
+        goal: vector(&record.request, "goal"),
+        duration_s: p.get("duration_s").and_then(Value::as_f64),
+        energy_j: p.get("energy_j").and_then(Value::as_f64),
+        energy_model: p
+            .pointer("/energy_model/name")
+            .and_then(Value::as_str)
+            .map(str::to_owned),
+    }
+}
+
+/// The longest move time a request allows, s.
+fn longest(request: &PlanRequest) -> f64 {
+    match request.duration {
+        DurationSpec::Fixed(t) => t,
+        DurationSpec::Range(_, b) => b,
+    }
+}
+
+fn check_samples(request: &PlanRequest, prefix: &str) -> Result<(), ApiError> {
+    if let Some(p) = request.sample_period_s
+        && p.is_finite()
+        && p > 0.0
+        && longest(request) / p > MAX_PLAN_SAMPLES as f64
+    {
+        return Err(ApiError::InvalidField {
+            detail: format!(
+                "sample_period_s: {p} s gives more than {MAX_PLAN_SAMPLES} samples over {} s",
+                longest(request)
+            ),
+            field: format!("{prefix}/sample_period_s"),
+        });
+    }
+    Ok(())
+}
+
+/// A planner error, with an infeasible duration pointing at the duration field.
+fn plan_error(err: &planner::PlanError, request: &PlanRequest, prefix: &str) -> ApiError {
+    match ApiError::plan(err, prefix) {
+        ApiError::Infeasible {
+            detail,
+            field: None,
+            shortest_duration_s: Some(shortest),
+        } if shortest > longest(request) => {
+            let name = match request.duration {
+                DurationSpec::Fixed(_) => "duration_s",
+                DurationSpec::Range(..) => "duration_range_s",
+            };
+            ApiError::Infeasible {
+                detail,
+                field: Some(format!("{prefix}/{name}")),
+                shortest_duration_s: Some(shortest),
+            }
+        }
+        other => other,
+    }
+}
+
+/// Plans one request and stores the plan; records the plan metrics.
+async fn plan_one(
+    state: &AppState,
+    ctx: &RobotContext,
+    body: PlanBody,
+    prefix: &str,
+) -> Result<Value, ApiError> {
+    let dynamics = body.dynamics;
+    let result = plan_and_store(state, ctx, body, prefix).await;
+    metrics::plan_outcome(dynamics.as_str(), outcome(&result));
+    result
+}
+
+fn outcome<T>(result: &Result<T, ApiError>) -> &'static str {
+    match result {
+        Ok(_) => "ok",
+        Err(ApiError::Infeasible { .. }) => "infeasible",
+        Err(ApiError::InvalidField { .. } | ApiError::InvalidBody { .. }) => "invalid",
+        Err(ApiError::NoModel(_)) => "no_model",
+        Err(ApiError::NoKnownDynamics { .. }) => "no_known_dynamics",
+        Err(ApiError::Unavailable(_)) => "cancelled",
+        Err(_) => "error",
+    }
+}
+
+async fn plan_and_store(
+    state: &AppState,
+    ctx: &RobotContext,
+    body: PlanBody,
+    prefix: &str,
+) -> Result<Value, ApiError> {
+    let spec = body.to_spec(prefix)?;
+    let request = spec
+        .to_request()
+        .map_err(|e| ApiError::plan(&e, prefix))?;
+    check_samples(&request, prefix)?;
+    let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
+    let robot = ctx.robot.clone();
+    let model = resolved.dynamics.clone();
+    let planning = request.clone();
+    let (planned, seconds) = state
+        .compute("plan", move |cancel| {
+            let started = Instant::now();
+            let planned = planner::plan(&robot, model.as_ref(), &planning, Some(cancel));
+            (planned, started.elapsed().as_secs_f64())
+        })
+        .await?;
+    let result_label = match &planned {
+        Ok(_) => "ok",
+        Err(planner::PlanError::Infeasible { .. }) => "infeasible",
+        Err(planner::PlanError::Cancelled) => "cancelled",
+        Err(_) => "invalid",
+    };
+    metrics::plan_seconds(resolved.choice.as_str(), result_label, seconds);
+    let plan = planned.map_err(|e| plan_error(&e, &request, prefix))?;
+    let mut document = serde_json::to_value(&plan)
+        .map_err(|e| ApiError::Internal(format!("plan document: {e}")))?;
+    if let Value::Object(map) = &mut document {
+        map.insert("dynamics".into(), Value::from(resolved.choice.as_str()));
+        map.insert(
+            "model_version".into(),
+            resolved.model_version.map_or(Value::Null, Value::from),
+        );
+    }
+    let mut sent = body;
+    sent.model_version = resolved.model_version;
+    let row = NewPlan {
+        robot_id: ctx.id.clone(),
+        request: serde_json::to_value(&sent)
+            .map_err(|e| ApiError::Internal(format!("plan request: {e}")))?,
+        plan: document,
+    };
+    let record = state.store("insert_plan", move |s| s.insert_plan(&row)).await?;
+    plan_view(&record)
+}
+
+/// Plan an energy-optimal move.
+///
+/// Plans with the robot's active identified model (or `model_version`, or its known dynamics
+/// with `dynamics: known`), stores the plan and returns it. CPU-bound: requests beyond the
+/// `--plan-workers` limit wait for a worker.
+#[utoipa::path(
+    post,
+    path = "/robots/{id}/plans",
+    tag = "plans",
+    params(("id" = String, Path, description = "Robot id")),
+    request_body = PlanBody,
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "Planned and stored", body = PlanDocument),
+        (status = 400, description = "The body is not JSON", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 409, description = "`dynamics: model` but the robot has no active model \
+                                      (`no-model`)", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 413, description = "The body is too large", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "Wrong shape or invalid value (`field` names it); no \
+                                      feasible move (`infeasible`, with `shortest_duration_s`); \
+                                      `dynamics: known` without known dynamics \
+                                      (`no-known-dynamics`)",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 503, description = "Not done within the request timeout", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn create_plan(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiJson(body): ApiJson<PlanBody>,
+) -> Result<Json<Value>, ApiError> {
+    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
+    plan_one(&state, &ctx, body, "").await.map(Json)
+}
+
+/// Plan many moves at once.
+///
+/// Each task is planned and stored like a single plan; the answer lists one result per task,
+/// in order, with the plan or the task's problem. One bad task does not fail the others.
+#[utoipa::path(
+    post,
+    path = "/robots/{id}/plan-batches",
+    tag = "plans",
+    params(("id" = String, Path, description = "Robot id")),
+    request_body = BatchBody,
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "One result per task", body = BatchResponse),
+        (status = 400, description = "The body is not JSON", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 413, description = "The body is too large", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "Not `{\"tasks\": [...]}`, no task, or more than 100",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 503, description = "Not done within the request timeout", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn create_plan_batch(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiJson(body): ApiJson<BatchBody>,
+) -> Result<Json<BatchResponse>, ApiError> {
+    let count = body.tasks.len();
+    if count == 0 || count > MAX_BATCH {
+        return Err(ApiError::InvalidField {
+            detail: format!("tasks: give 1 to {MAX_BATCH} tasks, got {count}"),
+            field: "/tasks".to_owned(),
+        });
+    }
+    let ctx = Arc::new(RobotContext::load(&state, path_id(&id)?).await?);
+    let mut running = tokio::task::JoinSet::new();
+    for (index, task) in body.tasks.into_iter().enumerate() {
+        let state = state.clone();
+        let ctx = ctx.clone();
+        running.spawn(async move {
+            let prefix = format!("/tasks/{index}");
+            let result = match parse_json::<PlanBody>(task.get().as_bytes()) {
+                Ok(body) => plan_one(&state, &ctx, body, &prefix).await,
+                Err(e) => {
+                    metrics::plan_outcome("unknown", "invalid");
+                    Err(e.prefixed(&prefix))
+                }
+            };
+            (index, result)
+        });
+    }
+    let mut results: Vec<Option<BatchResult>> = vec![None; count];
+    while let Some(joined) = running.join_next().await {
+        let (index, result) =
+            joined.map_err(|e| ApiError::Internal(format!("a batch task did not finish: {e}")))?;
+        let entry = match result {
+            Ok(plan) => BatchResult {
+                index,
+                status: 200,
+                plan: Some(plan),
+                problem: None,
+            },
+            Err(e) => {
+                if matches!(e, ApiError::Internal(_)) {
+                    tracing::error!(index, error = %e, "a batch task failed");
+                }
+                let problem = e.problem();
+                BatchResult {
+                    index,
+                    status: problem.status,
+                    plan: None,
+                    problem: Some(problem),
+                }
+            }
+        };
+        if let Some(slot) = results.get_mut(index) {
+            *slot = Some(entry);
+        }
+    }
+    let results: Vec<BatchResult> = results.into_iter().flatten().collect();
+    let succeeded = results.iter().filter(|r| r.status == 200).count();
+    Ok(Json(BatchResponse {
+        robot_id: ctx.id.to_string(),
+        succeeded,
+        failed: results.len() - succeeded,
+        results,
+    }))
+}
+
+/// List a robot's plans.
+///
+/// Newest first, without their samples.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/plans",
+    tag = "plans",
+    params(("id" = String, Path, description = "Robot id"), ListParams),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The robot's plans", body = PlanList),
+        (status = 400, description = "Malformed path or query parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn list_plans(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiQuery(params): ApiQuery<ListParams>,
+) -> Result<Json<PlanList>, ApiError> {
+    let rid = path_id(&id)?;
+    let limit = params.limit.unwrap_or(DEFAULT_LIST_LIMIT);
+    if !(1..=MAX_LIST_LIMIT).contains(&limit) {
+        return Err(ApiError::InvalidParameter(format!(
+            "limit must be 1 to {MAX_LIST_LIMIT}, got {limit}"
+        )));
+    }
+    let key = rid.clone();
+    let records = state
+        .store("list_plans", move |s| {
+            if !s.robot_exists(&key)? {
+                return Err(crate::store::StoreError::not_found("robot", &key));
+            }
+            let filter = ListFilter {
+                limit: Some(limit),
+                ..ListFilter::robot(&key)
+            };
+            s.list_plan_summaries(&filter)
+        })
+        .await?;
+    Ok(Json(PlanList {
+        robot_id: rid.to_string(),
+        plans: records.iter().map(plan_summary).collect(),
+    }))
+}
+
+/// The stored plan `plan_id` of robot `id` (404 when either does not exist).
+async fn stored_plan(state: &AppState, id: &str, plan_id: String) -> Result<PlanRecord, ApiError> {
+    let rid = path_id(id)?;
+    let not_found = |plan_id: &str| ApiError::NotFound {
+        what: "plan",
+        id: plan_id.to_owned(),
+    };
+    let key = plan_id.clone();
+    state
+        .store("get_plan", move |s| s.get_plan(&key))
+        .await?
+        .filter(|p| p.robot_id == rid)
+        .ok_or_else(|| not_found(&plan_id))
+}
+
+/// Read a stored plan.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/plans/{plan_id}",
+    tag = "plans",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("plan_id" = String, Path, description = "Plan id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The plan", body = PlanDocument),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or plan", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn get_plan(
+    State(state): State<AppState>,
+    ApiPath((id, plan_id)): ApiPath<(String, String)>,
+) -> Result<Json<Value>, ApiError> {
+    let record = stored_plan(&state, &id, plan_id).await?;
+    plan_view(&record).map(Json)
+}
+
+/// Delete a stored plan.
+#[utoipa::path(
+    delete,
+    path = "/robots/{id}/plans/{plan_id}",
+    tag = "plans",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("plan_id" = String, Path, description = "Plan id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or plan", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn delete_plan(
+    State(state): State<AppState>,
+    ApiPath((id, plan_id)): ApiPath<(String, String)>,
+) -> Result<axum::http::StatusCode, ApiError> {
+    let record = stored_plan(&state, &id, plan_id).await?;
+    let key = record.id.clone();
+    if state
+        .store("delete_plan", move |s| s.delete_plan(&key))
+        .await?
+    {
+        Ok(axum::http::StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::NotFound {
+            what: "plan",
+            id: record.id,
+        })
+    }
+}
+
+/// The part of a stored plan the figure needs.
+#[derive(Deserialize)]
+struct PlotInput {
+    duration_s: f64,
+    polynomials: Vec<Vec<f64>>,
+    energy_j: Option<f64>,
+    #[serde(default)]
+    energy_model: Option<Value>,
+    #[serde(default)]
+    dynamics: Option<String>,
+}
+
+/// A plan's figure (SVG).
+///
+/// Joint positions, velocities and accelerations over time, one panel each, one line per joint
+/// (named as in the robot's description).
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/plans/{plan_id}/plot.svg",
+    tag = "plans",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("plan_id" = String, Path, description = "Plan id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The figure", body = String, content_type = "image/svg+xml"),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or plan", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn plan_plot(
+    State(state): State<AppState>,
+    ApiPath((id, plan_id)): ApiPath<(String, String)>,
+) -> Result<Response, ApiError> {
+    let record = stored_plan(&state, &id, plan_id).await?;
+    let rid = record.robot_id.clone();
+    let names: Vec<String> = state
+        .store("get_robot", move |s| s.get_robot(&rid))
+        .await?
+        .map(|r| {
+            r.spec
+                .joints
+                .iter()
+                .map(|j| j.name.clone().unwrap_or_default())
+                .collect()
+        })
+        .unwrap_or_default();
+    let input: PlotInput = serde_json::from_value(record.plan)
+        .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
+    let svg = state
+        .compute("plot", move |_| {
+            let joints = input
+                .polynomials
+                .iter()
+                .map(|c| JointPolynomial::from_coefficients(c))
+                .collect::<Result<Vec<_>, _>>()
+                .and_then(|joints| Trajectory::new(input.duration_s, joints))
+                .map_err(|e| crate::plot::PlotError::InvalidTrajectory(e.to_string()))?;
+            let model = input
+                .energy_model
+                .as_ref()
+                .and_then(|m| m.get("name"))
+                .and_then(Value::as_str)
+                .unwrap_or("?");
+            let caption = format!(
+                "Energy-optimal plan: {:.3} s, {} ({model} energy model, {} dynamics)",
+                input.duration_s,
+                input
+                    .energy_j
+                    .map_or_else(|| "? J".to_owned(), |e| format!("{e:.3} J")),
+                input.dynamics.as_deref().unwrap_or("?"),
+            );
+            crate::plot::trajectory_svg(&joints, &names, &caption)
+        })
+        .await?
+        .map_err(|e| ApiError::Internal(format!("plot: {e}")))?;
+    Ok(([(CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+}

@@ -1,0 +1,161 @@
+//! `POST /v1/robots/{id}/predict`: joint torques for given states, from the robot's identified
+//! model (the active one or `model_version`) or its known dynamics.
+//!
+//! Up to [`MAX_STATES`] states per request. Every state needs `q`, `qd` and `qdd` with one
+//! finite entry per joint; the first one that does not is a 422 naming it (`/states/3/qd`).
+//! States are not checked against the position limits: a model answers anywhere, though it is
+//! only trustworthy where it was trained.
+
+use axum::Json;
+use axum::extract::State;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::error::{ApiError, Problem};
+use super::extract::{ApiJson, ApiPath};
+use super::resolve::{self, DynamicsChoice, RobotContext};
+use super::robots::path_id;
+
+pub(super) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(predict))
+}
+
+/// The most states one request may hold.
+pub const MAX_STATES: usize = 10_000;
+
+/// One joint state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StateBody {
+    /// Positions, rad.
+    pub q: Vec<f64>,
+    /// Velocities, rad/s.
+    pub qd: Vec<f64>,
+    /// Accelerations, rad/s^2.
+    pub qdd: Vec<f64>,
+}
+
+/// States to predict torques for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(example = json!({
+    "states": [{"q": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0], "qd": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                "qdd": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]}]
+}))]
+pub struct PredictBody {
+    /// `model` (default) or `known`.
+    #[serde(default)]
+    pub dynamics: DynamicsChoice,
+    /// The model version for `dynamics: model`; default the active one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_version: Option<i64>,
+    /// Up to 10 000 states.
+    pub states: Vec<StateBody>,
+}
+
+/// Predicted torques, one row per state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Prediction {
+    pub robot_id: String,
+    pub dynamics: DynamicsChoice,
+    /// The model version used (`null` for known dynamics).
+    pub model_version: Option<i64>,
+    /// Joint torques, N*m: `tau[i][j]` for state i, joint j.
+    pub tau: Vec<Vec<f64>>,
+}
+
+fn check_states(states: &[StateBody], dof: usize) -> Result<(), ApiError> {
+    if states.len() > MAX_STATES {
+        return Err(ApiError::InvalidField {
+            detail: format!("states: at most {MAX_STATES} per request, got {}", states.len()),
+            field: "/states".to_owned(),
+        });
+    }
+    for (i, s) in states.iter().enumerate() {
+        for (name, values) in [("q", &s.q), ("qd", &s.qd), ("qdd", &s.qdd)] {
+            if values.len() != dof {
+                return Err(ApiError::InvalidField {
+                    detail: format!(
+                        "states[{i}].{name}: has {} entries, the robot has {dof} joints",
+                        values.len()
+                    ),
+                    field: format!("/states/{i}/{name}"),
+                });
+            }
+            // JSON numbers are finite once parsed; the check keeps the contract explicit.
+            if let Some(j) = values.iter().position(|v| !v.is_finite()) {
+                return Err(ApiError::InvalidField {
+                    detail: format!("states[{i}].{name}[{j}]: must be a finite number"),
+                    field: format!("/states/{i}/{name}"),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Predict joint torques.
+///
+/// `tau = f(q, qd, qdd)` for each state, from the robot's active model (or `model_version`),
+/// or from its known dynamics with `dynamics: known`.
+#[utoipa::path(
+    post,
+    path = "/robots/{id}/predict",
+    tag = "dynamics",
+    params(("id" = String, Path, description = "Robot id")),
+    request_body = PredictBody,
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The torques", body = Prediction),
+        (status = 400, description = "The body is not JSON", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 409, description = "`dynamics: model` but the robot has no active model",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "The body is too large", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "Wrong shape, wrong joint count, too many states, or \
+                                      `dynamics: known` without known dynamics; `field` names it",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn predict(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiJson(body): ApiJson<PredictBody>,
+) -> Result<Json<Prediction>, ApiError> {
+    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
+    let dof = ctx.robot.dof();
+    check_states(&body.states, dof)?;
+    let resolved = resolve::resolve(&state, &ctx, body.dynamics, body.model_version, "").await?;
+    let model = resolved.dynamics.clone();
+    let states = body.states;
+    let tau = state
+        .compute("predict", move |_| {
+            states
+                .iter()
+                .map(|s| {
+                    let mut tau = vec![0.0; dof];
+                    model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
+                    tau
+                })
+                .collect::<Vec<_>>()
+        })
+        .await?;
+    Ok(Json(Prediction {
+        robot_id: ctx.id.to_string(),
+        dynamics: resolved.choice,
+        model_version: resolved.model_version,
+        tau,
+    }))
+}

@@ -1,0 +1,184 @@
+//! `POST /v1/robots/{id}/simulate`: an identification dataset from a robot's known dynamics,
+//! the same experiment as `jouleplan simulate` (Fourier-series excitation inside the joint
+//! limits, torques from the Newton-Euler model, optional Gaussian noise; the same seed gives the
+//! same dataset).
+//!
+//! The answer is the dataset itself, as CSV (`text/csv`) or as the dataset JSON
+//! (`application/json`), exactly what the CLI writes. Nothing is stored.
+
+use axum::extract::State;
+use axum::http::header::CONTENT_TYPE;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::error::{ApiError, Problem};
+use super::extract::{ApiJson, ApiPath};
+use super::resolve::RobotContext;
+use super::robots::path_id;
+use crate::dataset::{self, DatasetError, SimulationConfig};
+
+pub(super) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(simulate))
+}
+
+/// The most samples one request may ask for (about 10 MB of CSV).
+pub const MAX_SIMULATED_SAMPLES: usize = 20_000;
+
+/// How the dataset is returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SimulateFormat {
+    /// `{"samples": [{"t", "q", "qd", "qdd", "tau"}, ...]}` as `application/json`.
+    #[default]
+    Json,
+    /// Header `t,q1..qN,qd1..qdN,qdd1..qdN,tau1..tauN`, one sample per line, as `text/csv`.
+    Csv,
+}
+
+/// Settings of a simulated identification experiment; every field is optional.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields, default)]
+#[schema(example = json!({"samples": 2000, "period_s": 0.25, "seed": 7, "format": "csv"}))]
+pub struct SimulateBody {
+    /// Number of samples, 10 to 20 000 (default 2000).
+    pub samples: usize,
+    /// Sampling period, s (default 0.25).
+    pub period_s: f64,
+    /// Harmonics of the excitation per joint (default 5).
+    pub harmonics: usize,
+    /// Standard deviation of Gaussian torque noise, N*m (default 0).
+    pub noise_tau: f64,
+    /// Standard deviation of Gaussian noise on the recorded positions, rad (default 0).
+    pub noise_q: f64,
+    /// Seed of every random choice (default 0).
+    pub seed: u64,
+    /// `json` (default) or `csv`.
+    pub format: SimulateFormat,
+}
+
+impl Default for SimulateBody {
+    fn default() -> Self {
+        let c = SimulationConfig::default();
+        Self {
+            samples: c.samples,
+            period_s: c.period,
+            harmonics: c.harmonics,
+            noise_tau: c.noise_tau,
+            noise_q: c.noise_q,
+            seed: c.seed,
+            format: SimulateFormat::Json,
+        }
+    }
+}
+
+/// A dataset error as a problem: configuration errors name their body field.
+fn dataset_error(e: DatasetError) -> ApiError {
+    match e {
+        DatasetError::InvalidConfig { field, .. } => {
+            let name = match field {
+                "period" => "period_s",
+                other => other,
+            };
+            ApiError::InvalidField {
+                detail: format!("{name}: {e}"),
+                field: format!("/{name}"),
+            }
+        }
+        DatasetError::NoKnownDynamics { .. } => ApiError::NoKnownDynamics {
+            detail: format!("{e}: only a robot with masses and inertias can be simulated"),
+            field: None,
+        },
+        other => ApiError::InvalidBody {
+            detail: other.to_string(),
+            field: None,
+        },
+    }
+}
+
+/// Simulate an identification dataset.
+///
+/// Needs a robot with known dynamics. Returns the dataset as JSON (default) or CSV.
+#[utoipa::path(
+    post,
+    path = "/robots/{id}/simulate",
+    tag = "dynamics",
+    params(("id" = String, Path, description = "Robot id")),
+    request_body = SimulateBody,
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The dataset as JSON (`format: json`)", body = Object,
+         content_type = "application/json"),
+        (status = 200, description = "The dataset as CSV (`format: csv`)", body = String,
+         content_type = "text/csv"),
+        (status = 400, description = "The body is not JSON", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid API key", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 413, description = "The body is too large", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "Invalid setting (`field` names it), or the robot has no \
+                                      known dynamics (`no-known-dynamics`)",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error", body = Problem,
+         content_type = "application/problem+json")
+    )
+)]
+pub async fn simulate(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiJson(body): ApiJson<SimulateBody>,
+) -> Result<Response, ApiError> {
+    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
+    if body.samples > MAX_SIMULATED_SAMPLES {
+        return Err(ApiError::InvalidField {
+            detail: format!(
+                "samples: at most {MAX_SIMULATED_SAMPLES} per request, got {}",
+                body.samples
+            ),
+            field: "/samples".to_owned(),
+        });
+    }
+    if !ctx.robot.has_known_dynamics() {
+        return Err(ApiError::NoKnownDynamics {
+            detail: format!(
+                "robot {} has no known dynamics (its description has no known_dynamics): only a \
+                 robot with masses and inertias can be simulated",
+                ctx.id
+            ),
+            field: None,
+        });
+    }
+    let config = SimulationConfig {
+        samples: body.samples,
+        period: body.period_s,
+        harmonics: body.harmonics,
+        noise_tau: body.noise_tau,
+        noise_q: body.noise_q,
+        seed: body.seed,
+        ..SimulationConfig::default()
+    };
+    let robot = ctx.robot.clone();
+    let format = body.format;
+    let text = state
+        .compute("simulate", move |_| {
+            dataset::simulate_robot(&robot, &config).map(|data| match format {
+                SimulateFormat::Csv => dataset::to_csv(&data),
+                SimulateFormat::Json => dataset::to_json(&data),
+            })
+        })
+        .await?
+        .map_err(dataset_error)?;
+    let content_type = match format {
+        SimulateFormat::Csv => "text/csv; charset=utf-8",
+        SimulateFormat::Json => "application/json",
+    };
+    Ok(([(CONTENT_TYPE, content_type)], text).into_response())
+}
