@@ -85,9 +85,7 @@ pub fn trajectory_svg(
     {
         let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
         root.fill(&WHITE).map_err(drawing)?;
-        let root = root
-            .titled(caption, ("sans-serif", 24))
-            .map_err(drawing)?;
+        let root = root.titled(caption, ("sans-serif", 24)).map_err(drawing)?;
         let areas = root.split_evenly((3, 1));
         for ((area, (title, y_label)), series) in areas.iter().zip(panels).zip(&curves) {
             draw_panel(area, title, y_label, tf, series, &names)?;

@@ -149,7 +149,10 @@ mod tests {
         assert!(cache.get(&id("a"), 1).is_some());
         cache.insert(&id("b"), 1, doc.clone(), g);
         assert_eq!(cache.len(), 2);
-        assert!(cache.get(&id("a"), 2).is_none(), "the least recently used goes");
+        assert!(
+            cache.get(&id("a"), 2).is_none(),
+            "the least recently used goes"
+        );
         assert!(cache.get(&id("a"), 1).is_some());
         assert!(cache.get(&id("b"), 1).is_some());
     }

@@ -171,7 +171,9 @@ impl ApiError {
             Self::NotFound { .. } => ("not-found", "Resource not found"),
             Self::Conflict(_) => ("conflict", "Conflict"),
             Self::NoModel(_) => ("no-model", "No identified model"),
-            Self::NoKnownDynamics { .. } => ("no-known-dynamics", "The robot has no known dynamics"),
+            Self::NoKnownDynamics { .. } => {
+                ("no-known-dynamics", "The robot has no known dynamics")
+            }
             Self::Infeasible { .. } => ("infeasible", "No feasible trajectory"),
             Self::Unauthorized { .. } => ("unauthorized", "Authentication required"),
             Self::Timeout(_) => ("timeout", "Request timed out"),

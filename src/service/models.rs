@@ -320,7 +320,7 @@ async fn model_info(state: &AppState, id: &str, version: &str) -> Result<ModelIn
             if !s.robot_exists(&rid)? {
                 return Err(robot_not_found(&rid));
             }
-            Ok(s.get_model_info(&rid, version)?)
+            s.get_model_info(&rid, version)
         })
         .await?
         .ok_or_else(|| model_not_found(version))

@@ -482,9 +482,7 @@ async fn plan_and_store(
     prefix: &str,
 ) -> Result<Value, ApiError> {
     let spec = body.to_spec(prefix)?;
-    let request = spec
-        .to_request()
-        .map_err(|e| ApiError::plan(&e, prefix))?;
+    let request = spec.to_request().map_err(|e| ApiError::plan(&e, prefix))?;
     check_samples(&request, prefix)?;
     let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
     let robot = ctx.robot.clone();
@@ -522,7 +520,9 @@ async fn plan_and_store(
             .map_err(|e| ApiError::Internal(format!("plan request: {e}")))?,
         plan: document,
     };
-    let record = state.store("insert_plan", move |s| s.insert_plan(&row)).await?;
+    let record = state
+        .store("insert_plan", move |s| s.insert_plan(&row))
+        .await?;
     plan_view(&record)
 }
 

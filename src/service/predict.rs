@@ -70,7 +70,10 @@ pub struct Prediction {
 fn check_states(states: &[StateBody], dof: usize) -> Result<(), ApiError> {
     if states.len() > MAX_STATES {
         return Err(ApiError::InvalidField {
-            detail: format!("states: at most {MAX_STATES} per request, got {}", states.len()),
+            detail: format!(
+                "states: at most {MAX_STATES} per request, got {}",
+                states.len()
+            ),
             field: "/states".to_owned(),
         });
     }

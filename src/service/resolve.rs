@@ -91,14 +91,13 @@ pub async fn resolve(
                     field: format!("{prefix}/model_version"),
                 });
             }
-            let model =
-                RigidBodyModel::new(&ctx.robot).map_err(|_| ApiError::NoKnownDynamics {
-                    detail: format!(
-                        "dynamics: robot {rid} has no known dynamics (its description has no \
+            let model = RigidBodyModel::new(&ctx.robot).map_err(|_| ApiError::NoKnownDynamics {
+                detail: format!(
+                    "dynamics: robot {rid} has no known dynamics (its description has no \
                          known_dynamics): use dynamics \"model\" with an identified model"
-                    ),
-                    field: Some(format!("{prefix}/dynamics")),
-                })?;
+                ),
+                field: Some(format!("{prefix}/dynamics")),
+            })?;
             Ok(Resolved {
                 dynamics: Arc::new(model),
                 choice,
@@ -118,7 +117,9 @@ pub async fn resolve(
             let document = state.model_document(rid, version).await?.ok_or_else(|| {
                 if model_version.is_some() {
                     ApiError::InvalidField {
-                        detail: format!("model_version: robot {rid} has no model version {version}"),
+                        detail: format!(
+                            "model_version: robot {rid} has no model version {version}"
+                        ),
                         field: format!("{prefix}/model_version"),
                     }
                 } else {

@@ -43,8 +43,8 @@ pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError>
         ran.push(STEP_REFERENCE_ROBOT);
     }
     if store.get_meta(STEP_REFERENCE_MODEL)?.is_none() {
-        let id = RobotId::parse(REFERENCE_ROBOT_ID)
-            .map_err(|e| StoreError::Backend(e.to_string()))?;
+        let id =
+            RobotId::parse(REFERENCE_ROBOT_ID).map_err(|e| StoreError::Backend(e.to_string()))?;
         let wanted = match store.get_robot(&id)? {
             Some(robot) if store.list_models(&id)?.is_empty() => Some(robot),
             _ => None,

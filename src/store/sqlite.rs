@@ -16,8 +16,8 @@ use serde_json::Value;
 use super::time::now_ms;
 use super::{
     DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
-    ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId, RobotRecord, Store,
-    StoreError, StoreResult, new_id,
+    ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId,
+    RobotRecord, Store, StoreError, StoreResult, new_id,
 };
 use crate::robot::RobotSpec;
 

@@ -101,7 +101,18 @@ async fn a_missing_field_is_422_naming_it() {
 async fn nan_and_overflowing_numbers_are_rejected_with_a_hint() {
     let app = TestApp::new();
     let text = robot_spec().to_string();
-    for bad in ["NaN", "Infinity", "-Infinity", "1e999"] {
+    // `1e999` is valid JSON but no 64-bit float: 422 naming the field.
+    let body = format!(
+        r#"{{"robot": {}}}"#,
+        text.replacen(r#""a":0.1172"#, r#""a":1e999"#, 1)
+    );
+    assert!(body.contains("1e999"));
+    let problem = app.post_raw("/v1/robots", &body).await.problem(422);
+    assert_eq!(problem.problem_type, "urn:jouleplan:problem:invalid-body");
+    assert_eq!(problem.field.as_deref(), Some("/robot/joints/0/a"));
+    assert!(problem.detail.contains("JSON has no NaN or Infinity"));
+    // The non-JSON literals are syntax errors: 400.
+    for bad in ["NaN", "Infinity", "-Infinity"] {
         let body = format!(
             r#"{{"robot": {}}}"#,
             text.replacen(r#""a":0.1172"#, &format!(r#""a":{bad}"#), 1)

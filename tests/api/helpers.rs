@@ -12,6 +12,36 @@ use serde_json::Value;
 use tower::ServiceExt;
 
 pub const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
+/// The reference robot's pre-trained model (seeded as its version 1).
+pub const MODEL_FIXTURE: &str = include_str!("../../fixtures/models/food-robot-6dof.json");
+/// The reference robot's id.
+pub const REF: &str = "food-robot-6dof";
+
+/// A small optimiser budget: plans stay fast in the test build.
+pub fn fast() -> Value {
+    serde_json::json!({"population": 8, "iterations": 5})
+}
+
+/// The README's first plan request, with a small budget.
+pub fn plan_body() -> Value {
+    serde_json::json!({
+        "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+        "goal": [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+        "duration_s": 3.0,
+        "optimizer": fast(),
+    })
+}
+
+/// `base` with the fields of `changes` set (a shallow merge of two objects).
+pub fn with(base: &Value, changes: Value) -> Value {
+    let mut out = base.clone();
+    if let (Some(o), Value::Object(c)) = (out.as_object_mut(), changes) {
+        for (k, v) in c {
+            o.insert(k, v);
+        }
+    }
+    out
+}
 
 /// The reference robot's document.
 pub fn robot_spec() -> Value {
@@ -89,6 +119,10 @@ impl TestApp {
         self.call(Method::DELETE, uri, None, Body::empty()).await
     }
 
+    pub async fn post_empty(&self, uri: &str) -> TestResponse {
+        self.call(Method::POST, uri, None, Body::empty()).await
+    }
+
     pub async fn post_json(&self, uri: &str, body: &Value) -> TestResponse {
         self.call(
             Method::POST,
@@ -136,6 +170,12 @@ impl TestResponse {
             self.text()
         );
         serde_json::from_slice(&self.body).unwrap()
+    }
+
+    /// Asserts a 200 JSON answer and returns it.
+    pub fn ok(&self) -> Value {
+        assert_eq!(self.status.as_u16(), 200, "{}", self.text());
+        self.json()
     }
 
     /// Asserts the status and that the body is problem details; returns them.

@@ -4,7 +4,11 @@
 
 mod errors;
 mod helpers;
+mod models;
 mod openapi;
 mod ops;
+mod plans;
+mod predict;
 mod robots;
 mod server;
+mod simulate;

@@ -36,6 +36,16 @@ async fn served_document_is_the_checked_in_one() {
     for path in [
         "/v1/robots",
         "/v1/robots/{id}",
+        "/v1/robots/{id}/models",
+        "/v1/robots/{id}/models/{version}",
+        "/v1/robots/{id}/models/{version}/document",
+        "/v1/robots/{id}/models/{version}/activate",
+        "/v1/robots/{id}/plans",
+        "/v1/robots/{id}/plans/{plan_id}",
+        "/v1/robots/{id}/plans/{plan_id}/plot.svg",
+        "/v1/robots/{id}/plan-batches",
+        "/v1/robots/{id}/predict",
+        "/v1/robots/{id}/simulate",
         "/healthz",
         "/readyz",
         "/metrics",
@@ -243,5 +253,249 @@ async fn every_status_the_service_gives_is_documented() {
         "200", "201", "204", "400", "401", "404", "409", "413", "415", "422",
     ] {
         assert!(statuses.contains(s), "no case produced {s}: {seen:?}");
+    }
+}
+
+/// The new endpoints' statuses, each checked against its OpenAPI entry.
+#[tokio::test]
+async fn every_status_of_the_model_plan_predict_and_simulate_endpoints_is_documented() {
+    use crate::helpers::{MODEL_FIXTURE, plan_body, with};
+
+    let app = TestApp::new();
+    app.post_json(
+        "/v1/robots",
+        &json!({"id": "arm", "robot": small_robot("arm")}),
+    )
+    .await;
+    let r = "/v1/robots/food-robot-6dof";
+    let plan = app
+        .post_json(&format!("{r}/plans"), &plan_body())
+        .await
+        .json();
+    let pid = plan["id"].as_str().unwrap().to_owned();
+    let req = |method: Method, uri: String, body: Option<String>| {
+        let mut b = Request::builder().method(method).uri(uri);
+        if body.is_some() {
+            b = b.header("content-type", "application/json");
+        }
+        b.body(Body::from(body.unwrap_or_default())).unwrap()
+    };
+    let body = |v: serde_json::Value| Some(v.to_string());
+    let plan_json = body(plan_body());
+    let two_states =
+        body(json!({"states": [{"q": [0.0, 0.0], "qd": [0.0, 0.0], "qdd": [0.0, 0.0]}]}));
+    use Method as M;
+    let cases: Vec<(&str, Request<Body>)> = vec![
+        (
+            "/v1/robots/{id}/models",
+            req(M::GET, format!("{r}/models"), None),
+        ),
+        (
+            "/v1/robots/{id}/models",
+            req(M::GET, "/v1/robots/x/models".into(), None),
+        ),
+        (
+            "/v1/robots/{id}/models",
+            req(M::POST, format!("{r}/models"), Some(MODEL_FIXTURE.into())),
+        ),
+        (
+            "/v1/robots/{id}/models",
+            req(
+                M::POST,
+                format!("{r}/models?activate=no"),
+                Some(MODEL_FIXTURE.into()),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/models",
+            req(
+                M::POST,
+                "/v1/robots/arm/models".into(),
+                Some(MODEL_FIXTURE.into()),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/models",
+            req(
+                M::POST,
+                "/v1/robots/x/models".into(),
+                Some(MODEL_FIXTURE.into()),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}",
+            req(M::GET, format!("{r}/models/1"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}",
+            req(M::GET, format!("{r}/models/9"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}/document",
+            req(M::GET, format!("{r}/models/1/document"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}/document",
+            req(M::GET, format!("{r}/models/9/document"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}/activate",
+            req(M::POST, format!("{r}/models/1/activate"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}/activate",
+            req(M::POST, format!("{r}/models/9/activate"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}",
+            req(M::DELETE, format!("{r}/models/2"), None),
+        ),
+        (
+            "/v1/robots/{id}/models/{version}",
+            req(M::DELETE, format!("{r}/models/2"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(M::POST, format!("{r}/plans"), plan_json.clone()),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(M::POST, format!("{r}/plans"), Some("{".into())),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(
+                M::POST,
+                format!("{r}/plans"),
+                body(with(&plan_body(), json!({"duration_s": 0.1}))),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(
+                M::POST,
+                "/v1/robots/arm/plans".into(),
+                body(json!({"start": [0.0, 0.0], "goal": [0.1, 0.1], "duration_s": 2.0})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(M::POST, "/v1/robots/x/plans".into(), plan_json.clone()),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(M::GET, format!("{r}/plans"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans",
+            req(M::GET, format!("{r}/plans?limit=0"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}",
+            req(M::GET, format!("{r}/plans/{pid}"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}",
+            req(M::GET, format!("{r}/plans/nope"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}/plot.svg",
+            req(M::GET, format!("{r}/plans/{pid}/plot.svg"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}/plot.svg",
+            req(M::GET, format!("{r}/plans/nope/plot.svg"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}",
+            req(M::DELETE, format!("{r}/plans/{pid}"), None),
+        ),
+        (
+            "/v1/robots/{id}/plans/{plan_id}",
+            req(M::DELETE, format!("{r}/plans/{pid}"), None),
+        ),
+        (
+            "/v1/robots/{id}/plan-batches",
+            req(
+                M::POST,
+                format!("{r}/plan-batches"),
+                body(json!({"tasks": [plan_body()]})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/plan-batches",
+            req(
+                M::POST,
+                format!("{r}/plan-batches"),
+                body(json!({"tasks": []})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/plan-batches",
+            req(
+                M::POST,
+                "/v1/robots/x/plan-batches".into(),
+                body(json!({"tasks": [1]})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/predict",
+            req(M::POST, format!("{r}/predict"), body(json!({"states": []}))),
+        ),
+        (
+            "/v1/robots/{id}/predict",
+            req(M::POST, "/v1/robots/arm/predict".into(), two_states.clone()),
+        ),
+        (
+            "/v1/robots/{id}/predict",
+            req(M::POST, format!("{r}/predict"), two_states.clone()),
+        ),
+        (
+            "/v1/robots/{id}/predict",
+            req(M::POST, "/v1/robots/x/predict".into(), two_states),
+        ),
+        (
+            "/v1/robots/{id}/simulate",
+            req(
+                M::POST,
+                format!("{r}/simulate"),
+                body(json!({"samples": 20})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/simulate",
+            req(
+                M::POST,
+                format!("{r}/simulate"),
+                body(json!({"samples": 20, "format": "csv"})),
+            ),
+        ),
+        (
+            "/v1/robots/{id}/simulate",
+            req(M::POST, "/v1/robots/arm/simulate".into(), body(json!({}))),
+        ),
+        (
+            "/v1/robots/{id}/simulate",
+            req(M::POST, "/v1/robots/x/simulate".into(), body(json!({}))),
+        ),
+    ];
+    let doc = doc();
+    let mut seen = BTreeSet::new();
+    for (template, req) in cases {
+        let method = req.method().as_str().to_lowercase();
+        let uri = req.uri().to_string();
+        let response = app.send(req).await;
+        let status = response.status.as_u16().to_string();
+        let entry = &doc["paths"][template][&method];
+        assert!(entry.is_object(), "{method} {template} is not documented");
+        assert!(
+            entry["responses"].get(&status).is_some(),
+            "{method} {uri} answered {status}, which its OpenAPI entry does not list: {}",
+            response.text()
+        );
+        seen.insert(status);
+    }
+    for s in ["200", "201", "204", "400", "404", "409", "422"] {
+        assert!(seen.contains(s), "no case produced {s}: {seen:?}");
     }
 }

@@ -18,7 +18,8 @@ async fn the_reference_robot_is_there_on_first_start() {
             "name": "food-robot-6dof",
             "dof": 6,
             "has_known_dynamics": true,
-            "active_model_version": null,
+            // The pre-trained reference model.
+            "active_model_version": 1,
             "created_at": list["robots"][0]["created_at"],
             "updated_at": list["robots"][0]["updated_at"],
         }])

@@ -11,7 +11,7 @@ use jouleplan::service::{self, AppConfig, AppState};
 use jouleplan::store::{SqliteStore, Store};
 use serde_json::{Value, json};
 
-use crate::helpers::small_robot;
+use crate::helpers::{MODEL_FIXTURE, plan_body, robot_spec, small_robot};
 
 /// A blocking HTTP/1.1 request with `Connection: close`; returns the status and body.
 fn http(addr: SocketAddr, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
@@ -85,7 +85,7 @@ async fn a_restart_on_the_same_file_finds_everything() {
             store,
         }
     };
-    let created = {
+    let (created, models, plan) = {
         let app = start();
         let created = app
             .post_json(
@@ -94,9 +94,23 @@ async fn a_restart_on_the_same_file_finds_everything() {
             )
             .await;
         assert_eq!(created.status, 201);
+        let six = app
+            .post_json("/v1/robots", &json!({"id": "six", "robot": robot_spec()}))
+            .await;
+        assert_eq!(six.status, 201);
+        let imported = app.post_raw("/v1/robots/six/models", MODEL_FIXTURE).await;
+        assert_eq!(imported.status, 201, "{}", imported.text());
+        let plan = app
+            .post_json("/v1/robots/six/plans", &plan_body())
+            .await
+            .ok();
         // Deleting the seeded robot must stick: seeding runs once per database.
         assert_eq!(app.delete("/v1/robots/food-robot-6dof").await.status, 204);
-        created.json()
+        (
+            created.json(),
+            app.get("/v1/robots/six/models").await.ok(),
+            plan,
+        )
     };
     let app = start();
     let fetched = app.get("/v1/robots/arm").await;
@@ -108,7 +122,28 @@ async fn a_restart_on_the_same_file_finds_everything() {
         .iter()
         .map(|r| r["id"].clone())
         .collect();
-    assert_eq!(ids, [json!("arm")]);
+    assert_eq!(ids, [json!("arm"), json!("six")]);
+    // Models and plans survive the restart, the model document byte for byte.
+    assert_eq!(app.get("/v1/robots/six/models").await.ok(), models);
+    let export = app.get("/v1/robots/six/models/1/document").await;
+    assert_eq!(export.text(), MODEL_FIXTURE);
+    let id = plan["id"].as_str().unwrap();
+    assert_eq!(
+        app.get(&format!("/v1/robots/six/plans/{id}")).await.ok(),
+        plan
+    );
+    assert_eq!(
+        app.get(&format!("/v1/robots/six/plans/{id}/plot.svg"))
+            .await
+            .status,
+        200
+    );
+    // The restarted service plans with the stored model (parsed again from the store).
+    let again = app
+        .post_json("/v1/robots/six/plans", &plan_body())
+        .await
+        .ok();
+    assert_eq!(again["polynomials"], plan["polynomials"]);
 }
 
 /// `jouleplan` with no arguments serves (with `JOULEPLAN_*` settings), answers its own
