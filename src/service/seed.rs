@@ -90,3 +90,58 @@ pub fn reference_robot() -> Result<RobotSpec, StoreError> {
         .map(|r| r.to_spec())
         .map_err(|e| StoreError::Backend(format!("the embedded reference robot is invalid: {e}")))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::SqliteStore;
+
+    fn reference_id() -> RobotId {
+        RobotId::parse(REFERENCE_ROBOT_ID).unwrap()
+    }
+
+    #[test]
+    fn a_fresh_store_gets_the_robot_and_its_active_model() {
+        let store = SqliteStore::in_memory().unwrap();
+        let ran = seed_defaults(&store).unwrap();
+        assert_eq!(ran, [STEP_REFERENCE_ROBOT, STEP_REFERENCE_MODEL]);
+        let robot = store.get_robot(&reference_id()).unwrap().unwrap();
+        assert_eq!(robot.active_model_version, Some(1));
+        let model = store.get_model(&reference_id(), 1).unwrap().unwrap();
+        assert_eq!(model.document, REFERENCE_MODEL, "stored verbatim");
+        let document = ModelDocument::from_json(REFERENCE_MODEL).unwrap();
+        assert_eq!(model.method, document.method.name());
+        assert_eq!(
+            model.metrics,
+            serde_json::to_value(&document.metrics).unwrap()
+        );
+        // Idempotent.
+        assert!(seed_defaults(&store).unwrap().is_empty());
+        assert_eq!(store.list_models(&reference_id()).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_store_seeded_before_models_existed_gets_the_model_once() {
+        let store = SqliteStore::in_memory().unwrap();
+        store
+            .create_robot(&reference_id(), &reference_robot().unwrap())
+            .unwrap();
+        store.set_meta(STEP_REFERENCE_ROBOT, "done").unwrap();
+        assert_eq!(seed_defaults(&store).unwrap(), [STEP_REFERENCE_MODEL]);
+        assert_eq!(store.list_models(&reference_id()).unwrap().len(), 1);
+        // Deleting it sticks.
+        assert!(store.delete_model(&reference_id(), 1).unwrap());
+        assert!(seed_defaults(&store).unwrap().is_empty());
+        assert!(store.list_models(&reference_id()).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_robot_that_already_has_models_or_a_missing_robot_gets_none() {
+        let store = SqliteStore::in_memory().unwrap();
+        store.set_meta(STEP_REFERENCE_ROBOT, "done").unwrap();
+        assert_eq!(seed_defaults(&store).unwrap(), [STEP_REFERENCE_MODEL]);
+        assert!(store.get_robot(&reference_id()).unwrap().is_none());
+        // The embedded model does not fit another joint count.
+        assert!(reference_model(&reference_id(), 2).is_err());
+    }
+}

@@ -303,3 +303,37 @@ async fn a_malformed_query_is_400() {
         .await
         .problem(400);
 }
+
+/// A robot deleted and registered again restarts at version 1: no parsed model of the old robot
+/// may be used for it.
+#[tokio::test]
+async fn a_recreated_robot_does_not_see_its_predecessors_models() {
+    let app = TestApp::new();
+    let body = json!({"id": "six", "robot": robot_spec()});
+    app.post_json("/v1/robots", &body).await;
+    import(&app, "six", "", MODEL_FIXTURE).await;
+    // Plan once: the parsed model is now cached.
+    let with_version = crate::helpers::with(&plan_body(), json!({"model_version": 1}));
+    app.post_json("/v1/robots/six/plans", &with_version)
+        .await
+        .ok();
+    assert_eq!(app.delete("/v1/robots/six").await.status, 204);
+    app.post_json("/v1/robots", &body).await;
+    let problem = app
+        .post_json("/v1/robots/six/plans", &with_version)
+        .await
+        .problem(422);
+    assert_eq!(problem.field.as_deref(), Some("/model_version"));
+    app.post_json("/v1/robots/six/plans", &plan_body())
+        .await
+        .problem(409);
+    // And a deleted version is gone for plans too.
+    import(&app, "six", "", MODEL_FIXTURE).await;
+    app.post_json("/v1/robots/six/plans", &with_version)
+        .await
+        .ok();
+    app.delete("/v1/robots/six/models/1").await;
+    app.post_json("/v1/robots/six/plans", &with_version)
+        .await
+        .problem(422);
+}
