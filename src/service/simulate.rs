@@ -110,10 +110,9 @@ fn dataset_error(e: DatasetError) -> ApiError {
     request_body = SimulateBody,
     security(("api_key" = [])),
     responses(
-        (status = 200, description = "The dataset as JSON (`format: json`)", body = Object,
-         content_type = "application/json"),
-        (status = 200, description = "The dataset as CSV (`format: csv`)", body = String,
-         content_type = "text/csv"),
+        (status = 200, description = "The dataset: the dataset JSON (`format: json`) or CSV \
+                                      (`format: csv`)",
+         content((Object = "application/json"), (String = "text/csv"))),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid API key", body = Problem,
