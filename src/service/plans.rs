@@ -18,9 +18,9 @@
 //! with one result per task, in order: `status` 200 and the stored `plan`, or the task's
 //! `problem` (its `field` pointing into the batch body, `/tasks/3/start/4`). One bad task never
 //! fails the others; only a body that is not JSON, not `{"tasks": [...]}`, or holds too many
-//! tasks fails as a whole. The batch itself is not stored, its plans are. Tasks run
-//! concurrently through the same worker permits as single plans, so a batch cannot take more
-//! than its share of the workers while others wait.
+//! tasks fails as a whole. The batch itself is not stored, its plans are. Tasks run through
+//! the same worker permits as single plans, at most `--plan-workers` of them in flight at a
+//! time, so a request that arrives during a long batch waits for one task, not the whole batch.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -617,8 +617,15 @@ pub async fn create_plan_batch(
         });
     }
     let ctx = Arc::new(RobotContext::load(&state, path_id(&id)?).await?);
+    // At most `plan_workers` tasks of the batch wait for or hold a worker at a time: the worker
+    // queue is FIFO, so a request arriving during a batch waits for one task, not the batch.
+    let window = state.config().plan_workers.max(1);
+    let mut pending = body.tasks.into_iter().enumerate();
     let mut running = tokio::task::JoinSet::new();
-    for (index, task) in body.tasks.into_iter().enumerate() {
+    let mut spawn_next = |running: &mut tokio::task::JoinSet<_>| {
+        let Some((index, task)) = pending.next() else {
+            return;
+        };
         let state = state.clone();
         let ctx = ctx.clone();
         running.spawn(async move {
@@ -632,9 +639,13 @@ pub async fn create_plan_batch(
             };
             (index, result)
         });
+    };
+    for _ in 0..window {
+        spawn_next(&mut running);
     }
     let mut results: Vec<Option<BatchResult>> = vec![None; count];
     while let Some(joined) = running.join_next().await {
+        spawn_next(&mut running);
         let (index, result) =
             joined.map_err(|e| ApiError::Internal(format!("a batch task did not finish: {e}")))?;
         let entry = match result {

@@ -636,3 +636,40 @@ async fn a_slow_plan_does_not_stall_other_requests() {
         "cheap requests took {quick:?}, the plan {solve} s"
     );
 }
+
+/// A batch keeps at most `plan_workers` tasks in flight: a plan sent while a long batch runs
+/// is answered long before the batch is done.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_long_batch_does_not_hold_back_a_single_plan() {
+    let app = std::sync::Arc::new(TestApp::with_config(AppConfig {
+        plan_workers: 1,
+        ..AppConfig::default()
+    }));
+    let task = with(
+        &plan_body(),
+        json!({"dynamics": "known", "optimizer": {"population": 40, "iterations": 40}}),
+    );
+    let tasks: Vec<Value> = (0..8).map(|_| task.clone()).collect();
+    let batch = {
+        let app = app.clone();
+        tokio::spawn(async move {
+            let response = app
+                .post_json(
+                    &format!("/v1/robots/{REF}/plan-batches"),
+                    &json!({"tasks": tasks}),
+                )
+                .await;
+            (response, Instant::now())
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    let single = with(&plan_body(), json!({"dynamics": "known"}));
+    app.post_json(&plans_uri(REF), &single).await.ok();
+    let single_done = Instant::now();
+    let (response, batch_done) = batch.await.unwrap();
+    assert_eq!(response.ok()["succeeded"], 8);
+    assert!(
+        single_done < batch_done,
+        "the single plan waited for the batch"
+    );
+}
