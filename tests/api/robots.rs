@@ -18,7 +18,8 @@ async fn the_reference_robot_is_there_on_first_start() {
             "name": "food-robot-6dof",
             "dof": 6,
             "has_known_dynamics": true,
-            "active_model_version": null,
+            // The pre-trained reference model.
+            "active_model_version": 1,
             "created_at": list["robots"][0]["created_at"],
             "updated_at": list["robots"][0]["updated_at"],
         }])
@@ -88,7 +89,7 @@ async fn list_shows_summaries_by_id_with_the_active_model() {
         .insert_model(&NewModel {
             robot_id: rid,
             method: "rbf-iwoa".into(),
-            document: json!({}),
+            document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })
@@ -178,7 +179,7 @@ async fn delete_removes_the_robot_and_what_belongs_to_it() {
         .insert_model(&NewModel {
             robot_id: rid.clone(),
             method: "m".into(),
-            document: json!({}),
+            document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })
