@@ -270,6 +270,7 @@ fn a_full_queue_refuses_jobs_and_stores_nothing() {
 #[test]
 fn a_restart_requeues_fails_or_cancels_the_jobs_left_running() {
     let store = store();
+    let models_before = store.list_models(&robot()).unwrap().len();
     let (requeue, fail, cancel, queued) = {
         let runner = JobRunner::start(store.clone(), config(0));
         let jobs = [
@@ -299,13 +300,11 @@ fn a_restart_requeues_fails_or_cancels_the_jobs_left_running() {
     assert_eq!(first.status, JobStatus::Succeeded);
     assert_eq!(second.status, JobStatus::Succeeded);
     assert!(first.started_at <= second.started_at);
-    let versions: Vec<i64> = store
-        .list_models(&robot())
-        .unwrap()
-        .iter()
-        .map(|m| m.version)
-        .collect();
-    assert_eq!(versions.len(), 2);
+    // One model per succeeded job.
+    assert_eq!(
+        store.list_models(&robot()).unwrap().len(),
+        models_before + 2
+    );
 }
 
 #[test]

@@ -8,7 +8,7 @@ use jouleplan::service::{self, AppConfig};
 use jouleplan::store::RobotId;
 use serde_json::{Value, json};
 
-use crate::helpers::TestResponse;
+use crate::helpers::{TestResponse, plan_body};
 use crate::jobs::{CSV, JobsApp, TINY, UPLOAD, manual};
 
 fn reference() -> RobotId {
@@ -36,7 +36,8 @@ fn problem_json(response: &TestResponse) -> Value {
     serde_json::from_slice(&response.body).unwrap()
 }
 
-/// The paper's loop: upload CSV, the job trains in the background, the model becomes active.
+/// The paper's loop: upload CSV, the job trains in the background, the model becomes active,
+/// plans use it.
 #[tokio::test]
 async fn an_uploaded_csv_is_trained_on_and_its_model_becomes_active() {
     let app = JobsApp::new(manual());
@@ -86,7 +87,14 @@ async fn an_uploaded_csv_is_trained_on_and_its_model_becomes_active() {
     };
     assert_eq!(document["dataset_fingerprint"], summary["fingerprint"]);
     assert_eq!(document["seed"], 3);
-    // TODO(integration): plan with the robot's active model and check the plan names `version`.
+    // Plans now use it: the active model by default.
+    let plan = app
+        .post_json("/v1/robots/food-robot-6dof/plans", &plan_body())
+        .await
+        .ok();
+    assert_eq!(plan["dynamics"], "model");
+    assert_eq!(plan["model_version"], version);
+    assert!(plan["energy_j"].as_f64().unwrap() > 0.0);
 }
 
 #[tokio::test]
