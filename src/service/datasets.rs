@@ -117,7 +117,8 @@ pub enum TrainingMethod {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum TrainingPreset {
-    /// Small: well under a minute on the reference data (16 whales, 30 iterations).
+    /// Small: 16 whales, 30 iterations (about a minute on the 2000-sample reference data with
+    /// one training thread).
     Default,
     /// The paper's `Q = 200`, `Tmax = 400`, `mu = 1.03`.
     Paper,
