@@ -602,6 +602,9 @@ impl JobRunner {
         let deadline = Instant::now() + timeout;
         let mut shared = self.inner.lock();
         loop {
+            if shared.busy == 0 {
+                self.inner.prune(&mut shared);
+            }
             if shared.busy == 0 && shared.live.is_empty() {
                 drop(shared);
                 match self.inner.queued_count() {
@@ -806,7 +809,7 @@ impl Inner {
                     shared = self.lock();
                     continue;
                 }
-                Ok(None) => {}
+                Ok(None) => self.prune(&mut shared),
                 Err(e) => tracing::error!(error = %e, "cannot take a job from the store"),
             }
             shared = self
@@ -814,6 +817,31 @@ impl Inner {
                 .wait_timeout(shared, POLL)
                 .map(|(guard, _)| guard)
                 .unwrap_or_else(|e| e.into_inner().0);
+        }
+    }
+
+    /// Forgets queued jobs that are no longer queued in the store (their robot was deleted,
+    /// which deletes its jobs), closing their subscribers' streams; call with the lock held.
+    fn prune(&self, shared: &mut Shared) {
+        let queued: Vec<String> = shared
+            .live
+            .iter()
+            .filter(|(_, l)| l.status == JobStatus::Queued)
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in queued {
+            match self.store.get_job(&id) {
+                Ok(Some(record)) if record.status == JobStatus::Queued => {}
+                Ok(record) => {
+                    if let Some(live) = shared.live.remove(&id)
+                        && let Some(record) = record.filter(|r| r.status.is_terminal())
+                    {
+                        let _ = live.events.send(JobEvent::Finished(record));
+                    }
+                    self.idle.notify_all();
+                }
+                Err(e) => tracing::warn!(job = %id, error = %e, "cannot look up a queued job"),
+            }
         }
     }
 

@@ -435,3 +435,18 @@ fn a_failure_names_its_reason() {
     let error = record.error.unwrap();
     assert!(error.contains("population"), "{error}");
 }
+
+#[test]
+fn jobs_deleted_with_their_robot_are_forgotten() {
+    let store = store();
+    let runner = JobRunner::start(store.clone(), config(0));
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    let mut events = runner.subscribe(&job.id).unwrap().unwrap().events.unwrap();
+    assert!(store.delete_robot(&robot()).unwrap());
+    assert!(runner.wait_idle(LONG));
+    assert!(matches!(
+        events.blocking_recv(),
+        Err(broadcast::error::RecvError::Closed)
+    ));
+    assert!(runner.get(&job.id).unwrap().is_none());
+}
