@@ -1015,9 +1015,8 @@ impl Inner {
             .insert_model(&NewModel {
                 robot_id: robot_id.clone(),
                 method: document.method.name().to_owned(),
-                // `parse` gives whichever type the store keeps the document as (a JSON value,
-                // or the text itself), so this line does not change with that choice.
-                document: text.parse().map_err(|e| format!("{e}"))?,
+                // Stored verbatim: exporting the model gives back exactly these bytes.
+                document: text,
                 metrics: metrics.clone(),
                 activate,
             })

@@ -80,11 +80,7 @@ async fn an_uploaded_csv_is_trained_on_and_its_model_becomes_active() {
     let model = app.store.active_model(&reference()).unwrap().unwrap();
     assert_eq!(model.version, version);
     assert_eq!(model.method, "iwoa-rbf");
-    let document = serde_json::to_value(&model.document).unwrap();
-    let document: Value = match document {
-        Value::String(text) => serde_json::from_str(&text).unwrap(),
-        other => other,
-    };
+    let document: Value = serde_json::from_str(&model.document).unwrap();
     assert_eq!(document["dataset_fingerprint"], summary["fingerprint"]);
     assert_eq!(document["seed"], 3);
     // Plans now use it: the active model by default.
