@@ -97,7 +97,7 @@ pub struct RbfSettings {
 }
 
 impl RbfSettings {
-    /// The service's default: trains on the 2000-sample reference dataset in under a minute on
+    /// The service's default: trains on the 2000-sample reference dataset in about a minute on
     /// two cores (Christoffel form, M searched at up to 24 neurons and refitted at up to 64).
     pub fn default_preset(optimizer: Swarm) -> Self {
         Self {
