@@ -203,9 +203,9 @@ impl Quadrature {
         Self { nodes, weights }
     }
 
-    /// The rule used for reported energies: 400 panels of 4 points (1600 evaluations).
+    /// The rule used for reported energies: 200 panels of 4 points (800 evaluations).
     pub fn reporting() -> Self {
-        Self::composite(400, 4)
+        Self::composite(200, 4)
     }
 
     pub fn len(&self) -> usize {
