@@ -44,5 +44,50 @@ fn planning(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, planning);
+/// The planner's inner loop: the shipped RBF model on one state, and on a batch of states (one
+/// candidate's 36 search nodes, and 32 candidates' worth) through the batched products.
+fn model_evaluation(c: &mut Criterion) {
+    let model = ModelDocument::from_json(include_str!("../fixtures/models/food-robot-6dof.json"))
+        .expect("model");
+    let n = model.dof();
+    let state = |s: usize| -> [Vec<f64>; 3] {
+        let x = s as f64;
+        [
+            (0..n).map(|i| (0.37 * x + i as f64).sin()).collect(),
+            (0..n).map(|i| (0.21 * x - i as f64).cos()).collect(),
+            (0..n).map(|i| (0.13 * x * i as f64).sin()).collect(),
+        ]
+    };
+    let mut group = c.benchmark_group("rbf_model_eval");
+    let [q, qd, qdd] = state(0);
+    let mut tau = vec![0.0; n];
+    group.bench_function("single_state", |b| {
+        b.iter(|| {
+            model.inverse_dynamics(black_box(&q), black_box(&qd), black_box(&qdd), &mut tau);
+            black_box(tau[0])
+        })
+    });
+    for len in [36, 1152] {
+        let (mut q, mut qd, mut qdd) = (vec![0.0; n * len], vec![0.0; n * len], vec![0.0; n * len]);
+        for s in 0..len {
+            let [a, b, c] = state(s);
+            for i in 0..n {
+                q[i * len + s] = a[i];
+                qd[i * len + s] = b[i];
+                qdd[i * len + s] = c[i];
+            }
+        }
+        let mut tau = vec![0.0; n * len];
+        let mut scratch = Vec::new();
+        group.bench_function(format!("batch_{len}_states"), |b| {
+            b.iter(|| {
+                model.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+                black_box(tau[0])
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, model_evaluation, planning);
 criterion_main!(benches);

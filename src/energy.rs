@@ -226,6 +226,62 @@ pub struct EnergyReport {
     pub peak_tau: Vec<f64>,
 }
 
+/// A trajectory's states and torques at given times, joint-major (entry `(joint i, time s)` at
+/// `i * times.len() + s`), the torques from one batched call of the dynamics.
+pub struct States {
+    pub q: Vec<f64>,
+    pub qd: Vec<f64>,
+    pub qdd: Vec<f64>,
+    pub tau: Vec<f64>,
+    /// Whether the trajectory could be evaluated at that time (inside `[0, Tf]`); the other
+    /// entries of an invalid time are zero.
+    pub valid: Vec<bool>,
+}
+
+impl States {
+    /// Evaluates `trajectory` at `times` and the torques `dynamics` predicts there.
+    pub fn along(trajectory: &Trajectory, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
+        let n = trajectory.dof();
+        let len = times.len();
+        let mut st = Self {
+            q: vec![0.0; n * len],
+            qd: vec![0.0; n * len],
+            qdd: vec![0.0; n * len],
+            tau: vec![0.0; n * len],
+            valid: vec![false; len],
+        };
+        let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        for (s, &t) in times.iter().enumerate() {
+            if trajectory.eval(t, &mut q, &mut qd, &mut qdd).is_ok() {
+                st.valid[s] = true;
+                for i in 0..n {
+                    st.q[i * len + s] = q[i];
+                    st.qd[i * len + s] = qd[i];
+                    st.qdd[i * len + s] = qdd[i];
+                }
+            }
+        }
+        if dynamics.dof() == n {
+            dynamics.inverse_dynamics_batch(
+                len,
+                &st.q,
+                &st.qd,
+                &st.qdd,
+                &mut st.tau,
+                &mut Vec::new(),
+            );
+        }
+        for (s, ok) in st.valid.iter().enumerate() {
+            if !ok {
+                for i in 0..n {
+                    st.tau[i * len + s] = 0.0;
+                }
+            }
+        }
+        st
+    }
+}
+
 /// Integrates the energy of `trajectory` under `dynamics` with the rule `quadrature`.
 pub fn energy(
     trajectory: &Trajectory,
@@ -241,20 +297,20 @@ pub fn energy(
         });
     }
     let tf = trajectory.duration;
-    let (mut q, mut qd, mut qdd, mut tau) =
-        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let times: Vec<f64> = quadrature.nodes.iter().map(|x| x * tf).collect();
+    let states = States::along(trajectory, dynamics, &times);
+    let len = times.len();
     let mut per_joint = vec![0.0; n];
     let mut peak = vec![0.0f64; n];
-    for (x, w) in quadrature.nodes.iter().zip(&quadrature.weights) {
-        let t = x * tf;
+    for (s, w) in quadrature.weights.iter().enumerate() {
         // Nodes are inside (0, Tf), where evaluation cannot fail for a valid trajectory.
-        if trajectory.eval(t, &mut q, &mut qd, &mut qdd).is_err() {
+        if !states.valid[s] {
             continue;
         }
-        dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
         for i in 0..n {
-            per_joint[i] += w * tf * power.power(i, tau[i], qd[i]);
-            peak[i] = peak[i].max(tau[i].abs());
+            let (tau, qd) = (states.tau[i * len + s], states.qd[i * len + s]);
+            per_joint[i] += w * tf * power.power(i, tau, qd);
+            peak[i] = peak[i].max(tau.abs());
         }
     }
     Ok(EnergyReport {

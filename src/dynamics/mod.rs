@@ -39,6 +39,49 @@ pub trait InverseDynamics: Send + Sync {
     /// Joint torques for the state `(q, qd, qdd)`, written into `tau` (all slices of length
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);
+
+    /// Joint torques for a batch of `len` states in joint-major layout: entry `(joint i, state
+    /// s)` of `q`, `qd`, `qdd` and `tau` is at `i * len + s` (every slice holds `dof() * len`
+    /// values). `scratch` is working memory the implementation may grow; passing the same
+    /// buffer again makes repeated calls allocation-free.
+    ///
+    /// The default evaluates the states one by one. Models whose evaluation is a sequence of
+    /// dense products (the RBF identifier) override it to evaluate the whole batch as matrix
+    /// products. Results must not depend on `len` or on a state's position in the batch beyond
+    /// floating-point reassociation inside one state's sums.
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let _ = scratch;
+        let n = self.dof();
+        assert!(
+            n <= crate::robot::MAX_JOINTS
+                && q.len() >= n * len
+                && qd.len() >= n * len
+                && qdd.len() >= n * len
+                && tau.len() >= n * len,
+            "inverse_dynamics_batch: slices shorter than dof * len"
+        );
+        let mut state = [[0.0; crate::robot::MAX_JOINTS]; 4];
+        for s in 0..len {
+            for i in 0..n {
+                state[0][i] = q[i * len + s];
+                state[1][i] = qd[i * len + s];
+                state[2][i] = qdd[i * len + s];
+            }
+            let [a, b, c, t] = &mut state;
+            self.inverse_dynamics(&a[..n], &b[..n], &c[..n], &mut t[..n]);
+            for i in 0..n {
+                tau[i * len + s] = t[i];
+            }
+        }
+    }
 }
 
 #[cfg(test)]

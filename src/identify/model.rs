@@ -176,4 +176,18 @@ impl InverseDynamics for ModelDocument {
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }
+
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.model
+            .as_dynamics()
+            .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+    }
 }

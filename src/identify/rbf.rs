@@ -51,6 +51,11 @@ use serde::{Deserialize, Serialize};
 use super::{IdentifyError, Samples};
 use crate::dynamics::{InverseDynamics, sign};
 
+mod batch;
+pub mod fastexp;
+
+pub use batch::CHUNK as BATCH_CHUNK;
+
 /// Most neurons one network may have (prediction uses fixed stack buffers of this size).
 pub const MAX_NEURONS: usize = 512;
 /// Most joints an RBF model supports.
@@ -79,7 +84,7 @@ impl Kernel {
     #[inline]
     pub fn eval(self, s: f64) -> f64 {
         match self {
-            Kernel::Gaussian => (-0.5 * s).exp(),
+            Kernel::Gaussian => fastexp::exp(-0.5 * s),
             Kernel::InverseMultiquadric => 1.0 / (1.0 + s).sqrt(),
             Kernel::InverseQuadratic => 1.0 / (1.0 + s),
         }
@@ -90,7 +95,7 @@ impl Kernel {
     pub fn eval_with_slope(self, s: f64) -> (f64, f64) {
         match self {
             Kernel::Gaussian => {
-                let e = (-0.5 * s).exp();
+                let e = fastexp::exp(-0.5 * s);
                 (e, -0.5 * e)
             }
             Kernel::InverseMultiquadric => {
@@ -471,6 +476,18 @@ const MAX_TRI: usize = MAX_DOF * (MAX_DOF + 1) / 2;
 impl InverseDynamics for RbfModel {
     fn dof(&self) -> usize {
         self.p.dof
+    }
+
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.batch(len, q, qd, qdd, tau, scratch);
     }
 
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {

@@ -621,18 +621,16 @@ pub fn assess(
     let extrema = traj.extrema();
     // Torque peaks: the quadrature nodes plus a uniform grid including both end points.
     let mut peak_tau = e.peak_tau.clone();
-    let (mut q, mut qd, mut qdd, mut tau) =
-        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     // Between the 800 quadrature nodes the torque is smooth except at friction steps, so a
     // coarser uniform grid (which also covers both end points) suffices for the peaks.
     let grid = 400;
-    for s in 0..=grid {
-        let t = traj.duration * s as f64 / grid as f64;
-        if traj.eval(t, &mut q, &mut qd, &mut qdd).is_ok() {
-            dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
-            for i in 0..n {
-                peak_tau[i] = peak_tau[i].max(tau[i].abs());
-            }
+    let times: Vec<f64> = (0..=grid)
+        .map(|s| traj.duration * s as f64 / grid as f64)
+        .collect();
+    let states = energy::States::along(traj, dynamics, &times);
+    for (i, peak) in peak_tau.iter_mut().enumerate() {
+        for tau in &states.tau[i * times.len()..(i + 1) * times.len()] {
+            *peak = peak.max(tau.abs());
         }
     }
     let mut violations = Vec::new();

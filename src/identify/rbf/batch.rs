@@ -1,0 +1,579 @@
+//! Batched prediction: many states through the three networks as dense products.
+//!
+//! The planner evaluates whole populations (every whale at every quadrature node), so the RBF
+//! model is evaluated on blocks of up to [`CHUNK`] states at once. Per block, with `S` states
+//! stored column by column (state index fastest):
+//!
+//! 1. inputs are normalised into `S x n` (`x_q`) and `S x 2n` (`[x_q, x_v]`) blocks;
+//! 2. each hidden layer fills an `S x (N + 1)` activation block, neuron by neuron over all
+//!    states (the loops vectorise: the kernel is fixed per neuron and [`fastexp::exp`] is
+//!    branch-free), with `2 psi'(r) / sigma^2` beside it where input gradients are needed;
+//! 3. the output weights are applied as matrix products (matrixmultiply through nalgebra):
+//!    `G = A_G W_G`, `M^ = A_M W_M`, `C^ = A_C W_C` and, for the Christoffel form,
+//!    `dM^/dt = Adot_M W_M` and `kappa = rho W_M^T` (`rho_p = qd_a qd_b` over the triangle),
+//!    whose contraction with the activation gradients gives `-1/2 d(qd^T M^ qd)/dq`;
+//! 4. the small per-state contractions with `qdd` and `qd` finish the torque.
+//!
+//! Activations are bit-identical to the scalar path ([`RbfModel`]'s `inverse_dynamics`); the
+//! gradients and products round in a different order, so torques agree to round-off (tested
+//! at 1e-12 relative). No allocation once `scratch` has grown to one block's size.
+
+use nalgebra::{Dyn, MatrixViewMut};
+
+use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastexp, gemm_strided, tri_len, view};
+use crate::dynamics::sign;
+
+/// States per block: large enough for efficient products, small enough that a block's
+/// working set (about 4 KiB per state for the reference model) stays in the L2 cache.
+pub const CHUNK: usize = 128;
+
+type ViewMut<'a> = MatrixViewMut<'a, f64, Dyn, Dyn, Dyn, Dyn>;
+
+/// `c = a w + beta c` for column-major `a` (`s x k`) and `c` (`s x m`) and row-major `w`
+/// (`k x m`).
+fn product(c: &mut [f64], a: &[f64], w: &[f64], s: usize, k: usize, m: usize, beta: f64) {
+    let a = view(a, s, k, 1, s);
+    let w = view(w, k, m, m, 1);
+    let mut c = ViewMut::from_slice_with_strides_generic(c, Dyn(s), Dyn(m), Dyn(1), Dyn(s));
+    gemm_strided(&mut c, 1.0, &a, &w, beta);
+}
+
+/// Activations of layer `h` for the `s` inputs in `x` (column-major, `h.dim` columns of `s`):
+/// column 0 of `act` is the bias (ones), column `1 + j` neuron j. With `slope`, its column j
+/// receives `2 psi_j'(r) / sigma_j^2` (`r` the scaled squared distance), the factor of the
+/// input gradient.
+#[inline(always)]
+fn activations_impl(
+    h: &HiddenLayer,
+    x: &[f64],
+    s: usize,
+    act: &mut [f64],
+    mut slope: Option<&mut [f64]>,
+) {
+    let dim = h.dim;
+    act[..s].fill(1.0);
+    for j in 0..h.neurons() {
+        let col = &mut act[(1 + j) * s..(2 + j) * s];
+        col.fill(0.0);
+        let c = &h.centres[j * dim..(j + 1) * dim];
+        for (d, &cd) in c.iter().enumerate() {
+            let xd = &x[d * s..(d + 1) * s];
+            match h.input_weights.get(d) {
+                Some(&w) => {
+                    for (o, &xv) in col.iter_mut().zip(xd) {
+                        let t = w * (xv - cd);
+                        *o += t * t;
+                    }
+                }
+                None => {
+                    for (o, &xv) in col.iter_mut().zip(xd) {
+                        let t = xv - cd;
+                        *o += t * t;
+                    }
+                }
+            }
+        }
+        let s2 = h.spreads[j] * h.spreads[j];
+        match slope.as_deref_mut() {
+            None => match h.kernels[j] {
+                Kernel::Gaussian => col
+                    .iter_mut()
+                    .for_each(|o| *o = fastexp::exp(-0.5 * (*o / s2))),
+                Kernel::InverseMultiquadric => col
+                    .iter_mut()
+                    .for_each(|o| *o = 1.0 / (1.0 + *o / s2).sqrt()),
+                Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o / s2)),
+            },
+            Some(slope) => {
+                let f = &mut slope[j * s..(j + 1) * s];
+                let two = 2.0 / s2;
+                match h.kernels[j] {
+                    Kernel::Gaussian => {
+                        for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
+                            let (a, sl) = Kernel::Gaussian.eval_with_slope(*o / s2);
+                            *o = a;
+                            *fo = two * sl;
+                        }
+                    }
+                    Kernel::InverseMultiquadric => {
+                        for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
+                            let (a, sl) = Kernel::InverseMultiquadric.eval_with_slope(*o / s2);
+                            *o = a;
+                            *fo = two * sl;
+                        }
+                    }
+                    Kernel::InverseQuadratic => {
+                        for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
+                            let (a, sl) = Kernel::InverseQuadratic.eval_with_slope(*o / s2);
+                            *o = a;
+                            *fo = two * sl;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Offsets of one block's arrays in the scratch buffer.
+struct Layout {
+    xq: usize,
+    xc: usize,
+    act_g: usize,
+    act_m: usize,
+    slope_m: usize,
+    adot: usize,
+    kappa: usize,
+    rho: usize,
+    up: usize,
+    updot: usize,
+    act_c: usize,
+    cm: usize,
+    extra: usize,
+    out: usize,
+    total: usize,
+}
+
+impl Layout {
+    fn new(m: &RbfModel, s: usize) -> Self {
+        let p = &m.p;
+        let n = p.dof;
+        let t = tri_len(n);
+        let (nm, nc, ng) = (
+            p.m_layer.neurons(),
+            p.c_layer.neurons(),
+            p.g_layer.neurons(),
+        );
+        let sizes = [
+            n,
+            2 * n,
+            ng + 1,
+            nm + 1,
+            nm,
+            nm + 1,
+            nm,
+            t,
+            t,
+            t,
+            nc + 1,
+            n * n,
+            n,
+            n,
+        ];
+        let mut at = [0; 15];
+        for (i, k) in sizes.iter().enumerate() {
+            at[i + 1] = at[i] + k * s;
+        }
+        Self {
+            xq: at[0],
+            xc: at[1],
+            act_g: at[2],
+            act_m: at[3],
+            slope_m: at[4],
+            adot: at[5],
+            kappa: at[6],
+            rho: at[7],
+            up: at[8],
+            updot: at[9],
+            act_c: at[10],
+            cm: at[11],
+            extra: at[12],
+            out: at[13],
+            total: at[14],
+        }
+    }
+}
+
+impl RbfModel {
+    /// Torques of `len` states in joint-major layout (see
+    /// [`InverseDynamics::inverse_dynamics_batch`](crate::dynamics::InverseDynamics)).
+    pub(super) fn batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let n = self.p.dof;
+        assert!(
+            q.len() >= n * len
+                && qd.len() >= n * len
+                && qdd.len() >= n * len
+                && tau.len() >= n * len,
+            "inverse_dynamics_batch: slices shorter than dof * len"
+        );
+        let need = Layout::new(self, CHUNK.min(len)).total;
+        if scratch.len() < need {
+            scratch.resize(need, 0.0);
+        }
+        let mut s0 = 0;
+        while s0 < len {
+            let s = CHUNK.min(len - s0);
+            self.block(len, s0, s, q, qd, qdd, scratch);
+            let l = Layout::new(self, s);
+            for i in 0..n {
+                tau[i * len + s0..i * len + s0 + s]
+                    .copy_from_slice(&scratch[l.out + i * s..l.out + (i + 1) * s]);
+            }
+            s0 += s;
+        }
+    }
+
+    /// One block of `s` states starting at state `s0`; the torques land in the scratch's
+    /// `out` array (`s x n`, column-major). Compiled for the widest vectors the CPU has: every
+    /// lane performs the same IEEE operations as scalar code (no fused multiply-adds are
+    /// introduced), so the result does not depend on the CPU.
+    #[allow(clippy::too_many_arguments)]
+    fn block(
+        &self,
+        len: usize,
+        s0: usize,
+        s: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        scratch: &mut [f64],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F, checked just above.
+                unsafe { self.block_avx512(len, s0, s, q, qd, qdd, scratch) };
+                return;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2, checked just above.
+                unsafe { self.block_avx2(len, s0, s, q, qd, qdd, scratch) };
+                return;
+            }
+        }
+        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    fn block_avx512(
+        &self,
+        len: usize,
+        s0: usize,
+        s: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        scratch: &mut [f64],
+    ) {
+        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    fn block_avx2(
+        &self,
+        len: usize,
+        s0: usize,
+        s: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        scratch: &mut [f64],
+    ) {
+        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+    }
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn block_impl(
+        &self,
+        len: usize,
+        s0: usize,
+        s: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        scratch: &mut [f64],
+    ) {
+        let p = &self.p;
+        let n = p.dof;
+        let t = tri_len(n);
+        let l = Layout::new(self, s);
+        let buf = &mut scratch[..l.total];
+        // Joint i's values of this block in a joint-major input.
+        let col = |i: usize| i * len + s0..i * len + s0 + s;
+
+        // 1. Normalised inputs.
+        let norm = &p.normalisation;
+        for i in 0..n {
+            let (c, h, v) = (norm.q_centre[i], norm.q_half_range[i], norm.qd_scale[i]);
+            for (k, (&qv, &qdv)) in q[col(i)].iter().zip(&qd[col(i)]).enumerate() {
+                let x = (qv - c) / h;
+                buf[l.xq + i * s + k] = x;
+                buf[l.xc + i * s + k] = x;
+                buf[l.xc + (n + i) * s + k] = qdv / v;
+            }
+        }
+
+        // 2.-3. G^ straight into the output.
+        let (inputs, rest) = buf.split_at_mut(l.act_g);
+        let (act_g, rest) = rest.split_at_mut(l.act_m - l.act_g);
+        let ng = p.g_layer.neurons() + 1;
+        activations_impl(&p.g_layer, &inputs[l.xq..l.xq + n * s], s, act_g, None);
+        let base = l.act_m;
+        let off = |x: usize| x - base;
+        {
+            let (_, out) = rest.split_at_mut(off(l.out));
+            product(out, act_g, &p.g_weights, s, ng, n, 0.0);
+        }
+
+        // M^ qdd (and the Christoffel terms).
+        let nm = p.m_layer.neurons();
+        let xq = &inputs[l.xq..l.xq + n * s];
+        {
+            let (act_m, r) = rest.split_at_mut(off(l.slope_m));
+            let (slope, r) = r.split_at_mut(l.adot - l.slope_m);
+            let (adot, r) = r.split_at_mut(l.kappa - l.adot);
+            let (kappa, r) = r.split_at_mut(l.rho - l.kappa);
+            let (rho, r) = r.split_at_mut(l.up - l.rho);
+            let (up, r) = r.split_at_mut(l.updot - l.up);
+            let (updot, r) = r.split_at_mut(l.act_c - l.updot);
+            let (_, r) = r.split_at_mut(l.extra - l.act_c);
+            let (extra, out) = r.split_at_mut(l.out - l.extra);
+            match p.coriolis {
+                Coriolis::Network => {
+                    activations_impl(&p.m_layer, xq, s, act_m, None);
+                    product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
+                    for i in 0..n {
+                        let o = &mut out[i * s..(i + 1) * s];
+                        for k in 0..n {
+                            let u = &up[self.tri[i * n + k] * s..][..s];
+                            let a = &qdd[col(k)];
+                            for ((o, u), a) in o.iter_mut().zip(u).zip(a) {
+                                *o += u * a;
+                            }
+                        }
+                    }
+                }
+                Coriolis::Christoffel => {
+                    activations_impl(&p.m_layer, xq, s, act_m, Some(slope));
+                    // rho_p = (1 or 2) qd_a qd_b over the upper triangle.
+                    let mut at = 0;
+                    for a in 0..n {
+                        for b in a..n {
+                            let f = if a == b { 1.0 } else { 2.0 };
+                            let r = &mut rho[at * s..(at + 1) * s];
+                            for ((r, x), y) in r.iter_mut().zip(&qd[col(a)]).zip(&qd[col(b)]) {
+                                *r = f * x * y;
+                            }
+                            at += 1;
+                        }
+                    }
+                    // kappa_j = sum_p W_(1 + j) p rho_p.
+                    {
+                        let w = view(&p.m_weights[t..], t, nm, 1, t);
+                        let r = view(rho, s, t, 1, s);
+                        let mut k = ViewMut::from_slice_with_strides_generic(
+                            kappa,
+                            Dyn(s),
+                            Dyn(nm),
+                            Dyn(1),
+                            Dyn(s),
+                        );
+                        gemm_strided(&mut k, 1.0, &r, &w, 0.0);
+                    }
+                    // Input gradients: adot_j = grad_j . qd, extra = -1/2 sum_j grad_j kappa_j.
+                    let h = &p.m_layer;
+                    let half = &norm.q_half_range;
+                    adot[..s].fill(0.0);
+                    extra.fill(0.0);
+                    let mut wh = [0.0; super::MAX_DOF];
+                    for (d, wh) in wh[..n].iter_mut().enumerate() {
+                        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+                        *wh = w * w / half[d];
+                    }
+                    for j in 0..nm {
+                        let f = &slope[j * s..(j + 1) * s];
+                        let kap = &kappa[j * s..(j + 1) * s];
+                        let ad = &mut adot[(1 + j) * s..(2 + j) * s];
+                        ad.fill(0.0);
+                        let c = &h.centres[j * n..(j + 1) * n];
+                        for d in 0..n {
+                            let (cd, wh) = (c[d], wh[d]);
+                            let x = &xq[d * s..(d + 1) * s];
+                            let v = &qd[col(d)];
+                            let e = &mut extra[d * s..(d + 1) * s];
+                            for k in 0..s {
+                                let g = f[k] * wh * (x[k] - cd);
+                                ad[k] += g * v[k];
+                                e[k] -= 0.5 * g * kap[k];
+                            }
+                        }
+                    }
+                    product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
+                    product(updot, adot, &p.m_weights, s, nm + 1, t, 0.0);
+                    for i in 0..n {
+                        let o = &mut out[i * s..(i + 1) * s];
+                        let e = &extra[i * s..(i + 1) * s];
+                        for k in 0..n {
+                            let pk = self.tri[i * n + k];
+                            let u = &up[pk * s..(pk + 1) * s];
+                            let ud = &updot[pk * s..(pk + 1) * s];
+                            let a = &qdd[col(k)];
+                            let v = &qd[col(k)];
+                            for m in 0..s {
+                                o[m] += u[m] * a[m] + ud[m] * v[m];
+                            }
+                        }
+                        for (o, e) in o.iter_mut().zip(e) {
+                            *o += e;
+                        }
+                    }
+                }
+            }
+        }
+
+        // C^ qd: the network (a residual in the Christoffel form).
+        {
+            let nc = p.c_layer.neurons() + 1;
+            let xc = &inputs[l.xc..l.xc + 2 * n * s];
+            let (_, r) = rest.split_at_mut(off(l.act_c));
+            let (act_c, r) = r.split_at_mut(l.cm - l.act_c);
+            let (cm, r) = r.split_at_mut(l.extra - l.cm);
+            let (_, out) = r.split_at_mut(l.out - l.extra);
+            activations_impl(&p.c_layer, xc, s, act_c, None);
+            product(cm, act_c, &p.c_weights, s, nc, n * n, 0.0);
+            for i in 0..n {
+                let o = &mut out[i * s..(i + 1) * s];
+                for k in 0..n {
+                    let c = &cm[(i * n + k) * s..(i * n + k + 1) * s];
+                    let v = &qd[col(k)];
+                    for ((o, c), v) in o.iter_mut().zip(c).zip(v) {
+                        *o += c * v;
+                    }
+                }
+                if !p.friction.is_empty() {
+                    for k in 0..n {
+                        let fk = p.friction[i * n + k];
+                        for (o, v) in o.iter_mut().zip(&qd[col(k)]) {
+                            *o += fk * sign(*v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Coriolis, RbfModel, RbfParams};
+    use crate::dynamics::InverseDynamics;
+    use crate::identify::model::{ModelBody, ModelDocument};
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn fixture() -> RbfModel {
+        let doc = ModelDocument::from_json(include_str!(
+            "../../../fixtures/models/food-robot-6dof.json"
+        ))
+        .expect("fixture model");
+        match doc.model {
+            ModelBody::Rbf(m) => *m,
+            _ => panic!("the fixture is an RBF model"),
+        }
+    }
+
+    /// Random states in joint-major layout, some velocities exactly zero (friction's sign).
+    fn states(n: usize, len: usize, seed: u64) -> [Vec<f64>; 3] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut v = || -> Vec<f64> { (0..n * len).map(|_| rng.random_range(-2.0..2.0)).collect() };
+        let (q, mut qd, qdd) = (v(), v(), v());
+        for s in (0..len).step_by(7) {
+            qd[s] = 0.0;
+        }
+        [q, qd, qdd]
+    }
+
+    fn check(model: &RbfModel, len: usize) {
+        let n = model.dof();
+        let [q, qd, qdd] = states(n, len, len as u64);
+        let mut tau = vec![f64::NAN; n * len];
+        let mut scratch = Vec::new();
+        model.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+        let (mut a, mut b, mut c, mut t) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        for s in 0..len {
+            for i in 0..n {
+                a[i] = q[i * len + s];
+                b[i] = qd[i * len + s];
+                c[i] = qdd[i * len + s];
+            }
+            model.inverse_dynamics(&a, &b, &c, &mut t);
+            for i in 0..n {
+                let got = tau[i * len + s];
+                assert!(
+                    (got - t[i]).abs() <= 1e-12 * (1.0 + t[i].abs()),
+                    "len {len}, state {s}, joint {i}: batch {got} vs scalar {}",
+                    t[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn batch_agrees_with_the_scalar_path_christoffel() {
+        let m = fixture();
+        assert_eq!(m.params().coriolis, Coriolis::Christoffel);
+        for len in [
+            1,
+            5,
+            36,
+            super::CHUNK,
+            super::CHUNK + 1,
+            3 * super::CHUNK + 17,
+        ] {
+            check(&m, len);
+        }
+    }
+
+    #[test]
+    fn batch_agrees_with_the_scalar_path_network_form_without_input_weights() {
+        let mut p: RbfParams = fixture().into();
+        p.coriolis = Coriolis::Network;
+        p.m_layer.input_weights.clear();
+        p.g_layer.input_weights.clear();
+        p.friction.clear();
+        let m = RbfModel::try_from(p).expect("valid model");
+        for len in [1, 40, super::CHUNK + 3] {
+            check(&m, len);
+        }
+    }
+
+    #[test]
+    fn a_state_does_not_depend_on_its_neighbours_in_the_batch() {
+        let m = fixture();
+        let n = m.dof();
+        let len = 200;
+        let [q, qd, qdd] = states(n, len, 3);
+        let mut all = vec![0.0; n * len];
+        let mut scratch = Vec::new();
+        m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut all, &mut scratch);
+        // The last 50 states on their own.
+        let tail = |v: &[f64]| -> Vec<f64> {
+            (0..n)
+                .flat_map(|i| v[i * len + 150..(i + 1) * len].to_vec())
+                .collect()
+        };
+        let mut part = vec![0.0; n * 50];
+        m.inverse_dynamics_batch(
+            50,
+            &tail(&q),
+            &tail(&qd),
+            &tail(&qdd),
+            &mut part,
+            &mut scratch,
+        );
+        assert_eq!(part, tail(&all));
+    }
+}
