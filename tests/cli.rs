@@ -140,3 +140,54 @@ fn bad_input_exits_non_zero_naming_the_place() {
     assert!(stderr(&out).contains("period"), "{}", stderr(&out));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The README's example: a duration range given as `TMIN,TMAX`, in degrees.
+#[test]
+fn plan_with_a_duration_range_as_documented() {
+    let out = jouleplan(
+        &[
+            "plan",
+            "--robot",
+            ROBOT,
+            "--known-dynamics",
+            "--start",
+            "0,10,-45,-30,20,-60",
+            "--goal",
+            "70,60,0,35,70,90",
+            "--degrees",
+            "--duration-range",
+            "1,8",
+            "--population",
+            "8",
+            "--iterations",
+            "5",
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).expect("plan JSON");
+    let t = plan["duration_s"].as_f64().expect("duration_s");
+    assert!((1.0..=8.0).contains(&t), "duration {t}");
+
+    let out = jouleplan(
+        &[
+            "plan",
+            "--robot",
+            ROBOT,
+            "--known-dynamics",
+            "--start",
+            "0,0,0,0,0,0",
+            "--goal",
+            "0.1,0,0,0,0,0",
+            "--duration-range",
+            "1",
+        ],
+        None,
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let msg = stderr(&out);
+    assert!(
+        msg.contains("--duration-range") && msg.contains("two values"),
+        "{msg}"
+    );
+}

@@ -59,7 +59,7 @@ pub struct PlanArgs {
     )]
     duration: Option<f64>,
     /// Move-time range TMIN,TMAX (s), searched together with the trajectory.
-    #[arg(long, value_delimiter = ',', num_args = 2, value_name = "TMIN,TMAX")]
+    #[arg(long, value_delimiter = ',', value_name = "TMIN,TMAX")]
     duration_range: Option<Vec<f64>>,
     /// paper, mechanical or electrical.
     #[arg(long, default_value = "paper")]
@@ -118,12 +118,22 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
             args.optimizer
         ))
     })?;
+    let duration_range_s = match args.duration_range.as_deref() {
+        None => None,
+        Some(&[lo, hi]) => Some([lo, hi]),
+        Some(v) => {
+            return Err(CliError::input(format!(
+                "--duration-range: expected two values TMIN,TMAX (s), got {}",
+                v.len()
+            )));
+        }
+    };
     let defaults = OptimizerSpec::default();
     let spec = PlanSpec {
         start: to_rad(&args.start),
         goal: to_rad(&args.goal),
         duration_s: args.duration,
-        duration_range_s: args.duration_range.as_ref().map(|r| [r[0], r[1]]),
+        duration_range_s,
         energy_model: args.energy_model.clone(),
         regeneration: None,
         optimizer: OptimizerSpec {
