@@ -333,6 +333,8 @@ pub struct RbfModel {
     p: RbfParams,
     /// Upper-triangle index `p(i, k)` for every `(i, k)`, row-major `n x n`.
     tri: Vec<usize>,
+    /// Per-layer constants of the batched evaluation.
+    prep: batch::Prepared,
 }
 
 impl From<RbfModel> for RbfParams {
@@ -403,6 +405,7 @@ impl TryFrom<RbfParams> for RbfModel {
         }
         Ok(Self {
             tri: tri_index(n),
+            prep: batch::Prepared::new(&p),
             p,
         })
     }

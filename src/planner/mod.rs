@@ -15,9 +15,9 @@
 //! the dynamics, so they are a penalty during the search and a hard check of the result on a
 //! dense grid: a plan that breaks a torque rating is never returned as feasible.
 //!
-//! The search integrates energy with a coarse composite Gauss-Legendre rule; the reported
-//! energy uses [`Quadrature::reporting`] (800 nodes), which agrees with a 10 000-point dense
-//! integration to well within 0.1 %.
+//! The swarm integrates energy with a coarse composite Gauss-Legendre rule (16 nodes), the
+//! polish step with a finer one (36 nodes); the reported energy uses [`Quadrature::reporting`]
+//! (800 nodes), which agrees with a 10 000-point dense integration to well within 0.1 %.
 
 mod objective;
 #[cfg(test)]
@@ -409,17 +409,20 @@ pub fn plan(
         });
     }
     let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
-    let objective = PlanObjective::new(
-        dynamics,
-        &power,
-        &req.start,
-        &req.goal,
-        &limits,
-        (t_lo, t_hi),
-        &tau_max,
-        req.time_weight,
-        Quadrature::composite(SEARCH_PANELS, SEARCH_POINTS),
-    );
+    let objective_with = |panels, points| {
+        PlanObjective::new(
+            dynamics,
+            &power,
+            &req.start,
+            &req.goal,
+            &limits,
+            (t_lo, t_hi),
+            &tau_max,
+            req.time_weight,
+            Quadrature::composite(panels, points),
+        )
+    };
+    let objective = objective_with(SWARM_PANELS, SWARM_POINTS);
     let bounds = Bounds::new(vec![0.0; objective.dim()], vec![1.0; objective.dim()])
         .map_err(|e| PlanError::invalid(FieldPath::key("start"), e.to_string()))?;
     let o = &req.optimizer;
@@ -440,7 +443,8 @@ pub fn plan(
         return Err(PlanError::Cancelled);
     }
     let (best_x, polish_evaluations) = if o.polish {
-        let (x, _, evals) = polish(&objective, &result.best_x, result.best_value);
+        let fine = objective_with(POLISH_PANELS, POLISH_POINTS);
+        let (x, _, evals) = polish(&fine, &result.best_x, f64::INFINITY);
         (x, evals)
     } else {
         (result.best_x.clone(), 0)
@@ -511,10 +515,18 @@ pub fn plan(
     })
 }
 
-/// Panels and points per panel of the composite Gauss-Legendre rule the search integrates with
-/// (the reported energy is recomputed with [`Quadrature::reporting`]).
-const SEARCH_PANELS: usize = 12;
-const SEARCH_POINTS: usize = 3;
+/// Panels and points per panel of the composite Gauss-Legendre rule the swarm integrates with.
+///
+/// The swarm needs the ranking of candidates, not their energy to 0.1 %: measured at the
+/// paper's settings on the three reproduction tasks and a fixed-duration move (known dynamics
+/// and the shipped RBF model), 8 x 2 nodes gave final plans within 0.2 % of those found with
+/// 12 x 3 (some lower, some higher: the swarm's own spread) in less than half the time.
+const SWARM_PANELS: usize = 8;
+const SWARM_POINTS: usize = 2;
+/// The finer rule of the [`polish`] step, which refines the swarm's best where the coarse
+/// rule's bias would show. The reported energy is recomputed with [`Quadrature::reporting`].
+const POLISH_PANELS: usize = 12;
+const POLISH_POINTS: usize = 3;
 
 /// Grid points per coordinate in [`polish`].
 const POLISH_GRID: usize = 6;

@@ -14,9 +14,11 @@
 //!    whose contraction with the activation gradients gives `-1/2 d(qd^T M^ qd)/dq`;
 //! 4. the small per-state contractions with `qdd` and `qd` finish the torque.
 //!
-//! Activations are bit-identical to the scalar path ([`RbfModel`]'s `inverse_dynamics`); the
-//! gradients and products round in a different order, so torques agree to round-off (tested
-//! at 1e-12 relative). No allocation once `scratch` has grown to one block's size.
+//! Squared distances and the activation gradients' contractions are matrix products too
+//! (`|x - c|^2 = |x|^2 + |c|^2 - 2 x.c`), so results differ from the scalar path
+//! ([`RbfModel`]'s `inverse_dynamics`) by round-off only (tested at 1e-12 relative). A state's
+//! torque depends on that state alone, not on its block. No allocation once `scratch` has
+//! grown to one block's size.
 
 use nalgebra::{Dyn, MatrixViewMut};
 
@@ -38,73 +40,134 @@ fn product(c: &mut [f64], a: &[f64], w: &[f64], s: usize, k: usize, m: usize, be
     gemm_strided(&mut c, 1.0, &a, &w, beta);
 }
 
+/// Constants of one layer for the batched distances `|x' - c'|^2 = |x'|^2 + |c'|^2 - 2 x'.c'`
+/// (primes: scaled by the input weights).
+#[derive(Debug, Clone, PartialEq)]
+struct LayerPrep {
+    /// Weighted centres `w_d c_jd`, `neurons x dim` row-major.
+    cw: Vec<f64>,
+    /// `|c'_j|^2`.
+    cn: Vec<f64>,
+}
+
+impl LayerPrep {
+    fn new(h: &HiddenLayer) -> Self {
+        let dim = h.dim;
+        let w = |d: usize| h.input_weights.get(d).copied().unwrap_or(1.0);
+        let cw: Vec<f64> = h
+            .centres
+            .iter()
+            .enumerate()
+            .map(|(k, c)| w(k % dim) * c)
+            .collect();
+        let cn = cw
+            .chunks_exact(dim)
+            .map(|c| c.iter().map(|v| v * v).sum())
+            .collect();
+        Self { cw, cn }
+    }
+}
+
+/// Per-model constants of the batched evaluation, computed when the model is built.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Prepared {
+    m: LayerPrep,
+    c: LayerPrep,
+    g: LayerPrep,
+}
+
+impl Prepared {
+    pub(super) fn new(p: &super::RbfParams) -> Self {
+        Self {
+            m: LayerPrep::new(&p.m_layer),
+            c: LayerPrep::new(&p.c_layer),
+            g: LayerPrep::new(&p.g_layer),
+        }
+    }
+}
+
 /// Activations of layer `h` for the `s` inputs in `x` (column-major, `h.dim` columns of `s`):
 /// column 0 of `act` is the bias (ones), column `1 + j` neuron j. With `slope`, its column j
 /// receives `2 psi_j'(r) / sigma_j^2` (`r` the scaled squared distance), the factor of the
-/// input gradient.
+/// input gradient. `xw` is working space for `s x dim` values.
+///
+/// Squared distances come from one matrix product, `|x'|^2 + |c'|^2 - 2 x' c'^T`: on inputs
+/// normalised to about [-1, 1] this loses at most a few 1e-15 absolutely to cancellation
+/// (clamped at zero), far below any model's error and the same for every state.
 #[inline(always)]
 fn activations_impl(
     h: &HiddenLayer,
+    prep: &LayerPrep,
     x: &[f64],
     s: usize,
     act: &mut [f64],
+    xw: &mut [f64],
     mut slope: Option<&mut [f64]>,
 ) {
-    let dim = h.dim;
-    act[..s].fill(1.0);
-    for j in 0..h.neurons() {
-        let col = &mut act[(1 + j) * s..(2 + j) * s];
-        col.fill(0.0);
-        let c = &h.centres[j * dim..(j + 1) * dim];
-        for (d, &cd) in c.iter().enumerate() {
-            let xd = &x[d * s..(d + 1) * s];
-            match h.input_weights.get(d) {
-                Some(&w) => {
-                    for (o, &xv) in col.iter_mut().zip(xd) {
-                        let t = w * (xv - cd);
-                        *o += t * t;
-                    }
-                }
-                None => {
-                    for (o, &xv) in col.iter_mut().zip(xd) {
-                        let t = xv - cd;
-                        *o += t * t;
-                    }
-                }
-            }
+    let (dim, nn) = (h.dim, h.neurons());
+    let xw = &mut xw[..(dim + 1) * s];
+    let (xw, xn) = xw.split_at_mut(dim * s);
+    xn.fill(0.0);
+    for d in 0..dim {
+        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+        for ((o, n), &xv) in xw[d * s..(d + 1) * s]
+            .iter_mut()
+            .zip(xn.iter_mut())
+            .zip(&x[d * s..(d + 1) * s])
+        {
+            *o = w * xv;
+            *n += *o * *o;
         }
-        let s2 = h.spreads[j] * h.spreads[j];
+    }
+    act[..s].fill(1.0);
+    {
+        let a = view(xw, s, dim, 1, s);
+        let c = view(&prep.cw, dim, nn, 1, dim);
+        let mut out = ViewMut::from_slice_with_strides_generic(
+            &mut act[s..(nn + 1) * s],
+            Dyn(s),
+            Dyn(nn),
+            Dyn(1),
+            Dyn(s),
+        );
+        gemm_strided(&mut out, -2.0, &a, &c, 0.0);
+    }
+    for j in 0..nn {
+        let col = &mut act[(1 + j) * s..(2 + j) * s];
+        let cn = prep.cn[j];
+        let inv = 1.0 / (h.spreads[j] * h.spreads[j]);
+        for (o, n) in col.iter_mut().zip(xn.iter()) {
+            *o = (*o + n + cn).max(0.0) * inv;
+        }
         match slope.as_deref_mut() {
             None => match h.kernels[j] {
-                Kernel::Gaussian => col
-                    .iter_mut()
-                    .for_each(|o| *o = fastexp::exp(-0.5 * (*o / s2))),
-                Kernel::InverseMultiquadric => col
-                    .iter_mut()
-                    .for_each(|o| *o = 1.0 / (1.0 + *o / s2).sqrt()),
-                Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o / s2)),
+                Kernel::Gaussian => col.iter_mut().for_each(|o| *o = fastexp::exp(-0.5 * *o)),
+                Kernel::InverseMultiquadric => {
+                    col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o).sqrt())
+                }
+                Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o)),
             },
             Some(slope) => {
                 let f = &mut slope[j * s..(j + 1) * s];
-                let two = 2.0 / s2;
+                let two = 2.0 * inv;
                 match h.kernels[j] {
                     Kernel::Gaussian => {
                         for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
-                            let (a, sl) = Kernel::Gaussian.eval_with_slope(*o / s2);
+                            let (a, sl) = Kernel::Gaussian.eval_with_slope(*o);
                             *o = a;
                             *fo = two * sl;
                         }
                     }
                     Kernel::InverseMultiquadric => {
                         for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
-                            let (a, sl) = Kernel::InverseMultiquadric.eval_with_slope(*o / s2);
+                            let (a, sl) = Kernel::InverseMultiquadric.eval_with_slope(*o);
                             *o = a;
                             *fo = two * sl;
                         }
                     }
                     Kernel::InverseQuadratic => {
                         for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
-                            let (a, sl) = Kernel::InverseQuadratic.eval_with_slope(*o / s2);
+                            let (a, sl) = Kernel::InverseQuadratic.eval_with_slope(*o);
                             *o = a;
                             *fo = two * sl;
                         }
@@ -115,73 +178,46 @@ fn activations_impl(
     }
 }
 
-/// Offsets of one block's arrays in the scratch buffer.
-struct Layout {
-    xq: usize,
-    xc: usize,
-    act_g: usize,
-    act_m: usize,
-    slope_m: usize,
-    adot: usize,
-    kappa: usize,
-    rho: usize,
-    up: usize,
-    updot: usize,
-    act_c: usize,
-    cm: usize,
-    extra: usize,
-    out: usize,
-    total: usize,
+/// Splits `buf` into consecutive pieces of the given lengths.
+fn carve<const K: usize>(mut buf: &mut [f64], lens: [usize; K]) -> [&mut [f64]; K] {
+    lens.map(|len| {
+        let (head, tail) = std::mem::take(&mut buf).split_at_mut(len);
+        buf = tail;
+        head
+    })
 }
 
-impl Layout {
-    fn new(m: &RbfModel, s: usize) -> Self {
-        let p = &m.p;
-        let n = p.dof;
-        let t = tri_len(n);
-        let (nm, nc, ng) = (
-            p.m_layer.neurons(),
-            p.c_layer.neurons(),
-            p.g_layer.neurons(),
-        );
-        let sizes = [
-            n,
-            2 * n,
-            ng + 1,
-            nm + 1,
-            nm,
-            nm + 1,
-            nm,
-            t,
-            t,
-            t,
-            nc + 1,
-            n * n,
-            n,
-            n,
-        ];
-        let mut at = [0; 15];
-        for (i, k) in sizes.iter().enumerate() {
-            at[i + 1] = at[i] + k * s;
-        }
-        Self {
-            xq: at[0],
-            xc: at[1],
-            act_g: at[2],
-            act_m: at[3],
-            slope_m: at[4],
-            adot: at[5],
-            kappa: at[6],
-            rho: at[7],
-            up: at[8],
-            updot: at[9],
-            act_c: at[10],
-            cm: at[11],
-            extra: at[12],
-            out: at[13],
-            total: at[14],
-        }
-    }
+/// Per-state lengths of a block's arrays, in [`carve`] order: `xq`, `xc`, `xw`, `act_g`,
+/// `act_m`, `slope_m`, `adot`, `kappa`, `rho`, `up`, `updot`, `act_c`, `cm`, `v`, `aux`
+/// (two columns), `extra`, `out`.
+fn block_lens(m: &RbfModel) -> [usize; 17] {
+    let p = &m.p;
+    let n = p.dof;
+    let t = tri_len(n);
+    let (nm, nc, ng) = (
+        p.m_layer.neurons(),
+        p.c_layer.neurons(),
+        p.g_layer.neurons(),
+    );
+    [
+        n,
+        2 * n,
+        2 * n + 1,
+        ng + 1,
+        nm + 1,
+        nm,
+        nm + 1,
+        nm,
+        t,
+        t,
+        t,
+        nc + 1,
+        n * n,
+        n,
+        2,
+        n,
+        n,
+    ]
 }
 
 impl RbfModel {
@@ -204,7 +240,8 @@ impl RbfModel {
                 && tau.len() >= n * len,
             "inverse_dynamics_batch: slices shorter than dof * len"
         );
-        let need = Layout::new(self, CHUNK.min(len)).total;
+        let per_state: usize = block_lens(self).iter().sum();
+        let need = per_state * CHUNK.min(len);
         if scratch.len() < need {
             scratch.resize(need, 0.0);
         }
@@ -212,10 +249,10 @@ impl RbfModel {
         while s0 < len {
             let s = CHUNK.min(len - s0);
             self.block(len, s0, s, q, qd, qdd, scratch);
-            let l = Layout::new(self, s);
+            // `out` is the last array of the block.
+            let out = &scratch[(per_state - n) * s..per_state * s];
             for i in 0..n {
-                tau[i * len + s0..i * len + s0 + s]
-                    .copy_from_slice(&scratch[l.out + i * s..l.out + (i + 1) * s]);
+                tau[i * len + s0..i * len + s0 + s].copy_from_slice(&out[i * s..(i + 1) * s]);
             }
             s0 += s;
         }
@@ -299,166 +336,206 @@ impl RbfModel {
         let p = &self.p;
         let n = p.dof;
         let t = tri_len(n);
-        let l = Layout::new(self, s);
-        let buf = &mut scratch[..l.total];
+        let lens = block_lens(self).map(|k| k * s);
+        let total: usize = lens.iter().sum();
+        let [
+            xq,
+            xc,
+            xw,
+            act_g,
+            act_m,
+            slope,
+            adot,
+            kappa,
+            rho,
+            up,
+            updot,
+            act_c,
+            cm,
+            v,
+            aux,
+            extra,
+            out,
+        ] = carve(&mut scratch[..total], lens);
         // Joint i's values of this block in a joint-major input.
         let col = |i: usize| i * len + s0..i * len + s0 + s;
 
         // 1. Normalised inputs.
         let norm = &p.normalisation;
         for i in 0..n {
-            let (c, h, v) = (norm.q_centre[i], norm.q_half_range[i], norm.qd_scale[i]);
+            let (c, h, sc) = (norm.q_centre[i], norm.q_half_range[i], norm.qd_scale[i]);
             for (k, (&qv, &qdv)) in q[col(i)].iter().zip(&qd[col(i)]).enumerate() {
                 let x = (qv - c) / h;
-                buf[l.xq + i * s + k] = x;
-                buf[l.xc + i * s + k] = x;
-                buf[l.xc + (n + i) * s + k] = qdv / v;
+                xq[i * s + k] = x;
+                xc[i * s + k] = x;
+                xc[(n + i) * s + k] = qdv / sc;
             }
         }
 
         // 2.-3. G^ straight into the output.
-        let (inputs, rest) = buf.split_at_mut(l.act_g);
-        let (act_g, rest) = rest.split_at_mut(l.act_m - l.act_g);
         let ng = p.g_layer.neurons() + 1;
-        activations_impl(&p.g_layer, &inputs[l.xq..l.xq + n * s], s, act_g, None);
-        let base = l.act_m;
-        let off = |x: usize| x - base;
-        {
-            let (_, out) = rest.split_at_mut(off(l.out));
-            product(out, act_g, &p.g_weights, s, ng, n, 0.0);
-        }
+        activations_impl(&p.g_layer, &self.prep.g, xq, s, act_g, xw, None);
+        product(out, act_g, &p.g_weights, s, ng, n, 0.0);
 
         // M^ qdd (and the Christoffel terms).
         let nm = p.m_layer.neurons();
-        let xq = &inputs[l.xq..l.xq + n * s];
-        {
-            let (act_m, r) = rest.split_at_mut(off(l.slope_m));
-            let (slope, r) = r.split_at_mut(l.adot - l.slope_m);
-            let (adot, r) = r.split_at_mut(l.kappa - l.adot);
-            let (kappa, r) = r.split_at_mut(l.rho - l.kappa);
-            let (rho, r) = r.split_at_mut(l.up - l.rho);
-            let (up, r) = r.split_at_mut(l.updot - l.up);
-            let (updot, r) = r.split_at_mut(l.act_c - l.updot);
-            let (_, r) = r.split_at_mut(l.extra - l.act_c);
-            let (extra, out) = r.split_at_mut(l.out - l.extra);
-            match p.coriolis {
-                Coriolis::Network => {
-                    activations_impl(&p.m_layer, xq, s, act_m, None);
-                    product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
-                    for i in 0..n {
-                        let o = &mut out[i * s..(i + 1) * s];
-                        for k in 0..n {
-                            let u = &up[self.tri[i * n + k] * s..][..s];
-                            let a = &qdd[col(k)];
-                            for ((o, u), a) in o.iter_mut().zip(u).zip(a) {
-                                *o += u * a;
-                            }
+        match p.coriolis {
+            Coriolis::Network => {
+                activations_impl(&p.m_layer, &self.prep.m, xq, s, act_m, xw, None);
+                product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
+                for i in 0..n {
+                    let o = &mut out[i * s..(i + 1) * s];
+                    for k in 0..n {
+                        let u = &up[self.tri[i * n + k] * s..][..s];
+                        for ((o, u), a) in o.iter_mut().zip(u).zip(&qdd[col(k)]) {
+                            *o += u * a;
                         }
                     }
                 }
-                Coriolis::Christoffel => {
-                    activations_impl(&p.m_layer, xq, s, act_m, Some(slope));
-                    // rho_p = (1 or 2) qd_a qd_b over the upper triangle.
-                    let mut at = 0;
-                    for a in 0..n {
-                        for b in a..n {
-                            let f = if a == b { 1.0 } else { 2.0 };
-                            let r = &mut rho[at * s..(at + 1) * s];
-                            for ((r, x), y) in r.iter_mut().zip(&qd[col(a)]).zip(&qd[col(b)]) {
-                                *r = f * x * y;
-                            }
-                            at += 1;
+            }
+            Coriolis::Christoffel => {
+                let h = &p.m_layer;
+                activations_impl(h, &self.prep.m, xq, s, act_m, xw, Some(slope));
+                // rho_p = (1 or 2) qd_a qd_b over the upper triangle.
+                let mut at = 0;
+                for a in 0..n {
+                    for b in a..n {
+                        let f = if a == b { 1.0 } else { 2.0 };
+                        let r = &mut rho[at * s..(at + 1) * s];
+                        for ((r, x), y) in r.iter_mut().zip(&qd[col(a)]).zip(&qd[col(b)]) {
+                            *r = f * x * y;
                         }
+                        at += 1;
                     }
-                    // kappa_j = sum_p W_(1 + j) p rho_p.
+                }
+                // kappa_j = sum_p W_(1 + j) p rho_p, then g_j = f_j kappa_j in place.
+                {
+                    let w = view(&p.m_weights[t..], t, nm, 1, t);
+                    let r = view(rho, s, t, 1, s);
+                    let mut k = ViewMut::from_slice_with_strides_generic(
+                        &mut kappa[..],
+                        Dyn(s),
+                        Dyn(nm),
+                        Dyn(1),
+                        Dyn(s),
+                    );
+                    gemm_strided(&mut k, 1.0, &r, &w, 0.0);
+                }
+                let (u, sg) = aux.split_at_mut(s);
+                sg.fill(0.0);
+                for j in 0..nm {
+                    let f = &slope[j * s..(j + 1) * s];
+                    for ((g, f), sg) in kappa[j * s..(j + 1) * s]
+                        .iter_mut()
+                        .zip(f)
+                        .zip(sg.iter_mut())
                     {
-                        let w = view(&p.m_weights[t..], t, nm, 1, t);
-                        let r = view(rho, s, t, 1, s);
-                        let mut k = ViewMut::from_slice_with_strides_generic(
-                            kappa,
-                            Dyn(s),
-                            Dyn(nm),
-                            Dyn(1),
-                            Dyn(s),
-                        );
-                        gemm_strided(&mut k, 1.0, &r, &w, 0.0);
+                        *g *= f;
+                        *sg += *g;
                     }
-                    // Input gradients: adot_j = grad_j . qd, extra = -1/2 sum_j grad_j kappa_j.
-                    let h = &p.m_layer;
-                    let half = &norm.q_half_range;
-                    adot[..s].fill(0.0);
-                    extra.fill(0.0);
-                    let mut wh = [0.0; super::MAX_DOF];
-                    for (d, wh) in wh[..n].iter_mut().enumerate() {
-                        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-                        *wh = w * w / half[d];
+                }
+                // The activation gradient is grad_jd = f_j wh_d (x_d - c_jd), wh_d = w_d^2 / half_d
+                // (the chain rule through the normalisation). With V_d = wh_d qd_d:
+                // adot_j = grad_j . qd = f_j (V . x - (V C^T)_j), and
+                // extra_d = -1/2 sum_j grad_jd kappa_j = -1/2 wh_d (x_d sum_j g_j - (g C)_d).
+                let half = &norm.q_half_range;
+                let mut wh = [0.0; super::MAX_DOF];
+                for (d, wh) in wh[..n].iter_mut().enumerate() {
+                    let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+                    *wh = w * w / half[d];
+                }
+                u.fill(0.0);
+                for d in 0..n {
+                    let vd = &mut v[d * s..(d + 1) * s];
+                    for (((vd, u), qd), x) in vd
+                        .iter_mut()
+                        .zip(u.iter_mut())
+                        .zip(&qd[col(d)])
+                        .zip(&xq[d * s..(d + 1) * s])
+                    {
+                        *vd = wh[d] * qd;
+                        *u += *vd * x;
                     }
-                    for j in 0..nm {
-                        let f = &slope[j * s..(j + 1) * s];
-                        let kap = &kappa[j * s..(j + 1) * s];
-                        let ad = &mut adot[(1 + j) * s..(2 + j) * s];
-                        ad.fill(0.0);
-                        let c = &h.centres[j * n..(j + 1) * n];
-                        for d in 0..n {
-                            let (cd, wh) = (c[d], wh[d]);
-                            let x = &xq[d * s..(d + 1) * s];
-                            let v = &qd[col(d)];
-                            let e = &mut extra[d * s..(d + 1) * s];
-                            for k in 0..s {
-                                let g = f[k] * wh * (x[k] - cd);
-                                ad[k] += g * v[k];
-                                e[k] -= 0.5 * g * kap[k];
-                            }
+                }
+                adot[..s].fill(0.0);
+                {
+                    let a = view(v, s, n, 1, s);
+                    let c = view(&h.centres, n, nm, 1, n);
+                    let mut o = ViewMut::from_slice_with_strides_generic(
+                        &mut adot[s..],
+                        Dyn(s),
+                        Dyn(nm),
+                        Dyn(1),
+                        Dyn(s),
+                    );
+                    gemm_strided(&mut o, 1.0, &a, &c, 0.0);
+                }
+                for j in 0..nm {
+                    let f = &slope[j * s..(j + 1) * s];
+                    for ((a, f), u) in adot[(1 + j) * s..(2 + j) * s]
+                        .iter_mut()
+                        .zip(f)
+                        .zip(u.iter())
+                    {
+                        *a = f * (u - *a);
+                    }
+                }
+                {
+                    let g = view(kappa, s, nm, 1, s);
+                    let c = view(&h.centres, nm, n, n, 1);
+                    let mut o = ViewMut::from_slice_with_strides_generic(
+                        &mut extra[..],
+                        Dyn(s),
+                        Dyn(n),
+                        Dyn(1),
+                        Dyn(s),
+                    );
+                    gemm_strided(&mut o, 1.0, &g, &c, 0.0);
+                }
+                for d in 0..n {
+                    let x = &xq[d * s..(d + 1) * s];
+                    for ((e, x), sg) in extra[d * s..(d + 1) * s].iter_mut().zip(x).zip(sg.iter()) {
+                        *e = -0.5 * wh[d] * (x * sg - *e);
+                    }
+                }
+                product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
+                product(updot, adot, &p.m_weights, s, nm + 1, t, 0.0);
+                for i in 0..n {
+                    let o = &mut out[i * s..(i + 1) * s];
+                    for k in 0..n {
+                        let pk = self.tri[i * n + k];
+                        let u = &up[pk * s..(pk + 1) * s];
+                        let ud = &updot[pk * s..(pk + 1) * s];
+                        let a = &qdd[col(k)];
+                        let v = &qd[col(k)];
+                        for m in 0..s {
+                            o[m] += u[m] * a[m] + ud[m] * v[m];
                         }
                     }
-                    product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
-                    product(updot, adot, &p.m_weights, s, nm + 1, t, 0.0);
-                    for i in 0..n {
-                        let o = &mut out[i * s..(i + 1) * s];
-                        let e = &extra[i * s..(i + 1) * s];
-                        for k in 0..n {
-                            let pk = self.tri[i * n + k];
-                            let u = &up[pk * s..(pk + 1) * s];
-                            let ud = &updot[pk * s..(pk + 1) * s];
-                            let a = &qdd[col(k)];
-                            let v = &qd[col(k)];
-                            for m in 0..s {
-                                o[m] += u[m] * a[m] + ud[m] * v[m];
-                            }
-                        }
-                        for (o, e) in o.iter_mut().zip(e) {
-                            *o += e;
-                        }
+                    for (o, e) in o.iter_mut().zip(&extra[i * s..(i + 1) * s]) {
+                        *o += e;
                     }
                 }
             }
         }
 
-        // C^ qd: the network (a residual in the Christoffel form).
-        {
-            let nc = p.c_layer.neurons() + 1;
-            let xc = &inputs[l.xc..l.xc + 2 * n * s];
-            let (_, r) = rest.split_at_mut(off(l.act_c));
-            let (act_c, r) = r.split_at_mut(l.cm - l.act_c);
-            let (cm, r) = r.split_at_mut(l.extra - l.cm);
-            let (_, out) = r.split_at_mut(l.out - l.extra);
-            activations_impl(&p.c_layer, xc, s, act_c, None);
-            product(cm, act_c, &p.c_weights, s, nc, n * n, 0.0);
-            for i in 0..n {
-                let o = &mut out[i * s..(i + 1) * s];
-                for k in 0..n {
-                    let c = &cm[(i * n + k) * s..(i * n + k + 1) * s];
-                    let v = &qd[col(k)];
-                    for ((o, c), v) in o.iter_mut().zip(c).zip(v) {
-                        *o += c * v;
-                    }
+        // C^ qd: the network (a residual in the Christoffel form), and the friction extension.
+        let nc = p.c_layer.neurons() + 1;
+        activations_impl(&p.c_layer, &self.prep.c, xc, s, act_c, xw, None);
+        product(cm, act_c, &p.c_weights, s, nc, n * n, 0.0);
+        for i in 0..n {
+            let o = &mut out[i * s..(i + 1) * s];
+            for k in 0..n {
+                let c = &cm[(i * n + k) * s..(i * n + k + 1) * s];
+                for ((o, c), v) in o.iter_mut().zip(c).zip(&qd[col(k)]) {
+                    *o += c * v;
                 }
-                if !p.friction.is_empty() {
-                    for k in 0..n {
-                        let fk = p.friction[i * n + k];
-                        for (o, v) in o.iter_mut().zip(&qd[col(k)]) {
-                            *o += fk * sign(*v);
-                        }
+            }
+            if !p.friction.is_empty() {
+                for k in 0..n {
+                    let fk = p.friction[i * n + k];
+                    for (o, v) in o.iter_mut().zip(&qd[col(k)]) {
+                        *o += fk * sign(*v);
                     }
                 }
             }
