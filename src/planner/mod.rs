@@ -551,6 +551,9 @@ pub fn polish(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f64,
     }
     let mut evals = 1u64;
     let mut trial = x.clone();
+    let dim = x.len();
+    let mut grid_rows = vec![0.0; (POLISH_GRID + 1) * dim];
+    let mut grid_values = vec![0.0; POLISH_GRID + 1];
     let eval = |trial: &[f64], evals: &mut u64| {
         *evals += 1;
         objective.value(trial)
@@ -561,13 +564,17 @@ pub fn polish(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f64,
             trial.copy_from_slice(&x);
             let mut centre = x[i];
             let mut centre_value = best;
-            for g in 0..=POLISH_GRID {
-                let u = g as f64 / POLISH_GRID as f64;
-                trial[i] = u;
-                let v = eval(&trial, &mut evals);
+            // The grid in one batch (evaluated in parallel).
+            for (g, row) in grid_rows.chunks_exact_mut(dim).enumerate() {
+                row.copy_from_slice(&x);
+                row[i] = g as f64 / POLISH_GRID as f64;
+            }
+            objective.values(&grid_rows, &mut grid_values);
+            evals += grid_values.len() as u64;
+            for (g, &v) in grid_values.iter().enumerate() {
                 if v < centre_value {
                     centre_value = v;
-                    centre = u;
+                    centre = g as f64 / POLISH_GRID as f64;
                 }
             }
             let h = 1.0 / POLISH_GRID as f64;
