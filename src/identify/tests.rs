@@ -482,4 +482,112 @@ mod training_tests {
         assert_eq!(a.history, b.history);
         assert!(a.history.last().unwrap().is_finite());
     }
+
+    #[test]
+    fn relevance_estimate_picks_out_irrelevant_inputs() {
+        // tau = M(q) qdd + G(q) on three joints where only q2 matters: M = diag(2 + cos 2q2,
+        // 1, 1 + 0.5 sin q2), G = (sin 2q2, cos q2, 0). q1 and q3 vary but change nothing.
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let n = 3;
+        let mut set = SampleSet {
+            dof: n,
+            ..SampleSet::default()
+        };
+        for _ in 0..300 {
+            let q: Vec<f64> = (0..n).map(|_| rng.random_range(-1.5..1.5)).collect();
+            let qdd: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let m = [2.0 + (2.0 * q[1]).cos(), 1.0, 1.0 + 0.5 * q[1].sin()];
+            let g = [(2.0 * q[1]).sin(), q[1].cos(), 0.0];
+            set.q.extend(&q);
+            set.qd.extend([0.0; 3]);
+            set.qdd.extend(&qdd);
+            set.tau.extend((0..n).map(|i| m[i] * qdd[i] + g[i]));
+        }
+        let norm = Normalisation::new(&[-1.5; 3], &[1.5; 3], &[1.0; 3]);
+        let r = train::estimate_relevance(
+            norm,
+            set.view(),
+            [8, 1, 12],
+            false,
+            crate::identify::rbf::Coriolis::Christoffel,
+        );
+        assert_eq!((r.m[1], r.g[1]), (1.0, 1.0), "{r:?}");
+        for irrelevant in [0, 2] {
+            assert!(r.m[irrelevant] < 0.05, "{r:?}");
+            assert!(r.g[irrelevant] < 0.05, "{r:?}");
+        }
+        // The sharpness 0 treats every input alike.
+        assert_eq!(r.weights(&r.m, 0.0), vec![1.0; 3]);
+    }
+
+    #[test]
+    fn relevance_of_the_reference_robot_ignores_the_first_joint() {
+        // A serial arm with a vertical first axis: q1 enters neither M nor G.
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 400, 12);
+        let (lo, hi) = robot.position_limits();
+        let vmax: Vec<f64> = robot
+            .joints()
+            .iter()
+            .map(|j| j.limits.qd_max.unwrap_or(1.0))
+            .collect();
+        let r = train::estimate_relevance(
+            Normalisation::new(&lo, &hi, &vmax),
+            data.view(),
+            [12, 1, 30],
+            true,
+            crate::identify::rbf::Coriolis::Christoffel,
+        );
+        let top = |v: &[f64]| v.iter().cloned().fold(0.0f64, f64::max);
+        assert_eq!((top(&r.m), top(&r.g)), (1.0, 1.0), "{r:?}");
+        assert!(r.m[0] < 0.1 && r.g[0] < 0.1, "{r:?}");
+        assert!(r.m[1] > 0.5 && r.g[1] > 0.5, "{r:?}");
+    }
+
+    #[test]
+    fn search_on_a_subsample_refits_on_the_whole_training_set() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 150, 21);
+        let split = Split::new(&data.view(), 1).unwrap();
+        let (lo, hi) = robot.position_limits();
+        let vmax: Vec<f64> = robot
+            .joints()
+            .iter()
+            .map(|j| j.limits.qd_max.unwrap_or(1.0))
+            .collect();
+        let norm = Normalisation::new(&lo, &hi, &vmax);
+        let settings = RbfSettings {
+            population: 4,
+            iterations: 2,
+            neurons: [4, 2, 8],
+            search_m_neurons: 4,
+            search_samples: 60,
+            seed: 5,
+            ..RbfSettings::default_preset(Swarm::Iwoa)
+        };
+        let objective = train::HybridObjective::new(
+            norm.clone(),
+            split.train.view(),
+            split.validation.view(),
+            &settings,
+        );
+        let bounds = objective.bounds().unwrap();
+        let x: Vec<f64> = bounds
+            .lower()
+            .iter()
+            .zip(bounds.upper())
+            .map(|(a, b)| 0.5 * (a + b))
+            .collect();
+        let (structure, lambda) = objective.decode(&x);
+        let full = crate::identify::rbf::fit_output_weights(
+            &structure,
+            &norm,
+            &split.train.view(),
+            lambda,
+        )
+        .unwrap();
+        let searched = objective.fit(&x).unwrap();
+        assert_ne!(searched, full, "the search fits on the subsample");
+        assert_eq!(objective.fit_final(&x).unwrap(), full);
+    }
 }

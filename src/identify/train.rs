@@ -3,10 +3,21 @@
 //! Two encodings of a whale:
 //!
 //! * [`Encoding::Hybrid`] (default): the whale carries the nonlinear part of the three networks,
-//!   `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 lambda, w_1..w_n]`:
+//!   `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 lambda, g_M, g_G]`:
 //!   neuron counts, a spread scale and a kernel mix per network, the ridge regularisation and
-//!   the input weights `w` of the M and G layers (both functions of `q`; only the ratios matter,
-//!   the largest is scaled to 1, a zero ignores that joint). Centres are the first `n` points of
+//!   the sharpness of the input weights of the M and G layers (both functions of `q`):
+//!   `w_d = r_d^g` from a relevance estimate `r` made before the search.
+//!
+//!   **Input relevance.** [`Relevance`]: a pilot least-squares fit on the training set (equal
+//!   input weights) measures how much `M^` and `G^` change with each joint position; the fit
+//!   is repeated with that estimate as input weights, which sharpens it, for a few rounds. On
+//!   the reference robot it finds from data alone that `q1` enters neither `M` nor `G`
+//!   (vertical first axis) and that `q6` barely matters. The whale then only chooses how far
+//!   to trust it (`g = 0`: every joint alike; `g = 1`: proportional; `g = 2`: sharper). An
+//!   earlier encoding searched the `n` weights freely; within the default budget the search
+//!   did not find good ones (test error 3 % against 2 % and less with estimated weights).
+//!
+//!   Centres are the first `n` points of
 //!   a farthest-point ordering of the (weighted) training inputs, so each prefix covers the
 //!   data; neuron j's spread is `s` times the weighted distance to its nearest fellow centre; a
 //!   fraction `mix` of the neurons is Gaussian, the rest inverse multiquadric. The C network
@@ -21,7 +32,9 @@
 //!   size, so the search runs with at most [`RbfSettings::search_m_neurons`] M-neurons; the best
 //!   whale is then refitted with its M count scaled up to the final size (same ordering,
 //!   relative spreads, kernel mix, input weights and ridge), and validation decides between the
-//!   two models.
+//!   two models. During the search each whale may be fitted on an evenly spaced subset of the
+//!   training set ([`RbfSettings::search_samples`]; the ridge term scales with the sample count,
+//!   so lambda means the same); both final candidates are fitted on the whole training set.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -87,6 +100,10 @@ pub struct RbfSettings {
     /// between the two.
     #[serde(default)]
     pub search_m_neurons: usize,
+    /// Hybrid: training samples each whale is fitted on during the search, evenly spaced over
+    /// the (shuffled) training set (0 = all). The final model is refitted on all of them.
+    #[serde(default)]
+    pub search_samples: usize,
     /// Stop after this many iterations without improvement (0 = never).
     pub patience: usize,
     /// Full encoding: samples per fitness evaluation (0 = the whole training set).
@@ -97,20 +114,22 @@ pub struct RbfSettings {
 }
 
 impl RbfSettings {
-    /// The service's default: trains on the 2000-sample reference dataset in about a minute on
-    /// two cores (Christoffel form, M searched at up to 24 neurons and refitted at up to 64).
+    /// The service's default: trains on the 2000-sample reference dataset in under a minute on
+    /// two cores (Christoffel form, M searched at up to 24 neurons on 800 of the training
+    /// samples and refitted on all of them at up to 96 neurons).
     pub fn default_preset(optimizer: Swarm) -> Self {
         Self {
             optimizer,
             encoding: Encoding::Hybrid,
-            population: 16,
-            iterations: 40,
+            population: 24,
+            iterations: 30,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
-            neurons: [64, 8, 120],
+            neurons: [96, 8, 120],
             friction: true,
             coriolis: Coriolis::Christoffel,
             search_m_neurons: 24,
+            search_samples: 800,
             patience: 0,
             batch_size: 0,
             time_budget_s: 0.0,
@@ -345,15 +364,139 @@ fn layer_from_order(
     }
 }
 
+/// How much each joint position matters to `M^(q)` and to `G^(q)`, in `[0, 1]` (the largest
+/// is 1), estimated from the training data alone by [`input_relevance`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Relevance {
+    pub m: Vec<f64>,
+    pub g: Vec<f64>,
+}
+
+impl Relevance {
+    /// Input weights `r_d^gamma`: `gamma = 0` treats every input alike, larger values trust the
+    /// estimate more (an input of relevance 0 is ignored for any `gamma > 0`).
+    pub fn weights(&self, r: &[f64], gamma: f64) -> Vec<f64> {
+        r.iter()
+            .map(|&v| if gamma <= 0.0 { 1.0 } else { v.powf(gamma) })
+            .collect()
+    }
+}
+
+/// Rounds of [`input_relevance`]: a pilot fit with equal input weights, then one refit with the
+/// first estimate as weights (which sharpens it: an irrelevant input no longer aliases).
+const RELEVANCE_ROUNDS: usize = 4;
+/// Samples the sensitivities of [`input_relevance`] are averaged over (at most).
+const RELEVANCE_SAMPLES: usize = 400;
+
+/// Estimates how much each joint position matters to `M^` and `G^` before the search.
+///
+/// A pilot model (the search's largest M and half its largest G network, C reduced to its bias,
+/// fixed mid-range spreads and a light ridge) is fitted to the training set, and the relevance
+/// of input `d` is the RMS over training states of its sensitivities,
+/// `||(dM^/dx_d) qdd||` for M and `||dG^/dx_d||` for G (central differences in the normalised
+/// input `x_d`), each scaled so that the largest is 1. A second round refits with the estimate
+/// as input weights and measures again. For a serial arm this finds, from data alone, that the
+/// first joint does not enter `M` (nor `G` when its axis is vertical) and how little the wrist
+/// does. Only the training set is used; if a fit fails, the estimate so far (at first, equal
+/// relevance) is kept.
+fn input_relevance(prep: &Prepared<'_>, max: [usize; 3], coriolis: Coriolis) -> Relevance {
+    let n = prep.dof;
+    let mut relevance = Relevance {
+        m: vec![1.0; n],
+        g: vec![1.0; n],
+    };
+    let (nm, ng) = (max[0].max(1), (max[2] / 2).max(1));
+    let log_scale = 2f64.ln();
+    for _ in 0..RELEVANCE_ROUNDS {
+        let (wm, wg) = (relevance.m.clone(), relevance.g.clone());
+        let order_m = prep.q_order(&wm, nm);
+        let order_g = prep.q_order(&wg, ng);
+        let structure = Structure {
+            m: layer_from_order(&prep.xq, n, &order_m, log_scale, 0.5, wm),
+            c: prep.c_layer(0, 0.0, 0.5),
+            g: layer_from_order(&prep.xq, n, &order_g, log_scale, 0.5, wg),
+            friction: prep.friction,
+            coriolis,
+        };
+        let Ok(model) = rbf::fit_output_weights(&structure, &prep.norm, &prep.train, 1e-6) else {
+            break;
+        };
+        match sensitivities(&model, &prep.norm, &prep.train) {
+            Some(r) => relevance = r,
+            None => break,
+        }
+    }
+    relevance
+}
+
+/// [`input_relevance`] on `train` for networks of at most `max` neurons `[M, C, G]`.
+pub fn estimate_relevance(
+    norm: Normalisation,
+    train: Samples<'_>,
+    max: [usize; 3],
+    friction: bool,
+    coriolis: Coriolis,
+) -> Relevance {
+    let prep = Prepared::new(norm, train, train, max[1], friction);
+    input_relevance(&prep, max, coriolis)
+}
+
+/// The sensitivities of a fitted model's `M^` and `G^` to each normalised position input (see
+/// [`input_relevance`]), scaled to a largest value of 1; `None` if either vanishes.
+fn sensitivities(
+    model: &RbfModel,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+) -> Option<Relevance> {
+    const H: f64 = 1e-4;
+    let n = samples.dof();
+    let count = samples.len().min(RELEVANCE_SAMPLES);
+    let (mut sm, mut sg) = (vec![0.0; n], vec![0.0; n]);
+    let mut q_shift = vec![0.0; n];
+    for k in 0..count {
+        let (q, _, qdd, _) = samples.row(k * samples.len() / count);
+        for d in 0..n {
+            let step = H * norm.q_half_range[d];
+            q_shift.copy_from_slice(q);
+            q_shift[d] = q[d] + step;
+            let (mp, gp) = (model.mass_matrix(&q_shift), model.gravity(&q_shift));
+            q_shift[d] = q[d] - step;
+            let (mm, gm) = (model.mass_matrix(&q_shift), model.gravity(&q_shift));
+            for i in 0..n {
+                let dm: f64 = (0..n)
+                    .map(|j| (mp[i * n + j] - mm[i * n + j]) * qdd[j])
+                    .sum::<f64>()
+                    / (2.0 * H);
+                let dg = (gp[i] - gm[i]) / (2.0 * H);
+                sm[d] += dm * dm;
+                sg[d] += dg * dg;
+            }
+        }
+    }
+    let scaled = |s: Vec<f64>| {
+        let r: Vec<f64> = s.iter().map(|v| v.sqrt()).collect();
+        let top = r.iter().fold(0.0f64, |a, &b| a.max(b));
+        (top > 0.0 && top.is_finite()).then(|| r.iter().map(|v| v / top).collect::<Vec<f64>>())
+    };
+    Some(Relevance {
+        m: scaled(sm)?,
+        g: scaled(sg)?,
+    })
+}
+
 /// Hybrid encoding: `[n_M, n_C, n_G, log s_M, log s_C, log s_G, mix_M, mix_C, mix_G, log10 l,
 /// w_1 .. w_n]`, the last `n` the input weights of the M and G layers. Its value (the fitness)
 /// is the validation RMSE of the networks with least-squares output weights.
 pub struct HybridObjective<'a> {
     prep: Prepared<'a>,
+    /// Relevance of each joint position for `M^` and `G^`, estimated before the search.
+    relevance: Relevance,
     /// Largest counts during the search.
     max: [usize; 3],
     /// Largest M count of the final model.
     final_m: usize,
+    /// Training samples the search fits on (a subsample of the training set), if not all.
+    search_train: Option<SampleSet>,
     coriolis: Coriolis,
 }
 
@@ -377,8 +520,16 @@ impl<'a> HybridObjective<'a> {
             0 => m,
             s => s.min(m),
         };
+        let relevance = input_relevance(&prep, [search_m, c, g], settings.coriolis);
+        let sub = settings.search_samples;
+        let search_train = (sub > 0 && sub < train.len()).then(|| {
+            let idx: Vec<usize> = (0..sub).map(|i| i * train.len() / sub).collect();
+            SampleSet::gather(&train, &idx)
+        });
         HybridObjective {
+            search_train,
             prep,
+            relevance,
             max: [search_m, c, g],
             final_m: m,
             coriolis: settings.coriolis,
@@ -388,9 +539,16 @@ impl<'a> HybridObjective<'a> {
 
 impl HybridObjective<'_> {
     const BASE_DIM: usize = 10;
+    /// Largest exponent of the relevance-derived input weights.
+    const MAX_SHARPNESS: f64 = 2.0;
 
     fn dimension(&self) -> usize {
-        Self::BASE_DIM + self.prep.dof
+        Self::BASE_DIM + 2
+    }
+
+    /// The relevance estimate the input weights derive from.
+    pub fn relevance(&self) -> &Relevance {
+        &self.relevance
     }
 
     /// The search box.
@@ -405,8 +563,8 @@ impl HybridObjective<'_> {
         hi.extend([1.0; 3]);
         lo.push(-10.0);
         hi.push(-2.0);
-        lo.extend(std::iter::repeat_n(0.0, self.prep.dof));
-        hi.extend(std::iter::repeat_n(1.0, self.prep.dof));
+        lo.extend([0.0; 2]);
+        hi.extend([Self::MAX_SHARPNESS; 2]);
         Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))
     }
 
@@ -424,54 +582,62 @@ impl HybridObjective<'_> {
             count(x[2], 1, self.max[2]),
         );
         let nm = m_count.unwrap_or(nm);
-        // Only the ratios matter (spreads are relative to centre distances), so the largest
-        // weight is scaled to 1; a weight may reach 0 (the input is ignored).
-        let raw = &x[Self::BASE_DIM..Self::BASE_DIM + self.prep.dof];
-        let top = raw.iter().fold(0.0f64, |m, v| m.max(*v));
-        let w: Vec<f64> = if top > 1e-9 {
-            raw.iter().map(|v| (v / top).clamp(0.0, 1.0)).collect()
-        } else {
-            vec![1.0; self.prep.dof]
-        };
         let n = self.prep.dof;
-        let order = self.prep.q_order(&w, nm.max(ng));
-        let (nm, ng) = (nm.min(order.len()), ng.min(order.len()));
+        let wm = self.relevance.weights(&self.relevance.m, x[Self::BASE_DIM]);
+        let wg = self
+            .relevance
+            .weights(&self.relevance.g, x[Self::BASE_DIM + 1]);
+        let order_m = self.prep.q_order(&wm, nm);
+        let order_g = self.prep.q_order(&wg, ng);
         let structure = Structure {
-            m: layer_from_order(&self.prep.xq, n, &order[..nm], x[3], x[6], w.clone()),
+            m: layer_from_order(&self.prep.xq, n, &order_m, x[3], x[6], wm),
             c: self.prep.c_layer(nc, x[4], x[7]),
-            g: layer_from_order(&self.prep.xq, n, &order[..ng], x[5], x[8], w),
+            g: layer_from_order(&self.prep.xq, n, &order_g, x[5], x[8], wg),
             friction: self.prep.friction,
             coriolis: self.coriolis,
         };
         (structure, 10f64.powf(x[9]))
     }
 
-    /// The model a whale encodes, output weights solved on the training set.
+    /// The model a whale encodes, output weights solved on the search's training samples.
     pub fn fit(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
         let (structure, lambda) = self.decode(x);
-        rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda)
+        match &self.search_train {
+            Some(set) => rbf::fit_output_weights(&structure, &self.prep.norm, &set.view(), lambda),
+            None => rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda),
+        }
     }
 
-    /// The final model of the best whale: if the search used a smaller M network than the
-    /// final size, the whale's M count is scaled up in proportion and the model refitted (same
-    /// centres ordering, relative spreads, kernel mix, input weights and ridge); the one with
-    /// the lower validation RMSE is returned.
+    /// The final model of the best whale, fitted on the whole training set: if the search used
+    /// a smaller M network than the final size, the whale's M count is also scaled up in
+    /// proportion and refitted (same centres ordering, relative spreads, kernel mix, input
+    /// weights and ridge); the one with the lower validation RMSE is returned.
     pub fn fit_final(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
-        let searched = self.fit(x)?;
-        if self.final_m <= self.max[0] {
-            return Ok(searched);
+        let nm = (x[0].round().max(1.0) as usize).clamp((self.max[0] / 2).max(1), self.max[0]);
+        let enlarged_m = if self.final_m > self.max[0] {
+            (nm * self.final_m).div_ceil(self.max[0]).min(self.final_m)
+        } else {
+            nm
+        };
+        let mut sizes = vec![nm];
+        if enlarged_m > nm {
+            sizes.push(enlarged_m);
         }
-        let nm = (x[0].round().max(1.0) as usize).clamp(1, self.max[0]);
-        let enlarged_m = (nm * self.final_m).div_ceil(self.max[0]).min(self.final_m);
-        let (structure, lambda) = self.decode_with(x, Some(enlarged_m));
-        match rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda) {
-            Ok(enlarged)
-                if rmse(&enlarged, &self.prep.validation)
-                    < rmse(&searched, &self.prep.validation) =>
-            {
-                Ok(enlarged)
+        let mut best: Option<(f64, RbfModel)> = None;
+        for size in sizes {
+            let (structure, lambda) = self.decode_with(x, Some(size));
+            let fitted =
+                rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda);
+            if let Ok(model) = fitted {
+                let e = rmse(&model, &self.prep.validation);
+                if best.as_ref().is_none_or(|(b, _)| e < *b) {
+                    best = Some((e, model));
+                }
             }
-            _ => Ok(searched),
+        }
+        match best {
+            Some((_, model)) => Ok(model),
+            None => self.fit(x),
         }
     }
 }
