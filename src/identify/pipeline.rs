@@ -24,7 +24,7 @@ use crate::robot::Robot;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
-    /// Small: about a minute for 2000 samples on 2 cores.
+    /// Small: under a minute for 2000 samples on 2 cores.
     #[default]
     Default,
     /// The paper's `Q = 200`, `Tmax = 400`, `mu = 1.03`.

@@ -611,7 +611,8 @@ impl HybridObjective<'_> {
     /// The final model of the best whale, fitted on the whole training set: if the search used
     /// a smaller M network than the final size, the whale's M count is also scaled up in
     /// proportion and refitted (same centres ordering, relative spreads, kernel mix, input
-    /// weights and ridge); the one with the lower validation RMSE is returned.
+    /// weights, and the ridge or a tenth or ten times it); the one with the lowest validation
+    /// RMSE is returned.
     pub fn fit_final(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
         let nm = (x[0].round().max(1.0) as usize).clamp((self.max[0] / 2).max(1), self.max[0]);
         let enlarged_m = if self.final_m > self.max[0] {
@@ -619,15 +620,21 @@ impl HybridObjective<'_> {
         } else {
             nm
         };
-        let mut sizes = vec![nm];
+        // (M count, factor on the whale's ridge): the enlarged network has more weights than
+        // the search saw, so its ridge is rechosen among three values by validation too.
+        let mut candidates = vec![(nm, 1.0)];
         if enlarged_m > nm {
-            sizes.push(enlarged_m);
+            candidates.extend([(enlarged_m, 1.0), (enlarged_m, 0.1), (enlarged_m, 10.0)]);
         }
         let mut best: Option<(f64, RbfModel)> = None;
-        for size in sizes {
+        for (size, factor) in candidates {
             let (structure, lambda) = self.decode_with(x, Some(size));
-            let fitted =
-                rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda);
+            let fitted = rbf::fit_output_weights(
+                &structure,
+                &self.prep.norm,
+                &self.prep.train,
+                lambda * factor,
+            );
             if let Ok(model) = fitted {
                 let e = rmse(&model, &self.prep.validation);
                 if best.as_ref().is_none_or(|(b, _)| e < *b) {
