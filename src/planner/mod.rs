@@ -477,9 +477,10 @@ pub fn plan(
             assessment: assess(robot, dynamics, &power, t, &quad)?,
         })
     };
+    let (cubic, quintic) = rayon::join(|| baseline(&cubic), || baseline(&quintic));
     let baselines = Baselines {
-        cubic: baseline(&cubic)?,
-        quintic: baseline(&quintic)?,
+        cubic: cubic?,
+        quintic: quintic?,
     };
     let saving = |b: &Baseline| {
         100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j

@@ -255,11 +255,15 @@ impl Objective for PlanObjective<'_> {
         out[0]
     }
 
-    /// The population in groups of [`group`](Self::group) candidates, one batch per group, the
-    /// groups in parallel. A candidate's value does not depend on its group (each state's
+    /// The population in groups of up to [`group`](Self::group) candidates, one batch per
+    /// group, the groups in parallel. A candidate's value does not depend on its group (each state's
     /// torque depends on that state alone), so the result is independent of thread count.
     fn values(&self, xs: &[f64], out: &mut [f64]) {
-        let (dim, group) = (self.dim(), self.group());
+        // Small batches (the polish step's pairs) are split so that every thread gets work.
+        let rows = out.len();
+        let threads = rayon::current_num_threads().max(1);
+        let group = self.group().min(rows.div_ceil(threads)).max(1);
+        let dim = self.dim();
         xs.par_chunks(dim * group)
             .zip(out.par_chunks_mut(group))
             .for_each(|(x, o)| self.evaluate(x, o));
