@@ -16,7 +16,7 @@
 //! dense grid: a plan that breaks a torque rating is never returned as feasible.
 //!
 //! The swarm integrates energy with a coarse composite Gauss-Legendre rule (16 nodes), the
-//! polish step with a finer one (36 nodes); the reported energy uses [`Quadrature::reporting`]
+//! polish step's first sweep too and its second with a finer one (36 nodes); the reported energy uses [`Quadrature::reporting`]
 //! (800 nodes), which agrees with a 10 000-point dense integration to well within 0.1 %.
 
 mod objective;
@@ -443,8 +443,11 @@ pub fn plan(
         return Err(PlanError::Cancelled);
     }
     let (best_x, polish_evaluations) = if o.polish {
+        // One sweep on the swarm's coarse rule, then one on the fine rule.
+        let (x, _, coarse_evals) = polish(&objective, &result.best_x, result.best_value, 1);
         let fine = objective_with(POLISH_PANELS, POLISH_POINTS);
-        let (x, _, evals) = polish(&fine, &result.best_x, f64::INFINITY);
+        let (x, _, evals) = polish(&fine, &x, f64::INFINITY, 1);
+        let evals = evals + coarse_evals;
         (x, evals)
     } else {
         (result.best_x.clone(), 0)
@@ -524,19 +527,18 @@ pub fn plan(
 /// 12 x 3 (some lower, some higher: the swarm's own spread) in less than half the time.
 const SWARM_PANELS: usize = 8;
 const SWARM_POINTS: usize = 2;
-/// The finer rule of the [`polish`] step, which refines the swarm's best where the coarse
-/// rule's bias would show. The reported energy is recomputed with [`Quadrature::reporting`].
+/// The finer rule of the [`polish`] step's second sweep (the first uses the swarm's rule),
+/// which refines the swarm's best where the coarse rule's bias would show. The reported energy is recomputed with [`Quadrature::reporting`].
 const POLISH_PANELS: usize = 12;
 const POLISH_POINTS: usize = 3;
 
 /// Grid points per coordinate in [`polish`].
 const POLISH_GRID: usize = 6;
 /// Golden-section steps per coordinate in [`polish`].
-const POLISH_STEPS: usize = 18;
-/// Sweeps over all coordinates in [`polish`].
-const POLISH_SWEEPS: usize = 2;
+const POLISH_STEPS: usize = 12;
 
-/// Coordinate-wise refinement of the swarm's best point in the unit box.
+/// Coordinate-wise refinement of the swarm's best point in the unit box, `sweeps` times over
+/// all coordinates.
 ///
 /// For each coordinate in turn: the best of a coarse grid over [0, 1] (both ends included, so
 /// a limit-touching optimum is found exactly) and the current value, then golden-section search
@@ -544,7 +546,12 @@ const POLISH_SWEEPS: usize = 2;
 /// never makes the result worse. The energy of a quartic plan is close to separable across
 /// joints (each joint's torque depends mostly on its own motion), which is why a few sweeps
 /// recover what a small swarm leaves on the table.
-pub fn polish(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f64, u64) {
+pub fn polish(
+    objective: &dyn Objective,
+    x0: &[f64],
+    v0: f64,
+    sweeps: usize,
+) -> (Vec<f64>, f64, u64) {
     let mut x = x0.to_vec();
     let mut best = objective.value(&x);
     if v0 < best {
@@ -560,7 +567,7 @@ pub fn polish(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f64,
         objective.value(trial)
     };
     let golden = 0.381_966_011_250_105_2;
-    for _ in 0..POLISH_SWEEPS {
+    for _ in 0..sweeps {
         for i in 0..x.len() {
             trial.copy_from_slice(&x);
             let mut centre = x[i];
