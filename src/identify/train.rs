@@ -382,8 +382,8 @@ impl Relevance {
     }
 }
 
-/// Rounds of [`input_relevance`]: a pilot fit with equal input weights, then one refit with the
-/// first estimate as weights (which sharpens it: an irrelevant input no longer aliases).
+/// Rounds of [`input_relevance`]: a pilot fit with equal input weights, then refits with the
+/// latest estimate as weights (each sharpens it: an irrelevant input no longer aliases).
 const RELEVANCE_ROUNDS: usize = 4;
 /// Samples the sensitivities of [`input_relevance`] are averaged over (at most).
 const RELEVANCE_SAMPLES: usize = 400;
@@ -394,8 +394,8 @@ const RELEVANCE_SAMPLES: usize = 400;
 /// fixed mid-range spreads and a light ridge) is fitted to the training set, and the relevance
 /// of input `d` is the RMS over training states of its sensitivities,
 /// `||(dM^/dx_d) qdd||` for M and `||dG^/dx_d||` for G (central differences in the normalised
-/// input `x_d`), each scaled so that the largest is 1. A second round refits with the estimate
-/// as input weights and measures again. For a serial arm this finds, from data alone, that the
+/// input `x_d`), each scaled so that the largest is 1. Further rounds refit with the estimate
+/// as input weights and measure again. For a serial arm this finds, from data alone, that the
 /// first joint does not enter `M` (nor `G` when its axis is vertical) and how little the wrist
 /// does. Only the training set is used; if a fit fails, the estimate so far (at first, equal
 /// relevance) is kept.
