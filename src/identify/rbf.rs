@@ -52,7 +52,7 @@ use super::{IdentifyError, Samples};
 use crate::dynamics::{InverseDynamics, sign};
 
 mod batch;
-pub mod fastexp;
+pub mod fastmath;
 
 pub use batch::CHUNK as BATCH_CHUNK;
 
@@ -84,8 +84,8 @@ impl Kernel {
     #[inline]
     pub fn eval(self, s: f64) -> f64 {
         match self {
-            Kernel::Gaussian => fastexp::exp(-0.5 * s),
-            Kernel::InverseMultiquadric => 1.0 / (1.0 + s).sqrt(),
+            Kernel::Gaussian => fastmath::exp(-0.5 * s),
+            Kernel::InverseMultiquadric => fastmath::inv_sqrt(1.0 + s),
             Kernel::InverseQuadratic => 1.0 / (1.0 + s),
         }
     }
@@ -95,11 +95,11 @@ impl Kernel {
     pub fn eval_with_slope(self, s: f64) -> (f64, f64) {
         match self {
             Kernel::Gaussian => {
-                let e = fastexp::exp(-0.5 * s);
+                let e = fastmath::exp(-0.5 * s);
                 (e, -0.5 * e)
             }
             Kernel::InverseMultiquadric => {
-                let r = 1.0 / (1.0 + s).sqrt();
+                let r = fastmath::inv_sqrt(1.0 + s);
                 (r, -0.5 * r * r * r)
             }
             Kernel::InverseQuadratic => {

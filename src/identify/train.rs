@@ -903,6 +903,10 @@ pub fn train_rbf(
                 Some(&stop),
             )
             .map_err(|e| IdentifyError::Numerical(e.to_string()))?;
+            // The final refits cost several whales' worth: skip them when cancelled.
+            if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
+                return Err(IdentifyError::Cancelled);
+            }
             objective.fit_final(&result.best_x)?
         }
         Encoding::Full => {

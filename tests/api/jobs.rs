@@ -190,7 +190,7 @@ async fn a_running_job_is_canceled_within_an_iteration() {
     let app = JobsApp::new(AppConfig::default());
     // A budget far beyond the test: it is still running when canceled.
     let accepted = app
-        .upload_csv("method=iwoa-rbf&population=16&iterations=100000", CSV)
+        .upload_csv("method=iwoa-rbf&population=4&iterations=100000", CSV)
         .await;
     assert_eq!(accepted.status, 202, "{}", accepted.text());
     let id = accepted.json()["id"].as_str().unwrap().to_owned();
@@ -200,6 +200,10 @@ async fn a_running_job_is_canceled_within_an_iteration() {
         })
         .await;
     assert!(running["progress"]["eta_s"].as_f64().unwrap() > 0.0);
+    // Cancellation is checked between optimiser iterations: it must land within about one
+    // (the mean so far, which also counts the set-up before the first, over-estimates it).
+    let per_iteration = running["progress"]["elapsed_s"].as_f64().unwrap()
+        / running["progress"]["iteration"].as_f64().unwrap();
     let asked = app
         .call(
             Method::POST,
@@ -215,7 +219,11 @@ async fn a_running_job_is_canceled_within_an_iteration() {
         .poll(&id, Duration::from_secs(10), status_is("canceled"))
         .await;
     let took = asked_at.elapsed();
-    assert!(took < Duration::from_secs(2), "canceled after {took:?}");
+    let bound = Duration::from_secs_f64(0.5 + 2.0 * per_iteration);
+    assert!(
+        took < bound,
+        "canceled after {took:?}, one iteration takes about {per_iteration:.3} s"
+    );
     assert!(canceled["finished_at"].is_string());
     assert_eq!(canceled["result"], Value::Null);
     // An ended job cannot be canceled again.

@@ -6,7 +6,7 @@
 //!
 //! 1. inputs are normalised into `S x n` (`x_q`) and `S x 2n` (`[x_q, x_v]`) blocks;
 //! 2. each hidden layer fills an `S x (N + 1)` activation block, neuron by neuron over all
-//!    states (the loops vectorise: the kernel is fixed per neuron and [`fastexp::exp`] is
+//!    states (the loops vectorise: the kernel is fixed per neuron and [`fastmath::exp`] is
 //!    branch-free), with `2 psi'(r) / sigma^2` beside it where input gradients are needed;
 //! 3. the output weights are applied as matrix products (matrixmultiply through nalgebra):
 //!    `G = A_G W_G`, `M^ = A_M W_M`, `C^ = A_C W_C` and, for the Christoffel form,
@@ -22,7 +22,7 @@
 
 use nalgebra::{Dyn, MatrixViewMut};
 
-use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastexp, gemm_strided, tri_len, view};
+use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastmath, gemm_strided, tri_len, view};
 use crate::dynamics::sign;
 
 /// States per block: large enough for efficient products, small enough that a block's
@@ -141,10 +141,10 @@ fn activations_impl(
         }
         match slope.as_deref_mut() {
             None => match h.kernels[j] {
-                Kernel::Gaussian => col.iter_mut().for_each(|o| *o = fastexp::exp(-0.5 * *o)),
-                Kernel::InverseMultiquadric => {
-                    col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o).sqrt())
-                }
+                Kernel::Gaussian => col.iter_mut().for_each(|o| *o = fastmath::exp(-0.5 * *o)),
+                Kernel::InverseMultiquadric => col
+                    .iter_mut()
+                    .for_each(|o| *o = fastmath::inv_sqrt(1.0 + *o)),
                 Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o)),
             },
             Some(slope) => {

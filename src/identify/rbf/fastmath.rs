@@ -1,7 +1,12 @@
-//! `exp` written so that loops over it vectorise.
+//! `exp` and `1 / sqrt` written so that loops over them vectorise quickly.
 //!
 //! The standard library's `f64::exp` is a call into libm, which stops the compiler from
-//! vectorising the kernel loops of a batch prediction. [`exp`] is the textbook method (Cody and
+//! vectorising the kernel loops of a batch prediction; `1.0 / x.sqrt()` vectorises but a vector
+//! square root and a vector division take tens of cycles each, and the inverse multiquadric
+//! kernel needs both for every neuron and state. [`inv_sqrt`] is the classic bit-level first
+//! guess refined by four Newton steps (multiplications and additions only).
+//!
+//! For [`exp`]: [`exp`] is the textbook method (Cody and
 //! Waite range reduction `x = k ln 2 + r`, `|r| <= ln 2 / 2`, a degree-12 Taylor polynomial for
 //! `e^r`, and the scale `2^k` built from the exponent bits) in branch-free IEEE arithmetic
 //! only, so every lane of a vector computes exactly what the scalar code computes: the scalar
@@ -53,6 +58,22 @@ pub fn exp(x: f64) -> f64 {
     p * scale
 }
 
+/// `1 / sqrt(x)` for finite `x >= 1` (the inverse multiquadric's `1 + s`): within 4 ulp of
+/// the correctly rounded value (tested against `1.0 / x.sqrt()` below).
+///
+/// The first guess `0x5fe6eb50c7b537a9 - bits(x) / 2` (Lomont's constant for doubles) is
+/// within 3.5 % of the result; each Newton step `y (1.5 - 0.5 x y^2)` squares the relative
+/// error (3.5e-2, 1.8e-3, 5e-6, 4e-11, then round-off).
+#[inline(always)]
+pub fn inv_sqrt(x: f64) -> f64 {
+    let half = 0.5 * x;
+    let mut y = f64::from_bits(0x5fe6_eb50_c7b5_37a9 - (x.to_bits() >> 1));
+    for _ in 0..4 {
+        y *= 1.5 - half * y * y;
+    }
+    y
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -76,6 +97,24 @@ mod tests {
             x += 1.0e-4;
         }
         assert!(worst <= 2, "worst error {worst} ulp");
+    }
+
+    #[test]
+    fn inv_sqrt_agrees_with_sqrt_and_division_within_four_ulp() {
+        let mut worst = 0;
+        let mut x = 1.0;
+        while x < 1.0e12 {
+            worst = worst.max(ulps(inv_sqrt(x), 1.0 / x.sqrt()));
+            x *= 1.000_37;
+        }
+        let mut x = 1.0;
+        while x < 50.0 {
+            worst = worst.max(ulps(inv_sqrt(x), 1.0 / x.sqrt()));
+            x += 1.0e-4;
+        }
+        assert!(worst <= 4, "worst error {worst} ulp");
+        assert_eq!(inv_sqrt(1.0), 1.0);
+        assert_eq!(inv_sqrt(4.0), 0.5);
     }
 
     #[test]
