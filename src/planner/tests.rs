@@ -241,3 +241,30 @@ fn reported_energy_agrees_with_dense_integration() {
         planned.energy_j
     );
 }
+
+/// The batched objective splits the population by thread count: the plan (made from the shipped
+/// RBF model, whose batch path is dense products) must not depend on it, with a fixed and with
+/// a free duration.
+#[test]
+fn the_plan_does_not_depend_on_the_thread_count() {
+    let (robot, _) = setup();
+    let model = crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap();
+    for duration in [DurationSpec::Fixed(3.0), DurationSpec::Range(1.0, 8.0)] {
+        let req = request(duration);
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut plan = pool.install(|| plan(&robot, &model, &req, None).unwrap());
+            plan.solver.solve_time_s = 0.0;
+            serde_json::to_string(&plan).unwrap()
+        };
+        let one = on(1);
+        assert_eq!(one, on(2));
+        assert_eq!(one, on(3));
+    }
+}
