@@ -189,15 +189,19 @@ fn is_unique_violation(e: &rusqlite::Error) -> bool {
     )
 }
 
+/// A row read into the tuple of its columns, in SELECT order (rusqlite's `TryFrom<&Row>`).
+fn columns<T>(r: &rusqlite::Row<'_>) -> rusqlite::Result<T>
+where
+    for<'a> T: TryFrom<&'a rusqlite::Row<'a>, Error = rusqlite::Error>,
+{
+    T::try_from(r)
+}
+
 const ROBOT_SELECT: &str = "SELECT r.id, r.spec, r.created_at, r.updated_at, \
      (SELECT m.version FROM models m WHERE m.robot_id = r.id AND m.active = 1) \
      FROM robots r";
 
 type RobotRow = (String, String, i64, i64, Option<i64>);
-
-fn robot_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<RobotRow> {
-    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
-}
 
 fn robot_record((id, spec, created_at, updated_at, active): RobotRow) -> StoreResult<RobotRecord> {
     Ok(RobotRecord {
@@ -213,7 +217,7 @@ fn get_robot(conn: &Connection, id: &RobotId) -> StoreResult<Option<RobotRecord>
     conn.query_row(
         &format!("{ROBOT_SELECT} WHERE r.id = ?1"),
         [id.as_str()],
-        robot_row,
+        columns::<RobotRow>,
     )
     .optional()?
     .map(robot_record)
@@ -234,18 +238,6 @@ const MODEL_SELECT: &str =
 
 type ModelRow = (String, i64, String, String, String, bool, i64);
 
-fn model_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<ModelRow> {
-    Ok((
-        r.get(0)?,
-        r.get(1)?,
-        r.get(2)?,
-        r.get(3)?,
-        r.get(4)?,
-        r.get(5)?,
-        r.get(6)?,
-    ))
-}
-
 fn model_record(
     (robot, version, method, document, metrics, active, created_at): ModelRow,
 ) -> StoreResult<ModelRecord> {
@@ -264,18 +256,6 @@ const MODEL_INFO_SELECT: &str = "SELECT robot_id, version, method, metrics, acti
      length(CAST(document AS BLOB)), created_at FROM models";
 
 type ModelInfoRow = (String, i64, String, String, bool, i64, i64);
-
-fn model_info_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<ModelInfoRow> {
-    Ok((
-        r.get(0)?,
-        r.get(1)?,
-        r.get(2)?,
-        r.get(3)?,
-        r.get(4)?,
-        r.get(5)?,
-        r.get(6)?,
-    ))
-}
 
 fn model_info(
     (robot, version, method, metrics, active, size, created_at): ModelInfoRow,
@@ -299,7 +279,7 @@ fn get_model_info(
     conn.query_row(
         &format!("{MODEL_INFO_SELECT} WHERE robot_id = ?1 AND version = ?2"),
         params![robot.as_str(), version],
-        model_info_row,
+        columns::<ModelInfoRow>,
     )
     .optional()?
     .map(model_info)
@@ -310,7 +290,7 @@ fn get_model(conn: &Connection, robot: &RobotId, version: i64) -> StoreResult<Op
     conn.query_row(
         &format!("{MODEL_SELECT} WHERE robot_id = ?1 AND version = ?2"),
         params![robot.as_str(), version],
-        model_row,
+        columns::<ModelRow>,
     )
     .optional()?
     .map(model_record)
@@ -318,10 +298,6 @@ fn get_model(conn: &Connection, robot: &RobotId, version: i64) -> StoreResult<Op
 }
 
 type PlanRow = (String, String, String, String, i64);
-
-fn plan_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<PlanRow> {
-    Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
-}
 
 fn plan_record((id, robot, request, plan, created_at): PlanRow) -> StoreResult<PlanRecord> {
     Ok(PlanRecord {
@@ -337,17 +313,6 @@ const DATASET_INFO_SELECT: &str =
     "SELECT id, robot_id, summary, format, length(content), created_at FROM datasets";
 
 type DatasetRow = (String, String, String, String, i64, i64);
-
-fn dataset_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<DatasetRow> {
-    Ok((
-        r.get(0)?,
-        r.get(1)?,
-        r.get(2)?,
-        r.get(3)?,
-        r.get(4)?,
-        r.get(5)?,
-    ))
-}
 
 fn dataset_info(
     (id, robot, summary, format, size, created_at): DatasetRow,
@@ -487,7 +452,7 @@ impl Store for SqliteStore {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!("{ROBOT_SELECT} ORDER BY r.id"))?;
         let rows = stmt
-            .query_map([], robot_row)?
+            .query_map([], columns::<RobotRow>)?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter().map(robot_record).collect()
     }
@@ -566,7 +531,7 @@ impl Store for SqliteStore {
             "{MODEL_INFO_SELECT} WHERE robot_id = ?1 ORDER BY version DESC"
         ))?;
         let rows = stmt
-            .query_map([robot_id.as_str()], model_info_row)?
+            .query_map([robot_id.as_str()], columns::<ModelInfoRow>)?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter().map(model_info).collect()
     }
@@ -576,7 +541,7 @@ impl Store for SqliteStore {
             .query_row(
                 &format!("{MODEL_SELECT} WHERE robot_id = ?1 AND active = 1"),
                 [robot_id.as_str()],
-                model_row,
+                columns::<ModelRow>,
             )
             .optional()?
             .map(model_record)
@@ -644,7 +609,7 @@ impl Store for SqliteStore {
             .query_row(
                 "SELECT id, robot_id, request, plan, created_at FROM plans WHERE id = ?1",
                 [id],
-                plan_row,
+                columns::<PlanRow>,
             )
             .optional()?
             .map(plan_record)
@@ -660,7 +625,7 @@ impl Store for SqliteStore {
              ORDER BY created_at DESC, rowid DESC LIMIT ?2",
         )?;
         let rows = stmt
-            .query_map(params![robot, limit], plan_row)?
+            .query_map(params![robot, limit], columns::<PlanRow>)?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter().map(plan_record).collect()
     }
@@ -674,7 +639,7 @@ impl Store for SqliteStore {
              ORDER BY created_at DESC, rowid DESC LIMIT ?2",
         )?;
         let rows = stmt
-            .query_map(params![robot, limit], plan_row)?
+            .query_map(params![robot, limit], columns::<PlanRow>)?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter().map(plan_record).collect()
     }
@@ -720,7 +685,7 @@ impl Store for SqliteStore {
             .query_row(
                 &format!("{DATASET_INFO_SELECT} WHERE id = ?1"),
                 [id],
-                dataset_row,
+                columns::<DatasetRow>,
             )
             .optional()?
         else {
@@ -744,7 +709,7 @@ impl Store for SqliteStore {
              ORDER BY created_at DESC, rowid DESC LIMIT ?2"
         ))?;
         let rows = stmt
-            .query_map(params![robot, limit], dataset_row)?
+            .query_map(params![robot, limit], columns::<DatasetRow>)?
             .collect::<Result<Vec<_>, _>>()?;
         rows.into_iter().map(dataset_info).collect()
     }
