@@ -53,6 +53,7 @@ use crate::dynamics::{InverseDynamics, sign};
 
 mod batch;
 pub mod fastmath;
+mod gemm;
 
 pub use batch::CHUNK as BATCH_CHUNK;
 

@@ -522,10 +522,11 @@ pub fn plan(
 /// Panels and points per panel of the composite Gauss-Legendre rule the swarm integrates with.
 ///
 /// The swarm needs the ranking of candidates, not their energy to 0.1 %: measured at the
-/// paper's settings on the three reproduction tasks and a fixed-duration move (known dynamics
-/// and the shipped RBF model), 8 x 2 nodes gave final plans within 0.2 % of those found with
-/// 12 x 3 (some lower, some higher: the swarm's own spread) in less than half the time.
-const SWARM_PANELS: usize = 8;
+/// paper's settings with the shipped RBF model on the three reproduction tasks, each with
+/// move times of 3 s, 5 s and free in [1, 8] s and two seeds, 6 x 2 nodes gave final plans
+/// within 0.01 % of those found with 8 x 2 (which earlier matched 12 x 3 within 0.2 %) in
+/// three quarters of the time; 4 x 2 moved some by up to 0.02 %.
+const SWARM_PANELS: usize = 6;
 const SWARM_POINTS: usize = 2;
 /// The finer rule of the [`polish`] step's second sweep (the first uses the swarm's rule),
 /// which refines the swarm's best where the coarse rule's bias would show. The reported energy is recomputed with [`Quadrature::reporting`].
@@ -629,7 +630,8 @@ fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {
     t.joints.iter().map(|j| j.coefficients().to_vec()).collect()
 }
 
-/// Energy, exact kinematic peaks, torque peaks on a dense grid and limit margins of a trajectory.
+/// Energy, exact kinematic peaks, torque peaks (at the quadrature nodes and both end points)
+/// and limit margins of a trajectory.
 pub fn assess(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
@@ -646,14 +648,10 @@ pub fn assess(
     }
     let e = energy::energy(traj, dynamics, power, quadrature)?;
     let extrema = traj.extrema();
-    // Torque peaks: the quadrature nodes plus a uniform grid including both end points.
+    // Torque peaks: the quadrature's nodes (800 of them for reported figures, no two more than
+    // Tf / 200 apart) and both end points, where a move often needs its largest torque.
     let mut peak_tau = e.peak_tau.clone();
-    // Between the 800 quadrature nodes the torque is smooth except at friction steps, so a
-    // coarser uniform grid (which also covers both end points) suffices for the peaks.
-    let grid = 400;
-    let times: Vec<f64> = (0..=grid)
-        .map(|s| traj.duration * s as f64 / grid as f64)
-        .collect();
+    let times = [0.0, traj.duration];
     let states = energy::States::along(traj, dynamics, &times);
     for (i, peak) in peak_tau.iter_mut().enumerate() {
         for tau in &states.tau[i * times.len()..(i + 1) * times.len()] {

@@ -20,32 +20,21 @@
 //! torque depends on that state alone, not on its block. No allocation once `scratch` has
 //! grown to one block's size.
 
-use nalgebra::{Dyn, MatrixViewMut};
-
-use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastmath, gemm_strided, tri_len, view};
+use super::gemm::{PAD, gemm};
+use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastmath, tri_len};
 use crate::dynamics::sign;
 
 /// States per block: large enough for efficient products, small enough that a block's
 /// working set (about 4 KiB per state for the reference model) stays in the L2 cache.
 pub const CHUNK: usize = 128;
 
-type ViewMut<'a> = MatrixViewMut<'a, f64, Dyn, Dyn, Dyn, Dyn>;
-
-/// `c = a w + beta c` for column-major `a` (`s x k`) and `c` (`s x m`) and row-major `w`
-/// (`k x m`).
-fn product(c: &mut [f64], a: &[f64], w: &[f64], s: usize, k: usize, m: usize, beta: f64) {
-    let a = view(a, s, k, 1, s);
-    let w = view(w, k, m, m, 1);
-    let mut c = ViewMut::from_slice_with_strides_generic(c, Dyn(s), Dyn(m), Dyn(1), Dyn(s));
-    gemm_strided(&mut c, 1.0, &a, &w, beta);
-}
-
 /// Constants of one layer for the batched distances `|x' - c'|^2 = |x'|^2 + |c'|^2 - 2 x'.c'`
 /// (primes: scaled by the input weights).
 #[derive(Debug, Clone, PartialEq)]
 struct LayerPrep {
-    /// Weighted centres `w_d c_jd`, `neurons x dim` row-major.
-    cw: Vec<f64>,
+    /// `-2 w_d c_jd` (weighted centres), `dim x neurons` row-major: the right factor of the
+    /// distance product.
+    cw_t: Vec<f64>,
     /// `|c'_j|^2`.
     cn: Vec<f64>,
 }
@@ -64,8 +53,18 @@ impl LayerPrep {
             .chunks_exact(dim)
             .map(|c| c.iter().map(|v| v * v).sum())
             .collect();
-        Self { cw, cn }
+        Self {
+            cw_t: transpose(&cw, h.neurons(), dim, -2.0),
+            cn,
+        }
     }
+}
+
+/// `f a^T` of a row-major `rows x cols` matrix, row-major `cols x rows`.
+fn transpose(a: &[f64], rows: usize, cols: usize, f: f64) -> Vec<f64> {
+    (0..cols)
+        .flat_map(|c| (0..rows).map(move |r| f * a[r * cols + c]))
+        .collect()
 }
 
 /// Per-model constants of the batched evaluation, computed when the model is built.
@@ -74,66 +73,64 @@ pub(super) struct Prepared {
     m: LayerPrep,
     c: LayerPrep,
     g: LayerPrep,
+    /// The M^ network's neuron weights transposed, `tri x neurons` row-major: `kappa = rho W`.
+    m_weights_t: Vec<f64>,
+    /// The M^ layer's centres transposed, `dim x neurons` row-major: `V C^T`.
+    m_centres_t: Vec<f64>,
 }
 
 impl Prepared {
     pub(super) fn new(p: &super::RbfParams) -> Self {
+        let t = tri_len(p.dof);
+        let (nm, dim) = (p.m_layer.neurons(), p.m_layer.dim);
         Self {
             m: LayerPrep::new(&p.m_layer),
             c: LayerPrep::new(&p.c_layer),
             g: LayerPrep::new(&p.g_layer),
+            m_weights_t: transpose(&p.m_weights[t..], nm, t, 1.0),
+            m_centres_t: transpose(&p.m_layer.centres, nm, dim, 1.0),
         }
     }
 }
 
-/// Activations of layer `h` for the `s` inputs in `x` (column-major, `h.dim` columns of `s`):
-/// column 0 of `act` is the bias (ones), column `1 + j` neuron j. With `slope`, its column j
-/// receives `2 psi_j'(r) / sigma_j^2` (`r` the scaled squared distance), the factor of the
-/// input gradient. `xw` is working space for `s x dim` values.
+/// Activations of layer `h` for the inputs in `x` (column-major, `h.dim` columns of `ld`
+/// rows): column 0 of `act` is the bias (ones), column `1 + j` neuron j. With `slope`, its
+/// column j receives `2 psi_j'(r) / sigma_j^2` (`r` the scaled squared distance), the factor of
+/// the input gradient. `xw` is working space for `ld x (dim + 1)` values.
 ///
 /// Squared distances come from one matrix product, `|x'|^2 + |c'|^2 - 2 x' c'^T`: on inputs
 /// normalised to about [-1, 1] this loses at most a few 1e-15 absolutely to cancellation
 /// (clamped at zero), far below any model's error and the same for every state.
 #[inline(always)]
-fn activations_impl(
+#[allow(clippy::too_many_arguments)]
+fn activations_impl<const WIDE: bool, const FMA: bool>(
     h: &HiddenLayer,
     prep: &LayerPrep,
     x: &[f64],
-    s: usize,
+    ld: usize,
     act: &mut [f64],
     xw: &mut [f64],
     mut slope: Option<&mut [f64]>,
 ) {
     let (dim, nn) = (h.dim, h.neurons());
-    let xw = &mut xw[..(dim + 1) * s];
-    let (xw, xn) = xw.split_at_mut(dim * s);
+    let xw = &mut xw[..(dim + 1) * ld];
+    let (xw, xn) = xw.split_at_mut(dim * ld);
     xn.fill(0.0);
     for d in 0..dim {
         let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-        for ((o, n), &xv) in xw[d * s..(d + 1) * s]
+        for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
             .iter_mut()
             .zip(xn.iter_mut())
-            .zip(&x[d * s..(d + 1) * s])
+            .zip(&x[d * ld..(d + 1) * ld])
         {
             *o = w * xv;
             *n += *o * *o;
         }
     }
-    act[..s].fill(1.0);
-    {
-        let a = view(xw, s, dim, 1, s);
-        let c = view(&prep.cw, dim, nn, 1, dim);
-        let mut out = ViewMut::from_slice_with_strides_generic(
-            &mut act[s..(nn + 1) * s],
-            Dyn(s),
-            Dyn(nn),
-            Dyn(1),
-            Dyn(s),
-        );
-        gemm_strided(&mut out, -2.0, &a, &c, 0.0);
-    }
+    act[..ld].fill(1.0);
+    mm::<WIDE, FMA>(&mut act[ld..(nn + 1) * ld], xw, &prep.cw_t, ld, dim, nn);
     for j in 0..nn {
-        let col = &mut act[(1 + j) * s..(2 + j) * s];
+        let col = &mut act[(1 + j) * ld..(2 + j) * ld];
         let cn = prep.cn[j];
         let inv = 1.0 / (h.spreads[j] * h.spreads[j]);
         for (o, n) in col.iter_mut().zip(xn.iter()) {
@@ -148,7 +145,7 @@ fn activations_impl(
                 Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o)),
             },
             Some(slope) => {
-                let f = &mut slope[j * s..(j + 1) * s];
+                let f = &mut slope[j * ld..(j + 1) * ld];
                 let two = 2.0 * inv;
                 match h.kernels[j] {
                     Kernel::Gaussian => {
@@ -176,6 +173,22 @@ fn activations_impl(
             }
         }
     }
+}
+
+/// [`gemm`] for the block code, which runs with `WIDE` or `FMA` set only on CPUs that have
+/// them (see [`RbfModel::block`]).
+#[inline(always)]
+fn mm<const WIDE: bool, const FMA: bool>(
+    c: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    ld: usize,
+    k: usize,
+    m: usize,
+) {
+    // SAFETY: `block_impl` (the only caller, through `activations_impl`) is instantiated with
+    // these flags by `block` after detecting the CPU features they need.
+    unsafe { gemm::<WIDE, FMA>(c, a, b, ld, k, m) }
 }
 
 /// Splits `buf` into consecutive pieces of the given lengths.
@@ -241,27 +254,29 @@ impl RbfModel {
             "inverse_dynamics_batch: slices shorter than dof * len"
         );
         let per_state: usize = block_lens(self).iter().sum();
-        let need = per_state * CHUNK.min(len);
+        let need = per_state * CHUNK.min(len).next_multiple_of(PAD);
         if scratch.len() < need {
             scratch.resize(need, 0.0);
         }
         let mut s0 = 0;
         while s0 < len {
             let s = CHUNK.min(len - s0);
+            let ld = s.next_multiple_of(PAD);
             self.block(len, s0, s, q, qd, qdd, scratch);
             // `out` is the last array of the block.
-            let out = &scratch[(per_state - n) * s..per_state * s];
+            let out = &scratch[(per_state - n) * ld..per_state * ld];
             for i in 0..n {
-                tau[i * len + s0..i * len + s0 + s].copy_from_slice(&out[i * s..(i + 1) * s]);
+                tau[i * len + s0..i * len + s0 + s].copy_from_slice(&out[i * ld..i * ld + s]);
             }
             s0 += s;
         }
     }
 
     /// One block of `s` states starting at state `s0`; the torques land in the scratch's
-    /// `out` array (`s x n`, column-major). Compiled for the widest vectors the CPU has: every
-    /// lane performs the same IEEE operations as scalar code (no fused multiply-adds are
-    /// introduced), so the result does not depend on the CPU.
+    /// `out` array (`ld x n`, column-major, `ld` = `s` rounded up to [`PAD`]). Compiled for
+    /// the widest vectors the CPU has. The element-wise loops perform the same IEEE operations
+    /// in every lane as scalar code; the matrix products use fused multiply-adds where the CPU
+    /// has them, so results agree across CPUs to round-off and are reproducible on one.
     #[allow(clippy::too_many_arguments)]
     fn block(
         &self,
@@ -275,22 +290,26 @@ impl RbfModel {
     ) {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F, checked just above.
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
                 unsafe { self.block_avx512(len, s0, s, q, qd, qdd, scratch) };
                 return;
             }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports AVX2, checked just above.
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 unsafe { self.block_avx2(len, s0, s, q, qd, qdd, scratch) };
                 return;
             }
         }
-        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl::<false, false>(len, s0, s, q, qd, qdd, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
     fn block_avx512(
         &self,
@@ -302,11 +321,11 @@ impl RbfModel {
         qdd: &[f64],
         scratch: &mut [f64],
     ) {
-        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl::<true, true>(len, s0, s, q, qd, qdd, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     fn block_avx2(
         &self,
@@ -318,12 +337,12 @@ impl RbfModel {
         qdd: &[f64],
         scratch: &mut [f64],
     ) {
-        self.block_impl(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl::<false, true>(len, s0, s, q, qd, qdd, scratch)
     }
 
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn block_impl(
+    fn block_impl<const WIDE: bool, const FMA: bool>(
         &self,
         len: usize,
         s0: usize,
@@ -336,7 +355,10 @@ impl RbfModel {
         let p = &self.p;
         let n = p.dof;
         let t = tri_len(n);
-        let lens = block_lens(self).map(|k| k * s);
+        // Rows per column: the states, padded for the products. Padding rows hold zeros on
+        // input and never reach a real row.
+        let ld = s.next_multiple_of(PAD);
+        let lens = block_lens(self).map(|k| k * ld);
         let total: usize = lens.iter().sum();
         let [
             xq,
@@ -366,27 +388,30 @@ impl RbfModel {
             let (c, h, sc) = (norm.q_centre[i], norm.q_half_range[i], norm.qd_scale[i]);
             for (k, (&qv, &qdv)) in q[col(i)].iter().zip(&qd[col(i)]).enumerate() {
                 let x = (qv - c) / h;
-                xq[i * s + k] = x;
-                xc[i * s + k] = x;
-                xc[(n + i) * s + k] = qdv / sc;
+                xq[i * ld + k] = x;
+                xc[i * ld + k] = x;
+                xc[(n + i) * ld + k] = qdv / sc;
             }
+            xq[i * ld + s..(i + 1) * ld].fill(0.0);
+            xc[i * ld + s..(i + 1) * ld].fill(0.0);
+            xc[(n + i) * ld + s..(n + i + 1) * ld].fill(0.0);
         }
 
         // 2.-3. G^ straight into the output.
         let ng = p.g_layer.neurons() + 1;
-        activations_impl(&p.g_layer, &self.prep.g, xq, s, act_g, xw, None);
-        product(out, act_g, &p.g_weights, s, ng, n, 0.0);
+        activations_impl::<WIDE, FMA>(&p.g_layer, &self.prep.g, xq, ld, act_g, xw, None);
+        mm::<WIDE, FMA>(out, act_g, &p.g_weights, ld, ng, n);
 
         // M^ qdd (and the Christoffel terms).
         let nm = p.m_layer.neurons();
         match p.coriolis {
             Coriolis::Network => {
-                activations_impl(&p.m_layer, &self.prep.m, xq, s, act_m, xw, None);
-                product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
+                activations_impl::<WIDE, FMA>(&p.m_layer, &self.prep.m, xq, ld, act_m, xw, None);
+                mm::<WIDE, FMA>(up, act_m, &p.m_weights, ld, nm + 1, t);
                 for i in 0..n {
-                    let o = &mut out[i * s..(i + 1) * s];
+                    let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
-                        let u = &up[self.tri[i * n + k] * s..][..s];
+                        let u = &up[self.tri[i * n + k] * ld..][..s];
                         for ((o, u), a) in o.iter_mut().zip(u).zip(&qdd[col(k)]) {
                             *o += u * a;
                         }
@@ -395,37 +420,27 @@ impl RbfModel {
             }
             Coriolis::Christoffel => {
                 let h = &p.m_layer;
-                activations_impl(h, &self.prep.m, xq, s, act_m, xw, Some(slope));
+                activations_impl::<WIDE, FMA>(h, &self.prep.m, xq, ld, act_m, xw, Some(slope));
                 // rho_p = (1 or 2) qd_a qd_b over the upper triangle.
                 let mut at = 0;
                 for a in 0..n {
                     for b in a..n {
                         let f = if a == b { 1.0 } else { 2.0 };
-                        let r = &mut rho[at * s..(at + 1) * s];
+                        let r = &mut rho[at * ld..(at + 1) * ld];
                         for ((r, x), y) in r.iter_mut().zip(&qd[col(a)]).zip(&qd[col(b)]) {
                             *r = f * x * y;
                         }
+                        r[s..].fill(0.0);
                         at += 1;
                     }
                 }
                 // kappa_j = sum_p W_(1 + j) p rho_p, then g_j = f_j kappa_j in place.
-                {
-                    let w = view(&p.m_weights[t..], t, nm, 1, t);
-                    let r = view(rho, s, t, 1, s);
-                    let mut k = ViewMut::from_slice_with_strides_generic(
-                        &mut kappa[..],
-                        Dyn(s),
-                        Dyn(nm),
-                        Dyn(1),
-                        Dyn(s),
-                    );
-                    gemm_strided(&mut k, 1.0, &r, &w, 0.0);
-                }
-                let (u, sg) = aux.split_at_mut(s);
+                mm::<WIDE, FMA>(kappa, rho, &self.prep.m_weights_t, ld, t, nm);
+                let (u, sg) = aux.split_at_mut(ld);
                 sg.fill(0.0);
                 for j in 0..nm {
-                    let f = &slope[j * s..(j + 1) * s];
-                    for ((g, f), sg) in kappa[j * s..(j + 1) * s]
+                    let f = &slope[j * ld..(j + 1) * ld];
+                    for ((g, f), sg) in kappa[j * ld..(j + 1) * ld]
                         .iter_mut()
                         .zip(f)
                         .zip(sg.iter_mut())
@@ -446,33 +461,23 @@ impl RbfModel {
                 }
                 u.fill(0.0);
                 for d in 0..n {
-                    let vd = &mut v[d * s..(d + 1) * s];
+                    let vd = &mut v[d * ld..(d + 1) * ld];
                     for (((vd, u), qd), x) in vd
                         .iter_mut()
                         .zip(u.iter_mut())
                         .zip(&qd[col(d)])
-                        .zip(&xq[d * s..(d + 1) * s])
+                        .zip(&xq[d * ld..(d + 1) * ld])
                     {
                         *vd = wh[d] * qd;
                         *u += *vd * x;
                     }
+                    vd[s..].fill(0.0);
                 }
-                adot[..s].fill(0.0);
-                {
-                    let a = view(v, s, n, 1, s);
-                    let c = view(&h.centres, n, nm, 1, n);
-                    let mut o = ViewMut::from_slice_with_strides_generic(
-                        &mut adot[s..],
-                        Dyn(s),
-                        Dyn(nm),
-                        Dyn(1),
-                        Dyn(s),
-                    );
-                    gemm_strided(&mut o, 1.0, &a, &c, 0.0);
-                }
+                adot[..ld].fill(0.0);
+                mm::<WIDE, FMA>(&mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
                 for j in 0..nm {
-                    let f = &slope[j * s..(j + 1) * s];
-                    for ((a, f), u) in adot[(1 + j) * s..(2 + j) * s]
+                    let f = &slope[j * ld..(j + 1) * ld];
+                    for ((a, f), u) in adot[(1 + j) * ld..(2 + j) * ld]
                         .iter_mut()
                         .zip(f)
                         .zip(u.iter())
@@ -480,39 +485,29 @@ impl RbfModel {
                         *a = f * (u - *a);
                     }
                 }
-                {
-                    let g = view(kappa, s, nm, 1, s);
-                    let c = view(&h.centres, nm, n, n, 1);
-                    let mut o = ViewMut::from_slice_with_strides_generic(
-                        &mut extra[..],
-                        Dyn(s),
-                        Dyn(n),
-                        Dyn(1),
-                        Dyn(s),
-                    );
-                    gemm_strided(&mut o, 1.0, &g, &c, 0.0);
-                }
+                mm::<WIDE, FMA>(extra, kappa, &h.centres, ld, nm, n);
                 for d in 0..n {
-                    let x = &xq[d * s..(d + 1) * s];
-                    for ((e, x), sg) in extra[d * s..(d + 1) * s].iter_mut().zip(x).zip(sg.iter()) {
+                    let x = &xq[d * ld..(d + 1) * ld];
+                    for ((e, x), sg) in extra[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter())
+                    {
                         *e = -0.5 * wh[d] * (x * sg - *e);
                     }
                 }
-                product(up, act_m, &p.m_weights, s, nm + 1, t, 0.0);
-                product(updot, adot, &p.m_weights, s, nm + 1, t, 0.0);
+                mm::<WIDE, FMA>(up, act_m, &p.m_weights, ld, nm + 1, t);
+                mm::<WIDE, FMA>(updot, adot, &p.m_weights, ld, nm + 1, t);
                 for i in 0..n {
-                    let o = &mut out[i * s..(i + 1) * s];
+                    let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
                         let pk = self.tri[i * n + k];
-                        let u = &up[pk * s..(pk + 1) * s];
-                        let ud = &updot[pk * s..(pk + 1) * s];
+                        let u = &up[pk * ld..pk * ld + s];
+                        let ud = &updot[pk * ld..pk * ld + s];
                         let a = &qdd[col(k)];
                         let v = &qd[col(k)];
                         for m in 0..s {
                             o[m] += u[m] * a[m] + ud[m] * v[m];
                         }
                     }
-                    for (o, e) in o.iter_mut().zip(&extra[i * s..(i + 1) * s]) {
+                    for (o, e) in o.iter_mut().zip(&extra[i * ld..i * ld + s]) {
                         *o += e;
                     }
                 }
@@ -521,12 +516,12 @@ impl RbfModel {
 
         // C^ qd: the network (a residual in the Christoffel form), and the friction extension.
         let nc = p.c_layer.neurons() + 1;
-        activations_impl(&p.c_layer, &self.prep.c, xc, s, act_c, xw, None);
-        product(cm, act_c, &p.c_weights, s, nc, n * n, 0.0);
+        activations_impl::<WIDE, FMA>(&p.c_layer, &self.prep.c, xc, ld, act_c, xw, None);
+        mm::<WIDE, FMA>(cm, act_c, &p.c_weights, ld, nc, n * n);
         for i in 0..n {
-            let o = &mut out[i * s..(i + 1) * s];
+            let o = &mut out[i * ld..i * ld + s];
             for k in 0..n {
-                let c = &cm[(i * n + k) * s..(i * n + k + 1) * s];
+                let c = &cm[(i * n + k) * ld..(i * n + k) * ld + s];
                 for ((o, c), v) in o.iter_mut().zip(c).zip(&qd[col(k)]) {
                     *o += c * v;
                 }

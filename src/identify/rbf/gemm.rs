@@ -1,0 +1,306 @@
+//! The small matrix products of the batched evaluation: `C = A B` with `A` a block of states
+//! (`ld x k`, column-major, states fastest), `B` a model constant stored row-major (`k x m`,
+//! packed once when the model is built) and `C` column-major like `A`.
+//!
+//! The shapes are tall and skinny (`ld` = 128 states against `k`, `m` of 6 to 121), the
+//! weights are reused by every block and `A` is produced column by column, so a plain register
+//! tile beats a general GEMM here: nothing is packed per call, no thread pool is asked, and
+//! the column count needs no padding. Each tile keeps `L` states by `NR` output columns in
+//! registers; for every inner index it loads `L` contiguous values of `A` and broadcasts `NR`
+//! weights. The caller pads `ld` to a multiple of [`PAD`]; padding rows never mix with real
+//! ones (row `i` of `C` depends on row `i` of `A` only).
+//!
+//! `FMA` selects fused multiply-adds (used when the CPU has them: the result then differs from
+//! the unfused one in the last bits, deterministically on a given CPU).
+
+/// Row padding the products need: `ld` is a multiple of it.
+pub const PAD: usize = 8;
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// One `L x NR` tile of `C` at rows `s0..s0 + L`, columns `j0..j0 + NR`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile<const L: usize, const NR: usize, const FMA: bool>(
+    c: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    ld: usize,
+    k: usize,
+    m: usize,
+    s0: usize,
+    j0: usize,
+) {
+    let mut acc = [[0.0f64; L]; NR];
+    let a = &a[s0..];
+    let b = &b[j0..];
+    for l in 0..k {
+        let av: [f64; L] = std::array::from_fn(|x| a[l * ld + x]);
+        let bv: [f64; NR] = std::array::from_fn(|c| b[l * m + c]);
+        for c in 0..NR {
+            for x in 0..L {
+                acc[c][x] = madd::<FMA>(av[x], bv[c], acc[c][x]);
+            }
+        }
+    }
+    for (j, acc) in acc.iter().enumerate() {
+        c[(j0 + j) * ld + s0..][..L].copy_from_slice(acc);
+    }
+}
+
+/// All column tiles of the row panel `s0..s0 + L`; the last partial tile by its own width.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn panel<const L: usize, const NR: usize, const FMA: bool>(
+    c: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    ld: usize,
+    k: usize,
+    m: usize,
+    s0: usize,
+) {
+    let mut j0 = 0;
+    while j0 + NR <= m {
+        tile::<L, NR, FMA>(c, a, b, ld, k, m, s0, j0);
+        j0 += NR;
+    }
+    macro_rules! rest {
+        ($($r:literal)*) => {
+            match m - j0 {
+                0 => {}
+                $($r => tile::<L, $r, FMA>(c, a, b, ld, k, m, s0, j0),)*
+                _ => unreachable!("gemm: remainder below the tile width"),
+            }
+        };
+    }
+    rest!(1 2 3 4 5 6 7);
+}
+
+/// `c = a b`: `a` is `ld x k` and `c` is `ld x m`, both column-major with leading dimension
+/// `ld` (a multiple of [`PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of 16
+/// states by 8 columns in 16 of its 32 vector registers), otherwise `FMA` uses AVX2 (8 states
+/// by 4 columns); with neither, portable code.
+///
+/// # Safety
+///
+/// `WIDE` needs a CPU with AVX-512F and FMA, `FMA` one with AVX2 and FMA.
+#[inline(always)]
+pub unsafe fn gemm<const WIDE: bool, const FMA: bool>(
+    c: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    ld: usize,
+    k: usize,
+    m: usize,
+) {
+    assert!(
+        ld.is_multiple_of(PAD) && a.len() >= ld * k && b.len() >= k * m && c.len() >= ld * m,
+        "gemm: operands do not match the shapes"
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        let (c, a, b) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+        if WIDE {
+            // SAFETY: the caller vouches for the CPU; the shapes were checked above.
+            unsafe { x86::gemm_avx512(c, a, b, ld, k, m) };
+            return;
+        }
+        if FMA {
+            // SAFETY: as above.
+            unsafe { x86::gemm_avx2(c, a, b, ld, k, m) };
+            return;
+        }
+    }
+    let mut s0 = 0;
+    while s0 < ld {
+        panel::<8, 4, FMA>(c, a, b, ld, k, m, s0);
+        s0 += 8;
+    }
+}
+
+/// Register tiles with explicit vectors: left to itself the compiler vectorises the tile's
+/// accumulators across columns, through gathers.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    macro_rules! simd_gemm {
+        ($gemm:ident, $tile:ident, $feature:literal, $v:ty, $lanes:literal, $nr:literal,
+         $zero:ident, $load:ident, $splat:ident, $fma:ident, $store:ident) => {
+            /// One tile: `VECS * lanes` rows at `c`, `a`, by `NR` columns at `c`, `b`.
+            #[inline(always)]
+            unsafe fn $tile<const VECS: usize, const NR: usize>(
+                c: *mut f64,
+                a: *const f64,
+                b: *const f64,
+                ld: usize,
+                k: usize,
+                m: usize,
+            ) {
+                // SAFETY (whole body): the caller keeps every offset inside the operands.
+                unsafe {
+                    let mut acc = [[$zero(); VECS]; NR];
+                    for l in 0..k {
+                        let ap = a.add(l * ld);
+                        let av: [$v; VECS] = std::array::from_fn(|v| $load(ap.add($lanes * v)));
+                        let bp = b.add(l * m);
+                        for (j, acc) in acc.iter_mut().enumerate() {
+                            let w = $splat(*bp.add(j));
+                            for (o, &x) in acc.iter_mut().zip(&av) {
+                                *o = $fma(x, w, *o);
+                            }
+                        }
+                    }
+                    for (j, acc) in acc.iter().enumerate() {
+                        for (v, &x) in acc.iter().enumerate() {
+                            $store(c.add(j * ld + $lanes * v), x);
+                        }
+                    }
+                }
+            }
+
+            /// See [`super::gemm`]; `ld` is a multiple of [`super::PAD`].
+            #[target_feature(enable = $feature)]
+            pub(super) unsafe fn $gemm(
+                c: *mut f64,
+                a: *const f64,
+                b: *const f64,
+                ld: usize,
+                k: usize,
+                m: usize,
+            ) {
+                // SAFETY (whole body): offsets stay below `ld * k`, `k * m` and `ld * m`.
+                unsafe {
+                    macro_rules! panel {
+                        ($vecs:literal, $s0:expr) => {{
+                            let s0 = $s0;
+                            let mut j0 = 0;
+                            while j0 + $nr <= m {
+                                $tile::<$vecs, $nr>(
+                                    c.add(j0 * ld + s0),
+                                    a.add(s0),
+                                    b.add(j0),
+                                    ld,
+                                    k,
+                                    m,
+                                );
+                                j0 += $nr;
+                            }
+                            let (c, b) = (c.add(j0 * ld + s0), b.add(j0));
+                            match m - j0 {
+                                0 => {}
+                                1 => $tile::<$vecs, 1>(c, a.add(s0), b, ld, k, m),
+                                2 => $tile::<$vecs, 2>(c, a.add(s0), b, ld, k, m),
+                                3 => $tile::<$vecs, 3>(c, a.add(s0), b, ld, k, m),
+                                4 => $tile::<$vecs, 4>(c, a.add(s0), b, ld, k, m),
+                                5 => $tile::<$vecs, 5>(c, a.add(s0), b, ld, k, m),
+                                6 => $tile::<$vecs, 6>(c, a.add(s0), b, ld, k, m),
+                                7 => $tile::<$vecs, 7>(c, a.add(s0), b, ld, k, m),
+                                _ => unreachable!("gemm: remainder below the tile width"),
+                            }
+                        }};
+                    }
+                    let step = 2 * $lanes;
+                    let mut s0 = 0;
+                    while s0 + step <= ld {
+                        panel!(2, s0);
+                        s0 += step;
+                    }
+                    while s0 < ld {
+                        panel!(1, s0);
+                        s0 += $lanes;
+                    }
+                }
+            }
+        };
+    }
+
+    simd_gemm!(
+        gemm_avx512,
+        tile_avx512,
+        "avx512f,fma",
+        __m512d,
+        8,
+        8,
+        _mm512_setzero_pd,
+        _mm512_loadu_pd,
+        _mm512_set1_pd,
+        _mm512_fmadd_pd,
+        _mm512_storeu_pd
+    );
+    simd_gemm!(
+        gemm_avx2,
+        tile_avx2,
+        "avx2,fma",
+        __m256d,
+        4,
+        4,
+        _mm256_setzero_pd,
+        _mm256_loadu_pd,
+        _mm256_set1_pd,
+        _mm256_fmadd_pd,
+        _mm256_storeu_pd
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against the textbook triple loop, for every tile remainder and both tilings.
+    #[test]
+    fn products_match_the_definition() {
+        for (ld, k, m) in [
+            (8, 1, 1),
+            (16, 7, 21),
+            (24, 13, 6),
+            (128, 97, 21),
+            (40, 5, 36),
+        ] {
+            let a: Vec<f64> = (0..ld * k)
+                .map(|i| ((i * 37 % 101) as f64) / 50.0 - 1.0)
+                .collect();
+            let b: Vec<f64> = (0..k * m)
+                .map(|i| ((i * 53 % 89) as f64) / 40.0 - 1.0)
+                .collect();
+            let mut want = vec![0.0; ld * m];
+            for j in 0..m {
+                for s in 0..ld {
+                    want[j * ld + s] = (0..k).map(|l| a[l * ld + s] * b[l * m + j]).sum();
+                }
+            }
+            let mut kinds = vec![(false, false)];
+            #[cfg(target_arch = "x86_64")]
+            {
+                let fma = std::arch::is_x86_feature_detected!("fma");
+                if fma && std::arch::is_x86_feature_detected!("avx512f") {
+                    kinds.push((true, true));
+                }
+                if fma && std::arch::is_x86_feature_detected!("avx2") {
+                    kinds.push((false, true));
+                }
+            }
+            for kind in kinds {
+                let mut got = vec![f64::NAN; ld * m];
+                // SAFETY: each kind is used only on a CPU that has its features.
+                unsafe {
+                    match kind {
+                        (true, _) => gemm::<true, true>(&mut got, &a, &b, ld, k, m),
+                        (false, true) => gemm::<false, true>(&mut got, &a, &b, ld, k, m),
+                        (false, false) => gemm::<false, false>(&mut got, &a, &b, ld, k, m),
+                    }
+                }
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
+                        "{ld}x{k}x{m}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+}
