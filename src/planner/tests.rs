@@ -268,3 +268,31 @@ fn the_plan_does_not_depend_on_the_thread_count() {
         assert_eq!(one, on(3));
     }
 }
+
+/// Two basins, at (0, 0, c) with value 0.1 and at (1, 1, c) with value 0: from the first no
+/// single coordinate can move without a loss, so the coordinate polish stays, while the pair
+/// grid finds the second (a point of its grid) and never makes anything worse.
+#[test]
+fn pair_grid_escapes_where_single_coordinates_cannot() {
+    struct TwoBasins;
+    impl Objective for TwoBasins {
+        fn dim(&self) -> usize {
+            3
+        }
+        fn value(&self, x: &[f64]) -> f64 {
+            let d = |a: f64, b: f64| (x[0] - a).powi(2) + (x[1] - b).powi(2);
+            (d(0.0, 0.0) + 0.1).min(d(1.0, 1.0)) + (x[2] - 0.4).powi(2)
+        }
+    }
+    let start = [0.0, 0.0, 0.4];
+    let (x, v, _) = polish(&TwoBasins, &start, 0.1, 2, true);
+    assert_eq!((x.as_slice(), v), (start.as_slice(), 0.1));
+    let (x, v, evals) = pair_grid(&TwoBasins, &start, 0.1);
+    assert_eq!(&x[..2], &[1.0, 1.0]);
+    assert_eq!(x[2], 0.4);
+    assert_eq!(v, 0.0);
+    assert_eq!(evals, 3 * 16);
+    // Already at the optimum: nothing moves.
+    let (y, w, _) = pair_grid(&TwoBasins, &x, v);
+    assert_eq!((y, w), (x, v));
+}
