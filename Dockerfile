@@ -9,14 +9,19 @@
 # ---- build -----------------------------------------------------------------------------
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
+# No debug information in the image's binary (the release profile keeps it for profiling):
+# 16 MB instead of 78 MB.
+ENV CARGO_PROFILE_RELEASE_DEBUG=false \
+    CARGO_PROFILE_RELEASE_STRIP=symbols
 
 # Dependencies first, so editing the crate does not rebuild them: a stub crate with the real
-# manifest and lock file.
+# manifest and lock file (every target the manifest declares needs a file, or cargo refuses
+# to read it).
 COPY Cargo.toml Cargo.lock ./
 RUN mkdir -p src benches \
     && echo 'fn main() {}' > src/main.rs \
     && touch src/lib.rs \
-    && echo 'fn main() {}' > benches/dynamics.rs \
+    && for b in dynamics identify planner; do echo 'fn main() {}' > "benches/$b.rs"; done \
     && cargo build --release --locked --bin jouleplan \
     && rm -rf src benches
 

@@ -76,7 +76,7 @@ pub struct PlanArgs {
     /// Seed of the search.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Skip the coordinate polish after the swarm.
+    /// Skip the refinement after the swarm (pair grid and coordinate polish).
     #[arg(long)]
     no_polish: bool,
     /// Include samples of t, q, qd, qdd, tau, power every this many seconds.

@@ -12,12 +12,15 @@
 //! kinematically feasible and the boundary (where the optimum often lies) is reached exactly.
 //! With a free duration the lower end of the range is raised to the shortest duration the
 //! ratings allow ([`trajectory::shortest_feasible_duration_joints`]). Torque ratings depend on
-//! the dynamics, so they are a penalty during the search and a hard check of the result on a
-//! dense grid: a plan that breaks a torque rating is never returned as feasible.
+//! the dynamics, so they are a penalty during the search and a hard check of the result at 800
+//! nodes and both end points: a plan that breaks a torque rating is never returned as feasible.
 //!
-//! The swarm integrates energy with a coarse composite Gauss-Legendre rule (16 nodes), the
-//! polish step's first sweep too and its second with a finer one (36 nodes); the reported energy uses [`Quadrature::reporting`]
-//! (800 nodes), which agrees with a 10 000-point dense integration to well within 0.1 %.
+//! After the swarm, the refinement (`polish`, on by default) tries a grid over every pair of
+//! coordinates ([`pair_grid`]) and then coordinate line searches ([`polish`]). The swarm
+//! integrates energy with a coarse composite Gauss-Legendre rule (12 nodes), the pair grid and
+//! the first polish sweep too, the second sweep with a finer one (36 nodes); the reported
+//! energy uses [`Quadrature::reporting`] (800 nodes), which agrees with a 10 000-point dense
+//! integration to well within 0.1 %.
 
 mod objective;
 #[cfg(test)]
@@ -105,7 +108,8 @@ pub struct OptimizerSpec {
     pub seed: u64,
     /// Singer map parameter (IWOA).
     pub mu: f64,
-    /// Refine the swarm's best by coordinate-wise line searches ([`polish`]).
+    /// Refine the swarm's best by a grid over pairs of coordinates ([`pair_grid`]) and
+    /// coordinate-wise line searches ([`polish`]).
     pub polish: bool,
 }
 

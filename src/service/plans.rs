@@ -86,7 +86,8 @@ pub struct OptimizerBody {
     /// Singer map parameter of IWOA, default 1.03.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mu: Option<f64>,
-    /// Refine the swarm's best point by coordinate line searches, default true.
+    /// Refine the swarm's best point (a grid over pairs of coordinates, then coordinate line
+    /// searches), default true.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub polish: Option<bool>,
 }
