@@ -2,13 +2,14 @@
 //!
 //! The planner evaluates whole populations (every whale at every quadrature node), so the RBF
 //! model is evaluated on blocks of up to [`CHUNK`] states at once. Per block, with `S` states
-//! stored column by column (state index fastest):
+//! stored column by column (state index fastest, `S` padded to a multiple of 8 rows):
 //!
 //! 1. inputs are normalised into `S x n` (`x_q`) and `S x 2n` (`[x_q, x_v]`) blocks;
 //! 2. each hidden layer fills an `S x (N + 1)` activation block, neuron by neuron over all
 //!    states (the loops vectorise: the kernel is fixed per neuron and [`fastmath::exp`] is
 //!    branch-free), with `2 psi'(r) / sigma^2` beside it where input gradients are needed;
-//! 3. the output weights are applied as matrix products (matrixmultiply through nalgebra):
+//! 3. the output weights are applied as matrix products ([`super::gemm`]: register tiles
+//!    over weights transposed once when the model is built, AVX-512 or AVX2 when present):
 //!    `G = A_G W_G`, `M^ = A_M W_M`, `C^ = A_C W_C` and, for the Christoffel form,
 //!    `dM^/dt = Adot_M W_M` and `kappa = rho W_M^T` (`rho_p = qd_a qd_b` over the triangle),
 //!    whose contraction with the activation gradients gives `-1/2 d(qd^T M^ qd)/dq`;
@@ -20,7 +21,7 @@
 //! torque depends on that state alone, not on its block. No allocation once `scratch` has
 //! grown to one block's size.
 
-use super::gemm::{PAD, gemm};
+use super::gemm::{Isa, PAD, gemm};
 use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastmath, tri_len};
 use crate::dynamics::sign;
 
@@ -104,6 +105,7 @@ impl Prepared {
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn activations_impl<const WIDE: bool, const FMA: bool>(
+    isa: Isa<WIDE, FMA>,
     h: &HiddenLayer,
     prep: &LayerPrep,
     x: &[f64],
@@ -128,7 +130,15 @@ fn activations_impl<const WIDE: bool, const FMA: bool>(
         }
     }
     act[..ld].fill(1.0);
-    mm::<WIDE, FMA>(&mut act[ld..(nn + 1) * ld], xw, &prep.cw_t, ld, dim, nn);
+    gemm(
+        isa,
+        &mut act[ld..(nn + 1) * ld],
+        xw,
+        &prep.cw_t,
+        ld,
+        dim,
+        nn,
+    );
     for j in 0..nn {
         let col = &mut act[(1 + j) * ld..(2 + j) * ld];
         let cn = prep.cn[j];
@@ -173,22 +183,6 @@ fn activations_impl<const WIDE: bool, const FMA: bool>(
             }
         }
     }
-}
-
-/// [`gemm`] for the block code, which runs with `WIDE` or `FMA` set only on CPUs that have
-/// them (see [`RbfModel::block`]).
-#[inline(always)]
-fn mm<const WIDE: bool, const FMA: bool>(
-    c: &mut [f64],
-    a: &[f64],
-    b: &[f64],
-    ld: usize,
-    k: usize,
-    m: usize,
-) {
-    // SAFETY: `block_impl` (the only caller, through `activations_impl`) is instantiated with
-    // these flags by `block` after detecting the CPU features they need.
-    unsafe { gemm::<WIDE, FMA>(c, a, b, ld, k, m) }
 }
 
 /// Splits `buf` into consecutive pieces of the given lengths.
@@ -245,6 +239,21 @@ impl RbfModel {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
+        self.batch_on(len, q, qd, qdd, tau, scratch, false)
+    }
+
+    /// [`Self::batch`], on the portable kernels whatever the CPU has if `portable`.
+    #[allow(clippy::too_many_arguments)]
+    fn batch_on(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+        portable: bool,
+    ) {
         let n = self.p.dof;
         assert!(
             q.len() >= n * len
@@ -262,7 +271,11 @@ impl RbfModel {
         while s0 < len {
             let s = CHUNK.min(len - s0);
             let ld = s.next_multiple_of(PAD);
-            self.block(len, s0, s, q, qd, qdd, scratch);
+            if portable {
+                self.block_impl(Isa::PORTABLE, len, s0, s, q, qd, qdd, scratch);
+            } else {
+                self.block(len, s0, s, q, qd, qdd, scratch);
+            }
             // `out` is the last array of the block.
             let out = &scratch[(per_state - n) * ld..per_state * ld];
             for i in 0..n {
@@ -293,19 +306,21 @@ impl RbfModel {
             if std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("fma")
             {
-                // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
-                unsafe { self.block_avx512(len, s0, s, q, qd, qdd, scratch) };
+                // SAFETY (both): the CPU supports AVX-512F and FMA, checked just above.
+                let isa = unsafe { Isa::<true, true>::assume() };
+                unsafe { self.block_avx512(isa, len, s0, s, q, qd, qdd, scratch) };
                 return;
             }
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                unsafe { self.block_avx2(len, s0, s, q, qd, qdd, scratch) };
+                // SAFETY (both): the CPU supports AVX2 and FMA, checked just above.
+                let isa = unsafe { Isa::<false, true>::assume() };
+                unsafe { self.block_avx2(isa, len, s0, s, q, qd, qdd, scratch) };
                 return;
             }
         }
-        self.block_impl::<false, false>(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl(Isa::PORTABLE, len, s0, s, q, qd, qdd, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -313,6 +328,7 @@ impl RbfModel {
     #[allow(clippy::too_many_arguments)]
     fn block_avx512(
         &self,
+        isa: Isa<true, true>,
         len: usize,
         s0: usize,
         s: usize,
@@ -321,7 +337,7 @@ impl RbfModel {
         qdd: &[f64],
         scratch: &mut [f64],
     ) {
-        self.block_impl::<true, true>(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl(isa, len, s0, s, q, qd, qdd, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -329,6 +345,7 @@ impl RbfModel {
     #[allow(clippy::too_many_arguments)]
     fn block_avx2(
         &self,
+        isa: Isa<false, true>,
         len: usize,
         s0: usize,
         s: usize,
@@ -337,13 +354,14 @@ impl RbfModel {
         qdd: &[f64],
         scratch: &mut [f64],
     ) {
-        self.block_impl::<false, true>(len, s0, s, q, qd, qdd, scratch)
+        self.block_impl(isa, len, s0, s, q, qd, qdd, scratch)
     }
 
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn block_impl<const WIDE: bool, const FMA: bool>(
         &self,
+        isa: Isa<WIDE, FMA>,
         len: usize,
         s0: usize,
         s: usize,
@@ -399,15 +417,15 @@ impl RbfModel {
 
         // 2.-3. G^ straight into the output.
         let ng = p.g_layer.neurons() + 1;
-        activations_impl::<WIDE, FMA>(&p.g_layer, &self.prep.g, xq, ld, act_g, xw, None);
-        mm::<WIDE, FMA>(out, act_g, &p.g_weights, ld, ng, n);
+        activations_impl(isa, &p.g_layer, &self.prep.g, xq, ld, act_g, xw, None);
+        gemm(isa, out, act_g, &p.g_weights, ld, ng, n);
 
         // M^ qdd (and the Christoffel terms).
         let nm = p.m_layer.neurons();
         match p.coriolis {
             Coriolis::Network => {
-                activations_impl::<WIDE, FMA>(&p.m_layer, &self.prep.m, xq, ld, act_m, xw, None);
-                mm::<WIDE, FMA>(up, act_m, &p.m_weights, ld, nm + 1, t);
+                activations_impl(isa, &p.m_layer, &self.prep.m, xq, ld, act_m, xw, None);
+                gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
                 for i in 0..n {
                     let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
@@ -420,7 +438,7 @@ impl RbfModel {
             }
             Coriolis::Christoffel => {
                 let h = &p.m_layer;
-                activations_impl::<WIDE, FMA>(h, &self.prep.m, xq, ld, act_m, xw, Some(slope));
+                activations_impl(isa, h, &self.prep.m, xq, ld, act_m, xw, Some(slope));
                 // rho_p = (1 or 2) qd_a qd_b over the upper triangle.
                 let mut at = 0;
                 for a in 0..n {
@@ -435,7 +453,7 @@ impl RbfModel {
                     }
                 }
                 // kappa_j = sum_p W_(1 + j) p rho_p, then g_j = f_j kappa_j in place.
-                mm::<WIDE, FMA>(kappa, rho, &self.prep.m_weights_t, ld, t, nm);
+                gemm(isa, kappa, rho, &self.prep.m_weights_t, ld, t, nm);
                 let (u, sg) = aux.split_at_mut(ld);
                 sg.fill(0.0);
                 for j in 0..nm {
@@ -474,7 +492,7 @@ impl RbfModel {
                     vd[s..].fill(0.0);
                 }
                 adot[..ld].fill(0.0);
-                mm::<WIDE, FMA>(&mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
+                gemm(isa, &mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
                 for j in 0..nm {
                     let f = &slope[j * ld..(j + 1) * ld];
                     for ((a, f), u) in adot[(1 + j) * ld..(2 + j) * ld]
@@ -485,7 +503,7 @@ impl RbfModel {
                         *a = f * (u - *a);
                     }
                 }
-                mm::<WIDE, FMA>(extra, kappa, &h.centres, ld, nm, n);
+                gemm(isa, extra, kappa, &h.centres, ld, nm, n);
                 for d in 0..n {
                     let x = &xq[d * ld..(d + 1) * ld];
                     for ((e, x), sg) in extra[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter())
@@ -493,8 +511,8 @@ impl RbfModel {
                         *e = -0.5 * wh[d] * (x * sg - *e);
                     }
                 }
-                mm::<WIDE, FMA>(up, act_m, &p.m_weights, ld, nm + 1, t);
-                mm::<WIDE, FMA>(updot, adot, &p.m_weights, ld, nm + 1, t);
+                gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
+                gemm(isa, updot, adot, &p.m_weights, ld, nm + 1, t);
                 for i in 0..n {
                     let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
@@ -516,8 +534,8 @@ impl RbfModel {
 
         // C^ qd: the network (a residual in the Christoffel form), and the friction extension.
         let nc = p.c_layer.neurons() + 1;
-        activations_impl::<WIDE, FMA>(&p.c_layer, &self.prep.c, xc, ld, act_c, xw, None);
-        mm::<WIDE, FMA>(cm, act_c, &p.c_weights, ld, nc, n * n);
+        activations_impl(isa, &p.c_layer, &self.prep.c, xc, ld, act_c, xw, None);
+        gemm(isa, cm, act_c, &p.c_weights, ld, nc, n * n);
         for i in 0..n {
             let o = &mut out[i * ld..i * ld + s];
             for k in 0..n {
@@ -619,6 +637,22 @@ mod tests {
         let m = RbfModel::try_from(p).expect("valid model");
         for len in [1, 40, super::CHUNK + 3] {
             check(&m, len);
+        }
+    }
+
+    /// The portable kernels (what a CPU without AVX2 and FMA runs) against the dispatched ones.
+    #[test]
+    fn portable_kernels_agree_with_the_vectorised_ones() {
+        let m = fixture();
+        let n = m.dof();
+        let len = super::CHUNK + 21;
+        let [q, qd, qdd] = states(n, len, 11);
+        let (mut fast, mut slow) = (vec![0.0; n * len], vec![0.0; n * len]);
+        let mut scratch = Vec::new();
+        m.batch_on(len, &q, &qd, &qdd, &mut fast, &mut scratch, false);
+        m.batch_on(len, &q, &qd, &qdd, &mut slow, &mut scratch, true);
+        for (a, b) in fast.iter().zip(&slow) {
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "{a} vs {b}");
         }
     }
 

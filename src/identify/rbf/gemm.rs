@@ -16,6 +16,25 @@
 /// Row padding the products need: `ld` is a multiple of it.
 pub const PAD: usize = 8;
 
+/// Proof that the CPU has what the `(WIDE, FMA)` kernels need: AVX-512F and FMA for `WIDE`,
+/// AVX2 and FMA for `FMA` alone, nothing for the portable `(false, false)`.
+#[derive(Debug, Clone, Copy)]
+pub struct Isa<const WIDE: bool, const FMA: bool>(());
+
+impl Isa<false, false> {
+    /// The portable kernels, on any CPU.
+    pub const PORTABLE: Self = Isa(());
+}
+
+impl<const WIDE: bool, const FMA: bool> Isa<WIDE, FMA> {
+    /// # Safety
+    ///
+    /// The CPU has the features listed on [`Isa`] for these flags.
+    pub const unsafe fn assume() -> Self {
+        Isa(())
+    }
+}
+
 #[inline(always)]
 fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
     if FMA { a.mul_add(b, c) } else { a * b + c }
@@ -84,12 +103,9 @@ fn panel<const L: usize, const NR: usize, const FMA: bool>(
 /// `ld` (a multiple of [`PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of 16
 /// states by 8 columns in 16 of its 32 vector registers), otherwise `FMA` uses AVX2 (8 states
 /// by 4 columns); with neither, portable code.
-///
-/// # Safety
-///
-/// `WIDE` needs a CPU with AVX-512F and FMA, `FMA` one with AVX2 and FMA.
 #[inline(always)]
-pub unsafe fn gemm<const WIDE: bool, const FMA: bool>(
+pub fn gemm<const WIDE: bool, const FMA: bool>(
+    _isa: Isa<WIDE, FMA>,
     c: &mut [f64],
     a: &[f64],
     b: &[f64],
@@ -105,12 +121,12 @@ pub unsafe fn gemm<const WIDE: bool, const FMA: bool>(
     {
         let (c, a, b) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
         if WIDE {
-            // SAFETY: the caller vouches for the CPU; the shapes were checked above.
+            // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; the shapes were checked above.
             unsafe { x86::gemm_avx512(c, a, b, ld, k, m) };
             return;
         }
         if FMA {
-            // SAFETY: as above.
+            // SAFETY: `Isa<false, true>` proves AVX2 and FMA; the shapes were checked above.
             unsafe { x86::gemm_avx2(c, a, b, ld, k, m) };
             return;
         }
@@ -286,13 +302,27 @@ mod tests {
             }
             for kind in kinds {
                 let mut got = vec![f64::NAN; ld * m];
-                // SAFETY: each kind is used only on a CPU that has its features.
-                unsafe {
-                    match kind {
-                        (true, _) => gemm::<true, true>(&mut got, &a, &b, ld, k, m),
-                        (false, true) => gemm::<false, true>(&mut got, &a, &b, ld, k, m),
-                        (false, false) => gemm::<false, false>(&mut got, &a, &b, ld, k, m),
-                    }
+                // SAFETY: each kind was pushed above only if the CPU has its features.
+                match kind {
+                    (true, _) => gemm(
+                        unsafe { Isa::<true, true>::assume() },
+                        &mut got,
+                        &a,
+                        &b,
+                        ld,
+                        k,
+                        m,
+                    ),
+                    (false, true) => gemm(
+                        unsafe { Isa::<false, true>::assume() },
+                        &mut got,
+                        &a,
+                        &b,
+                        ld,
+                        k,
+                        m,
+                    ),
+                    (false, false) => gemm(Isa::PORTABLE, &mut got, &a, &b, ld, k, m),
                 }
                 for (g, w) in got.iter().zip(&want) {
                     assert!(
