@@ -491,7 +491,7 @@ impl InverseDynamics for RbfModel {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(len, q, qd, qdd, tau, scratch);
+        self.batch(len, q, qd, qdd, tau, scratch, false);
     }
 
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {

@@ -229,22 +229,10 @@ fn block_lens(m: &RbfModel) -> [usize; 17] {
 
 impl RbfModel {
     /// Torques of `len` states in joint-major layout (see
-    /// [`InverseDynamics::inverse_dynamics_batch`](crate::dynamics::InverseDynamics)).
-    pub(super) fn batch(
-        &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch_on(len, q, qd, qdd, tau, scratch, false)
-    }
-
-    /// [`Self::batch`], on the portable kernels whatever the CPU has if `portable`.
+    /// [`InverseDynamics::inverse_dynamics_batch`](crate::dynamics::InverseDynamics)); with
+    /// `portable`, on the portable kernels whatever the CPU has (for tests).
     #[allow(clippy::too_many_arguments)]
-    fn batch_on(
+    pub(super) fn batch(
         &self,
         len: usize,
         q: &[f64],
@@ -649,8 +637,8 @@ mod tests {
         let [q, qd, qdd] = states(n, len, 11);
         let (mut fast, mut slow) = (vec![0.0; n * len], vec![0.0; n * len]);
         let mut scratch = Vec::new();
-        m.batch_on(len, &q, &qd, &qdd, &mut fast, &mut scratch, false);
-        m.batch_on(len, &q, &qd, &qdd, &mut slow, &mut scratch, true);
+        m.batch(len, &q, &qd, &qdd, &mut fast, &mut scratch, false);
+        m.batch(len, &q, &qd, &qdd, &mut slow, &mut scratch, true);
         for (a, b) in fast.iter().zip(&slow) {
             assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "{a} vs {b}");
         }

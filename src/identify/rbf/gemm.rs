@@ -10,8 +10,8 @@
 //! weights. The caller pads `ld` to a multiple of [`PAD`]; padding rows never mix with real
 //! ones (row `i` of `C` depends on row `i` of `A` only).
 //!
-//! `FMA` selects fused multiply-adds (used when the CPU has them: the result then differs from
-//! the unfused one in the last bits, deterministically on a given CPU).
+//! The vector kernels use fused multiply-adds, the portable loop does not: results differ
+//! between the two in the last bits, deterministically on a given CPU.
 
 /// Row padding the products need: `ld` is a multiple of it.
 pub const PAD: usize = 8;
@@ -33,70 +33,6 @@ impl<const WIDE: bool, const FMA: bool> Isa<WIDE, FMA> {
     pub const unsafe fn assume() -> Self {
         Isa(())
     }
-}
-
-#[inline(always)]
-fn madd<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
-    if FMA { a.mul_add(b, c) } else { a * b + c }
-}
-
-/// One `L x NR` tile of `C` at rows `s0..s0 + L`, columns `j0..j0 + NR`.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn tile<const L: usize, const NR: usize, const FMA: bool>(
-    c: &mut [f64],
-    a: &[f64],
-    b: &[f64],
-    ld: usize,
-    k: usize,
-    m: usize,
-    s0: usize,
-    j0: usize,
-) {
-    let mut acc = [[0.0f64; L]; NR];
-    let a = &a[s0..];
-    let b = &b[j0..];
-    for l in 0..k {
-        let av: [f64; L] = std::array::from_fn(|x| a[l * ld + x]);
-        let bv: [f64; NR] = std::array::from_fn(|c| b[l * m + c]);
-        for c in 0..NR {
-            for x in 0..L {
-                acc[c][x] = madd::<FMA>(av[x], bv[c], acc[c][x]);
-            }
-        }
-    }
-    for (j, acc) in acc.iter().enumerate() {
-        c[(j0 + j) * ld + s0..][..L].copy_from_slice(acc);
-    }
-}
-
-/// All column tiles of the row panel `s0..s0 + L`; the last partial tile by its own width.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn panel<const L: usize, const NR: usize, const FMA: bool>(
-    c: &mut [f64],
-    a: &[f64],
-    b: &[f64],
-    ld: usize,
-    k: usize,
-    m: usize,
-    s0: usize,
-) {
-    let mut j0 = 0;
-    while j0 + NR <= m {
-        tile::<L, NR, FMA>(c, a, b, ld, k, m, s0, j0);
-        j0 += NR;
-    }
-    macro_rules! rest {
-        ($($r:literal)*) => {
-            match m - j0 {
-                0 => {}
-                $($r => tile::<L, $r, FMA>(c, a, b, ld, k, m, s0, j0),)*
-                _ => unreachable!("gemm: remainder below the tile width"),
-            }
-        };
-    }
-    rest!(1 2 3 4 5 6 7);
 }
 
 /// `c = a b`: `a` is `ld x k` and `c` is `ld x m`, both column-major with leading dimension
@@ -131,10 +67,16 @@ pub fn gemm<const WIDE: bool, const FMA: bool>(
             return;
         }
     }
-    let mut s0 = 0;
-    while s0 < ld {
-        panel::<8, 4, FMA>(c, a, b, ld, k, m, s0);
-        s0 += 8;
+    // Portable: column by column, each an accumulation of scaled columns of `a` (a CPU without
+    // AVX2 and FMA, or not x86-64).
+    for (j, cj) in c[..ld * m].chunks_exact_mut(ld).enumerate() {
+        cj.fill(0.0);
+        for (l, al) in a[..ld * k].chunks_exact(ld).enumerate() {
+            let w = b[l * m + j];
+            for (o, x) in cj.iter_mut().zip(al) {
+                *o += x * w;
+            }
+        }
     }
 }
 
