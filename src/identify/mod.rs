@@ -1,7 +1,7 @@
 //! Dynamics identification from logged samples (the paper's steps 1 and 3).
 //!
 //! Identifiers learn `tau^ = f(q, qd, qdd)` from data alone and, once fitted, are used through
-//! the [`InverseDynamics`](crate::dynamics::InverseDynamics) trait like the ground truth.
+//! the [`crate::dynamics::InverseDynamics`] trait like the ground truth.
 //!
 //! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
 //! * [`train`]: IWOA/WOA training of the RBF networks (hybrid and full encodings);

@@ -1,7 +1,7 @@
 //! One entry point for every identification method: split the dataset, train, measure.
 //!
 //! [`TrainingRequest`] is what the CLI and the API accept (every field optional: a method, a
-//! preset, a seed and overrides); [`train`] returns the [`ModelDocument`] with the paper's
+//! preset, a seed and overrides); [`train()`] returns the [`ModelDocument`] with the paper's
 //! Table 2 row in its metrics.
 
 use std::ops::ControlFlow;

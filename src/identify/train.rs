@@ -365,7 +365,7 @@ fn layer_from_order(
 }
 
 /// How much each joint position matters to `M^(q)` and to `G^(q)`, in `[0, 1]` (the largest
-/// is 1), estimated from the training data alone by [`input_relevance`].
+/// is 1), estimated from the training data alone by a pilot least-squares fit.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Relevance {
     pub m: Vec<f64>,
@@ -429,7 +429,7 @@ fn input_relevance(prep: &Prepared<'_>, max: [usize; 3], coriolis: Coriolis) -> 
     relevance
 }
 
-/// [`input_relevance`] on `train` for networks of at most `max` neurons `[M, C, G]`.
+/// The pilot least-squares estimate of [`Relevance`] on `train` for networks of at most `max` neurons `[M, C, G]`.
 pub fn estimate_relevance(
     norm: Normalisation,
     train: Samples<'_>,

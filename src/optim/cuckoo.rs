@@ -16,9 +16,9 @@
 //!    random permutations (`randperm`), clipped to the bounds.
 //!
 //! After each phase every new nest replaces its old one if it is no worse (`<=`, greedy, as
-//! `get_best_nest`). Normal variates come from the (polar) Box–Muller sampler of
-//! [`random`](super::random). Draw order per iteration: for each nest the `d` values of `u`, then
-//! of `v`, then of `randn`; then the mask, `r`, `perm1`, `perm2`.
+//! `get_best_nest`). Normal variates come from the (polar) Box–Muller sampler of the optimiser
+//! module's random helpers. Draw order per iteration: for each nest the `d` values of `u`,
+//! then of `v`, then of `randn`; then the mask, `r`, `perm1`, `perm2`.
 
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;

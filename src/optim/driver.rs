@@ -1,5 +1,5 @@
 //! The run machinery shared by all solvers (argmin-style): validated [`Settings`], the solver
-//! state, the single driver loop ([`run`]), progress reporting ([`Observer`], [`Progress`]) and
+//! state, the single driver loop (`run`), progress reporting ([`Observer`], [`Progress`]) and
 //! the outcome ([`OptimResult`], [`Termination`]).
 //!
 //! The loop is: initialise and evaluate the population (iteration 0), then repeat

@@ -14,7 +14,7 @@
 //!   reading of the references);
 //! * `random`: uniform and Box–Muller normal draws, the gamma function;
 //! * [`testfns`]: Sphere, Griewank, Rastrigin, Rosenbrock, Ackley;
-//! * [`bench`]: the paper's Figure 2 comparison.
+//! * [`mod@bench`]: the paper's Figure 2 comparison.
 //!
 //! **Determinism.** A run draws every random number from one `ChaCha8Rng` seeded with
 //! [`Settings::seed`], sequentially and always before the population is evaluated; evaluation

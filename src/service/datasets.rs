@@ -3,7 +3,7 @@
 //!
 //! An upload is CSV (`Content-Type: text/csv`, columns `t,q1..qN,qd1..qdN,qdd1..qdN,tau1..tauN`,
 //! `qd`/`qdd` optional) or JSON (`application/json`, `{"samples": [{"t", "q", "qd", "qdd",
-//! "tau"}, ...]}`), in the formats of the [`dataset`](crate::dataset) module, with the robot's
+//! "tau"}, ...]}`), in the formats of the [`crate::dataset`] module, with the robot's
 //! joint count. It is parsed completely before anything is stored: a malformed upload is 422
 //! with problem details whose `detail` names the line and column, and extension members
 //! `line`, `column` and `column_name` (CSV, 1-based), or `field` (a JSON pointer such as

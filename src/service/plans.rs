@@ -5,7 +5,7 @@
 //! `goal`, `duration_s` or `duration_range_s`, `energy_model`, `regeneration`, `optimizer`,
 //! `sample_period_s`, `time_weight`) plus the service's `dynamics` (`model`, the default, or
 //! `known`) and `model_version` (default: the active model). Unknown fields are rejected.
-//! The answer is 200 with the plan document (the planner's [`Plan`]) plus `id`, `robot_id`,
+//! The answer is 200 with the plan document (the planner's [`Plan`](crate::planner::Plan)) plus `id`, `robot_id`,
 //! `created_at`, `dynamics` and `model_version`; the same document is stored and is what
 //! `GET .../plans/{plan_id}` returns.
 //!
