@@ -31,7 +31,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, PROBLEM_JSON, Problem};
+use super::error::{ApiError, PROBLEM_JSON, Problem, responses};
 use super::extract::{ApiJson, ApiPath, BodyLimit, parse_json};
 use super::jobs::{JobView, Rejection, accepted, blocking};
 use crate::dataset::{self, Dataset, DatasetError, Location};
@@ -478,8 +478,6 @@ fn parse_upload(bytes: &[u8], format: DatasetFormat, joints: usize) -> Result<Da
          headers(("Location" = String, description = "The job's URL"))),
         (status = 400, description = "Malformed query parameter or training setting",
          body = Problem, content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
         (status = 413, description = "The body is too large", body = Problem,
@@ -493,10 +491,9 @@ fn parse_upload(bytes: &[u8], format: DatasetFormat, joints: usize) -> Result<Da
         (status = 429, description = "The job queue is full: retry after `Retry-After` seconds",
          body = Problem, content_type = "application/problem+json",
          headers(("Retry-After" = u64, description = "Seconds to wait"))),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json"),
         (status = 503, description = "The service is shutting down", body = Problem,
-         content_type = "application/problem+json")
+         content_type = "application/problem+json"),
+        responses::EveryCall
     )
 )]
 pub async fn upload_dataset(
@@ -584,12 +581,9 @@ pub async fn upload_dataset(
         (status = 200, description = "The robot's datasets, newest first", body = DatasetList),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn list_datasets(
@@ -645,12 +639,9 @@ fn accepts_csv(headers: &HeaderMap) -> bool {
          )),
         (status = 400, description = "Malformed parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or dataset", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn get_dataset(
@@ -733,14 +724,11 @@ pub async fn get_dataset(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or dataset", body = Problem,
          content_type = "application/problem+json"),
         (status = 409, description = "A queued or running job needs the dataset", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn delete_dataset(
@@ -807,23 +795,17 @@ fn train_body(
          headers(("Location" = String, description = "The job's URL"))),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or dataset", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid setting; `field` names it",
          body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "The job queue is full: retry after `Retry-After` seconds",
          body = Problem, content_type = "application/problem+json",
          headers(("Retry-After" = u64, description = "Seconds to wait"))),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json"),
         (status = 503, description = "The service is shutting down", body = Problem,
-         content_type = "application/problem+json")
+         content_type = "application/problem+json"),
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn train_dataset(

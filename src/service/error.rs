@@ -416,3 +416,51 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
     metrics::counter!("http_panics_total").increment(1);
     ApiError::Internal(format!("handler panicked: {message}")).into_response()
 }
+
+/// OpenAPI problem responses shared by many operations, listed in a handler's
+/// `#[utoipa::path(responses(...))]` beside its own.
+pub mod responses {
+    use std::collections::BTreeMap;
+
+    use utoipa::openapi::{ContentBuilder, Ref, RefOr, Response, ResponseBuilder};
+
+    use super::PROBLEM_JSON;
+
+    /// `(status, description)` pairs as problem-details responses.
+    fn problems(list: &[(u16, &str)]) -> BTreeMap<String, RefOr<Response>> {
+        list.iter()
+            .map(|&(status, description)| {
+                let content = ContentBuilder::new()
+                    .schema(Some(Ref::from_schema_name("Problem")))
+                    .build();
+                let response = ResponseBuilder::new()
+                    .description(description)
+                    .content(PROBLEM_JSON, content)
+                    .build();
+                (status.to_string(), RefOr::T(response))
+            })
+            .collect()
+    }
+
+    /// What every `/v1` call can answer: 401 (API keys configured, none or a wrong one sent)
+    /// and 500.
+    pub struct EveryCall;
+
+    impl utoipa::IntoResponses for EveryCall {
+        fn responses() -> BTreeMap<String, RefOr<Response>> {
+            problems(&[(401, "Missing or invalid API key"), (500, "Internal error")])
+        }
+    }
+
+    /// What every call with a JSON body can answer: 413 and 415.
+    pub struct JsonBody;
+
+    impl utoipa::IntoResponses for JsonBody {
+        fn responses() -> BTreeMap<String, RefOr<Response>> {
+            problems(&[
+                (413, "The body is too large"),
+                (415, "The body is not application/json"),
+            ])
+        }
+    }
+}

@@ -27,7 +27,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::ApiPath;
 use crate::jobs::{EnqueueError, JobEvent, JobProgress, JobSnapshot, TrainResult};
 use crate::store::time::rfc3339;
@@ -225,10 +225,7 @@ fn not_found(id: &str) -> ApiError {
         (status = 200, description = "The jobs, newest first", body = JobList),
         (status = 400, description = "Malformed query parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn list_jobs(
@@ -275,12 +272,9 @@ pub async fn list_jobs(
         (status = 200, description = "The job", body = JobView),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn get_job(
@@ -333,14 +327,11 @@ async fn cancel(state: AppState, id: String) -> Result<Response, ApiError> {
          body = JobView),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem,
          content_type = "application/problem+json"),
         (status = 409, description = "The job has already ended", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn cancel_job(
@@ -365,14 +356,11 @@ pub async fn cancel_job(
          body = JobView),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem,
          content_type = "application/problem+json"),
         (status = 409, description = "The job has already ended", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn delete_job(
@@ -452,12 +440,9 @@ async fn next_event(state: Follow) -> Option<(Result<Event, Infallible>, Follow)
                     \"evaluations\":64,\"elapsed_s\":1.4,\"eta_s\":12.6}\n\n"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn job_events(

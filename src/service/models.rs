@@ -26,7 +26,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiPath, ApiQuery, JsonBytes, parse_json};
 use super::robots::path_id;
 use crate::identify::model::{FORMAT, ModelDocument, VERSION};
@@ -207,19 +207,13 @@ fn robot_not_found(rid: &RobotId) -> StoreError {
          headers(("Location" = String, description = "The model's URL"))),
         (status = 400, description = "The body is not JSON, or a malformed query", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Not a valid model document, or not for this robot's \
                                       joint count; `field` names the field",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn import_model(
@@ -282,12 +276,9 @@ pub async fn import_model(
         (status = 200, description = "The robot's models", body = ModelList),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn list_models(
@@ -340,12 +331,9 @@ async fn model_info(state: &AppState, id: &str, version: &str) -> Result<ModelIn
         (status = 200, description = "The model", body = ModelView),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or model version", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn get_model(
@@ -375,12 +363,9 @@ pub async fn get_model(
          content_type = "application/json"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or model version", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn export_model(
@@ -418,12 +403,9 @@ pub async fn export_model(
         (status = 200, description = "Now the active model", body = ModelView),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or model version", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn activate_model(
@@ -464,12 +446,9 @@ pub async fn activate_model(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or model version", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn delete_model(

@@ -37,7 +37,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::metrics;
 use super::resolve::{self, DynamicsChoice, RobotContext};
@@ -547,26 +547,20 @@ async fn plan_and_store(
         (status = 200, description = "Planned and stored", body = PlanDocument),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
         (status = 409, description = "`dynamics: model` but the robot has no active model \
                                       (`no-model`)", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid value (`field` names it); no \
                                       feasible move (`infeasible`, with `shortest_duration_s`); \
                                       `dynamics: known` without known dynamics \
                                       (`no-known-dynamics`)",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json"),
         (status = 503, description = "Not done within the request timeout", body = Problem,
-         content_type = "application/problem+json")
+         content_type = "application/problem+json"),
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn create_plan(
@@ -593,20 +587,14 @@ pub async fn create_plan(
         (status = 200, description = "One result per task", body = BatchResponse),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Not `{\"tasks\": [...]}`, no task, or more than 100",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json"),
         (status = 503, description = "Not done within the request timeout", body = Problem,
-         content_type = "application/problem+json")
+         content_type = "application/problem+json"),
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn create_plan_batch(
@@ -700,12 +688,9 @@ pub async fn create_plan_batch(
         (status = 200, description = "The robot's plans", body = PlanList),
         (status = 400, description = "Malformed path or query parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn list_plans(
@@ -768,12 +753,9 @@ async fn stored_plan(state: &AppState, id: &str, plan_id: String) -> Result<Plan
         (status = 200, description = "The plan", body = PlanDocument),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or plan", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn get_plan(
@@ -798,12 +780,9 @@ pub async fn get_plan(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or plan", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn delete_plan(
@@ -854,12 +833,9 @@ struct PlotInput {
         (status = 200, description = "The figure", body = String, content_type = "image/svg+xml"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot or plan", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn plan_plot(

@@ -14,7 +14,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath};
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
@@ -115,21 +115,15 @@ fn check_states(states: &[StateBody], dof: usize) -> Result<(), ApiError> {
         (status = 200, description = "The torques", body = Prediction),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
         (status = 409, description = "`dynamics: model` but the robot has no active model",
          body = Problem, content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
-         content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape, wrong joint count, too many states, or \
                                       `dynamics: known` without known dynamics; `field` names it",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn predict(

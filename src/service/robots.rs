@@ -18,7 +18,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath};
 use crate::robot::{Robot, RobotSpec};
 use crate::store::time::rfc3339;
@@ -152,18 +152,12 @@ pub(super) fn not_found(id: &str) -> ApiError {
          headers(("Location" = String, description = "The robot's URL"))),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 409, description = "The id is taken", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid value; `field` names it",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn create_robot(
@@ -209,10 +203,7 @@ pub async fn create_robot(
     security(("api_key" = [])),
     responses(
         (status = 200, description = "All robots, by id", body = RobotList),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn list_robots(State(state): State<AppState>) -> Result<Json<RobotList>, ApiError> {
@@ -230,15 +221,12 @@ pub async fn list_robots(State(state): State<AppState>) -> Result<Json<RobotList
     params(("id" = String, Path, description = "Robot id")),
     security(("api_key" = [])),
     responses(
-        (status = 400, description = "Malformed path parameter", body = Problem,
-         content_type = "application/problem+json"),
         (status = 200, description = "The robot", body = RobotView),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
+        (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn get_robot(
@@ -268,18 +256,12 @@ pub async fn get_robot(
         (status = 200, description = "Replaced", body = RobotView),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid value; `field` names it",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn replace_robot(
@@ -318,15 +300,12 @@ pub async fn replace_robot(
     params(("id" = String, Path, description = "Robot id")),
     security(("api_key" = [])),
     responses(
-        (status = 400, description = "Malformed path parameter", body = Problem,
-         content_type = "application/problem+json"),
         (status = 204, description = "Deleted"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
+        (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
          content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::EveryCall
     )
 )]
 pub async fn delete_robot(

@@ -15,7 +15,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem};
+use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath};
 use super::resolve::RobotContext;
 use super::robots::path_id;
@@ -115,19 +115,13 @@ fn dataset_error(e: DatasetError) -> ApiError {
          content((Object = "application/json"), (String = "text/csv"))),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
-        (status = 401, description = "Missing or invalid API key", body = Problem,
-         content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 413, description = "The body is too large", body = Problem,
-         content_type = "application/problem+json"),
-        (status = 415, description = "The body is not application/json", body = Problem,
          content_type = "application/problem+json"),
         (status = 422, description = "Invalid setting (`field` names it), or the robot has no \
                                       known dynamics (`no-known-dynamics`)",
          body = Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error", body = Problem,
-         content_type = "application/problem+json")
+        responses::JsonBody,
+        responses::EveryCall
     )
 )]
 pub async fn simulate(
