@@ -296,3 +296,23 @@ fn pair_grid_escapes_where_single_coordinates_cannot() {
     let (y, w, _) = pair_grid(&TwoBasins, &x, v);
     assert_eq!((y, w), (x, v));
 }
+
+/// At the default settings (16 x 25) a 5 s move of T1 has a second basin 3.7 % above the
+/// optimum where seeds 0 and 1 stalled before the pair grid (1575 J against 1519 J).
+#[test]
+fn default_settings_reach_the_optimum_where_the_swarm_alone_stalls() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(5.0));
+    req.optimizer = OptimizerSpec::default();
+    req.sample_period_s = None;
+    let optimum = polished_optimum(&robot, &model, &req);
+    for seed in [0, 1] {
+        req.optimizer.seed = seed;
+        let planned = plan(&robot, &model, &req, None).unwrap();
+        assert!(
+            planned.energy_j <= optimum * 1.005,
+            "seed {seed}: planned {} J vs independent optimum {optimum} J",
+            planned.energy_j
+        );
+    }
+}
