@@ -451,10 +451,10 @@ pub fn plan(
         // on the fine rule around that point (the coarse rule ranks basins within 0.01 %, so
         // the fine sweep skips the grid).
         let (x, v, pair_evals) = pair_grid(&objective, &result.best_x, result.best_value);
-        let (x, _, coarse_evals) = polish(&objective, &x, v, 1, true);
+        let (x, _, coarse_evals) = polish(&objective, &x, Some(v), 1, true);
         let coarse_evals = coarse_evals + pair_evals;
         let fine = objective_with(POLISH_PANELS, POLISH_POINTS);
-        let (x, _, evals) = polish(&fine, &x, f64::INFINITY, 1, false);
+        let (x, _, evals) = polish(&fine, &x, None, 1, false);
         let evals = evals + coarse_evals;
         (x, evals)
     } else {
@@ -598,16 +598,16 @@ pub fn pair_grid(objective: &dyn Objective, x0: &[f64], v0: f64) -> (Vec<f64>, f
 pub fn polish(
     objective: &dyn Objective,
     x0: &[f64],
-    v0: f64,
+    v0: Option<f64>,
     sweeps: usize,
     grid: bool,
 ) -> (Vec<f64>, f64, u64) {
     let mut x = x0.to_vec();
-    let mut best = objective.value(&x);
-    if v0 < best {
-        best = v0;
-    }
-    let mut evals = 1u64;
+    // `v0`: the value at `x0` when the caller has it (on this objective).
+    let (mut best, mut evals) = match v0 {
+        Some(v) => (v, 0u64),
+        None => (objective.value(&x), 1),
+    };
     let mut trial = x.clone();
     let dim = x.len();
     let mut grid_rows = vec![0.0; (POLISH_GRID + 1) * dim];

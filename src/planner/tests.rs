@@ -285,7 +285,7 @@ fn pair_grid_escapes_where_single_coordinates_cannot() {
         }
     }
     let start = [0.0, 0.0, 0.4];
-    let (x, v, _) = polish(&TwoBasins, &start, 0.1, 2, true);
+    let (x, v, _) = polish(&TwoBasins, &start, Some(0.1), 2, true);
     assert_eq!((x.as_slice(), v), (start.as_slice(), 0.1));
     let (x, v, evals) = pair_grid(&TwoBasins, &start, 0.1);
     assert_eq!(&x[..2], &[1.0, 1.0]);

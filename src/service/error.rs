@@ -424,14 +424,14 @@ pub mod responses {
 
     use utoipa::openapi::{ContentBuilder, Ref, RefOr, Response, ResponseBuilder};
 
-    use super::PROBLEM_JSON;
+    use super::{PROBLEM_JSON, Problem, ToSchema};
 
     /// `(status, description)` pairs as problem-details responses.
     fn problems(list: &[(u16, &str)]) -> BTreeMap<String, RefOr<Response>> {
         list.iter()
             .map(|&(status, description)| {
                 let content = ContentBuilder::new()
-                    .schema(Some(Ref::from_schema_name("Problem")))
+                    .schema(Some(Ref::from_schema_name(<Problem as ToSchema>::name())))
                     .build();
                 let response = ResponseBuilder::new()
                     .description(description)
