@@ -45,6 +45,17 @@ pub struct TrainArgs {
     /// Override the preset's iteration budget.
     #[arg(long)]
     iterations: Option<usize>,
+    /// Override the largest neuron counts of the M, C and G networks, e.g. `96,8,120` (hybrid
+    /// RBF: upper bounds the search chooses below).
+    #[arg(long, value_name = "M,C,G", value_parser = parse_neurons)]
+    neurons: Option<[usize; 3]>,
+    /// Override the largest M network during the hybrid search (0 = the final size).
+    #[arg(long, value_name = "N")]
+    search_neurons: Option<usize>,
+    /// Override how many training samples each whale is fitted on during the hybrid search
+    /// (0 = all).
+    #[arg(long, value_name = "N")]
+    search_samples: Option<usize>,
     /// Stop after this many seconds of training.
     #[arg(long, value_name = "SECONDS")]
     time_budget: Option<f64>,
@@ -64,6 +75,20 @@ fn parse_preset(s: &str) -> Result<Preset, String> {
     }
 }
 
+fn parse_neurons(s: &str) -> Result<[usize; 3], String> {
+    let counts = s
+        .split(',')
+        .map(|p| p.trim().parse::<usize>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| format!("{s:?}: {e}"))?;
+    <[usize; 3]>::try_from(counts).map_err(|c| {
+        format!(
+            "expected three counts M,C,G separated by commas, got {}",
+            c.len()
+        )
+    })
+}
+
 pub fn run(args: &TrainArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
     let data = dataset::load(&args.dataset, Some(robot.dof()))
@@ -75,6 +100,9 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         population: args.population,
         iterations: args.iterations,
         time_budget_s: args.time_budget,
+        neurons: args.neurons,
+        search_m_neurons: args.search_neurons,
+        search_samples: args.search_samples,
         ..TrainingRequest::default()
     };
     let terminal = std::io::stderr().is_terminal();

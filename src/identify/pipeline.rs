@@ -54,6 +54,10 @@ pub struct TrainingRequest {
     pub neurons: Option<[usize; 3]>,
     /// Coulomb-friction extension of the RBF model (default true).
     pub friction: Option<bool>,
+    /// Hybrid: largest M network during the search (0 = the final size).
+    pub search_m_neurons: Option<usize>,
+    /// Hybrid: training samples each whale is fitted on during the search (0 = all).
+    pub search_samples: Option<usize>,
     /// Stop after this many iterations without improvement.
     pub patience: Option<usize>,
     /// Full encoding: samples per fitness evaluation.
@@ -109,6 +113,8 @@ impl TrainingRequest {
                 _ => base.neurons,
             }),
             friction: self.friction.unwrap_or(base.friction),
+            search_m_neurons: self.search_m_neurons.unwrap_or(base.search_m_neurons),
+            search_samples: self.search_samples.unwrap_or(base.search_samples),
             patience: self.patience.unwrap_or(base.patience),
             batch_size: self.batch_size.unwrap_or(base.batch_size),
             time_budget_s: self.time_budget_s.unwrap_or(base.time_budget_s),

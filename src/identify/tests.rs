@@ -588,6 +588,66 @@ mod training_tests {
         .unwrap();
         let searched = objective.fit(&x).unwrap();
         assert_ne!(searched, full, "the search fits on the subsample");
-        assert_eq!(objective.fit_final(&x).unwrap(), full);
+        // Stopped at once, the refinement returns the whale as fitted on the whole set.
+        assert_eq!(objective.fit_final(&x, &mut |_, _| false).unwrap(), full);
+    }
+
+    #[test]
+    fn final_refinement_never_loses_validation_accuracy_and_keeps_its_budget() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 200, 4);
+        let split = Split::new(&data.view(), 2).unwrap();
+        let (lo, hi) = robot.position_limits();
+        let vmax: Vec<f64> = robot
+            .joints()
+            .iter()
+            .map(|j| j.limits.qd_max.unwrap_or(1.0))
+            .collect();
+        let norm = Normalisation::new(&lo, &hi, &vmax);
+        let settings = RbfSettings {
+            neurons: [8, 2, 12],
+            search_m_neurons: 4,
+            search_samples: 0,
+            seed: 3,
+            ..RbfSettings::default_preset(Swarm::Iwoa)
+        };
+        let objective = train::HybridObjective::new(
+            norm.clone(),
+            split.train.view(),
+            split.validation.view(),
+            &settings,
+        );
+        let bounds = objective.bounds().unwrap();
+        // A deliberately poor start: narrow spreads, all inverse multiquadric, heavy ridge.
+        let mut x: Vec<f64> = bounds.lower().to_vec();
+        x[0] = bounds.upper()[0];
+        x[2] = bounds.upper()[2];
+        x[9] = -3.0;
+        let start = objective.fit_final(&x, &mut |_, _| false).unwrap();
+        let start_e = train::rmse(&start, &split.validation.view());
+        let mut reports: Vec<(usize, f64)> = Vec::new();
+        let refined = objective
+            .fit_final(&x, &mut |fits, best| {
+                reports.push((fits, best));
+                true
+            })
+            .unwrap();
+        let refined_e = train::rmse(&refined, &split.validation.view());
+        assert!(
+            refined_e < 0.9 * start_e,
+            "refined {refined_e} vs start {start_e}"
+        );
+        // Progress is monotone, ends at the returned model, and the fit budget holds.
+        assert!(
+            reports
+                .windows(2)
+                .all(|w| w[1].0 > w[0].0 && w[1].1 <= w[0].1)
+        );
+        let (fits, best) = *reports.last().unwrap();
+        assert!((2..=train::REFINE_MAX_FITS).contains(&fits), "{fits} fits");
+        assert_eq!(best, refined_e);
+        // Same inputs, same model.
+        let again = objective.fit_final(&x, &mut |_, _| true).unwrap();
+        assert_eq!(again, refined);
     }
 }

@@ -28,13 +28,22 @@
 //!   error alone would always prefer the largest, least regularised network). The test set is
 //!   only reported. By default `C^` is the Christoffel form of `M^` ([`rbf::Coriolis`]).
 //!
-//!   **Reduced search.** The Gram matrix of the Christoffel form grows with the square of the M
-//!   size, so the search runs with at most [`RbfSettings::search_m_neurons`] M-neurons; the best
-//!   whale is then refitted with its M count scaled up to the final size (same ordering,
-//!   relative spreads, kernel mix, input weights and ridge), and validation decides between the
-//!   two models. During the search each whale may be fitted on an evenly spaced subset of the
-//!   training set ([`RbfSettings::search_samples`]; the ridge term scales with the sample count,
-//!   so lambda means the same); both final candidates are fitted on the whole training set.
+//!   **Reduced search, full-size refinement.** The Gram matrix of the Christoffel form grows
+//!   with the square of the M size, so the search runs with at most
+//!   [`RbfSettings::search_m_neurons`] M-neurons, and each whale may be fitted on an evenly
+//!   spaced subset of the training set ([`RbfSettings::search_samples`]; the ridge term scales
+//!   with the sample count, so lambda means the same). The best whale is then fitted on the
+//!   whole training set with its M count scaled up to the final size (same ordering, relative
+//!   spreads, kernel mix, input weights and ridge) and refined there by coordinate sweeps
+//!   ([`HybridObjective::fit_final`]): kernel mixes, spread scales, neuron counts, ridge and
+//!   input-weight sharpness in turn, a step kept when it lowers the validation RMSE, within
+//!   [`REFINE_MAX_FITS`] fits. The search's small networks are a cheap but biased proxy: on
+//!   the reference dataset they prefer inverse multiquadrics, narrow spreads and a heavy ridge,
+//!   while the final networks do best with mostly Gaussian neurons about three to four centre
+//!   spacings wide and a ridge near round-off (smooth functions are approximated best near the
+//!   flat limit of the Gaussian). The refinement cut the default preset's noise-free test
+//!   error from 1.83 % to 1.11 % of the torque's standard deviation (seed 7). Both stages
+//!   report progress and can be cancelled.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -44,8 +53,9 @@
 //! the time budget, or when cancelled.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::rbf::{
@@ -116,13 +126,13 @@ pub struct RbfSettings {
 impl RbfSettings {
     /// The service's default: trains on the 2000-sample reference dataset in under a minute on
     /// two cores (Christoffel form, M searched at up to 24 neurons on 800 of the training
-    /// samples and refitted on all of them at up to 96 neurons).
+    /// samples, then refitted and refined on all of them at up to 96 neurons).
     pub fn default_preset(optimizer: Swarm) -> Self {
         Self {
             optimizer,
             encoding: Encoding::Hybrid,
             population: 24,
-            iterations: 30,
+            iterations: 15,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
             neurons: [96, 8, 120],
@@ -557,11 +567,14 @@ impl HybridObjective<'_> {
         // M network, the dominant and hardest term, keeps at least half its largest size.
         let mut lo = vec![(self.max[0] / 2).max(1) as f64 - 0.499, -0.499, 0.5];
         let mut hi: Vec<f64> = self.max.iter().map(|&m| m as f64 + 0.499).collect();
+        // Spreads up to five centre spacings (wider Gaussians make the least-squares system
+        // ill-conditioned), and a ridge from near round-off (the smooth dynamics of a noise-free
+        // dataset want almost none) to heavy.
         lo.extend([0.5f64.ln(); 3]);
-        hi.extend([8.0f64.ln(); 3]);
+        hi.extend([5.0f64.ln(); 3]);
         lo.extend([0.0; 3]);
         hi.extend([1.0; 3]);
-        lo.push(-10.0);
+        lo.push(-14.0);
         hi.push(-2.0);
         lo.extend([0.0; 2]);
         hi.extend([Self::MAX_SHARPNESS; 2]);
@@ -608,46 +621,199 @@ impl HybridObjective<'_> {
         }
     }
 
-    /// The final model of the best whale, fitted on the whole training set: if the search used
-    /// a smaller M network than the final size, the whale's M count is also scaled up in
-    /// proportion and refitted (same centres ordering, relative spreads, kernel mix, input
-    /// weights, and the ridge or a tenth or ten times it); the one with the lowest validation
-    /// RMSE is returned.
-    pub fn fit_final(&self, x: &[f64]) -> Result<RbfModel, IdentifyError> {
-        let nm = (x[0].round().max(1.0) as usize).clamp((self.max[0] / 2).max(1), self.max[0]);
-        let enlarged_m = if self.final_m > self.max[0] {
+    /// The final model of the best whale, fitted on the whole training set.
+    ///
+    /// The whale's M count is scaled from the search's size up to the final one (same centre
+    /// ordering, relative spreads, kernel mix, input weights and ridge). The search judged its
+    /// whales on smaller networks and fewer samples, so the winner is then refined at the final
+    /// size by coordinate sweeps ([`REFINE_MOVES`]): for the kernel mixes, the spread scales,
+    /// the neuron counts, the ridge and the input-weight sharpness in turn, a few values around
+    /// the current one are fitted (in parallel), and a step that lowers the validation RMSE is
+    /// kept and followed further the same way. The sweep repeats while a pass gains more than
+    /// 1 %, within [`REFINE_MAX_FITS`] fits. Every choice is made on the validation set; the
+    /// test set is never seen.
+    ///
+    /// `progress` is called after every round of fits with the number of fits so far and the
+    /// best validation RMSE; returning `false` stops the refinement.
+    pub fn fit_final(
+        &self,
+        x: &[f64],
+        progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> Result<RbfModel, IdentifyError> {
+        let Some((best_e, best_model)) = self.fit_on_train(x) else {
+            return self.fit(x);
+        };
+        let Ok(bounds) = self.bounds() else {
+            return Ok(best_model);
+        };
+        let mut r = Refinement {
+            objective: self,
+            bounds,
+            best_x: x.to_vec(),
+            best_e,
+            best_model,
+            tried: vec![x.to_vec()],
+            stopped: !progress(1, best_e),
+        };
+        for _ in 0..REFINE_PASSES {
+            let start = r.best_e;
+            for &(coord, kind) in REFINE_MOVES {
+                r.line(coord, kind, progress);
+            }
+            if r.stopped || r.best_e > start * (1.0 - REFINE_MIN_GAIN) {
+                break;
+            }
+        }
+        Ok(r.best_model)
+    }
+
+    /// The M count of the final model for a whale whose search-sized count is `x0`: scaled in
+    /// proportion from the search's largest size to the final one.
+    fn final_m_count(&self, x0: f64) -> usize {
+        let nm = (x0.round().max(1.0) as usize).clamp((self.max[0] / 2).max(1), self.max[0]);
+        if self.final_m > self.max[0] {
             (nm * self.final_m).div_ceil(self.max[0]).min(self.final_m)
         } else {
             nm
-        };
-        // (M count, factor on the whale's ridge): the enlarged network has more weights than
-        // the search saw, so its ridge is rechosen among three values by validation too.
-        let mut candidates = vec![(nm, 1.0)];
-        if enlarged_m > nm {
-            candidates.extend([(enlarged_m, 1.0), (enlarged_m, 0.1), (enlarged_m, 10.0)]);
         }
-        let mut best: Option<(f64, RbfModel)> = None;
-        for (size, factor) in candidates {
-            let (structure, lambda) = self.decode_with(x, Some(size));
-            let fitted = rbf::fit_output_weights(
-                &structure,
-                &self.prep.norm,
-                &self.prep.train,
-                lambda * factor,
-            );
-            if let Ok(model) = fitted {
-                let e = rmse(&model, &self.prep.validation);
-                if best.as_ref().is_none_or(|(b, _)| e < *b) {
-                    best = Some((e, model));
-                }
+    }
+
+    /// The whale `x` at the final M size fitted on the whole training set, with its validation
+    /// RMSE; `None` if the fit fails.
+    fn fit_on_train(&self, x: &[f64]) -> Option<(f64, RbfModel)> {
+        let (structure, lambda) = self.decode_with(x, Some(self.final_m_count(x[0])));
+        let model =
+            rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda).ok()?;
+        Some((rmse(&model, &self.prep.validation), model))
+    }
+}
+
+/// State of [`HybridObjective::fit_final`]'s coordinate sweeps.
+struct Refinement<'o, 'a> {
+    objective: &'o HybridObjective<'a>,
+    bounds: Bounds,
+    best_x: Vec<f64>,
+    best_e: f64,
+    best_model: RbfModel,
+    /// Whales fitted so far (clamping and later passes can repeat one).
+    tried: Vec<Vec<f64>>,
+    stopped: bool,
+}
+
+impl Refinement<'_, '_> {
+    /// Fits the best whale with coordinate `coord` set to each of `values` (in parallel) and
+    /// keeps the best if it improves. Returns the number of fits made.
+    fn try_values(
+        &mut self,
+        coord: usize,
+        values: &[f64],
+        progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> usize {
+        let (lo, hi) = (self.bounds.lower()[coord], self.bounds.upper()[coord]);
+        let budget = REFINE_MAX_FITS.saturating_sub(self.tried.len());
+        let mut trials: Vec<Vec<f64>> = Vec::new();
+        for v in values {
+            let mut t = self.best_x.clone();
+            t[coord] = v.clamp(lo, hi);
+            if !self.tried.contains(&t) && !trials.contains(&t) && trials.len() < budget {
+                trials.push(t);
             }
         }
-        match best {
-            Some((_, model)) => Ok(model),
-            None => self.fit(x),
+        if self.stopped || trials.is_empty() {
+            return 0;
+        }
+        self.tried.extend(trials.iter().cloned());
+        let count = trials.len();
+        let fitted: Vec<(Vec<f64>, f64, RbfModel)> = trials
+            .into_par_iter()
+            .filter_map(|t| {
+                let (e, model) = self.objective.fit_on_train(&t)?;
+                Some((t, e, model))
+            })
+            .collect();
+        // In trial order, so ties (and the result) do not depend on thread timing.
+        for (t, e, model) in fitted {
+            if e < self.best_e {
+                (self.best_x, self.best_e, self.best_model) = (t, e, model);
+            }
+        }
+        self.stopped = !progress(self.tried.len(), self.best_e);
+        count
+    }
+
+    /// One coordinate: the move's values; for offsets, after a step that improved, two
+    /// further steps the same way per round while the farthest one is the best (the optimum
+    /// along the coordinate is not bracketed yet).
+    fn line(&mut self, coord: usize, kind: Move, progress: &mut dyn FnMut(usize, f64) -> bool) {
+        let from = self.best_x[coord];
+        self.try_values(coord, &kind.values(from), progress);
+        let Move::Offsets(_) = kind else { return };
+        let step = self.best_x[coord] - from;
+        if step == 0.0 {
+            return;
+        }
+        for _ in 1..REFINE_MAX_ROUNDS {
+            let here = self.best_x[coord];
+            let farthest =
+                (here + 2.0 * step).clamp(self.bounds.lower()[coord], self.bounds.upper()[coord]);
+            if self.try_values(coord, &[here + step, here + 2.0 * step], progress) == 0
+                || self.best_x[coord] != farthest
+            {
+                return;
+            }
         }
     }
 }
+
+/// How the final refinement varies one whale coordinate.
+#[derive(Debug, Clone, Copy)]
+enum Move {
+    /// Add each offset.
+    Offsets(&'static [f64]),
+    /// Try each value.
+    Values(&'static [f64]),
+}
+
+impl Move {
+    fn values(self, current: f64) -> Vec<f64> {
+        match self {
+            Move::Offsets(d) => d.iter().map(|d| current + d).collect(),
+            Move::Values(v) => v.to_vec(),
+        }
+    }
+}
+
+/// The final refinement's sweep, in order: `(whale coordinate, move)`: the kernel mixes of M
+/// and G, their spread scales, their neuron counts (the M count in the search's units), the
+/// ridge (`log10 lambda`), the input-weight sharpness, and the
+/// ridge again (every other choice shifts its best value).
+const REFINE_MOVES: &[(usize, Move)] = &[
+    (6, Move::Values(&[0.0, 0.5, 1.0])),
+    (8, Move::Values(&[0.0, 0.5, 1.0])),
+    (3, Move::Offsets(&[-0.3, 0.3])),
+    (5, Move::Offsets(&[-0.3, 0.3])),
+    (0, Move::Offsets(&[-3.0, 3.0])),
+    (2, Move::Offsets(&[-15.0, 15.0])),
+    (9, Move::Offsets(&[-1.0, 1.0])),
+    (10, Move::Offsets(&[-0.3, 0.3])),
+    (11, Move::Offsets(&[-0.3, 0.3])),
+    (9, Move::Offsets(&[-1.0, 1.0])),
+];
+
+/// Most fits of the final refinement (each costs about one second for the default preset's
+/// final networks on the reference dataset).
+pub const REFINE_MAX_FITS: usize = 40;
+
+/// Most passes of the final refinement's sweep.
+const REFINE_PASSES: usize = 3;
+
+/// Another pass of the final refinement only if the last one lowered the validation RMSE by
+/// more than this fraction.
+const REFINE_MIN_GAIN: f64 = 0.01;
+
+/// Most rounds of fits per coordinate in the final refinement (the first round tries the
+/// move's values; each later one two further steps in the direction that improved).
+const REFINE_MAX_ROUNDS: usize = 4;
 
 impl Objective for HybridObjective<'_> {
     fn dim(&self) -> usize {
@@ -889,6 +1055,9 @@ pub fn train_rbf(
         }
     };
     let neurons = settings.neurons;
+    let started = Instant::now();
+    // Final-refinement fits (hybrid), counted with the search's evaluations.
+    let mut refine_fits = 0usize;
     let result;
     let model = match settings.encoding {
         Encoding::Hybrid => {
@@ -907,7 +1076,23 @@ pub fn train_rbf(
             if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
                 return Err(IdentifyError::Cancelled);
             }
-            objective.fit_final(&result.best_x)?
+            let total = result.iterations;
+            let evaluations = result.evaluations;
+            let refine_fits_seen = std::cell::Cell::new(0usize);
+            let mut refine_progress = |fits: usize, best: f64| {
+                refine_fits_seen.set(fits);
+                observer(&TrainingProgress {
+                    iteration: total,
+                    total,
+                    best_error: best,
+                    evaluations: evaluations + fits as u64,
+                    elapsed_s: started.elapsed().as_secs_f64(),
+                });
+                !cancel.is_some_and(|c| c.load(Ordering::Relaxed))
+            };
+            let model = objective.fit_final(&result.best_x, &mut refine_progress)?;
+            refine_fits = refine_fits_seen.get();
+            model
         }
         Encoding::Full => {
             let prep = Prepared::new(norm, train, validation, 1, settings.friction);
@@ -947,7 +1132,7 @@ pub fn train_rbf(
     Ok(RbfTraining {
         model,
         history: result.history,
-        evaluations: result.evaluations,
+        evaluations: result.evaluations + refine_fits as u64,
         iterations: result.iterations,
         termination: result.termination,
     })

@@ -253,7 +253,8 @@ impl JobProgress {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ProgressRecord {
     pub latest: Option<JobProgress>,
-    /// Best error after the initial population and after each iteration.
+    /// Best error after the initial population and after each iteration (the last entry
+    /// includes the final refinement of RBF training).
     pub history: Vec<Option<f64>>,
 }
 
@@ -980,7 +981,13 @@ impl Inner {
             let Some(live) = shared.live.get_mut(id) else {
                 return;
             };
-            live.history.push(progress.best_error);
+            // One entry per iteration: the final refinement reports at the last iteration, and
+            // its rounds update that iteration's entry.
+            if live.history.len() == progress.iteration + 1 {
+                live.history[progress.iteration] = progress.best_error;
+            } else {
+                live.history.push(progress.best_error);
+            }
             live.progress = Some(progress.clone());
             let _ = live.events.send(JobEvent::Progress(progress.clone()));
             due.then(|| ProgressRecord {

@@ -374,14 +374,19 @@ fn subscribers_see_the_start_every_iteration_and_the_end() {
         matches!(seen.first(), Some(JobEvent::Started(_))),
         "{seen:?}"
     );
-    let iterations: Vec<usize> = seen
+    let progress: Vec<(usize, u64)> = seen
         .iter()
         .filter_map(|e| match e {
-            JobEvent::Progress(p) => Some(p.iteration),
+            JobEvent::Progress(p) => Some((p.iteration, p.evaluations)),
             _ => None,
         })
         .collect();
-    assert_eq!(iterations, [0, 1, 2]);
+    // Every iteration of the search, then the final refinement's rounds (reported at the last
+    // iteration, with growing evaluation counts).
+    let mut iterations: Vec<usize> = progress.iter().map(|p| p.0).collect();
+    iterations.dedup();
+    assert_eq!(iterations, [0, 1, 2], "{progress:?}");
+    assert!(progress.windows(2).all(|w| w[1].1 > w[0].1), "{progress:?}");
     let Some(JobEvent::Finished(end)) = seen.last() else {
         panic!("no end event: {seen:?}");
     };

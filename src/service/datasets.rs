@@ -217,6 +217,11 @@ pub struct TrainBody {
     pub neurons: Option<Vec<usize>>,
     /// Coulomb-friction extension of the RBF model (default true).
     pub friction: Option<bool>,
+    /// Hybrid: largest M network during the search (0 = the final size; default 24).
+    pub search_m_neurons: Option<usize>,
+    /// Hybrid: training samples each whale is fitted on during the search (0 = all; default
+    /// 800).
+    pub search_samples: Option<usize>,
     /// Stop after this many iterations without improvement.
     pub patience: Option<usize>,
     /// Full encoding: samples per fitness evaluation.

@@ -377,22 +377,27 @@ async fn events_stream_every_iteration_and_end_with_the_job() {
         .unwrap();
     let events = parse_events(&text);
     let names: Vec<&str> = events.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(
-        names,
-        [
-            "status", "status", "progress", "progress", "progress", "end"
-        ],
+    // Queued, running, a progress event per iteration (then the final refinement's rounds,
+    // reported at the last iteration), and the end.
+    let count = names.len();
+    assert!(count >= 6, "{text}");
+    assert_eq!(names[..2], ["status", "status"], "{text}");
+    assert!(
+        names[2..count - 1].iter().all(|n| *n == "progress"),
         "{text}"
     );
+    assert_eq!(names[count - 1], "end", "{text}");
     assert_eq!(events[0].1["status"], "queued");
     assert_eq!(events[1].1["status"], "running");
-    let iterations: Vec<u64> = events[2..5]
+    let mut iterations: Vec<u64> = events[2..count - 1]
         .iter()
         .map(|(_, p)| p["iteration"].as_u64().unwrap())
         .collect();
+    iterations.dedup();
     assert_eq!(iterations, [0, 1, 2]);
-    assert_eq!(events[5].1["status"], "succeeded");
-    assert_eq!(events[5].1["history"].as_array().unwrap().len(), 3);
+    let end = &events[count - 1].1;
+    assert_eq!(end["status"], "succeeded");
+    assert_eq!(end["history"].as_array().unwrap().len(), 3);
 
     // An ended job's stream is its end event alone.
     let (_, _, body) = events_of(&app, &id).await;
