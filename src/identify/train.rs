@@ -118,7 +118,8 @@ pub struct RbfSettings {
     pub patience: usize,
     /// Full encoding: samples per fitness evaluation (0 = the whole training set).
     pub batch_size: usize,
-    /// Wall-time budget, s (0 = none).
+    /// Wall-time budget, s (0 = none): the search stops at it, and the hybrid encoding's final
+    /// refinement starts no new round of fits after it.
     pub time_budget_s: f64,
     pub seed: u64,
 }
@@ -626,8 +627,9 @@ impl HybridObjective<'_> {
     /// The whale's M count is scaled from the search's size up to the final one (same centre
     /// ordering, relative spreads, kernel mix, input weights and ridge). The search judged its
     /// whales on smaller networks and fewer samples, so the winner is then refined at the final
-    /// size by coordinate sweeps ([`REFINE_MOVES`]): for the kernel mixes, the spread scales,
-    /// the neuron counts, the ridge and the input-weight sharpness in turn, a few values around
+    /// size by coordinate sweeps (`REFINE_MOVES`): for the kernel mixes, the C network's size,
+    /// the spread scales, the M and G neuron counts, the ridge and the input-weight sharpness in
+    /// turn, a few values around
     /// the current one are fitted (in parallel), and a step that lowers the validation RMSE is
     /// kept and followed further the same way. The sweep repeats while a pass gains more than
     /// 1 %, within [`REFINE_MAX_FITS`] fits. Every choice is made on the validation set; the
@@ -746,7 +748,8 @@ impl Refinement<'_, '_> {
     /// along the coordinate is not bracketed yet).
     fn line(&mut self, coord: usize, kind: Move, progress: &mut dyn FnMut(usize, f64) -> bool) {
         let from = self.best_x[coord];
-        self.try_values(coord, &kind.values(from), progress);
+        let (lo, hi) = (self.bounds.lower()[coord], self.bounds.upper()[coord]);
+        self.try_values(coord, &kind.values(from, lo, hi), progress);
         let Move::Offsets(_) = kind else { return };
         let step = self.best_x[coord] - from;
         if step == 0.0 {
@@ -770,26 +773,28 @@ impl Refinement<'_, '_> {
 enum Move {
     /// Add each offset.
     Offsets(&'static [f64]),
-    /// Try each value.
-    Values(&'static [f64]),
+    /// Try each point of the search interval `[lo, hi]` at these fractions of its width.
+    Fractions(&'static [f64]),
 }
 
 impl Move {
-    fn values(self, current: f64) -> Vec<f64> {
+    fn values(self, current: f64, lo: f64, hi: f64) -> Vec<f64> {
         match self {
             Move::Offsets(d) => d.iter().map(|d| current + d).collect(),
-            Move::Values(v) => v.to_vec(),
+            Move::Fractions(f) => f.iter().map(|f| lo + f * (hi - lo)).collect(),
         }
     }
 }
 
 /// The final refinement's sweep, in order: `(whale coordinate, move)`: the kernel mixes of M
-/// and G, their spread scales, their neuron counts (the M count in the search's units), the
-/// ridge (`log10 lambda`), the input-weight sharpness, and the
-/// ridge again (every other choice shifts its best value).
+/// and G, the C network's size (with the Christoffel form its residual rarely earns its
+/// weights), the M and G spread scales, their neuron counts (the M count in the search's
+/// units), the ridge (`log10 lambda`), the input-weight sharpness, and the ridge again (every
+/// other choice shifts its best value).
 const REFINE_MOVES: &[(usize, Move)] = &[
-    (6, Move::Values(&[0.0, 0.5, 1.0])),
-    (8, Move::Values(&[0.0, 0.5, 1.0])),
+    (6, Move::Fractions(&[0.0, 0.5, 1.0])),
+    (8, Move::Fractions(&[0.0, 0.5, 1.0])),
+    (1, Move::Fractions(&[0.0, 0.5, 1.0])),
     (3, Move::Offsets(&[-0.3, 0.3])),
     (5, Move::Offsets(&[-0.3, 0.3])),
     (0, Move::Offsets(&[-3.0, 3.0])),
@@ -1076,19 +1081,23 @@ pub fn train_rbf(
             if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
                 return Err(IdentifyError::Cancelled);
             }
-            let total = result.iterations;
-            let evaluations = result.evaluations;
+            // The refinement reports at the search's last iteration; it stops when cancelled
+            // or when the wall-time budget (which covers both stages) is spent.
+            let (iteration, evaluations) = (result.iterations, result.evaluations);
+            let budget = settings.time_budget_s;
             let refine_fits_seen = std::cell::Cell::new(0usize);
             let mut refine_progress = |fits: usize, best: f64| {
                 refine_fits_seen.set(fits);
+                let elapsed_s = started.elapsed().as_secs_f64();
                 observer(&TrainingProgress {
-                    iteration: total,
-                    total,
+                    iteration,
+                    total: settings.iterations,
                     best_error: best,
                     evaluations: evaluations + fits as u64,
-                    elapsed_s: started.elapsed().as_secs_f64(),
+                    elapsed_s,
                 });
-                !cancel.is_some_and(|c| c.load(Ordering::Relaxed))
+                let cancelled = cancel.is_some_and(|c| c.load(Ordering::Relaxed));
+                !(cancelled || (budget > 0.0 && elapsed_s >= budget))
             };
             let model = objective.fit_final(&result.best_x, &mut refine_progress)?;
             refine_fits = refine_fits_seen.get();
