@@ -42,7 +42,7 @@
 //!   while the final networks do best with mostly Gaussian neurons about three to four centre
 //!   spacings wide and a ridge near round-off (smooth functions are approximated best near the
 //!   flat limit of the Gaussian). The refinement cut the default preset's noise-free test
-//!   error from 1.83 % to 1.11 % of the torque's standard deviation (seed 7). Both stages
+//!   error from 1.83 % to 1.12 % of the torque's standard deviation (seed 7). Both stages
 //!   report progress and can be cancelled.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
