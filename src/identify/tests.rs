@@ -544,18 +544,24 @@ mod training_tests {
         assert!(r.m[1] > 0.5 && r.g[1] > 0.5, "{r:?}");
     }
 
-    #[test]
-    fn search_on_a_subsample_refits_on_the_whole_training_set() {
+    /// `count` synthetic samples of the reference robot split with `split_seed`, and the
+    /// normalisation from its limits.
+    fn reference_split(count: usize, seed: u64, split_seed: u64) -> (Split, Normalisation) {
         let robot = Robot::from_json(FIXTURE).unwrap();
-        let data = synthetic(&robot, 150, 21);
-        let split = Split::new(&data.view(), 1).unwrap();
+        let data = synthetic(&robot, count, seed);
+        let split = Split::new(&data.view(), split_seed).unwrap();
         let (lo, hi) = robot.position_limits();
         let vmax: Vec<f64> = robot
             .joints()
             .iter()
             .map(|j| j.limits.qd_max.unwrap_or(1.0))
             .collect();
-        let norm = Normalisation::new(&lo, &hi, &vmax);
+        (split, Normalisation::new(&lo, &hi, &vmax))
+    }
+
+    #[test]
+    fn search_on_a_subsample_refits_on_the_whole_training_set() {
+        let (split, norm) = reference_split(150, 21, 1);
         let settings = RbfSettings {
             population: 4,
             iterations: 2,
@@ -594,16 +600,7 @@ mod training_tests {
 
     #[test]
     fn final_refinement_never_loses_validation_accuracy_and_keeps_its_budget() {
-        let robot = Robot::from_json(FIXTURE).unwrap();
-        let data = synthetic(&robot, 200, 4);
-        let split = Split::new(&data.view(), 2).unwrap();
-        let (lo, hi) = robot.position_limits();
-        let vmax: Vec<f64> = robot
-            .joints()
-            .iter()
-            .map(|j| j.limits.qd_max.unwrap_or(1.0))
-            .collect();
-        let norm = Normalisation::new(&lo, &hi, &vmax);
+        let (split, norm) = reference_split(200, 4, 2);
         let settings = RbfSettings {
             neurons: [8, 2, 12],
             search_m_neurons: 4,
