@@ -11,6 +11,7 @@ use crate::dataset;
 use crate::dynamics::InverseDynamics;
 use crate::identify::model::{Method, ModelDocument};
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
+use crate::identify::rbf::Gravity;
 use crate::identify::{Errors, Metrics};
 
 /// Trains a dynamics identifier on a dataset and prints the paper's Table 2 row.
@@ -49,6 +50,10 @@ pub struct TrainArgs {
     /// RBF: upper bounds the search chooses below).
     #[arg(long, value_name = "M,C,G", value_parser = parse_neurons)]
     neurons: Option<[usize; 3]>,
+    /// How the hybrid RBF model forms G^: `network` (one output per joint, the default) or
+    /// `potential` (the gradient of a scalar RBF network; neurons then default to 96,8,480).
+    #[arg(long, value_name = "FORM", value_parser = parse_gravity)]
+    gravity: Option<Gravity>,
     /// Override the largest M network during the hybrid search (0 = the final size).
     #[arg(long, value_name = "N")]
     search_neurons: Option<usize>,
@@ -72,6 +77,16 @@ fn parse_preset(s: &str) -> Result<Preset, String> {
         "default" => Ok(Preset::Default),
         "paper" => Ok(Preset::Paper),
         _ => Err(format!("unknown preset {s:?}: expected default or paper")),
+    }
+}
+
+fn parse_gravity(s: &str) -> Result<Gravity, String> {
+    match s {
+        "network" => Ok(Gravity::Network),
+        "potential" => Ok(Gravity::Potential),
+        _ => Err(format!(
+            "unknown gravity form {s:?}: expected network or potential"
+        )),
     }
 }
 
@@ -101,6 +116,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         iterations: args.iterations,
         time_budget_s: args.time_budget,
         neurons: args.neurons,
+        gravity: args.gravity,
         search_m_neurons: args.search_neurons,
         search_samples: args.search_samples,
         ..TrainingRequest::default()

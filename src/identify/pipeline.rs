@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::mlp::{self, MlpProgress, MlpSettings};
 use super::model::{FORMAT, Method, ModelBody, ModelDocument, TrainingSummary, VERSION};
 use super::physical::PhysicalModel;
-use super::rbf::Normalisation;
+use super::rbf::{Gravity, Normalisation};
 use super::train::{self, Encoding, RbfSettings, Swarm, TrainingProgress};
 use super::{IdentifyError, Metrics, Samples, Split};
 use crate::dataset::Dataset;
@@ -30,6 +30,11 @@ pub enum Preset {
     /// The paper's `Q = 200`, `Tmax = 400`, `mu = 1.03`.
     Paper,
 }
+
+/// Neuron counts `[M, C, G]` when the potential form of `G^` is asked for without counts: a
+/// potential needs about four times the per-joint network's neurons for the same accuracy (one
+/// weight each instead of one per joint).
+pub const POTENTIAL_NEURONS: [usize; 3] = [96, 8, 480];
 
 /// What to train: a method, a preset, a seed and optional overrides of the preset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -54,6 +59,9 @@ pub struct TrainingRequest {
     pub neurons: Option<[usize; 3]>,
     /// Coulomb-friction extension of the RBF model (default true).
     pub friction: Option<bool>,
+    /// Hybrid: `network` (default, one output per joint) or `potential` (`G^` the gradient of
+    /// a scalar RBF network; its default G size is 480).
+    pub gravity: Option<Gravity>,
     /// Hybrid: largest M network during the search (0 = the final size).
     pub search_m_neurons: Option<usize>,
     /// Hybrid: training samples each whale is fitted on during the search (0 = all).
@@ -108,10 +116,12 @@ impl TrainingRequest {
             mu: self.mu.unwrap_or(base.mu),
             lambda_schedule: self.lambda_schedule.unwrap_or(base.lambda_schedule),
             encoding: self.encoding.unwrap_or(base.encoding),
-            neurons: self.neurons.unwrap_or(match self.encoding {
-                Some(Encoding::Full) => [4, 4, 8],
+            neurons: self.neurons.unwrap_or(match (self.encoding, self.gravity) {
+                (Some(Encoding::Full), _) => [4, 4, 8],
+                (_, Some(Gravity::Potential)) => POTENTIAL_NEURONS,
                 _ => base.neurons,
             }),
+            gravity: self.gravity.unwrap_or(base.gravity),
             friction: self.friction.unwrap_or(base.friction),
             search_m_neurons: self.search_m_neurons.unwrap_or(base.search_m_neurons),
             search_samples: self.search_samples.unwrap_or(base.search_samples),

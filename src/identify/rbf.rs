@@ -28,6 +28,15 @@
 //!   error by a factor of about two to three for the same data and made the fit far less
 //!   sensitive to torque noise (many fewer free weights).
 //!
+//! **Two forms of `G^`** ([`Gravity`]): [`Gravity::Network`], one output per joint (the
+//! paper's (7)), or [`Gravity::Potential`] (the project's extension, the training default):
+//! `G^ = dV^/dq + g_0` with `V^(q) = sum_j w_j psi_j(q)` a scalar RBF network. Gravity torques
+//! are the gradient of the potential energy for every rigid body, so this form is curl-free by
+//! construction, and a neuron costs one weight instead of `n`. Fitting the reference robot's
+//! true `G` on its 1600 training states: 480 potential neurons (486 weights) reach 0.036 N*m
+//! RMS against 0.097 N*m for 120 per-joint neurons (726 weights) and 0.033 for 240 (1446).
+//! The potential's weights enter every joint's equation, so they are solved with M's.
+//!
 //! **Input weights.** A layer may carry per-input weights `w_d >= 0` so that distances are
 //! `sum_d (w_d (x_d - c_d))^2`: joints the function does not depend on (for a serial arm, the
 //! first joint for `M` and `G`) need not be resolved by the centres. Training searches them.
@@ -232,6 +241,28 @@ pub enum Coriolis {
     Christoffel,
 }
 
+/// How `G^(q)` is formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Gravity {
+    /// `G^ = RBF_G(q)`, one output per joint (the paper's (7) as printed).
+    #[default]
+    Network,
+    /// `G^ = dV^/dq + g_0`: the gradient of a scalar RBF network `V^(q) = sum_j w_j psi_j(q)`
+    /// (a potential energy, exact derivatives of the layer) plus a constant per joint. Gravity
+    /// torques are the gradient of the potential energy for every rigid body, so this form
+    /// holds that identity by construction and needs one weight per neuron instead of one per
+    /// neuron and joint.
+    Potential,
+}
+
+impl Gravity {
+    /// Whether this is the per-joint network (the default form).
+    pub fn is_network(&self) -> bool {
+        *self == Gravity::Network
+    }
+}
+
 /// Input normalisation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -301,6 +332,8 @@ pub struct Structure {
     pub friction: bool,
     /// How `C^` is formed.
     pub coriolis: Coriolis,
+    /// How `G^` is formed.
+    pub gravity: Gravity,
 }
 
 /// A fitted RBF dynamics model, as stored.
@@ -317,7 +350,9 @@ pub struct RbfParams {
     pub m_weights: Vec<f64>,
     /// `(neurons_C + 1) x n^2`, row-major; column `i n + k` is `C_ik`.
     pub c_weights: Vec<f64>,
-    /// `(neurons_G + 1) x n`, row-major.
+    /// [`Gravity::Network`]: `(neurons_G + 1) x n`, row-major (row 0 the bias neuron's).
+    /// [`Gravity::Potential`]: the `n` constants `g_0`, then one potential weight per neuron
+    /// (`n + neurons_G` entries).
     pub g_weights: Vec<f64>,
     /// `n x n` Coulomb coefficients `F_ik` (of `sign(qd_k)` in joint i), or empty.
     #[serde(default)]
@@ -325,6 +360,10 @@ pub struct RbfParams {
     /// How `C^` is formed (documents without the field use the free network).
     #[serde(default)]
     pub coriolis: Coriolis,
+    /// How `G^` is formed (documents without the field use the per-joint network, and the
+    /// per-joint network is written without it, as before the potential form existed).
+    #[serde(default, skip_serializing_if = "Gravity::is_network")]
+    pub gravity: Gravity,
 }
 
 /// A fitted RBF dynamics model, ready to predict.
@@ -378,7 +417,10 @@ impl TryFrom<RbfParams> for RbfModel {
             (
                 "g_weights",
                 p.g_weights.len(),
-                (p.g_layer.neurons() + 1) * n,
+                match p.gravity {
+                    Gravity::Network => (p.g_layer.neurons() + 1) * n,
+                    Gravity::Potential => n + p.g_layer.neurons(),
+                },
             ),
         ];
         for (name, got, want) in sizes {
@@ -502,12 +544,28 @@ impl InverseDynamics for RbfModel {
         let mut a = [0.0; MAX_NEURONS + 1];
 
         // G^
-        let nh = p.g_layer.neurons() + 1;
-        p.g_layer.activations(&xq[..n], &mut a[..nh]);
-        tau[..n].fill(0.0);
-        for (j, aj) in a[..nh].iter().enumerate() {
-            for (t, w) in tau.iter_mut().zip(&p.g_weights[j * n..(j + 1) * n]) {
-                *t += aj * w;
+        match p.gravity {
+            Gravity::Network => {
+                let nh = p.g_layer.neurons() + 1;
+                p.g_layer.activations(&xq[..n], &mut a[..nh]);
+                tau[..n].fill(0.0);
+                for (j, aj) in a[..nh].iter().enumerate() {
+                    for (t, w) in tau.iter_mut().zip(&p.g_weights[j * n..(j + 1) * n]) {
+                        *t += aj * w;
+                    }
+                }
+            }
+            Gravity::Potential => {
+                let half = &p.normalisation.q_half_range;
+                let mut grad = [0.0; MAX_DOF];
+                tau[..n].copy_from_slice(&p.g_weights[..n]);
+                for (j, w) in p.g_weights[n..].iter().enumerate() {
+                    p.g_layer
+                        .activation_and_gradient(j, &xq[..n], &mut grad[..n]);
+                    for d in 0..n {
+                        tau[d] += w * grad[d] / half[d];
+                    }
+                }
             }
         }
 
@@ -760,25 +818,32 @@ fn tri_pairs(n: usize) -> Vec<(usize, usize)> {
 }
 
 /// Features shared by every joint's equation, each with its own weights: `a^C_j qd_k`
-/// (column `j n + k`), then `a^G_j`, then `sign(qd_k)` if friction. `S x b`.
+/// (column `j n + k`), then `a^G_j` ([`Gravity::Network`]; the bias neuron first) or the
+/// constant `1` of `g_0` ([`Gravity::Potential`]), then `sign(qd_k)` if friction. `S x b`.
 fn per_joint_features(
     structure: &Structure,
     norm: &Normalisation,
     samples: &Samples<'_>,
 ) -> DMatrix<f64> {
     let n = samples.dof();
-    let (nc, ng) = (structure.c.neurons() + 1, structure.g.neurons() + 1);
+    let nc = structure.c.neurons() + 1;
+    let ng = match structure.gravity {
+        Gravity::Network => structure.g.neurons() + 1,
+        Gravity::Potential => 1,
+    };
     let b = nc * n + ng + if structure.friction { n } else { 0 };
     let mut v = DMatrix::zeros(samples.len(), b);
     let mut xq = vec![0.0; n];
     let mut xc = vec![0.0; 2 * n];
     let mut ac = vec![0.0; nc];
-    let mut ag = vec![0.0; ng];
+    let mut ag = vec![1.0; ng];
     for s in 0..samples.len() {
         let (q, qd, _, _) = samples.row(s);
         norm.apply(q, qd, &mut xq, &mut xc);
         structure.c.activations(&xc, &mut ac);
-        structure.g.activations(&xq, &mut ag);
+        if structure.gravity == Gravity::Network {
+            structure.g.activations(&xq, &mut ag);
+        }
         for j in 0..nc {
             for k in 0..n {
                 v[(s, j * n + k)] = ac[j] * qd[k];
@@ -821,52 +886,87 @@ fn network_m_features(
     u
 }
 
-/// Christoffel form: the `p x nS` buffer (column-major, column `i S + s` is joint i's equation
-/// at sample s) of the features of the M-weights `(j, p(a, b))`:
-/// `[i = a] z_jb + [i = b, a < b] z_ja - 1/2 (d a_j / d q_i) m_ab qd_a qd_b` with
-/// `z_jk = a_j qdd_k + (d a_j / dt) qd_k` and `m_ab = 1` on the diagonal, 2 off it.
-fn christoffel_features(
-    layer: &HiddenLayer,
-    norm: &Normalisation,
-    samples: &Samples<'_>,
-) -> Vec<f64> {
+/// Weights shared by every joint's equation: the M-weights `(j, p(a, b))` (`(nM + 1) t`),
+/// then, for [`Gravity::Potential`], the potential weights (`nG`).
+fn shared_dims(structure: &Structure, n: usize) -> (usize, usize) {
+    let p_m = (structure.m.neurons() + 1) * tri_len(n);
+    let p_g = match structure.gravity {
+        Gravity::Network => 0,
+        Gravity::Potential => structure.g.neurons(),
+    };
+    (p_m, p_g)
+}
+
+/// The `p x nS` buffer (column-major, column `i S + s` is joint i's equation at sample s) of
+/// the features of the shared weights ([`shared_dims`]).
+///
+/// M-weight `(j, p(a, b))`: in the network form `[i = a] a_j qdd_b + [i = b, a < b] a_j qdd_a`;
+/// in the Christoffel form `[i = a] z_jb + [i = b, a < b] z_ja - 1/2 (d a_j / d q_i) m_ab qd_a
+/// qd_b` with `z_jk = a_j qdd_k + (d a_j / dt) qd_k` and `m_ab = 1` on the diagonal, 2 off it.
+/// Potential weight `j`: `d a^G_j / d q_i`.
+fn shared_features(structure: &Structure, norm: &Normalisation, samples: &Samples<'_>) -> Vec<f64> {
     let n = samples.dof();
     let s_count = samples.len();
     let t = tri_len(n);
+    let layer = &structure.m;
     let nm = layer.neurons() + 1;
-    let p = nm * t;
+    let (p_m, p_g) = shared_dims(structure, n);
+    let p = p_m + p_g;
+    let christoffel = structure.coriolis == Coriolis::Christoffel;
     let pairs = tri_pairs(n);
     let mut xt = vec![0.0; p * n * s_count];
     let mut xq = vec![0.0; n];
     let mut xc = vec![0.0; 2 * n];
     let mut grad = vec![0.0; nm * n];
+    let mut grad_g = vec![0.0; p_g * n];
     let mut z = vec![0.0; nm * n];
     let mut rho = vec![0.0; t];
+    let mut am = vec![0.0; nm];
     for s in 0..s_count {
         let (q, qd, qdd, _) = samples.row(s);
         norm.apply(q, qd, &mut xq, &mut xc);
-        for (r, &(a, b)) in rho.iter_mut().zip(&pairs) {
-            *r = if a == b { 1.0 } else { 2.0 } * qd[a] * qd[b];
+        if christoffel {
+            for (r, &(a, b)) in rho.iter_mut().zip(&pairs) {
+                *r = if a == b { 1.0 } else { 2.0 } * qd[a] * qd[b];
+            }
+            // Bias neuron: a = 1, no gradient.
+            grad[..n].fill(0.0);
+            z[..n].copy_from_slice(qdd);
+            for j in 1..nm {
+                let g = &mut grad[j * n..(j + 1) * n];
+                let aj = layer.activation_and_gradient(j - 1, &xq, g);
+                let mut adot = 0.0;
+                for d in 0..n {
+                    g[d] /= norm.q_half_range[d];
+                    adot += g[d] * qd[d];
+                }
+                for k in 0..n {
+                    z[j * n + k] = aj * qdd[k] + adot * qd[k];
+                }
+            }
+        } else {
+            layer.activations(&xq, &mut am);
+            for j in 0..nm {
+                for k in 0..n {
+                    z[j * n + k] = am[j] * qdd[k];
+                }
+            }
         }
-        // Bias neuron: a = 1, no gradient.
-        grad[..n].fill(0.0);
-        z[..n].copy_from_slice(qdd);
-        for j in 1..nm {
-            let g = &mut grad[j * n..(j + 1) * n];
-            let aj = layer.activation_and_gradient(j - 1, &xq, g);
-            let mut adot = 0.0;
+        for j in 0..p_g {
+            let g = &mut grad_g[j * n..(j + 1) * n];
+            structure.g.activation_and_gradient(j, &xq, g);
             for d in 0..n {
                 g[d] /= norm.q_half_range[d];
-                adot += g[d] * qd[d];
-            }
-            for k in 0..n {
-                z[j * n + k] = aj * qdd[k] + adot * qd[k];
             }
         }
         for i in 0..n {
             let col = &mut xt[(i * s_count + s) * p..(i * s_count + s + 1) * p];
             for j in 0..nm {
-                let gji = -0.5 * grad[j * n + i];
+                let gji = if christoffel {
+                    -0.5 * grad[j * n + i]
+                } else {
+                    0.0
+                };
                 let zj = &z[j * n..(j + 1) * n];
                 for ((x, r), &(a, b)) in col[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
                     let mut v = gji * r;
@@ -878,6 +978,9 @@ fn christoffel_features(
                     *x = v;
                 }
             }
+            for (x, g) in col[p_m..].iter_mut().zip(grad_g.chunks_exact(n)) {
+                *x = g[i];
+            }
         }
     }
     xt
@@ -886,16 +989,18 @@ fn christoffel_features(
 /// Solves the output weights of `structure` by ridge least squares on `samples`:
 /// minimises `sum_s sum_i (tau^_i - tau_i)^2 + lambda S ||theta||^2` over all weights exactly.
 ///
-/// The M-weights `theta_M` are shared by the joints' equations (M^ is symmetric, and in the
-/// Christoffel form its derivatives enter every joint); the other weights `beta_i` are per joint
-/// over shared features `V` (C-network, G, friction). With `X_i` the features of `theta_M` in
+/// The shared weights `theta` (the M-weights, since M^ is symmetric and in the Christoffel form
+/// its derivatives enter every joint, and the potential's weights in [`Gravity::Potential`])
+/// enter every joint's equation; the other weights `beta_i` are per joint over shared features
+/// `V` (C-network, G-network or `g_0`, friction). With `X_i` the features of `theta` in
 /// joint i's equation the normal equations are eliminated per joint
-/// (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T X_i theta_M)`), leaving
-/// `(sum_i X_i^T X_i - X_i^T V (V^T V + l)^-1 V^T X_i + l) theta_M = sum_i X_i^T r_i`.
-/// In the network form `X_i = U P_i` (`U` the shared features `a^M_j qdd_k`, `P_i` the map from
-/// raw columns `(j, k)` to the symmetric weights `(j, p(i, k))`), so the Schur complement is
-/// formed once on `U`; in the Christoffel form `X_i` is dense and the Gram matrix of all
-/// `n S` equations is formed by blocked matrix products (lower half only).
+/// (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T X_i theta)`), leaving
+/// `(sum_i X_i^T X_i - X_i^T V (V^T V + l)^-1 V^T X_i + l) theta = sum_i X_i^T r_i`.
+/// In the network forms of both `C^` and `G^`, `X_i = U P_i` (`U` the shared features
+/// `a^M_j qdd_k`, `P_i` the map from raw columns `(j, k)` to the symmetric weights
+/// `(j, p(i, k))`), so the Schur complement is formed once on `U`; otherwise `X_i` is dense and
+/// the Gram matrix of all `n S` equations is formed by blocked matrix products (lower half
+/// only).
 pub fn fit_output_weights(
     structure: &Structure,
     norm: &Normalisation,
@@ -940,9 +1045,10 @@ pub fn fit_output_weights(
     let tri = tri_index(n);
     let dim_m = nm * t;
     let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
-    // theta_M and, per joint, beta_i = zy_i - z_i theta_M with z_i = (V^T V + l)^-1 V^T X_i.
-    let (theta_m, beta) = match structure.coriolis {
-        Coriolis::Network => {
+    let factored = structure.coriolis == Coriolis::Network && structure.gravity == Gravity::Network;
+    // theta and, per joint, beta_i = zy_i - z_i theta with z_i = (V^T V + l)^-1 V^T X_i.
+    let (theta, beta) = match factored {
+        true => {
             let u = network_m_features(&structure.m, norm, samples);
             let mu = u.ncols();
             let uv = tr_mul_fast(&u, &v); // mu x b
@@ -983,9 +1089,10 @@ pub fn fit_output_weights(
             }
             (theta, beta)
         }
-        Coriolis::Christoffel => {
-            let xt = christoffel_features(&structure.m, norm, samples);
-            let p = dim_m;
+        false => {
+            let xt = shared_features(structure, norm, samples);
+            let (p_m, p_g) = shared_dims(structure, n);
+            let p = p_m + p_g;
             let mut a = gram_lower(&xt, p, n * s_count);
             // With V^T V + l = L L^T: X_i^T V (V^T V + l)^-1 V^T X_i = Q_i Q_i^T for
             // Q_i = X_i^T V L^-T, formed by matrix products with the explicit inverse of L.
@@ -1035,9 +1142,15 @@ pub fn fit_output_weights(
     };
 
     let nc = structure.c.neurons() + 1;
-    let ng = structure.g.neurons() + 1;
+    let ng = match structure.gravity {
+        Gravity::Network => structure.g.neurons() + 1,
+        Gravity::Potential => 1,
+    };
     let mut c_weights = vec![0.0; nc * n * n];
     let mut g_weights = vec![0.0; ng * n];
+    if structure.gravity == Gravity::Potential {
+        g_weights.extend(theta.iter().skip(dim_m));
+    }
     let mut friction = if structure.friction {
         vec![0.0; n * n]
     } else {
@@ -1064,11 +1177,12 @@ pub fn fit_output_weights(
         m_layer: structure.m.clone(),
         c_layer: structure.c.clone(),
         g_layer: structure.g.clone(),
-        m_weights: theta_m.iter().copied().collect(),
+        m_weights: theta.iter().take(dim_m).copied().collect(),
         c_weights,
         g_weights,
         friction,
         coriolis: structure.coriolis,
+        gravity: structure.gravity,
     })
 }
 

@@ -149,6 +149,7 @@ mod rbf_tests {
             g: layer_from(&xq, n, counts.2, 1.5, 1),
             friction: true,
             coriolis,
+            gravity: Gravity::Network,
         };
         (s, norm)
     }
@@ -170,6 +171,7 @@ mod rbf_tests {
             g: layer_from(&xq, 1, 16, 4.0, 0),
             friction: false,
             coriolis: Coriolis::Network,
+            gravity: Gravity::Network,
         };
         let model = fit_output_weights(&structure, &norm, &samples, 1e-12).unwrap();
         let mut out = [0.0];
@@ -185,18 +187,21 @@ mod rbf_tests {
     #[test]
     fn least_squares_weights_solve_the_normal_equations() {
         for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
-            normal_equations_hold(coriolis, false);
+            for gravity in [Gravity::Network, Gravity::Potential] {
+                normal_equations_hold(coriolis, gravity, false);
+            }
         }
         // Input weights change the features, not the linear algebra.
-        normal_equations_hold(Coriolis::Christoffel, true);
+        normal_equations_hold(Coriolis::Christoffel, Gravity::Potential, true);
     }
 
-    fn normal_equations_hold(coriolis: Coriolis, weighted: bool) {
+    fn normal_equations_hold(coriolis: Coriolis, gravity: Gravity, weighted: bool) {
         // Tiny problem: the gradient of the ridge objective vanishes at the solution.
         let robot_json = FIXTURE;
         let robot = Robot::from_json(robot_json).unwrap();
         let data = synthetic(&robot, 120, 9);
         let (mut structure, norm) = structure_for(&robot, &data, (2, 2, 3), coriolis);
+        structure.gravity = gravity;
         if weighted {
             let w = vec![0.0, 1.0, 0.7, 0.5, 0.5, 0.2];
             structure.m.input_weights = w.clone();
@@ -259,21 +264,24 @@ mod rbf_tests {
         }
         assert!(
             worst <= 1e-8 * scale.max(1.0),
-            "{coriolis:?}: largest gradient {worst:e} (scale {scale:e})"
+            "{coriolis:?}, {gravity:?}: largest gradient {worst:e} (scale {scale:e})"
         );
     }
 
     #[test]
     fn mass_matrix_is_symmetric_and_model_round_trips() {
         for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
-            symmetric_and_round_trips(coriolis);
+            for gravity in [Gravity::Network, Gravity::Potential] {
+                symmetric_and_round_trips(coriolis, gravity);
+            }
         }
     }
 
-    fn symmetric_and_round_trips(coriolis: Coriolis) {
+    fn symmetric_and_round_trips(coriolis: Coriolis, gravity: Gravity) {
         let robot = Robot::from_json(FIXTURE).unwrap();
         let data = synthetic(&robot, 300, 10);
         let (mut structure, norm) = structure_for(&robot, &data, (6, 6, 20), coriolis);
+        structure.gravity = gravity;
         structure.m.input_weights = vec![0.1, 1.0, 0.8, 0.6, 0.5, 0.3];
         let model = fit_output_weights(&structure, &norm, &data.view(), 1e-8).unwrap();
         let (q, qd, qdd, _) = data.view().row(5);
@@ -328,6 +336,10 @@ mod christoffel_tests {
 
     /// A Christoffel-form model with random weights (no C residual, no friction).
     fn random_model(seed: u64) -> RbfModel {
+        random_model_with(seed, Gravity::Network)
+    }
+
+    fn random_model_with(seed: u64, gravity: Gravity) -> RbfModel {
         let n = 3;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let m_layer = random_layer(n, 5, seed + 1, vec![1.0, 0.5, 0.2]);
@@ -339,14 +351,68 @@ mod christoffel_tests {
             normalisation: Normalisation::new(&[-1.0, -2.0, -0.5], &[1.0, 1.0, 1.5], &[1.0; 3]),
             m_weights: (0..6 * t).map(|_| rng.random_range(-1.0..1.0)).collect(),
             c_weights: vec![0.0; n * n],
-            g_weights: (0..5 * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            g_weights: (0..match gravity {
+                Gravity::Network => 5 * n,
+                Gravity::Potential => n + 4,
+            })
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
             friction: Vec::new(),
             m_layer,
             c_layer,
             g_layer,
             coriolis: Coriolis::Christoffel,
+            gravity,
         })
         .unwrap()
+    }
+
+    /// `dG^/dq` by central differences, row-major.
+    fn gravity_jacobian(model: &RbfModel, q: &[f64]) -> Vec<f64> {
+        let n = q.len();
+        let h = 1e-6;
+        let mut jac = vec![0.0; n * n];
+        for d in 0..n {
+            let (mut qp, mut qm) = (q.to_vec(), q.to_vec());
+            qp[d] += h;
+            qm[d] -= h;
+            let (gp, gm) = (model.gravity(&qp), model.gravity(&qm));
+            for i in 0..n {
+                jac[i * n + d] = (gp[i] - gm[i]) / (2.0 * h);
+            }
+        }
+        jac
+    }
+
+    /// Gravity torques are the gradient of a potential: in the potential form `dG^/dq` is
+    /// symmetric (no curl) at every configuration; the per-joint network has no such
+    /// structure, so the check can tell the two apart.
+    #[test]
+    fn potential_gravity_is_a_gradient() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let curl = |model: &RbfModel, q: &[f64]| {
+            let jac = gravity_jacobian(model, q);
+            let n = q.len();
+            let (mut asym, mut size) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                for d in 0..n {
+                    asym = asym.max((jac[i * n + d] - jac[d * n + i]).abs());
+                    size = size.max(jac[i * n + d].abs());
+                }
+            }
+            (asym, size)
+        };
+        let potential = random_model_with(4, Gravity::Potential);
+        let network = random_model_with(4, Gravity::Network);
+        let mut network_curl = 0.0f64;
+        for _ in 0..20 {
+            let q: Vec<f64> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (asym, size) = curl(&potential, &q);
+            assert!(size > 1e-3, "the potential's gradient varies");
+            assert!(asym <= 1e-6 * size, "curl {asym:e} of {size:e}");
+            network_curl = network_curl.max(curl(&network, &q).0);
+        }
+        assert!(network_curl > 1e-3, "a per-joint network is not a gradient");
     }
 
     #[test]
@@ -442,6 +508,32 @@ mod training_tests {
     use crate::identify::train::{self, RbfSettings, Swarm};
 
     #[test]
+    fn potential_gravity_request_resolves_its_own_default_size() {
+        use crate::identify::pipeline::{POTENTIAL_NEURONS, TrainingRequest};
+        use crate::identify::rbf::Gravity;
+        let base = TrainingRequest::default().rbf_settings().unwrap();
+        assert_eq!(base.gravity, Gravity::Network);
+        let potential = TrainingRequest {
+            gravity: Some(Gravity::Potential),
+            ..TrainingRequest::default()
+        };
+        let s = potential.rbf_settings().unwrap();
+        assert_eq!(
+            (s.gravity, s.neurons),
+            (Gravity::Potential, POTENTIAL_NEURONS)
+        );
+        let sized = TrainingRequest {
+            neurons: Some([10, 2, 30]),
+            ..potential
+        };
+        assert_eq!(sized.rbf_settings().unwrap().neurons, [10, 2, 30]);
+        // The setting is part of the request's JSON form (the service's train body).
+        let parsed: TrainingRequest = serde_json::from_str(r#"{"gravity": "potential"}"#).unwrap();
+        assert_eq!(parsed.gravity, Some(Gravity::Potential));
+        assert!(serde_json::from_str::<TrainingRequest>(r#"{"gravity": "curl"}"#).is_err());
+    }
+
+    #[test]
     fn hybrid_training_is_deterministic_across_thread_counts() {
         let robot = Robot::from_json(FIXTURE).unwrap();
         let data = synthetic(&robot, 150, 21);
@@ -452,14 +544,30 @@ mod training_tests {
             .iter()
             .map(|j| j.limits.qd_max.unwrap_or(1.0))
             .collect();
-        let settings = RbfSettings {
-            population: 4,
-            iterations: 2,
-            neurons: [6, 2, 8],
-            search_m_neurons: 4,
-            seed: 5,
-            ..RbfSettings::default_preset(Swarm::Iwoa)
-        };
+        for gravity in [
+            crate::identify::rbf::Gravity::Network,
+            crate::identify::rbf::Gravity::Potential,
+        ] {
+            let settings = RbfSettings {
+                population: 4,
+                iterations: 2,
+                neurons: [6, 2, 16],
+                search_m_neurons: 4,
+                gravity,
+                seed: 5,
+                ..RbfSettings::default_preset(Swarm::Iwoa)
+            };
+            deterministic_across_thread_counts(&split, &lo, &hi, &vmax, &settings);
+        }
+    }
+
+    fn deterministic_across_thread_counts(
+        split: &Split,
+        lo: &[f64],
+        hi: &[f64],
+        vmax: &[f64],
+        settings: &RbfSettings,
+    ) {
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -467,10 +575,10 @@ mod training_tests {
                 .unwrap();
             pool.install(|| {
                 train::train_rbf(
-                    Normalisation::new(&lo, &hi, &vmax),
+                    Normalisation::new(lo, hi, vmax),
                     split.train.view(),
                     split.validation.view(),
-                    &settings,
+                    settings,
                     &mut |_| {},
                     None,
                 )
@@ -478,6 +586,7 @@ mod training_tests {
             })
         };
         let (a, b) = (run(1), run(2));
+        assert_eq!(a.model.params().gravity, settings.gravity);
         assert_eq!(a.model, b.model);
         assert_eq!(a.history, b.history);
         assert!(a.history.last().unwrap().is_finite());
@@ -510,6 +619,8 @@ mod training_tests {
             [8, 1, 12],
             false,
             crate::identify::rbf::Coriolis::Christoffel,
+            // This G is no gradient field (G_1 varies with q2 but G_2 not with q1).
+            crate::identify::rbf::Gravity::Network,
         );
         assert_eq!((r.m[1], r.g[1]), (1.0, 1.0), "{r:?}");
         for irrelevant in [0, 2] {
@@ -531,17 +642,23 @@ mod training_tests {
             .iter()
             .map(|j| j.limits.qd_max.unwrap_or(1.0))
             .collect();
-        let r = train::estimate_relevance(
-            Normalisation::new(&lo, &hi, &vmax),
-            data.view(),
-            [12, 1, 30],
-            true,
-            crate::identify::rbf::Coriolis::Christoffel,
-        );
-        let top = |v: &[f64]| v.iter().cloned().fold(0.0f64, f64::max);
-        assert_eq!((top(&r.m), top(&r.g)), (1.0, 1.0), "{r:?}");
-        assert!(r.m[0] < 0.1 && r.g[0] < 0.1, "{r:?}");
-        assert!(r.m[1] > 0.5 && r.g[1] > 0.5, "{r:?}");
+        for gravity in [
+            crate::identify::rbf::Gravity::Network,
+            crate::identify::rbf::Gravity::Potential,
+        ] {
+            let r = train::estimate_relevance(
+                Normalisation::new(&lo, &hi, &vmax),
+                data.view(),
+                [12, 1, 30],
+                true,
+                crate::identify::rbf::Coriolis::Christoffel,
+                gravity,
+            );
+            let top = |v: &[f64]| v.iter().cloned().fold(0.0f64, f64::max);
+            assert_eq!((top(&r.m), top(&r.g)), (1.0, 1.0), "{gravity:?}: {r:?}");
+            assert!(r.m[0] < 0.1 && r.g[0] < 0.1, "{gravity:?}: {r:?}");
+            assert!(r.m[1] > 0.5 && r.g[1] > 0.5, "{gravity:?}: {r:?}");
+        }
     }
 
     /// `count` synthetic samples of the reference robot split with `split_seed`, and the

@@ -26,14 +26,18 @@
 //!   exactly by ridge least squares on the training set ([`rbf::fit_output_weights`]); the
 //!   whale's fitness is the validation RMSE, so validation picks among candidates (training
 //!   error alone would always prefer the largest, least regularised network). The test set is
-//!   only reported. By default `C^` is the Christoffel form of `M^` ([`rbf::Coriolis`]).
+//!   only reported. By default `C^` is the Christoffel form of `M^` ([`rbf::Coriolis`]);
+//!   `G^` may be the gradient of a potential network instead of one output per joint
+//!   ([`rbf::Gravity`], [`RbfSettings::gravity`]).
 //!
 //!   **Reduced search, full-size refinement.** The Gram matrix of the Christoffel form grows
 //!   with the square of the M size, so the search runs with at most
-//!   [`RbfSettings::search_m_neurons`] M-neurons, and each whale may be fitted on an evenly
+//!   [`RbfSettings::search_m_neurons`] M-neurons (and, in the potential form, whose weights
+//!   are shared by every joint's equation like M's, a G network reduced in the same
+//!   proportion), and each whale may be fitted on an evenly
 //!   spaced subset of the training set ([`RbfSettings::search_samples`]; the ridge term scales
 //!   with the sample count, so lambda means the same). The best whale is then fitted on the
-//!   whole training set with its M count scaled up to the final size (same ordering, relative
+//!   whole training set with its M and G counts scaled up to the final size (same ordering, relative
 //!   spreads, kernel mix, input weights and ridge) and refined there by coordinate sweeps
 //!   ([`HybridObjective::fit_final`]): kernel mixes, spread scales, neuron counts, ridge and
 //!   input-weight sharpness in turn, a step kept when it lowers the validation RMSE, within
@@ -44,6 +48,14 @@
 //!   flat limit of the Gaussian). The refinement cut the default preset's noise-free test
 //!   error from 1.83 % to 1.12 % of the torque's standard deviation (seed 7). Both stages
 //!   report progress and can be cancelled.
+//!
+//!   **Potential gravity (opt-in).** With [`Gravity::Potential`] and 480 G-neurons the same
+//!   preset reached 0.86 / 1.09 / 0.94 % noise-free test error on split seeds 7 / 1 / 3 and
+//!   1.54 / 1.43 % with 1 % torque noise (seeds 7 / 1), against 1.12 / 0.92 / 1.07 % and
+//!   1.61 / 1.56 % for the per-joint network; but on seed 2 the search settled where the
+//!   potential's small search-size network (120 neurons) is poor everywhere and the refinement
+//!   could not recover (7.0 %), so it is not the default. The search's proxy is the weak
+//!   point: at 120 neurons a potential fits the true `G` to 0.41 N*m, at 480 to 0.036.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -59,7 +71,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::rbf::{
-    self, Coriolis, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure,
+    self, Coriolis, Gravity, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure,
 };
 use super::{IdentifyError, SampleSet, Samples};
 use crate::dynamics::InverseDynamics;
@@ -105,9 +117,12 @@ pub struct RbfSettings {
     /// Hybrid: how `C^` is formed (the full encoding always uses the free network).
     #[serde(default)]
     pub coriolis: Coriolis,
-    /// Hybrid: largest M network during the search (0 = `neurons[0]`). The best whale's M
-    /// network is then enlarged in proportion to `neurons[0]` and refitted; validation decides
-    /// between the two.
+    /// Hybrid: how `G^` is formed (the full encoding always uses the per-joint network).
+    #[serde(default, skip_serializing_if = "Gravity::is_network")]
+    pub gravity: Gravity,
+    /// Hybrid: largest M network during the search (0 = `neurons[0]`). With the potential form
+    /// of `G^` the G network is searched at the same fraction of `neurons[2]`. The best whale's
+    /// networks are then enlarged in proportion to the final sizes, refitted and refined.
     #[serde(default)]
     pub search_m_neurons: usize,
     /// Hybrid: training samples each whale is fitted on during the search, evenly spaced over
@@ -139,6 +154,7 @@ impl RbfSettings {
             neurons: [96, 8, 120],
             friction: true,
             coriolis: Coriolis::Christoffel,
+            gravity: Gravity::Network,
             search_m_neurons: 24,
             search_samples: 800,
             patience: 0,
@@ -410,7 +426,12 @@ const RELEVANCE_SAMPLES: usize = 400;
 /// first joint does not enter `M` (nor `G` when its axis is vertical) and how little the wrist
 /// does. Only the training set is used; if a fit fails, the estimate so far (at first, equal
 /// relevance) is kept.
-fn input_relevance(prep: &Prepared<'_>, max: [usize; 3], coriolis: Coriolis) -> Relevance {
+fn input_relevance(
+    prep: &Prepared<'_>,
+    max: [usize; 3],
+    coriolis: Coriolis,
+    gravity: Gravity,
+) -> Relevance {
     let n = prep.dof;
     let mut relevance = Relevance {
         m: vec![1.0; n],
@@ -428,6 +449,7 @@ fn input_relevance(prep: &Prepared<'_>, max: [usize; 3], coriolis: Coriolis) -> 
             g: layer_from_order(&prep.xq, n, &order_g, log_scale, 0.5, wg),
             friction: prep.friction,
             coriolis,
+            gravity,
         };
         let Ok(model) = rbf::fit_output_weights(&structure, &prep.norm, &prep.train, 1e-6) else {
             break;
@@ -447,9 +469,10 @@ pub fn estimate_relevance(
     max: [usize; 3],
     friction: bool,
     coriolis: Coriolis,
+    gravity: Gravity,
 ) -> Relevance {
     let prep = Prepared::new(norm, train, train, max[1], friction);
-    input_relevance(&prep, max, coriolis)
+    input_relevance(&prep, max, coriolis, gravity)
 }
 
 /// The sensitivities of a fitted model's `M^` and `G^` to each normalised position input (see
@@ -504,11 +527,13 @@ pub struct HybridObjective<'a> {
     relevance: Relevance,
     /// Largest counts during the search.
     max: [usize; 3],
-    /// Largest M count of the final model.
+    /// Largest M and G counts of the final model.
     final_m: usize,
+    final_g: usize,
     /// Training samples the search fits on (a subsample of the training set), if not all.
     search_train: Option<SampleSet>,
     coriolis: Coriolis,
+    gravity: Gravity,
 }
 
 impl<'a> HybridObjective<'a> {
@@ -531,7 +556,18 @@ impl<'a> HybridObjective<'a> {
             0 => m,
             s => s.min(m),
         };
-        let relevance = input_relevance(&prep, [search_m, c, g], settings.coriolis);
+        // A potential's weights are shared by the joints' equations like M's, so its network is
+        // searched at the same reduced size.
+        let search_g = match settings.gravity {
+            Gravity::Potential if search_m < m => (g * search_m).div_ceil(m).max(1),
+            _ => g,
+        };
+        let relevance = input_relevance(
+            &prep,
+            [search_m, c, search_g],
+            settings.coriolis,
+            settings.gravity,
+        );
         let sub = settings.search_samples;
         let search_train = (sub > 0 && sub < train.len()).then(|| {
             let idx: Vec<usize> = (0..sub).map(|i| i * train.len() / sub).collect();
@@ -541,9 +577,11 @@ impl<'a> HybridObjective<'a> {
             search_train,
             prep,
             relevance,
-            max: [search_m, c, g],
+            max: [search_m, c, search_g],
             final_m: m,
+            final_g: g,
             coriolis: settings.coriolis,
+            gravity: settings.gravity,
         }
     }
 }
@@ -587,15 +625,15 @@ impl HybridObjective<'_> {
         self.decode_with(x, None)
     }
 
-    /// As [`decode`](Self::decode), with the M count replaced by `m_count` if given.
-    fn decode_with(&self, x: &[f64], m_count: Option<usize>) -> (Structure, f64) {
+    /// As [`decode`](Self::decode), with the M and G counts replaced by `counts` if given.
+    fn decode_with(&self, x: &[f64], counts: Option<(usize, usize)>) -> (Structure, f64) {
         let count = |v: f64, min: usize, max: usize| (v.round().max(0.0) as usize).clamp(min, max);
         let (nm, nc, ng) = (
             count(x[0], (self.max[0] / 2).max(1), self.max[0]),
             count(x[1], 0, self.max[1]),
             count(x[2], 1, self.max[2]),
         );
-        let nm = m_count.unwrap_or(nm);
+        let (nm, ng) = counts.unwrap_or((nm, ng));
         let n = self.prep.dof;
         let wm = self.relevance.weights(&self.relevance.m, x[Self::BASE_DIM]);
         let wg = self
@@ -609,6 +647,7 @@ impl HybridObjective<'_> {
             g: layer_from_order(&self.prep.xq, n, &order_g, x[5], x[8], wg),
             friction: self.prep.friction,
             coriolis: self.coriolis,
+            gravity: self.gravity,
         };
         (structure, 10f64.powf(x[9]))
     }
@@ -669,21 +708,27 @@ impl HybridObjective<'_> {
         Ok(r.best_model)
     }
 
-    /// The M count of the final model for a whale whose search-sized count is `x0`: scaled in
-    /// proportion from the search's largest size to the final one.
-    fn final_m_count(&self, x0: f64) -> usize {
-        let nm = (x0.round().max(1.0) as usize).clamp((self.max[0] / 2).max(1), self.max[0]);
-        if self.final_m > self.max[0] {
-            (nm * self.final_m).div_ceil(self.max[0]).min(self.final_m)
-        } else {
-            nm
-        }
+    /// The M and G counts of the final model for a whale `x`: each scaled in proportion from
+    /// the search's largest size to the final one.
+    fn final_counts(&self, x: &[f64]) -> (usize, usize) {
+        let scale = |v: f64, min: usize, max: usize, fin: usize| {
+            let k = (v.round().max(0.0) as usize).clamp(min, max);
+            if fin > max {
+                (k * fin).div_ceil(max).min(fin)
+            } else {
+                k
+            }
+        };
+        (
+            scale(x[0], (self.max[0] / 2).max(1), self.max[0], self.final_m),
+            scale(x[2], 1, self.max[2], self.final_g),
+        )
     }
 
-    /// The whale `x` at the final M size fitted on the whole training set, with its validation
-    /// RMSE; `None` if the fit fails.
+    /// The whale `x` at the final M and G sizes fitted on the whole training set, with its
+    /// validation RMSE; `None` if the fit fails.
     fn fit_on_train(&self, x: &[f64]) -> Option<(f64, RbfModel)> {
-        let (structure, lambda) = self.decode_with(x, Some(self.final_m_count(x[0])));
+        let (structure, lambda) = self.decode_with(x, Some(self.final_counts(x)));
         let model =
             rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda).ok()?;
         Some((rmse(&model, &self.prep.validation), model))
@@ -925,6 +970,7 @@ impl FullObjective<'_> {
             g_weights,
             friction,
             coriolis: Coriolis::Network,
+            gravity: Gravity::Network,
         })
     }
 

@@ -217,6 +217,9 @@ pub struct TrainBody {
     pub neurons: Option<Vec<usize>>,
     /// Coulomb-friction extension of the RBF model (default true).
     pub friction: Option<bool>,
+    /// Hybrid: how `G^` is formed: `network` (default, one output per joint) or `potential`
+    /// (the gradient of a scalar RBF network; `neurons` then defaults to `[96, 8, 480]`).
+    pub gravity: Option<String>,
     /// Hybrid: largest M network during the search (0 = the final size; default 24).
     pub search_m_neurons: Option<usize>,
     /// Hybrid: training samples each whale is fitted on during the search (0 = all; default

@@ -22,7 +22,7 @@
 //! grown to one block's size.
 
 use super::gemm::{Isa, PAD, gemm};
-use super::{Coriolis, HiddenLayer, Kernel, RbfModel, fastmath, tri_len};
+use super::{Coriolis, Gravity, HiddenLayer, Kernel, RbfModel, fastmath, tri_len};
 use crate::dynamics::sign;
 
 /// States per block: large enough for efficient products, small enough that a block's
@@ -195,9 +195,9 @@ fn carve<const K: usize>(mut buf: &mut [f64], lens: [usize; K]) -> [&mut [f64]; 
 }
 
 /// Per-state lengths of a block's arrays, in [`carve`] order: `xq`, `xc`, `xw`, `act_g`,
-/// `act_m`, `slope_m`, `adot`, `kappa`, `rho`, `up`, `updot`, `act_c`, `cm`, `v`, `aux`
-/// (two columns), `extra`, `out`.
-fn block_lens(m: &RbfModel) -> [usize; 17] {
+/// `slope_g`, `act_m`, `slope_m`, `adot`, `kappa`, `rho`, `up`, `updot`, `act_c`, `cm`, `v`,
+/// `aux` (two columns), `extra`, `out`.
+fn block_lens(m: &RbfModel) -> [usize; 18] {
     let p = &m.p;
     let n = p.dof;
     let t = tri_len(n);
@@ -211,6 +211,10 @@ fn block_lens(m: &RbfModel) -> [usize; 17] {
         2 * n,
         2 * n + 1,
         ng + 1,
+        match p.gravity {
+            Gravity::Network => 0,
+            Gravity::Potential => ng,
+        },
         nm + 1,
         nm,
         nm + 1,
@@ -371,6 +375,7 @@ impl RbfModel {
             xc,
             xw,
             act_g,
+            slope_g,
             act_m,
             slope,
             adot,
@@ -404,9 +409,39 @@ impl RbfModel {
         }
 
         // 2.-3. G^ straight into the output.
-        let ng = p.g_layer.neurons() + 1;
-        activations_impl(isa, &p.g_layer, &self.prep.g, xq, ld, act_g, xw, None);
-        gemm(isa, out, act_g, &p.g_weights, ld, ng, n);
+        let half = &norm.q_half_range;
+        match p.gravity {
+            Gravity::Network => {
+                let ng = p.g_layer.neurons() + 1;
+                activations_impl(isa, &p.g_layer, &self.prep.g, xq, ld, act_g, xw, None);
+                gemm(isa, out, act_g, &p.g_weights, ld, ng, n);
+            }
+            Gravity::Potential => {
+                // G_d = g0_d + sum_j w_j grad_jd with grad_jd = f_j wh_d (x_d - c_jd) (see the
+                // Christoffel terms below): with g_j = w_j f_j,
+                // G_d = g0_d + wh_d (x_d sum_j g_j - (g C)_d).
+                let h = &p.g_layer;
+                let ng = h.neurons();
+                activations_impl(isa, h, &self.prep.g, xq, ld, act_g, xw, Some(slope_g));
+                let sg = &mut aux[ld..2 * ld];
+                sg.fill(0.0);
+                for (j, w) in p.g_weights[n..].iter().enumerate() {
+                    for (g, sg) in slope_g[j * ld..(j + 1) * ld].iter_mut().zip(sg.iter_mut()) {
+                        *g *= w;
+                        *sg += *g;
+                    }
+                }
+                gemm(isa, out, slope_g, &h.centres, ld, ng, n);
+                for d in 0..n {
+                    let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+                    let (wh, g0) = (w * w / half[d], p.g_weights[d]);
+                    let x = &xq[d * ld..(d + 1) * ld];
+                    for ((o, x), sg) in out[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter()) {
+                        *o = g0 + wh * (x * sg - *o);
+                    }
+                }
+            }
+        }
 
         // M^ qdd (and the Christoffel terms).
         let nm = p.m_layer.neurons();
@@ -459,7 +494,6 @@ impl RbfModel {
                 // (the chain rule through the normalisation). With V_d = wh_d qd_d:
                 // adot_j = grad_j . qd = f_j (V . x - (V C^T)_j), and
                 // extra_d = -1/2 sum_j grad_jd kappa_j = -1/2 wh_d (x_d sum_j g_j - (g C)_d).
-                let half = &norm.q_half_range;
                 let mut wh = [0.0; super::MAX_DOF];
                 for (d, wh) in wh[..n].iter_mut().enumerate() {
                     let w = h.input_weights.get(d).copied().unwrap_or(1.0);
@@ -546,7 +580,7 @@ impl RbfModel {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{Coriolis, RbfModel, RbfParams};
+    use super::super::{Coriolis, Gravity, RbfModel, RbfParams};
     use crate::dynamics::InverseDynamics;
     use crate::identify::model::{ModelBody, ModelDocument};
     use rand::{RngExt, SeedableRng};
@@ -615,9 +649,39 @@ mod tests {
         }
     }
 
+    /// The fixture with `G^` in the given form (random weights of the right shape for the
+    /// other form).
+    fn with_gravity(gravity: Gravity) -> RbfModel {
+        let mut p: RbfParams = fixture().into();
+        if p.gravity != gravity {
+            let (n, ng) = (p.dof, p.g_layer.neurons());
+            let len = match gravity {
+                Gravity::Network => (ng + 1) * n,
+                Gravity::Potential => n + ng,
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(17);
+            p.g_weights = (0..len).map(|_| rng.random_range(-5.0..5.0)).collect();
+            p.gravity = gravity;
+        }
+        RbfModel::try_from(p).expect("valid model")
+    }
+
+    #[test]
+    fn batch_agrees_with_the_scalar_path_for_both_gravity_forms() {
+        for gravity in [Gravity::Network, Gravity::Potential] {
+            let m = with_gravity(gravity);
+            for len in [1, 9, super::CHUNK + 5] {
+                check(&m, len);
+            }
+        }
+        let mut p: RbfParams = with_gravity(Gravity::Potential).into();
+        p.g_layer.input_weights.clear();
+        check(&RbfModel::try_from(p).expect("valid model"), 40);
+    }
+
     #[test]
     fn batch_agrees_with_the_scalar_path_network_form_without_input_weights() {
-        let mut p: RbfParams = fixture().into();
+        let mut p: RbfParams = with_gravity(Gravity::Network).into();
         p.coriolis = Coriolis::Network;
         p.m_layer.input_weights.clear();
         p.g_layer.input_weights.clear();
