@@ -51,8 +51,8 @@
 //!
 //!   **Potential gravity (opt-in).** With [`Gravity::Potential`] and 480 G-neurons the same
 //!   preset reached 0.86 / 1.09 / 0.94 % noise-free test error on split seeds 7 / 1 / 3 and
-//!   1.54 / 1.43 % with 1 % torque noise (seeds 7 / 1), against 1.12 / 0.92 / 1.07 % and
-//!   1.61 / 1.56 % for the per-joint network; but on seed 2 the search settled where the
+//!   1.54 / 1.43 / 1.52 % with 1 % torque noise, against 1.12 / 0.92 / 1.07 % and
+//!   1.61 / 1.56 / 1.66 % for the per-joint network; but on seed 2 the search settled where the
 //!   potential's small search-size network (120 neurons) is poor everywhere and the refinement
 //!   could not recover (7.0 %), so it is not the default. The search's proxy is the weak
 //!   point: at 120 neurons a potential fits the true `G` to 0.41 N*m, at 480 to 0.036.
