@@ -221,6 +221,7 @@ pub fn train(
                         best_error: p.best_validation_rmse,
                         evaluations: p.epoch as u64,
                         elapsed_s: started.elapsed().as_secs_f64(),
+                        refinement: None,
                     });
                     if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
                         ControlFlow::Break(())

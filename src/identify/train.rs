@@ -245,6 +245,19 @@ pub struct TrainingProgress {
     pub best_error: f64,
     pub evaluations: u64,
     pub elapsed_s: f64,
+    /// The hybrid encoding's final refinement, once the search is over (`None` before).
+    pub refinement: Option<RefinementProgress>,
+}
+
+/// Progress of the final refinement ([`HybridObjective::fit_final`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RefinementProgress {
+    /// Full-size fits made so far.
+    pub fits: usize,
+    /// The most it makes ([`REFINE_MAX_FITS`]); it stops earlier once a pass gains little.
+    pub max_fits: usize,
+    /// Seconds since the refinement started.
+    pub elapsed_s: f64,
 }
 
 /// The outcome of RBF training.
@@ -1093,6 +1106,7 @@ pub fn train_rbf(
             best_error: p.best_value,
             evaluations: p.evaluations,
             elapsed_s: p.elapsed.as_secs_f64(),
+            refinement: None,
         });
         if p.best_value < best_seen * (1.0 - 1e-9) {
             best_seen = p.best_value;
@@ -1132,6 +1146,7 @@ pub fn train_rbf(
             let (iteration, evaluations) = (result.iterations, result.evaluations);
             let budget = settings.time_budget_s;
             let refine_fits_seen = std::cell::Cell::new(0usize);
+            let refine_started = Instant::now();
             let mut refine_progress = |fits: usize, best: f64| {
                 refine_fits_seen.set(fits);
                 let elapsed_s = started.elapsed().as_secs_f64();
@@ -1141,6 +1156,11 @@ pub fn train_rbf(
                     best_error: best,
                     evaluations: evaluations + fits as u64,
                     elapsed_s,
+                    refinement: Some(RefinementProgress {
+                        fits,
+                        max_fits: REFINE_MAX_FITS,
+                        elapsed_s: refine_started.elapsed().as_secs_f64(),
+                    }),
                 });
                 let cancelled = cancel.is_some_and(|c| c.load(Ordering::Relaxed));
                 !(cancelled || (budget > 0.0 && elapsed_s >= budget))

@@ -221,20 +221,42 @@ pub struct JobProgress {
     pub total: usize,
     /// Best fitness so far as an RMSE, N*m (`None` while no candidate was finite).
     pub best_error: Option<f64>,
-    /// Objective evaluations so far.
+    /// Objective evaluations so far (the final refinement's fits included).
     pub evaluations: u64,
     /// Seconds since training started.
     pub elapsed_s: f64,
-    /// Estimated seconds to the end of the budget (`None` before the first iteration).
+    /// `search` (the optimiser's iterations, or BP's epochs) or `refinement` (the hybrid RBF
+    /// encoding's final full-size fits, after the last iteration).
+    #[serde(default)]
+    pub stage: TrainingStage,
+    /// Estimated seconds left (`None` before the first iteration): during the search, to the
+    /// end of its iteration budget (the hybrid encoding's refinement follows); during the
+    /// refinement, to its fit budget (an upper bound: it may stop earlier); 0 once the job has
+    /// succeeded. Never beyond the time budget.
     pub eta_s: Option<f64>,
+}
+
+/// Which stage of training a progress report is from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainingStage {
+    #[default]
+    Search,
+    Refinement,
 }
 
 impl JobProgress {
     fn of(p: &TrainingProgress, time_budget_s: Option<f64>) -> Self {
-        let mut eta = (p.iteration > 0).then(|| {
-            let per_iteration = p.elapsed_s / p.iteration as f64;
-            per_iteration * p.total.saturating_sub(p.iteration) as f64
-        });
+        let mut eta = match p.refinement {
+            Some(r) if r.fits > 0 => {
+                Some(r.elapsed_s / r.fits as f64 * r.max_fits.saturating_sub(r.fits) as f64)
+            }
+            Some(_) => None,
+            None => (p.iteration > 0).then(|| {
+                let per_iteration = p.elapsed_s / p.iteration as f64;
+                per_iteration * p.total.saturating_sub(p.iteration) as f64
+            }),
+        };
         if let (Some(e), Some(budget)) = (eta, time_budget_s.filter(|b| *b > 0.0)) {
             eta = Some(e.min((budget - p.elapsed_s).max(0.0)));
         }
@@ -244,6 +266,10 @@ impl JobProgress {
             best_error: Some(p.best_error).filter(|e| e.is_finite()),
             evaluations: p.evaluations,
             elapsed_s: p.elapsed_s,
+            stage: match p.refinement {
+                Some(_) => TrainingStage::Refinement,
+                None => TrainingStage::Search,
+            },
             eta_s: eta,
         }
     }
@@ -1044,10 +1070,15 @@ impl Inner {
         let live = shared.live.remove(id);
         shared.busy = shared.busy.saturating_sub(1);
         if let Some(live) = live.as_ref().filter(|l| l.progress.is_some()) {
+            let mut latest = live.progress.clone();
+            if let (Outcome::Succeeded(_), Some(p)) = (&outcome, latest.as_mut()) {
+                // Nothing is left (the refinement's estimate is an upper bound).
+                p.eta_s = Some(0.0);
+            }
             self.persist_progress(
                 id,
                 &ProgressRecord {
-                    latest: live.progress.clone(),
+                    latest,
                     history: live.history.clone(),
                 },
             );

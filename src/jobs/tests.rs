@@ -76,6 +76,7 @@ fn progress(iteration: usize) -> TrainingProgress {
         best_error: 10.0 / (iteration + 1) as f64,
         evaluations: iteration as u64 * 4,
         elapsed_s: iteration as f64 * 0.01,
+        refinement: None,
     }
 }
 
@@ -454,4 +455,30 @@ fn jobs_deleted_with_their_robot_are_forgotten() {
         Err(broadcast::error::RecvError::Closed)
     ));
     assert!(runner.get(&job.id).unwrap().is_none());
+}
+
+#[test]
+fn eta_covers_the_search_and_then_the_refinement() {
+    use crate::identify::train::RefinementProgress;
+    // Search: 10 of 100 iterations in 0.1 s leaves 0.9 s.
+    let search = JobProgress::of(&progress(10), None);
+    assert_eq!(search.stage, TrainingStage::Search);
+    assert!((search.eta_s.unwrap() - 0.9).abs() < 1e-12);
+    // Refinement: 4 of at most 40 fits in 2 s leaves at most 18 s, although the iteration
+    // count is already at its budget.
+    let refining = TrainingProgress {
+        iteration: 100,
+        refinement: Some(RefinementProgress {
+            fits: 4,
+            max_fits: 40,
+            elapsed_s: 2.0,
+        }),
+        ..progress(100)
+    };
+    let p = JobProgress::of(&refining, None);
+    assert_eq!(p.stage, TrainingStage::Refinement);
+    assert!((p.eta_s.unwrap() - 18.0).abs() < 1e-12);
+    // Never beyond the time budget (1.5 s of which 1 s is spent).
+    let capped = JobProgress::of(&refining, Some(1.5));
+    assert!((capped.eta_s.unwrap() - 0.5).abs() < 1e-12);
 }

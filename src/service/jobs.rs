@@ -437,7 +437,7 @@ async fn next_event(state: Follow) -> Option<(Result<Event, Infallible>, Follow)
         (status = 200, description = "Server-sent events until the job ends", body = String,
          content_type = "text/event-stream",
          example = "event: progress\ndata: {\"iteration\":3,\"total\":30,\"best_error\":1.92,\
-                    \"evaluations\":64,\"elapsed_s\":1.4,\"eta_s\":12.6}\n\n"),
+                    \"evaluations\":64,\"elapsed_s\":1.4,\"stage\":\"search\",\"eta_s\":12.6}\n\n"),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem,

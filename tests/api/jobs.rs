@@ -395,6 +395,19 @@ async fn events_stream_every_iteration_and_end_with_the_job() {
         .collect();
     iterations.dedup();
     assert_eq!(iterations, [0, 1, 2]);
+    // The search's reports, then the refinement's, each with an estimate of what is left.
+    let stages: Vec<&str> = events[2..count - 1]
+        .iter()
+        .map(|(_, p)| p["stage"].as_str().unwrap())
+        .collect();
+    let searched = stages.iter().take_while(|s| **s == "search").count();
+    assert!(searched >= 3, "{text}");
+    assert!(
+        stages[searched..].iter().all(|s| *s == "refinement") && searched < stages.len(),
+        "{text}"
+    );
+    let last = &events[count - 2].1;
+    assert!(last["eta_s"].as_f64().unwrap() >= 0.0, "{text}");
     let end = &events[count - 1].1;
     assert_eq!(end["status"], "succeeded");
     assert_eq!(end["history"].as_array().unwrap().len(), 3);
