@@ -640,12 +640,7 @@ impl HybridObjective<'_> {
 
     /// As [`decode`](Self::decode), with the M and G counts replaced by `counts` if given.
     fn decode_with(&self, x: &[f64], counts: Option<(usize, usize)>) -> (Structure, f64) {
-        let count = |v: f64, min: usize, max: usize| (v.round().max(0.0) as usize).clamp(min, max);
-        let (nm, nc, ng) = (
-            count(x[0], (self.max[0] / 2).max(1), self.max[0]),
-            count(x[1], 0, self.max[1]),
-            count(x[2], 1, self.max[2]),
-        );
+        let [nm, nc, ng] = self.search_counts(x);
         let (nm, ng) = counts.unwrap_or((nm, ng));
         let n = self.prep.dof;
         let wm = self.relevance.weights(&self.relevance.m, x[Self::BASE_DIM]);
@@ -724,8 +719,8 @@ impl HybridObjective<'_> {
     /// The M and G counts of the final model for a whale `x`: each scaled in proportion from
     /// the search's largest size to the final one.
     fn final_counts(&self, x: &[f64]) -> (usize, usize) {
-        let scale = |v: f64, min: usize, max: usize, fin: usize| {
-            let k = (v.round().max(0.0) as usize).clamp(min, max);
+        let [nm, _, ng] = self.search_counts(x);
+        let scale = |k: usize, max: usize, fin: usize| {
             if fin > max {
                 (k * fin).div_ceil(max).min(fin)
             } else {
@@ -733,9 +728,20 @@ impl HybridObjective<'_> {
             }
         };
         (
-            scale(x[0], (self.max[0] / 2).max(1), self.max[0], self.final_m),
-            scale(x[2], 1, self.max[2], self.final_g),
+            scale(nm, self.max[0], self.final_m),
+            scale(ng, self.max[2], self.final_g),
         )
+    }
+
+    /// The neuron counts `[M, C, G]` a whale encodes at the search's sizes (the M network keeps
+    /// at least half its largest size, C may shrink to its bias neuron, G keeps one neuron).
+    fn search_counts(&self, x: &[f64]) -> [usize; 3] {
+        let count = |v: f64, min: usize, max: usize| (v.round().max(0.0) as usize).clamp(min, max);
+        [
+            count(x[0], (self.max[0] / 2).max(1), self.max[0]),
+            count(x[1], 0, self.max[1]),
+            count(x[2], 1, self.max[2]),
+        ]
     }
 
     /// The whale `x` at the final M and G sizes fitted on the whole training set, with its
