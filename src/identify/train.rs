@@ -49,13 +49,16 @@
 //!   error from 1.83 % to 1.12 % of the torque's standard deviation (seed 7). Both stages
 //!   report progress and can be cancelled.
 //!
-//!   **Potential gravity (opt-in).** With [`Gravity::Potential`] and 480 G-neurons the same
-//!   preset reached 0.86 / 1.09 / 0.94 % noise-free test error on split seeds 7 / 1 / 3 and
-//!   1.54 / 1.43 / 1.52 % with 1 % torque noise, against 1.12 / 0.92 / 1.07 % and
-//!   1.61 / 1.56 / 1.66 % for the per-joint network; but on seed 2 the search settled where the
-//!   potential's small search-size network (120 neurons) is poor everywhere and the refinement
-//!   could not recover (7.0 %), so it is not the default. The search's proxy is the weak
-//!   point: at 120 neurons a potential fits the true `G` to 0.41 N*m, at 480 to 0.036.
+//!   **Potential gravity (opt-in).** With [`Gravity::Potential`] the search still judges whales
+//!   with a per-joint G network (at the search's size a potential is a poor proxy: 120
+//!   potential neurons fit the reference robot's true `G` to 0.41 N*m, 120 per-joint ones to
+//!   0.097), with the G count in proportion to the final potential's; the final fit and the
+//!   refinement use the potential. With 480 potential neurons the default preset reached
+//!   0.88 / 0.77 / 1.00 / 1.17 % noise-free test error on split seeds 7 / 1 / 2 / 3 and
+//!   1.53 / 1.42 / 1.60 / 1.60 % with 1 % torque noise, against 1.12 / 0.92 / 1.16 / 1.07 % and
+//!   1.61 / 1.56 / 1.77 / 1.66 % with the per-joint network. Searching with the potential itself
+//!   failed on seed 2 (7.0 %). It is not the default because planning with it is about twice
+//!   as slow.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -569,8 +572,8 @@ impl<'a> HybridObjective<'a> {
             0 => m,
             s => s.min(m),
         };
-        // A potential's weights are shared by the joints' equations like M's, so its network is
-        // searched at the same reduced size.
+        // A potential needs about four times the neurons of the per-joint network the search
+        // uses for G (see `decode_with`): its G count is searched in proportion, like M's.
         let search_g = match settings.gravity {
             Gravity::Potential if search_m < m => (g * search_m).div_ceil(m).max(1),
             _ => g,
@@ -579,7 +582,7 @@ impl<'a> HybridObjective<'a> {
             &prep,
             [search_m, c, search_g],
             settings.coriolis,
-            settings.gravity,
+            Gravity::Network,
         );
         let sub = settings.search_samples;
         let search_train = (sub > 0 && sub < train.len()).then(|| {
@@ -655,7 +658,13 @@ impl HybridObjective<'_> {
             g: layer_from_order(&self.prep.xq, n, &order_g, x[5], x[8], wg),
             friction: self.prep.friction,
             coriolis: self.coriolis,
-            gravity: self.gravity,
+            // The search judges G with the per-joint network whatever the final form: at the
+            // search's size it is the faithful proxy (a 120-neuron potential fits the true G
+            // of the reference robot only to 0.41 N*m, 120 per-joint neurons to 0.097).
+            gravity: match counts {
+                Some(_) => self.gravity,
+                None => Gravity::Network,
+            },
         };
         (structure, 10f64.powf(x[9]))
     }
