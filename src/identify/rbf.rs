@@ -29,7 +29,7 @@
 //!   sensitive to torque noise (many fewer free weights).
 //!
 //! **Two forms of `G^`** ([`Gravity`]): [`Gravity::Network`], one output per joint (the
-//! paper's (7)), or [`Gravity::Potential`] (the project's extension, the training default):
+//! paper's (7)), or [`Gravity::Potential`] (the project's extension, opt-in in training):
 //! `G^ = dV^/dq + g_0` with `V^(q) = sum_j w_j psi_j(q)` a scalar RBF network. Gravity torques
 //! are the gradient of the potential energy for every rigid body, so this form is curl-free by
 //! construction, and a neuron costs one weight instead of `n`. Fitting the reference robot's
@@ -817,6 +817,15 @@ fn tri_pairs(n: usize) -> Vec<(usize, usize)> {
     (0..n).flat_map(|a| (a..n).map(move |b| (a, b))).collect()
 }
 
+/// Columns of G^ among the per-joint features: the G network's neurons and bias, or the
+/// potential's constant `g_0`.
+fn per_joint_g_columns(structure: &Structure) -> usize {
+    match structure.gravity {
+        Gravity::Network => structure.g.neurons() + 1,
+        Gravity::Potential => 1,
+    }
+}
+
 /// Features shared by every joint's equation, each with its own weights: `a^C_j qd_k`
 /// (column `j n + k`), then `a^G_j` ([`Gravity::Network`]; the bias neuron first) or the
 /// constant `1` of `g_0` ([`Gravity::Potential`]), then `sign(qd_k)` if friction. `S x b`.
@@ -827,10 +836,7 @@ fn per_joint_features(
 ) -> DMatrix<f64> {
     let n = samples.dof();
     let nc = structure.c.neurons() + 1;
-    let ng = match structure.gravity {
-        Gravity::Network => structure.g.neurons() + 1,
-        Gravity::Potential => 1,
-    };
+    let ng = per_joint_g_columns(structure);
     let b = nc * n + ng + if structure.friction { n } else { 0 };
     let mut v = DMatrix::zeros(samples.len(), b);
     let mut xq = vec![0.0; n];
@@ -1142,10 +1148,7 @@ pub fn fit_output_weights(
     };
 
     let nc = structure.c.neurons() + 1;
-    let ng = match structure.gravity {
-        Gravity::Network => structure.g.neurons() + 1,
-        Gravity::Potential => 1,
-    };
+    let ng = per_joint_g_columns(structure);
     let mut c_weights = vec![0.0; nc * n * n];
     let mut g_weights = vec![0.0; ng * n];
     if structure.gravity == Gravity::Potential {

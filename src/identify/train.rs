@@ -638,13 +638,19 @@ impl HybridObjective<'_> {
 
     /// The networks and the ridge coefficient a whale encodes.
     pub fn decode(&self, x: &[f64]) -> (Structure, f64) {
-        self.decode_with(x, None)
+        self.decode_with(x, false)
     }
 
-    /// As [`decode`](Self::decode), with the M and G counts replaced by `counts` if given.
-    fn decode_with(&self, x: &[f64], counts: Option<(usize, usize)>) -> (Structure, f64) {
-        let [nm, nc, ng] = self.search_counts(x);
-        let (nm, ng) = counts.unwrap_or((nm, ng));
+    /// As [`decode`](Self::decode); with `final_size`, the networks of the final model (M and
+    /// G counts scaled up, G in its final form).
+    fn decode_with(&self, x: &[f64], final_size: bool) -> (Structure, f64) {
+        let counts = self.search_counts(x);
+        let [nm, nc, ng] = counts;
+        let (nm, ng) = if final_size {
+            self.final_counts(counts)
+        } else {
+            (nm, ng)
+        };
         let n = self.prep.dof;
         let wm = self.relevance.weights(&self.relevance.m, x[Self::BASE_DIM]);
         let wg = self
@@ -661,9 +667,10 @@ impl HybridObjective<'_> {
             // The search judges G with the per-joint network whatever the final form: at the
             // search's size it is the faithful proxy (a 120-neuron potential fits the true G
             // of the reference robot only to 0.41 N*m, 120 per-joint neurons to 0.097).
-            gravity: match counts {
-                Some(_) => self.gravity,
-                None => Gravity::Network,
+            gravity: if final_size {
+                self.gravity
+            } else {
+                Gravity::Network
             },
         };
         (structure, 10f64.powf(x[9]))
@@ -680,7 +687,7 @@ impl HybridObjective<'_> {
 
     /// The final model of the best whale, fitted on the whole training set.
     ///
-    /// The whale's M count is scaled from the search's size up to the final one (same centre
+    /// The whale's M and G counts are scaled from the search's sizes up to the final ones (same centre
     /// ordering, relative spreads, kernel mix, input weights and ridge). The search judged its
     /// whales on smaller networks and fewer samples, so the winner is then refined at the final
     /// size by coordinate sweeps (`REFINE_MOVES`): for the kernel mixes, the C network's size,
@@ -725,10 +732,9 @@ impl HybridObjective<'_> {
         Ok(r.best_model)
     }
 
-    /// The M and G counts of the final model for a whale `x`: each scaled in proportion from
-    /// the search's largest size to the final one.
-    fn final_counts(&self, x: &[f64]) -> (usize, usize) {
-        let [nm, _, ng] = self.search_counts(x);
+    /// The M and G counts of the final model for a whale's search-sized counts: each scaled
+    /// in proportion from the search's largest size to the final one.
+    fn final_counts(&self, [nm, _, ng]: [usize; 3]) -> (usize, usize) {
         let scale = |k: usize, max: usize, fin: usize| {
             if fin > max {
                 (k * fin).div_ceil(max).min(fin)
@@ -756,7 +762,7 @@ impl HybridObjective<'_> {
     /// The whale `x` at the final M and G sizes fitted on the whole training set, with its
     /// validation RMSE; `None` if the fit fails.
     fn fit_on_train(&self, x: &[f64]) -> Option<(f64, RbfModel)> {
-        let (structure, lambda) = self.decode_with(x, Some(self.final_counts(x)));
+        let (structure, lambda) = self.decode_with(x, true);
         let model =
             rbf::fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda).ok()?;
         Some((rmse(&model, &self.prep.validation), model))

@@ -194,6 +194,46 @@ fn carve<const K: usize>(mut buf: &mut [f64], lens: [usize; K]) -> [&mut [f64]; 
     })
 }
 
+/// `wh_d = w_d^2 / half_d`: layer `h`'s activation gradient with respect to `q_d` is
+/// `grad_jd = f_j wh_d (x_d - c_jd)` (`f_j = 2 psi_j' / sigma_j^2`, the chain rule through
+/// the input weights and the normalisation).
+fn gradient_scales(h: &HiddenLayer, half: &[f64]) -> [f64; super::MAX_DOF] {
+    let mut wh = [0.0; super::MAX_DOF];
+    for (d, (wh, half)) in wh.iter_mut().zip(half).enumerate() {
+        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+        *wh = w * w / half;
+    }
+    wh
+}
+
+/// `dst_d = offset_d + scale sum_j k_j grad_jd` for `g_j = k_j f_j` (column j of `g`, `ld`
+/// rows) and `sg = sum_j g_j`, as `offset_d + scale wh_d (x_d sg - (g C)_d)`: one product with
+/// the layer's centres instead of every gradient.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn contract_gradients<const WIDE: bool, const FMA: bool>(
+    isa: Isa<WIDE, FMA>,
+    h: &HiddenLayer,
+    wh: &[f64],
+    xq: &[f64],
+    g: &[f64],
+    sg: &[f64],
+    ld: usize,
+    scale: f64,
+    offset: &[f64],
+    dst: &mut [f64],
+) {
+    let n = h.dim;
+    gemm(isa, dst, g, &h.centres, ld, h.neurons(), n);
+    for d in 0..n {
+        let (f, o0) = (scale * wh[d], offset[d]);
+        let x = &xq[d * ld..(d + 1) * ld];
+        for ((o, x), sg) in dst[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg) {
+            *o = o0 + f * (x * sg - *o);
+        }
+    }
+}
+
 /// Per-state lengths of a block's arrays, in [`carve`] order: `xq`, `xc`, `xw`, `act_g`,
 /// `slope_g`, `act_m`, `slope_m`, `adot`, `kappa`, `rho`, `up`, `updot`, `act_c`, `cm`, `v`,
 /// `aux` (two columns), `extra`, `out`.
@@ -417,11 +457,8 @@ impl RbfModel {
                 gemm(isa, out, act_g, &p.g_weights, ld, ng, n);
             }
             Gravity::Potential => {
-                // G_d = g0_d + sum_j w_j grad_jd with grad_jd = f_j wh_d (x_d - c_jd) (see the
-                // Christoffel terms below): with g_j = w_j f_j,
-                // G_d = g0_d + wh_d (x_d sum_j g_j - (g C)_d).
+                // G_d = g0_d + sum_j w_j grad_jd.
                 let h = &p.g_layer;
-                let ng = h.neurons();
                 activations_impl(isa, h, &self.prep.g, xq, ld, act_g, xw, Some(slope_g));
                 let sg = &mut aux[ld..2 * ld];
                 sg.fill(0.0);
@@ -431,15 +468,9 @@ impl RbfModel {
                         *sg += *g;
                     }
                 }
-                gemm(isa, out, slope_g, &h.centres, ld, ng, n);
-                for d in 0..n {
-                    let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-                    let (wh, g0) = (w * w / half[d], p.g_weights[d]);
-                    let x = &xq[d * ld..(d + 1) * ld];
-                    for ((o, x), sg) in out[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter()) {
-                        *o = g0 + wh * (x * sg - *o);
-                    }
-                }
+                let wh = gradient_scales(h, half);
+                let g0 = &p.g_weights[..n];
+                contract_gradients(isa, h, &wh, xq, slope_g, sg, ld, 1.0, g0, out);
             }
         }
 
@@ -490,15 +521,10 @@ impl RbfModel {
                         *sg += *g;
                     }
                 }
-                // The activation gradient is grad_jd = f_j wh_d (x_d - c_jd), wh_d = w_d^2 / half_d
-                // (the chain rule through the normalisation). With V_d = wh_d qd_d:
+                // With grad_jd = f_j wh_d (x_d - c_jd) ([`gradient_scales`]) and V_d = wh_d qd_d:
                 // adot_j = grad_j . qd = f_j (V . x - (V C^T)_j), and
                 // extra_d = -1/2 sum_j grad_jd kappa_j = -1/2 wh_d (x_d sum_j g_j - (g C)_d).
-                let mut wh = [0.0; super::MAX_DOF];
-                for (d, wh) in wh[..n].iter_mut().enumerate() {
-                    let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-                    *wh = w * w / half[d];
-                }
+                let wh = gradient_scales(h, half);
                 u.fill(0.0);
                 for d in 0..n {
                     let vd = &mut v[d * ld..(d + 1) * ld];
@@ -525,14 +551,8 @@ impl RbfModel {
                         *a = f * (u - *a);
                     }
                 }
-                gemm(isa, extra, kappa, &h.centres, ld, nm, n);
-                for d in 0..n {
-                    let x = &xq[d * ld..(d + 1) * ld];
-                    for ((e, x), sg) in extra[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter())
-                    {
-                        *e = -0.5 * wh[d] * (x * sg - *e);
-                    }
-                }
+                let zero = [0.0; super::MAX_DOF];
+                contract_gradients(isa, h, &wh, xq, kappa, sg, ld, -0.5, &zero, extra);
                 gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
                 gemm(isa, updot, adot, &p.m_weights, ld, nm + 1, t);
                 for i in 0..n {
