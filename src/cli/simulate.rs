@@ -51,9 +51,9 @@ pub struct SimulateArgs {
     /// Seed of every random choice.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output format.
-    #[arg(long, value_enum, default_value_t = SimFormat::Csv)]
-    format: SimFormat,
+    /// Output format (default: from the output file's extension, `.json` or `.jsonl`, else CSV).
+    #[arg(long, value_enum)]
+    format: Option<SimFormat>,
     /// Output file (default: stdout).
     #[arg(short = 'o', long, value_name = "FILE")]
     output: Option<PathBuf>,
@@ -71,12 +71,25 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         ..SimulationConfig::default()
     };
     let data = dataset::simulate_robot(&robot, &config).map_err(CliError::input)?;
-    let text = match args.format {
+    let format = args
+        .format
+        .unwrap_or_else(|| format_for(args.output.as_deref()));
+    let text = match format {
         SimFormat::Csv => dataset::to_csv(&data),
         SimFormat::Json => dataset::to_json(&data),
         SimFormat::Jsonl => to_json_lines(&data),
     };
     io::write_output(args.output.as_deref(), &text)
+}
+
+/// The format an output path's extension names: `train` reads a dataset by its extension, so
+/// `-o data.json` must write JSON.
+fn format_for(path: Option<&std::path::Path>) -> SimFormat {
+    match path.and_then(|p| p.extension()).and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("json") => SimFormat::Json,
+        Some(e) if e.eq_ignore_ascii_case("jsonl") => SimFormat::Jsonl,
+        _ => SimFormat::Csv,
+    }
 }
 
 fn to_json_lines(data: &Dataset) -> String {
@@ -92,4 +105,32 @@ fn to_json_lines(data: &Dataset) -> String {
         let _ = writeln!(out, "{line}");
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use super::*;
+
+    #[test]
+    fn the_output_extension_picks_the_format() {
+        assert!(matches!(format_for(None), SimFormat::Csv));
+        assert!(matches!(
+            format_for(Some(Path::new("d.csv"))),
+            SimFormat::Csv
+        ));
+        assert!(matches!(
+            format_for(Some(Path::new("d.JSON"))),
+            SimFormat::Json
+        ));
+        assert!(matches!(
+            format_for(Some(Path::new("d.jsonl"))),
+            SimFormat::Jsonl
+        ));
+        assert!(matches!(
+            format_for(Some(Path::new("data"))),
+            SimFormat::Csv
+        ));
+    }
 }

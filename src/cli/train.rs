@@ -11,7 +11,7 @@ use crate::dataset;
 use crate::dynamics::InverseDynamics;
 use crate::identify::model::{Method, ModelDocument};
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
-use crate::identify::rbf::Gravity;
+use crate::identify::rbf::{Gravity, Mass};
 use crate::identify::{Errors, Metrics};
 
 /// Trains a dynamics identifier on a dataset and prints the paper's Table 2 row.
@@ -46,14 +46,18 @@ pub struct TrainArgs {
     /// Override the preset's iteration budget.
     #[arg(long)]
     iterations: Option<usize>,
-    /// Override the largest neuron counts of the M, C and G networks, e.g. `96,8,120` (hybrid
+    /// Override the largest neuron counts of the M, C and G networks, e.g. `64,8,120` (hybrid
     /// RBF: upper bounds the search chooses below).
     #[arg(long, value_name = "M,C,G", value_parser = parse_neurons)]
     neurons: Option<[usize; 3]>,
     /// How the hybrid RBF model forms G^: `network` (one output per joint, the default) or
-    /// `potential` (the gradient of a scalar RBF network; neurons then default to 96,8,480).
+    /// `potential` (the gradient of a scalar RBF network; neurons then default to 64,8,480).
     #[arg(long, value_name = "FORM", value_parser = parse_gravity)]
     gravity: Option<Gravity>,
+    /// How the hybrid RBF model's M^ uses its neurons: `chain` (grouped by the serial chain's
+    /// structure, the default) or `shared` (one layer for every entry, the paper's).
+    #[arg(long, value_name = "FORM", value_parser = parse_mass)]
+    mass: Option<Mass>,
     /// Override the largest M network during the hybrid search (0 = the final size).
     #[arg(long, value_name = "N")]
     search_neurons: Option<usize>,
@@ -90,6 +94,14 @@ fn parse_gravity(s: &str) -> Result<Gravity, String> {
     }
 }
 
+fn parse_mass(s: &str) -> Result<Mass, String> {
+    match s {
+        "chain" => Ok(Mass::Chain),
+        "shared" => Ok(Mass::Shared),
+        _ => Err(format!("unknown mass form {s:?}: expected chain or shared")),
+    }
+}
+
 fn parse_neurons(s: &str) -> Result<[usize; 3], String> {
     let counts = s
         .split(',')
@@ -117,6 +129,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         time_budget_s: args.time_budget,
         neurons: args.neurons,
         gravity: args.gravity,
+        mass: args.mass,
         search_m_neurons: args.search_neurons,
         search_samples: args.search_samples,
         ..TrainingRequest::default()

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::mlp::{self, MlpProgress, MlpSettings};
 use super::model::{FORMAT, Method, ModelBody, ModelDocument, TrainingSummary, VERSION};
 use super::physical::PhysicalModel;
-use super::rbf::{Gravity, Normalisation};
+use super::rbf::{Gravity, Mass, Normalisation};
 use super::train::{self, Encoding, RbfSettings, Swarm, TrainingProgress};
 use super::{IdentifyError, Metrics, Samples, Split};
 use crate::dataset::Dataset;
@@ -34,7 +34,7 @@ pub enum Preset {
 /// Neuron counts `[M, C, G]` when the potential form of `G^` is asked for without counts: a
 /// potential needs about four times the per-joint network's neurons for the same accuracy (one
 /// weight each instead of one per joint).
-pub const POTENTIAL_NEURONS: [usize; 3] = [96, 8, 480];
+pub const POTENTIAL_NEURONS: [usize; 3] = [64, 8, 480];
 
 /// What to train: a method, a preset, a seed and optional overrides of the preset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -62,6 +62,9 @@ pub struct TrainingRequest {
     /// Hybrid: `network` (default, one output per joint) or `potential` (`G^` the gradient of
     /// a scalar RBF network; its default G size is 480).
     pub gravity: Option<Gravity>,
+    /// Hybrid: `chain` (default, M^'s neurons grouped by the serial chain's structure) or
+    /// `shared` (one layer for every entry).
+    pub mass: Option<Mass>,
     /// Hybrid: largest M network during the search (0 = the final size).
     pub search_m_neurons: Option<usize>,
     /// Hybrid: training samples each whale is fitted on during the search (0 = all).
@@ -122,6 +125,7 @@ impl TrainingRequest {
                 _ => base.neurons,
             }),
             gravity: self.gravity.unwrap_or(base.gravity),
+            mass: self.mass.unwrap_or(base.mass),
             friction: self.friction.unwrap_or(base.friction),
             search_m_neurons: self.search_m_neurons.unwrap_or(base.search_m_neurons),
             search_samples: self.search_samples.unwrap_or(base.search_samples),

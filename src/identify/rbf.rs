@@ -40,6 +40,18 @@
 //! **Input weights.** A layer may carry per-input weights `w_d >= 0` so that distances are
 //! `sum_d (w_d (x_d - c_d))^2`: joints the function does not depend on (for a serial arm, the
 //! first joint for `M` and `G`) need not be resolved by the centres. Training searches them.
+//! The weights may also be given per neuron.
+//!
+//! **Chain structure of `M^`** ([`Mass::Chain`], the project's extension and the training
+//! default): a serial chain's `M_ab` (`a <= b`) depends on `q_(a+1) ..` only, so the M layer's
+//! neurons come in groups, group `a` with zero input weight on `q_0 ..= q_a`, and entry
+//! `(a, b)` is fitted on the groups that ignore `q_0 ..= q_a` alone (its other weights are
+//! exact zeros, [`Structure::m_chain`]; the batched path skips them). The wrist entries become
+//! functions of one or two inputs learnt from a few neurons, instead of five-dimensional
+//! functions competing for one shared layer. On the reference robot's noisy dataset, refitting
+//! the same trained model's networks with groups of 64, 32, 16, 8 and 4 neurons (1221 nonzero
+//! M-weights instead of 2037) cut the test RMSE from 0.157 to 0.131 N*m (noise-free: 0.091 to
+//! 0.062).
 //!
 //! Inputs are normalised: `x_q = (q - centre) / half_range` from the joint limits (so the
 //! workspace is `[-1, 1]^n`) and `x_v = qd / qd_scale` (the velocity rating, or the data's
@@ -133,7 +145,8 @@ pub struct HiddenLayer {
     /// Kernel of each neuron.
     pub kernels: Vec<Kernel>,
     /// Per-input weights `w_d >= 0`: distances are `sum_d (w_d (x_d - c_d))^2` (an anisotropic
-    /// metric; `w_d = 0` ignores input `d`). Empty means all ones.
+    /// metric; `w_d = 0` ignores input `d`). Empty means all ones; `dim` values are the
+    /// layer's; `neurons x dim` values (row-major) give each neuron its own.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub input_weights: Vec<f64>,
 }
@@ -165,33 +178,55 @@ impl HiddenLayer {
                 "{name} layer: centres must be finite and spreads positive"
             )));
         }
-        if !(self.input_weights.is_empty() || self.input_weights.len() == self.dim)
+        if !(self.input_weights.is_empty()
+            || self.input_weights.len() == self.dim
+            || self.input_weights.len() == n * self.dim)
             || self
                 .input_weights
                 .iter()
                 .any(|w| !(w.is_finite() && *w >= 0.0))
         {
             return Err(IdentifyError::Invalid(format!(
-                "{name} layer: input weights must be empty or {} finite values >= 0",
-                self.dim
+                "{name} layer: input weights must be empty, {} or {} finite values >= 0",
+                self.dim,
+                n * self.dim
             )));
         }
         Ok(())
     }
 
-    /// Squared weighted distance of `x` to centre `c`.
+    /// Whether every neuron has its own input weights.
     #[inline]
-    fn dist2(&self, x: &[f64], c: &[f64]) -> f64 {
+    pub fn per_neuron_weights(&self) -> bool {
+        self.input_weights.len() > self.dim
+    }
+
+    /// The input weights of neuron `j` (`None`: all ones).
+    #[inline]
+    pub fn weights_of(&self, j: usize) -> Option<&[f64]> {
+        match self.input_weights.len() {
+            0 => None,
+            l if l == self.dim => Some(&self.input_weights),
+            _ => Some(&self.input_weights[j * self.dim..(j + 1) * self.dim]),
+        }
+    }
+
+    /// Squared weighted distance of `x` to the centre `c` of neuron `j`.
+    #[inline]
+    fn dist2(&self, j: usize, x: &[f64], c: &[f64]) -> f64 {
         let mut d2 = 0.0;
-        if self.input_weights.is_empty() {
-            for (a, b) in x.iter().zip(c) {
-                let d = a - b;
-                d2 += d * d;
+        match self.weights_of(j) {
+            None => {
+                for (a, b) in x.iter().zip(c) {
+                    let d = a - b;
+                    d2 += d * d;
+                }
             }
-        } else {
-            for ((a, b), w) in x.iter().zip(c).zip(&self.input_weights) {
-                let d = w * (a - b);
-                d2 += d * d;
+            Some(w) => {
+                for ((a, b), w) in x.iter().zip(c).zip(w) {
+                    let d = w * (a - b);
+                    d2 += d * d;
+                }
             }
         }
         d2
@@ -208,7 +243,7 @@ impl HiddenLayer {
             .zip(&self.kernels)
             .enumerate()
         {
-            out[1 + j] = k.eval(self.dist2(x, c) / (s * s));
+            out[1 + j] = k.eval(self.dist2(j, x, c) / (s * s));
         }
     }
 
@@ -219,11 +254,19 @@ impl HiddenLayer {
         let dim = self.dim;
         let c = &self.centres[j * dim..(j + 1) * dim];
         let s2 = self.spreads[j] * self.spreads[j];
-        let (a, slope) = self.kernels[j].eval_with_slope(self.dist2(x, c) / s2);
+        let (a, slope) = self.kernels[j].eval_with_slope(self.dist2(j, x, c) / s2);
         let f = 2.0 * slope / s2;
-        for d in 0..dim {
-            let w = self.input_weights.get(d).copied().unwrap_or(1.0);
-            grad[d] = f * w * w * (x[d] - c[d]);
+        match self.weights_of(j) {
+            None => {
+                for d in 0..dim {
+                    grad[d] = f * (x[d] - c[d]);
+                }
+            }
+            Some(w) => {
+                for d in 0..dim {
+                    grad[d] = f * w[d] * w[d] * (x[d] - c[d]);
+                }
+            }
         }
         a
     }
@@ -260,6 +303,29 @@ impl Gravity {
     /// Whether this is the per-joint network (the default form).
     pub fn is_network(&self) -> bool {
         *self == Gravity::Network
+    }
+}
+
+/// How `M^(q)`'s hidden layer serves its entries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Mass {
+    /// One layer of neurons over all joint positions, shared by every entry (the paper's (5)).
+    #[default]
+    Shared,
+    /// Serial-chain structure (the project's extension, the training default): the neurons
+    /// come in groups, group `a` ignoring `q_0 ..= q_a` (input weight 0), and entry `(a, b)`,
+    /// `a <= b`, uses only the groups that ignore `q_0 ..= q_a`, since a serial chain's `M_ab`
+    /// depends on `q_(a+1) ..` alone (rotating the chain about joint `a`'s axis moves every
+    /// body beyond it rigidly). The wrist entries become functions of one or two inputs
+    /// instead of five, learnt from fewer neurons; see [`Structure::m_chain`].
+    Chain,
+}
+
+impl Mass {
+    /// Whether this is the shared layer (the default form).
+    pub fn is_shared(&self) -> bool {
+        *self == Mass::Shared
     }
 }
 
@@ -334,6 +400,18 @@ pub struct Structure {
     pub coriolis: Coriolis,
     /// How `G^` is formed.
     pub gravity: Gravity,
+    /// Serial-chain sparsity of `M^`: entry `(a, b)`, `a <= b`, may only use the neurons that
+    /// ignore `q_0 ..= q_a` (input weight 0), since a serial chain's `M_ab` depends on
+    /// `q_(a+1) ..` alone. The other weights are fitted as exact zeros.
+    pub m_chain: bool,
+}
+
+/// Whether M-neuron `j` (not the bias) may serve entries of triangle row `a` under
+/// [`Structure::m_chain`]: it must ignore `q_0 ..= q_a`.
+pub fn chain_allows(layer: &HiddenLayer, j: usize, a: usize) -> bool {
+    layer
+        .weights_of(j)
+        .is_some_and(|w| w[..=a].iter().all(|&v| v == 0.0))
 }
 
 /// A fitted RBF dynamics model, as stored.
@@ -892,10 +970,23 @@ fn network_m_features(
     u
 }
 
-/// Weights shared by every joint's equation: the M-weights `(j, p(a, b))` (`(nM + 1) t`),
-/// then, for [`Gravity::Potential`], the potential weights (`nG`).
+/// The free M-weights, as indices `j t + p(a, b)` into `m_weights`: all of them, or under
+/// [`Structure::m_chain`] the bias's and those of the neurons [`chain_allows`] for row `a`.
+fn m_columns(structure: &Structure, n: usize) -> Vec<usize> {
+    let t = tri_len(n);
+    let pairs = tri_pairs(n);
+    (0..(structure.m.neurons() + 1) * t)
+        .filter(|&c| {
+            let j = c / t;
+            !structure.m_chain || j == 0 || chain_allows(&structure.m, j - 1, pairs[c % t].0)
+        })
+        .collect()
+}
+
+/// Weights shared by every joint's equation: the free M-weights ([`m_columns`]), then, for
+/// [`Gravity::Potential`], the potential weights (`nG`).
 fn shared_dims(structure: &Structure, n: usize) -> (usize, usize) {
-    let p_m = (structure.m.neurons() + 1) * tri_len(n);
+    let p_m = m_columns(structure, n).len();
     let p_g = match structure.gravity {
         Gravity::Network => 0,
         Gravity::Potential => structure.g.neurons(),
@@ -920,6 +1011,9 @@ fn shared_features(structure: &Structure, norm: &Normalisation, samples: &Sample
     let p = p_m + p_g;
     let christoffel = structure.coriolis == Coriolis::Christoffel;
     let pairs = tri_pairs(n);
+    let columns = m_columns(structure, n);
+    // One equation's features of every M-weight, before the free ones are gathered.
+    let mut full = vec![0.0; nm * t];
     let mut xt = vec![0.0; p * n * s_count];
     let mut xq = vec![0.0; n];
     let mut xc = vec![0.0; 2 * n];
@@ -974,7 +1068,7 @@ fn shared_features(structure: &Structure, norm: &Normalisation, samples: &Sample
                     0.0
                 };
                 let zj = &z[j * n..(j + 1) * n];
-                for ((x, r), &(a, b)) in col[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
+                for ((x, r), &(a, b)) in full[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
                     let mut v = gji * r;
                     if a == i {
                         v += zj[b];
@@ -983,6 +1077,9 @@ fn shared_features(structure: &Structure, norm: &Normalisation, samples: &Sample
                     }
                     *x = v;
                 }
+            }
+            for (x, &c) in col[..p_m].iter_mut().zip(&columns) {
+                *x = full[c];
             }
             for (x, g) in col[p_m..].iter_mut().zip(grad_g.chunks_exact(n)) {
                 *x = g[i];
@@ -1051,7 +1148,9 @@ pub fn fit_output_weights(
     let tri = tri_index(n);
     let dim_m = nm * t;
     let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
-    let factored = structure.coriolis == Coriolis::Network && structure.gravity == Gravity::Network;
+    let factored = structure.coriolis == Coriolis::Network
+        && structure.gravity == Gravity::Network
+        && !structure.m_chain;
     // theta and, per joint, beta_i = zy_i - z_i theta with z_i = (V^T V + l)^-1 V^T X_i.
     let (theta, beta) = match factored {
         true => {
@@ -1147,12 +1246,22 @@ pub fn fit_output_weights(
         }
     };
 
+    // theta: the free M-weights (all of them in the factored path), then the potential's.
+    let mut m_weights = vec![0.0; dim_m];
+    let columns = if factored {
+        (0..dim_m).collect()
+    } else {
+        m_columns(structure, n)
+    };
+    for (&c, w) in columns.iter().zip(theta.iter()) {
+        m_weights[c] = *w;
+    }
     let nc = structure.c.neurons() + 1;
     let ng = per_joint_g_columns(structure);
     let mut c_weights = vec![0.0; nc * n * n];
     let mut g_weights = vec![0.0; ng * n];
     if structure.gravity == Gravity::Potential {
-        g_weights.extend(theta.iter().skip(dim_m));
+        g_weights.extend(theta.iter().skip(columns.len()));
     }
     let mut friction = if structure.friction {
         vec![0.0; n * n]
@@ -1180,7 +1289,7 @@ pub fn fit_output_weights(
         m_layer: structure.m.clone(),
         c_layer: structure.c.clone(),
         g_layer: structure.g.clone(),
-        m_weights: theta.iter().take(dim_m).copied().collect(),
+        m_weights,
         c_weights,
         g_weights,
         friction,

@@ -150,8 +150,76 @@ mod rbf_tests {
             friction: true,
             coriolis,
             gravity: Gravity::Network,
+            m_chain: false,
         };
         (s, norm)
+    }
+
+    /// `structure` with its M layer repeated once per chain group `a < n - 1`, group `a`
+    /// ignoring `q_0 ..= q_a` ([`Mass::Chain`]'s layout).
+    fn chained(mut structure: Structure) -> Structure {
+        let m = &structure.m;
+        let n = m.dim;
+        let mut layer = HiddenLayer {
+            dim: n,
+            centres: Vec::new(),
+            spreads: Vec::new(),
+            kernels: Vec::new(),
+            input_weights: Vec::new(),
+        };
+        for a in 0..n - 1 {
+            for j in 0..m.neurons() {
+                layer
+                    .centres
+                    .extend_from_slice(&m.centres[j * n..(j + 1) * n]);
+                layer.spreads.push(m.spreads[j]);
+                layer.kernels.push(m.kernels[j]);
+                layer
+                    .input_weights
+                    .extend((0..n).map(|d| if d <= a { 0.0 } else { 1.0 }));
+            }
+        }
+        structure.m = layer;
+        structure.m_chain = true;
+        structure
+    }
+
+    #[test]
+    fn chain_entries_ignore_the_joints_before_them() {
+        // M^_ab may only depend on q_(a+1) ..: moving q_0 ..= q_a leaves it exactly unchanged,
+        // while the model as a whole does depend on those joints.
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 300, 12);
+        let (structure, norm) = structure_for(&robot, &data, (6, 4, 12), Coriolis::Christoffel);
+        let model = fit_output_weights(&chained(structure), &norm, &data.view(), 1e-8).unwrap();
+        let n = robot.dof();
+        let mut changed = 0;
+        for s in [3, 77, 150] {
+            let (q, _, _, _) = data.view().row(s);
+            let base = model.mass_matrix(q);
+            for d in 0..n {
+                let mut moved = q.to_vec();
+                moved[d] += 0.3;
+                let m = model.mass_matrix(&moved);
+                for a in 0..n {
+                    for b in a..n {
+                        if d <= a {
+                            assert_eq!(
+                                m[a * n + b].to_bits(),
+                                base[a * n + b].to_bits(),
+                                "M_{a}{b} moved with q_{d}"
+                            );
+                        } else if (m[a * n + b] - base[a * n + b]).abs() > 1e-9 {
+                            changed += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            changed > 20,
+            "only {changed} entries depend on later joints"
+        );
     }
 
     #[test]
@@ -172,6 +240,7 @@ mod rbf_tests {
             friction: false,
             coriolis: Coriolis::Network,
             gravity: Gravity::Network,
+            m_chain: false,
         };
         let model = fit_output_weights(&structure, &norm, &samples, 1e-12).unwrap();
         let mut out = [0.0];
@@ -188,25 +257,45 @@ mod rbf_tests {
     fn least_squares_weights_solve_the_normal_equations() {
         for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
             for gravity in [Gravity::Network, Gravity::Potential] {
-                normal_equations_hold(coriolis, gravity, false);
+                normal_equations_hold(coriolis, gravity, false, false);
             }
         }
         // Input weights change the features, not the linear algebra.
-        normal_equations_hold(Coriolis::Christoffel, Gravity::Potential, true);
+        normal_equations_hold(Coriolis::Christoffel, Gravity::Potential, true, false);
+        // The chain form: the free weights solve them, the others are exact zeros.
+        for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
+            normal_equations_hold(coriolis, Gravity::Network, false, true);
+        }
     }
 
-    fn normal_equations_hold(coriolis: Coriolis, gravity: Gravity, weighted: bool) {
+    fn normal_equations_hold(coriolis: Coriolis, gravity: Gravity, weighted: bool, chain: bool) {
         // Tiny problem: the gradient of the ridge objective vanishes at the solution.
         let robot_json = FIXTURE;
         let robot = Robot::from_json(robot_json).unwrap();
         let data = synthetic(&robot, 120, 9);
         let (mut structure, norm) = structure_for(&robot, &data, (2, 2, 3), coriolis);
         structure.gravity = gravity;
-        if weighted {
+        if chain {
+            structure = chained(structure);
+        } else if weighted {
             let w = vec![0.0, 1.0, 0.7, 0.5, 0.5, 0.2];
             structure.m.input_weights = w.clone();
             structure.g.input_weights = w;
         }
+        let free: Vec<bool> = {
+            let t = tri_len(robot.dof());
+            (0..(structure.m.neurons() + 1) * t)
+                .map(|c| {
+                    let (j, p) = (c / t, c % t);
+                    let a = (0..robot.dof())
+                        .flat_map(|a| (a..robot.dof()).map(move |_| a))
+                        .nth(p)
+                        .unwrap();
+                    !structure.m_chain || j == 0 || chain_allows(&structure.m, j - 1, a)
+                })
+                .collect()
+        };
+        assert_eq!(free.iter().all(|&f| f), !chain);
         let lambda = 1e-4;
         let model = fit_output_weights(&structure, &norm, &data.view(), lambda).unwrap();
         let reg = lambda * data.len() as f64 + 1e-12;
@@ -246,6 +335,10 @@ mod rbf_tests {
         let mut scale: f64 = 0.0;
         for (group, &len) in counts.iter().enumerate() {
             for idx in 0..len {
+                if group == 0 && !free[idx] {
+                    assert_eq!(base.m_weights[idx], 0.0, "constrained M-weight {idx}");
+                    continue;
+                }
                 let mut unit = zeroed.clone();
                 let (w, value) = match group {
                     0 => (&mut unit.m_weights[idx], base.m_weights[idx]),
@@ -272,17 +365,21 @@ mod rbf_tests {
     fn mass_matrix_is_symmetric_and_model_round_trips() {
         for coriolis in [Coriolis::Network, Coriolis::Christoffel] {
             for gravity in [Gravity::Network, Gravity::Potential] {
-                symmetric_and_round_trips(coriolis, gravity);
+                symmetric_and_round_trips(coriolis, gravity, false);
             }
         }
+        symmetric_and_round_trips(Coriolis::Christoffel, Gravity::Network, true);
     }
 
-    fn symmetric_and_round_trips(coriolis: Coriolis, gravity: Gravity) {
+    fn symmetric_and_round_trips(coriolis: Coriolis, gravity: Gravity, chain: bool) {
         let robot = Robot::from_json(FIXTURE).unwrap();
         let data = synthetic(&robot, 300, 10);
         let (mut structure, norm) = structure_for(&robot, &data, (6, 6, 20), coriolis);
         structure.gravity = gravity;
         structure.m.input_weights = vec![0.1, 1.0, 0.8, 0.6, 0.5, 0.3];
+        if chain {
+            structure = chained(structure);
+        }
         let model = fit_output_weights(&structure, &norm, &data.view(), 1e-8).unwrap();
         let (q, qd, qdd, _) = data.view().row(5);
         let m = model.mass_matrix(q);
@@ -312,6 +409,12 @@ mod rbf_tests {
         // A corrupted document is rejected, not trusted.
         let mut bad: serde_json::Value = serde_json::from_str(&text).unwrap();
         bad["g_weights"].as_array_mut().unwrap().pop();
+        assert!(serde_json::from_value::<RbfModel>(bad.clone()).is_err());
+        bad = serde_json::from_str(&text).unwrap();
+        bad["m_layer"]["input_weights"]
+            .as_array_mut()
+            .unwrap()
+            .push(1.0.into());
         assert!(serde_json::from_value::<RbfModel>(bad).is_err());
     }
 }
@@ -544,9 +647,11 @@ mod training_tests {
             .iter()
             .map(|j| j.limits.qd_max.unwrap_or(1.0))
             .collect();
-        for gravity in [
-            crate::identify::rbf::Gravity::Network,
-            crate::identify::rbf::Gravity::Potential,
+        use crate::identify::rbf::{Gravity, Mass};
+        for (gravity, mass) in [
+            (Gravity::Network, Mass::Chain),
+            (Gravity::Potential, Mass::Chain),
+            (Gravity::Network, Mass::Shared),
         ] {
             let settings = RbfSettings {
                 population: 4,
@@ -554,6 +659,7 @@ mod training_tests {
                 neurons: [6, 2, 16],
                 search_m_neurons: 4,
                 gravity,
+                mass,
                 seed: 5,
                 ..RbfSettings::default_preset(Swarm::Iwoa)
             };
@@ -587,6 +693,10 @@ mod training_tests {
         };
         let (a, b) = (run(1), run(2));
         assert_eq!(a.model.params().gravity, settings.gravity);
+        assert_eq!(
+            a.model.params().m_layer.per_neuron_weights(),
+            settings.mass == crate::identify::rbf::Mass::Chain
+        );
         assert_eq!(a.model, b.model);
         assert_eq!(a.history, b.history);
         assert!(a.history.last().unwrap().is_finite());

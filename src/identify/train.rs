@@ -22,7 +22,9 @@
 //!   data; neuron j's spread is `s` times the weighted distance to its nearest fellow centre; a
 //!   fraction `mix` of the neurons is Gaussian, the rest inverse multiquadric. The C network
 //!   may shrink to its bias neuron (`n_C = 0`) and the M network keeps at least half its
-//!   largest size. For each whale the output weights, which enter (8) linearly, are solved
+//!   largest size. With [`Mass::Chain`] (the default) `n_M` is the size of the M layer's first
+//!   group; group `a` has `n_M / 2^a` neurons ([`chain_group_size`]), ignores `q_0 ..= q_a` and
+//!   takes its centres and spreads in that metric ([`rbf::Mass`]). For each whale the output weights, which enter (8) linearly, are solved
 //!   exactly by ridge least squares on the training set ([`rbf::fit_output_weights`]); the
 //!   whale's fitness is the validation RMSE, so validation picks among candidates (training
 //!   error alone would always prefer the largest, least regularised network). The test set is
@@ -74,7 +76,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::rbf::{
-    self, Coriolis, Gravity, HiddenLayer, Kernel, Normalisation, RbfModel, RbfParams, Structure,
+    self, Coriolis, Gravity, HiddenLayer, Kernel, Mass, Normalisation, RbfModel, RbfParams,
+    Structure,
 };
 use super::{IdentifyError, SampleSet, Samples};
 use crate::dynamics::InverseDynamics;
@@ -123,6 +126,9 @@ pub struct RbfSettings {
     /// Hybrid: how `G^` is formed (the full encoding always uses the per-joint network).
     #[serde(default, skip_serializing_if = "Gravity::is_network")]
     pub gravity: Gravity,
+    /// Hybrid: how `M^`'s neurons serve its entries (the full encoding always shares them).
+    #[serde(default, skip_serializing_if = "Mass::is_shared")]
+    pub mass: Mass,
     /// Hybrid: largest M network during the search (0 = `neurons[0]`). With the potential form
     /// of `G^` the G network is searched at the same fraction of `neurons[2]`. The best whale's
     /// networks are then enlarged in proportion to the final sizes, refitted and refined.
@@ -144,8 +150,8 @@ pub struct RbfSettings {
 
 impl RbfSettings {
     /// The service's default: trains on the 2000-sample reference dataset in under a minute on
-    /// two cores (Christoffel form, M searched at up to 24 neurons on 800 of the training
-    /// samples, then refitted and refined on all of them at up to 96 neurons).
+    /// two cores (Christoffel form, chain-structured M searched at up to 24 first-group neurons
+    /// on 800 of the training samples, then refitted and refined on all of them at up to 64).
     pub fn default_preset(optimizer: Swarm) -> Self {
         Self {
             optimizer,
@@ -154,10 +160,11 @@ impl RbfSettings {
             iterations: 15,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
-            neurons: [96, 8, 120],
+            neurons: [64, 8, 120],
             friction: true,
             coriolis: Coriolis::Christoffel,
             gravity: Gravity::Network,
+            mass: Mass::Chain,
             search_m_neurons: 24,
             search_samples: 800,
             patience: 0,
@@ -212,6 +219,21 @@ impl RbfSettings {
                     format!("must be 1 to {}, got {n}", rbf::MAX_NEURONS),
                 );
             }
+        }
+        // The chain form's groups halve in size: at most twice the first group's neurons.
+        if self.mass == Mass::Chain
+            && self.encoding == Encoding::Hybrid
+            && 2 * self.neurons[0] > rbf::MAX_NEURONS
+        {
+            return bad(
+                "neurons[0]",
+                format!(
+                    "must be at most {} with the chain form of M (its groups total about \
+                     twice the first), got {}",
+                    rbf::MAX_NEURONS / 2,
+                    self.neurons[0]
+                ),
+            );
         }
         if !(self.time_budget_s.is_finite() && self.time_budget_s >= 0.0) {
             return bad(
@@ -407,6 +429,48 @@ fn layer_from_order(
     }
 }
 
+/// Neurons of chain group `a` ([`Mass::Chain`]) for `count` neurons in group 0: halved from
+/// group to group (entries further down the chain depend on fewer joints), at least one.
+pub fn chain_group_size(count: usize, a: usize) -> usize {
+    (count >> a.min(usize::BITS as usize - 1)).max(1)
+}
+
+/// The M layer of [`Mass::Chain`]: for each triangle row `a < n - 1` a group of
+/// [`chain_group_size`] neurons whose input weights are `weights` with `q_0 ..= q_a` zeroed,
+/// centres a farthest-point ordering of the training inputs in that metric and spreads `exp
+/// (log_scale)` times the group's nearest-centre distance (the last row, `M_(n-1)(n-1)`, is
+/// constant and served by the bias alone). Each neuron carries its group's weights.
+fn chain_layer(
+    prep: &Prepared<'_>,
+    count: usize,
+    log_scale: f64,
+    mix: f64,
+    weights: &[f64],
+) -> HiddenLayer {
+    let n = prep.dof;
+    let mut layer = HiddenLayer {
+        dim: n,
+        centres: Vec::new(),
+        spreads: Vec::new(),
+        kernels: Vec::new(),
+        input_weights: Vec::new(),
+    };
+    for a in 0..n.saturating_sub(1) {
+        let w: Vec<f64> = (0..n)
+            .map(|d| if d <= a { 0.0 } else { weights[d] })
+            .collect();
+        let order = prep.q_order(&w, chain_group_size(count, a));
+        let group = layer_from_order(&prep.xq, n, &order, log_scale, mix, w.clone());
+        for _ in 0..group.neurons() {
+            layer.input_weights.extend(&w);
+        }
+        layer.centres.extend(group.centres);
+        layer.spreads.extend(group.spreads);
+        layer.kernels.extend(group.kernels);
+    }
+    layer
+}
+
 /// How much each joint position matters to `M^(q)` and to `G^(q)`, in `[0, 1]` (the largest
 /// is 1), estimated from the training data alone by a pilot least-squares fit.
 #[derive(Debug, Clone, PartialEq)]
@@ -466,6 +530,7 @@ fn input_relevance(
             friction: prep.friction,
             coriolis,
             gravity,
+            m_chain: false,
         };
         let Ok(model) = rbf::fit_output_weights(&structure, &prep.norm, &prep.train, 1e-6) else {
             break;
@@ -550,6 +615,7 @@ pub struct HybridObjective<'a> {
     search_train: Option<SampleSet>,
     coriolis: Coriolis,
     gravity: Gravity,
+    mass: Mass,
 }
 
 impl<'a> HybridObjective<'a> {
@@ -598,6 +664,7 @@ impl<'a> HybridObjective<'a> {
             final_g: g,
             coriolis: settings.coriolis,
             gravity: settings.gravity,
+            mass: settings.mass,
         }
     }
 }
@@ -656,10 +723,16 @@ impl HybridObjective<'_> {
         let wg = self
             .relevance
             .weights(&self.relevance.g, x[Self::BASE_DIM + 1]);
-        let order_m = self.prep.q_order(&wm, nm);
         let order_g = self.prep.q_order(&wg, ng);
+        let m = match self.mass {
+            Mass::Shared => {
+                let order_m = self.prep.q_order(&wm, nm);
+                layer_from_order(&self.prep.xq, n, &order_m, x[3], x[6], wm)
+            }
+            Mass::Chain => chain_layer(&self.prep, nm, x[3], x[6], &wm),
+        };
         let structure = Structure {
-            m: layer_from_order(&self.prep.xq, n, &order_m, x[3], x[6], wm),
+            m,
             c: self.prep.c_layer(nc, x[4], x[7]),
             g: layer_from_order(&self.prep.xq, n, &order_g, x[5], x[8], wg),
             friction: self.prep.friction,
@@ -672,6 +745,7 @@ impl HybridObjective<'_> {
             } else {
                 Gravity::Network
             },
+            m_chain: self.mass == Mass::Chain,
         };
         (structure, 10f64.powf(x[9]))
     }

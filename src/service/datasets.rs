@@ -218,8 +218,11 @@ pub struct TrainBody {
     /// Coulomb-friction extension of the RBF model (default true).
     pub friction: Option<bool>,
     /// Hybrid: how `G^` is formed: `network` (default, one output per joint) or `potential`
-    /// (the gradient of a scalar RBF network; `neurons` then defaults to `[96, 8, 480]`).
+    /// (the gradient of a scalar RBF network; `neurons` then defaults to `[64, 8, 480]`).
     pub gravity: Option<String>,
+    /// Hybrid: how `M^`'s neurons serve its entries: `chain` (default, grouped by the serial
+    /// chain's structure) or `shared` (one layer for every entry, the paper's).
+    pub mass: Option<String>,
     /// Hybrid: largest M network during the search (0 = the final size; default 24).
     pub search_m_neurons: Option<usize>,
     /// Hybrid: training samples each whale is fitted on during the search (0 = all; default

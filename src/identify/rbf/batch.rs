@@ -31,18 +31,38 @@ pub const CHUNK: usize = 128;
 
 /// Constants of one layer for the batched distances `|x' - c'|^2 = |x'|^2 + |c'|^2 - 2 x'.c'`
 /// (primes: scaled by the input weights).
+///
+/// With weights per neuron ([`HiddenLayer::per_neuron_weights`]) the inputs cannot be scaled
+/// once for all neurons; the distance is then `sum_d w_jd^2 x_d^2 - 2 sum_d w_jd^2 c_jd x_d +
+/// |c'_j|^2`, one product of `[x^2, x]` with `[W2; -2 W2C]^T` (`W2 = (w_jd^2)`, `W2C = (w_jd^2
+/// c_jd)`).
 #[derive(Debug, Clone, PartialEq)]
 struct LayerPrep {
     /// `-2 w_d c_jd` (weighted centres), `dim x neurons` row-major: the right factor of the
-    /// distance product.
+    /// distance product; per neuron, `[W2^T; -2 W2C^T]`, `2 dim x neurons`.
     cw_t: Vec<f64>,
     /// `|c'_j|^2`.
     cn: Vec<f64>,
+    /// Per neuron: `W2` and `W2C`, `neurons x dim` row-major each (empty otherwise).
+    w2: Vec<f64>,
+    w2c: Vec<f64>,
 }
 
 impl LayerPrep {
     fn new(h: &HiddenLayer) -> Self {
-        let dim = h.dim;
+        let (dim, nn) = (h.dim, h.neurons());
+        if h.per_neuron_weights() {
+            let w2: Vec<f64> = h.input_weights.iter().map(|w| w * w).collect();
+            let w2c: Vec<f64> = w2.iter().zip(&h.centres).map(|(w, c)| w * c).collect();
+            let cn = w2c
+                .chunks_exact(dim)
+                .zip(h.centres.chunks_exact(dim))
+                .map(|(a, c)| a.iter().zip(c).map(|(a, c)| a * c).sum())
+                .collect();
+            let mut cw_t = transpose(&w2, nn, dim, 1.0);
+            cw_t.extend(transpose(&w2c, nn, dim, -2.0));
+            return Self { cw_t, cn, w2, w2c };
+        }
         let w = |d: usize| h.input_weights.get(d).copied().unwrap_or(1.0);
         let cw: Vec<f64> = h
             .centres
@@ -55,9 +75,15 @@ impl LayerPrep {
             .map(|c| c.iter().map(|v| v * v).sum())
             .collect();
         Self {
-            cw_t: transpose(&cw, h.neurons(), dim, -2.0),
+            cw_t: transpose(&cw, nn, dim, -2.0),
             cn,
+            w2: Vec::new(),
+            w2c: Vec::new(),
         }
+    }
+
+    fn per_neuron(&self) -> bool {
+        !self.w2.is_empty()
     }
 }
 
@@ -68,6 +94,131 @@ fn transpose(a: &[f64], rows: usize, cols: usize, f: f64) -> Vec<f64> {
         .collect()
 }
 
+/// The block structure of sparse M-weights (such as [`super::Mass::Chain`]'s): entries whose
+/// weights are nonzero only from some neuron on, and neurons that serve only a prefix of the
+/// entries, so that `M^ = A W` and `kappa = rho W^T` skip the exact zeros (the products are
+/// the same, as a skipped term is `0 * a` of a finite activation).
+#[derive(Debug, Clone, PartialEq)]
+struct SparseM {
+    /// `(e0, e1, s, W[s.., e0..e1] row-major)`: entries `e0..e1` use activation columns
+    /// `s ..` (`s >= 1`) besides the bias.
+    up: Vec<(usize, usize, usize, Vec<f64>)>,
+    /// `W[0, ..]`, the bias row.
+    bias: Vec<f64>,
+    /// `(j0, j1, end, W[j0..j1, ..end]^T row-major)`: neurons `j0..j1` (activation columns,
+    /// `>= 1`) serve entries `..end` only.
+    kappa: Vec<(usize, usize, usize, Vec<f64>)>,
+}
+
+impl SparseM {
+    /// The blocks of `w` (`(nm + 1) x t` row-major), or `None` if skipping would save little
+    /// (under a fifth of the products).
+    fn new(w: &[f64], nm: usize, t: usize) -> Option<Self> {
+        let at = |j: usize, p: usize| w[j * t + p];
+        let start: Vec<usize> = (0..t)
+            .map(|p| (1..=nm).find(|&j| at(j, p) != 0.0).unwrap_or(nm + 1))
+            .collect();
+        let end: Vec<usize> = (1..=nm)
+            .map(|j| (0..t).rev().find(|&p| at(j, p) != 0.0).map_or(0, |p| p + 1))
+            .collect();
+        let used: usize = start.iter().map(|s| nm + 1 - s).sum();
+        if 5 * used > 4 * nm * t {
+            return None;
+        }
+        let runs = |keys: &[usize]| {
+            let mut out = Vec::new();
+            let mut a = 0;
+            for b in 1..=keys.len() {
+                if b == keys.len() || keys[b] != keys[a] {
+                    out.push((a, b, keys[a]));
+                    a = b;
+                }
+            }
+            out
+        };
+        let up = runs(&start)
+            .into_iter()
+            .map(|(e0, e1, s)| {
+                let block = (s..=nm)
+                    .flat_map(|j| (e0..e1).map(move |p| at(j, p)))
+                    .collect();
+                (e0, e1, s, block)
+            })
+            .collect();
+        let kappa = runs(&end)
+            .into_iter()
+            .map(|(a, b, e)| {
+                let (j0, j1) = (a + 1, b + 1);
+                let block = (0..e)
+                    .flat_map(|p| (j0..j1).map(move |j| at(j, p)))
+                    .collect();
+                (j0, j1, e, block)
+            })
+            .collect();
+        Some(Self {
+            up,
+            bias: w[..t].to_vec(),
+            kappa,
+        })
+    }
+
+    /// `up = act W` (`act`: `ld x (nm + 1)`, column 0 the bias' ones, or zeros for `dM/dt`
+    /// when `with_bias` is false).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn apply<const WIDE: bool, const FMA: bool>(
+        &self,
+        isa: Isa<WIDE, FMA>,
+        up: &mut [f64],
+        act: &[f64],
+        ld: usize,
+        nm: usize,
+        with_bias: bool,
+    ) {
+        for (e0, e1, s, block) in &self.up {
+            let dst = &mut up[e0 * ld..e1 * ld];
+            if *s <= nm {
+                gemm(
+                    isa,
+                    dst,
+                    &act[s * ld..(nm + 1) * ld],
+                    block,
+                    ld,
+                    nm + 1 - s,
+                    e1 - e0,
+                );
+            } else {
+                dst.fill(0.0);
+            }
+            if with_bias {
+                for (e, col) in (*e0..*e1).zip(dst.chunks_exact_mut(ld)) {
+                    let b = self.bias[e];
+                    col.iter_mut().for_each(|v| *v += b);
+                }
+            }
+        }
+    }
+
+    /// `kappa_j = sum_p W_(1 + j) p rho_p` (`kappa`: `ld x nm`, `rho`: `ld x t`).
+    #[inline(always)]
+    fn kappa<const WIDE: bool, const FMA: bool>(
+        &self,
+        isa: Isa<WIDE, FMA>,
+        kappa: &mut [f64],
+        rho: &[f64],
+        ld: usize,
+    ) {
+        for (j0, j1, e, block) in &self.kappa {
+            let dst = &mut kappa[(j0 - 1) * ld..(j1 - 1) * ld];
+            if *e > 0 {
+                gemm(isa, dst, &rho[..e * ld], block, ld, *e, j1 - j0);
+            } else {
+                dst.fill(0.0);
+            }
+        }
+    }
+}
+
 /// Per-model constants of the batched evaluation, computed when the model is built.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct Prepared {
@@ -76,7 +227,10 @@ pub(super) struct Prepared {
     g: LayerPrep,
     /// The M^ network's neuron weights transposed, `tri x neurons` row-major: `kappa = rho W`.
     m_weights_t: Vec<f64>,
-    /// The M^ layer's centres transposed, `dim x neurons` row-major: `V C^T`.
+    /// The M-weights' blocks if they are sparse enough to pay.
+    m_sparse: Option<SparseM>,
+    /// The M^ layer's centres transposed, `dim x neurons` row-major: `V C^T`; with weights per
+    /// neuron `[-W2^T; W2C^T]`, `2 dim x neurons`, the factor of `[y, v]`.
     m_centres_t: Vec<f64>,
 }
 
@@ -84,12 +238,21 @@ impl Prepared {
     pub(super) fn new(p: &super::RbfParams) -> Self {
         let t = tri_len(p.dof);
         let (nm, dim) = (p.m_layer.neurons(), p.m_layer.dim);
+        let m = LayerPrep::new(&p.m_layer);
+        let m_centres_t = if m.per_neuron() {
+            let mut r = transpose(&m.w2, nm, dim, -1.0);
+            r.extend(transpose(&m.w2c, nm, dim, 1.0));
+            r
+        } else {
+            transpose(&p.m_layer.centres, nm, dim, 1.0)
+        };
         Self {
-            m: LayerPrep::new(&p.m_layer),
+            m,
             c: LayerPrep::new(&p.c_layer),
             g: LayerPrep::new(&p.g_layer),
             m_weights_t: transpose(&p.m_weights[t..], nm, t, 1.0),
-            m_centres_t: transpose(&p.m_layer.centres, nm, dim, 1.0),
+            m_sparse: SparseM::new(&p.m_weights, nm, t),
+            m_centres_t,
         }
     }
 }
@@ -115,30 +278,33 @@ fn activations_impl<const WIDE: bool, const FMA: bool>(
     mut slope: Option<&mut [f64]>,
 ) {
     let (dim, nn) = (h.dim, h.neurons());
-    let xw = &mut xw[..(dim + 1) * ld];
-    let (xw, xn) = xw.split_at_mut(dim * ld);
+    // Columns of the distance product's left factor: `w x` (one metric), `[x^2, x]` (a metric
+    // per neuron).
+    let k = if prep.per_neuron() { 2 * dim } else { dim };
+    let xw = &mut xw[..(k + 1) * ld];
+    let (xw, xn) = xw.split_at_mut(k * ld);
     xn.fill(0.0);
-    for d in 0..dim {
-        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-        for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
-            .iter_mut()
-            .zip(xn.iter_mut())
-            .zip(&x[d * ld..(d + 1) * ld])
-        {
-            *o = w * xv;
-            *n += *o * *o;
+    if prep.per_neuron() {
+        let (sq, lin) = xw.split_at_mut(dim * ld);
+        lin.copy_from_slice(&x[..dim * ld]);
+        for (o, &xv) in sq.iter_mut().zip(&x[..dim * ld]) {
+            *o = xv * xv;
+        }
+    } else {
+        for d in 0..dim {
+            let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+            for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
+                .iter_mut()
+                .zip(xn.iter_mut())
+                .zip(&x[d * ld..(d + 1) * ld])
+            {
+                *o = w * xv;
+                *n += *o * *o;
+            }
         }
     }
     act[..ld].fill(1.0);
-    gemm(
-        isa,
-        &mut act[ld..(nn + 1) * ld],
-        xw,
-        &prep.cw_t,
-        ld,
-        dim,
-        nn,
-    );
+    gemm(isa, &mut act[ld..(nn + 1) * ld], xw, &prep.cw_t, ld, k, nn);
     for j in 0..nn {
         let col = &mut act[(1 + j) * ld..(2 + j) * ld];
         let cn = prep.cn[j];
@@ -208,13 +374,17 @@ fn gradient_scales(h: &HiddenLayer, half: &[f64]) -> [f64; super::MAX_DOF] {
 
 /// `dst_d = offset_d + scale sum_j k_j grad_jd` for `g_j = k_j f_j` (column j of `g`, `ld`
 /// rows) and `sg = sum_j g_j`, as `offset_d + scale wh_d (x_d sg - (g C)_d)`: one product with
-/// the layer's centres instead of every gradient.
+/// the layer's centres instead of every gradient. With weights per neuron `wh_jd` differs by
+/// neuron: `offset_d + scale / half_d (x_d (g W2)_d - (g W2C)_d)`, two products (`tmp`: `ld x
+/// dim` working space).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn contract_gradients<const WIDE: bool, const FMA: bool>(
     isa: Isa<WIDE, FMA>,
     h: &HiddenLayer,
+    prep: &LayerPrep,
     wh: &[f64],
+    half: &[f64],
     xq: &[f64],
     g: &[f64],
     sg: &[f64],
@@ -222,8 +392,25 @@ fn contract_gradients<const WIDE: bool, const FMA: bool>(
     scale: f64,
     offset: &[f64],
     dst: &mut [f64],
+    tmp: &mut [f64],
 ) {
     let n = h.dim;
+    if prep.per_neuron() {
+        gemm(isa, dst, g, &prep.w2c, ld, h.neurons(), n);
+        gemm(isa, tmp, g, &prep.w2, ld, h.neurons(), n);
+        for d in 0..n {
+            let (f, o0) = (scale / half[d], offset[d]);
+            let x = &xq[d * ld..(d + 1) * ld];
+            for ((o, x), t) in dst[d * ld..(d + 1) * ld]
+                .iter_mut()
+                .zip(x)
+                .zip(&tmp[d * ld..(d + 1) * ld])
+            {
+                *o = o0 + f * (x * t - *o);
+            }
+        }
+        return;
+    }
     gemm(isa, dst, g, &h.centres, ld, h.neurons(), n);
     for d in 0..n {
         let (f, o0) = (scale * wh[d], offset[d]);
@@ -249,7 +436,8 @@ fn block_lens(m: &RbfModel) -> [usize; 18] {
     [
         n,
         2 * n,
-        2 * n + 1,
+        // `[x^2, x]` of the C layer's `2n` inputs if its neurons had their own weights.
+        4 * n + 1,
         ng + 1,
         match p.gravity {
             Gravity::Network => 0,
@@ -264,7 +452,7 @@ fn block_lens(m: &RbfModel) -> [usize; 18] {
         t,
         nc + 1,
         n * n,
-        n,
+        2 * n,
         2,
         n,
         n,
@@ -470,7 +658,10 @@ impl RbfModel {
                 }
                 let wh = gradient_scales(h, half);
                 let g0 = &p.g_weights[..n];
-                contract_gradients(isa, h, &wh, xq, slope_g, sg, ld, 1.0, g0, out);
+                let prep = &self.prep.g;
+                contract_gradients(
+                    isa, h, prep, &wh, half, xq, slope_g, sg, ld, 1.0, g0, out, extra,
+                );
             }
         }
 
@@ -479,7 +670,10 @@ impl RbfModel {
         match p.coriolis {
             Coriolis::Network => {
                 activations_impl(isa, &p.m_layer, &self.prep.m, xq, ld, act_m, xw, None);
-                gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
+                match &self.prep.m_sparse {
+                    Some(sp) => sp.apply(isa, up, act_m, ld, nm, true),
+                    None => gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t),
+                }
                 for i in 0..n {
                     let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
@@ -507,7 +701,10 @@ impl RbfModel {
                     }
                 }
                 // kappa_j = sum_p W_(1 + j) p rho_p, then g_j = f_j kappa_j in place.
-                gemm(isa, kappa, rho, &self.prep.m_weights_t, ld, t, nm);
+                match &self.prep.m_sparse {
+                    Some(sp) => sp.kappa(isa, kappa, rho, ld),
+                    None => gemm(isa, kappa, rho, &self.prep.m_weights_t, ld, t, nm),
+                }
                 let (u, sg) = aux.split_at_mut(ld);
                 sg.fill(0.0);
                 for j in 0..nm {
@@ -524,23 +721,54 @@ impl RbfModel {
                 // With grad_jd = f_j wh_d (x_d - c_jd) ([`gradient_scales`]) and V_d = wh_d qd_d:
                 // adot_j = grad_j . qd = f_j (V . x - (V C^T)_j), and
                 // extra_d = -1/2 sum_j grad_jd kappa_j = -1/2 wh_d (x_d sum_j g_j - (g C)_d).
+                // Per neuron (wh_jd = w_jd^2 / half_d), with v_d = qd_d / half_d and y_d = v_d
+                // x_d: adot_j = f_j (0 - [y, v] [-W2^T; W2C^T])_j (u stays 0).
                 let wh = gradient_scales(h, half);
+                let prep = &self.prep.m;
                 u.fill(0.0);
-                for d in 0..n {
-                    let vd = &mut v[d * ld..(d + 1) * ld];
-                    for (((vd, u), qd), x) in vd
-                        .iter_mut()
-                        .zip(u.iter_mut())
-                        .zip(&qd[col(d)])
-                        .zip(&xq[d * ld..(d + 1) * ld])
-                    {
-                        *vd = wh[d] * qd;
-                        *u += *vd * x;
-                    }
-                    vd[s..].fill(0.0);
-                }
                 adot[..ld].fill(0.0);
-                gemm(isa, &mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
+                if prep.per_neuron() {
+                    let (y, vv) = v.split_at_mut(n * ld);
+                    for d in 0..n {
+                        let vd = &mut vv[d * ld..(d + 1) * ld];
+                        let yd = &mut y[d * ld..(d + 1) * ld];
+                        for (((vd, yd), qd), x) in vd
+                            .iter_mut()
+                            .zip(yd.iter_mut())
+                            .zip(&qd[col(d)])
+                            .zip(&xq[d * ld..(d + 1) * ld])
+                        {
+                            *vd = qd / half[d];
+                            *yd = *vd * x;
+                        }
+                        vd[s..].fill(0.0);
+                        yd[s..].fill(0.0);
+                    }
+                    gemm(
+                        isa,
+                        &mut adot[ld..],
+                        v,
+                        &self.prep.m_centres_t,
+                        ld,
+                        2 * n,
+                        nm,
+                    );
+                } else {
+                    for d in 0..n {
+                        let vd = &mut v[d * ld..(d + 1) * ld];
+                        for (((vd, u), qd), x) in vd
+                            .iter_mut()
+                            .zip(u.iter_mut())
+                            .zip(&qd[col(d)])
+                            .zip(&xq[d * ld..(d + 1) * ld])
+                        {
+                            *vd = wh[d] * qd;
+                            *u += *vd * x;
+                        }
+                        vd[s..].fill(0.0);
+                    }
+                    gemm(isa, &mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
+                }
                 for j in 0..nm {
                     let f = &slope[j * ld..(j + 1) * ld];
                     for ((a, f), u) in adot[(1 + j) * ld..(2 + j) * ld]
@@ -552,9 +780,20 @@ impl RbfModel {
                     }
                 }
                 let zero = [0.0; super::MAX_DOF];
-                contract_gradients(isa, h, &wh, xq, kappa, sg, ld, -0.5, &zero, extra);
-                gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
-                gemm(isa, updot, adot, &p.m_weights, ld, nm + 1, t);
+                let tmp = &mut v[..n * ld];
+                contract_gradients(
+                    isa, h, prep, &wh, half, xq, kappa, sg, ld, -0.5, &zero, extra, tmp,
+                );
+                match &self.prep.m_sparse {
+                    Some(sp) => {
+                        sp.apply(isa, up, act_m, ld, nm, true);
+                        sp.apply(isa, updot, adot, ld, nm, false);
+                    }
+                    None => {
+                        gemm(isa, up, act_m, &p.m_weights, ld, nm + 1, t);
+                        gemm(isa, updot, adot, &p.m_weights, ld, nm + 1, t);
+                    }
+                }
                 for i in 0..n {
                     let o = &mut out[i * ld..i * ld + s];
                     for k in 0..n {
@@ -697,6 +936,64 @@ mod tests {
         let mut p: RbfParams = with_gravity(Gravity::Potential).into();
         p.g_layer.input_weights.clear();
         check(&RbfModel::try_from(p).expect("valid model"), 40);
+    }
+
+    /// Gives every neuron of `h` its own input weights (some exactly zero, as the chain
+    /// structure's are).
+    fn per_neuron(h: &mut super::HiddenLayer, seed: u64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        h.input_weights = (0..h.neurons() * h.dim)
+            .map(|k| {
+                if k % 5 == 0 {
+                    0.0
+                } else {
+                    rng.random_range(0.05..1.5)
+                }
+            })
+            .collect();
+    }
+
+    #[test]
+    fn batch_agrees_with_the_scalar_path_with_weights_per_neuron() {
+        for gravity in [Gravity::Network, Gravity::Potential] {
+            let mut p: RbfParams = with_gravity(gravity).into();
+            per_neuron(&mut p.m_layer, 3);
+            per_neuron(&mut p.g_layer, 4);
+            let m = RbfModel::try_from(p).expect("valid model");
+            assert!(m.params().m_layer.per_neuron_weights());
+            for len in [1, 9, super::CHUNK + 5] {
+                check(&m, len);
+            }
+        }
+        let mut p: RbfParams = with_gravity(Gravity::Network).into();
+        p.coriolis = Coriolis::Network;
+        per_neuron(&mut p.m_layer, 5);
+        per_neuron(&mut p.c_layer, 6);
+        check(&RbfModel::try_from(p).expect("valid model"), 40);
+    }
+
+    /// M-weights zero in blocks (entry `p` from neuron `start(p)` on; neuron 3 serves nothing;
+    /// entries 18.. only the bias): the batched path skips them and still agrees.
+    #[test]
+    fn batch_agrees_with_the_scalar_path_with_sparse_m_weights() {
+        for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
+            let mut p: RbfParams = fixture().into();
+            p.coriolis = coriolis;
+            let (nm, t) = (p.m_layer.neurons(), super::tri_len(p.dof));
+            for j in 1..=nm {
+                for e in 0..t {
+                    let start = [1, 1, 9, 9, 9, 30, 30, 50][e.min(7)];
+                    if j < start || j == 3 || e >= 18 {
+                        p.m_weights[j * t + e] = 0.0;
+                    }
+                }
+            }
+            let m = RbfModel::try_from(p).expect("valid model");
+            assert!(m.prep.m_sparse.is_some(), "the blocks pay");
+            for len in [1, 9, super::CHUNK + 5] {
+                check(&m, len);
+            }
+        }
     }
 
     #[test]
