@@ -55,12 +55,12 @@
 //!   with a per-joint G network (at the search's size a potential is a poor proxy: 120
 //!   potential neurons fit the reference robot's true `G` to 0.41 N*m, 120 per-joint ones to
 //!   0.097), with the G count in proportion to the final potential's; the final fit and the
-//!   refinement use the potential. With 480 potential neurons the default preset reached
-//!   0.88 / 0.77 / 1.00 / 1.17 % noise-free test error on split seeds 7 / 1 / 2 / 3 and
-//!   1.53 / 1.42 / 1.60 / 1.60 % with 1 % torque noise, against 1.12 / 0.92 / 1.16 / 1.07 % and
-//!   1.61 / 1.56 / 1.77 / 1.66 % with the per-joint network. Searching with the potential itself
-//!   failed on seed 2 (7.0 %). It is not the default because planning with it is about twice
-//!   as slow.
+//!   refinement use the potential. With the chain form of M and 480 potential neurons the
+//!   default preset reached 1.30 / 1.31 / 1.30 / 1.29 % test error with 1 % torque noise on split
+//!   seeds 7 / 1 / 2 / 3, against 1.32 / 1.27 / 1.36 / 1.39 % with the default 180-neuron
+//!   per-joint network (with the shared M layer of before: 1.53 / 1.42 / 1.60 / 1.60 % against
+//!   1.61 / 1.56 / 1.77 / 1.66 %). Searching with the potential itself failed on seed 2 (7.0 %,
+//!   shared M). It is not the default because planning with it is about twice as slow.
 //! * [`Encoding::Full`]: the paper's (12): fixed neuron counts, and every centre, spread, kernel
 //!   choice and output weight in the whale; the fitness is (13), the training SSE (optionally on
 //!   a mini-batch of J samples, the paper's "training count"). Kept for comparison: thousands of
@@ -160,7 +160,7 @@ impl RbfSettings {
             iterations: 15,
             mu: 1.03,
             lambda_schedule: LambdaSchedule::AsPrinted,
-            neurons: [64, 8, 120],
+            neurons: [64, 8, 180],
             friction: true,
             coriolis: Coriolis::Christoffel,
             gravity: Gravity::Network,

@@ -285,6 +285,16 @@ async fn training_on_a_stored_dataset() {
         .await
         .problem(422);
     assert_eq!(problem.field.as_deref(), Some("/activate"));
+    let problem = app
+        .post_json(&url, &json!({"mass": "dense"}))
+        .await
+        .problem(422);
+    assert!(problem.detail.contains("mass"), "{}", problem.detail);
+    let problem = app
+        .post_json(&url, &json!({"mass": "chain", "neurons": [300, 8, 120]}))
+        .await
+        .problem(422);
+    assert_eq!(problem.field.as_deref(), Some("/neurons[0]"));
     app.post_raw(&url, "{").await.problem(400);
     app.call(Method::POST, &url, Some("text/plain"), "{}")
         .await
