@@ -32,36 +32,87 @@ pub const CHUNK: usize = 128;
 /// Constants of one layer for the batched distances `|x' - c'|^2 = |x'|^2 + |c'|^2 - 2 x'.c'`
 /// (primes: scaled by the input weights).
 ///
-/// With weights per neuron ([`HiddenLayer::per_neuron_weights`]) the inputs cannot be scaled
-/// once for all neurons; the distance is then `sum_d w_jd^2 x_d^2 - 2 sum_d w_jd^2 c_jd x_d +
-/// |c'_j|^2`, one product of `[x^2, x]` with `[W2; -2 W2C]^T` (`W2 = (w_jd^2)`, `W2C = (w_jd^2
-/// c_jd)`).
+/// With weights per neuron ([`HiddenLayer::per_neuron_weights`]) the layer is evaluated in
+/// [`Run`]s of consecutive neurons sharing one weight vector (the chain form's groups), each
+/// over the inputs of nonzero weight only.
 #[derive(Debug, Clone, PartialEq)]
 struct LayerPrep {
     /// `-2 w_d c_jd` (weighted centres), `dim x neurons` row-major: the right factor of the
-    /// distance product; per neuron, `[W2^T; -2 W2C^T]`, `2 dim x neurons`.
+    /// distance product.
     cw_t: Vec<f64>,
     /// `|c'_j|^2`.
     cn: Vec<f64>,
-    /// Per neuron: `W2` and `W2C`, `neurons x dim` row-major each (empty otherwise).
-    w2: Vec<f64>,
-    w2c: Vec<f64>,
+    /// Per neuron: the runs (empty otherwise).
+    runs: Vec<Run>,
+}
+
+/// Neurons `j0..j1` of a layer with weights per neuron that share one weight vector.
+#[derive(Debug, Clone, PartialEq)]
+struct Run {
+    j0: usize,
+    j1: usize,
+    /// The inputs of nonzero weight, and their weights.
+    dims: Vec<usize>,
+    w: Vec<f64>,
+    /// `-2 w_d c_jd` over `dims`, `k x len` row-major, and `|c'_j|^2`.
+    cw_t: Vec<f64>,
+    cn: Vec<f64>,
+    /// The centres over `dims`, `len x k` and `k x len` row-major.
+    c: Vec<f64>,
+    c_t: Vec<f64>,
+}
+
+impl Run {
+    fn new(h: &HiddenLayer, j0: usize, j1: usize) -> Self {
+        let dim = h.dim;
+        let weights = &h.input_weights[j0 * dim..(j0 + 1) * dim];
+        let dims: Vec<usize> = (0..dim).filter(|&d| weights[d] != 0.0).collect();
+        let w: Vec<f64> = dims.iter().map(|&d| weights[d]).collect();
+        let (len, k) = (j1 - j0, dims.len());
+        let c: Vec<f64> = (j0..j1)
+            .flat_map(|j| dims.iter().map(move |&d| h.centres[j * dim + d]))
+            .collect();
+        let cw: Vec<f64> = c
+            .iter()
+            .enumerate()
+            .map(|(i, c)| w[i % k.max(1)] * c)
+            .collect();
+        let cn = (0..len)
+            .map(|j| cw[j * k..(j + 1) * k].iter().map(|v| v * v).sum())
+            .collect();
+        Self {
+            j0,
+            j1,
+            cw_t: transpose(&cw, len, k, -2.0),
+            cn,
+            c_t: transpose(&c, len, k, 1.0),
+            c,
+            dims,
+            w,
+        }
+    }
 }
 
 impl LayerPrep {
     fn new(h: &HiddenLayer) -> Self {
         let (dim, nn) = (h.dim, h.neurons());
         if h.per_neuron_weights() {
-            let w2: Vec<f64> = h.input_weights.iter().map(|w| w * w).collect();
-            let w2c: Vec<f64> = w2.iter().zip(&h.centres).map(|(w, c)| w * c).collect();
-            let cn = w2c
-                .chunks_exact(dim)
-                .zip(h.centres.chunks_exact(dim))
-                .map(|(a, c)| a.iter().zip(c).map(|(a, c)| a * c).sum())
-                .collect();
-            let mut cw_t = transpose(&w2, nn, dim, 1.0);
-            cw_t.extend(transpose(&w2c, nn, dim, -2.0));
-            return Self { cw_t, cn, w2, w2c };
+            let same = |a: usize, b: usize| {
+                h.input_weights[a * dim..(a + 1) * dim] == h.input_weights[b * dim..(b + 1) * dim]
+            };
+            let mut runs = Vec::new();
+            let mut j0 = 0;
+            for j in 1..=nn {
+                if j == nn || !same(j0, j) {
+                    runs.push(Run::new(h, j0, j));
+                    j0 = j;
+                }
+            }
+            return Self {
+                cw_t: Vec::new(),
+                cn: Vec::new(),
+                runs,
+            };
         }
         let w = |d: usize| h.input_weights.get(d).copied().unwrap_or(1.0);
         let cw: Vec<f64> = h
@@ -77,13 +128,12 @@ impl LayerPrep {
         Self {
             cw_t: transpose(&cw, nn, dim, -2.0),
             cn,
-            w2: Vec::new(),
-            w2c: Vec::new(),
+            runs: Vec::new(),
         }
     }
 
     fn per_neuron(&self) -> bool {
-        !self.w2.is_empty()
+        !self.runs.is_empty()
     }
 }
 
@@ -229,8 +279,7 @@ pub(super) struct Prepared {
     m_weights_t: Vec<f64>,
     /// The M-weights' blocks if they are sparse enough to pay.
     m_sparse: Option<SparseM>,
-    /// The M^ layer's centres transposed, `dim x neurons` row-major: `V C^T`; with weights per
-    /// neuron `[-W2^T; W2C^T]`, `2 dim x neurons`, the factor of `[y, v]`.
+    /// The M^ layer's centres transposed, `dim x neurons` row-major: `V C^T`.
     m_centres_t: Vec<f64>,
 }
 
@@ -238,21 +287,13 @@ impl Prepared {
     pub(super) fn new(p: &super::RbfParams) -> Self {
         let t = tri_len(p.dof);
         let (nm, dim) = (p.m_layer.neurons(), p.m_layer.dim);
-        let m = LayerPrep::new(&p.m_layer);
-        let m_centres_t = if m.per_neuron() {
-            let mut r = transpose(&m.w2, nm, dim, -1.0);
-            r.extend(transpose(&m.w2c, nm, dim, 1.0));
-            r
-        } else {
-            transpose(&p.m_layer.centres, nm, dim, 1.0)
-        };
         Self {
-            m,
+            m: LayerPrep::new(&p.m_layer),
             c: LayerPrep::new(&p.c_layer),
             g: LayerPrep::new(&p.g_layer),
             m_weights_t: transpose(&p.m_weights[t..], nm, t, 1.0),
             m_sparse: SparseM::new(&p.m_weights, nm, t),
-            m_centres_t,
+            m_centres_t: transpose(&p.m_layer.centres, nm, dim, 1.0),
         }
     }
 }
@@ -278,36 +319,72 @@ fn activations_impl<const WIDE: bool, const FMA: bool>(
     mut slope: Option<&mut [f64]>,
 ) {
     let (dim, nn) = (h.dim, h.neurons());
-    // Columns of the distance product's left factor: `w x` (one metric), `[x^2, x]` (a metric
-    // per neuron).
-    let k = if prep.per_neuron() { 2 * dim } else { dim };
-    let xw = &mut xw[..(k + 1) * ld];
-    let (xw, xn) = xw.split_at_mut(k * ld);
-    xn.fill(0.0);
+    let xw = &mut xw[..(dim + 1) * ld];
+    let (xw, xn) = xw.split_at_mut(dim * ld);
+    act[..ld].fill(1.0);
     if prep.per_neuron() {
-        let (sq, lin) = xw.split_at_mut(dim * ld);
-        lin.copy_from_slice(&x[..dim * ld]);
-        for (o, &xv) in sq.iter_mut().zip(&x[..dim * ld]) {
-            *o = xv * xv;
-        }
-    } else {
-        for d in 0..dim {
-            let w = h.input_weights.get(d).copied().unwrap_or(1.0);
-            for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
-                .iter_mut()
-                .zip(xn.iter_mut())
-                .zip(&x[d * ld..(d + 1) * ld])
-            {
-                *o = w * xv;
-                *n += *o * *o;
+        for run in &prep.runs {
+            let k = run.dims.len();
+            xn.fill(0.0);
+            for (i, (&d, &w)) in run.dims.iter().zip(&run.w).enumerate() {
+                for ((o, n), &xv) in xw[i * ld..(i + 1) * ld]
+                    .iter_mut()
+                    .zip(xn.iter_mut())
+                    .zip(&x[d * ld..(d + 1) * ld])
+                {
+                    *o = w * xv;
+                    *n += *o * *o;
+                }
             }
+            let cols = &mut act[(1 + run.j0) * ld..(1 + run.j1) * ld];
+            if k > 0 {
+                gemm(isa, cols, &xw[..k * ld], &run.cw_t, ld, k, run.j1 - run.j0);
+            } else {
+                cols.fill(0.0);
+            }
+            let slope = slope.as_deref_mut();
+            finish_columns(h, run.j0, &run.cn, act, xn, slope, ld);
+        }
+        return;
+    }
+    xn.fill(0.0);
+    for d in 0..dim {
+        let w = h.input_weights.get(d).copied().unwrap_or(1.0);
+        for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
+            .iter_mut()
+            .zip(xn.iter_mut())
+            .zip(&x[d * ld..(d + 1) * ld])
+        {
+            *o = w * xv;
+            *n += *o * *o;
         }
     }
-    act[..ld].fill(1.0);
-    gemm(isa, &mut act[ld..(nn + 1) * ld], xw, &prep.cw_t, ld, k, nn);
-    for j in 0..nn {
+    gemm(
+        isa,
+        &mut act[ld..(nn + 1) * ld],
+        xw,
+        &prep.cw_t,
+        ld,
+        dim,
+        nn,
+    );
+    finish_columns(h, 0, &prep.cn, act, xn, slope, ld);
+}
+
+/// Turns the distance products of neurons `j0 .. j0 + cn.len()` (columns `1 + j` of `act`)
+/// into activations, and their slopes' gradient factors into `slope` if given.
+#[inline(always)]
+fn finish_columns(
+    h: &HiddenLayer,
+    j0: usize,
+    cn: &[f64],
+    act: &mut [f64],
+    xn: &[f64],
+    mut slope: Option<&mut [f64]>,
+    ld: usize,
+) {
+    for (j, &cn) in (j0..).zip(cn) {
         let col = &mut act[(1 + j) * ld..(2 + j) * ld];
-        let cn = prep.cn[j];
         let inv = 1.0 / (h.spreads[j] * h.spreads[j]);
         for (o, n) in col.iter_mut().zip(xn.iter()) {
             *o = (*o + n + cn).max(0.0) * inv;
@@ -374,9 +451,8 @@ fn gradient_scales(h: &HiddenLayer, half: &[f64]) -> [f64; super::MAX_DOF] {
 
 /// `dst_d = offset_d + scale sum_j k_j grad_jd` for `g_j = k_j f_j` (column j of `g`, `ld`
 /// rows) and `sg = sum_j g_j`, as `offset_d + scale wh_d (x_d sg - (g C)_d)`: one product with
-/// the layer's centres instead of every gradient. With weights per neuron `wh_jd` differs by
-/// neuron: `offset_d + scale / half_d (x_d (g W2)_d - (g W2C)_d)`, two products (`tmp`: `ld x
-/// dim` working space).
+/// the layer's centres instead of every gradient. With weights per neuron the same run by run
+/// over each run's inputs (`tmp`: `ld x (dim + 1)` working space; `sg` unused).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn contract_gradients<const WIDE: bool, const FMA: bool>(
@@ -396,17 +472,34 @@ fn contract_gradients<const WIDE: bool, const FMA: bool>(
 ) {
     let n = h.dim;
     if prep.per_neuron() {
-        gemm(isa, dst, g, &prep.w2c, ld, h.neurons(), n);
-        gemm(isa, tmp, g, &prep.w2, ld, h.neurons(), n);
         for d in 0..n {
-            let (f, o0) = (scale / half[d], offset[d]);
-            let x = &xq[d * ld..(d + 1) * ld];
-            for ((o, x), t) in dst[d * ld..(d + 1) * ld]
-                .iter_mut()
-                .zip(x)
-                .zip(&tmp[d * ld..(d + 1) * ld])
-            {
-                *o = o0 + f * (x * t - *o);
+            dst[d * ld..(d + 1) * ld].fill(offset[d]);
+        }
+        for run in &prep.runs {
+            let (k, len) = (run.dims.len(), run.j1 - run.j0);
+            if k == 0 {
+                continue;
+            }
+            let gr = &g[run.j0 * ld..run.j1 * ld];
+            let (t, sgr) = tmp[..(k + 1) * ld].split_at_mut(k * ld);
+            sgr.fill(0.0);
+            for col in gr.chunks_exact(ld) {
+                for (s, v) in sgr.iter_mut().zip(col) {
+                    *s += v;
+                }
+            }
+            gemm(isa, t, gr, &run.c, ld, len, k);
+            for (i, (&d, &w)) in run.dims.iter().zip(&run.w).enumerate() {
+                let f = scale * w * w / half[d];
+                let x = &xq[d * ld..(d + 1) * ld];
+                for (((o, x), s), tv) in dst[d * ld..(d + 1) * ld]
+                    .iter_mut()
+                    .zip(x)
+                    .zip(sgr.iter())
+                    .zip(&t[i * ld..(i + 1) * ld])
+                {
+                    *o += f * (x * s - tv);
+                }
             }
         }
         return;
@@ -436,8 +529,7 @@ fn block_lens(m: &RbfModel) -> [usize; 18] {
     [
         n,
         2 * n,
-        // `[x^2, x]` of the C layer's `2n` inputs if its neurons had their own weights.
-        4 * n + 1,
+        2 * n + 1,
         ng + 1,
         match p.gravity {
             Gravity::Network => 0,
@@ -452,6 +544,7 @@ fn block_lens(m: &RbfModel) -> [usize; 18] {
         t,
         nc + 1,
         n * n,
+        // `v`, and the runs' working space of `contract_gradients` (`n + 1`).
         2 * n,
         2,
         n,
@@ -660,7 +753,7 @@ impl RbfModel {
                 let g0 = &p.g_weights[..n];
                 let prep = &self.prep.g;
                 contract_gradients(
-                    isa, h, prep, &wh, half, xq, slope_g, sg, ld, 1.0, g0, out, extra,
+                    isa, h, prep, &wh, half, xq, slope_g, sg, ld, 1.0, g0, out, v,
                 );
             }
         }
@@ -721,38 +814,43 @@ impl RbfModel {
                 // With grad_jd = f_j wh_d (x_d - c_jd) ([`gradient_scales`]) and V_d = wh_d qd_d:
                 // adot_j = grad_j . qd = f_j (V . x - (V C^T)_j), and
                 // extra_d = -1/2 sum_j grad_jd kappa_j = -1/2 wh_d (x_d sum_j g_j - (g C)_d).
-                // Per neuron (wh_jd = w_jd^2 / half_d), with v_d = qd_d / half_d and y_d = v_d
-                // x_d: adot_j = f_j (0 - [y, v] [-W2^T; W2C^T])_j (u stays 0).
                 let wh = gradient_scales(h, half);
                 let prep = &self.prep.m;
                 u.fill(0.0);
                 adot[..ld].fill(0.0);
                 if prep.per_neuron() {
-                    let (y, vv) = v.split_at_mut(n * ld);
-                    for d in 0..n {
-                        let vd = &mut vv[d * ld..(d + 1) * ld];
-                        let yd = &mut y[d * ld..(d + 1) * ld];
-                        for (((vd, yd), qd), x) in vd
-                            .iter_mut()
-                            .zip(yd.iter_mut())
-                            .zip(&qd[col(d)])
-                            .zip(&xq[d * ld..(d + 1) * ld])
-                        {
-                            *vd = qd / half[d];
-                            *yd = *vd * x;
+                    // Run by run: adot_j = f_j (u - (V C^T)_j) over the run's inputs.
+                    for run in &prep.runs {
+                        let (k, len) = (run.dims.len(), run.j1 - run.j0);
+                        let cols = &mut adot[(1 + run.j0) * ld..(1 + run.j1) * ld];
+                        if k == 0 {
+                            cols.fill(0.0);
+                            continue;
                         }
-                        vd[s..].fill(0.0);
-                        yd[s..].fill(0.0);
+                        let (vr, u) = v[..(k + 1) * ld].split_at_mut(k * ld);
+                        u.fill(0.0);
+                        for (i, (&d, &w)) in run.dims.iter().zip(&run.w).enumerate() {
+                            let whd = w * w / half[d];
+                            let vd = &mut vr[i * ld..(i + 1) * ld];
+                            for (((vd, u), qd), x) in vd
+                                .iter_mut()
+                                .zip(u.iter_mut())
+                                .zip(&qd[col(d)])
+                                .zip(&xq[d * ld..(d + 1) * ld])
+                            {
+                                *vd = whd * qd;
+                                *u += *vd * x;
+                            }
+                            vd[s..].fill(0.0);
+                        }
+                        gemm(isa, cols, &vr[..k * ld], &run.c_t, ld, k, len);
+                        for (jj, cj) in cols.chunks_exact_mut(ld).enumerate() {
+                            let f = &slope[(run.j0 + jj) * ld..(run.j0 + jj + 1) * ld];
+                            for ((a, f), u) in cj.iter_mut().zip(f).zip(u.iter()) {
+                                *a = f * (u - *a);
+                            }
+                        }
                     }
-                    gemm(
-                        isa,
-                        &mut adot[ld..],
-                        v,
-                        &self.prep.m_centres_t,
-                        ld,
-                        2 * n,
-                        nm,
-                    );
                 } else {
                     for d in 0..n {
                         let vd = &mut v[d * ld..(d + 1) * ld];
@@ -768,19 +866,19 @@ impl RbfModel {
                         vd[s..].fill(0.0);
                     }
                     gemm(isa, &mut adot[ld..], v, &self.prep.m_centres_t, ld, n, nm);
-                }
-                for j in 0..nm {
-                    let f = &slope[j * ld..(j + 1) * ld];
-                    for ((a, f), u) in adot[(1 + j) * ld..(2 + j) * ld]
-                        .iter_mut()
-                        .zip(f)
-                        .zip(u.iter())
-                    {
-                        *a = f * (u - *a);
+                    for j in 0..nm {
+                        let f = &slope[j * ld..(j + 1) * ld];
+                        for ((a, f), u) in adot[(1 + j) * ld..(2 + j) * ld]
+                            .iter_mut()
+                            .zip(f)
+                            .zip(u.iter())
+                        {
+                            *a = f * (u - *a);
+                        }
                     }
                 }
                 let zero = [0.0; super::MAX_DOF];
-                let tmp = &mut v[..n * ld];
+                let tmp = &mut v[..(n + 1) * ld];
                 contract_gradients(
                     isa, h, prep, &wh, half, xq, kappa, sg, ld, -0.5, &zero, extra, tmp,
                 );
