@@ -270,8 +270,9 @@ fn query<T>(query: Result<Query<T>, QueryRejection>) -> Result<T, ApiError> {
 fn setting_error(e: IdentifyError, in_body: bool) -> ApiError {
     match e {
         IdentifyError::InvalidSetting { name, reason } if in_body => ApiError::InvalidField {
+            // `neurons[0]` is the JSON pointer `/neurons/0`.
+            field: format!("/{}", name.replace('[', "/").replace(']', "")),
             detail: format!("{name}: {reason}"),
-            field: format!("/{name}"),
         },
         IdentifyError::InvalidSetting { name, reason } => {
             ApiError::InvalidParameter(format!("{name}: {reason}"))

@@ -294,7 +294,7 @@ async fn training_on_a_stored_dataset() {
         .post_json(&url, &json!({"mass": "chain", "neurons": [300, 8, 120]}))
         .await
         .problem(422);
-    assert_eq!(problem.field.as_deref(), Some("/neurons[0]"));
+    assert_eq!(problem.field.as_deref(), Some("/neurons/0"));
     app.post_raw(&url, "{").await.problem(400);
     app.call(Method::POST, &url, Some("text/plain"), "{}")
         .await
