@@ -125,7 +125,20 @@ impl TrainingRequest {
                 _ => base.neurons,
             }),
             gravity: self.gravity.unwrap_or(base.gravity),
-            mass: self.mass.unwrap_or(base.mass),
+            // The full encoding has one shared M layer (the paper's): it is what its document
+            // says, and asking it for the chain form is an error.
+            mass: match (self.encoding.unwrap_or(base.encoding), self.mass) {
+                (Encoding::Full, Some(Mass::Chain)) => {
+                    return Err(IdentifyError::InvalidSetting {
+                        name: "mass".into(),
+                        reason: "the full encoding has one shared M layer; chain needs the \
+                                 hybrid encoding"
+                            .into(),
+                    });
+                }
+                (Encoding::Full, _) => Mass::Shared,
+                (_, mass) => mass.unwrap_or(base.mass),
+            },
             friction: self.friction.unwrap_or(base.friction),
             search_m_neurons: self.search_m_neurons.unwrap_or(base.search_m_neurons),
             search_samples: self.search_samples.unwrap_or(base.search_samples),

@@ -637,6 +637,38 @@ mod training_tests {
     }
 
     #[test]
+    fn mass_form_resolves_by_encoding() {
+        use crate::identify::pipeline::TrainingRequest;
+        use crate::identify::rbf::Mass;
+        use crate::identify::train::Encoding;
+        assert_eq!(
+            TrainingRequest::default().rbf_settings().unwrap().mass,
+            Mass::Chain
+        );
+        let shared = TrainingRequest {
+            mass: Some(Mass::Shared),
+            ..TrainingRequest::default()
+        };
+        assert_eq!(shared.rbf_settings().unwrap().mass, Mass::Shared);
+        // The full encoding's one layer is shared, and says so; chain is refused by name.
+        let full = TrainingRequest {
+            encoding: Some(Encoding::Full),
+            ..TrainingRequest::default()
+        };
+        assert_eq!(full.rbf_settings().unwrap().mass, Mass::Shared);
+        let err = TrainingRequest {
+            mass: Some(Mass::Chain),
+            ..full
+        }
+        .rbf_settings()
+        .unwrap_err();
+        assert!(err.to_string().contains("mass"), "{err}");
+        let parsed: TrainingRequest = serde_json::from_str(r#"{"mass": "shared"}"#).unwrap();
+        assert_eq!(parsed.mass, Some(Mass::Shared));
+        assert!(serde_json::from_str::<TrainingRequest>(r#"{"mass": "dense"}"#).is_err());
+    }
+
+    #[test]
     fn hybrid_training_is_deterministic_across_thread_counts() {
         let robot = Robot::from_json(FIXTURE).unwrap();
         let data = synthetic(&robot, 150, 21);
