@@ -132,6 +132,28 @@ impl PowerModel {
     }
 }
 
+impl PowerModel {
+    /// [`power`](Self::power) with its kinks rounded off below `eps` watts, for gradient
+    /// searches: `|x|` becomes `sqrt(x^2 + e^2) - e` and `max(p, 0)` becomes
+    /// `(p + sqrt(p^2 + eps^2) - eps) / 2`. Never above the exact power, and within `eps` of it.
+    #[inline]
+    pub fn smooth_power(&self, i: usize, tau: f64, qd: f64, eps: f64) -> f64 {
+        let positive = |p: f64| 0.5 * (p + (p * p + eps * eps).sqrt() - eps);
+        match self.model {
+            EnergyModel::Paper => {
+                let e = eps / self.factor[i];
+                self.factor[i] * ((tau * tau + e * e).sqrt() - e)
+            }
+            EnergyModel::Mechanical => positive(tau * qd),
+            EnergyModel::Electrical { regeneration } => {
+                let current = self.current_per_torque[i] * tau;
+                let p = tau * qd + self.resistance[i] * current * current;
+                regeneration * p + (1.0 - regeneration) * positive(p)
+            }
+        }
+    }
+}
+
 /// Composite Gauss-Legendre nodes and weights on `[0, 1]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Quadrature {

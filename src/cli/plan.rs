@@ -15,7 +15,8 @@ use crate::planner::{self, AlgorithmName, OptimizerSpec, Plan, PlanSpec};
 /// Each joint follows the paper's quartic with zero end velocities; IWOA (by default) picks
 /// the free parameter of every joint (and the duration, with --duration-range) to minimise the
 /// energy predicted by a trained model (--model) or by the robot's known dynamics
-/// (--known-dynamics).
+/// (--known-dynamics). With --polynomial-degree N > 4 the quartic optimum is then refined in
+/// the degree-N family (N - 3 free coefficients per joint).
 #[derive(Debug, Args)]
 #[command(
     after_help = "Example:\n  jouleplan plan --robot fixtures/robots/food-robot-6dof.json --known-dynamics \\\n    --start 0,0.2,-0.8,-0.5,0.3,-1.0 --goal 1.2,1.0,0,0.6,1.2,1.5 --duration 3"
@@ -82,6 +83,13 @@ pub struct PlanArgs {
     /// Include samples of t, q, qd, qdd, tau, power every this many seconds.
     #[arg(long, value_name = "S")]
     sample_period: Option<f64>,
+    /// Degree of the trajectory family, 4 (the paper's quartic) to 12.
+    #[arg(long, value_name = "N")]
+    polynomial_degree: Option<usize>,
+    /// End conditions besides start and goal: velocity (zero end velocities) or acceleration
+    /// (zero end velocities and accelerations; degree 6 to 12).
+    #[arg(long, value_name = "REST")]
+    rest_to_rest: Option<String>,
     /// Start and goal are in degrees.
     #[arg(long)]
     degrees: bool,
@@ -146,6 +154,8 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
         },
         sample_period_s: args.sample_period,
         time_weight: 0.0,
+        polynomial_degree: args.polynomial_degree,
+        rest_to_rest: args.rest_to_rest.clone(),
     };
     let request = spec.to_request().map_err(CliError::input)?;
     let plan = planner::plan(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;

@@ -12,6 +12,8 @@
 //! The swarm methods plan without the coordinate polish (the paper's method is the swarm
 //! alone); the true optimum uses it.
 
+pub mod families;
+
 use std::time::Instant;
 
 use serde::Serialize;
@@ -27,6 +29,7 @@ use crate::optim::{BenchConfig, BenchReport, run_benchmark};
 use crate::planner::{self, AlgorithmName, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::plot::{self, Panel, Series};
 use crate::robot::Robot;
+use crate::trajectory::PolyFamily;
 use crate::trajectory::Trajectory;
 
 /// Errors of the experiment.
@@ -300,6 +303,7 @@ pub fn run(
                 },
                 sample_period_s: None,
                 time_weight: 0.0,
+                family: PolyFamily::paper(),
             };
             let planned: [(&dyn InverseDynamics, AlgorithmName, bool, usize); 3] = [
                 (iwoa_model, AlgorithmName::Iwoa, config.planner.polish, 0),

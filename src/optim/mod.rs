@@ -29,6 +29,7 @@ pub mod cuckoo;
 pub mod driver;
 mod error;
 pub mod iwoa;
+pub mod lbfgs;
 pub mod problem;
 mod random;
 pub mod testfns;

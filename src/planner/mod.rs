@@ -23,6 +23,7 @@
 //! integration to well within 0.1 %.
 
 mod objective;
+mod refine;
 #[cfg(test)]
 mod tests;
 
@@ -37,9 +38,9 @@ use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::{self, Algorithm, Bounds, Cuckoo, Iwoa, Objective, Settings, Woa};
 use crate::robot::Robot;
-use crate::trajectory::{self, JointLimits1D, Trajectory};
+use crate::trajectory::{self, JointLimits1D, PolyFamily, RestToRest, Trajectory};
 
-use objective::PlanObjective;
+use objective::{Integrand, PlanObjective};
 
 /// Why a plan could not be made.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -111,6 +112,9 @@ pub struct OptimizerSpec {
     /// Refine the swarm's best by a grid over pairs of coordinates ([`pair_grid`]) and
     /// coordinate-wise line searches ([`polish`]).
     pub polish: bool,
+    /// Gradient iterations of the refinement in a richer family (`polynomial_degree > 4`);
+    /// 0 keeps the quartic optimum.
+    pub refine_iterations: usize,
 }
 
 impl Default for OptimizerSpec {
@@ -123,16 +127,19 @@ impl Default for OptimizerSpec {
             seed: 0,
             mu: 1.03,
             polish: true,
+            refine_iterations: 32,
         }
     }
 }
 
 impl OptimizerSpec {
-    /// The paper's settings: `Q = 200`, `Tmax = 400`, `mu = 1.03`.
+    /// The paper's settings: `Q = 200`, `Tmax = 400`, `mu = 1.03` (and a refinement run
+    /// close to convergence).
     pub fn paper() -> Self {
         Self {
             population: 200,
             iterations: 400,
+            refine_iterations: 200,
             ..Self::default()
         }
     }
@@ -152,6 +159,8 @@ pub struct PlanRequest {
     pub sample_period_s: Option<f64>,
     /// Joules per second of move time added to the objective when the duration is free.
     pub time_weight: f64,
+    /// The trajectory family (default: the paper's quartic).
+    pub family: PolyFamily,
 }
 
 /// Peak magnitudes per joint.
@@ -163,6 +172,9 @@ pub struct Peaks {
     pub qdd: Vec<f64>,
     /// max |tau|, N*m (dense grid).
     pub tau: Vec<f64>,
+    /// max |jerk|, rad/s^3 (exact).
+    #[serde(default)]
+    pub jerk: Vec<f64>,
 }
 
 /// Distance from each peak to its limit (positive = inside); `None` where there is no rating.
@@ -210,6 +222,29 @@ pub struct Savings {
     pub vs_quintic: f64,
 }
 
+fn quartic_degree() -> usize {
+    4
+}
+
+/// How the refinement in a richer family went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefinementReport {
+    /// Gradient iterations.
+    pub iterations: usize,
+    pub evaluations: u64,
+    /// Energy of the search's start (the quartic optimum; the quintic with acceleration rest),
+    /// J, on the reporting rule.
+    pub start_energy_j: f64,
+    /// Energy saved against the start, percent (0 when the start was kept).
+    pub improvement_percent: f64,
+    /// Whether the refined member was kept (false: the start was better or the refinement found
+    /// no member within the limits).
+    pub accepted: bool,
+    /// Fraction of the way from the start to the search's result that the exact limit check
+    /// kept (1: the search's result itself; less: pulled back towards the start).
+    pub kept_fraction: f64,
+}
+
 /// How the search went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SolverReport {
@@ -222,6 +257,9 @@ pub struct SolverReport {
     pub solve_time_s: f64,
     /// Best objective value (J) after each iteration.
     pub history: Vec<f64>,
+    /// The refinement in the richer family (absent for the quartic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<RefinementReport>,
 }
 
 /// One output sample of a plan.
@@ -240,7 +278,14 @@ pub struct PlanSample {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Plan {
     pub duration_s: f64,
-    /// Per joint the coefficients, highest power first: `[a, b, k, d, e]`.
+    /// Degree of the trajectory family (4: the paper's quartic).
+    #[serde(default = "quartic_degree")]
+    pub polynomial_degree: usize,
+    /// The end conditions every joint's polynomial meets besides start and goal.
+    #[serde(default)]
+    pub rest_to_rest: RestToRest,
+    /// Per joint the coefficients, highest power first (`[a, b, k, d, e]` for the quartic,
+    /// `polynomial_degree + 1` of them).
     pub polynomials: Vec<Vec<f64>>,
     pub energy_model: EnergyModel,
     /// Predicted energy, J.
@@ -270,17 +315,45 @@ impl Plan {
 /// The smallest number of samples a plan's output may be asked for, and the largest.
 pub const MAX_SAMPLES: usize = 100_000;
 
-fn limits_1d(robot: &Robot) -> Vec<JointLimits1D> {
-    robot
-        .joints()
-        .iter()
-        .map(|j| JointLimits1D {
-            q_min: j.limits.q_min,
-            q_max: j.limits.q_max,
-            qd_max: j.limits.qd_max,
-            qdd_max: j.limits.qdd_max,
-        })
-        .collect()
+/// Relative tolerance of every limit check (round-off of exact extrema at a binding limit).
+const LIMIT_TOL: f64 = 1e-9;
+
+/// A robot's per-joint limits as the planner uses them.
+pub(crate) struct JointRatings {
+    pub limits: Vec<JointLimits1D>,
+}
+
+impl JointRatings {
+    pub fn of(robot: &Robot) -> Self {
+        let limits = robot
+            .joints()
+            .iter()
+            .map(|j| JointLimits1D {
+                q_min: j.limits.q_min,
+                q_max: j.limits.q_max,
+                qd_max: j.limits.qd_max,
+                qdd_max: j.limits.qdd_max,
+            })
+            .collect();
+        Self { limits }
+    }
+
+    /// Whether the trajectory's exact extrema respect every position limit and rating
+    /// (no tolerance: what passes here passes [`assess`]).
+    pub fn kinematics_respected(&self, t: &Trajectory) -> bool {
+        t.joints.len() == self.limits.len()
+            && t.joints.iter().zip(&self.limits).all(|(j, l)| {
+                let x = j.extrema(t.duration);
+                let slack = LIMIT_TOL * (1.0 + l.q_max.abs().max(l.q_min.abs()));
+                let within = |peak: f64, limit: Option<f64>| {
+                    limit.is_none_or(|lim| peak <= lim + LIMIT_TOL * lim)
+                };
+                x.position.min.value >= l.q_min - slack
+                    && x.position.max.value <= l.q_max + slack
+                    && within(x.velocity.max_abs(), l.qd_max)
+                    && within(x.acceleration.max_abs(), l.qdd_max)
+            })
+    }
 }
 
 fn check_request(
@@ -348,6 +421,12 @@ fn check_request(
             format!("must be 1 to 100000, got {}", o.iterations),
         ));
     }
+    if o.refine_iterations > 10_000 {
+        return Err(PlanError::invalid(
+            opt.at("refine_iterations"),
+            format!("must be 0 to 10000, got {}", o.refine_iterations),
+        ));
+    }
     if !(0.9..=1.08).contains(&o.mu) {
         return Err(PlanError::invalid(
             opt.at("mu"),
@@ -395,35 +474,49 @@ pub fn plan(
     check_request(robot, dynamics, req)?;
     let started = Instant::now();
     let power = PowerModel::new(robot, req.energy_model)?;
-    let limits = limits_1d(robot);
-    let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, &limits)
+    let ratings = JointRatings::of(robot);
+    let limits = &ratings.limits;
+    let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, limits)
         .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    // With acceleration rest the search starts from the quintic: it must be feasible.
+    let shortest = match req.family.rest() {
+        RestToRest::Velocity => shortest,
+        RestToRest::Acceleration => shortest.max(quintic_shortest(&req.start, &req.goal, limits)),
+    };
     let (t_lo, t_hi) = match req.duration {
         DurationSpec::Fixed(t) => (t, t),
         // Just above the shortest duration, where every joint's interval is non-empty.
         DurationSpec::Range(a, b) => (a.max(shortest * (1.0 + 1e-9)), b),
     };
     if t_hi < shortest || !shortest.is_finite() {
+        let family = match req.family.rest() {
+            RestToRest::Velocity => "quartic",
+            RestToRest::Acceleration => "acceleration-rest",
+        };
         return Err(PlanError::Infeasible {
             reason: format!(
-                "no quartic move from start to goal within {t_hi} s respects the velocity and \
+                "no {family} move from start to goal within {t_hi} s respects the velocity and \
                  acceleration ratings: the shortest feasible duration is {shortest:.6} s"
             ),
             shortest_duration_s: shortest.is_finite().then_some(shortest),
         });
     }
     let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
+    let integrand = |quad, smooth| Integrand {
+        dynamics,
+        power: &power,
+        tau_max: &tau_max,
+        time_weight: req.time_weight,
+        quad,
+        smooth,
+    };
     let objective_with = |panels, points| {
         PlanObjective::new(
-            dynamics,
-            &power,
+            integrand(Quadrature::composite(panels, points), None),
             &req.start,
             &req.goal,
-            &limits,
+            limits,
             (t_lo, t_hi),
-            &tau_max,
-            req.time_weight,
-            Quadrature::composite(panels, points),
         )
     };
     let objective = objective_with(SWARM_PANELS, SWARM_POINTS);
@@ -460,14 +553,69 @@ pub fn plan(
     } else {
         (result.best_x.clone(), 0)
     };
-    let best = objective
+    let quartic = objective
         .trajectory(&best_x)
         .ok_or_else(|| PlanError::Infeasible {
             reason: "the search found no trajectory".into(),
             shortest_duration_s: Some(shortest),
         })?;
     let quad = Quadrature::reporting();
-    let assessment = assess(robot, dynamics, &power, &best, &quad)?;
+    // The start of a richer family's refinement: the quartic optimum, or with acceleration
+    // rest the quintic at the quartic optimum's duration (within the range, above the
+    // quintic's shortest duration).
+    let start = match req.family.rest() {
+        RestToRest::Velocity => quartic,
+        RestToRest::Acceleration => {
+            let tf = quartic.duration.clamp(t_lo, t_hi).max(shortest);
+            Trajectory::quintic(&req.start, &req.goal, tf)
+                .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?
+        }
+    };
+    let start_assessment = assess(robot, dynamics, &power, &start, &quad)?;
+    let (best, assessment, refinement) = if req.family.is_quartic() {
+        (start, start_assessment, None)
+    } else {
+        let refined = refine::refine(
+            integrand,
+            req.family,
+            &start,
+            &ratings,
+            o.refine_iterations,
+            cancel,
+        )?
+        .map(|r| {
+            let a = assess(robot, dynamics, &power, &r.trajectory, &quad);
+            (r, a)
+        });
+        let start_energy_j = start_assessment.energy_j;
+        match refined {
+            Some((r, Ok(a))) if a.within_limits && a.energy_j < start_energy_j => {
+                let report = RefinementReport {
+                    iterations: r.iterations,
+                    evaluations: r.evaluations,
+                    start_energy_j,
+                    improvement_percent: 100.0 * (start_energy_j - a.energy_j) / start_energy_j,
+                    accepted: true,
+                    kept_fraction: r.kept,
+                };
+                (r.trajectory, a, Some(report))
+            }
+            Some((_, Err(e))) => return Err(e),
+            other => {
+                let (iterations, evaluations, kept_fraction) =
+                    other.map_or((0, 0, 0.0), |(r, _)| (r.iterations, r.evaluations, r.kept));
+                let report = RefinementReport {
+                    iterations,
+                    evaluations,
+                    start_energy_j,
+                    improvement_percent: 0.0,
+                    accepted: false,
+                    kept_fraction,
+                };
+                (start, start_assessment, Some(report))
+            }
+        }
+    };
     if !assessment.within_limits {
         return Err(PlanError::Infeasible {
             reason: format!(
@@ -503,8 +651,11 @@ pub fn plan(
     let samples = req
         .sample_period_s
         .map(|p| sample(&best, dynamics, &power, p));
+    let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
     Ok(Plan {
         duration_s: tf,
+        polynomial_degree: req.family.degree(),
+        rest_to_rest: req.family.rest(),
         polynomials: coefficients(&best),
         energy_model: req.energy_model,
         energy_j: assessment.energy_j,
@@ -518,13 +669,31 @@ pub fn plan(
             population: o.population,
             iterations: result.iterations,
             seed: o.seed,
-            evaluations: result.evaluations + polish_evaluations,
+            evaluations: result.evaluations + polish_evaluations + refinement_evaluations,
             termination: result.termination,
             solve_time_s: started.elapsed().as_secs_f64(),
             history: result.history,
+            refinement,
         },
         samples,
     })
+}
+
+/// The shortest duration at which the quintic minimum-jerk move respects the velocity and
+/// acceleration ratings: peak `|qd| = 1.875 |Δ| / tf`, peak `|qdd| = (10 / sqrt 3) |Δ| / tf^2`.
+fn quintic_shortest(q0: &[f64], q1: &[f64], limits: &[JointLimits1D]) -> f64 {
+    q0.iter()
+        .zip(q1)
+        .zip(limits)
+        .map(|((a, b), l)| {
+            let d = (b - a).abs();
+            let v = l.qd_max.map_or(0.0, |v| 1.875 * d / v);
+            let acc = l
+                .qdd_max
+                .map_or(0.0, |a| (10.0 / 3f64.sqrt() * d / a).sqrt());
+            v.max(acc)
+        })
+        .fold(0.0, f64::max)
 }
 
 /// Panels and points per panel of the composite Gauss-Legendre rule the swarm integrates with.
@@ -710,7 +879,7 @@ pub fn assess(
         }
     }
     let mut violations = Vec::new();
-    let tol = 1e-9;
+    let tol = LIMIT_TOL;
     let mut margins = Margins {
         position: Vec::new(),
         qd: Vec::new(),
@@ -763,6 +932,7 @@ pub fn assess(
             qd: extrema.iter().map(|x| x.velocity.max_abs()).collect(),
             qdd: extrema.iter().map(|x| x.acceleration.max_abs()).collect(),
             tau: peak_tau,
+            jerk: extrema.iter().map(|x| x.jerk.max_abs()).collect(),
         },
         within_limits: violations.is_empty(),
         margins,
@@ -838,6 +1008,12 @@ pub struct PlanSpec {
     /// Joules per second of move time added to the objective (free duration only).
     #[serde(default)]
     pub time_weight: f64,
+    /// Degree of the trajectory family, 4 (the paper's quartic, default) to 12.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polynomial_degree: Option<usize>,
+    /// `velocity` (default): zero end velocities; `acceleration`: zero end accelerations too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rest_to_rest: Option<String>,
 }
 
 fn default_energy_model() -> String {
@@ -884,6 +1060,21 @@ impl PlanSpec {
                 ));
             }
         };
+        let rest = match self.rest_to_rest.as_deref() {
+            None => RestToRest::default(),
+            Some(name) => RestToRest::parse(name).ok_or_else(|| {
+                PlanError::invalid(
+                    FieldPath::key("rest_to_rest"),
+                    format!("unknown rest condition {name:?}: expected velocity or acceleration"),
+                )
+            })?,
+        };
+        let degree = self.polynomial_degree.unwrap_or(match rest {
+            RestToRest::Velocity => 4,
+            RestToRest::Acceleration => 6,
+        });
+        let family = PolyFamily::new(degree, rest)
+            .map_err(|e| PlanError::invalid(FieldPath::key("polynomial_degree"), e.to_string()))?;
         Ok(PlanRequest {
             start: self.start.clone(),
             goal: self.goal.clone(),
@@ -892,6 +1083,7 @@ impl PlanSpec {
             optimizer: self.optimizer,
             sample_period_s: self.sample_period_s,
             time_weight: self.time_weight,
+            family,
         })
     }
 }

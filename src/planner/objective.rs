@@ -1,11 +1,19 @@
-//! The planner's objective: energy of a candidate `(s_1 .. s_n [, u])` in the unit box.
+//! The planner's objectives: the energy of a candidate trajectory, in two coordinate systems
+//! over one integrand.
 //!
-//! `s_i` maps onto joint i's feasible interval of `k` at the candidate's duration, `u` onto the
-//! duration range. The evaluation is the hot loop of planning: candidates are evaluated in
-//! groups, every candidate's quadrature nodes of a group going through the dynamics as one
-//! batch ([`InverseDynamics::inverse_dynamics_batch`]: dense products for the RBF model), the
-//! groups in parallel (rayon); per-thread buffers are reused, so nothing is allocated per
-//! evaluation.
+//! * [`PlanObjective`]: the paper's quartic family, a candidate `(s_1 .. s_n [, u])` in the unit
+//!   box; `s_i` maps onto joint i's feasible interval of `k` at the candidate's duration, `u`
+//!   onto the duration range. Every candidate is kinematically feasible by construction.
+//! * [`ShapeObjective`]: a richer family ([`PolyFamily`]) at a fixed duration, a candidate being
+//!   every joint's Bernstein shape coefficients; the kinematic limits are a smooth penalty on a
+//!   dense set of phases (the planner checks the result exactly), the torque ratings too, and
+//!   `|tau|` is smoothed, so that the objective suits a gradient search.
+//!
+//! Both fill the states at the quadrature nodes and hand them to one [`Integrand`]. The
+//! evaluation is the hot loop of planning: candidates are evaluated in groups, every
+//! candidate's quadrature nodes of a group going through the dynamics as one batch
+//! ([`InverseDynamics::inverse_dynamics_batch`]: dense products for the RBF model), the groups
+//! in parallel (rayon); per-thread buffers are reused, so nothing is allocated per evaluation.
 
 use std::cell::RefCell;
 
@@ -16,7 +24,7 @@ use crate::energy::{PowerModel, Quadrature};
 use crate::identify::rbf::BATCH_CHUNK;
 use crate::optim::Objective;
 use crate::robot::MAX_JOINTS;
-use crate::trajectory::{self, JointLimits1D, QuarticBasis, Trajectory};
+use crate::trajectory::{self, JointLimits1D, PolyFamily, QuarticBasis, ShapeBasis, Trajectory};
 
 /// Added to the value of a candidate that breaks a torque rating, so that every such candidate
 /// ranks below every feasible one (energies of real moves are far below this many joules),
@@ -25,15 +33,173 @@ const INFEASIBLE_OFFSET: f64 = 1e9;
 /// Joules per (N*m * s) of torque-rating excess.
 const EXCESS_WEIGHT: f64 = 1e3;
 
+/// The energy of candidates whose states at the quadrature nodes are known: the dynamics, the
+/// power model, the rule, the torque ratings. Shared by every coordinate system.
+pub(super) struct Integrand<'a> {
+    pub dynamics: &'a dyn InverseDynamics,
+    pub power: &'a PowerModel,
+    pub tau_max: &'a [Option<f64>],
+    pub time_weight: f64,
+    pub quad: Quadrature,
+    /// `Some` for the gradient search: per joint the power (W) below which `|tau|` (or the
+    /// positive part of the power) is rounded off, and the weight of the squared relative
+    /// torque excess; `None`: exact power and a ranking offset for torque excess.
+    pub smooth: Option<Smoothing>,
+}
+
+/// See [`Integrand::smooth`].
+pub(super) struct Smoothing {
+    pub power_eps: Vec<f64>,
+    pub penalty: f64,
+}
+
+/// Per-thread working memory of the objectives: joint-major state blocks and the model's own
+/// scratch. Grown on first use, then reused: an evaluation allocates nothing.
+#[derive(Default)]
+struct Scratch {
+    q: Vec<f64>,
+    qd: Vec<f64>,
+    qdd: Vec<f64>,
+    tau: Vec<f64>,
+    model: Vec<f64>,
+    /// Per candidate: its duration, or NaN when it decodes to no trajectory.
+    tf: Vec<f64>,
+    /// Per candidate: a penalty added to its value (kinematic limits of the shape search).
+    penalty: Vec<f64>,
+    /// Per joint shape coefficients of one candidate.
+    shape: Vec<f64>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+fn with_scratch(f: impl FnOnce(&mut Scratch)) {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => f(&mut scratch),
+        // Only reachable if the dynamics re-entered the planner; stay correct regardless.
+        Err(_) => f(&mut Scratch::default()),
+    });
+}
+
+impl Integrand<'_> {
+    fn n(&self) -> usize {
+        self.tau_max.len()
+    }
+
+    /// Candidates per batch: enough to fill one block of the batched model evaluation.
+    fn group(&self) -> usize {
+        (BATCH_CHUNK / self.quad.nodes.len()).max(1)
+    }
+
+    /// Sizes the state blocks for `count` candidates and clears the per-candidate lists.
+    fn prepare(&self, sc: &mut Scratch, count: usize) -> usize {
+        let len = count * self.quad.nodes.len();
+        let n = self.n();
+        for v in [&mut sc.q, &mut sc.qd, &mut sc.qdd, &mut sc.tau] {
+            if v.len() < n * len {
+                v.resize(n * len, 0.0);
+            }
+        }
+        sc.tf.clear();
+        sc.penalty.clear();
+        len
+    }
+
+    /// Marks candidate `c` as decoding to nothing (its states: any finite ones).
+    fn reject(&self, sc: &mut Scratch, c: usize, len: usize, q0: &[f64]) {
+        let nodes = self.quad.nodes.len();
+        sc.tf.push(f64::NAN);
+        sc.penalty.push(0.0);
+        for (i, &q0) in q0.iter().enumerate() {
+            for m in 0..nodes {
+                let at = i * len + c * nodes + m;
+                (sc.q[at], sc.qd[at], sc.qdd[at]) = (q0, 0.0, 0.0);
+            }
+        }
+    }
+
+    /// The torques of every filled state in one batch, then each candidate's value.
+    fn finish(&self, sc: &mut Scratch, out: &mut [f64]) {
+        let n = self.n();
+        let nodes = self.quad.nodes.len();
+        let len = out.len() * nodes;
+        self.dynamics.inverse_dynamics_batch(
+            len,
+            &sc.q[..n * len],
+            &sc.qd[..n * len],
+            &sc.qdd[..n * len],
+            &mut sc.tau[..n * len],
+            &mut sc.model,
+        );
+        for (c, o) in out.iter_mut().enumerate() {
+            let tf = sc.tf[c];
+            if tf.is_nan() {
+                *o = f64::INFINITY;
+                continue;
+            }
+            let mut energy = 0.0;
+            let mut excess = 0.0;
+            for (m, w) in self.quad.weights.iter().enumerate() {
+                let s = c * nodes + m;
+                let dt = w * tf;
+                for i in 0..n {
+                    let (tau, qd) = (sc.tau[i * len + s], sc.qd[i * len + s]);
+                    match &self.smooth {
+                        None => {
+                            energy += dt * self.power.power(i, tau, qd);
+                            if let Some(limit) = self.tau_max[i] {
+                                excess += dt * (tau.abs() - limit).max(0.0);
+                            }
+                        }
+                        Some(sm) => {
+                            energy += dt * self.power.smooth_power(i, tau, qd, sm.power_eps[i]);
+                            if let Some(limit) = self.tau_max[i] {
+                                let e = (tau.abs() - limit).max(0.0) / limit;
+                                excess += w * e * e;
+                            }
+                        }
+                    }
+                }
+            }
+            let value = energy + self.time_weight * tf + sc.penalty[c];
+            *o = match &self.smooth {
+                Some(sm) => value + sm.penalty * excess,
+                None if excess > 0.0 => INFEASIBLE_OFFSET + EXCESS_WEIGHT * excess + value,
+                None => value,
+            };
+        }
+    }
+
+    /// `evaluate` over a population in groups, the groups in parallel. A candidate's value
+    /// does not depend on its group (each state's torque depends on that state alone), so the
+    /// result is independent of thread count.
+    fn values(
+        &self,
+        dim: usize,
+        xs: &[f64],
+        out: &mut [f64],
+        evaluate: &(dyn Fn(&[f64], &mut [f64]) + Sync),
+    ) {
+        // Small batches (the polish step's pairs) are split so that every thread gets work.
+        let rows = out.len();
+        let threads = rayon::current_num_threads().max(1);
+        let group = self.group().min(rows.div_ceil(threads)).max(1);
+        xs.par_chunks(dim * group)
+            .zip(out.par_chunks_mut(group))
+            .for_each(|(x, o)| evaluate(x, o));
+    }
+}
+
 struct Fixed {
     tf: f64,
     intervals: Vec<(f64, f64)>,
     basis: Vec<QuarticBasis>,
 }
 
+/// The quartic family's coordinates (see the module docs).
 pub(super) struct PlanObjective<'a> {
-    dynamics: &'a dyn InverseDynamics,
-    power: &'a PowerModel,
+    integrand: Integrand<'a>,
     q0: Vec<f64>,
     q1: Vec<f64>,
     /// `q1 - q0`.
@@ -41,30 +207,23 @@ pub(super) struct PlanObjective<'a> {
     limits: &'a [JointLimits1D],
     range: (f64, f64),
     fixed: Option<Fixed>,
-    tau_max: &'a [Option<f64>],
-    time_weight: f64,
-    quad: Quadrature,
 }
 
 impl<'a> PlanObjective<'a> {
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
-        dynamics: &'a dyn InverseDynamics,
-        power: &'a PowerModel,
+        integrand: Integrand<'a>,
         q0: &[f64],
         q1: &[f64],
         limits: &'a [JointLimits1D],
         range: (f64, f64),
-        tau_max: &'a [Option<f64>],
-        time_weight: f64,
-        quad: Quadrature,
     ) -> Self {
         let fixed = (range.0 == range.1).then(|| {
             let tf = range.0;
             Fixed {
                 tf,
                 intervals: intervals(q0, q1, tf, limits).unwrap_or_default(),
-                basis: quad
+                basis: integrand
+                    .quad
                     .nodes
                     .iter()
                     .map(|x| QuarticBasis::at(x * tf, tf))
@@ -72,17 +231,13 @@ impl<'a> PlanObjective<'a> {
             }
         });
         Self {
-            dynamics,
-            power,
+            integrand,
             q0: q0.to_vec(),
             q1: q1.to_vec(),
             delta: q1.iter().zip(q0).map(|(b, a)| b - a).collect(),
             limits,
             range,
             fixed,
-            tau_max,
-            time_weight,
-            quad,
         }
     }
 
@@ -118,82 +273,39 @@ impl<'a> PlanObjective<'a> {
         Some(tf)
     }
 
-    /// The trajectory a candidate stands for.
-    pub fn trajectory(&self, x: &[f64]) -> Option<Trajectory> {
+    /// The duration and per-joint `k` a candidate stands for.
+    pub fn decode_k(&self, x: &[f64]) -> Option<(f64, Vec<f64>)> {
         let mut k = [0.0; MAX_JOINTS];
         let tf = self.decode(x, &mut k)?;
-        Trajectory::quartic(&self.q0, &self.q1, &k[..self.n()], tf).ok()
+        Some((tf, k[..self.n()].to_vec()))
     }
-}
 
-fn intervals(q0: &[f64], q1: &[f64], tf: f64, limits: &[JointLimits1D]) -> Option<Vec<(f64, f64)>> {
-    q0.iter()
-        .zip(q1)
-        .zip(limits)
-        .map(|((&a, &b), l)| trajectory::feasible_k(a, b, tf, l))
-        .collect()
-}
-
-/// Per-thread working memory of [`PlanObjective::evaluate`]: joint-major state blocks and the
-/// model's own scratch. Grown on first use, then reused: an evaluation allocates nothing.
-#[derive(Default)]
-struct Scratch {
-    q: Vec<f64>,
-    qd: Vec<f64>,
-    qdd: Vec<f64>,
-    tau: Vec<f64>,
-    model: Vec<f64>,
-    /// Per candidate: its duration, or NaN when it decodes to no trajectory.
-    tf: Vec<f64>,
-}
-
-thread_local! {
-    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
-}
-
-impl PlanObjective<'_> {
-    /// Candidates per batch: enough to fill one block of the batched model evaluation.
-    fn group(&self) -> usize {
-        (BATCH_CHUNK / self.quad.nodes.len()).max(1)
+    /// The trajectory a candidate stands for.
+    pub fn trajectory(&self, x: &[f64]) -> Option<Trajectory> {
+        let (tf, k) = self.decode_k(x)?;
+        Trajectory::quartic(&self.q0, &self.q1, &k, tf).ok()
     }
 
     /// Values of the candidates in `xs` (flat rows of `dim()`), all their quadrature nodes
     /// through the dynamics in one batch.
     fn evaluate(&self, xs: &[f64], out: &mut [f64]) {
-        SCRATCH.with(|cell| match cell.try_borrow_mut() {
-            Ok(mut scratch) => self.evaluate_with(xs, out, &mut scratch),
-            // Only reachable if the dynamics re-entered the planner; stay correct regardless.
-            Err(_) => self.evaluate_with(xs, out, &mut Scratch::default()),
-        })
+        with_scratch(|sc| self.evaluate_with(xs, out, sc));
     }
 
     fn evaluate_with(&self, xs: &[f64], out: &mut [f64], sc: &mut Scratch) {
         let n = self.n();
         let dim = self.dim();
-        let nodes = self.quad.nodes.len();
-        let len = out.len() * nodes;
-        for v in [&mut sc.q, &mut sc.qd, &mut sc.qdd, &mut sc.tau] {
-            if v.len() < n * len {
-                v.resize(n * len, 0.0);
-            }
-        }
-        sc.tf.clear();
+        let nodes = self.integrand.quad.nodes.len();
+        let len = self.integrand.prepare(sc, out.len());
         let mut k = [0.0; MAX_JOINTS];
         for (c, x) in xs.chunks_exact(dim).enumerate() {
             let Some(tf) = self.decode(x, &mut k) else {
-                sc.tf.push(f64::NAN);
-                // Any finite state: its torques are ignored.
-                for i in 0..n {
-                    for m in 0..nodes {
-                        let s = c * nodes + m;
-                        (sc.q[i * len + s], sc.qd[i * len + s], sc.qdd[i * len + s]) =
-                            (self.q0[i], 0.0, 0.0);
-                    }
-                }
+                self.integrand.reject(sc, c, len, &self.q0);
                 continue;
             };
             sc.tf.push(tf);
-            for (m, node) in self.quad.nodes.iter().enumerate() {
+            sc.penalty.push(0.0);
+            for (m, node) in self.integrand.quad.nodes.iter().enumerate() {
                 let b = match &self.fixed {
                     Some(f) => f.basis[m],
                     None => QuarticBasis::at(node * tf, tf),
@@ -207,41 +319,16 @@ impl PlanObjective<'_> {
                 }
             }
         }
-        self.dynamics.inverse_dynamics_batch(
-            len,
-            &sc.q[..n * len],
-            &sc.qd[..n * len],
-            &sc.qdd[..n * len],
-            &mut sc.tau[..n * len],
-            &mut sc.model,
-        );
-        for (c, o) in out.iter_mut().enumerate() {
-            let tf = sc.tf[c];
-            if tf.is_nan() {
-                *o = f64::INFINITY;
-                continue;
-            }
-            let mut energy = 0.0;
-            let mut excess = 0.0;
-            for (m, w) in self.quad.weights.iter().enumerate() {
-                let s = c * nodes + m;
-                let dt = w * tf;
-                for i in 0..n {
-                    let (tau, qd) = (sc.tau[i * len + s], sc.qd[i * len + s]);
-                    energy += dt * self.power.power(i, tau, qd);
-                    if let Some(limit) = self.tau_max[i] {
-                        excess += dt * (tau.abs() - limit).max(0.0);
-                    }
-                }
-            }
-            let value = energy + self.time_weight * tf;
-            *o = if excess > 0.0 {
-                INFEASIBLE_OFFSET + EXCESS_WEIGHT * excess + value
-            } else {
-                value
-            };
-        }
+        self.integrand.finish(sc, out);
     }
+}
+
+fn intervals(q0: &[f64], q1: &[f64], tf: f64, limits: &[JointLimits1D]) -> Option<Vec<(f64, f64)>> {
+    q0.iter()
+        .zip(q1)
+        .zip(limits)
+        .map(|((&a, &b), l)| trajectory::feasible_k(a, b, tf, l))
+        .collect()
 }
 
 impl Objective for PlanObjective<'_> {
@@ -255,17 +342,141 @@ impl Objective for PlanObjective<'_> {
         out[0]
     }
 
-    /// The population in groups of up to [`group`](Self::group) candidates, one batch per
-    /// group, the groups in parallel. A candidate's value does not depend on its group (each state's
-    /// torque depends on that state alone), so the result is independent of thread count.
     fn values(&self, xs: &[f64], out: &mut [f64]) {
-        // Small batches (the polish step's pairs) are split so that every thread gets work.
-        let rows = out.len();
-        let threads = rayon::current_num_threads().max(1);
-        let group = self.group().min(rows.div_ceil(threads)).max(1);
+        self.integrand
+            .values(self.dim(), xs, out, &|x, o| self.evaluate(x, o));
+    }
+}
+
+/// Phases at which the shape search's kinematic penalty looks at the limits.
+const CHECK_PHASES: usize = 96;
+
+/// A richer family's coordinates at a fixed duration (see the module docs). A candidate is
+/// `n * family.free()` shape coefficients (rad, joint after joint).
+pub(super) struct ShapeObjective<'a> {
+    integrand: Integrand<'a>,
+    family: PolyFamily,
+    q0: Vec<f64>,
+    delta: Vec<f64>,
+    limits: &'a [JointLimits1D],
+    tf: f64,
+    /// Weight of the squared relative kinematic excess, J.
+    penalty: f64,
+    nodes: Vec<ShapeBasis>,
+    checks: Vec<ShapeBasis>,
+}
+
+impl<'a> ShapeObjective<'a> {
+    pub fn new(
+        integrand: Integrand<'a>,
+        family: PolyFamily,
+        q0: &[f64],
+        q1: &[f64],
+        limits: &'a [JointLimits1D],
+        tf: f64,
+        penalty: f64,
+    ) -> Self {
+        let nodes = integrand
+            .quad
+            .nodes
+            .iter()
+            .map(|&s| family.basis_at(s))
+            .collect();
+        let checks = (0..=CHECK_PHASES)
+            .map(|j| family.basis_at(j as f64 / CHECK_PHASES as f64))
+            .collect();
+        Self {
+            integrand,
+            family,
+            q0: q0.to_vec(),
+            delta: q1.iter().zip(q0).map(|(b, a)| b - a).collect(),
+            limits,
+            tf,
+            penalty,
+            nodes,
+            checks,
+        }
+    }
+
+    fn n(&self) -> usize {
+        self.q0.len()
+    }
+
+    /// The squared relative excess over the position limits and ratings at the check phases.
+    fn kinematic_excess(&self, shape: &[f64]) -> f64 {
+        let m = self.family.free();
+        let tf = self.tf;
+        let mut total = 0.0;
+        for i in 0..self.n() {
+            let (c, l, delta) = (&shape[i * m..(i + 1) * m], &self.limits[i], self.delta[i]);
+            let span = (l.q_max - l.q_min).max(f64::MIN_POSITIVE);
+            for b in &self.checks {
+                let q = self.q0[i] + b.eval(0, delta, c);
+                let e = ((q - l.q_max).max(l.q_min - q)).max(0.0) / span;
+                total += e * e;
+                if let Some(v) = l.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
+                    let e = (b.eval(1, delta, c).abs() / tf - v).max(0.0) / v;
+                    total += e * e;
+                }
+                if let Some(a) = l.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
+                    let e = (b.eval(2, delta, c).abs() / (tf * tf) - a).max(0.0) / a;
+                    total += e * e;
+                }
+            }
+        }
+        total / self.checks.len() as f64
+    }
+
+    fn evaluate(&self, xs: &[f64], out: &mut [f64]) {
+        with_scratch(|sc| self.evaluate_with(xs, out, sc));
+    }
+
+    fn evaluate_with(&self, xs: &[f64], out: &mut [f64], sc: &mut Scratch) {
+        let n = self.n();
+        let m = self.family.free();
         let dim = self.dim();
-        xs.par_chunks(dim * group)
-            .zip(out.par_chunks_mut(group))
-            .for_each(|(x, o)| self.evaluate(x, o));
+        let nodes = self.nodes.len();
+        let len = self.integrand.prepare(sc, out.len());
+        let tf = self.tf;
+        let mut shape = std::mem::take(&mut sc.shape);
+        for (c, x) in xs.chunks_exact(dim).enumerate() {
+            shape.clear();
+            shape.extend_from_slice(x);
+            if shape.iter().any(|v| !v.is_finite()) {
+                self.integrand.reject(sc, c, len, &self.q0);
+                continue;
+            }
+            sc.tf.push(tf);
+            sc.penalty
+                .push(self.penalty * self.kinematic_excess(&shape));
+            for (j, b) in self.nodes.iter().enumerate() {
+                let s = c * nodes + j;
+                for i in 0..n {
+                    let (cs, delta, at) = (&shape[i * m..(i + 1) * m], self.delta[i], i * len + s);
+                    sc.q[at] = self.q0[i] + b.eval(0, delta, cs);
+                    sc.qd[at] = b.eval(1, delta, cs) / tf;
+                    sc.qdd[at] = b.eval(2, delta, cs) / (tf * tf);
+                }
+            }
+        }
+        sc.shape = shape;
+        self.integrand.finish(sc, out);
+    }
+}
+
+impl Objective for ShapeObjective<'_> {
+    fn dim(&self) -> usize {
+        self.n() * self.family.free()
+    }
+
+    fn value(&self, x: &[f64]) -> f64 {
+        let mut out = [0.0];
+        self.evaluate(x, &mut out);
+        out[0]
+    }
+
+    fn values(&self, xs: &[f64], out: &mut [f64]) {
+        self.integrand
+            .values(self.dim(), xs, out, &|x, o| self.evaluate(x, o));
     }
 }

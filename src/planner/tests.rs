@@ -22,6 +22,7 @@ fn request(duration: DurationSpec) -> PlanRequest {
         },
         sample_period_s: Some(0.5),
         time_weight: 0.0,
+        family: PolyFamily::paper(),
     }
 }
 
@@ -142,7 +143,7 @@ fn bad_requests_name_the_field() {
 /// starts of the exact (reporting-rule) energy over the unit box.
 fn polished_optimum(robot: &Robot, model: &RigidBodyModel, req: &PlanRequest) -> f64 {
     let power = PowerModel::new(robot, req.energy_model).unwrap();
-    let limits = limits_1d(robot);
+    let limits = JointRatings::of(robot).limits;
     let DurationSpec::Fixed(tf) = req.duration else {
         unreachable!()
     };
@@ -315,4 +316,106 @@ fn default_settings_reach_the_optimum_where_the_swarm_alone_stalls() {
             planned.energy_j
         );
     }
+}
+
+fn family(degree: usize, rest: RestToRest) -> PolyFamily {
+    PolyFamily::new(degree, rest).unwrap()
+}
+
+/// A degree-8 plan: exact boundary conditions, limits respected exactly, never more energy
+/// than the quartic optimum it starts from (and here clearly less), N + 1 coefficients.
+#[test]
+fn richer_family_plan_beats_the_quartic_within_the_limits() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(5.0));
+    let quartic = plan(&robot, &model, &req, None).unwrap();
+    req.family = family(8, RestToRest::Velocity);
+    let rich = plan(&robot, &model, &req, None).unwrap();
+    assert_eq!(rich.polynomial_degree, 8);
+    assert!(rich.polynomials.iter().all(|p| p.len() == 9));
+    let r = rich.solver.refinement.as_ref().unwrap();
+    assert!((r.start_energy_j - quartic.energy_j).abs() < 1e-9 * quartic.energy_j);
+    assert!(r.accepted, "{r:?}");
+    assert!(
+        rich.energy_j < 0.95 * quartic.energy_j,
+        "degree 8 {} J vs quartic {} J",
+        rich.energy_j,
+        quartic.energy_j
+    );
+    // The stored document reads back as the same exact-ended trajectory.
+    let traj = rich.trajectory().unwrap();
+    let (mut q, mut qd, mut qdd) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    traj.eval(0.0, &mut q, &mut qd, &mut qdd).unwrap();
+    assert_eq!(q, req.start);
+    assert!(qd.iter().all(|v| *v == 0.0));
+    traj.eval(5.0, &mut q, &mut qd, &mut qdd).unwrap();
+    assert!(qd.iter().all(|v| *v == 0.0));
+    for (a, b) in q.iter().zip(&req.goal) {
+        assert!((a - b).abs() < 1e-12);
+    }
+    // Limits: exact extrema against the ratings, and against dense sampling.
+    let ratings = JointRatings::of(&robot);
+    assert!(ratings.kinematics_respected(&traj));
+    for (j, l) in traj.joints.iter().zip(&ratings.limits) {
+        for s in 0..=2000 {
+            let t = 5.0 * f64::from(s) / 2000.0;
+            let (q, qd, qdd) = j.eval(t);
+            assert!(q >= l.q_min - 1e-9 && q <= l.q_max + 1e-9);
+            assert!(l.qd_max.is_none_or(|v| qd.abs() <= v * (1.0 + 1e-9)));
+            assert!(l.qdd_max.is_none_or(|a| qdd.abs() <= a * (1.0 + 1e-9)));
+        }
+    }
+    assert_eq!(rich.peaks.jerk.len(), 6);
+    // Deterministic.
+    let again = plan(&robot, &model, &req, None).unwrap();
+    assert_eq!(again.polynomials, rich.polynomials);
+}
+
+/// Acceleration rest: zero end accelerations too, never worse than the quintic it starts from.
+#[test]
+fn acceleration_rest_pins_end_accelerations() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(4.0));
+    req.family = family(7, RestToRest::Acceleration);
+    let p = plan(&robot, &model, &req, None).unwrap();
+    assert_eq!(p.rest_to_rest, RestToRest::Acceleration);
+    let traj = p.trajectory().unwrap();
+    for j in &traj.joints {
+        assert_eq!(j.velocity(0.0), 0.0);
+        assert_eq!(j.acceleration(0.0), 0.0);
+        assert!(j.acceleration(4.0).abs() < 1e-9);
+    }
+    assert!(p.energy_j <= p.baselines.quintic.assessment.energy_j * (1.0 + 1e-12));
+}
+
+#[test]
+fn bad_family_settings_name_the_field() {
+    let spec = |degree: Option<usize>, rest: Option<&str>| PlanSpec {
+        start: vec![0.0; 6],
+        goal: vec![0.1; 6],
+        duration_s: Some(2.0),
+        duration_range_s: None,
+        energy_model: "paper".into(),
+        regeneration: None,
+        optimizer: OptimizerSpec::default(),
+        sample_period_s: None,
+        time_weight: 0.0,
+        polynomial_degree: degree,
+        rest_to_rest: rest.map(str::to_owned),
+    };
+    for (degree, rest, field) in [
+        (Some(3), None, "polynomial_degree"),
+        (Some(13), None, "polynomial_degree"),
+        (Some(5), Some("acceleration"), "polynomial_degree"),
+        (None, Some("jerk"), "rest_to_rest"),
+    ] {
+        let err = spec(degree, rest).to_request().unwrap_err();
+        let PlanError::Invalid { field: f, reason } = &err else {
+            panic!("{err:?}");
+        };
+        assert_eq!(f.to_string(), field, "{reason}");
+    }
+    let ok = spec(None, Some("acceleration")).to_request().unwrap();
+    assert_eq!(ok.family.degree(), 6);
+    assert!(spec(None, None).to_request().unwrap().family.is_quartic());
 }

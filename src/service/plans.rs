@@ -90,6 +90,11 @@ pub struct OptimizerBody {
     /// searches), default true.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub polish: Option<bool>,
+    /// Gradient iterations of the refinement in a richer family (`polynomial_degree` above 4),
+    /// default 32; 0 keeps the quartic optimum.
+    #[schema(minimum = 0, maximum = 10000)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refine_iterations: Option<usize>,
 }
 
 /// A planning request: the planner's request document plus the dynamics to use (SI units:
@@ -133,6 +138,17 @@ pub struct PlanBody {
     /// The model version for `dynamics: model`; default the active one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_version: Option<i64>,
+    /// Degree of the trajectory family: 4 (default, the paper's quartic) to 12; a degree-N
+    /// member has N - 3 free coefficients per joint (N - 5 with `rest_to_rest: acceleration`)
+    /// and contains the quartic.
+    #[schema(minimum = 4, maximum = 12, example = 8)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polynomial_degree: Option<usize>,
+    /// `velocity` (default): zero end velocities; `acceleration`: zero end velocities and
+    /// accelerations (degree 6 to 12, default 6).
+    #[schema(example = "velocity")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rest_to_rest: Option<String>,
 }
 
 impl PlanBody {
@@ -166,9 +182,12 @@ impl PlanBody {
                 seed: o.seed.unwrap_or(defaults.seed),
                 mu: o.mu.unwrap_or(defaults.mu),
                 polish: o.polish.unwrap_or(defaults.polish),
+                refine_iterations: o.refine_iterations.unwrap_or(defaults.refine_iterations),
             },
             sample_period_s: self.sample_period_s,
             time_weight: self.time_weight.unwrap_or(0.0),
+            polynomial_degree: self.polynomial_degree,
+            rest_to_rest: self.rest_to_rest.clone(),
         })
     }
 }

@@ -35,11 +35,23 @@ pub enum TrajectoryError {
         /// Actual length.
         found: usize,
     },
-    /// A polynomial needs between 1 and 6 coefficients (degree 0 to 5).
-    #[error("a joint polynomial has 1..=6 coefficients (degree <= 5), got {found}")]
+    /// A polynomial needs between 1 and 13 coefficients (degree 0 to 12).
+    #[error("a joint polynomial has 1..=13 coefficients (degree <= 12), got {found}")]
     CoefficientCount {
         /// Number of coefficients given.
         found: usize,
+    },
+    /// A trajectory family's degree is outside the range its rest condition allows.
+    #[error("must be {lowest} to {highest} with rest_to_rest {rest}, got {degree}")]
+    InvalidFamily {
+        /// The rejected degree.
+        degree: usize,
+        /// Lowest degree allowed.
+        lowest: usize,
+        /// Highest degree allowed.
+        highest: usize,
+        /// The rest condition's name.
+        rest: &'static str,
     },
     /// A joint limit is NaN, negative (velocity/acceleration) or `q_min > q_max`.
     #[error("joint {joint}: invalid limit {field} = {value}")]

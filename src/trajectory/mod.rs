@@ -37,6 +37,7 @@ mod error;
 mod feasible;
 mod poly;
 mod roots;
+mod shape;
 #[cfg(test)]
 mod test_util;
 
@@ -49,6 +50,7 @@ pub use feasible::{
 };
 pub use poly::{Family, JointPolynomial, MotionExtrema};
 pub use roots::{Bounds, Extremum, MAX_COEFFS, Roots, polynomial_bounds, real_roots_in};
+pub use shape::{Anchored, MAX_DEGREE, MAX_FREE, MIN_DEGREE, PolyFamily, RestToRest, ShapeBasis};
 
 use serde::{Deserialize, Serialize};
 
@@ -158,6 +160,27 @@ impl Trajectory {
     /// As [`Trajectory::quartic`].
     pub fn quintic(q0: &[f64], q1: &[f64], tf: f64) -> Result<Self, TrajectoryError> {
         Self::build(q0, q1, tf, |_, a, b| JointPolynomial::quintic(a, b, tf))
+    }
+
+    /// The member of `family` for every joint: `shape` holds `family.free()` shape
+    /// coefficients per joint, joint after joint (see [`PolyFamily`]).
+    ///
+    /// # Errors
+    /// As [`Trajectory::quartic`].
+    pub fn member(
+        family: &PolyFamily,
+        q0: &[f64],
+        q1: &[f64],
+        shape: &[f64],
+        tf: f64,
+    ) -> Result<Self, TrajectoryError> {
+        let m = family.free();
+        same_len("shape", q0.len() * m, shape.len())?;
+        Self::build(q0, q1, tf, |i, a, b| {
+            family
+                .member(a, b, tf, &shape[i * m..(i + 1) * m])
+                .map(JointPolynomial::from_anchored)
+        })
     }
 
     /// Number of joints.

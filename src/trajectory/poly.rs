@@ -1,9 +1,10 @@
-//! One joint's motion as a polynomial of degree <= 5 in time.
+//! One joint's motion as a polynomial of degree <= 12 in time.
 
 use serde::{Deserialize, Serialize};
 
 use super::error::TrajectoryError;
 use super::roots::{self, Bounds, MAX_COEFFS};
+use super::shape::Anchored;
 
 /// Which family a [`JointPolynomial`] belongs to, with the parameters it was built from.
 ///
@@ -35,9 +36,13 @@ pub enum Family {
         /// Duration (s).
         tf: f64,
     },
+    /// A member of a richer family ([`PolyFamily`](super::PolyFamily)), or a polynomial of
+    /// degree > 5 recognised as having zero end velocities: evaluated from whichever end is
+    /// nearer, so that both ends are exact.
+    Anchored(Anchored),
 }
 
-/// The motion of one joint: `q(t) = c_n t^n + ... + c_0`, `n <= 5`.
+/// The motion of one joint: `q(t) = c_n t^n + ... + c_0`, `n <= 12`.
 ///
 /// Serialised as the bare coefficient array, highest power first: `[a, b, k, d, e]` for the
 /// quartic (14) and the cubic (with `a = 0`), six coefficients for the quintic.
@@ -84,7 +89,7 @@ fn s_r(t: f64, tf: f64) -> (f64, f64) {
 }
 
 impl JointPolynomial {
-    /// A general polynomial from its coefficients, highest power first (1 to 6 of them).
+    /// A general polynomial from its coefficients, highest power first (1 to 13 of them).
     ///
     /// # Errors
     /// [`TrajectoryError::CoefficientCount`] or [`TrajectoryError::NonFinite`].
@@ -168,19 +173,42 @@ impl JointPolynomial {
         Self::checked(&[c5, c4, c3, 0.0, 0.0, q0], Family::Quintic { q0, q1, tf })
     }
 
+    /// A member of a richer family (see [`PolyFamily::member`](super::PolyFamily::member)).
+    #[must_use]
+    pub fn from_anchored(a: Anchored) -> Self {
+        Self::raw(&a.t_coefficients(), Family::Anchored(a))
+    }
+
     /// Recognise a quartic or quintic family member among general coefficients (used when a
     /// trajectory is deserialised), so that its end points evaluate exactly again. A
     /// polynomial is taken as a quartic member if its degree is <= 4, `d = 0` and
     /// `qd(tf) = 0` within `1e-9` relative; as the minimum-jerk quintic if its coefficients
     /// match `Δ (6, -15, 10, 0, 0)/tf^(5,4,3,..)` within `1e-9` relative. `q1` becomes the
-    /// Horner value `q(tf)`. Anything else stays [`Family::General`].
+    /// Horner value `q(tf)`. A polynomial of higher degree with `d = 0` and `qd(tf) = 0` within
+    /// `1e-9` relative becomes [`Family::Anchored`]. Anything else stays [`Family::General`].
     #[must_use]
     pub fn recognise(self, tf: f64) -> Self {
         if self.family != Family::General || !(tf.is_finite() && tf > 0.0) {
             return self;
         }
+        if self.len > 6 {
+            return match Anchored::recognise(self.coefficients(), tf) {
+                Some(a) => Self {
+                    family: Family::Anchored(a),
+                    ..self
+                },
+                None => self,
+            };
+        }
         const TOL: f64 = 1e-9;
-        let [c5, c4, c3, c2, c1, c0] = self.c;
+        let [c5, c4, c3, c2, c1, c0] = [
+            self.c[MAX_COEFFS - 6],
+            self.c[MAX_COEFFS - 5],
+            self.c[MAX_COEFFS - 4],
+            self.c[MAX_COEFFS - 3],
+            self.c[MAX_COEFFS - 2],
+            self.c[MAX_COEFFS - 1],
+        ];
         let q0 = c0;
         let q1 = self.position(tf);
         if c1 != 0.0 || !q1.is_finite() {
@@ -277,6 +305,7 @@ impl JointPolynomial {
                     q1 - delta * r * r * r * (1.0 + s * (3.0 + 6.0 * s))
                 }
             }
+            Family::Anchored(a) => a.derivative(t, 0),
         }
     }
 
@@ -301,6 +330,7 @@ impl JointPolynomial {
                 let sr = s * r;
                 30.0 * (q1 - q0) * sr * sr / tf + 0.0
             }
+            Family::Anchored(a) => a.derivative(t, 1),
         }
     }
 
@@ -321,6 +351,7 @@ impl JointPolynomial {
                 let (s, r) = s_r(t, tf);
                 60.0 * (q1 - q0) * s * r * (r - s) / (tf * tf) + 0.0
             }
+            Family::Anchored(a) => a.derivative(t, 2),
         }
     }
 
@@ -338,6 +369,7 @@ impl JointPolynomial {
                 let (s, r) = s_r(t, tf);
                 60.0 * (q1 - q0) * (1.0 - 6.0 * s * r) / (tf * tf * tf)
             }
+            Family::Anchored(a) => a.derivative(t, 3),
         }
     }
 
@@ -371,13 +403,24 @@ impl JointPolynomial {
         roots::bounds_with(|t| self.acceleration(t), &ddd[..l], t0, t1)
     }
 
-    /// Exact extrema of position, velocity and acceleration over `[0, tf]`.
+    /// Exact minimum and maximum of the jerk over `[t0, t1]` (roots of its derivative).
+    #[must_use]
+    pub fn jerk_bounds(&self, t0: f64, t1: f64) -> Bounds {
+        let (d, n) = roots::derivative(self.coefficients());
+        let (dd, m) = roots::derivative(&d[..n]);
+        let (ddd, l) = roots::derivative(&dd[..m]);
+        let (snap, k) = roots::derivative(&ddd[..l]);
+        roots::bounds_with(|t| self.jerk(t), &snap[..k], t0, t1)
+    }
+
+    /// Exact extrema of position, velocity, acceleration and jerk over `[0, tf]`.
     #[must_use]
     pub fn extrema(&self, tf: f64) -> MotionExtrema {
         MotionExtrema {
             position: self.position_bounds(0.0, tf),
             velocity: self.velocity_bounds(0.0, tf),
             acceleration: self.acceleration_bounds(0.0, tf),
+            jerk: self.jerk_bounds(0.0, tf),
         }
     }
 }
@@ -391,6 +434,8 @@ pub struct MotionExtrema {
     pub velocity: Bounds,
     /// Acceleration bounds (rad/s^2).
     pub acceleration: Bounds,
+    /// Jerk bounds (rad/s^3).
+    pub jerk: Bounds,
 }
 
 impl TryFrom<Vec<f64>> for JointPolynomial {
@@ -437,7 +482,7 @@ mod tests {
     fn endpoints(f: Family) -> (f64, f64) {
         match f {
             Family::Quartic { q0, q1, .. } | Family::Quintic { q0, q1, .. } => (q0, q1),
-            Family::General => unreachable!(),
+            Family::General | Family::Anchored(_) => unreachable!(),
         }
     }
 
@@ -530,8 +575,8 @@ mod tests {
             })
         ));
         assert!(matches!(
-            JointPolynomial::from_coefficients(&[0.0; 7]),
-            Err(E::CoefficientCount { found: 7 })
+            JointPolynomial::from_coefficients(&[0.0; 14]),
+            Err(E::CoefficientCount { found: 14 })
         ));
         assert!(JointPolynomial::from_coefficients(&[]).is_err());
     }
@@ -576,7 +621,9 @@ mod tests {
             .unwrap()
             .recognise(1.0);
         assert_eq!(g.family(), Family::General);
-        assert!(serde_json::from_str::<JointPolynomial>("[1,2,3,4,5,6,7]").is_err());
+        assert!(
+            serde_json::from_str::<JointPolynomial>("[1,2,3,4,5,6,7,8,9,10,11,12,13,14]").is_err()
+        );
     }
 
     /// Dense sampling never beats the exact extrema, and comes within 1e-9 of them.

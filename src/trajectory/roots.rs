@@ -1,4 +1,4 @@
-//! Real polynomials of degree <= 5: Horner evaluation, derivatives, real roots on an interval
+//! Real polynomials of degree <= 12: Horner evaluation, derivatives, real roots on an interval
 //! and exact extrema on an interval.
 //!
 //! Coefficients are stored highest power first, as in the paper's (14):
@@ -14,10 +14,10 @@
 
 use super::error::TrajectoryError;
 
-/// Largest number of coefficients handled here (degree 5: the quintic baseline).
-pub const MAX_COEFFS: usize = 6;
+/// Largest number of coefficients handled here (degree 12: the richest trajectory family).
+pub const MAX_COEFFS: usize = 13;
 
-/// The real roots found in an interval, in increasing order (at most 5: no allocation).
+/// The real roots found in an interval, in increasing order (at most 12: no allocation).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Roots {
     vals: [f64; MAX_COEFFS - 1],
@@ -44,7 +44,7 @@ impl Roots {
     }
 
     fn push(&mut self, x: f64) {
-        // A polynomial of degree <= 5 has at most 5 roots; `push` is only fed distinct,
+        // A polynomial of degree <= 12 has at most 12 roots; `push` is only fed distinct,
         // increasing points, one per monotone piece, so this never overflows. Stay safe anyway.
         if self.len < self.vals.len() && (self.len == 0 || self.vals[self.len - 1] < x) {
             self.vals[self.len] = x;
@@ -100,14 +100,14 @@ fn strip(c: &[f64]) -> &[f64] {
     &c[first.min(c.len().saturating_sub(1))..]
 }
 
-/// The real roots of the polynomial `c` (highest power first, at most 6 coefficients) in the
+/// The real roots of the polynomial `c` (highest power first, at most 13 coefficients) in the
 /// closed interval `[lo, hi]`, increasing, each to full `f64` precision.
 ///
 /// Roots of even multiplicity (no sign change) may be missed; the zero polynomial has no
 /// reported roots.
 ///
 /// # Errors
-/// [`TrajectoryError::CoefficientCount`] if `c` is empty or has more than 6 coefficients.
+/// [`TrajectoryError::CoefficientCount`] if `c` is empty or has more than 13 coefficients.
 pub fn real_roots_in(c: &[f64], lo: f64, hi: f64) -> Result<Roots, TrajectoryError> {
     if c.is_empty() || c.len() > MAX_COEFFS {
         return Err(TrajectoryError::CoefficientCount { found: c.len() });
@@ -239,10 +239,10 @@ pub(crate) fn bounds_with(f: impl Fn(f64) -> f64, df: &[f64], lo: f64, hi: f64) 
 }
 
 /// The exact minimum and maximum over `[lo, hi]` of the polynomial `c` (highest power first,
-/// at most 6 coefficients), evaluated by Horner's scheme.
+/// at most 13 coefficients), evaluated by Horner's scheme.
 ///
 /// # Errors
-/// [`TrajectoryError::CoefficientCount`] if `c` is empty or has more than 6 coefficients.
+/// [`TrajectoryError::CoefficientCount`] if `c` is empty or has more than 13 coefficients.
 pub fn polynomial_bounds(c: &[f64], lo: f64, hi: f64) -> Result<Bounds, TrajectoryError> {
     if c.is_empty() || c.len() > MAX_COEFFS {
         return Err(TrajectoryError::CoefficientCount { found: c.len() });
@@ -310,7 +310,15 @@ mod tests {
             }
         }
         assert!(real_roots_in(&[], 0.0, 1.0).is_err());
-        assert!(real_roots_in(&[1.0; 7], 0.0, 1.0).is_err());
+        assert!(real_roots_in(&[1.0; 14], 0.0, 1.0).is_err());
+        // Degree 12: twelve simple roots, all found (equally spaced roots of a monomial form are
+        // ill-conditioned, Wilkinson-like: about 1e-9 relative is what the coefficients hold).
+        let rs: Vec<f64> = (1..=12).map(|i| f64::from(i) / 13.0).collect();
+        let found = real_roots_in(&from_roots(1.0, &rs), 0.0, 1.0).unwrap();
+        assert_eq!(found.len(), 12);
+        for (x, r) in found.as_slice().iter().zip(&rs) {
+            assert!((x - r).abs() < 1e-8, "{x} vs {r}");
+        }
         assert!(real_roots_in(&[0.0, 0.0], 0.0, 1.0).unwrap().is_empty());
     }
 

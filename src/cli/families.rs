@@ -1,0 +1,107 @@
+//! `jouleplan bench-families`: the energy the richer trajectory families save over the quartic.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use super::{CliError, io};
+use crate::dynamics::{InverseDynamics, RigidBodyModel};
+use crate::energy::EnergyModel;
+use crate::experiment::families;
+use crate::identify::model::ModelDocument;
+use crate::planner::OptimizerSpec;
+
+/// Plans random moves of a robot with known dynamics in the quartic family and in richer
+/// degree-N families, scores every plan on the true dynamics and prints a Markdown table of
+/// true energies and savings (against the quartic optimum and the cubic) with solve times.
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  jouleplan bench-families --robot fixtures/robots/food-robot-6dof.json --moves 8 \\\n    --degrees 6,8,10 --duration-range 2,10"
+)]
+pub struct FamiliesArgs {
+    /// Robot description (JSON) with known_dynamics.
+    #[arg(long, value_name = "FILE")]
+    robot: PathBuf,
+    /// Plan with this identified model instead of the known dynamics (scores stay true).
+    #[arg(long, value_name = "FILE")]
+    model: Option<PathBuf>,
+    /// Number of random moves.
+    #[arg(long, default_value_t = 8)]
+    moves: usize,
+    /// Seed of the moves (and of the searches).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Degrees to compare with the quartic.
+    #[arg(long, value_delimiter = ',', default_value = "6,8,10")]
+    degrees: Vec<usize>,
+    /// Move-time range TMIN,TMAX (s) the random durations are drawn from.
+    #[arg(long, value_delimiter = ',', default_value = "2,10")]
+    duration_range: Vec<f64>,
+    /// paper, mechanical or electrical.
+    #[arg(long, default_value = "paper")]
+    energy_model: String,
+    /// Refinement iterations (default: the planner's).
+    #[arg(long)]
+    refine_iterations: Option<usize>,
+    /// Print the full comparison as JSON instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
+    let robot = io::load_robot(&args.robot)?;
+    let truth = RigidBodyModel::new(&robot).map_err(CliError::input)?;
+    let model = match &args.model {
+        Some(path) => Some(
+            ModelDocument::from_json(&io::read_text(path)?)
+                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?,
+        ),
+        None => None,
+    };
+    let planning: &dyn InverseDynamics = match &model {
+        Some(m) => m,
+        None => &truth,
+    };
+    let energy_model = EnergyModel::parse(&args.energy_model).ok_or_else(|| {
+        CliError::input(format!(
+            "--energy-model {:?}: expected paper, mechanical or electrical",
+            args.energy_model
+        ))
+    })?;
+    let &[lo, hi] = args.duration_range.as_slice() else {
+        return Err(CliError::input(
+            "--duration-range: expected two values TMIN,TMAX (s)",
+        ));
+    };
+    if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo <= hi) {
+        return Err(CliError::input(format!(
+            "--duration-range: expected 0 < TMIN <= TMAX, got {lo},{hi}"
+        )));
+    }
+    if !(1..=1000).contains(&args.moves) {
+        return Err(CliError::input("--moves: must be 1 to 1000"));
+    }
+    let defaults = OptimizerSpec::default();
+    let optimizer = OptimizerSpec {
+        seed: args.seed,
+        refine_iterations: args.refine_iterations.unwrap_or(defaults.refine_iterations),
+        ..defaults
+    };
+    let moves = families::random_moves(&robot, args.moves, (lo, hi), args.seed);
+    let comparison = families::compare(
+        &robot,
+        planning,
+        &truth,
+        &moves,
+        &args.degrees,
+        energy_model,
+        optimizer,
+    )
+    .map_err(CliError::input)?;
+    let text = if args.json {
+        serde_json::to_string_pretty(&comparison).map_err(CliError::other)? + "\n"
+    } else {
+        families::render_markdown(&comparison)
+    };
+    io::write_output(None, &text)
+}

@@ -1,0 +1,167 @@
+//! The refinement in a richer family: from the quartic optimum (or the quintic, with
+//! acceleration rest) to the best member of a degree-N family at the same duration.
+//!
+//! 1. Start: every joint's shape coefficients of the start trajectory (the quartic with
+//!    parameter `k` is the member with all coefficients `k tf^2 - 3Δ`; the quintic is all zeros).
+//! 2. Search: L-BFGS with forward-difference gradients ([`crate::optim::lbfgs`]) over all
+//!    `n x free` coefficients at once, on [`ShapeObjective`]: `|tau|` smoothed below 1 % of each
+//!    joint's mean power, kinematic limits and torque ratings as quadratic penalties, in three
+//!    stages of rising stiffness (a soft penalty finds the basin in a well-conditioned
+//!    problem, the stiff ones settle on the binding limits). Measured on the T1 move over 5 s
+//!    with known dynamics, degree 8: one stiff stage gained 3 % over the quartic in 40
+//!    iterations, the continuation 15 % (18 % when run to convergence).
+//! 3. Exact check: the result's position, velocity, acceleration (and jerk) extrema come from
+//!    real-root isolation; if any limit is broken (the penalty lets the search lean a little
+//!    past a binding limit, and the penalty looks at 97 phases only), the result is pulled back
+//!    along the segment towards the start, which is feasible: every kinematic limit is convex in
+//!    the coefficients at a fixed duration, so the largest feasible point of the segment is
+//!    found by bisection.
+//!
+//! The caller compares the result with the start under the exact energy model and the reporting
+//! rule and keeps the better one, so a plan in a richer family never uses more energy than the
+//! quartic optimum it started from.
+
+use std::sync::atomic::AtomicBool;
+
+use super::objective::{Integrand, ShapeObjective, Smoothing};
+use super::{JointRatings, PlanError};
+use crate::energy::{self, Quadrature};
+use crate::optim::lbfgs::{self, LbfgsSettings};
+use crate::trajectory::{Family, PolyFamily, RestToRest, Trajectory};
+
+/// Panels and points of the rule the refinement integrates with: the swarm's 12 nodes. Measured
+/// with the shipped RBF model on the T1 move over 5 s, degree 8: 24 nodes gave no better true
+/// energy at the same iteration budget and cost twice as much.
+const PANELS: usize = 6;
+const POINTS: usize = 2;
+/// Smoothing of `|tau|`: this fraction of each joint's mean power on the start trajectory.
+const SMOOTHING: f64 = 0.01;
+/// Weights of the squared relative limit excess, in units of the start's energy, one per stage
+/// of the penalty continuation, and the share of the iteration budget each stage gets.
+const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)];
+/// Bisection steps of the pull-back towards the start.
+const PULL_BACK_STEPS: usize = 24;
+
+/// The refined trajectory and how the search went.
+pub(super) struct Refined {
+    pub trajectory: Trajectory,
+    pub iterations: usize,
+    pub evaluations: u64,
+    /// Fraction of the way from the start to the search's result that was kept (1: all).
+    pub kept: f64,
+}
+
+/// The shape coefficients of `start` in `family` (joint after joint).
+fn start_shape(family: &PolyFamily, start: &Trajectory) -> Option<Vec<f64>> {
+    let m = family.free();
+    let mut out = Vec::with_capacity(m * start.dof());
+    for j in &start.joints {
+        match (family.rest(), j.family()) {
+            (RestToRest::Velocity, Family::Quartic { q0, q1, k, tf }) => {
+                out.extend(family.quartic_shape(q0, q1, k, tf)?);
+            }
+            (RestToRest::Acceleration, Family::Quintic { .. }) => {
+                out.extend(std::iter::repeat_n(0.0, m));
+            }
+            _ => return None,
+        }
+    }
+    Some(out)
+}
+
+/// Refines `start` (a quartic, or a quintic for acceleration rest) in `family`.
+pub(super) fn refine<'a>(
+    integrand: impl Fn(Quadrature, Option<Smoothing>) -> Integrand<'a> + Copy,
+    family: PolyFamily,
+    start: &Trajectory,
+    ratings: &JointRatings,
+    budget: usize,
+    cancel: Option<&AtomicBool>,
+) -> Result<Option<Refined>, PlanError> {
+    if budget == 0 {
+        return Ok(None);
+    }
+    let Some(c0) = start_shape(&family, start) else {
+        return Ok(None);
+    };
+    let tf = start.duration;
+    let q0: Vec<f64> = start.joints.iter().map(|j| j.position(0.0)).collect();
+    let q1: Vec<f64> = start.joints.iter().map(|j| j.position(tf)).collect();
+    // Smoothing and penalty scales from the start trajectory's exact energy.
+    let plain = integrand(Quadrature::composite(PANELS, POINTS), None);
+    let e0 = energy::energy(start, plain.dynamics, plain.power, &plain.quad)?;
+    let total_mean = (e0.total_j / tf).max(1e-9);
+    let power_eps: Vec<f64> = e0
+        .per_joint_j
+        .iter()
+        .map(|e| SMOOTHING * (e / tf).max(1e-3 * total_mean))
+        .collect();
+    // Penalty continuation: a soft penalty first (a well-conditioned problem that finds the
+    // basin), then stiffer ones from the previous result, each with fresh curvature memory.
+    let mut x = c0.clone();
+    let (mut iterations, mut evaluations) = (0, 0);
+    for &(weight, share) in &STAGES {
+        let penalty = weight * e0.total_j.max(1e-9);
+        let objective = ShapeObjective::new(
+            integrand(
+                Quadrature::composite(PANELS, POINTS),
+                Some(Smoothing {
+                    power_eps: power_eps.clone(),
+                    penalty,
+                }),
+            ),
+            family,
+            &q0,
+            &q1,
+            &ratings.limits,
+            tf,
+            penalty,
+        );
+        let settings = LbfgsSettings {
+            first_step: 0.02 * (1.0 + q0.iter().zip(&q1).map(|(a, b)| (b - a).abs()).sum::<f64>()),
+            max_iterations: ((budget as f64 * share).round() as usize).max(1),
+            ..LbfgsSettings::default()
+        };
+        let result = lbfgs::minimize(&objective, &x, None, &settings, cancel);
+        if result.cancelled {
+            return Err(PlanError::Cancelled);
+        }
+        iterations += result.iterations;
+        evaluations += result.evaluations;
+        x = result.x;
+    }
+    let c1 = x;
+    let member = |lambda: f64| {
+        let c: Vec<f64> = c0
+            .iter()
+            .zip(&c1)
+            .map(|(a, b)| a + lambda * (b - a))
+            .collect();
+        Trajectory::member(&family, &q0, &q1, &c, tf).ok()
+    };
+    let feasible = |t: &Trajectory| ratings.kinematics_respected(t);
+    let (trajectory, kept) = match member(1.0) {
+        Some(t) if feasible(&t) => (t, 1.0),
+        _ => {
+            let (mut lo, mut hi) = (0.0, 1.0);
+            for _ in 0..PULL_BACK_STEPS {
+                let mid = 0.5 * (lo + hi);
+                if member(mid).is_some_and(|t| feasible(&t)) {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            match member(lo) {
+                Some(t) if feasible(&t) => (t, lo),
+                _ => return Ok(None),
+            }
+        }
+    };
+    Ok(Some(Refined {
+        trajectory,
+        iterations,
+        evaluations,
+        kept,
+    }))
+}
