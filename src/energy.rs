@@ -22,7 +22,7 @@ use thiserror::Error;
 
 use crate::dynamics::InverseDynamics;
 use crate::robot::Robot;
-use crate::trajectory::Trajectory;
+use crate::trajectory::Motion;
 
 /// Errors of energy evaluation.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -262,7 +262,7 @@ pub struct States {
 
 impl States {
     /// Evaluates `trajectory` at `times` and the torques `dynamics` predicts there.
-    pub fn along(trajectory: &Trajectory, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
+    pub fn along(trajectory: &dyn Motion, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
         let n = trajectory.dof();
         let len = times.len();
         let mut st = Self {
@@ -306,7 +306,7 @@ impl States {
 
 /// Integrates the energy of `trajectory` under `dynamics` with the rule `quadrature`.
 pub fn energy(
-    trajectory: &Trajectory,
+    trajectory: &dyn Motion,
     dynamics: &dyn InverseDynamics,
     power: &PowerModel,
     quadrature: &Quadrature,
@@ -318,7 +318,7 @@ pub fn energy(
             expected: dynamics.dof(),
         });
     }
-    let tf = trajectory.duration;
+    let tf = trajectory.duration();
     let times: Vec<f64> = quadrature.nodes.iter().map(|x| x * tf).collect();
     let states = States::along(trajectory, dynamics, &times);
     let len = times.len();
@@ -346,6 +346,7 @@ pub fn energy(
 mod tests {
     use super::*;
     use crate::dynamics::RigidBodyModel;
+    use crate::trajectory::Trajectory;
 
     const FIXTURE: &str = include_str!("../fixtures/robots/food-robot-6dof.json");
 

@@ -81,6 +81,9 @@ pub struct FamilyResult {
     pub saving_vs_quartic_percent: f64,
     /// True-energy saving against the cubic of the same duration, percent.
     pub saving_vs_cubic_percent: f64,
+    /// True-energy saving against the synchronised trapezoid of the same duration, percent
+    /// (absent when no trapezoid of that duration respects the ratings).
+    pub saving_vs_trapezoid_percent: Option<f64>,
     pub within_limits_true: bool,
     pub solve_time_s: f64,
 }
@@ -101,6 +104,8 @@ pub struct DegreeSummary {
     pub min_saving_vs_quartic_percent: f64,
     pub max_saving_vs_quartic_percent: f64,
     pub mean_saving_vs_cubic_percent: f64,
+    /// Over the moves that have a trapezoid.
+    pub mean_saving_vs_trapezoid_percent: f64,
     pub median_solve_time_s: f64,
 }
 
@@ -164,6 +169,12 @@ pub fn compare(
                     shortest_duration_s: None,
                 })?;
             let cubic_j = truth_of(&cubic)?.energy_j;
+            let limits = planner::JointRatings::of(robot).limits;
+            let trapezoid_j =
+                match crate::trajectory::trapezoid(&m.start, &m.goal, traj.duration, &limits) {
+                    Ok(Some(p)) => Some(truth_of(&p)?.energy_j),
+                    _ => None,
+                };
             let quartic_j = results.first().map_or(real.energy_j, |q| q.true_energy_j);
             results.push(FamilyResult {
                 polynomial_degree: degree,
@@ -172,6 +183,7 @@ pub fn compare(
                 true_energy_j: real.energy_j,
                 saving_vs_quartic_percent: 100.0 * (quartic_j - real.energy_j) / quartic_j,
                 saving_vs_cubic_percent: 100.0 * (cubic_j - real.energy_j) / cubic_j,
+                saving_vs_trapezoid_percent: trapezoid_j.map(|t| 100.0 * (t - real.energy_j) / t),
                 within_limits_true: real.within_limits,
                 solve_time_s,
             });
@@ -204,6 +216,13 @@ pub fn compare(
                     .map(|r| r.saving_vs_cubic_percent)
                     .sum::<f64>()
                     / n,
+                mean_saving_vs_trapezoid_percent: {
+                    let t: Vec<f64> = col
+                        .iter()
+                        .filter_map(|r| r.saving_vs_trapezoid_percent)
+                        .collect();
+                    t.iter().sum::<f64>() / t.len().max(1) as f64
+                },
                 median_solve_time_s: times.get(times.len() / 2).copied().unwrap_or(0.0),
             }
         })
@@ -251,15 +270,16 @@ pub fn render_markdown(c: &FamilyComparison) -> String {
         }
         md += "\n";
     }
-    md += "\n| degree | mean saving vs quartic | lowest | highest | mean saving vs cubic | median solve time |\n|---|---|---|---|---|---|\n";
+    md += "\n| degree | mean saving vs quartic | lowest | highest | mean saving vs cubic | mean saving vs trapezoid | median solve time |\n|---|---|---|---|---|---|---|\n";
     for s in &c.summary {
         md += &format!(
-            "| {} | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.0} ms |\n",
+            "| {} | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.1} % | {:.0} ms |\n",
             s.polynomial_degree,
             s.mean_saving_vs_quartic_percent,
             s.min_saving_vs_quartic_percent,
             s.max_saving_vs_quartic_percent,
             s.mean_saving_vs_cubic_percent,
+            s.mean_saving_vs_trapezoid_percent,
             1000.0 * s.median_solve_time_s
         );
     }

@@ -38,7 +38,9 @@ use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::{self, Algorithm, Bounds, Cuckoo, Iwoa, Objective, Settings, Woa};
 use crate::robot::Robot;
-use crate::trajectory::{self, JointLimits1D, PolyFamily, RestToRest, Trajectory};
+use crate::trajectory::{
+    self, JointLimits1D, Motion, Piecewise, PolyFamily, RestToRest, Trajectory,
+};
 
 use objective::{Integrand, PlanObjective};
 
@@ -203,16 +205,37 @@ pub struct Assessment {
 /// A baseline trajectory of the same duration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Baseline {
+    /// Per joint the coefficients, highest power first (one polynomial over the whole move).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub polynomials: Vec<Vec<f64>>,
+    /// A piecewise baseline's pieces, in order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pieces: Vec<BaselinePiece>,
     #[serde(flatten)]
     pub assessment: Assessment,
 }
 
-/// The cubic and quintic baselines.
+/// One piece of a piecewise baseline: per joint a polynomial in the piece's own time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BaselinePiece {
+    /// When the piece starts, s from the start of the move.
+    pub start_s: f64,
+    pub duration_s: f64,
+    /// Per joint the coefficients, highest power first, in the piece's time from 0.
+    pub polynomials: Vec<Vec<f64>>,
+}
+
+/// The baselines: the cubic and quintic of the same duration, and the synchronised trapezoidal
+/// and seven-segment S-curve profiles a robot controller runs (absent when no such profile of
+/// this duration respects the ratings; see [`trajectory::trapezoid`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Baselines {
     pub cubic: Baseline,
     pub quintic: Baseline,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trapezoid: Option<Baseline>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub s_curve: Option<Baseline>,
 }
 
 /// Energy saved relative to each baseline, percent of the baseline's energy.
@@ -220,6 +243,10 @@ pub struct Baselines {
 pub struct Savings {
     pub vs_cubic: f64,
     pub vs_quintic: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_trapezoid: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_s_curve: Option<f64>,
 }
 
 fn quartic_degree() -> usize {
@@ -240,8 +267,8 @@ pub struct RefinementReport {
     /// Whether the refined member was kept (false: the start was better or the refinement found
     /// no member within the limits).
     pub accepted: bool,
-    /// Fraction of the way from the start to the search's result that the exact limit check
-    /// kept (1: the search's result itself; less: pulled back towards the start).
+    /// Scale of the search's result, towards the zero shape (the cubic; the quintic with
+    /// acceleration rest), that the exact limit check kept (1: the search's result itself).
     pub kept_fraction: f64,
 }
 
@@ -319,7 +346,7 @@ pub const MAX_SAMPLES: usize = 100_000;
 const LIMIT_TOL: f64 = 1e-9;
 
 /// A robot's per-joint limits as the planner uses them.
-pub(crate) struct JointRatings {
+pub struct JointRatings {
     pub limits: Vec<JointLimits1D>,
 }
 
@@ -633,13 +660,42 @@ pub fn plan(
     let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
         Ok(Baseline {
             polynomials: coefficients(t),
+            pieces: Vec::new(),
             assessment: assess(robot, dynamics, &power, t, &quad)?,
         })
     };
-    let (cubic, quintic) = rayon::join(|| baseline(&cubic), || baseline(&quintic));
+    let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
+        let Some(p) = p else {
+            return Ok(None);
+        };
+        Ok(Some(Baseline {
+            polynomials: Vec::new(),
+            pieces: p
+                .pieces
+                .iter()
+                .zip(&p.starts)
+                .map(|(piece, &start_s)| BaselinePiece {
+                    start_s,
+                    duration_s: piece.duration,
+                    polynomials: coefficients(piece),
+                })
+                .collect(),
+            assessment: assess(robot, dynamics, &power, &p, &quad)?,
+        }))
+    };
+    let goal_err =
+        |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
+    let trapezoid = trajectory::trapezoid(&req.start, &req.goal, tf, limits).map_err(goal_err)?;
+    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, limits).map_err(goal_err)?;
+    let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
+        || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
+        || rayon::join(|| profile(trapezoid), || profile(s_curve)),
+    );
     let baselines = Baselines {
         cubic: cubic?,
         quintic: quintic?,
+        trapezoid: trapezoid?,
+        s_curve: s_curve?,
     };
     let saving = |b: &Baseline| {
         100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j
@@ -647,6 +703,8 @@ pub fn plan(
     let saving_percent = Savings {
         vs_cubic: saving(&baselines.cubic),
         vs_quintic: saving(&baselines.quintic),
+        vs_trapezoid: baselines.trapezoid.as_ref().map(saving),
+        vs_s_curve: baselines.s_curve.as_ref().map(saving),
     };
     let samples = req
         .sample_period_s
@@ -856,7 +914,7 @@ pub fn assess(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     power: &PowerModel,
-    traj: &Trajectory,
+    traj: &dyn Motion,
     quadrature: &Quadrature,
 ) -> Result<Assessment, PlanError> {
     let n = robot.dof();
@@ -871,7 +929,7 @@ pub fn assess(
     // Torque peaks: the quadrature's nodes (800 of them for reported figures, no two more than
     // Tf / 200 apart) and both end points, where a move often needs its largest torque.
     let mut peak_tau = e.peak_tau.clone();
-    let times = [0.0, traj.duration];
+    let times = [0.0, traj.duration()];
     let states = energy::States::along(traj, dynamics, &times);
     for (i, peak) in peak_tau.iter_mut().enumerate() {
         for tau in &states.tau[i * times.len()..(i + 1) * times.len()] {

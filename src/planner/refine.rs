@@ -13,9 +13,9 @@
 //! 3. Exact check: the result's position, velocity, acceleration (and jerk) extrema come from
 //!    real-root isolation; if any limit is broken (the penalty lets the search lean a little
 //!    past a binding limit, and the penalty looks at 97 phases only), the result is pulled back
-//!    along the segment towards the start, which is feasible: every kinematic limit is convex in
-//!    the coefficients at a fixed duration, so the largest feasible point of the segment is
-//!    found by bisection.
+//!    along the segment towards the zero shape (the cubic, or the quintic), which is feasible:
+//!    every kinematic limit is convex in the coefficients at a fixed duration, so the feasible
+//!    part of the segment is an interval, and its end nearest the result is found by bisection.
 //!
 //! The caller compares the result with the start under the exact energy model and the reporting
 //! rule and keeps the better one, so a plan in a richer family never uses more energy than the
@@ -40,14 +40,14 @@ const SMOOTHING: f64 = 0.01;
 /// of the penalty continuation, and the share of the iteration budget each stage gets.
 const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)];
 /// Bisection steps of the pull-back towards the start.
-const PULL_BACK_STEPS: usize = 24;
+const PULL_BACK_STEPS: usize = 16;
 
 /// The refined trajectory and how the search went.
 pub(super) struct Refined {
     pub trajectory: Trajectory,
     pub iterations: usize,
     pub evaluations: u64,
-    /// Fraction of the way from the start to the search's result that was kept (1: all).
+    /// Scale of the search's result towards the zero shape that the limits allowed (1: all).
     pub kept: f64,
 }
 
@@ -131,12 +131,12 @@ pub(super) fn refine<'a>(
         x = result.x;
     }
     let c1 = x;
+    // The pull-back goes towards the zero shape (the cubic; the quintic with acceleration
+    // rest), which lies strictly inside the limits whenever the move is feasible at all: the
+    // quartic optimum itself often sits on a limit, and a segment from a point on a limit to a
+    // point just past it may hold no other feasible point.
     let member = |lambda: f64| {
-        let c: Vec<f64> = c0
-            .iter()
-            .zip(&c1)
-            .map(|(a, b)| a + lambda * (b - a))
-            .collect();
+        let c: Vec<f64> = c1.iter().map(|b| lambda * b).collect();
         Trajectory::member(&family, &q0, &q1, &c, tf).ok()
     };
     let feasible = |t: &Trajectory| ratings.kinematics_respected(t);

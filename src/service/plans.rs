@@ -208,8 +208,13 @@ pub struct PlanDocument {
     pub model_version: Option<i64>,
     /// Move time, s.
     pub duration_s: f64,
-    /// Per joint the polynomial coefficients, highest power first: `[a, b, k, d, e]` of
-    /// `q(t) = a t^4 + b t^3 + k t^2 + d t + e` (rad, t in s).
+    /// Degree of the trajectory family (4: the paper's quartic).
+    pub polynomial_degree: usize,
+    /// `velocity` or `acceleration`: the end conditions besides start and goal.
+    pub rest_to_rest: String,
+    /// Per joint the polynomial coefficients, highest power first, `polynomial_degree + 1` of
+    /// them: `[a, b, k, d, e]` of `q(t) = a t^4 + b t^3 + k t^2 + d t + e` for the quartic
+    /// (rad, t in s).
     pub polynomials: Vec<Vec<f64>>,
     pub energy_model: PlanEnergyModel,
     /// Predicted energy, J.
@@ -217,7 +222,7 @@ pub struct PlanDocument {
     pub energy_per_joint_j: Vec<f64>,
     pub peaks: PlanPeaks,
     pub margins: PlanMargins,
-    /// The cubic and quintic trajectories of the same duration, assessed the same way.
+    /// The cubic, quintic, trapezoid and S-curve of the same duration, assessed the same way.
     pub baselines: PlanBaselines,
     /// Energy saved relative to each baseline, percent of the baseline's energy.
     pub saving_percent: PlanSavings,
@@ -245,6 +250,8 @@ pub struct PlanPeaks {
     pub qdd: Vec<f64>,
     /// max |tau|, N*m.
     pub tau: Vec<f64>,
+    /// max |jerk|, rad/s^3.
+    pub jerk: Vec<f64>,
 }
 
 /// Distance from each peak to its limit (positive: inside); `null` where there is no rating.
@@ -263,7 +270,10 @@ pub struct PlanMargins {
 /// A baseline trajectory and its assessment.
 #[derive(ToSchema)]
 pub struct PlanBaseline {
-    pub polynomials: Vec<Vec<f64>>,
+    /// Per joint the coefficients, highest power first (the cubic and quintic).
+    pub polynomials: Option<Vec<Vec<f64>>>,
+    /// The pieces of a piecewise baseline (trapezoid, S-curve), in order.
+    pub pieces: Option<Vec<PlanBaselinePiece>>,
     pub energy_j: f64,
     pub energy_per_joint_j: Vec<f64>,
     pub peaks: PlanPeaks,
@@ -274,11 +284,24 @@ pub struct PlanBaseline {
     pub violations: Vec<String>,
 }
 
-/// The cubic and quintic baselines.
+/// One piece of a piecewise baseline.
+#[derive(ToSchema)]
+pub struct PlanBaselinePiece {
+    /// Start of the piece, s from the start of the move.
+    pub start_s: f64,
+    pub duration_s: f64,
+    /// Per joint the coefficients, highest power first, in the piece's own time from 0.
+    pub polynomials: Vec<Vec<f64>>,
+}
+
+/// The baselines at the same duration: cubic, quintic, and the synchronised trapezoid and
+/// S-curve a robot controller runs (absent when no such profile respects the ratings).
 #[derive(ToSchema)]
 pub struct PlanBaselines {
     pub cubic: PlanBaseline,
     pub quintic: PlanBaseline,
+    pub trapezoid: Option<PlanBaseline>,
+    pub s_curve: Option<PlanBaseline>,
 }
 
 /// Energy saved relative to the baselines, percent.
@@ -286,6 +309,8 @@ pub struct PlanBaselines {
 pub struct PlanSavings {
     pub vs_cubic: f64,
     pub vs_quintic: f64,
+    pub vs_trapezoid: Option<f64>,
+    pub vs_s_curve: Option<f64>,
 }
 
 /// How the search went.
@@ -302,6 +327,24 @@ pub struct PlanSolver {
     pub solve_time_s: f64,
     /// Best objective value (J) after each iteration.
     pub history: Vec<f64>,
+    /// The refinement in a richer family (`polynomial_degree` above 4).
+    pub refinement: Option<PlanRefinement>,
+}
+
+/// How the refinement in a richer family went.
+#[derive(ToSchema)]
+pub struct PlanRefinement {
+    /// Gradient iterations.
+    pub iterations: usize,
+    pub evaluations: u64,
+    /// Energy of the start (the quartic optimum; the quintic with acceleration rest), J.
+    pub start_energy_j: f64,
+    /// Energy saved against the start, percent.
+    pub improvement_percent: f64,
+    /// Whether the refined member was kept.
+    pub accepted: bool,
+    /// Share of the way to the search's result kept by the exact limit check.
+    pub kept_fraction: f64,
 }
 
 /// One output sample.

@@ -36,6 +36,7 @@ mod basis;
 mod error;
 mod feasible;
 mod poly;
+mod profile;
 mod roots;
 mod shape;
 #[cfg(test)]
@@ -49,10 +50,54 @@ pub use feasible::{
     shortest_feasible_duration_joints, unit_from_k, velocity_k_interval,
 };
 pub use poly::{Family, JointPolynomial, MotionExtrema};
+pub use profile::{Piecewise, S_CURVE_RAMP, s_curve, trapezoid};
 pub use roots::{Bounds, Extremum, MAX_COEFFS, Roots, polynomial_bounds, real_roots_in};
 pub use shape::{Anchored, MAX_DEGREE, MAX_FREE, MIN_DEGREE, PolyFamily, RestToRest, ShapeBasis};
 
 use serde::{Deserialize, Serialize};
+
+/// What energy and limit checks need of a motion of all joints over `[0, duration]`: one
+/// polynomial per joint ([`Trajectory`]) or consecutive pieces ([`Piecewise`]).
+pub trait Motion: Sync {
+    /// Number of joints.
+    fn dof(&self) -> usize;
+    /// Duration (s).
+    fn duration(&self) -> f64;
+    /// Positions, velocities and accelerations at `t` (at rest outside `[0, duration]`).
+    ///
+    /// # Errors
+    /// [`TrajectoryError::LengthMismatch`] if a slice's length differs from [`Self::dof`].
+    fn eval(
+        &self,
+        t: f64,
+        q: &mut [f64],
+        qd: &mut [f64],
+        qdd: &mut [f64],
+    ) -> Result<(), TrajectoryError>;
+    /// Exact extrema of every joint's position, velocity, acceleration and jerk.
+    fn extrema(&self) -> Vec<MotionExtrema>;
+}
+
+impl Motion for Trajectory {
+    fn dof(&self) -> usize {
+        Trajectory::dof(self)
+    }
+    fn duration(&self) -> f64 {
+        self.duration
+    }
+    fn eval(
+        &self,
+        t: f64,
+        q: &mut [f64],
+        qd: &mut [f64],
+        qdd: &mut [f64],
+    ) -> Result<(), TrajectoryError> {
+        Trajectory::eval(self, t, q, qd, qdd)
+    }
+    fn extrema(&self) -> Vec<MotionExtrema> {
+        Trajectory::extrema(self)
+    }
+}
 
 /// A point-to-point motion of all joints over `[0, duration]`.
 ///

@@ -342,6 +342,43 @@ async fn invalid_requests_are_422_naming_the_field() {
 }
 
 #[tokio::test]
+async fn a_richer_family_plan_and_its_bad_settings() {
+    let app = TestApp::new();
+    let body = with(&plan_body(), json!({"polynomial_degree": 8}));
+    let plan = app.post_json(&plans_uri(REF), &body).await.ok();
+    assert_eq!(plan["polynomial_degree"], 8);
+    assert_eq!(plan["rest_to_rest"], "velocity");
+    assert!(
+        plan["polynomials"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|p| p.as_array().unwrap().len() == 9)
+    );
+    let r = &plan["solver"]["refinement"];
+    assert!(r["start_energy_j"].as_f64().unwrap() >= plan["energy_j"].as_f64().unwrap());
+    // Savings against the controller's default profiles are reported.
+    assert!(plan["saving_percent"]["vs_trapezoid"].as_f64().unwrap() > 0.0);
+    assert!(plan["saving_percent"]["vs_s_curve"].as_f64().unwrap() > 0.0);
+    for (extra, field) in [
+        (json!({"polynomial_degree": 3}), "/polynomial_degree"),
+        (json!({"polynomial_degree": 13}), "/polynomial_degree"),
+        (
+            json!({"polynomial_degree": 5, "rest_to_rest": "acceleration"}),
+            "/polynomial_degree",
+        ),
+        (json!({"rest_to_rest": "jerk"}), "/rest_to_rest"),
+        (
+            json!({"optimizer": {"refine_iterations": 20000}}),
+            "/optimizer/refine_iterations",
+        ),
+    ] {
+        let problem = rejected(&app, &with(&plan_body(), extra), field).await;
+        assert!(problem.detail.contains("must be") || problem.detail.contains("unknown"));
+    }
+}
+
+#[tokio::test]
 async fn a_too_short_duration_is_infeasible_with_the_shortest_duration() {
     let app = TestApp::new();
     let response = app
@@ -558,8 +595,14 @@ fn assert_documented(doc: &Value, schema: &Value, value: &Value, at: &str) {
 #[tokio::test]
 async fn the_plan_document_matches_its_openapi_schema() {
     let app = TestApp::new();
-    let body = with(&plan_body(), json!({"sample_period_s": 1.0}));
+    // A richer family, so that the refinement report and the piecewise baselines are there.
+    let body = with(
+        &plan_body(),
+        json!({"sample_period_s": 1.0, "polynomial_degree": 6}),
+    );
     let plan = app.post_json(&plans_uri(REF), &body).await.ok();
+    assert!(plan["solver"]["refinement"].is_object());
+    assert!(plan["baselines"]["trapezoid"]["pieces"].is_array());
     let doc = serde_json::to_value(jouleplan::service::openapi()).unwrap();
     let schema = &doc["components"]["schemas"]["PlanDocument"];
     assert!(schema.is_object());
