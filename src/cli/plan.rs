@@ -90,6 +90,10 @@ pub struct PlanArgs {
     /// (zero end velocities and accelerations; degree 6 to 12).
     #[arg(long, value_name = "REST")]
     rest_to_rest: Option<String>,
+    /// The controller's tick, s (e.g. 0.004): rounds the duration up to whole ticks and adds
+    /// samples on them.
+    #[arg(long, value_name = "S")]
+    control_period: Option<f64>,
     /// Start and goal are in degrees.
     #[arg(long)]
     degrees: bool,
@@ -156,6 +160,7 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
         time_weight: 0.0,
         polynomial_degree: args.polynomial_degree,
         rest_to_rest: args.rest_to_rest.clone(),
+        control_period_s: args.control_period,
     };
     let request = spec.to_request().map_err(CliError::input)?;
     let plan = planner::plan(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;

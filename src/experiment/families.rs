@@ -153,6 +153,7 @@ pub fn compare(
                 sample_period_s: None,
                 time_weight: 0.0,
                 family,
+                control_period_s: None,
             };
             let started = Instant::now();
             let plan = planner::plan(robot, planning, &request, None)?;

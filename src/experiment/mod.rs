@@ -304,6 +304,7 @@ pub fn run(
                 sample_period_s: None,
                 time_weight: 0.0,
                 family: PolyFamily::paper(),
+                control_period_s: None,
             };
             let planned: [(&dyn InverseDynamics, AlgorithmName, bool, usize); 3] = [
                 (iwoa_model, AlgorithmName::Iwoa, config.planner.polish, 0),

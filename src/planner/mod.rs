@@ -163,6 +163,9 @@ pub struct PlanRequest {
     pub time_weight: f64,
     /// The trajectory family (default: the paper's quartic).
     pub family: PolyFamily,
+    /// The controller's tick, s: the duration is rounded up to a whole number of ticks and
+    /// samples fall exactly on them (the last one at the goal, at rest).
+    pub control_period_s: Option<f64>,
 }
 
 /// Peak magnitudes per joint.
@@ -311,6 +314,9 @@ pub struct Plan {
     /// The end conditions every joint's polynomial meets besides start and goal.
     #[serde(default)]
     pub rest_to_rest: RestToRest,
+    /// The controller's tick the duration was rounded to, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_period_s: Option<f64>,
     /// Per joint the coefficients, highest power first (`[a, b, k, d, e]` for the quartic,
     /// `polynomial_degree + 1` of them).
     pub polynomials: Vec<Vec<f64>>,
@@ -341,6 +347,17 @@ impl Plan {
 
 /// The smallest number of samples a plan's output may be asked for, and the largest.
 pub const MAX_SAMPLES: usize = 100_000;
+
+/// The shortest controller tick accepted, s.
+pub const MIN_CONTROL_PERIOD: f64 = 1e-4;
+
+/// `t` rounded up to a whole number of ticks of `period` (a relative 1e-9 below a tick counts
+/// as on it), as `ticks * period` exactly.
+#[must_use]
+pub fn round_to_ticks(t: f64, period: f64) -> f64 {
+    let ticks = (t / period * (1.0 - 1e-9)).ceil().max(1.0);
+    ticks * period
+}
 
 /// Relative tolerance of every limit check (round-off of exact extrema at a binding limit).
 const LIMIT_TOL: f64 = 1e-9;
@@ -460,6 +477,14 @@ fn check_request(
             format!("must be within [0.9, 1.08], got {}", o.mu),
         ));
     }
+    if let Some(p) = req.control_period_s
+        && !(p.is_finite() && (MIN_CONTROL_PERIOD..=1.0).contains(&p))
+    {
+        return Err(PlanError::invalid(
+            FieldPath::key("control_period_s"),
+            format!("must be a number of seconds in [{MIN_CONTROL_PERIOD}, 1], got {p}"),
+        ));
+    }
     if let Some(p) = req.sample_period_s {
         let tmax = match req.duration {
             DurationSpec::Fixed(t) => t,
@@ -511,7 +536,10 @@ pub fn plan(
         RestToRest::Acceleration => shortest.max(quintic_shortest(&req.start, &req.goal, limits)),
     };
     let (t_lo, t_hi) = match req.duration {
-        DurationSpec::Fixed(t) => (t, t),
+        DurationSpec::Fixed(t) => {
+            let t = req.control_period_s.map_or(t, |p| round_to_ticks(t, p));
+            (t, t)
+        }
         // Just above the shortest duration, where every joint's interval is non-empty.
         DurationSpec::Range(a, b) => (a.max(shortest * (1.0 + 1e-9)), b),
     };
@@ -580,12 +608,38 @@ pub fn plan(
     } else {
         (result.best_x.clone(), 0)
     };
-    let quartic = objective
+    let mut quartic = objective
         .trajectory(&best_x)
         .ok_or_else(|| PlanError::Infeasible {
             reason: "the search found no trajectory".into(),
             shortest_duration_s: Some(shortest),
         })?;
+    // A free duration on the controller's clock: round the search's duration up to a tick
+    // (down if that leaves the range) and polish the shape at that duration.
+    if let (Some(p), true) = (req.control_period_s, t_lo < t_hi) {
+        let up = round_to_ticks(quartic.duration, p);
+        let tf = if up <= t_hi { up } else { up - p };
+        if tf < t_lo || tf < shortest {
+            return Err(PlanError::invalid(
+                FieldPath::key("control_period_s"),
+                format!(
+                    "no whole number of {p} s ticks lies in the duration range [{t_lo}, {t_hi}] s"
+                ),
+            ));
+        }
+        let fixed = PlanObjective::new(
+            integrand(Quadrature::composite(POLISH_PANELS, POLISH_POINTS), None),
+            &req.start,
+            &req.goal,
+            limits,
+            (tf, tf),
+        );
+        let (x, _, _) = polish(&fixed, &best_x[..req.start.len()], None, 1, true);
+        quartic = fixed.trajectory(&x).ok_or_else(|| PlanError::Infeasible {
+            reason: format!("no move within the ratings at {tf} s, a whole number of ticks"),
+            shortest_duration_s: Some(shortest),
+        })?;
+    }
     let quad = Quadrature::reporting();
     // The start of a richer family's refinement: the quartic optimum, or with acceleration
     // rest the quintic at the quartic optimum's duration (within the range, above the
@@ -708,12 +762,14 @@ pub fn plan(
     };
     let samples = req
         .sample_period_s
+        .or(req.control_period_s)
         .map(|p| sample(&best, dynamics, &power, p));
     let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),
         rest_to_rest: req.family.rest(),
+        control_period_s: req.control_period_s,
         polynomials: coefficients(&best),
         energy_model: req.energy_model,
         energy_j: assessment.energy_j,
@@ -998,6 +1054,22 @@ pub fn assess(
     })
 }
 
+/// The sample times `k * period` within `[0, duration]`, and the end point when the duration is
+/// not a whole number of periods (a duration within 1e-9 relative of a tick ends on that tick,
+/// sampled at exactly `duration`).
+#[must_use]
+pub fn sample_times(duration: f64, period: f64) -> Vec<f64> {
+    let ticks = (duration / period * (1.0 + 1e-9)).floor() as usize;
+    let mut times: Vec<f64> = (0..=ticks)
+        .map(|k| (k as f64 * period).min(duration))
+        .collect();
+    match times.last_mut() {
+        Some(last) if duration - *last <= 1e-9 * duration => *last = duration,
+        _ => times.push(duration),
+    }
+    times
+}
+
 /// Samples `t, q, qd, qdd, tau, power` every `period` seconds, both end points included.
 pub fn sample(
     traj: &Trajectory,
@@ -1005,24 +1077,32 @@ pub fn sample(
     power: &PowerModel,
     period: f64,
 ) -> Vec<PlanSample> {
+    sample_at(traj, dynamics, power, &sample_times(traj.duration, period))
+}
+
+/// Samples `t, q, qd, qdd, tau, power` at the given times (clamped to `[0, duration]`), the
+/// torques in one batch.
+pub fn sample_at(
+    traj: &Trajectory,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    times: &[f64],
+) -> Vec<PlanSample> {
     let n = traj.dof();
-    let steps = (traj.duration / period).floor() as usize;
-    let mut times: Vec<f64> = (0..=steps).map(|s| s as f64 * period).collect();
-    if times
-        .last()
-        .is_some_and(|t| traj.duration - t > 1e-12 * traj.duration)
-    {
-        times.push(traj.duration);
-    }
+    let times: Vec<f64> = times.iter().map(|t| t.clamp(0.0, traj.duration)).collect();
+    let len = times.len();
+    let states = energy::States::along(traj, dynamics, &times);
+    let column = |v: &[f64], s: usize| (0..n).map(|i| v[i * len + s]).collect::<Vec<f64>>();
     times
-        .into_iter()
-        .map(|t| {
-            let (mut q, mut qd, mut qdd, mut tau) =
-                (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-            let t = t.min(traj.duration);
-            // Inside [0, Tf] by construction.
-            let _ = traj.eval(t, &mut q, &mut qd, &mut qdd);
-            dynamics.inverse_dynamics(&q, &qd, &qdd, &mut tau);
+        .iter()
+        .enumerate()
+        .map(|(s, &t)| {
+            let (q, qd, qdd, tau) = (
+                column(&states.q, s),
+                column(&states.qd, s),
+                column(&states.qdd, s),
+                column(&states.tau, s),
+            );
             let p = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
             PlanSample {
                 t,
@@ -1072,6 +1152,10 @@ pub struct PlanSpec {
     /// `velocity` (default): zero end velocities; `acceleration`: zero end accelerations too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rest_to_rest: Option<String>,
+    /// The controller's tick, s (e.g. 0.004): the duration becomes a whole number of ticks and
+    /// the samples fall on them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_period_s: Option<f64>,
 }
 
 fn default_energy_model() -> String {
@@ -1142,6 +1226,7 @@ impl PlanSpec {
             sample_period_s: self.sample_period_s,
             time_weight: self.time_weight,
             family,
+            control_period_s: self.control_period_s,
         })
     }
 }

@@ -23,6 +23,7 @@ fn request(duration: DurationSpec) -> PlanRequest {
         sample_period_s: Some(0.5),
         time_weight: 0.0,
         family: PolyFamily::paper(),
+        control_period_s: None,
     }
 }
 
@@ -402,6 +403,7 @@ fn bad_family_settings_name_the_field() {
         time_weight: 0.0,
         polynomial_degree: degree,
         rest_to_rest: rest.map(str::to_owned),
+        control_period_s: None,
     };
     for (degree, rest, field) in [
         (Some(3), None, "polynomial_degree"),
@@ -418,4 +420,47 @@ fn bad_family_settings_name_the_field() {
     let ok = spec(None, Some("acceleration")).to_request().unwrap();
     assert_eq!(ok.family.degree(), 6);
     assert!(spec(None, None).to_request().unwrap().family.is_quartic());
+}
+
+/// The controller's clock: the duration is a whole number of ticks, the samples fall on them,
+/// the last exactly at the goal at rest.
+#[test]
+fn control_period_rounds_the_duration_and_samples_on_ticks() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(3.0011));
+    req.sample_period_s = None;
+    req.control_period_s = Some(0.004);
+    let p = plan(&robot, &model, &req, None).unwrap();
+    assert_eq!(p.duration_s, 751.0 * 0.004);
+    let samples = p.samples.as_ref().unwrap();
+    assert_eq!(samples.len(), 752);
+    for (k, s) in samples.iter().enumerate() {
+        assert_eq!(s.t, k as f64 * 0.004, "tick {k}");
+    }
+    let last = samples.last().unwrap();
+    assert_eq!(last.t, p.duration_s);
+    assert!(last.qd.iter().all(|v| *v == 0.0));
+    for (a, b) in last.q.iter().zip(&req.goal) {
+        assert!((a - b).abs() < 1e-12);
+    }
+    // A free duration ends on a tick too.
+    req.duration = DurationSpec::Range(2.0, 4.0);
+    let p = plan(&robot, &model, &req, None).unwrap();
+    let ticks = p.duration_s / 0.004;
+    assert!((ticks - ticks.round()).abs() < 1e-9, "{ticks}");
+    // Bad periods name the field.
+    for bad in [0.0, -0.004, f64::NAN, 2.0] {
+        req.control_period_s = Some(bad);
+        let err = plan(&robot, &model, &req, None).unwrap_err();
+        assert!(err.to_string().starts_with("control_period_s"), "{err}");
+    }
+}
+
+#[test]
+fn sample_times_end_exactly_at_the_duration() {
+    assert_eq!(sample_times(1.0, 0.25), vec![0.0, 0.25, 0.5, 0.75, 1.0]);
+    assert_eq!(sample_times(1.1, 0.5), vec![0.0, 0.5, 1.0, 1.1]);
+    let t = sample_times(3.004, 0.004);
+    assert_eq!(t.len(), 752);
+    assert_eq!(*t.last().unwrap(), 3.004);
 }

@@ -52,6 +52,7 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(create_plan, list_plans))
         .routes(routes!(get_plan, delete_plan))
         .routes(routes!(plan_plot))
+        .routes(routes!(plan_samples))
         .routes(routes!(create_plan_batch))
 }
 
@@ -149,6 +150,12 @@ pub struct PlanBody {
     #[schema(example = "velocity")]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rest_to_rest: Option<String>,
+    /// The controller's tick, s, in [0.0001, 1] (e.g. 0.004): the duration is rounded up to a
+    /// whole number of ticks and `samples` fall exactly on them, the last at the goal at rest
+    /// (stream them with `GET .../plans/{plan_id}/samples`).
+    #[schema(minimum = 0.0001, maximum = 1.0, example = 0.004)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_period_s: Option<f64>,
 }
 
 impl PlanBody {
@@ -188,6 +195,7 @@ impl PlanBody {
             time_weight: self.time_weight.unwrap_or(0.0),
             polynomial_degree: self.polynomial_degree,
             rest_to_rest: self.rest_to_rest.clone(),
+            control_period_s: self.control_period_s,
         })
     }
 }
@@ -212,6 +220,8 @@ pub struct PlanDocument {
     pub polynomial_degree: usize,
     /// `velocity` or `acceleration`: the end conditions besides start and goal.
     pub rest_to_rest: String,
+    /// The controller's tick the duration was rounded to, s (when the request had one).
+    pub control_period_s: Option<f64>,
     /// Per joint the polynomial coefficients, highest power first, `polynomial_degree + 1` of
     /// them: `[a, b, k, d, e]` of `q(t) = a t^4 + b t^3 + k t^2 + d t + e` for the quartic
     /// (rad, t in s).
@@ -947,4 +957,171 @@ pub async fn plan_plot(
         .await?
         .map_err(|e| ApiError::Internal(format!("plot: {e}")))?;
     Ok(([(CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+}
+
+/// Samples per chunk of a streamed sample listing (one blocking computation each).
+const STREAM_CHUNK: usize = 1000;
+/// The most samples one stream may hold (a day of motion at 1 kHz would not fit anyway).
+pub const MAX_STREAM_SAMPLES: f64 = 10_000_000.0;
+
+/// Query of `GET .../plans/{plan_id}/samples`.
+#[derive(Debug, Clone, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+pub struct SamplesParams {
+    /// The controller's tick, s, in [0.0001, 1]; default the plan's own `control_period_s`.
+    pub control_period_s: Option<f64>,
+    /// `csv` (default: header `t,q1..qN,qd1..qdN,qdd1..qdN,tau1..tauN,power`) or `ndjson`
+    /// (one sample object per line).
+    pub format: Option<String>,
+}
+
+/// One chunk of samples as CSV rows or NDJSON lines.
+fn format_samples(samples: &[planner::PlanSample], csv: bool) -> String {
+    let mut out = String::with_capacity(samples.len() * 200);
+    for s in samples {
+        if csv {
+            let mut row = vec![s.t.to_string()];
+            for v in [&s.q, &s.qd, &s.qdd, &s.tau] {
+                row.extend(v.iter().map(f64::to_string));
+            }
+            row.push(s.power.to_string());
+            out += &row.join(",");
+        } else {
+            out += &serde_json::to_string(s).unwrap_or_default();
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// Stream a stored plan's samples on a controller's clock: `t, q, qd, qdd, tau, power` at every
+/// tick `k * control_period_s` (and the end point, if the duration is not a whole number of
+/// ticks; a plan made with that `control_period_s` ends exactly on a tick, at the goal at
+/// rest). Torques come from the dynamics the plan was made with. The body is streamed in
+/// chunks as it is computed: a long move is never built in memory first.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/plans/{plan_id}/samples",
+    tag = "plans",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("plan_id" = String, Path, description = "Plan id"),
+        SamplesParams
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The samples, CSV or NDJSON, chunked",
+         content((String = "text/csv"), (String = "application/x-ndjson"))),
+        (status = 400, description = "Malformed path or query parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or plan", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 409, description = "The plan's model is gone", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "A bad or missing control_period_s or format", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn plan_samples(
+    State(state): State<AppState>,
+    ApiPath((id, plan_id)): ApiPath<(String, String)>,
+    ApiQuery(params): ApiQuery<SamplesParams>,
+) -> Result<Response, ApiError> {
+    let record = stored_plan(&state, &id, plan_id).await?;
+    let plan: planner::Plan = serde_json::from_value(record.plan.clone())
+        .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
+    let invalid = |field: &str, detail: String| ApiError::InvalidField {
+        detail,
+        field: field.to_owned(),
+    };
+    let csv = match params.format.as_deref() {
+        None | Some("csv") => true,
+        Some("ndjson") => false,
+        Some(other) => {
+            return Err(invalid(
+                "/format",
+                format!("format: unknown format {other:?}: expected csv or ndjson"),
+            ));
+        }
+    };
+    let period = params
+        .control_period_s
+        .or(plan.control_period_s)
+        .ok_or_else(|| {
+            invalid(
+                "/control_period_s",
+                "control_period_s: is required (the plan was made without one)".to_owned(),
+            )
+        })?;
+    if !(period.is_finite() && (planner::MIN_CONTROL_PERIOD..=1.0).contains(&period))
+        || plan.duration_s / period > MAX_STREAM_SAMPLES
+    {
+        return Err(invalid(
+            "/control_period_s",
+            format!(
+                "control_period_s: must be a number of seconds in [{}, 1] giving at most {} \
+                 samples, got {period}",
+                planner::MIN_CONTROL_PERIOD,
+                MAX_STREAM_SAMPLES
+            ),
+        ));
+    }
+    let choice = match record.plan.get("dynamics").and_then(Value::as_str) {
+        Some("known") => DynamicsChoice::Known,
+        _ => DynamicsChoice::Model,
+    };
+    let version = record.plan.get("model_version").and_then(Value::as_i64);
+    let ctx = RobotContext::load(&state, record.robot_id.clone()).await?;
+    let resolved = resolve::resolve(&state, &ctx, choice, version, "").await?;
+    let power = crate::energy::PowerModel::new(&ctx.robot, plan.energy_model)
+        .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
+    let traj = plan
+        .trajectory()
+        .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
+    let n = traj.dof();
+    let times = Arc::new(planner::sample_times(traj.duration, period));
+    let work = Arc::new((traj, resolved.dynamics, power));
+    let header = if csv {
+        let mut cols = vec!["t".to_owned()];
+        for prefix in ["q", "qd", "qdd", "tau"] {
+            cols.extend((1..=n).map(|i| format!("{prefix}{i}")));
+        }
+        cols.push("power".to_owned());
+        Some(cols.join(",") + "\n")
+    } else {
+        None
+    };
+    let stream = futures_util::stream::unfold((0usize, header), move |(start, header)| {
+        let (times, work) = (times.clone(), work.clone());
+        async move {
+            if let Some(h) = header {
+                return Some((Ok::<_, std::convert::Infallible>(h), (start, None)));
+            }
+            if start >= times.len() {
+                return None;
+            }
+            let end = (start + STREAM_CHUNK).min(times.len());
+            let chunk = tokio::task::spawn_blocking(move || {
+                let (traj, dynamics, power) = &*work;
+                let samples =
+                    planner::sample_at(traj, dynamics.as_ref(), power, &times[start..end]);
+                format_samples(&samples, csv)
+            })
+            .await
+            .unwrap_or_default();
+            Some((Ok(chunk), (end, None)))
+        }
+    });
+    let content_type = if csv {
+        "text/csv; charset=utf-8"
+    } else {
+        "application/x-ndjson"
+    };
+    Ok((
+        [(CONTENT_TYPE, content_type)],
+        axum::body::Body::from_stream(stream),
+    )
+        .into_response())
 }

@@ -598,7 +598,7 @@ async fn the_plan_document_matches_its_openapi_schema() {
     // A richer family, so that the refinement report and the piecewise baselines are there.
     let body = with(
         &plan_body(),
-        json!({"sample_period_s": 1.0, "polynomial_degree": 6}),
+        json!({"sample_period_s": 1.0, "polynomial_degree": 6, "control_period_s": 0.5}),
     );
     let plan = app.post_json(&plans_uri(REF), &body).await.ok();
     assert!(plan["solver"]["refinement"].is_object());
@@ -718,4 +718,76 @@ async fn a_long_batch_does_not_hold_back_a_single_plan() {
         single_done < batch_done,
         "the single plan waited for the batch"
     );
+}
+
+#[tokio::test]
+async fn samples_stream_on_the_controller_clock() {
+    let app = TestApp::new();
+    let body = with(
+        &plan_body(),
+        json!({"duration_s": 3.0011, "control_period_s": 0.004, "dynamics": "known"}),
+    );
+    let plan = app.post_json(&plans_uri(REF), &body).await.ok();
+    // Rounded up to whole ticks; the document's samples fall on them.
+    assert_eq!(plan["duration_s"], 751.0 * 0.004);
+    assert_eq!(plan["control_period_s"], 0.004);
+    assert_eq!(plan["samples"].as_array().unwrap().len(), 752);
+    let id = plan["id"].as_str().unwrap();
+    let uri = format!("{}/{id}/samples", plans_uri(REF));
+    let csv = app.get(&uri).await;
+    assert_eq!(csv.status, 200);
+    assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
+    let text = csv.text();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 753, "header and 752 ticks");
+    assert!(lines[0].starts_with("t,q1,q2,q3,q4,q5,q6,qd1,"));
+    assert!(lines[0].ends_with(",tau6,power"));
+    for (k, line) in lines[1..].iter().enumerate() {
+        let t: f64 = line.split(',').next().unwrap().parse().unwrap();
+        assert_eq!(t, k as f64 * 0.004, "tick {k}");
+    }
+    let last: Vec<f64> = lines[752].split(',').map(|v| v.parse().unwrap()).collect();
+    assert_eq!(last[0], 3.004);
+    assert!(last[7..13].iter().all(|v| *v == 0.0), "at rest: {last:?}");
+    // NDJSON, another period: ticks plus the end point.
+    let nd = app
+        .get(&format!("{uri}?control_period_s=0.5&format=ndjson"))
+        .await;
+    assert_eq!(nd.status, 200);
+    let rows: Vec<Value> = nd
+        .text()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 8);
+    assert_eq!(rows[7]["t"], 3.004);
+    assert_eq!(rows[1]["t"], 0.5);
+    assert_eq!(rows[0]["q"], json!([0.0, 0.2, -0.8, -0.5, 0.3, -1.0]));
+    // Bad queries name the parameter.
+    for (query, field) in [
+        ("?control_period_s=0", "/control_period_s"),
+        ("?control_period_s=nan", "/control_period_s"),
+        ("?format=xml", "/format"),
+    ] {
+        let p = app.get(&format!("{uri}{query}")).await.problem(422);
+        assert_eq!(p.field.as_deref(), Some(field), "{query}: {}", p.detail);
+    }
+    // A plan made without a control period needs one in the query.
+    let other = app.post_json(&plans_uri(REF), &plan_body()).await.ok();
+    let p = app
+        .get(&format!(
+            "{}/{}/samples",
+            plans_uri(REF),
+            other["id"].as_str().unwrap()
+        ))
+        .await
+        .problem(422);
+    assert_eq!(p.field.as_deref(), Some("/control_period_s"));
+    // And bad periods on a plan request name the field too.
+    rejected(
+        &app,
+        &with(&plan_body(), json!({"control_period_s": -1.0})),
+        "/control_period_s",
+    )
+    .await;
 }
