@@ -7,6 +7,7 @@
 //! service.
 
 mod bench;
+mod bench_identify;
 mod dynamics;
 mod healthcheck;
 mod io;
@@ -46,6 +47,7 @@ enum Command {
     Plan(plan::PlanArgs),
     Evaluate(plan::EvaluateArgs),
     BenchOptimizers(bench::BenchArgs),
+    BenchIdentify(bench_identify::BenchIdentifyArgs),
     Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
@@ -82,6 +84,7 @@ pub fn main() -> ExitCode {
         Some(Command::Plan(args)) => plan::run(&args),
         Some(Command::Evaluate(args)) => plan::evaluate(&args),
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
+        Some(Command::BenchIdentify(args)) => bench_identify::run(&args),
         Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Args, ValueEnum};
 
 use super::{CliError, io};
-use crate::dataset::{self, Dataset, SimulationConfig};
+use crate::dataset::{self, CycleConfig, Dataset, SimulationConfig};
 
 /// Output format of `simulate`.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -51,6 +51,43 @@ pub struct SimulateArgs {
     /// Seed of every random choice.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Base period of the excitation, s (joint 1's; the others in fixed ratios), whatever the
+    /// record's length. Default: a whole number of periods in the record (so a short record
+    /// barely moves); e.g. `--samples 2500 --period 0.004 --base-period 10` is a 10 s log that
+    /// moves every joint through its range.
+    #[arg(long, value_name = "SECONDS")]
+    base_period: Option<f64>,
+    /// Record qd and qdd estimated from the (noisy) recorded positions, as a logger does,
+    /// instead of the exact ones.
+    #[arg(long)]
+    estimate_derivatives: bool,
+    /// With --estimate-derivatives: half-width in samples of a Savitzky-Golay (local quadratic)
+    /// estimate; 0 = three-point finite differences of the raw positions.
+    #[arg(long, default_value_t = 0, value_name = "SAMPLES")]
+    derivative_window: usize,
+    /// Unmodelled Stribeck friction added to every joint's torque, N*m (the break-away excess
+    /// over Coulomb friction, `S exp(-(qd/vs)^2) sign(qd)`).
+    #[arg(long, default_value_t = 0.0, value_name = "N*m")]
+    stribeck: f64,
+    /// Velocity over which the Stribeck excess decays, rad/s.
+    #[arg(long, default_value_t = 0.05, value_name = "RAD/S")]
+    stribeck_velocity: f64,
+    /// A production-like log instead of the Fourier excitation: the robot repeats a cycle of
+    /// cubic moves between taught points, with dwells and per-visit jitter.
+    #[arg(long)]
+    cycle: bool,
+    /// Taught points of --cycle.
+    #[arg(long, default_value_t = 4, value_name = "N")]
+    cycle_points: usize,
+    /// Move durations of --cycle, s: shortest,longest (lengthened to respect the ratings).
+    #[arg(long, default_value = "1.5,2.5", value_name = "MIN,MAX", value_parser = parse_pair)]
+    cycle_move: (f64, f64),
+    /// Dwell durations of --cycle, s: shortest,longest.
+    #[arg(long, default_value = "0.2,1.0", value_name = "MIN,MAX", value_parser = parse_pair)]
+    cycle_dwell: (f64, f64),
+    /// Per-visit jitter of --cycle (standard deviation per joint), rad.
+    #[arg(long, default_value_t = 0.03, value_name = "RAD")]
+    cycle_jitter: f64,
     /// Output format (default: from the output file's extension, `.json` or `.jsonl`, else CSV).
     #[arg(long, value_enum)]
     format: Option<SimFormat>,
@@ -68,6 +105,19 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         noise_tau: args.noise_tau,
         noise_q: args.noise_q,
         seed: args.seed,
+        base_period: args.base_period,
+        estimate_derivatives: args.estimate_derivatives,
+        derivative_window: args.derivative_window,
+        stribeck: args.stribeck,
+        stribeck_velocity: args.stribeck_velocity,
+        cycle: args.cycle.then(|| CycleConfig {
+            points: args.cycle_points,
+            move_min: args.cycle_move.0,
+            move_max: args.cycle_move.1,
+            dwell_min: args.cycle_dwell.0,
+            dwell_max: args.cycle_dwell.1,
+            jitter: args.cycle_jitter,
+        }),
         ..SimulationConfig::default()
     };
     let data = dataset::simulate_robot(&robot, &config).map_err(CliError::input)?;
@@ -80,6 +130,21 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         SimFormat::Jsonl => to_json_lines(&data),
     };
     io::write_output(args.output.as_deref(), &text)
+}
+
+/// `MIN,MAX`, two finite numbers.
+fn parse_pair(s: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [a, b] = parts.as_slice() else {
+        return Err(format!("expected MIN,MAX, got {s:?}"));
+    };
+    let num = |v: &str| {
+        v.parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| format!("{v:?} is not a finite number"))
+    };
+    Ok((num(a)?, num(b)?))
 }
 
 /// The format an output path's extension names: `train` reads a dataset by its extension, so

@@ -11,15 +11,21 @@ use crate::dataset;
 use crate::dynamics::InverseDynamics;
 use crate::identify::model::{Method, ModelDocument};
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
+use crate::identify::quality;
 use crate::identify::rbf::{Gravity, Mass};
-use crate::identify::{Errors, Metrics};
+use crate::identify::{Errors, Metrics, SplitKind};
 
 /// Trains a dynamics identifier on a dataset and prints the paper's Table 2 row.
 ///
 /// The dataset (CSV or JSON, by extension) is split 0.8 / 0.1 / 0.1 into training, validation
-/// and test sets with the seed. Methods: `iwoa-rbf` (the paper's RBF networks trained by IWOA),
-/// `woa-rbf` (plain WOA), `bp` (a backpropagation MLP) and `physical` (classical
-/// linear-in-parameters least squares on the D-H kinematics).
+/// and test sets: by default in record order (`--split time`: the validation and test samples
+/// come after the training ones, so every choice made on validation sees extrapolation in
+/// time), or shuffled with the seed (`--split random`, the paper's). A dataset quality report
+/// (duration, coverage per joint, excitation richness, warnings) goes to stderr first. Methods:
+/// `grey-box` (default: the physical model plus RBF networks on its residual, trained by
+/// IWOA), `iwoa-rbf` (the paper's RBF networks trained by IWOA), `woa-rbf` (plain WOA), `bp`
+/// (a backpropagation MLP) and `physical` (classical linear-in-parameters least squares on the
+/// D-H kinematics).
 #[derive(Debug, Args)]
 #[command(
     after_help = "Example:\n  jouleplan simulate --robot fixtures/robots/food-robot-6dof.json -o data.csv\n  jouleplan train --robot fixtures/robots/food-robot-6dof.json --dataset data.csv -o model.json"
@@ -31,9 +37,13 @@ pub struct TrainArgs {
     /// Dataset file (.csv or .json).
     #[arg(long, value_name = "FILE")]
     dataset: PathBuf,
-    /// Identification method: iwoa-rbf, woa-rbf, bp or physical.
-    #[arg(long, default_value = "iwoa-rbf")]
+    /// Identification method: grey-box, iwoa-rbf (the paper's), woa-rbf, bp or physical.
+    #[arg(long, default_value = Method::DEFAULT.name())]
     method: Method,
+    /// How the dataset is split: time (contiguous blocks in record order, the default) or
+    /// random (shuffled with the seed, the paper's).
+    #[arg(long, default_value = "time")]
+    split: SplitKind,
     /// Budget preset: default or paper (Q = 200, Tmax = 400, mu = 1.03).
     #[arg(long, default_value = "default", value_parser = parse_preset)]
     preset: Preset,
@@ -120,10 +130,14 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
     let data = dataset::load(&args.dataset, Some(robot.dof()))
         .map_err(|e| CliError::input(format!("{}: {e}", args.dataset.display())))?;
+    let report =
+        quality::assess_dataset(&robot, &data, Some(args.method)).map_err(CliError::input)?;
+    eprint!("{}", report.to_text());
     let request = TrainingRequest {
         method: Some(args.method),
         preset: args.preset,
         seed: args.seed,
+        split: Some(args.split),
         population: args.population,
         iterations: args.iterations,
         time_budget_s: args.time_budget,
@@ -155,6 +169,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         serde_json::to_string_pretty(&serde_json::json!({
             "method": doc.method,
             "metrics": doc.metrics,
+            "quality": report,
             "training": { "iterations": doc.training.iterations, "evaluations": doc.training.evaluations,
                           "termination": doc.training.termination },
         }))
@@ -177,6 +192,9 @@ pub fn table_row(doc: &ModelDocument) -> String {
         doc.training.evaluations,
         doc.training.termination
     );
+    if let Some(kind) = m.split {
+        out += &format!("split: {}\n", kind.name());
+    }
     out += &format!(
         "{:<11} {:>12} {:>10}  per-joint RMSE (N*m)\n",
         "set", "RMSE (N*m)", "relative"
@@ -262,7 +280,11 @@ pub fn predict(args: &PredictArgs) -> Result<(), CliError> {
             }
         }
         model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
-        writeln!(out, "{}", serde_json::json!({ "tau": tau })).map_err(CliError::other)?;
+        let line = match &model.coverage {
+            None => serde_json::json!({ "tau": tau }),
+            Some(c) => serde_json::json!({ "tau": tau, "coverage": c.check(&s.q, &s.qd, &s.qdd) }),
+        };
+        writeln!(out, "{line}").map_err(CliError::other)?;
     }
     out.flush().map_err(CliError::other)
 }

@@ -105,7 +105,7 @@ pub use csv_io::{parse_csv, to_csv, write_csv};
 pub use error::{Column, DatasetError, Location};
 pub use json_io::{parse_json, to_json, write_json};
 pub use simulate::{
-    ExcitationLimits, ExcitationTrajectory, SimulationConfig, simulate, simulate_robot,
+    CycleConfig, ExcitationLimits, ExcitationTrajectory, SimulationConfig, simulate, simulate_robot,
 };
 
 /// The minimum number of samples of a [`Dataset`]. Ten samples are enough for the three-point

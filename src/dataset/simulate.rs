@@ -182,7 +182,72 @@ pub struct SimulationConfig {
     /// Record finite-difference estimates of `qd`/`qdd` from the recorded positions instead
     /// of the analytic values; default `false`.
     pub estimate_derivatives: bool,
+    /// Base period of the excitation in seconds instead of a cycle count: joint 1's base
+    /// period, the other joints' in the ratios of the default cycle counts (50, 47, 43, 41,
+    /// 37, 31, ...: `50 / c_j` times longer), whatever the record's length; so a 10 s record at
+    /// 250 Hz with `base_period = 10` moves every joint through its range. `None` (default):
+    /// `cycles` whole periods in the record. Needs `2 · harmonics · period < base_period` (the
+    /// highest harmonic below Nyquist) and no `cycles`.
+    pub base_period: Option<f64>,
+    /// With [`estimate_derivatives`](Self::estimate_derivatives): half-width `h` (samples) of a
+    /// Savitzky-Golay estimate, a least-squares quadratic fitted to the `2h + 1` recorded
+    /// positions around each sample (shifted inward at the ends) giving `qd` and `qdd`, as a
+    /// logger's filtered differentiation would. 0 (default): the dataset's three-point finite
+    /// differences applied to the raw positions.
+    pub derivative_window: usize,
+    /// Unmodelled Stribeck friction (N·m, finite, ≥ 0; default 0): every joint's torque gets
+    /// `stribeck · exp(-(qd / stribeck_velocity)²) · sign(qd)` on top of the model's, the
+    /// break-away excess over Coulomb friction at low speed that no identified model here has.
+    pub stribeck: f64,
+    /// Velocity (rad/s, finite, > 0; default 0.05) over which the Stribeck excess decays.
+    pub stribeck_velocity: f64,
+    /// A production-like log instead of the Fourier excitation (default `None`).
+    pub cycle: Option<CycleConfig>,
 }
+
+/// A production-like log: the robot repeats a cycle of cubic moves between a few taught points
+/// with dwells, each visit off by a small random jitter ([`SimulationConfig::cycle`]).
+///
+/// The taught points are drawn uniformly inside the (margin- and safety-reduced) position
+/// range; each move's duration uniformly in `[move_min, move_max]` s, lengthened when needed
+/// so its peak velocity `1.5 |Δ| / T` and acceleration `6 |Δ| / T²` stay within the safety
+/// factor times the ratings; each dwell uniformly in `[dwell_min, dwell_max]` s; each visit's
+/// target is the taught point plus Gaussian jitter (σ = `jitter` rad per joint, clamped to the
+/// range). Derivatives are exact (or estimated as configured). Random draws come from the
+/// seeded generator in a fixed order: points, then per visit the jitter of every joint, the
+/// move's duration and the dwell's, then the noise as for the Fourier excitation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CycleConfig {
+    /// Taught points (≥ 2); default 4.
+    pub points: usize,
+    /// Shortest move, s (finite, > 0); default 1.5.
+    pub move_min: f64,
+    /// Longest move, s (≥ `move_min`); default 2.5.
+    pub move_max: f64,
+    /// Shortest dwell, s (finite, ≥ 0); default 0.2.
+    pub dwell_min: f64,
+    /// Longest dwell, s (≥ `dwell_min`); default 1.0.
+    pub dwell_max: f64,
+    /// Per-visit jitter σ, rad (finite, ≥ 0); default 0.03.
+    pub jitter: f64,
+}
+
+impl Default for CycleConfig {
+    fn default() -> Self {
+        Self {
+            points: 4,
+            move_min: 1.5,
+            move_max: 2.5,
+            dwell_min: 0.2,
+            dwell_max: 1.0,
+            jitter: 0.03,
+        }
+    }
+}
+
+/// Default cycle counts whose ratios set the joints' base periods with
+/// [`SimulationConfig::base_period`].
+const BASE_PERIOD_CYCLES: usize = 50;
 
 impl Default for SimulationConfig {
     fn default() -> Self {
@@ -197,6 +262,11 @@ impl Default for SimulationConfig {
             safety: 0.9,
             margin: 0.0,
             estimate_derivatives: false,
+            base_period: None,
+            derivative_window: 0,
+            stribeck: 0.0,
+            stribeck_velocity: 0.05,
+            cycle: None,
         }
     }
 }
@@ -249,32 +319,67 @@ impl SimulationConfig {
                 "at least one cycle is required",
             ));
         }
-        let cycles = self.cycles();
-        if self
-            .harmonics
-            .checked_mul(cycles)
-            .and_then(|x| x.checked_mul(2))
-            .is_none_or(|x| x >= self.samples)
-        {
-            return Err(invalid_config(
-                if self.cycles.is_some() {
-                    "cycles"
-                } else {
-                    "harmonics"
-                },
-                if self.cycles.is_some() {
-                    cycles
-                } else {
-                    self.harmonics
-                },
-                &format!(
-                    "the highest harmonic ({} × {cycles} cycles in {} samples) must stay below the \
-                     Nyquist frequency (2 · harmonics · cycles < samples)",
-                    self.harmonics, self.samples
-                ),
-            ));
+        if let Some(bp) = self.base_period {
+            if self.cycles.is_some() {
+                return Err(invalid_config(
+                    "cycles",
+                    self.cycles(),
+                    "give either cycles or base_period, not both",
+                ));
+            }
+            if !(bp.is_finite() && bp > 0.0) {
+                return Err(invalid_config(
+                    "base_period",
+                    bp,
+                    "must be finite and positive",
+                ));
+            }
+            // The fastest joint has joint 1's base period: its highest harmonic must stay below
+            // Nyquist.
+            if 2.0 * self.harmonics as f64 * self.period >= bp {
+                return Err(invalid_config(
+                    "base_period",
+                    bp,
+                    &format!(
+                        "the highest harmonic ({} / base_period) must stay below the Nyquist \
+                         frequency (2 · harmonics · period < base_period)",
+                        self.harmonics
+                    ),
+                ));
+            }
         }
-        for (field, sigma) in [("noise_tau", self.noise_tau), ("noise_q", self.noise_q)] {
+        if self.base_period.is_none() {
+            let cycles = self.cycles();
+            if self
+                .harmonics
+                .checked_mul(cycles)
+                .and_then(|x| x.checked_mul(2))
+                .is_none_or(|x| x >= self.samples)
+            {
+                return Err(invalid_config(
+                    if self.cycles.is_some() {
+                        "cycles"
+                    } else {
+                        "harmonics"
+                    },
+                    if self.cycles.is_some() {
+                        cycles
+                    } else {
+                        self.harmonics
+                    },
+                    &format!(
+                        "the highest harmonic ({} × {cycles} cycles in {} samples) must stay below the \
+                     Nyquist frequency (2 · harmonics · cycles < samples)",
+                        self.harmonics, self.samples
+                    ),
+                ));
+            }
+        }
+        for (field, sigma) in [
+            ("noise_tau", self.noise_tau),
+            ("noise_q", self.noise_q),
+            ("stribeck", self.stribeck),
+        ] {
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(invalid_config(
                     field,
@@ -293,6 +398,64 @@ impl SimulationConfig {
                 "must be finite and non-negative",
             ));
         }
+        if !(self.stribeck_velocity.is_finite() && self.stribeck_velocity > 0.0) {
+            return Err(invalid_config(
+                "stribeck_velocity",
+                self.stribeck_velocity,
+                "must be finite and positive",
+            ));
+        }
+        if self.derivative_window > 0 && 2 * self.derivative_window + 1 > self.samples {
+            return Err(invalid_config(
+                "derivative_window",
+                self.derivative_window,
+                "the window (2 h + 1 samples) must not exceed the record",
+            ));
+        }
+        if let Some(c) = &self.cycle {
+            if c.points < 2 {
+                return Err(invalid_config(
+                    "cycle_points",
+                    c.points,
+                    "at least two taught points are needed",
+                ));
+            }
+            if !(c.move_min.is_finite() && c.move_min > 0.0) {
+                return Err(invalid_config(
+                    "cycle_move_min",
+                    c.move_min,
+                    "must be finite and positive",
+                ));
+            }
+            if !(c.move_max.is_finite() && c.move_max >= c.move_min) {
+                return Err(invalid_config(
+                    "cycle_move_max",
+                    c.move_max,
+                    "must be finite and at least the shortest move",
+                ));
+            }
+            if !(c.dwell_min.is_finite() && c.dwell_min >= 0.0) {
+                return Err(invalid_config(
+                    "cycle_dwell_min",
+                    c.dwell_min,
+                    "must be finite and non-negative",
+                ));
+            }
+            if !(c.dwell_max.is_finite() && c.dwell_max >= c.dwell_min) {
+                return Err(invalid_config(
+                    "cycle_dwell_max",
+                    c.dwell_max,
+                    "must be finite and at least the shortest dwell",
+                ));
+            }
+            if !(c.jitter.is_finite() && c.jitter >= 0.0) {
+                return Err(invalid_config(
+                    "cycle_jitter",
+                    c.jitter,
+                    "must be finite and non-negative",
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -310,7 +473,10 @@ impl SimulationConfig {
     /// Cycle count per joint: `cycles`, then the primes below it in descending order (then
     /// `cycles` again when those run out), so the counts have no common divisor.
     pub fn joint_cycles(&self, joints: usize) -> Vec<usize> {
-        let c = self.cycles();
+        self.joint_cycles_for(self.cycles(), joints)
+    }
+
+    fn joint_cycles_for(&self, c: usize, joints: usize) -> Vec<usize> {
         let is_prime = |m: usize| {
             m >= 2
                 && (2..)
@@ -331,6 +497,13 @@ impl SimulationConfig {
 
     /// Base angular frequency per joint (rad/s), from [`joint_cycles`](Self::joint_cycles).
     pub fn joint_angular_frequencies(&self, joints: usize) -> Vec<f64> {
+        if let Some(bp) = self.base_period {
+            return self
+                .joint_cycles_for(BASE_PERIOD_CYCLES, joints)
+                .into_iter()
+                .map(|c| TAU / bp * c as f64 / BASE_PERIOD_CYCLES as f64)
+                .collect();
+        }
         let record = self.samples as f64 * self.period;
         self.joint_cycles(joints)
             .into_iter()
@@ -642,20 +815,31 @@ where
 {
     config.validate()?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let trajectory = ExcitationTrajectory::generate_with(limits, config, &mut rng)?;
     let n = limits.joints();
     let m = config.samples;
     let t: Vec<f64> = (0..m).map(|k| k as f64 * config.period).collect();
     let (mut q, mut qd, mut qdd) = (vec![0.0; m * n], vec![0.0; m * n], vec![0.0; m * n]);
+    match &config.cycle {
+        None => {
+            let trajectory = ExcitationTrajectory::generate_with(limits, config, &mut rng)?;
+            for (k, &tk) in t.iter().enumerate() {
+                let r = k * n..(k + 1) * n;
+                trajectory.eval(
+                    tk,
+                    &mut q[r.clone()],
+                    &mut qd[r.clone()],
+                    &mut qdd[r.clone()],
+                );
+            }
+        }
+        Some(cycle) => {
+            let moves = cycle_moves(limits, config, cycle, &mut rng)?;
+            moves.sample(&t, &mut q, &mut qd, &mut qdd);
+        }
+    }
     let mut tau = vec![f64::NAN; m * n];
-    for (k, &tk) in t.iter().enumerate() {
+    for k in 0..m {
         let r = k * n..(k + 1) * n;
-        trajectory.eval(
-            tk,
-            &mut q[r.clone()],
-            &mut qd[r.clone()],
-            &mut qdd[r.clone()],
-        );
         torque(
             &q[r.clone()],
             &qd[r.clone()],
@@ -672,6 +856,20 @@ where
                 value: tau[k * n + j].to_string(),
             });
         }
+        if config.stribeck > 0.0 {
+            for j in 0..n {
+                let v = qd[k * n + j];
+                let sign = if v > 0.0 {
+                    1.0
+                } else if v < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                };
+                tau[k * n + j] +=
+                    config.stribeck * (-(v / config.stribeck_velocity).powi(2)).exp() * sign;
+            }
+        }
     }
     let mut gaussian = Gaussian::default();
     for k in 0..m {
@@ -684,10 +882,14 @@ where
             }
         }
     }
-    let (qd, qdd) = if config.estimate_derivatives {
-        (None, None)
-    } else {
-        (Some(qd), Some(qdd))
+    let (qd, qdd, source) = match (config.estimate_derivatives, config.derivative_window) {
+        (false, _) => (Some(qd), Some(qdd), DerivativeSource::Analytic),
+        (true, 0) => (None, None, DerivativeSource::Analytic),
+        (true, h) => {
+            let (qd, qdd) = savitzky_golay(&q, n, h, config.period);
+            // What a logger's filtered differentiation writes: recorded columns.
+            (Some(qd), Some(qdd), DerivativeSource::Measured)
+        }
     };
     Dataset::build(
         Parts {
@@ -698,8 +900,196 @@ where
             qdd,
             tau,
         },
-        DerivativeSource::Analytic,
+        source,
     )
+}
+
+/// `qd` and `qdd` from uniformly sampled positions (`n` joints, row-major, sampling period
+/// `period`) by local least-squares quadratics over `2 h + 1` samples (the window shifted
+/// inward at the ends of the record).
+fn savitzky_golay(q: &[f64], n: usize, h: usize, period: f64) -> (Vec<f64>, Vec<f64>) {
+    let m = q.len() / n;
+    let w = (2 * h + 1).min(m);
+    let (mut qd, mut qdd) = (vec![0.0; q.len()], vec![0.0; q.len()]);
+    for i in 0..m {
+        let start = i.saturating_sub(h).min(m - w);
+        // Normal equations of a + b x + c x^2 with x = (k - i) period.
+        let mut a = [[0.0f64; 3]; 3];
+        let mut moments = Vec::with_capacity(w);
+        for k in start..start + w {
+            let x = (k as f64 - i as f64) * period;
+            let p = [1.0, x, x * x];
+            for r in 0..3 {
+                for c in 0..3 {
+                    a[r][c] += p[r] * p[c];
+                }
+            }
+            moments.push(p);
+        }
+        let Some(inv) = invert3(&a) else { continue };
+        for j in 0..n {
+            let mut rhs = [0.0f64; 3];
+            for (o, p) in moments.iter().enumerate() {
+                let v = q[(start + o) * n + j];
+                for r in 0..3 {
+                    rhs[r] += p[r] * v;
+                }
+            }
+            let coef = |r: usize| (0..3).map(|c| inv[r][c] * rhs[c]).sum::<f64>();
+            qd[i * n + j] = coef(1);
+            qdd[i * n + j] = 2.0 * coef(2);
+        }
+    }
+    (qd, qdd)
+}
+
+fn invert3(a: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
+    if !(det.is_finite() && det.abs() > 0.0) {
+        return None;
+    }
+    let mut inv = [[0.0; 3]; 3];
+    for r in 0..3 {
+        for c in 0..3 {
+            let (r1, r2) = ((c + 1) % 3, (c + 2) % 3);
+            let (c1, c2) = ((r + 1) % 3, (r + 2) % 3);
+            inv[r][c] = (a[r1][c1] * a[r2][c2] - a[r1][c2] * a[r2][c1]) / det;
+        }
+    }
+    Some(inv)
+}
+
+/// One piece of a production-like log: a cubic move from `from` by `delta` over `duration`
+/// seconds starting at `start`, then a dwell until the next piece starts.
+#[derive(Debug, Clone)]
+struct Move {
+    start: f64,
+    duration: f64,
+    from: Vec<f64>,
+    delta: Vec<f64>,
+}
+
+/// The moves of a production-like log, in time order.
+#[derive(Debug, Clone)]
+struct CycleMoves {
+    /// The position before the first move.
+    home: Vec<f64>,
+    moves: Vec<Move>,
+}
+
+impl CycleMoves {
+    fn sample(&self, t: &[f64], q: &mut [f64], qd: &mut [f64], qdd: &mut [f64]) {
+        let n = self.home.len();
+        let mut current = 0usize;
+        for (k, &tk) in t.iter().enumerate() {
+            while current + 1 < self.moves.len() && self.moves[current + 1].start <= tk {
+                current += 1;
+            }
+            let r = k * n..(k + 1) * n;
+            match self.moves.get(current).filter(|mv| mv.start <= tk) {
+                None => {
+                    q[r.clone()].copy_from_slice(&self.home);
+                    qd[r.clone()].fill(0.0);
+                    qdd[r].fill(0.0);
+                }
+                Some(mv) => {
+                    let s = ((tk - mv.start) / mv.duration).min(1.0);
+                    let moving = s < 1.0;
+                    for j in 0..n {
+                        let d = mv.delta[j];
+                        q[k * n + j] = mv.from[j] + d * s * s * (3.0 - 2.0 * s);
+                        if moving {
+                            qd[k * n + j] = d * 6.0 * s * (1.0 - s) / mv.duration;
+                            qdd[k * n + j] = d * (6.0 - 12.0 * s) / (mv.duration * mv.duration);
+                        } else {
+                            qd[k * n + j] = 0.0;
+                            qdd[k * n + j] = 0.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Draws the taught points and the visits of a production-like log covering the record.
+fn cycle_moves(
+    limits: &ExcitationLimits,
+    config: &SimulationConfig,
+    cycle: &CycleConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<CycleMoves, DatasetError> {
+    let n = limits.joints();
+    let kappa = config.safety;
+    let mut lo = vec![0.0; n];
+    let mut hi = vec![0.0; n];
+    for j in 0..n {
+        let (a, b) = (
+            limits.q_min[j] + config.margin,
+            limits.q_max[j] - config.margin,
+        );
+        if a >= b {
+            return Err(invalid_limits(
+                Some(j),
+                format!(
+                    "the position range [{}, {}] is not wider than twice the margin {}",
+                    limits.q_min[j], limits.q_max[j], config.margin
+                ),
+            ));
+        }
+        let (c, w) = (0.5 * (a + b), 0.5 * (b - a) * kappa);
+        lo[j] = c - w;
+        hi[j] = c + w;
+    }
+    let points: Vec<Vec<f64>> = (0..cycle.points)
+        .map(|_| (0..n).map(|j| rng.random_range(lo[j]..hi[j])).collect())
+        .collect();
+    let record = config.samples as f64 * config.period;
+    let mut gaussian = Gaussian::default();
+    let mut visit = |p: &[f64], rng: &mut ChaCha8Rng| -> Vec<f64> {
+        (0..n)
+            .map(|j| (p[j] + cycle.jitter * gaussian.sample(rng)).clamp(lo[j], hi[j]))
+            .collect()
+    };
+    let home = visit(&points[0], rng);
+    let mut at = home.clone();
+    let mut t = 0.0;
+    let mut moves = Vec::new();
+    let mut next = 1usize;
+    while t < record {
+        let target = visit(&points[next % cycle.points], rng);
+        next += 1;
+        let delta: Vec<f64> = target.iter().zip(&at).map(|(b, a)| b - a).collect();
+        let mut duration = if cycle.move_max > cycle.move_min {
+            rng.random_range(cycle.move_min..cycle.move_max)
+        } else {
+            cycle.move_min
+        };
+        for (j, d) in delta.iter().enumerate() {
+            if let Some(v) = limits.qd_max() {
+                duration = duration.max(1.5 * d.abs() / (kappa * v[j]));
+            }
+            if let Some(a) = limits.qdd_max() {
+                duration = duration.max((6.0 * d.abs() / (kappa * a[j])).sqrt());
+            }
+        }
+        let dwell = if cycle.dwell_max > cycle.dwell_min {
+            rng.random_range(cycle.dwell_min..cycle.dwell_max)
+        } else {
+            cycle.dwell_min
+        };
+        moves.push(Move {
+            start: t,
+            duration,
+            from: at,
+            delta,
+        });
+        at = target;
+        t += duration + dwell;
+    }
+    Ok(CycleMoves { home, moves })
 }
 
 /// Simulates the identification experiment on a robot with known dynamics: an excitation
@@ -1221,5 +1611,273 @@ mod tests {
         // Round trip through CSV of a simulated dataset.
         let back = crate::dataset::parse_csv(&crate::dataset::to_csv(&d), Some(6)).unwrap();
         assert_eq!(back.fingerprint(), d.fingerprint());
+    }
+
+    fn six_joint_limits() -> ExcitationLimits {
+        ExcitationLimits::new(
+            vec![-3.0; 6],
+            vec![3.0; 6],
+            Some(vec![2.0; 6]),
+            Some(vec![5.0; 6]),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn old_settings_give_the_same_datasets_as_before() {
+        // Fingerprints of the reference robot's datasets as `jouleplan simulate` wrote them
+        // before the base period, the Stribeck term, the filtered derivatives and the cycle
+        // existed (`--samples 300 --seed 3 --noise-tau 0.1 --noise-q 0.001` and `--samples 50
+        // --seed 1`): old settings must not change a bit.
+        let robot = crate::robot::Robot::from_json(include_str!(
+            "../../fixtures/robots/food-robot-6dof.json"
+        ))
+        .unwrap();
+        let a = simulate_robot(
+            &robot,
+            &SimulationConfig {
+                samples: 300,
+                noise_tau: 0.1,
+                noise_q: 0.001,
+                seed: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let c = simulate_robot(
+            &robot,
+            &SimulationConfig {
+                samples: 50,
+                seed: 1,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(a.fingerprint(), "ba4b17dc884b7102");
+        assert_eq!(c.fingerprint(), "989297f8f9f1bb69");
+    }
+
+    #[test]
+    fn a_base_period_moves_every_joint_in_a_short_record() {
+        let lim = six_joint_limits();
+        // 10 s at 250 Hz: with the record-length cycles the slowest harmonics barely move.
+        let short = SimulationConfig {
+            samples: 2500,
+            period: 0.004,
+            seed: 5,
+            ..Default::default()
+        };
+        let old = simulate(&lim, &short, torque).unwrap().summary();
+        let new = simulate(
+            &lim,
+            &SimulationConfig {
+                base_period: Some(10.0),
+                ..short.clone()
+            },
+            torque,
+        )
+        .unwrap()
+        .summary();
+        for j in 0..6 {
+            let span = new.q[j].max - new.q[j].min;
+            assert!(span > 1.5, "joint {j} spans {span} rad of 5.4");
+            assert!(new.q[j].min >= -2.7 - 1e-9 && new.q[j].max <= 2.7 + 1e-9);
+            assert!(new.qd[j].max <= 1.8 + 1e-9 && new.qdd[j].max <= 4.5 + 1e-9);
+        }
+        let old_min_span = (0..6)
+            .map(|j| old.q[j].max - old.q[j].min)
+            .fold(f64::INFINITY, f64::min);
+        assert!(old_min_span < 1.5, "{old_min_span}");
+        // Validation: Nyquist and the conflict with cycles, naming the field.
+        let bad = SimulationConfig {
+            base_period: Some(0.03),
+            ..short.clone()
+        };
+        assert!(matches!(
+            bad.validate(),
+            Err(DatasetError::InvalidConfig {
+                field: "base_period",
+                ..
+            })
+        ));
+        let both = SimulationConfig {
+            base_period: Some(10.0),
+            cycles: Some(3),
+            ..short.clone()
+        };
+        assert!(matches!(
+            both.validate(),
+            Err(DatasetError::InvalidConfig {
+                field: "cycles",
+                ..
+            })
+        ));
+        for v in [f64::NAN, f64::INFINITY, -1.0] {
+            let c = SimulationConfig {
+                base_period: Some(v),
+                ..short.clone()
+            };
+            assert!(c.validate().is_err());
+        }
+    }
+
+    #[test]
+    fn filtered_derivatives_beat_raw_differences_on_noisy_positions() {
+        let lim = six_joint_limits();
+        let base = SimulationConfig {
+            samples: 2500,
+            period: 0.004,
+            base_period: Some(10.0),
+            seed: 2,
+            ..Default::default()
+        };
+        let exact = simulate(&lim, &base, torque).unwrap();
+        let noisy = |window| {
+            simulate(
+                &lim,
+                &SimulationConfig {
+                    noise_q: 1e-4,
+                    estimate_derivatives: true,
+                    derivative_window: window,
+                    ..base.clone()
+                },
+                torque,
+            )
+            .unwrap()
+        };
+        let rms = |a: &[f64], b: &[f64]| {
+            (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+        };
+        let raw = noisy(0);
+        let sg = noisy(10);
+        let (raw_qdd, sg_qdd) = (
+            rms(raw.qdd_flat(), exact.qdd_flat()),
+            rms(sg.qdd_flat(), exact.qdd_flat()),
+        );
+        assert!(
+            sg_qdd < 0.05 * raw_qdd,
+            "qdd error {sg_qdd} vs raw {raw_qdd}"
+        );
+        assert!(rms(sg.qd_flat(), exact.qd_flat()) < rms(raw.qd_flat(), exact.qd_flat()));
+        // Noise-free positions: the filter's bias is small against the signal.
+        let clean = simulate(
+            &lim,
+            &SimulationConfig {
+                estimate_derivatives: true,
+                derivative_window: 10,
+                ..base.clone()
+            },
+            torque,
+        )
+        .unwrap();
+        let signal = rms(exact.qdd_flat(), &vec![0.0; exact.qdd_flat().len()]);
+        assert!(rms(clean.qdd_flat(), exact.qdd_flat()) < 0.01 * signal);
+        let too_wide = SimulationConfig {
+            estimate_derivatives: true,
+            derivative_window: 5000,
+            ..base
+        };
+        assert!(matches!(
+            too_wide.validate(),
+            Err(DatasetError::InvalidConfig {
+                field: "derivative_window",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn stribeck_friction_adds_a_low_speed_excess() {
+        let lim = six_joint_limits();
+        let base = SimulationConfig {
+            samples: 400,
+            period: 0.05,
+            base_period: Some(8.0),
+            seed: 4,
+            ..Default::default()
+        };
+        let a = simulate(&lim, &base, torque).unwrap();
+        let b = simulate(
+            &lim,
+            &SimulationConfig {
+                stribeck: 2.0,
+                stribeck_velocity: 0.1,
+                ..base.clone()
+            },
+            torque,
+        )
+        .unwrap();
+        for i in 0..a.len() {
+            for j in 0..6 {
+                let v = a.qd(i)[j];
+                let d = b.tau(i)[j] - a.tau(i)[j];
+                let expected = 2.0 * (-(v / 0.1f64).powi(2)).exp() * v.signum();
+                assert!((d - expected).abs() < 1e-12, "{d} vs {expected}");
+            }
+        }
+        let bad = SimulationConfig {
+            stribeck_velocity: 0.0,
+            ..base
+        };
+        assert!(matches!(
+            bad.validate(),
+            Err(DatasetError::InvalidConfig {
+                field: "stribeck_velocity",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn a_production_log_repeats_its_taught_points_within_the_ratings() {
+        let lim = six_joint_limits();
+        let config = SimulationConfig {
+            samples: 2000,
+            period: 0.25,
+            seed: 9,
+            cycle: Some(CycleConfig::default()),
+            ..Default::default()
+        };
+        let d = simulate(&lim, &config, torque).unwrap();
+        let again = simulate(&lim, &config, torque).unwrap();
+        assert_eq!(d.fingerprint(), again.fingerprint());
+        // At rest (dwells) the robot is within a few jitters of one of 4 taught points.
+        let mut rest: Vec<Vec<f64>> = Vec::new();
+        for i in 0..d.len() {
+            assert!(d.qd(i).iter().all(|v| v.abs() <= 1.8 + 1e-9));
+            assert!(d.qdd(i).iter().all(|v| v.abs() <= 4.5 + 1e-9));
+            assert!(d.q(i).iter().all(|v| v.abs() <= 2.7 + 1e-9));
+            if d.qd(i).iter().all(|v| *v == 0.0) {
+                rest.push(d.q(i).to_vec());
+            }
+        }
+        assert!(rest.len() > 100, "{} samples at rest", rest.len());
+        let mut clusters: Vec<Vec<f64>> = Vec::new();
+        for p in &rest {
+            let near = clusters
+                .iter()
+                .any(|c| c.iter().zip(p).all(|(a, b)| (a - b).abs() < 0.3));
+            if !near {
+                clusters.push(p.clone());
+            }
+        }
+        assert_eq!(clusters.len(), 4, "{clusters:?}");
+        // Visits differ by the jitter: not every dwell at a point is the same.
+        let distinct = rest.windows(2).filter(|w| w[0] != w[1]).count();
+        assert!(distinct > 10);
+        let bad = SimulationConfig {
+            cycle: Some(CycleConfig {
+                points: 1,
+                ..CycleConfig::default()
+            }),
+            ..config
+        };
+        assert!(matches!(
+            bad.validate(),
+            Err(DatasetError::InvalidConfig {
+                field: "cycle_points",
+                ..
+            })
+        ));
     }
 }

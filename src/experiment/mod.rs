@@ -238,10 +238,12 @@ pub fn run(
                 .rbf_population
                 .filter(|_| matches!(method, Method::IwoaRbf | Method::WoaRbf)),
             iterations: match method {
-                Method::IwoaRbf | Method::WoaRbf => config.rbf_iterations,
+                Method::IwoaRbf | Method::WoaRbf | Method::GreyBox => config.rbf_iterations,
                 Method::Bp => config.bp_epochs,
                 Method::Physical => None,
             },
+            // The paper's experiment: its shuffled 0.8 / 0.1 / 0.1 split.
+            split: Some(crate::identify::SplitKind::Random),
             ..TrainingRequest::default()
         };
         let doc = pipeline::train(robot, &data, &request, &mut |_| {}, None)?;

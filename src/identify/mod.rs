@@ -7,12 +7,24 @@
 //! * [`train`]: IWOA/WOA training of the RBF networks (hybrid and full encodings);
 //! * [`pipeline`]: one entry point for every method, producing a [`model::ModelDocument`];
 //! * [`mlp`]: the BP baseline, a multilayer perceptron trained by backpropagation (Adam);
-//! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics.
+//! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics;
+//! * [`greybox`]: the physical model plus RBF networks fitted to its residual;
+//! * [`coverage`]: the training data's domain of validity ([`Coverage`]);
+//! * [`quality`]: a dataset quality report (duration, coverage, excitation richness).
+//!
+//! **Validation held out in time.** A dataset is a time series: neighbouring samples are
+//! nearly the same state. A random split puts every validation sample next to training
+//! samples, so every choice made on validation (ridge, kernel widths, refinement, early
+//! stopping) is blind to extrapolation. [`SplitKind::Time`] (the default) keeps the record's
+//! order: the first 80 % trains, the next 10 % validates, the last 10 % tests.
 
+pub mod coverage;
+pub mod greybox;
 pub mod mlp;
 pub mod model;
 pub mod physical;
 pub mod pipeline;
+pub mod quality;
 pub mod rbf;
 pub mod train;
 
@@ -23,6 +35,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::dynamics::InverseDynamics;
+
+pub use coverage::{Coverage, CoverageCheck};
 
 /// Errors of identification.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -166,6 +180,39 @@ impl SampleSet {
     }
 }
 
+/// How a dataset is split into training, validation and test sets (0.8 / 0.1 / 0.1 either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitKind {
+    /// Contiguous blocks in record order: the first 80 % trains, the next 10 % validates, the
+    /// last 10 % tests (every held-out sample lies after the data a model was fitted on).
+    #[default]
+    Time,
+    /// The paper's: rows shuffled with the seed, then 0.8 / 0.1 / 0.1.
+    Random,
+}
+
+impl SplitKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            SplitKind::Time => "time",
+            SplitKind::Random => "random",
+        }
+    }
+}
+
+impl std::str::FromStr for SplitKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "time" => Ok(SplitKind::Time),
+            "random" => Ok(SplitKind::Random),
+            _ => Err(format!("unknown split {s:?}: expected time or random")),
+        }
+    }
+}
+
 /// The paper's 0.8 / 0.1 / 0.1 split into training, validation and test sets.
 #[derive(Debug, Clone)]
 pub struct Split {
@@ -183,13 +230,41 @@ impl Split {
         }
         let mut idx: Vec<usize> = (0..n).collect();
         idx.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+        Ok(Self::from_order(samples, &idx))
+    }
+
+    /// Contiguous blocks in record order: the first 80 % of the rows train, the next 10 %
+    /// validate, the rest test ([`SplitKind::Time`]).
+    pub fn blocked(samples: &Samples<'_>) -> Result<Self, IdentifyError> {
+        let n = samples.len();
+        if n < 10 {
+            return Err(IdentifyError::TooFewSamples { got: n, need: 10 });
+        }
+        let idx: Vec<usize> = (0..n).collect();
+        Ok(Self::from_order(samples, &idx))
+    }
+
+    /// The split of `kind` (the seed only matters for [`SplitKind::Random`]).
+    pub fn of_kind(
+        samples: &Samples<'_>,
+        kind: SplitKind,
+        seed: u64,
+    ) -> Result<Self, IdentifyError> {
+        match kind {
+            SplitKind::Time => Self::blocked(samples),
+            SplitKind::Random => Self::new(samples, seed),
+        }
+    }
+
+    fn from_order(samples: &Samples<'_>, idx: &[usize]) -> Self {
+        let n = idx.len();
         let n_train = (n * 8) / 10;
         let n_val = (n - n_train) / 2;
-        Ok(Self {
+        Self {
             train: SampleSet::gather(samples, &idx[..n_train]),
             validation: SampleSet::gather(samples, &idx[n_train..n_train + n_val]),
             test: SampleSet::gather(samples, &idx[n_train + n_val..]),
-        })
+        }
     }
 }
 
@@ -205,6 +280,12 @@ pub struct Errors {
     pub relative: Option<f64>,
     /// Per-joint RMSE relative to that joint's torque standard deviation.
     pub relative_per_joint: Vec<Option<f64>>,
+    /// The largest |predicted torque| over the set relative to the measured torque range
+    /// (`max - min` of the measured torques of the same joint), the worst joint: a model that
+    /// extrapolates wildly shows here before it shows in the RMSE. `None` when the torques do
+    /// not vary (and in documents written before the field existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_ratio: Option<f64>,
 }
 
 impl Errors {
@@ -216,6 +297,9 @@ impl Errors {
         let mut sse = vec![0.0; n];
         let mut sum = vec![0.0; n];
         let mut sum2 = vec![0.0; n];
+        let mut lo = vec![f64::INFINITY; n];
+        let mut hi = vec![f64::NEG_INFINITY; n];
+        let mut peak = vec![0.0f64; n];
         for s in 0..samples.len() {
             let (q, qd, qdd, measured) = samples.row(s);
             model.inverse_dynamics(q, qd, qdd, &mut tau);
@@ -224,8 +308,19 @@ impl Errors {
                 sse[i] += e * e;
                 sum[i] += measured[i];
                 sum2[i] += measured[i] * measured[i];
+                lo[i] = lo[i].min(measured[i]);
+                hi[i] = hi[i].max(measured[i]);
+                peak[i] = peak[i].max(if tau[i].is_finite() {
+                    tau[i].abs()
+                } else {
+                    f64::INFINITY
+                });
             }
         }
+        let peak_ratio = (0..n)
+            .filter(|&i| hi[i] > lo[i])
+            .map(|i| peak[i] / (hi[i] - lo[i]))
+            .fold(None, |a: Option<f64>, r| Some(a.map_or(r, |a| a.max(r))));
         let var: Vec<f64> = (0..n)
             .map(|i| (sum2[i] / m - (sum[i] / m).powi(2)).max(0.0))
             .collect();
@@ -242,6 +337,7 @@ impl Errors {
             rmse_per_joint,
             relative: (pooled_std > 0.0).then(|| rmse / pooled_std),
             relative_per_joint,
+            peak_ratio,
         }
     }
 }
@@ -254,6 +350,10 @@ pub struct Metrics {
     pub test: Errors,
     /// Wall time of training, s.
     pub training_time_s: f64,
+    /// How the sets were drawn (`time` or `random`); absent in documents written before the
+    /// field existed, which all used the random split.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split: Option<SplitKind>,
 }
 
 impl Metrics {
@@ -263,6 +363,20 @@ impl Metrics {
             validation: Errors::of(model, &split.validation.view()),
             test: Errors::of(model, &split.test.view()),
             training_time_s,
+            split: None,
+        }
+    }
+
+    /// As [`of`](Self::of), recording the split's kind.
+    pub fn of_split(
+        model: &dyn InverseDynamics,
+        split: &Split,
+        kind: SplitKind,
+        training_time_s: f64,
+    ) -> Self {
+        Self {
+            split: Some(kind),
+            ..Self::of(model, split, training_time_s)
         }
     }
 }

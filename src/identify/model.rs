@@ -13,6 +13,8 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use super::coverage::Coverage;
+use super::greybox::GreyBoxModel;
 use super::mlp::MlpModel;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
@@ -36,15 +38,22 @@ pub enum Method {
     Bp,
     /// Classical linear-in-parameters least squares.
     Physical,
+    /// The physical model plus IWOA-trained RBF networks on its residual, faded out away from
+    /// the training data ([`super::greybox`]).
+    GreyBox,
 }
 
 impl Method {
-    pub const ALL: [Method; 4] = [
+    pub const ALL: [Method; 5] = [
         Method::IwoaRbf,
         Method::WoaRbf,
         Method::Bp,
         Method::Physical,
+        Method::GreyBox,
     ];
+
+    /// The default method of `train` (CLI, API, jobs).
+    pub const DEFAULT: Method = Method::GreyBox;
 
     pub fn name(self) -> &'static str {
         match self {
@@ -52,6 +61,7 @@ impl Method {
             Method::WoaRbf => "woa-rbf",
             Method::Bp => "bp",
             Method::Physical => "physical",
+            Method::GreyBox => "grey-box",
         }
     }
 }
@@ -70,7 +80,9 @@ impl FromStr for Method {
             .into_iter()
             .find(|m| m.name() == s)
             .ok_or_else(|| {
-                format!("unknown method {s:?}: expected iwoa-rbf, woa-rbf, bp or physical")
+                format!(
+                    "unknown method {s:?}: expected grey-box, iwoa-rbf, woa-rbf, bp or physical"
+                )
             })
     }
 }
@@ -82,6 +94,7 @@ pub enum ModelBody {
     Rbf(Box<RbfModel>),
     Mlp(Box<MlpModel>),
     Physical(PhysicalModel),
+    GreyBox(Box<GreyBoxModel>),
 }
 
 impl ModelBody {
@@ -91,6 +104,7 @@ impl ModelBody {
             ModelBody::Rbf(m) => m.as_ref(),
             ModelBody::Mlp(m) => m.as_ref(),
             ModelBody::Physical(m) => m,
+            ModelBody::GreyBox(m) => m.as_ref(),
         }
     }
 }
@@ -126,6 +140,9 @@ pub struct ModelDocument {
     pub metrics: Metrics,
     pub training: TrainingSummary,
     pub model: ModelBody,
+    /// The training data's domain of validity (absent in documents written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coverage: Option<Coverage>,
 }
 
 impl ModelDocument {
@@ -158,6 +175,12 @@ impl ModelDocument {
                 "dof is {} but the model predicts {body_dof} joints",
                 self.dof
             )));
+        }
+        if let ModelBody::GreyBox(m) = &self.model {
+            m.validate()?;
+        }
+        if let Some(c) = &self.coverage {
+            c.validate(self.dof)?;
         }
         Ok(())
     }

@@ -109,6 +109,55 @@ impl TryFrom<PhysicalParams> for PhysicalModel {
     }
 }
 
+/// Singular values (descending) of the column-scaled stacked regressor `Y` of `samples` (every
+/// `stride`-th sample), the matrix [`PhysicalModel::fit`] solves with; all-zero columns are
+/// dropped. Used to judge how well a dataset excites the parameters.
+pub fn regressor_singular_values(
+    robot: &Robot,
+    samples: &Samples<'_>,
+    stride: usize,
+) -> Result<Vec<f64>, IdentifyError> {
+    let n = robot.dof();
+    samples.check_dof(n)?;
+    let dh: Vec<DhConst> = robot.joints().iter().map(|j| DhConst::new(&j.dh)).collect();
+    let gravity = robot.gravity();
+    let rigid_cols = n * LinkParams::COUNT;
+    let cols = rigid_cols + 3 * n;
+    let picked: Vec<usize> = (0..samples.len()).step_by(stride.max(1)).collect();
+    let rows = picked.len() * n;
+    if rows == 0 {
+        return Err(IdentifyError::TooFewSamples { got: 0, need: 1 });
+    }
+    let mut y = DMatrix::zeros(rows, cols);
+    let mut block = vec![0.0; n * rigid_cols];
+    for (r0, &s) in picked.iter().enumerate() {
+        let (q, qd, qdd, _) = samples.row(s);
+        regressor_rows(&dh, &gravity, q, qd, qdd, &mut block);
+        for i in 0..n {
+            let r = r0 * n + i;
+            for c in 0..rigid_cols {
+                y[(r, c)] = block[i * rigid_cols + c];
+            }
+            y[(r, rigid_cols + 3 * i)] = qdd[i];
+            y[(r, rigid_cols + 3 * i + 1)] = qd[i];
+            y[(r, rigid_cols + 3 * i + 2)] = sign(qd[i]);
+        }
+    }
+    let norms: Vec<f64> = (0..cols).map(|c| y.column(c).norm()).collect();
+    let largest = norms.iter().copied().fold(0.0, f64::max);
+    for (c, &norm) in norms.iter().enumerate() {
+        let s = if norm > largest * 1e-12 {
+            1.0 / norm
+        } else {
+            0.0
+        };
+        y.column_mut(c).scale_mut(s);
+    }
+    let mut sv: Vec<f64> = y.singular_values().iter().copied().collect();
+    sv.sort_by(|a, b| b.total_cmp(a));
+    Ok(sv)
+}
+
 impl PhysicalModel {
     /// Fits the parameters to the samples by least squares.
     pub fn fit(robot: &Robot, samples: &Samples<'_>) -> Result<Self, IdentifyError> {

@@ -10,12 +10,14 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
+use super::coverage::Coverage;
+use super::greybox::{self, Gate, GreyBoxModel};
 use super::mlp::{self, MlpProgress, MlpSettings};
 use super::model::{FORMAT, Method, ModelBody, ModelDocument, TrainingSummary, VERSION};
 use super::physical::PhysicalModel;
-use super::rbf::{Gravity, Mass, Normalisation};
+use super::rbf::{Gravity, Mass, Normalisation, RbfModel};
 use super::train::{self, Encoding, RbfSettings, Swarm, TrainingProgress};
-use super::{IdentifyError, Metrics, Samples, Split};
+use super::{IdentifyError, Metrics, SampleSet, Samples, Split, SplitKind};
 use crate::dataset::Dataset;
 use crate::optim::LambdaSchedule;
 use crate::robot::Robot;
@@ -40,11 +42,14 @@ pub const POTENTIAL_NEURONS: [usize; 3] = [64, 8, 480];
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainingRequest {
-    /// Default `iwoa-rbf`.
+    /// Default [`Method::DEFAULT`].
     pub method: Option<Method>,
     pub preset: Preset,
     /// Seed of the split and of every random draw of training.
     pub seed: u64,
+    /// `time` (default: contiguous blocks in record order) or `random` (the paper's shuffled
+    /// 0.8 / 0.1 / 0.1).
+    pub split: Option<SplitKind>,
     /// Whales (RBF methods).
     pub population: Option<usize>,
     /// Iteration budget (RBF methods) or epoch limit (BP).
@@ -75,11 +80,19 @@ pub struct TrainingRequest {
     pub batch_size: Option<usize>,
     /// Wall-time budget, s.
     pub time_budget_s: Option<f64>,
+    /// RBF methods: tie the ridge's floor to the noise level estimated from the physical
+    /// model's residual (default true; false: the search box's fixed floor, as before).
+    pub noise_floor: Option<bool>,
 }
 
 impl TrainingRequest {
     pub fn method(&self) -> Method {
-        self.method.unwrap_or(Method::IwoaRbf)
+        self.method.unwrap_or(Method::DEFAULT)
+    }
+
+    /// The split this request resolves to.
+    pub fn split(&self) -> SplitKind {
+        self.split.unwrap_or_default()
     }
 
     /// The BP settings this request resolves to (`iterations` caps the epochs).
@@ -155,8 +168,11 @@ impl TrainingRequest {
 
 /// Trains the requested identifier on `dataset` (recorded from `robot`).
 ///
-/// The dataset is split 0.8 / 0.1 / 0.1 with the request's seed; `observer` sees progress;
-/// setting `cancel` stops training within one optimiser iteration.
+/// The dataset is split 0.8 / 0.1 / 0.1 ([`SplitKind::Time`] by default: in record order;
+/// [`SplitKind::Random`]: shuffled with the request's seed); every choice a method makes on
+/// validation (the RBF search and refinement, BP's early stopping, the grey-box fading) sees
+/// the validation part only. `observer` sees progress; setting `cancel` stops training within
+/// one optimiser iteration.
 pub fn train(
     robot: &Robot,
     dataset: &Dataset,
@@ -178,9 +194,33 @@ pub fn train(
         dataset.qdd_flat(),
         dataset.tau_flat(),
     )?;
-    let split = Split::new(&samples, request.seed)?;
+    let kind = request.split();
+    let split = Split::of_kind(&samples, kind, request.seed)?;
+    train_on_split(
+        robot,
+        dataset.fingerprint(),
+        &split,
+        request,
+        observer,
+        cancel,
+    )
+}
+
+/// [`train`] on an explicit split (its kind taken from the request, for the document).
+pub fn train_on_split(
+    robot: &Robot,
+    dataset_fingerprint: String,
+    split: &Split,
+    request: &TrainingRequest,
+    observer: &mut dyn FnMut(&TrainingProgress),
+    cancel: Option<&AtomicBool>,
+) -> Result<ModelDocument, IdentifyError> {
+    let n = robot.dof();
+    split.train.view().check_dof(n)?;
+    let kind = request.split();
     let method = request.method();
     let started = Instant::now();
+    let coverage = Coverage::of_robot(robot, &split.train.view())?;
     let (body, settings, summary) = match method {
         Method::Physical => {
             let model = PhysicalModel::fit(robot, &split.train.view())?;
@@ -190,38 +230,53 @@ pub fn train(
                 termination: "solved".into(),
                 history: Vec::new(),
             };
-            (ModelBody::Physical(model), serde_json::json!({}), summary)
+            (
+                ModelBody::Physical(model),
+                serde_json::json!({"split": kind}),
+                summary,
+            )
         }
         Method::IwoaRbf | Method::WoaRbf => {
-            let settings = request.rbf_settings()?;
-            let (q_min, q_max) = robot.position_limits();
-            let ratings: Vec<Option<f64>> =
-                robot.joints().iter().map(|j| j.limits.qd_max).collect();
-            let scales = train::velocity_scales(&ratings, &split.train.view());
-            let norm = Normalisation::new(&q_min, &q_max, &scales);
-            let result = train::train_rbf(
-                norm,
-                split.train.view(),
-                split.validation.view(),
+            let mut settings = request.rbf_settings()?;
+            // The noise level from the physical model's residual (what no rigid-body model
+            // explains: noise, or unmodelled effects, an upper bound on the noise either way).
+            if request.noise_floor != Some(false)
+                && let Ok(physical) = PhysicalModel::fit(robot, &split.train.view())
+            {
+                let r = greybox::residual_set(&physical, &split.train.view());
+                settings.min_log10_ridge = noise_floor(&r.tau, &split.train);
+            }
+            let result = fit_rbf(
+                robot,
+                &split.train,
+                &split.validation,
                 &settings,
                 observer,
                 cancel,
             )?;
-            let termination = match result.termination {
-                crate::optim::Termination::Cancelled => "patience".to_owned(),
-                other => serde_json::to_value(other)
-                    .ok()
-                    .and_then(|v| v.as_str().map(str::to_owned))
-                    .unwrap_or_default(),
-            };
-            let summary = TrainingSummary {
-                iterations: result.iterations,
-                evaluations: result.evaluations,
-                termination,
-                history: result.history,
-            };
-            let settings = serde_json::to_value(&settings).unwrap_or_default();
+            let summary = rbf_summary(&result);
+            let settings = settings_json(&settings, kind);
             (ModelBody::Rbf(Box::new(result.model)), settings, summary)
+        }
+        Method::GreyBox => {
+            let mut settings = request.rbf_settings()?;
+            let physical = PhysicalModel::fit(robot, &split.train.view())?;
+            let train_r = greybox::residual_set(&physical, &split.train.view());
+            if request.noise_floor != Some(false) {
+                settings.min_log10_ridge = noise_floor(&train_r.tau, &train_r);
+            }
+            let val_r = greybox::residual_set(&physical, &split.validation.view());
+            let result = fit_rbf(robot, &train_r, &val_r, &settings, observer, cancel)?;
+            let summary = rbf_summary(&result);
+            let model = choose_gate(physical, result.model, &coverage, &split.validation.view());
+            let mut settings = settings_json(&settings, kind);
+            if let Some(obj) = settings.as_object_mut() {
+                obj.insert(
+                    "gate_width".into(),
+                    serde_json::json!(model.gate.as_ref().map(|g| g.width)),
+                );
+            }
+            (ModelBody::GreyBox(Box::new(model)), settings, summary)
         }
         Method::Bp => {
             let settings = request.mlp_settings()?;
@@ -253,7 +308,7 @@ pub fn train(
                 termination: "best_validation".into(),
                 history: Vec::new(),
             };
-            let settings = serde_json::to_value(&settings).unwrap_or_default();
+            let settings = settings_json(&settings, kind);
             (ModelBody::Mlp(Box::new(model)), settings, summary)
         }
     };
@@ -265,11 +320,120 @@ pub fn train(
         dof: n,
         robot: robot.name().to_owned(),
         seed: request.seed,
-        dataset_fingerprint: dataset.fingerprint(),
+        dataset_fingerprint,
         settings,
-        metrics: Metrics::of(body.as_dynamics(), &split, elapsed),
+        metrics: Metrics::of_split(body.as_dynamics(), split, kind, elapsed),
         training: summary,
         model: body,
+        coverage: Some(coverage),
     };
     Ok(doc)
+}
+
+/// The ridge floor ([`train::ridge_floor`]) for fitting `targets` with the noise estimated from
+/// the residual `residual` (row-major, in the set's order).
+fn noise_floor(residual: &[f64], targets: &SampleSet) -> Option<f64> {
+    let n = targets.dof.max(1);
+    let sigma = train::noise_estimate(residual, n);
+    let rows = targets.len();
+    let mut var = 0.0;
+    for j in 0..n {
+        let col: Vec<f64> = (0..rows).map(|s| targets.tau[s * n + j]).collect();
+        let mean = col.iter().sum::<f64>() / rows.max(1) as f64;
+        var += col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / rows.max(1) as f64;
+    }
+    train::ridge_floor(sigma, rows, var / n as f64)
+}
+
+/// The resolved settings as JSON with the split kind added.
+fn settings_json<T: Serialize>(settings: &T, kind: SplitKind) -> serde_json::Value {
+    let mut value = serde_json::to_value(settings).unwrap_or_default();
+    if let Some(obj) = value.as_object_mut() {
+        obj.insert("split".into(), serde_json::json!(kind));
+    }
+    value
+}
+
+fn rbf_summary(result: &train::RbfTraining) -> TrainingSummary {
+    let termination = match result.termination {
+        crate::optim::Termination::Cancelled => "patience".to_owned(),
+        other => serde_json::to_value(other)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
+    };
+    TrainingSummary {
+        iterations: result.iterations,
+        evaluations: result.evaluations,
+        termination,
+        history: result.history.clone(),
+    }
+}
+
+/// RBF training of `train` against `validation` with the robot's normalisation.
+fn fit_rbf(
+    robot: &Robot,
+    train_set: &SampleSet,
+    validation: &SampleSet,
+    settings: &train::RbfSettings,
+    observer: &mut dyn FnMut(&TrainingProgress),
+    cancel: Option<&AtomicBool>,
+) -> Result<train::RbfTraining, IdentifyError> {
+    let (q_min, q_max) = robot.position_limits();
+    let ratings: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.qd_max).collect();
+    let scales = train::velocity_scales(&ratings, &train_set.view());
+    let norm = Normalisation::new(&q_min, &q_max, &scales);
+    train::train_rbf(
+        norm,
+        train_set.view(),
+        validation.view(),
+        settings,
+        observer,
+        cancel,
+    )
+}
+
+/// Multiples of the coverage radius the grey-box fading width is chosen among (then no
+/// fading), smallest first: on a tie the more cautious one is kept.
+const GATE_WIDTHS: [f64; 4] = [0.5, 1.0, 2.0, 4.0];
+
+/// The grey-box model with the residual's fading chosen on `validation` (the lowest RMSE; ties
+/// keep the narrower fading).
+fn choose_gate(
+    physical: PhysicalModel,
+    residual: RbfModel,
+    coverage: &Coverage,
+    validation: &Samples<'_>,
+) -> GreyBoxModel {
+    let base = coverage.radius.max(1e-3);
+    let mut candidates: Vec<Option<Gate>> = GATE_WIDTHS
+        .iter()
+        .map(|k| {
+            Some(Gate {
+                coverage: coverage.clone(),
+                width: k * base,
+            })
+        })
+        .collect();
+    candidates.push(None);
+    let mut best: Option<(f64, GreyBoxModel)> = None;
+    for gate in candidates {
+        let model = GreyBoxModel {
+            physical: physical.clone(),
+            residual: residual.clone(),
+            gate,
+        };
+        let e = train::rmse(&model, validation);
+        if best.as_ref().is_none_or(|(b, _)| e < *b) {
+            best = Some((e, model));
+        }
+    }
+    match best {
+        Some((_, model)) => model,
+        None => GreyBoxModel {
+            physical,
+            residual,
+            gate: None,
+        },
+    }
 }

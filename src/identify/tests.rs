@@ -3,6 +3,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::physical::PhysicalModel;
 use super::*;
+use crate::dynamics::InverseDynamics;
 use crate::dynamics::RigidBodyModel;
 use crate::robot::Robot;
 
@@ -905,5 +906,257 @@ mod training_tests {
         // Same inputs, same model.
         let again = objective.fit_final(&x, &mut |_, _| true).unwrap();
         assert_eq!(again, refined);
+    }
+}
+
+mod held_out {
+    use super::*;
+    use crate::dataset::{self, CycleConfig, Dataset, SimulationConfig};
+    use crate::identify::model::Method;
+    use crate::identify::pipeline::{self, TrainingRequest};
+
+    #[test]
+    fn time_split_keeps_the_record_order() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = synthetic(&robot, 100, 4);
+        let split = Split::of_kind(&data.view(), SplitKind::Time, 7).unwrap();
+        let rows = |set: &SampleSet| set.tau.clone();
+        assert_eq!(rows(&split.train), data.tau[..80 * 6].to_vec());
+        assert_eq!(rows(&split.validation), data.tau[80 * 6..90 * 6].to_vec());
+        assert_eq!(rows(&split.test), data.tau[90 * 6..].to_vec());
+        // The seed does not matter in time; the random split is the paper's.
+        let other = Split::of_kind(&data.view(), SplitKind::Time, 8).unwrap();
+        assert_eq!(other.test.tau, split.test.tau);
+        let random = Split::of_kind(&data.view(), SplitKind::Random, 7).unwrap();
+        assert_eq!(
+            random.test.tau,
+            Split::new(&data.view(), 7).unwrap().test.tau
+        );
+        assert_ne!(random.test.tau, split.test.tau);
+        assert_eq!("time".parse::<SplitKind>(), Ok(SplitKind::Time));
+        assert!("shuffled".parse::<SplitKind>().is_err());
+    }
+
+    /// A short production-like log of the reference robot: 4 taught points, Stribeck friction
+    /// no model here has, 1 % torque noise.
+    pub(crate) fn production_log(robot: &Robot, samples: usize, seed: u64) -> Dataset {
+        dataset::simulate_robot(
+            robot,
+            &SimulationConfig {
+                samples,
+                period: 0.05,
+                noise_tau: 0.1,
+                seed,
+                stribeck: 0.5,
+                stribeck_velocity: 0.05,
+                cycle: Some(CycleConfig::default()),
+                ..SimulationConfig::default()
+            },
+        )
+        .unwrap()
+    }
+
+    fn small(method: Method) -> TrainingRequest {
+        TrainingRequest {
+            method: Some(method),
+            seed: 3,
+            population: Some(6),
+            iterations: Some(2),
+            neurons: Some([8, 2, 24]),
+            search_m_neurons: Some(4),
+            search_samples: Some(200),
+            ..TrainingRequest::default()
+        }
+    }
+
+    fn torque_range(data: &Dataset) -> Vec<f64> {
+        let n = data.joints();
+        (0..n)
+            .map(|j| {
+                let (lo, hi) = (0..data.len())
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), i| {
+                        (a.min(data.tau(i)[j]), b.max(data.tau(i)[j]))
+                    });
+                hi - lo
+            })
+            .collect()
+    }
+
+    /// The largest |prediction| over `states` relative to the training torque range, worst joint.
+    fn peak_ratio(model: &dyn InverseDynamics, states: &SampleSet, range: &[f64]) -> f64 {
+        let n = states.dof;
+        let mut tau = vec![0.0; n];
+        let mut worst = 0.0f64;
+        for s in 0..states.len() {
+            let (q, qd, qdd, _) = states.view().row(s);
+            model.inverse_dynamics(q, qd, qdd, &mut tau);
+            for j in 0..n {
+                let r = if tau[j].is_finite() {
+                    tau[j].abs() / range[j]
+                } else {
+                    f64::INFINITY
+                };
+                worst = worst.max(r);
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn grey_box_stays_bounded_far_from_a_production_log_and_records_its_coverage() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let data = production_log(&robot, 600, 5);
+        let doc =
+            pipeline::train(&robot, &data, &small(Method::GreyBox), &mut |_| {}, None).unwrap();
+        assert_eq!(doc.method, Method::GreyBox);
+        assert_eq!(doc.metrics.split, Some(SplitKind::Time));
+        let coverage = doc.coverage.clone().expect("coverage recorded");
+        // Random states anywhere inside the limits: mostly far from 4 taught points.
+        let far = synthetic(&robot, 400, 11);
+        let outside = (0..far.len())
+            .filter(|&s| {
+                let (q, qd, qdd, _) = far.view().row(s);
+                coverage.check(q, qd, qdd).outside
+            })
+            .count();
+        assert!(
+            outside > 350,
+            "{outside} of 400 random states outside the coverage"
+        );
+        let range = torque_range(&data);
+        let ratio = peak_ratio(&doc, &far, &range);
+        // The true torques of such states are larger than the log's (faster moves): the
+        // model must track them, not explode.
+        let truth = RigidBodyModel::new(&robot).unwrap();
+        let true_ratio = peak_ratio(&truth, &far, &range);
+        assert!(
+            ratio < 1.25 * true_ratio,
+            "peak |tau^| is {ratio:.2} training torque ranges, the truth's {true_ratio:.2}"
+        );
+        // The paper's networks alone, with the time split and the noise-tied ridge floor, stay
+        // within a few times the truth (before both: about 350 training ranges on this log).
+        let rbf =
+            pipeline::train(&robot, &data, &small(Method::IwoaRbf), &mut |_| {}, None).unwrap();
+        let rbf_ratio = peak_ratio(&rbf, &far, &range);
+        assert!(
+            rbf_ratio < 4.0 * true_ratio,
+            "iwoa-rbf: {rbf_ratio:.2} vs {true_ratio:.2}"
+        );
+        // Far from the data the residual is faded out: the grey-box model is the physical one.
+        let crate::identify::model::ModelBody::GreyBox(grey) = &doc.model else {
+            panic!("grey-box body");
+        };
+        let (mut a, mut b) = (vec![0.0; 6], vec![0.0; 6]);
+        if let Some(gate) = &grey.gate {
+            for s in 0..far.len() {
+                let (q, qd, qdd, _) = far.view().row(s);
+                if gate.coverage.distance(q, qd) > 10.0 * gate.width {
+                    doc.inverse_dynamics(q, qd, qdd, &mut a);
+                    grey.physical.inverse_dynamics(q, qd, qdd, &mut b);
+                    for j in 0..6 {
+                        assert!((a[j] - b[j]).abs() <= 1e-9 * (1.0 + b[j].abs()));
+                    }
+                }
+            }
+        }
+        // The document round-trips with its coverage and gate; the batch agrees.
+        let back = crate::identify::model::ModelDocument::from_json(&doc.to_json()).unwrap();
+        assert_eq!(back, doc);
+        let len = 7;
+        let mut cols = [vec![0.0; 6 * len], vec![0.0; 6 * len], vec![0.0; 6 * len]];
+        for s in 0..len {
+            let (q, qd, qdd, _) = far.view().row(s);
+            for j in 0..6 {
+                cols[0][j * len + s] = q[j];
+                cols[1][j * len + s] = qd[j];
+                cols[2][j * len + s] = qdd[j];
+            }
+        }
+        let mut batch = vec![0.0; 6 * len];
+        doc.inverse_dynamics_batch(
+            len,
+            &cols[0],
+            &cols[1],
+            &cols[2],
+            &mut batch,
+            &mut Vec::new(),
+        );
+        for s in 0..len {
+            let (q, qd, qdd, _) = far.view().row(s);
+            doc.inverse_dynamics(q, qd, qdd, &mut a);
+            for j in 0..6 {
+                assert!((batch[j * len + s] - a[j]).abs() <= 1e-9 * (1.0 + a[j].abs()));
+            }
+        }
+    }
+
+    #[test]
+    fn older_documents_without_coverage_still_load() {
+        let text = include_str!("../../fixtures/models/food-robot-6dof.json");
+        let doc = crate::identify::model::ModelDocument::from_json(text).unwrap();
+        assert!(doc.coverage.is_none());
+        assert_eq!(doc.metrics.split, None);
+        assert!(doc.metrics.test.peak_ratio.is_none());
+    }
+
+    #[test]
+    fn quality_report_warns_about_a_narrow_log_for_black_box_methods() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let narrow = production_log(&robot, 400, 2);
+        let r = quality::assess_dataset(&robot, &narrow, Some(Method::IwoaRbf)).unwrap();
+        assert_eq!(r.samples, 400);
+        assert!((r.duration_s - 399.0 * 0.05).abs() < 1e-9);
+        assert!(r.identifiable_parameters > 0);
+        assert!(
+            r.warnings.iter().any(|w| w.contains("black-box")),
+            "{:?} {}",
+            r.warnings,
+            r.workspace_coverage
+        );
+        let rich = dataset::simulate_robot(&robot, &SimulationConfig::default()).unwrap();
+        let q = quality::assess_dataset(&robot, &rich, Some(Method::IwoaRbf)).unwrap();
+        assert!(
+            q.warnings.is_empty(),
+            "{:?} {}",
+            q.warnings,
+            q.workspace_coverage
+        );
+        assert_eq!(q.excited_parameters, q.identifiable_parameters);
+        assert!(q.regressor_condition.is_finite());
+        assert!(q.joints.iter().all(|j| j.q_span > 0.5));
+        // A record that barely moves: every joint flagged, fewer combinations excited.
+        let still = dataset::simulate_robot(
+            &robot,
+            &SimulationConfig {
+                samples: 400,
+                period: 0.004,
+                ..SimulationConfig::default()
+            },
+        )
+        .unwrap();
+        let s = quality::assess_dataset(&robot, &still, Some(Method::Physical)).unwrap();
+        assert!(
+            s.warnings.iter().any(|w| w.contains("span less")),
+            "{:?}",
+            s.warnings
+        );
+        assert!(s.warnings.iter().any(|w| w.contains("record lasts")));
+        assert!(s.regressor_condition > q.regressor_condition);
+    }
+
+    #[test]
+    fn the_ridge_floor_follows_the_noise() {
+        use crate::identify::train::{noise_estimate, ridge_floor};
+        // White noise of sigma 0.1 on a slow ramp: the successive-difference estimate finds it.
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let r: Vec<f64> = (0..4000)
+            .map(|k| 1e-4 * k as f64 + 0.1 * (rng.random::<f64>() - 0.5) * 12f64.sqrt())
+            .collect();
+        let s = noise_estimate(&r, 2);
+        assert!((s - 0.1).abs() < 0.01, "{s}");
+        assert_eq!(noise_estimate(&[1.0, 2.0], 2), 0.0);
+        let f = ridge_floor(0.1, 1000, 100.0).unwrap();
+        assert!((f - (-7.0)).abs() < 1e-12);
+        assert!(ridge_floor(0.0, 1000, 1.0).is_none());
     }
 }

@@ -146,6 +146,44 @@ pub struct RbfSettings {
     /// refinement starts no new round of fits after it.
     pub time_budget_s: f64,
     pub seed: u64,
+    /// Hybrid: the smallest `log10 lambda` the search and the refinement may choose (`None`:
+    /// the search box's own floor, -14). [`ridge_floor`] ties it to the data's noise level.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_log10_ridge: Option<f64>,
+}
+
+/// Lowest and highest `log10 lambda` of the hybrid search box.
+pub const LOG10_RIDGE_RANGE: [f64; 2] = [-14.0, -2.0];
+
+/// The ridge floor tied to the noise level: `log10(sigma^2 / (S var(y)))` for noise `sigma`,
+/// `S` training samples and target variance `var(y)`, the ridge of a Gaussian prior on the
+/// output weights as wide as the targets' spread. Below it the least-squares weights fit the
+/// noise with large cancelling weights, which is what makes a model explode off its data.
+/// `None` when the figures are degenerate (no noise, no spread).
+pub fn ridge_floor(sigma: f64, samples: usize, target_variance: f64) -> Option<f64> {
+    let v = sigma * sigma / (samples.max(1) as f64 * target_variance);
+    (v.is_finite() && v > 0.0).then(|| v.log10())
+}
+
+/// A noise estimate of a time-ordered residual `r` (row-major, `dof` per row): half the mean
+/// squared difference of successive samples, capped by the residual's mean square (successive
+/// differences also contain the signal's change, so this is an upper bound on the noise when
+/// the residual is smooth in time and no worse than the residual's RMS otherwise).
+pub fn noise_estimate(r: &[f64], dof: usize) -> f64 {
+    let rows = r.len().checked_div(dof).unwrap_or(0);
+    if rows < 2 {
+        return 0.0;
+    }
+    let ms = r.iter().map(|v| v * v).sum::<f64>() / r.len() as f64;
+    let mut d2 = 0.0;
+    for k in 1..rows {
+        for j in 0..dof {
+            let d = r[k * dof + j] - r[(k - 1) * dof + j];
+            d2 += d * d;
+        }
+    }
+    let diff = d2 / (2.0 * ((rows - 1) * dof) as f64);
+    diff.min(ms).sqrt()
 }
 
 impl RbfSettings {
@@ -171,6 +209,7 @@ impl RbfSettings {
             batch_size: 0,
             time_budget_s: 0.0,
             seed: 0,
+            min_log10_ridge: None,
         }
     }
 
@@ -234,6 +273,11 @@ impl RbfSettings {
                     self.neurons[0]
                 ),
             );
+        }
+        if let Some(f) = self.min_log10_ridge
+            && !f.is_finite()
+        {
+            return bad("min_log10_ridge", format!("must be finite, got {f}"));
         }
         if !(self.time_budget_s.is_finite() && self.time_budget_s >= 0.0) {
             return bad(
@@ -616,6 +660,8 @@ pub struct HybridObjective<'a> {
     coriolis: Coriolis,
     gravity: Gravity,
     mass: Mass,
+    /// Lowest `log10 lambda` of the search box.
+    ridge_floor: f64,
 }
 
 impl<'a> HybridObjective<'a> {
@@ -665,6 +711,10 @@ impl<'a> HybridObjective<'a> {
             coriolis: settings.coriolis,
             gravity: settings.gravity,
             mass: settings.mass,
+            // At least one decade of the box stays searchable.
+            ridge_floor: settings.min_log10_ridge.map_or(LOG10_RIDGE_RANGE[0], |f| {
+                f.clamp(LOG10_RIDGE_RANGE[0], LOG10_RIDGE_RANGE[1] - 1.0)
+            }),
         }
     }
 }
@@ -696,8 +746,8 @@ impl HybridObjective<'_> {
         hi.extend([5.0f64.ln(); 3]);
         lo.extend([0.0; 3]);
         hi.extend([1.0; 3]);
-        lo.push(-14.0);
-        hi.push(-2.0);
+        lo.push(self.ridge_floor);
+        hi.push(LOG10_RIDGE_RANGE[1]);
         lo.extend([0.0; 2]);
         hi.extend([Self::MAX_SHARPNESS; 2]);
         Bounds::new(lo, hi).map_err(|e| IdentifyError::Numerical(e.to_string()))

@@ -206,7 +206,7 @@ impl TrainSettings {
 pub fn validate_request(request: &TrainingRequest) -> Result<(), IdentifyError> {
     use crate::identify::model::Method;
     match request.method() {
-        Method::IwoaRbf | Method::WoaRbf => request.rbf_settings().map(drop),
+        Method::IwoaRbf | Method::WoaRbf | Method::GreyBox => request.rbf_settings().map(drop),
         Method::Bp => request.mlp_settings().map(drop),
         Method::Physical => Ok(()),
     }

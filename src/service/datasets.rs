@@ -36,6 +36,7 @@ use super::extract::{ApiJson, ApiPath, BodyLimit, parse_json};
 use super::jobs::{JobView, Rejection, accepted, blocking};
 use crate::dataset::{self, Dataset, DatasetError, Location};
 use crate::identify::IdentifyError;
+use crate::identify::SplitKind;
 use crate::identify::model::Method;
 use crate::identify::pipeline::{Preset, TrainingRequest};
 use crate::jobs::{self, DatasetSource, EnqueueError, JobSnapshot, OnRestart};
@@ -103,7 +104,9 @@ pub struct UploadAccepted {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum TrainingMethod {
-    /// Multi-kernel RBF networks trained by IWOA (the paper's method; the default).
+    /// The physical model plus IWOA-trained RBF networks on its residual (the default).
+    GreyBox,
+    /// Multi-kernel RBF networks trained by IWOA (the paper's method).
     IwoaRbf,
     /// The same networks trained by plain WOA.
     WoaRbf,
@@ -111,6 +114,17 @@ pub enum TrainingMethod {
     Bp,
     /// Classical linear-in-parameters least squares on the D-H kinematics (instant).
     Physical,
+}
+
+/// How a dataset is split into training, validation and test sets (0.8 / 0.1 / 0.1).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainingSplit {
+    /// Contiguous blocks in record order (the default): validation and test come after the
+    /// training data, so every choice made on validation sees extrapolation in time.
+    Time,
+    /// Rows shuffled with the seed (the paper's).
+    Random,
 }
 
 /// A training budget preset.
@@ -131,9 +145,13 @@ pub enum TrainingPreset {
 pub struct UploadQuery {
     /// Queue a training job on the upload (default `true`); `false` only stores it.
     pub train: Option<bool>,
-    /// Identification method (default `iwoa-rbf`).
+    /// Identification method (default `grey-box`).
     #[param(value_type = Option<TrainingMethod>)]
     pub method: Option<Method>,
+    /// How the dataset is split: `time` (default: contiguous blocks in record order) or
+    /// `random` (shuffled with the seed, the paper's).
+    #[param(value_type = Option<TrainingSplit>)]
+    pub split: Option<SplitKind>,
     /// Budget preset (default `default`).
     #[param(value_type = Option<TrainingPreset>)]
     pub preset: Option<Preset>,
@@ -160,6 +178,7 @@ impl UploadQuery {
     fn training(&self) -> TrainingRequest {
         TrainingRequest {
             method: self.method,
+            split: self.split,
             preset: self.preset.unwrap_or_default(),
             seed: self.seed.unwrap_or(0),
             population: self.population,
@@ -194,8 +213,10 @@ pub struct DatasetQuery {
 #[schema(example = json!({"method": "iwoa-rbf", "preset": "default", "seed": 7,
                           "population": 16, "iterations": 30, "activate": true}))]
 pub struct TrainBody {
-    /// Identification method (default `iwoa-rbf`).
+    /// Identification method (default `grey-box`).
     pub method: Option<TrainingMethod>,
+    /// `time` (default) or `random`.
+    pub split: Option<TrainingSplit>,
     /// Budget preset (default `default`).
     pub preset: Option<TrainingPreset>,
     /// Seed of the split and of every random draw of training (default 0).
@@ -234,6 +255,8 @@ pub struct TrainBody {
     pub batch_size: Option<usize>,
     /// Wall-time budget, s.
     pub time_budget_s: Option<f64>,
+    /// RBF methods: tie the ridge's floor to the noise level (default true).
+    pub noise_floor: Option<bool>,
     /// Make the trained model the robot's active one (default true).
     pub activate: Option<bool>,
     /// What to do if the service stops while the job runs: `requeue` (default) or `fail`.

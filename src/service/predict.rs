@@ -65,6 +65,26 @@ pub struct Prediction {
     pub model_version: Option<i64>,
     /// Joint torques, N*m: `tau[i][j]` for state i, joint j.
     pub tau: Vec<Vec<f64>>,
+    /// Where each state lies relative to the model's training data (present when the model's
+    /// document records its coverage): `outside` flags a prediction that extrapolates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coverage: Option<Vec<StateCoverage>>,
+}
+
+/// A state relative to the model's training data (see the model document's `coverage`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StateCoverage {
+    /// Distance beyond the covering radius of the training states in `(q, qd)`, scaled by the
+    /// joints' half-ranges and velocity ratings (0 near the data).
+    pub distance: f64,
+    /// Largest excess of `q`, `qd` or `qdd` beyond the training data's per-joint range, in the
+    /// same scale (0 inside every range).
+    pub box_excess: f64,
+    /// The input that leaves its range the most, e.g. `qd3` (joints from 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worst_input: Option<String>,
+    /// `distance > 0` or `box_excess > 0`: the prediction extrapolates.
+    pub outside: bool,
 }
 
 fn check_states(states: &[StateBody], dof: usize) -> Result<(), ApiError> {
@@ -136,17 +156,33 @@ pub async fn predict(
     check_states(&body.states, dof)?;
     let resolved = resolve::resolve(&state, &ctx, body.dynamics, body.model_version, "").await?;
     let model = resolved.dynamics.clone();
+    let coverage = resolved.coverage.clone();
     let states = body.states;
-    let tau = state
+    let (tau, coverage) = state
         .compute("predict", move |_| {
-            states
+            let tau = states
                 .iter()
                 .map(|s| {
                     let mut tau = vec![0.0; dof];
                     model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
                     tau
                 })
-                .collect::<Vec<_>>()
+                .collect::<Vec<_>>();
+            let checks = coverage.map(|c| {
+                states
+                    .iter()
+                    .map(|s| {
+                        let k = c.check(&s.q, &s.qd, &s.qdd);
+                        StateCoverage {
+                            distance: k.distance,
+                            box_excess: k.box_excess,
+                            worst_input: k.worst_input,
+                            outside: k.outside,
+                        }
+                    })
+                    .collect::<Vec<_>>()
+            });
+            (tau, checks)
         })
         .await?;
     Ok(Json(Prediction {
@@ -154,5 +190,6 @@ pub async fn predict(
         dynamics: resolved.choice,
         model_version: resolved.model_version,
         tau,
+        coverage,
     }))
 }

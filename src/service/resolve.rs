@@ -12,6 +12,7 @@ use utoipa::ToSchema;
 use super::AppState;
 use super::error::ApiError;
 use crate::dynamics::{InverseDynamics, RigidBodyModel};
+use crate::identify::Coverage;
 use crate::robot::Robot;
 use crate::store::{RobotId, RobotRecord, StoreError};
 
@@ -71,6 +72,9 @@ pub struct Resolved {
     pub choice: DynamicsChoice,
     /// The model version used (`None` for known dynamics).
     pub model_version: Option<i64>,
+    /// The model's training-data coverage, when its document has one (`None` for known
+    /// dynamics and for documents written before coverage existed).
+    pub coverage: Option<Coverage>,
 }
 
 /// Resolves `choice` and `model_version` for the robot; `prefix` is the pointer of the request
@@ -102,6 +106,7 @@ pub async fn resolve(
                 dynamics: Arc::new(model),
                 choice,
                 model_version: None,
+                coverage: None,
             })
         }
         DynamicsChoice::Model => {
@@ -137,10 +142,12 @@ pub async fn resolve(
                     field: format!("{prefix}/model_version"),
                 });
             }
+            let coverage = document.coverage.clone();
             Ok(Resolved {
                 dynamics: document,
                 choice,
                 model_version: Some(version),
+                coverage,
             })
         }
     }

@@ -19,7 +19,7 @@ use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath};
 use super::resolve::RobotContext;
 use super::robots::path_id;
-use crate::dataset::{self, DatasetError, SimulationConfig};
+use crate::dataset::{self, CycleConfig, DatasetError, SimulationConfig};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(simulate))
@@ -56,8 +56,57 @@ pub struct SimulateBody {
     pub noise_q: f64,
     /// Seed of every random choice (default 0).
     pub seed: u64,
+    /// Base period of the excitation, s (joint 1's; the others in fixed ratios), whatever the
+    /// record's length (default: a whole number of periods in the record).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_period_s: Option<f64>,
+    /// Record qd and qdd estimated from the recorded (noisy) positions (default false).
+    pub estimate_derivatives: bool,
+    /// With `estimate_derivatives`: half-width in samples of a Savitzky-Golay estimate (0,
+    /// the default: three-point finite differences of the raw positions).
+    pub derivative_window: usize,
+    /// Unmodelled Stribeck friction added to every joint's torque, N*m (default 0).
+    pub stribeck: f64,
+    /// Velocity over which the Stribeck excess decays, rad/s (default 0.05).
+    pub stribeck_velocity: f64,
+    /// A production-like log instead of the Fourier excitation (default none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cycle: Option<SimulateCycle>,
     /// `json` (default) or `csv`.
     pub format: SimulateFormat,
+}
+
+/// A production-like log: the robot repeats a cycle of cubic moves between taught points with
+/// dwells and per-visit jitter. Every field is optional.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimulateCycle {
+    /// Taught points (default 4).
+    pub points: usize,
+    /// Shortest move, s (default 1.5; moves are lengthened to respect the ratings).
+    pub move_min_s: f64,
+    /// Longest move, s (default 2.5).
+    pub move_max_s: f64,
+    /// Shortest dwell, s (default 0.2).
+    pub dwell_min_s: f64,
+    /// Longest dwell, s (default 1.0).
+    pub dwell_max_s: f64,
+    /// Per-visit jitter (standard deviation per joint), rad (default 0.03).
+    pub jitter: f64,
+}
+
+impl Default for SimulateCycle {
+    fn default() -> Self {
+        let c = CycleConfig::default();
+        Self {
+            points: c.points,
+            move_min_s: c.move_min,
+            move_max_s: c.move_max,
+            dwell_min_s: c.dwell_min,
+            dwell_max_s: c.dwell_max,
+            jitter: c.jitter,
+        }
+    }
 }
 
 impl Default for SimulateBody {
@@ -70,6 +119,12 @@ impl Default for SimulateBody {
             noise_tau: c.noise_tau,
             noise_q: c.noise_q,
             seed: c.seed,
+            base_period_s: c.base_period,
+            estimate_derivatives: c.estimate_derivatives,
+            derivative_window: c.derivative_window,
+            stribeck: c.stribeck,
+            stribeck_velocity: c.stribeck_velocity,
+            cycle: None,
             format: SimulateFormat::Json,
         }
     }
@@ -80,8 +135,14 @@ fn dataset_error(e: DatasetError) -> ApiError {
     match e {
         DatasetError::InvalidConfig { field, .. } => {
             let name = match field {
-                "period" => "period_s",
-                other => other,
+                "period" => "period_s".to_owned(),
+                "base_period" => "base_period_s".to_owned(),
+                "cycle_points" => "cycle/points".to_owned(),
+                "cycle_jitter" => "cycle/jitter".to_owned(),
+                other if other.starts_with("cycle_") => {
+                    format!("cycle/{}_s", other.trim_start_matches("cycle_"))
+                }
+                other => other.to_owned(),
             };
             ApiError::InvalidField {
                 detail: format!("{name}: {e}"),
@@ -156,6 +217,19 @@ pub async fn simulate(
         noise_tau: body.noise_tau,
         noise_q: body.noise_q,
         seed: body.seed,
+        base_period: body.base_period_s,
+        estimate_derivatives: body.estimate_derivatives,
+        derivative_window: body.derivative_window,
+        stribeck: body.stribeck,
+        stribeck_velocity: body.stribeck_velocity,
+        cycle: body.cycle.as_ref().map(|c| CycleConfig {
+            points: c.points,
+            move_min: c.move_min_s,
+            move_max: c.move_max_s,
+            dwell_min: c.dwell_min_s,
+            dwell_max: c.dwell_max_s,
+            jitter: c.jitter,
+        }),
         ..SimulationConfig::default()
     };
     let robot = ctx.robot.clone();

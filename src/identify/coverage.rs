@@ -1,0 +1,334 @@
+//! The domain of validity of an identified model: where its training data lies.
+//!
+//! An identified model is only evidence where it has seen data. [`Coverage`] records, for the
+//! training set a model was fitted on:
+//!
+//! * per joint, the ranges `[min, max]` of `q` (rad), `qd` (rad/s) and `qdd` (rad/s^2);
+//! * a cheap distance-to-data measure on `(q, qd)` (the inputs the networks are nonlinear in;
+//!   the models are linear in `qdd`): up to [`CENTRES`] training states chosen by farthest-point
+//!   sampling, and the covering radius (every training state lies within it of a centre).
+//!
+//! Distances are dimensionless: each input is divided by its scale ([`Coverage::scale`]): the
+//! joint's half position range for `q`, its velocity rating for `qd` (or the data's largest
+//! |qd|) and its acceleration rating for `qdd` (or the data's largest |qdd|). So `0.1` is a
+//! tenth of a joint's half-range (or rating).
+//!
+//! [`Coverage::check`] gives, for a state, how far beyond the covered region it is:
+//! `distance = max(0, d_nearest - radius)` (0 for every training state) and `box_excess`, the
+//! largest amount by which an input leaves its `[min, max]` range (0 inside every range).
+
+use serde::{Deserialize, Serialize};
+
+use super::rbf::farthest_point_order;
+use super::{IdentifyError, Samples};
+use crate::robot::Robot;
+
+/// Most centres of the distance measure.
+pub const CENTRES: usize = 128;
+
+/// The training data's coverage, as stored in the model document.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Coverage {
+    /// Samples the coverage was measured on.
+    pub samples: usize,
+    /// Per joint `[min, max]` of `q`, rad.
+    pub q: Vec<[f64; 2]>,
+    /// Per joint `[min, max]` of `qd`, rad/s.
+    pub qd: Vec<[f64; 2]>,
+    /// Per joint `[min, max]` of `qdd`, rad/s^2.
+    pub qdd: Vec<[f64; 2]>,
+    /// Scales of the `3 n` inputs `[q, qd, qdd]` distances are measured in (rad, rad/s, rad/s^2).
+    pub scale: Vec<f64>,
+    /// Centres of the distance measure: scaled `(q, qd)` training states, `k x 2n` row-major.
+    pub centres: Vec<f64>,
+    /// Covering radius of the centres over the scaled training states (dimensionless).
+    pub radius: f64,
+}
+
+/// Where a state lies relative to a [`Coverage`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CoverageCheck {
+    /// `max(0, d_nearest - radius)` on scaled `(q, qd)`: 0 near the data.
+    pub distance: f64,
+    /// Largest excess of a scaled input beyond its `[min, max]` range (0 inside every range).
+    pub box_excess: f64,
+    /// The input that leaves its range the most, e.g. `qd3` (joints from 1), if any.
+    pub worst_input: Option<String>,
+    /// `distance > 0 || box_excess > 0`.
+    pub outside: bool,
+}
+
+fn bad(reason: String) -> IdentifyError {
+    IdentifyError::Invalid(format!("coverage: {reason}"))
+}
+
+impl Coverage {
+    /// The coverage of `samples` with the input scales of `robot` (see the module docs).
+    pub fn of_robot(robot: &Robot, samples: &Samples<'_>) -> Result<Self, IdentifyError> {
+        let n = robot.dof();
+        samples.check_dof(n)?;
+        let mut scale = Vec::with_capacity(3 * n);
+        let data_max = |f: fn(&Samples<'_>, usize, usize) -> f64, j: usize| {
+            (0..samples.len())
+                .map(|s| f(samples, s, j).abs())
+                .fold(0.0f64, f64::max)
+        };
+        for j in robot.joints() {
+            scale.push(0.5 * (j.limits.q_max - j.limits.q_min));
+        }
+        for (i, j) in robot.joints().iter().enumerate() {
+            scale.push(
+                j.limits
+                    .qd_max
+                    .unwrap_or_else(|| data_max(|s, k, j| s.row(k).1[j], i)),
+            );
+        }
+        for (i, j) in robot.joints().iter().enumerate() {
+            scale.push(
+                j.limits
+                    .qdd_max
+                    .unwrap_or_else(|| data_max(|s, k, j| s.row(k).2[j], i)),
+            );
+        }
+        Self::new(samples, scale)
+    }
+
+    /// The coverage of `samples` measured with the `3 n` input scales `scale` (each finite and
+    /// positive; a zero scale is replaced by 1).
+    pub fn new(samples: &Samples<'_>, scale: Vec<f64>) -> Result<Self, IdentifyError> {
+        let n = samples.dof();
+        let len = samples.len();
+        if len == 0 {
+            return Err(bad("no samples".into()));
+        }
+        if scale.len() != 3 * n {
+            return Err(bad(format!("{} scales for {n} joints", scale.len())));
+        }
+        let scale: Vec<f64> = scale
+            .into_iter()
+            .map(|s| if s.is_finite() && s > 0.0 { s } else { 1.0 })
+            .collect();
+        let mut q = vec![[f64::INFINITY, f64::NEG_INFINITY]; n];
+        let mut qd = q.clone();
+        let mut qdd = q.clone();
+        let mut points = Vec::with_capacity(len * 2 * n);
+        for s in 0..len {
+            let (qs, qds, qdds, _) = samples.row(s);
+            for j in 0..n {
+                for (range, v) in [
+                    (&mut q[j], qs[j]),
+                    (&mut qd[j], qds[j]),
+                    (&mut qdd[j], qdds[j]),
+                ] {
+                    if !v.is_finite() {
+                        return Err(bad(format!("sample {s} has a non-finite state")));
+                    }
+                    range[0] = range[0].min(v);
+                    range[1] = range[1].max(v);
+                }
+            }
+            points.extend((0..n).map(|j| qs[j] / scale[j]));
+            points.extend((0..n).map(|j| qds[j] / scale[n + j]));
+        }
+        let (order, radii) = farthest_point_order(&points, 2 * n, CENTRES);
+        let radius = radii.last().copied().unwrap_or(0.0);
+        let centres = order
+            .iter()
+            .flat_map(|&i| points[i * 2 * n..(i + 1) * 2 * n].iter().copied())
+            .collect();
+        Ok(Self {
+            samples: len,
+            q,
+            qd,
+            qdd,
+            scale,
+            centres,
+            radius,
+        })
+    }
+
+    /// Number of joints.
+    pub fn dof(&self) -> usize {
+        self.q.len()
+    }
+
+    /// Checks a stored coverage against `dof` joints.
+    pub fn validate(&self, dof: usize) -> Result<(), IdentifyError> {
+        let ranges_ok = [&self.q, &self.qd, &self.qdd].iter().all(|r| {
+            r.len() == dof
+                && r.iter()
+                    .all(|[a, b]| a.is_finite() && b.is_finite() && a <= b)
+        });
+        if !ranges_ok {
+            return Err(bad(format!(
+                "q, qd and qdd must each hold {dof} finite ranges [min, max]"
+            )));
+        }
+        if self.scale.len() != 3 * dof || self.scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(bad(format!("scale must hold {} positive numbers", 3 * dof)));
+        }
+        if self.centres.is_empty()
+            || !self.centres.len().is_multiple_of(2 * dof)
+            || self.centres.iter().any(|c| !c.is_finite())
+        {
+            return Err(bad(format!(
+                "centres must be a non-empty list of finite rows of {}",
+                2 * dof
+            )));
+        }
+        if !(self.radius.is_finite() && self.radius >= 0.0) {
+            return Err(bad("radius must be finite and non-negative".into()));
+        }
+        Ok(())
+    }
+
+    /// The distance of the state `(q, qd)` beyond the covered region (dimensionless, 0 within
+    /// the covering radius of a centre). Slices of the wrong length give infinity.
+    pub fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
+        let n = self.dof();
+        if q.len() != n || qd.len() != n {
+            return f64::INFINITY;
+        }
+        let mut best = f64::INFINITY;
+        for c in self.centres.chunks_exact(2 * n) {
+            let mut d2 = 0.0;
+            for j in 0..n {
+                let a = q[j] / self.scale[j] - c[j];
+                let b = qd[j] / self.scale[n + j] - c[n + j];
+                d2 += a * a + b * b;
+            }
+            best = best.min(d2);
+        }
+        let d = best.sqrt() - self.radius;
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            d.max(0.0)
+        }
+    }
+
+    /// Where `(q, qd, qdd)` lies relative to the coverage.
+    pub fn check(&self, q: &[f64], qd: &[f64], qdd: &[f64]) -> CoverageCheck {
+        let n = self.dof();
+        let distance = self.distance(q, qd);
+        let mut box_excess = 0.0f64;
+        let mut worst_input = None;
+        if q.len() == n && qd.len() == n && qdd.len() == n {
+            for (k, (name, ranges, values)) in [
+                ("q", &self.q, q),
+                ("qd", &self.qd, qd),
+                ("qdd", &self.qdd, qdd),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                for j in 0..n {
+                    let [lo, hi] = ranges[j];
+                    let v = values[j];
+                    let excess = if v.is_nan() {
+                        f64::INFINITY
+                    } else {
+                        (lo - v).max(v - hi).max(0.0) / self.scale[k * n + j]
+                    };
+                    if excess > box_excess {
+                        box_excess = excess;
+                        worst_input = Some(format!("{name}{}", j + 1));
+                    }
+                }
+            }
+        } else {
+            box_excess = f64::INFINITY;
+        }
+        CoverageCheck {
+            distance,
+            box_excess,
+            worst_input,
+            outside: distance > 0.0 || box_excess > 0.0,
+        }
+    }
+
+    /// The fraction in `[0, 1]` of each joint's position range (from `q_min`, `q_max`) that
+    /// the data spans.
+    pub fn q_span_fraction(&self, q_min: &[f64], q_max: &[f64]) -> Vec<f64> {
+        self.q
+            .iter()
+            .zip(q_min.iter().zip(q_max))
+            .map(|([a, b], (lo, hi))| {
+                if hi > lo {
+                    ((b - a) / (hi - lo)).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::identify::SampleSet;
+
+    fn line(count: usize) -> SampleSet {
+        // Two joints moving along a segment of q1, q2 = 0.
+        let mut set = SampleSet {
+            dof: 2,
+            ..SampleSet::default()
+        };
+        for k in 0..count {
+            let x = k as f64 / (count - 1) as f64;
+            set.q.extend([x, 0.0]);
+            set.qd.extend([0.5, 0.0]);
+            set.qdd.extend([0.0, 0.1 * x]);
+            set.tau.extend([0.0, 0.0]);
+        }
+        set
+    }
+
+    #[test]
+    fn training_states_are_inside_and_far_states_are_outside() {
+        let set = line(300);
+        let cov = Coverage::new(&set.view(), vec![1.0; 6]).unwrap();
+        cov.validate(2).unwrap();
+        for s in 0..set.len() {
+            let (q, qd, qdd, _) = set.view().row(s);
+            let c = cov.check(q, qd, qdd);
+            assert_eq!(c.distance, 0.0);
+            assert_eq!(c.box_excess, 0.0);
+            assert!(!c.outside);
+        }
+        // Off the segment by 0.5 in q2: outside by about 0.5 less the covering radius.
+        let c = cov.check(&[0.5, 0.5], &[0.5, 0.0], &[0.0, 0.0]);
+        assert!(c.outside);
+        assert!(c.distance > 0.4 && c.distance <= 0.5, "{}", c.distance);
+        assert!((c.box_excess - 0.5).abs() < 1e-12);
+        assert_eq!(c.worst_input.as_deref(), Some("q2"));
+        // A larger acceleration than recorded leaves the box but not the (q, qd) distance.
+        let c = cov.check(&[0.5, 0.0], &[0.5, 0.0], &[0.0, 0.3]);
+        assert_eq!(c.distance, 0.0);
+        assert!((c.box_excess - 0.2).abs() < 1e-12);
+        assert_eq!(c.worst_input.as_deref(), Some("qdd2"));
+        // NaN and wrong lengths are never inside.
+        assert!(
+            cov.check(&[f64::NAN, 0.0], &[0.5, 0.0], &[0.0, 0.0])
+                .outside
+        );
+        assert!(cov.check(&[0.5], &[0.5], &[0.0]).outside);
+    }
+
+    #[test]
+    fn a_stored_coverage_round_trips_and_bad_ones_are_rejected() {
+        let cov = Coverage::new(&line(50).view(), vec![2.0; 6]).unwrap();
+        let text = serde_json::to_string(&cov).unwrap();
+        let back: Coverage = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, cov);
+        assert!(back.validate(3).is_err());
+        let mut broken = cov.clone();
+        broken.scale[0] = -1.0;
+        assert!(broken.validate(2).is_err());
+        let mut broken = cov;
+        broken.centres.pop();
+        assert!(broken.validate(2).is_err());
+    }
+}
