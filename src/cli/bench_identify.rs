@@ -5,7 +5,7 @@
 //!
 //! * on the held-out rest of the record (measured torques): nRMSE (RMSE over the pooled
 //!   standard deviation of the measured torques) and the peak ratio (largest |predicted
-//!   torque| over the measured torque range of the same joint, worst joint);
+//!   torque| over the largest |measured torque| of the same joint, worst joint);
 //! * on states along random point-to-point moves inside the limits (quintic rest-to-rest,
 //!   torques from the known dynamics): the same two figures against the true torques;
 //! * optionally, planning: for random moves, a plan made with the model and one made with the
@@ -299,7 +299,7 @@ fn ratio(v: Option<f64>) -> String {
 
 fn table(rows: &[BenchRow]) -> String {
     let mut out = String::from(
-        "| method | own test | held-out nRMSE | held-out peak/range | PTP nRMSE | PTP peak/range | PTP outside | plan excess mean / max | training |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| method | own test | held-out nRMSE | held-out peak/measured | PTP nRMSE | PTP peak/true | PTP outside | plan excess mean / max | training |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let plan = if r.plan_excess_percent.is_empty() {

@@ -280,10 +280,10 @@ pub struct Errors {
     pub relative: Option<f64>,
     /// Per-joint RMSE relative to that joint's torque standard deviation.
     pub relative_per_joint: Vec<Option<f64>>,
-    /// The largest |predicted torque| over the set relative to the measured torque range
-    /// (`max - min` of the measured torques of the same joint), the worst joint: a model that
-    /// extrapolates wildly shows here before it shows in the RMSE. `None` when the torques do
-    /// not vary (and in documents written before the field existed).
+    /// The largest |predicted torque| over the set relative to the largest |measured torque|
+    /// of the same joint, the worst joint (about 1 for a faithful model): a model that
+    /// extrapolates wildly shows here before it shows in the RMSE. `None` when the measured
+    /// torques are all zero (and in documents written before the field existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub peak_ratio: Option<f64>,
 }
@@ -318,8 +318,9 @@ impl Errors {
             }
         }
         let peak_ratio = (0..n)
-            .filter(|&i| hi[i] > lo[i])
-            .map(|i| peak[i] / (hi[i] - lo[i]))
+            .map(|i| (i, lo[i].abs().max(hi[i].abs())))
+            .filter(|&(_, m)| m > 0.0)
+            .map(|(i, m)| peak[i] / m)
             .fold(None, |a: Option<f64>, r| Some(a.map_or(r, |a| a.max(r))));
         let var: Vec<f64> = (0..n)
             .map(|i| (sum2[i] / m - (sum[i] / m).powi(2)).max(0.0))
