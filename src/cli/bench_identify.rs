@@ -66,7 +66,9 @@ pub struct BenchIdentifyArgs {
     /// Random moves planned with each model and with the known dynamics (0 = none).
     #[arg(long, default_value_t = 0)]
     plan_moves: usize,
-    /// Keep the RBF search box's fixed ridge floor (the trainer before the noise-tied floor).
+    /// Keep the RBF search box's fixed ridge floor (the trainer before the noise-tied floor;
+    /// without it the floor is on for every RBF method, which is the grey-box default and
+    /// opt-in for iwoa-rbf / woa-rbf in `train`).
     #[arg(long)]
     no_noise_floor: bool,
     /// Print JSON instead of a table.

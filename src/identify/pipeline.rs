@@ -80,8 +80,10 @@ pub struct TrainingRequest {
     pub batch_size: Option<usize>,
     /// Wall-time budget, s.
     pub time_budget_s: Option<f64>,
-    /// RBF methods: tie the ridge's floor to the noise level estimated from the physical
-    /// model's residual (default true; false: the search box's fixed floor, as before).
+    /// Tie the RBF ridge's floor to the noise level estimated from the physical model's
+    /// residual. Default: on for `grey-box`, off for `iwoa-rbf` / `woa-rbf` (on the paper's
+    /// dataset with 1 % noise it raised their random-split test error from 1.32 % to 1.69 %;
+    /// on short or narrow logs it keeps their extrapolation bounded).
     pub noise_floor: Option<bool>,
 }
 
@@ -240,7 +242,7 @@ pub fn train_on_split(
             let mut settings = request.rbf_settings()?;
             // The noise level from the physical model's residual (what no rigid-body model
             // explains: noise, or unmodelled effects, an upper bound on the noise either way).
-            if request.noise_floor != Some(false)
+            if request.noise_floor == Some(true)
                 && let Ok(physical) = PhysicalModel::fit(robot, &split.train.view())
             {
                 let r = greybox::residual_set(&physical, &split.train.view());

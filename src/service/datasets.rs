@@ -255,7 +255,8 @@ pub struct TrainBody {
     pub batch_size: Option<usize>,
     /// Wall-time budget, s.
     pub time_budget_s: Option<f64>,
-    /// RBF methods: tie the ridge's floor to the noise level (default true).
+    /// Tie the RBF ridge's floor to the noise level (default: on for `grey-box`, off for
+    /// `iwoa-rbf` and `woa-rbf`).
     pub noise_floor: Option<bool>,
     /// Make the trained model the robot's active one (default true).
     pub activate: Option<bool>,
