@@ -110,7 +110,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         derivative_window: args.derivative_window,
         stribeck: args.stribeck,
         stribeck_velocity: args.stribeck_velocity,
-        cycle: args.cycle.then(|| CycleConfig {
+        cycle: args.cycle.then_some(CycleConfig {
             points: args.cycle_points,
             move_min: args.cycle_move.0,
             move_max: args.cycle_move.1,
