@@ -1035,8 +1035,11 @@ mod held_out {
         );
         // The paper's networks alone, with the time split and the noise-tied ridge floor, stay
         // within a few times the truth (before both: about 350 training ranges on this log).
-        let rbf =
-            pipeline::train(&robot, &data, &small(Method::IwoaRbf), &mut |_| {}, None).unwrap();
+        let rbf_request = TrainingRequest {
+            noise_floor: Some(true),
+            ..small(Method::IwoaRbf)
+        };
+        let rbf = pipeline::train(&robot, &data, &rbf_request, &mut |_| {}, None).unwrap();
         let rbf_ratio = peak_ratio(&rbf, &far, &range);
         assert!(
             rbf_ratio < 4.0 * true_ratio,
