@@ -7,6 +7,7 @@
 //! service.
 
 mod bench;
+mod bench_identify;
 mod dynamics;
 mod families;
 mod healthcheck;
@@ -48,6 +49,7 @@ enum Command {
     Evaluate(plan::EvaluateArgs),
     BenchOptimizers(bench::BenchArgs),
     BenchFamilies(families::FamiliesArgs),
+    BenchIdentify(bench_identify::BenchIdentifyArgs),
     Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
@@ -85,6 +87,7 @@ pub fn main() -> ExitCode {
         Some(Command::Evaluate(args)) => plan::evaluate(&args),
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
         Some(Command::BenchFamilies(args)) => families::run(&args),
+        Some(Command::BenchIdentify(args)) => bench_identify::run(&args),
         Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),
