@@ -1,5 +1,6 @@
 //! Planning time on the reference robot (fixed duration, 6 joints): the service default and the
-//! paper's settings (Q = 200, Tmax = 400), with the known dynamics and with a trained RBF model.
+//! paper's settings (Q = 200, Tmax = 400), with the known dynamics and with a trained RBF model,
+//! in the quartic family and (default settings) in the degree-8 family.
 
 use std::hint::black_box;
 
@@ -9,8 +10,9 @@ use jouleplan::energy::EnergyModel;
 use jouleplan::identify::model::ModelDocument;
 use jouleplan::planner::{self, DurationSpec, OptimizerSpec, PlanRequest};
 use jouleplan::robot::Robot;
+use jouleplan::trajectory::{PolyFamily, RestToRest};
 
-fn request(optimizer: OptimizerSpec) -> PlanRequest {
+fn request(optimizer: OptimizerSpec, family: PolyFamily) -> PlanRequest {
     PlanRequest {
         start: vec![0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
         goal: vec![1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
@@ -19,6 +21,8 @@ fn request(optimizer: OptimizerSpec) -> PlanRequest {
         optimizer,
         sample_period_s: None,
         time_weight: 0.0,
+        family,
+        control_period_s: None,
     }
 }
 
@@ -32,11 +36,17 @@ fn planning(c: &mut Criterion) {
     let mut group = c.benchmark_group("plan_6dof_fixed_duration");
     group.sample_size(10);
     for (name, dynamics) in dynamics {
-        let default = request(OptimizerSpec::default());
+        let quartic = PolyFamily::paper();
+        let default = request(OptimizerSpec::default(), quartic);
         group.bench_function(format!("default_{name}"), |b| {
             b.iter(|| black_box(planner::plan(&robot, dynamics, &default, None).expect("plan")))
         });
-        let paper = request(OptimizerSpec::paper());
+        let degree8 = PolyFamily::new(8, RestToRest::Velocity).expect("family");
+        let rich = request(OptimizerSpec::default(), degree8);
+        group.bench_function(format!("default_degree8_{name}"), |b| {
+            b.iter(|| black_box(planner::plan(&robot, dynamics, &rich, None).expect("plan")))
+        });
+        let paper = request(OptimizerSpec::paper(), quartic);
         group.bench_function(format!("paper_{name}"), |b| {
             b.iter(|| black_box(planner::plan(&robot, dynamics, &paper, None).expect("plan")))
         });

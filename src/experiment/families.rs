@@ -40,6 +40,7 @@ pub fn random_moves(robot: &Robot, count: usize, range_s: (f64, f64), seed: u64)
             q_max: j.limits.q_max,
             qd_max: j.limits.qd_max,
             qdd_max: j.limits.qdd_max,
+            jerk_max: j.limits.jerk_max,
         })
         .collect();
     (0..count)

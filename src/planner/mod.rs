@@ -190,6 +190,9 @@ pub struct Margins {
     pub qd: Vec<Option<f64>>,
     pub qdd: Vec<Option<f64>>,
     pub tau: Vec<Option<f64>>,
+    /// rad/s^3.
+    #[serde(default)]
+    pub jerk: Vec<Option<f64>>,
 }
 
 /// Energy, peaks and limit margins of one trajectory under one model.
@@ -377,6 +380,7 @@ impl JointRatings {
                 q_max: j.limits.q_max,
                 qd_max: j.limits.qd_max,
                 qdd_max: j.limits.qdd_max,
+                jerk_max: j.limits.jerk_max,
             })
             .collect();
         Self { limits }
@@ -396,6 +400,7 @@ impl JointRatings {
                     && x.position.max.value <= l.q_max + slack
                     && within(x.velocity.max_abs(), l.qd_max)
                     && within(x.acceleration.max_abs(), l.qdd_max)
+                    && within(x.jerk.max_abs(), l.jerk_max)
             })
     }
 }
@@ -793,8 +798,9 @@ pub fn plan(
     })
 }
 
-/// The shortest duration at which the quintic minimum-jerk move respects the velocity and
-/// acceleration ratings: peak `|qd| = 1.875 |Δ| / tf`, peak `|qdd| = (10 / sqrt 3) |Δ| / tf^2`.
+/// The shortest duration at which the quintic minimum-jerk move respects the velocity,
+/// acceleration and jerk ratings: peak `|qd| = 1.875 |Δ| / tf`, peak
+/// `|qdd| = (10 / sqrt 3) |Δ| / tf^2`, peak `|jerk| = 60 |Δ| / tf^3`.
 fn quintic_shortest(q0: &[f64], q1: &[f64], limits: &[JointLimits1D]) -> f64 {
     q0.iter()
         .zip(q1)
@@ -805,7 +811,9 @@ fn quintic_shortest(q0: &[f64], q1: &[f64], limits: &[JointLimits1D]) -> f64 {
             let acc = l
                 .qdd_max
                 .map_or(0.0, |a| (10.0 / 3f64.sqrt() * d / a).sqrt());
-            v.max(acc)
+            // Peak jerk 60 |Δ| / tf^3, at both ends.
+            let jerk = l.jerk_max.map_or(0.0, |j| (60.0 * d / j).cbrt());
+            v.max(acc).max(jerk)
         })
         .fold(0.0, f64::max)
 }
@@ -999,6 +1007,7 @@ pub fn assess(
         qd: Vec::new(),
         qdd: Vec::new(),
         tau: Vec::new(),
+        jerk: Vec::new(),
     };
     for (i, (j, x)) in robot.joints().iter().zip(&extrema).enumerate() {
         let l = &j.limits;
@@ -1038,6 +1047,13 @@ pub fn assess(
             &mut margins.qdd,
         );
         rate(peak_tau[i], l.tau_max, "|tau|", "N*m", &mut margins.tau);
+        rate(
+            x.jerk.max_abs(),
+            l.jerk_max,
+            "|jerk|",
+            "rad/s^3",
+            &mut margins.jerk,
+        );
     }
     Ok(Assessment {
         energy_j: e.total_j,

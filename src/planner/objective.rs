@@ -422,6 +422,10 @@ impl<'a> ShapeObjective<'a> {
                     let e = (b.eval(2, delta, c).abs() / (tf * tf) - a).max(0.0) / a;
                     total += e * e;
                 }
+                if let Some(j) = l.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
+                    let e = (b.eval(3, delta, c).abs() / (tf * tf * tf) - j).max(0.0) / j;
+                    total += e * e;
+                }
             }
         }
         total / self.checks.len() as f64

@@ -464,3 +464,43 @@ fn sample_times_end_exactly_at_the_duration() {
     assert_eq!(t.len(), 752);
     assert_eq!(*t.last().unwrap(), 3.004);
 }
+
+/// A jerk rating is enforced exactly, in the quartic's closed-form interval and in the richer
+/// family's search and check.
+#[test]
+fn jerk_rating_is_enforced_exactly() {
+    let (robot, model) = setup();
+    let req = request(DurationSpec::Fixed(4.0));
+    let free = plan(&robot, &model, &req, None).unwrap();
+    // Rate every joint at 60 % of the unconstrained quartic plan's peak jerk (or more where
+    // the cubic needs more).
+    let mut doc: serde_json::Value = serde_json::from_str(FIXTURE).unwrap();
+    for (i, j) in doc["joints"].as_array_mut().unwrap().iter_mut().enumerate() {
+        let delta = (req.goal[i] - req.start[i]).abs();
+        let cubic_jerk = 12.0 * delta / 64.0;
+        j["jerk_max"] = serde_json::json!((0.6 * free.peaks.jerk[i]).max(1.5 * cubic_jerk + 1e-6));
+    }
+    let rated = Robot::from_json(&doc.to_string()).unwrap();
+    let model = RigidBodyModel::new(&rated).unwrap();
+    let limits: Vec<f64> = rated
+        .joints()
+        .iter()
+        .map(|j| j.limits.jerk_max.unwrap())
+        .collect();
+    for degree in [4, 8] {
+        let mut r = req.clone();
+        r.family = family(degree, RestToRest::Velocity);
+        let p = plan(&rated, &model, &r, None).unwrap();
+        for (i, (&peak, &lim)) in p.peaks.jerk.iter().zip(&limits).enumerate() {
+            assert!(
+                peak <= lim * (1.0 + 1e-9),
+                "degree {degree} joint {i}: {peak} > {lim}"
+            );
+        }
+        assert!(p.margins.jerk.iter().all(|m| m.is_some_and(|m| m >= -1e-9)));
+    }
+    // A bad rating names the field.
+    doc["joints"][2]["jerk_max"] = serde_json::json!(-1.0);
+    let err = Robot::from_json(&doc.to_string()).unwrap_err();
+    assert!(err.to_string().contains("joints[2].jerk_max"), "{err}");
+}

@@ -68,6 +68,7 @@ pub struct JointLimits {
     pub q_max: f64,
     pub qd_max: Option<f64>,
     pub qdd_max: Option<f64>,
+    pub jerk_max: Option<f64>,
     pub tau_max: Option<f64>,
 }
 
@@ -233,6 +234,7 @@ impl Robot {
                     q_max: j.limits.q_max,
                     qd_max: j.limits.qd_max,
                     qdd_max: j.limits.qdd_max,
+                    jerk_max: j.limits.jerk_max,
                     tau_max: j.limits.tau_max,
                     drive: DriveSpec {
                         voltage: j.drive.voltage,
@@ -422,6 +424,7 @@ fn validate_joint(path: FieldPath, i: usize, js: &JointSpec) -> Result<Joint, Ro
         q_max,
         qd_max: opt("qd_max", js.qd_max)?,
         qdd_max: opt("qdd_max", js.qdd_max)?,
+        jerk_max: opt("jerk_max", js.jerk_max)?,
         tau_max: opt("tau_max", js.tau_max)?,
     };
     let dp = path.at("drive");

@@ -81,6 +81,9 @@ pub struct JointSpec {
     /// Acceleration rating, rad/s^2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qdd_max: Option<f64>,
+    /// Jerk rating, rad/s^3 (enforced on plans exactly like the other ratings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jerk_max: Option<f64>,
     /// Torque rating at the joint, N*m.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tau_max: Option<f64>,

@@ -275,6 +275,8 @@ pub struct PlanMargins {
     pub qdd: Vec<Option<f64>>,
     /// N*m.
     pub tau: Vec<Option<f64>>,
+    /// rad/s^3.
+    pub jerk: Vec<Option<f64>>,
 }
 
 /// A baseline trajectory and its assessment.

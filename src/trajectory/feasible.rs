@@ -65,6 +65,9 @@ pub struct JointLimits1D {
     /// Acceleration limit `|qdd| <= qdd_max` (rad/s^2).
     #[serde(default)]
     pub qdd_max: Option<f64>,
+    /// Jerk limit `|d^3 q / dt^3| <= jerk_max` (rad/s^3).
+    #[serde(default)]
+    pub jerk_max: Option<f64>,
 }
 
 impl JointLimits1D {
@@ -76,6 +79,7 @@ impl JointLimits1D {
             q_max,
             qd_max: None,
             qdd_max: None,
+            jerk_max: None,
         }
     }
 
@@ -125,6 +129,11 @@ impl JointLimits1D {
         {
             return bad("qdd_max", a);
         }
+        if let Some(j) = self.jerk_max
+            && (j.is_nan() || j < 0.0)
+        {
+            return bad("jerk_max", j);
+        }
         Ok(())
     }
 
@@ -136,6 +145,11 @@ impl JointLimits1D {
     /// The acceleration limit if finite.
     fn accel(&self) -> Option<f64> {
         self.qdd_max.filter(|a| a.is_finite())
+    }
+
+    /// The jerk limit if finite.
+    fn jerk(&self) -> Option<f64> {
+        self.jerk_max.filter(|j| j.is_finite())
     }
 }
 
@@ -241,6 +255,14 @@ fn acceleration_half_width(delta_abs: f64, l: f64) -> Option<f64> {
     (d >= 0.0 && d.is_finite()).then_some(d * SHRINK)
 }
 
+/// Half-width `D_j` (in `K` units) of the jerk interval around the cubic, for
+/// `L = jerk_max tf^3`; `None` if `L < 12 |Δ|`. The quartic's jerk is linear in time,
+/// `jerk tf^3 = -12 Δ + 12 D (2s - 1)`, so its peak is `12 (|Δ| + |D|) / tf^3`, at an end.
+fn jerk_half_width(delta_abs: f64, l: f64) -> Option<f64> {
+    let d = l / 12.0 - delta_abs;
+    (d >= 0.0 && d.is_finite()).then_some(d * SHRINK)
+}
+
 fn check_duration(tf: f64) -> Option<f64> {
     let tf2 = tf * tf;
     (tf.is_finite() && tf > 0.0 && tf2.is_normal() && tf2.is_finite()).then_some(tf2)
@@ -313,6 +335,14 @@ pub fn feasible_k(q0: f64, q1: f64, tf: f64, limits: &JointLimits1D) -> Option<(
             hi = hi.min(centre + d);
         }
     }
+    if let Some(j) = limits.jerk() {
+        let l = j * tf2 * tf;
+        if l.is_finite() {
+            let d = jerk_half_width(delta.abs(), l)?;
+            lo = lo.max(centre - d);
+            hi = hi.min(centre + d);
+        }
+    }
     (lo <= hi).then_some((lo / tf2, hi / tf2))
 }
 
@@ -375,6 +405,9 @@ pub fn shortest_feasible_duration(q0: f64, q1: f64, limits: &JointLimits1D) -> f
     }
     if let Some(a) = limits.accel() {
         t = t.max((6.0 * d / a).sqrt());
+    }
+    if let Some(j) = limits.jerk() {
+        t = t.max((12.0 * d / j).cbrt());
     }
     if t == 0.0 || !t.is_finite() {
         return t;

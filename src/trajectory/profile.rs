@@ -11,7 +11,11 @@
 //! * trapezoid: cruise speed `v_i = Δ_i / (T - ta)`, acceleration `a_i = v_i / ta`, so
 //!   `ta (T - ta) >= max_i |Δ_i| / qdd_max_i`, i.e. `ta = (T - sqrt(T^2 - 4 A)) / 2`;
 //! * S-curve: the same with jerk ramps of a quarter of each acceleration phase (`tj = ta / 4`):
-//!   `a_i = v_i / (ta - tj)`, jerk `a_i / tj`.
+//!   `a_i = v_i / (ta - tj)`, jerk `a_i / tj`; with jerk ratings (`jerk_max`) the acceleration
+//!   phase is lengthened until every joint's jerk is within its rating too.
+//!
+//! The trapezoid's acceleration jumps at the phase boundaries (unbounded jerk, which its pieces'
+//! extrema do not show): it is the baseline of controllers without jerk limitation.
 //!
 //! Without any acceleration rating the acceleration phase is a third of the move. A profile is
 //! absent (`None`) when no acceleration phase fits (`T^2 < 4 A`) or the cruise speed breaks a
@@ -182,9 +186,35 @@ fn profile(
         .zip(limits)
         .filter_map(|((a, b), l)| l.qdd_max.map(|m| (b - a).abs() / m))
         .fold(0.0, f64::max);
-    let Some(ta) = acceleration_phase(tf, need, ramp) else {
+    let Some(mut ta) = acceleration_phase(tf, need, ramp) else {
         return Ok(None);
     };
+    // The S-curve's jerk, `|Δ_i| / ((T - ta) (1 - ramp) ramp ta^2)`, falls as `ta` grows on
+    // `(0, T/2]`: lengthen the acceleration phase until every jerk rating holds.
+    let jerk_need = q0
+        .iter()
+        .zip(q1)
+        .zip(limits)
+        .filter_map(|((a, b), l)| l.jerk_max.map(|m| (b - a).abs() / m))
+        .fold(0.0, f64::max);
+    if ramp > 0.0 && jerk_need > 0.0 {
+        let ok = |ta: f64| (tf - ta) * (1.0 - ramp) * ramp * ta * ta >= jerk_need;
+        if !ok(tf / 2.0) {
+            return Ok(None);
+        }
+        if !ok(ta) {
+            let (mut lo, mut hi) = (ta, tf / 2.0);
+            for _ in 0..100 {
+                let mid = 0.5 * (lo + hi);
+                if ok(mid) {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            ta = hi;
+        }
+    }
     let speed_ok = q0.iter().zip(q1).zip(limits).all(|((a, b), l)| {
         l.qd_max
             .is_none_or(|v| (b - a).abs() / (tf - ta) <= v * (1.0 + 1e-12))
@@ -367,5 +397,38 @@ mod tests {
         let free = vec![JointLimits1D::new(-3.0, 3.0)];
         let p = trapezoid(&[0.0], &[1.5], 3.0, &free).unwrap().unwrap();
         assert!((p.starts[1] - 1.0).abs() < 1e-15);
+    }
+}
+
+#[cfg(test)]
+mod jerk_tests {
+    use super::*;
+
+    #[test]
+    fn s_curve_respects_a_jerk_rating() {
+        let (q0, q1, tf) = ([0.0], [2.0], 3.0);
+        let free = vec![JointLimits1D::new(-3.0, 3.0).with_acceleration(4.0)];
+        let loose = s_curve(&q0, &q1, tf, &free).unwrap().unwrap();
+        let peak = loose.extrema()[0].jerk.max_abs();
+        let rated = vec![JointLimits1D {
+            jerk_max: Some(0.5 * peak),
+            ..free[0]
+        }];
+        let p = s_curve(&q0, &q1, tf, &rated).unwrap().unwrap();
+        let x = p.extrema()[0];
+        assert!(x.jerk.max_abs() <= 0.5 * peak * (1.0 + 1e-9), "{x:?}");
+        assert!(
+            x.jerk.max_abs() >= 0.5 * peak * (1.0 - 1e-6),
+            "the shortest phase that fits"
+        );
+        let (mut q, mut qd, mut qdd) = ([0.0], [0.0], [0.0]);
+        p.eval(tf, &mut q, &mut qd, &mut qdd).unwrap();
+        assert!((q[0] - 2.0).abs() < 1e-12 && qd[0].abs() < 1e-12);
+        // A rating no S-curve of this duration meets: none.
+        let tight = vec![JointLimits1D {
+            jerk_max: Some(1e-3),
+            ..free[0]
+        }];
+        assert!(s_curve(&q0, &q1, tf, &tight).unwrap().is_none());
     }
 }
