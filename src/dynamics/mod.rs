@@ -32,9 +32,21 @@ pub enum DynamicsError {
 }
 
 /// Anything that maps a joint state to joint torques: the ground truth or an identified model.
+/// A model's domain of validity: how far a state lies outside the region its data covered.
+pub trait Domain: Send + Sync {
+    /// Dimensionless distance of `(q, qd)` beyond the covered region; 0 inside.
+    fn distance(&self, q: &[f64], qd: &[f64]) -> f64;
+}
+
 pub trait InverseDynamics: Send + Sync {
     /// Number of joints.
     fn dof(&self) -> usize;
+
+    /// Where the model can be trusted, if it knows: an identified model's training data
+    /// coverage. `None` (the default) for models valid everywhere, such as known dynamics.
+    fn domain(&self) -> Option<&dyn Domain> {
+        None
+    }
 
     /// Joint torques for the state `(q, qd, qdd)`, written into `tau` (all slices of length
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.

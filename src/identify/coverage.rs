@@ -332,3 +332,9 @@ mod tests {
         assert!(broken.validate(2).is_err());
     }
 }
+
+impl crate::dynamics::Domain for Coverage {
+    fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
+        Coverage::distance(self, q, qd)
+    }
+}

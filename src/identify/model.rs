@@ -196,6 +196,12 @@ impl InverseDynamics for ModelDocument {
         self.dof
     }
 
+    fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
+        self.coverage
+            .as_ref()
+            .map(|c| c as &dyn crate::dynamics::Domain)
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }

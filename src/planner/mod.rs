@@ -334,6 +334,46 @@ pub struct Plan {
     pub solver: SolverReport,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub samples: Option<Vec<PlanSample>>,
+    /// For a model that carries its training data's coverage: how far the plan leaves it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_domain: Option<DomainReport>,
+}
+
+/// How far a plan's states lie outside the region the model's training data covered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DomainReport {
+    /// Largest distance beyond the covered region over the move (dimensionless: positions per
+    /// joint half-range, velocities per rating; 0 inside).
+    pub max_distance: f64,
+    /// Share of the move's time spent outside the covered region.
+    pub outside_fraction: f64,
+    /// Whether any state of the move lies outside.
+    pub outside: bool,
+}
+
+/// The plan's states at the reporting nodes against the model's domain.
+fn domain_report(traj: &Trajectory, domain: &dyn crate::dynamics::Domain) -> DomainReport {
+    let n = traj.dof();
+    let quad = Quadrature::reporting();
+    let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut max_distance, mut outside_fraction) = (0.0f64, 0.0);
+    for (x, w) in quad.nodes.iter().zip(&quad.weights) {
+        if traj
+            .eval(x * traj.duration, &mut q, &mut qd, &mut qdd)
+            .is_ok()
+        {
+            let d = domain.distance(&q, &qd);
+            max_distance = max_distance.max(d);
+            if d > 0.0 {
+                outside_fraction += w;
+            }
+        }
+    }
+    DomainReport {
+        max_distance,
+        outside_fraction,
+        outside: max_distance > 0.0,
+    }
 }
 
 impl Plan {
@@ -770,6 +810,7 @@ pub fn plan(
         .or(req.control_period_s)
         .map(|p| sample(&best, dynamics, &power, p));
     let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
+    let model_domain = dynamics.domain().map(|d| domain_report(&best, d));
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),
@@ -795,6 +836,7 @@ pub fn plan(
             refinement,
         },
         samples,
+        model_domain,
     })
 }
 

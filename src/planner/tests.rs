@@ -504,3 +504,60 @@ fn jerk_rating_is_enforced_exactly() {
     let err = Robot::from_json(&doc.to_string()).unwrap_err();
     assert!(err.to_string().contains("joints[2].jerk_max"), "{err}");
 }
+
+/// A model's domain of validity: the plan says how far it leaves it.
+#[test]
+fn plans_report_how_far_they_leave_the_model_domain() {
+    struct Bounded {
+        inner: RigidBodyModel,
+        q0_max: f64,
+    }
+    impl crate::dynamics::Domain for Bounded {
+        fn distance(&self, q: &[f64], _qd: &[f64]) -> f64 {
+            (q[0] - self.q0_max).max(0.0)
+        }
+    }
+    impl InverseDynamics for Bounded {
+        fn dof(&self) -> usize {
+            self.inner.dof()
+        }
+        fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
+            Some(self)
+        }
+        fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+            self.inner.inverse_dynamics(q, qd, qdd, tau);
+        }
+    }
+    let (robot, model) = setup();
+    let req = request(DurationSpec::Fixed(3.0));
+    assert!(
+        plan(&robot, &model, &req, None)
+            .unwrap()
+            .model_domain
+            .is_none()
+    );
+    // Joint 0 moves from 0 to 1.2 rad: a domain ending at 0.6 rad is left for part of it.
+    let bounded = Bounded {
+        inner: model,
+        q0_max: 0.6,
+    };
+    let d = plan(&robot, &bounded, &req, None)
+        .unwrap()
+        .model_domain
+        .unwrap();
+    assert!(d.outside);
+    assert!((d.max_distance - 0.6).abs() < 1e-3, "{d:?}");
+    assert!(
+        d.outside_fraction > 0.1 && d.outside_fraction < 0.9,
+        "{d:?}"
+    );
+    let wide = Bounded {
+        q0_max: 2.0,
+        ..bounded
+    };
+    let d = plan(&robot, &wide, &req, None)
+        .unwrap()
+        .model_domain
+        .unwrap();
+    assert!(!d.outside && d.max_distance == 0.0 && d.outside_fraction == 0.0);
+}

@@ -237,8 +237,21 @@ pub struct PlanDocument {
     /// Energy saved relative to each baseline, percent of the baseline's energy.
     pub saving_percent: PlanSavings,
     pub solver: PlanSolver,
-    /// Present when the request had `sample_period_s`.
+    /// Present when the request had `sample_period_s` or `control_period_s`.
     pub samples: Option<Vec<PlanSample>>,
+    /// For a model that carries its training data's coverage: how far the plan leaves it.
+    pub model_domain: Option<PlanDomain>,
+}
+
+/// How far a plan's states lie outside the region the model's training data covered.
+#[derive(ToSchema)]
+pub struct PlanDomain {
+    /// Largest distance beyond the covered region (dimensionless; 0 inside).
+    pub max_distance: f64,
+    /// Share of the move's time outside the covered region.
+    pub outside_fraction: f64,
+    /// Whether any state of the move lies outside.
+    pub outside: bool,
 }
 
 /// The energy model used.

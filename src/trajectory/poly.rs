@@ -654,8 +654,8 @@ mod tests {
     fn exact_extrema_match_dense_sampling_on_random_polynomials() {
         let mut rng = Rng::new(7);
         const N: usize = 100_000;
-        for i in 0..40 {
-            let n = 2 + i % 5; // 2..=6 coefficients
+        for i in 0..72 {
+            let n = 2 + i % 12; // 2..=13 coefficients (degree 1 to 12)
             let tf = rng.uniform(0.3, 4.0);
             // Random coefficients scaled so every term matters on [0, tf].
             let coeffs: Vec<f64> = (0..n)

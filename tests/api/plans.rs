@@ -609,6 +609,11 @@ async fn the_plan_document_matches_its_openapi_schema() {
     assert_documented(&doc, schema, &plan, "");
     // And the other way round: every documented top-level member is there.
     for name in properties(&doc, schema) {
+        // model_domain: only for models that carry their data's coverage (the seeded one does
+        // not; the planner's tests cover it).
+        if name == "model_domain" {
+            continue;
+        }
         assert!(plan.get(&name).is_some(), "{name} documented but not sent");
     }
 }
