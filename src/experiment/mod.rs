@@ -186,6 +186,8 @@ pub struct Report {
     pub table2: Vec<IdentifierRow>,
     pub figure2: BenchReport,
     pub table3: Vec<TaskResult>,
+    /// The quartic against degrees 6, 8 and 10 on the tasks (true dynamics, true energy).
+    pub families: families::FamilyComparison,
     pub total_time_s: f64,
     #[serde(skip)]
     pub figures: Vec<(String, String)>,
@@ -367,12 +369,39 @@ pub fn run(
             rows,
         });
     }
+    progress("comparing trajectory families on the tasks");
+    let moves: Vec<families::Move> = TASKS
+        .iter()
+        .map(|t| families::Move {
+            start: t.start.to_vec(),
+            goal: t.goal.to_vec(),
+            duration: DurationSpec::Range(t.duration_range_s[0], t.duration_range_s[1]),
+        })
+        .collect();
+    let families = families::compare(
+        robot,
+        &truth,
+        &truth,
+        &moves,
+        &[6, 8, 10],
+        EnergyModel::Paper,
+        OptimizerSpec {
+            seed: config.seed,
+            ..config.planner
+        },
+    )
+    .map_err(|source| ExperimentError::Plan {
+        task: "families".into(),
+        method: "true dynamics".into(),
+        source,
+    })?;
     Ok(Report {
         config: config.clone(),
         dataset: data.summary(),
         table2,
         figure2,
         table3,
+        families,
         total_time_s: started.elapsed().as_secs_f64(),
         figures,
     })
@@ -538,6 +567,11 @@ pub fn render_markdown(report: &Report) -> String {
     }
     md += "The paper's Table 3: IWOA-RBF 34.6 s solve, 27.1 s move, 2134.6 J mean, 2017.5 J lowest; \
            WOA-RBF 18.2 / 31.6 / 2755.3 / 2633.8; their ref. 6 37.8 / 30.4 / 2511.2 / 2217.4.\n\n";
+    md += "## Beyond the paper: richer trajectory families on the tasks\n\n";
+    md += "The quartic optimum against degree-6, -8 and -10 polynomials with the same boundary \
+           conditions (true dynamics; moves in task order, free duration as in Table 3).\n\n";
+    md += &families::render_markdown(&report.families);
+    md += "\n";
     md += "## Figures 5-7: joint 5 on task T1\n\n";
     for (name, _) in report.figures.iter().skip(1) {
         md += &format!("![{name}]({name})\n");
