@@ -265,6 +265,12 @@ impl Coverage {
     }
 }
 
+impl crate::dynamics::Domain for Coverage {
+    fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
+        Coverage::distance(self, q, qd)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -330,11 +336,5 @@ mod tests {
         let mut broken = cov;
         broken.centres.pop();
         assert!(broken.validate(2).is_err());
-    }
-}
-
-impl crate::dynamics::Domain for Coverage {
-    fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
-        Coverage::distance(self, q, qd)
     }
 }

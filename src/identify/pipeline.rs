@@ -208,7 +208,7 @@ pub fn train(
     )
 }
 
-/// [`train`] on an explicit split (its kind taken from the request, for the document).
+/// [`train()`] on an explicit split (its kind taken from the request, for the document).
 pub fn train_on_split(
     robot: &Robot,
     dataset_fingerprint: String,

@@ -11,6 +11,9 @@ use super::shape::Anchored;
 /// Family members are evaluated in a factored, end-point-anchored form (exact end positions,
 /// exact zero end velocities); a [`Family::General`] polynomial by Horner's scheme on its
 /// coefficients.
+// `Anchored` holds both end expansions inline (26 numbers): a polynomial per joint, copied by
+// value throughout the module; boxing it would cost `Copy` for no measurable gain.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Family {
     /// Any polynomial, known only by its coefficients.

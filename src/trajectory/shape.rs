@@ -151,7 +151,7 @@ fn shape_monomials(p: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
     let lead = binomial(m, j);
     let tail = p + m - j;
     for l in 0..=tail {
-        let sign = if l % 2 == 0 { 1.0 } else { -1.0 };
+        let sign = if l.is_multiple_of(2) { 1.0 } else { -1.0 };
         out[p + j + l] = lead * sign * binomial(tail, l);
     }
     out
@@ -373,7 +373,7 @@ impl Anchored {
         let mut b = [0.0; MAX_COEFFS];
         for (j, &aj) in a.iter().enumerate().take(n + 1) {
             for (k, bk) in b.iter_mut().enumerate().take(j + 1) {
-                let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+                let sign = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
                 *bk += sign * binomial(j, k) * aj;
             }
         }
@@ -416,7 +416,7 @@ impl Anchored {
                 &self.b,
                 (tf - t) / tf,
                 self.q1,
-                if order % 2 == 0 { 1.0 } else { -1.0 },
+                if order.is_multiple_of(2) { 1.0 } else { -1.0 },
             )
         };
         let d = derivatives(&coeffs[..=self.degree], x);
