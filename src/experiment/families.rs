@@ -16,7 +16,7 @@ use crate::dynamics::InverseDynamics;
 use crate::energy::{EnergyModel, PowerModel, Quadrature};
 use crate::planner::{self, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::robot::Robot;
-use crate::trajectory::{JointLimits1D, PolyFamily, RestToRest};
+use crate::trajectory::{PolyFamily, RestToRest};
 
 /// One move to compare the families on.
 #[derive(Debug, Clone, PartialEq)]
@@ -32,17 +32,7 @@ pub struct Move {
 #[must_use]
 pub fn random_moves(robot: &Robot, count: usize, range_s: (f64, f64), seed: u64) -> Vec<Move> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let limits: Vec<JointLimits1D> = robot
-        .joints()
-        .iter()
-        .map(|j| JointLimits1D {
-            q_min: j.limits.q_min,
-            q_max: j.limits.q_max,
-            qd_max: j.limits.qd_max,
-            qdd_max: j.limits.qdd_max,
-            jerk_max: j.limits.jerk_max,
-        })
-        .collect();
+    let limits = planner::JointRatings::of(robot).limits;
     (0..count)
         .map(|_| {
             let mut draw = || -> Vec<f64> {
@@ -136,6 +126,7 @@ pub fn compare(
     let quad = Quadrature::reporting();
     let mut all_degrees = vec![4];
     all_degrees.extend(degrees.iter().copied().filter(|&d| d != 4));
+    let limits = planner::JointRatings::of(robot).limits;
     let mut rows = Vec::with_capacity(moves.len());
     for m in moves {
         let mut results: Vec<FamilyResult> = Vec::new();
@@ -171,7 +162,6 @@ pub fn compare(
                     shortest_duration_s: None,
                 })?;
             let cubic_j = truth_of(&cubic)?.energy_j;
-            let limits = planner::JointRatings::of(robot).limits;
             let trapezoid_j =
                 match crate::trajectory::trapezoid(&m.start, &m.goal, traj.duration, &limits) {
                     Ok(Some(p)) => Some(truth_of(&p)?.energy_j),

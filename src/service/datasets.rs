@@ -35,10 +35,10 @@ use super::error::{ApiError, PROBLEM_JSON, Problem, responses};
 use super::extract::{ApiJson, ApiPath, BodyLimit, parse_json};
 use super::jobs::{JobView, Rejection, accepted, blocking};
 use crate::dataset::{self, Dataset, DatasetError, Location};
-use crate::identify::IdentifyError;
 use crate::identify::SplitKind;
 use crate::identify::model::Method;
 use crate::identify::pipeline::{Preset, TrainingRequest};
+use crate::identify::{IdentifyError, quality};
 use crate::jobs::{self, DatasetSource, EnqueueError, JobSnapshot, OnRestart};
 use crate::store::time::rfc3339;
 use crate::store::{DatasetFormat, DatasetInfo, ListFilter, NewDataset, RobotId, StoreError};
@@ -553,16 +553,33 @@ pub async fn upload_dataset(
         .await?
         .ok_or_else(|| robot_not_found(&id))?;
     let joints = robot.spec.joints.len();
+    let model = crate::robot::Robot::from_spec(robot.spec.clone()).ok();
+    let method = training.method;
     let parsed = tokio::task::spawn_blocking(move || {
-        parse_upload(&body, format, joints).map(|dataset| (dataset.summary(), body))
+        parse_upload(&body, format, joints).map(|dataset| {
+            // The dataset quality report (coverage, excitation, warnings) for the method that
+            // will train on it (the default one when the upload only stores).
+            let quality = model
+                .as_ref()
+                .and_then(|r| quality::assess_dataset(r, &dataset, method).ok());
+            (dataset.summary(), quality, body)
+        })
     })
     .await
     .map_err(|e| ApiError::Internal(format!("parsing the upload did not finish: {e}")))?;
-    let (summary, body) = parsed?;
+    let (summary, quality, body) = parsed?;
+    let mut summary = serde_json::to_value(&summary)
+        .map_err(|e| ApiError::Internal(format!("dataset summary: {e}")))?;
+    if let (Some(q), Value::Object(map)) = (quality, &mut summary) {
+        map.insert(
+            "quality".to_owned(),
+            serde_json::to_value(&q)
+                .map_err(|e| ApiError::Internal(format!("quality report: {e}")))?,
+        );
+    }
     let new = NewDataset {
         robot_id: rid.clone(),
-        summary: serde_json::to_value(&summary)
-            .map_err(|e| ApiError::Internal(format!("dataset summary: {e}")))?,
+        summary,
         format,
         content: body.to_vec(),
     };

@@ -109,6 +109,12 @@ async fn an_uploaded_json_dataset_is_accepted() {
     let body = accepted.json();
     assert_eq!(body["dataset"]["format"], "json");
     assert_eq!(body["dataset"]["summary"]["samples"], 200);
+    // The quality report comes with the upload: coverage per joint, excitation, warnings.
+    let quality = &body["dataset"]["summary"]["quality"];
+    assert_eq!(quality["samples"], 200);
+    assert_eq!(quality["joints"].as_array().unwrap().len(), 6);
+    assert!(quality["excited_parameters"].as_u64().unwrap() > 0);
+    assert!(quality["warnings"].is_array());
     app.run_pending().await;
     let job = app
         .get(&format!("/v1/jobs/{}", body["id"].as_str().unwrap()))
