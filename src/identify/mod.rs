@@ -38,6 +38,10 @@ use crate::dynamics::InverseDynamics;
 
 pub use coverage::{Coverage, CoverageCheck};
 
+/// The longest training time budget accepted, s (a week): longer budgets are a mistake, and
+/// no `Duration` conversion may overflow on what a request sends.
+pub const MAX_TIME_BUDGET_S: f64 = 7.0 * 24.0 * 3600.0;
+
 /// Errors of identification.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum IdentifyError {

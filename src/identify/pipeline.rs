@@ -103,6 +103,17 @@ impl TrainingRequest {
             Preset::Default => MlpSettings::default_preset(),
             Preset::Paper => MlpSettings::paper_preset(),
         };
+        if let Some(t) = self.time_budget_s
+            && !(t.is_finite() && (0.0..=super::MAX_TIME_BUDGET_S).contains(&t))
+        {
+            return Err(IdentifyError::InvalidSetting {
+                name: "time_budget_s".into(),
+                reason: format!(
+                    "must be a finite number of seconds in [0, {}], got {t:?}",
+                    super::MAX_TIME_BUDGET_S
+                ),
+            });
+        }
         let s = MlpSettings {
             epochs: self.iterations.unwrap_or(base.epochs),
             patience: self.patience.or(base.patience),

@@ -279,10 +279,16 @@ impl RbfSettings {
         {
             return bad("min_log10_ridge", format!("must be finite, got {f}"));
         }
-        if !(self.time_budget_s.is_finite() && self.time_budget_s >= 0.0) {
+        if !(self.time_budget_s.is_finite()
+            && (0.0..=crate::identify::MAX_TIME_BUDGET_S).contains(&self.time_budget_s))
+        {
             return bad(
                 "time_budget_s",
-                format!("must be finite and >= 0, got {}", self.time_budget_s),
+                format!(
+                    "must be a finite number of seconds in [0, {}], got {:?}",
+                    crate::identify::MAX_TIME_BUDGET_S,
+                    self.time_budget_s
+                ),
             );
         }
         Ok(())
@@ -1232,12 +1238,18 @@ pub fn train_rbf(
         })?
         .with_seed(settings.seed);
     if settings.time_budget_s > 0.0 {
-        opt_settings = opt_settings
-            .with_time_budget(Duration::from_secs_f64(settings.time_budget_s))
-            .map_err(|e| IdentifyError::InvalidSetting {
-                name: "time_budget_s".into(),
-                reason: e.to_string(),
-            })?;
+        opt_settings =
+            opt_settings
+                .with_time_budget(Duration::try_from_secs_f64(settings.time_budget_s).map_err(
+                    |e| IdentifyError::InvalidSetting {
+                        name: "time_budget_s".into(),
+                        reason: e.to_string(),
+                    },
+                )?)
+                .map_err(|e| IdentifyError::InvalidSetting {
+                    name: "time_budget_s".into(),
+                    reason: e.to_string(),
+                })?;
     }
     let algorithm = settings.algorithm()?;
     let stop = AtomicBool::new(false);

@@ -301,6 +301,29 @@ async fn training_on_a_stored_dataset() {
         .await
         .problem(422);
     assert_eq!(problem.field.as_deref(), Some("/neurons/0"));
+    // A time budget no duration can hold is refused up front (it used to panic the worker),
+    // for the RBF methods and BP alike, in the body and in the upload's query.
+    for method in ["grey-box", "iwoa-rbf", "bp"] {
+        let problem = app
+            .post_json(&url, &json!({"method": method, "time_budget_s": 1e308}))
+            .await
+            .problem(422);
+        assert_eq!(problem.field.as_deref(), Some("/time_budget_s"), "{method}");
+    }
+    // (A query parameter's problem is 400, the service's rule for query parameters.)
+    let problem = app
+        .upload_csv("time_budget_s=1e308", CSV)
+        .await
+        .problem(400);
+    assert!(
+        problem.detail.contains("time_budget_s"),
+        "{}",
+        problem.detail
+    );
+    assert!(
+        problem.detail.len() < 200,
+        "the value is not echoed in full"
+    );
     app.post_raw(&url, "{").await.problem(400);
     app.call(Method::POST, &url, Some("text/plain"), "{}")
         .await
