@@ -14,6 +14,20 @@ use super::AppState;
 use super::error::ApiError;
 
 /// Middleware: checks the bearer token against the configured keys.
+/// [`require_api_key`] for paths under `/v1` (routed or not); every other path is open.
+pub async fn require_api_key_under_v1(
+    state: State<AppState>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let path = request.uri().path();
+    if path == "/v1" || path.starts_with("/v1/") {
+        require_api_key(state, request, next).await
+    } else {
+        next.run(request).await
+    }
+}
+
 pub async fn require_api_key(
     State(state): State<AppState>,
     request: Request,

@@ -9,7 +9,7 @@
 //! Around every route, outermost first: a request id (`x-request-id`, generated unless the
 //! client sent one, echoed back), a tracing span carrying it, metrics, rewriting of any plain
 //! error into problem details, panic catching (500 problem), the request timeout, and the body
-//! size limit. `/v1` also checks API keys when configured ([`auth`]).
+//! size limit. Every path under `/v1`, routed or not, checks API keys first when configured ([`auth`]).
 //!
 //! Handlers stay small: parse (the core validates), call the store through
 //! [`AppState::store`] (on the blocking pool), run CPU-heavy work (planning, prediction,
@@ -318,21 +318,15 @@ impl utoipa::Modify for BearerAuth {
     }
 }
 
-/// The routes with their OpenAPI description; `state` adds the API-key check to `/v1`.
-fn routes(state: Option<&AppState>) -> OpenApiRouter<AppState> {
-    let mut v1 = robots::router()
+/// The routes with their OpenAPI description (the API-key check is a layer of [`app`]).
+fn routes() -> OpenApiRouter<AppState> {
+    let v1 = robots::router()
         .merge(models::router())
         .merge(plans::router())
         .merge(predict::router())
         .merge(simulate::router())
         .merge(datasets::router())
         .merge(jobs::router());
-    if let Some(state) = state {
-        v1 = v1.route_layer(middleware::from_fn_with_state(
-            state.clone(),
-            auth::require_api_key,
-        ));
-    }
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .nest("/v1", v1)
         .merge(ops::router())
@@ -340,7 +334,7 @@ fn routes(state: Option<&AppState>) -> OpenApiRouter<AppState> {
 
 /// The OpenAPI 3.1 document of the service.
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    routes(None).into_openapi()
+    routes().into_openapi()
 }
 
 /// The OpenAPI document as the pretty JSON text that `openapi/openapi.json` holds.
@@ -354,7 +348,7 @@ pub fn openapi_json() -> String {
 
 /// The whole service as a router.
 pub fn app(state: AppState) -> Router {
-    let (router, api) = routes(Some(&state)).split_for_parts();
+    let (router, api) = routes().split_for_parts();
     let mut document = api
         .to_pretty_json()
         .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
@@ -362,8 +356,38 @@ pub fn app(state: AppState) -> Router {
     let router = router
         .route("/openapi.json", axum::routing::get(ops::openapi_document))
         .layer(axum::Extension(ops::OpenApiDocument(document.into())))
-        .merge(SwaggerUi::new("/docs").config(SwaggerConfig::from("/openapi.json")));
+        .merge(SwaggerUi::new("/docs").config(SwaggerConfig::from("/openapi.json")))
+        // Every path under /v1, routed or not, is authenticated first: unknown routes cannot
+        // be probed without a key.
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_api_key_under_v1,
+        ));
     with_middleware(router, state.config()).with_state(state)
+}
+
+/// The longest client `x-request-id` kept (printable ASCII only); any other is replaced by a
+/// generated one, so that a client cannot make the service repeat a large header in every
+/// response and log line.
+pub const MAX_REQUEST_ID_LEN: usize = 64;
+
+/// Drops a client `x-request-id` that is empty, too long, repeated or not printable ASCII (the
+/// next layer then generates one).
+async fn sanitize_request_id(mut request: axum::extract::Request) -> axum::extract::Request {
+    let headers = request.headers();
+    let mut ids = headers.get_all("x-request-id").iter();
+    let keep = match (ids.next(), ids.next()) {
+        (None, _) => true,
+        (Some(v), None) => {
+            let b = v.as_bytes();
+            !b.is_empty() && b.len() <= MAX_REQUEST_ID_LEN && b.iter().all(u8::is_ascii_graphic)
+        }
+        (Some(_), Some(_)) => false,
+    };
+    if !keep {
+        request.headers_mut().remove("x-request-id");
+    }
+    request
 }
 
 /// The layers around every route (see the module documentation).
@@ -377,6 +401,7 @@ where
         timeout_secs: config.request_timeout.as_secs_f64(),
     };
     let layers = ServiceBuilder::new()
+        .layer(middleware::map_request(sanitize_request_id))
         .layer(SetRequestIdLayer::new(
             x_request_id.clone(),
             MakeRequestUuid,

@@ -250,6 +250,18 @@ async fn api_keys_guard_v1_only() {
 
     // A write without a key is refused before the body is looked at.
     app.post_raw("/v1/robots", "not json").await.problem(401);
+    // Unknown /v1 routes and wrong methods are authenticated first: no probing without a key.
+    for uri in ["/v1/nope", "/v1/robots/a/b", "/v1"] {
+        app.get(uri).await.problem(401);
+    }
+    app.call(Method::PATCH, "/v1/robots", None, Body::empty())
+        .await
+        .problem(401);
+    let known = Request::get("/v1/nope")
+        .header("authorization", "Bearer k1")
+        .body(Body::empty())
+        .unwrap();
+    assert_eq!(app.send(known).await.status, 404);
     // Open endpoints stay open.
     for open in ["/healthz", "/readyz", "/metrics", "/openapi.json", "/docs/"] {
         assert_eq!(app.get(open).await.status, 200, "{open}");
@@ -308,4 +320,26 @@ async fn every_error_carries_a_request_id() {
         app.send(request).await.header("x-request-id"),
         Some("client-123")
     );
+    // An id that is too long, not printable or repeated is replaced by a generated one (the
+    // service would otherwise repeat it in every response and log line).
+    let long = "x".repeat(jouleplan::service::MAX_REQUEST_ID_LEN + 1);
+    let fine = "y".repeat(jouleplan::service::MAX_REQUEST_ID_LEN);
+    for (ids, kept) in [
+        (vec![long.as_str()], false),
+        (vec!["has space"], false),
+        (vec!["a", "b"], false),
+        (vec![fine.as_str()], true),
+    ] {
+        let mut request = Request::get("/healthz");
+        for id in &ids {
+            request = request.header("x-request-id", *id);
+        }
+        let response = app.send(request.body(Body::empty()).unwrap()).await;
+        let got = response
+            .header("x-request-id")
+            .unwrap_or_default()
+            .to_owned();
+        assert_eq!(got == ids[0], kept, "{ids:?} -> {got}");
+        assert!(!got.is_empty() && got.len() <= jouleplan::service::MAX_REQUEST_ID_LEN);
+    }
 }
