@@ -1112,7 +1112,7 @@ pub async fn plan_samples(
         let (times, work) = (times.clone(), work.clone());
         async move {
             if let Some(h) = header {
-                return Some((Ok::<_, std::convert::Infallible>(h), (start, None)));
+                return Some((Ok::<_, std::io::Error>(h), (start, None)));
             }
             if start >= times.len() {
                 return None;
@@ -1124,9 +1124,17 @@ pub async fn plan_samples(
                     planner::sample_at(traj, dynamics.as_ref(), power, &times[start..end]);
                 format_samples(&samples, csv)
             })
-            .await
-            .unwrap_or_default();
-            Some((Ok(chunk), (end, None)))
+            .await;
+            match chunk {
+                Ok(text) => Some((Ok(text), (end, None))),
+                // Abort the body (the client sees an incomplete chunked response, never a
+                // silently shortened one); the stream then ends.
+                Err(e) => {
+                    tracing::error!("streaming plan samples: {e}");
+                    let failed = std::io::Error::other(e.to_string());
+                    Some((Err(failed), (usize::MAX, None)))
+                }
+            }
         }
     });
     let content_type = if csv {
