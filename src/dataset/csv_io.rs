@@ -3,7 +3,14 @@
 use std::collections::HashMap;
 use std::io;
 
-use super::{Column, Dataset, DatasetError, DerivativeSource, Location, Parts, fmt_f64};
+use super::{
+    Column, Dataset, DatasetError, DerivativeSource, Location, MAX_COLUMN_NAME, MAX_NAMED_COLUMNS,
+    Parts, fmt_f64,
+};
+
+/// The most columns a CSV header may have: `t` and four quantities of the largest robot, with
+/// room to spare for a few unknown ones to be named.
+pub const MAX_COLUMNS: usize = 1 + 4 * crate::robot::MAX_JOINTS + 64;
 
 /// The quantity of a joint column.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -124,22 +131,38 @@ fn parse_header(
     line: usize,
     expected_joints: Option<usize>,
 ) -> Result<Header, DatasetError> {
+    // Checked before anything is built per column: a header of millions of empty names must
+    // cost no more than reading it.
+    if record.len() > MAX_COLUMNS {
+        return Err(DatasetError::TooManyColumns {
+            line,
+            found: record.len(),
+            max: MAX_COLUMNS,
+        });
+    }
     let names: Vec<String> = record.iter().map(str::to_string).collect();
     let mut kinds = Vec::with_capacity(names.len());
     let mut unknown = Vec::new();
+    let mut total_unknown = 0;
     for (i, name) in names.iter().enumerate() {
         match column_kind(name) {
             Some(kind) => kinds.push(kind),
-            None => unknown.push(Column {
-                number: i + 1,
-                name: name.clone(),
-            }),
+            None => {
+                total_unknown += 1;
+                if unknown.len() < MAX_NAMED_COLUMNS {
+                    unknown.push(Column {
+                        number: i + 1,
+                        name: name.chars().take(MAX_COLUMN_NAME).collect(),
+                    });
+                }
+            }
         }
     }
     if !unknown.is_empty() {
         return Err(DatasetError::UnknownColumns {
             line,
             columns: unknown,
+            total: total_unknown,
         });
     }
     let mut seen: HashMap<Kind, usize> = HashMap::new();
@@ -529,7 +552,9 @@ mod tests {
         let text = csv_text(10).replacen("t,q1,q2,tau1,tau2", "t,q1,q2,tau1,tau2,foo,q0", 1);
         let e = err(&text);
         match &e {
-            DatasetError::UnknownColumns { line: 1, columns } => {
+            DatasetError::UnknownColumns {
+                line: 1, columns, ..
+            } => {
                 assert_eq!(columns.len(), 2);
                 assert_eq!(
                     columns[0],
@@ -558,6 +583,42 @@ mod tests {
             err("t,q1,tau1,\n"),
             DatasetError::UnknownColumns { .. }
         ));
+    }
+
+    /// An unfriendly header costs little and answers briefly: at most a few columns are named,
+    /// names are cut, and a header too wide for any robot is refused before its columns are.
+    #[test]
+    fn error_messages_do_not_repeat_the_input_without_bound() {
+        let long = "x".repeat(10_000);
+        let header = format!("t,q1,tau1,{long},{}\n", vec!["bad"; 20].join(","));
+        let e = err(&header);
+        let DatasetError::UnknownColumns { columns, total, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!(*total, 21);
+        assert_eq!(columns.len(), MAX_NAMED_COLUMNS);
+        assert_eq!(columns[0].name.len(), MAX_COLUMN_NAME);
+        let msg = e.to_string();
+        assert!(
+            msg.contains("and 13 more") && msg.len() < 1000,
+            "{}",
+            msg.len()
+        );
+        // Millions of empty names: refused by their count.
+        let wide = format!("t{}\n", ",".repeat(2_000_000));
+        let e = err(&wide);
+        assert!(
+            matches!(
+                e,
+                DatasetError::TooManyColumns {
+                    found: 2_000_001,
+                    max: MAX_COLUMNS,
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+        assert!(e.to_string().len() < 200);
     }
 
     #[test]

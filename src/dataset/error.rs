@@ -81,6 +81,18 @@ impl fmt::Display for Location {
     }
 }
 
+/// The most unknown columns an error names, and the longest name it repeats.
+pub const MAX_NAMED_COLUMNS: usize = 8;
+pub const MAX_COLUMN_NAME: usize = 64;
+
+fn more(named: usize, total: usize) -> String {
+    if total > named {
+        format!(" and {} more", total - named)
+    } else {
+        String::new()
+    }
+}
+
 fn list_columns(columns: &[Column]) -> String {
     columns
         .iter()
@@ -126,14 +138,26 @@ pub enum DatasetError {
     },
     /// CSV header columns that are not `t`, `qK`, `qdK`, `qddK` or `tauK`.
     #[error(
-        "line {line}: unknown column(s) {}; expected t, q1..qN, qd1..qdN, qdd1..qdN, tau1..tauN",
-        list_columns(columns)
+        "line {line}: unknown column(s) {}{}; expected t, q1..qN, qd1..qdN, qdd1..qdN, tau1..tauN",
+        list_columns(columns),
+        more(columns.len(), *total)
     )]
     UnknownColumns {
         /// Header line.
         line: usize,
-        /// The unknown columns.
+        /// The first unknown columns (at most [`MAX_NAMED_COLUMNS`], names cut to
+        /// [`MAX_COLUMN_NAME`] characters): an error never repeats its input without bound.
         columns: Vec<Column>,
+        /// How many columns are unknown in all.
+        total: usize,
+    },
+    /// A CSV header with more columns than any robot's dataset can have.
+    #[error("line {line}: the header has {found} columns, at most {max} are allowed")]
+    TooManyColumns {
+        /// Header line.
+        line: usize,
+        found: usize,
+        max: usize,
     },
     /// A CSV header names the same column twice (names compare case-insensitively).
     #[error("line {line}: duplicate column {name:?} (columns {first} and {second})")]

@@ -102,7 +102,7 @@ use std::path::Path;
 use serde::Serialize;
 
 pub use csv_io::{parse_csv, to_csv, write_csv};
-pub use error::{Column, DatasetError, Location};
+pub use error::{Column, DatasetError, Location, MAX_COLUMN_NAME, MAX_NAMED_COLUMNS};
 pub use json_io::{parse_json, to_json, write_json};
 pub use simulate::{
     CycleConfig, ExcitationLimits, ExcitationTrajectory, SimulationConfig, simulate, simulate_robot,

@@ -387,7 +387,13 @@ fn location_members(e: &DatasetError) -> Map<String, Value> {
             line(&mut m, *l);
             None
         }
-        DatasetError::UnknownColumns { line: l, columns } => {
+        DatasetError::TooManyColumns { line: l, .. } => {
+            line(&mut m, *l);
+            None
+        }
+        DatasetError::UnknownColumns {
+            line: l, columns, ..
+        } => {
             line(&mut m, *l);
             if let Some(c) = columns.first() {
                 m.insert("column".into(), c.number.into());

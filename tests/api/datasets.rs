@@ -310,6 +310,13 @@ async fn training_on_a_stored_dataset() {
             .problem(422);
         assert_eq!(problem.field.as_deref(), Some("/time_budget_s"), "{method}");
     }
+    // A header of a million empty column names is refused by its width, with a short answer
+    // (it used to list every column: a 191 MB answer to a 16 MB upload).
+    let wide = format!("t{}\n", ",".repeat(1_000_000));
+    let answer = app.upload_csv("train=false", &wide).await;
+    assert!(answer.body.len() < 2000, "{} bytes", answer.body.len());
+    let problem = answer.problem(422);
+    assert!(problem.detail.contains("at most"), "{}", problem.detail);
     // (A query parameter's problem is 400, the service's rule for query parameters.)
     let problem = app
         .upload_csv("time_budget_s=1e308", CSV)
