@@ -271,6 +271,16 @@ pub fn parse_csv(text: &str, expected_joints: Option<usize>) -> Result<Dataset, 
         return Err(DatasetError::BlankLine { line: i + 1 });
     }
     let header_line = 1;
+    // The width is bounded before the header is split into fields (which costs memory per
+    // field): counted by delimiters, an upper bound when names quote commas.
+    let width = lines[0].bytes().filter(|&b| b == b',').count() + 1;
+    if width > MAX_COLUMNS {
+        return Err(DatasetError::TooManyColumns {
+            line: header_line,
+            found: width,
+            max: MAX_COLUMNS,
+        });
+    }
     let header = parse_header(
         &split_fields(lines[0], header_line)?,
         header_line,
