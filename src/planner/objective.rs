@@ -138,30 +138,21 @@ impl Integrand<'_> {
                 *o = f64::INFINITY;
                 continue;
             }
-            let mut energy = 0.0;
-            let mut excess = 0.0;
-            for (m, w) in self.quad.weights.iter().enumerate() {
-                let s = c * nodes + m;
-                let dt = w * tf;
-                for i in 0..n {
-                    let (tau, qd) = (sc.tau[i * len + s], sc.qd[i * len + s]);
-                    match &self.smooth {
-                        None => {
-                            energy += dt * self.power.power(i, tau, qd);
-                            if let Some(limit) = self.tau_max[i] {
-                                excess += dt * (tau.abs() - limit).max(0.0);
-                            }
-                        }
-                        Some(sm) => {
-                            energy += dt * self.power.smooth_power(i, tau, qd, sm.power_eps[i]);
-                            if let Some(limit) = self.tau_max[i] {
-                                let e = (tau.abs() - limit).max(0.0) / limit;
-                                excess += w * e * e;
-                            }
-                        }
-                    }
-                }
-            }
+            // The power model is chosen once per candidate, outside the node loop.
+            let (energy, excess) = match &self.smooth {
+                None => self.integrate(sc, c, tf, len, |i, tau, qd, dt, _| {
+                    let excess = self.tau_max[i].map_or(0.0, |l| dt * (tau.abs() - l).max(0.0));
+                    (dt * self.power.power(i, tau, qd), excess)
+                }),
+                Some(sm) => self.integrate(sc, c, tf, len, |i, tau, qd, dt, w| {
+                    let excess = self.tau_max[i].map_or(0.0, |l| {
+                        let e = (tau.abs() - l).max(0.0) / l;
+                        w * e * e
+                    });
+                    let p = self.power.smooth_power(i, tau, qd, sm.power_eps[i]);
+                    (dt * p, excess)
+                }),
+            };
             let value = energy + self.time_weight * tf + sc.penalty[c];
             *o = match &self.smooth {
                 Some(sm) => value + sm.penalty * excess,
@@ -169,6 +160,31 @@ impl Integrand<'_> {
                 None => value,
             };
         }
+    }
+
+    /// Sums `term(joint, tau, qd, dt, weight)` (energy, torque excess) over candidate `c`'s
+    /// nodes and joints.
+    #[inline]
+    fn integrate(
+        &self,
+        sc: &Scratch,
+        c: usize,
+        tf: f64,
+        len: usize,
+        term: impl Fn(usize, f64, f64, f64, f64) -> (f64, f64),
+    ) -> (f64, f64) {
+        let nodes = self.quad.nodes.len();
+        let (mut energy, mut excess) = (0.0, 0.0);
+        for (m, &w) in self.quad.weights.iter().enumerate() {
+            let s = c * nodes + m;
+            let dt = w * tf;
+            for i in 0..self.n() {
+                let (e, x) = term(i, sc.tau[i * len + s], sc.qd[i * len + s], dt, w);
+                energy += e;
+                excess += x;
+            }
+        }
+        (energy, excess)
     }
 
     /// `evaluate` over a population in groups, the groups in parallel. A candidate's value
