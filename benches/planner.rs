@@ -8,7 +8,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use jouleplan::dynamics::{InverseDynamics, RigidBodyModel};
 use jouleplan::energy::EnergyModel;
 use jouleplan::identify::model::ModelDocument;
-use jouleplan::planner::{self, DurationSpec, OptimizerSpec, PlanRequest};
+use jouleplan::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanRequest};
 use jouleplan::robot::Robot;
 use jouleplan::trajectory::{PolyFamily, RestToRest};
 
@@ -23,6 +23,7 @@ fn request(optimizer: OptimizerSpec, family: PolyFamily) -> PlanRequest {
         time_weight: 0.0,
         family,
         control_period_s: None,
+        outside_model_domain: DomainPolicy::default(),
     }
 }
 

@@ -66,6 +66,12 @@ pub struct BenchIdentifyArgs {
     /// Random moves planned with each model and with the known dynamics (0 = none).
     #[arg(long, default_value_t = 0)]
     plan_moves: usize,
+    /// Trajectory family degree of those plans (4: the paper's quartic).
+    #[arg(long, value_name = "N")]
+    polynomial_degree: Option<usize>,
+    /// Whether those plans may leave the model's coverage: avoid or allow (default).
+    #[arg(long, value_name = "POLICY")]
+    outside_model_domain: Option<String>,
     /// Keep the RBF search box's fixed ridge floor (the trainer before the noise-tied floor;
     /// without it the floor is on for every RBF method, which is the grey-box default and
     /// opt-in for iwoa-rbf / woa-rbf in `train`).
@@ -251,9 +257,10 @@ pub fn run(args: &BenchIdentifyArgs) -> Result<(), CliError> {
                     },
                     sample_period_s: None,
                     time_weight: 0.0,
-                    polynomial_degree: None,
+                    polynomial_degree: args.polynomial_degree,
                     rest_to_rest: None,
                     control_period_s: None,
+                    outside_model_domain: args.outside_model_domain.clone(),
                 };
                 let request = spec.to_request().map_err(CliError::input)?;
                 let true_energy = |model: &dyn InverseDynamics| -> Result<f64, CliError> {

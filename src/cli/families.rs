@@ -9,7 +9,7 @@ use crate::dynamics::{InverseDynamics, RigidBodyModel};
 use crate::energy::EnergyModel;
 use crate::experiment::families;
 use crate::identify::model::ModelDocument;
-use crate::planner::OptimizerSpec;
+use crate::planner::{DomainPolicy, OptimizerSpec};
 
 /// Plans random moves of a robot with known dynamics in the quartic family and in richer
 /// degree-N families, scores every plan on the true dynamics and prints a Markdown table of
@@ -43,6 +43,9 @@ pub struct FamiliesArgs {
     /// Refinement iterations (default: the planner's).
     #[arg(long)]
     refine_iterations: Option<usize>,
+    /// With --model: whether plans may leave the model's coverage, avoid or allow (default).
+    #[arg(long, value_name = "POLICY")]
+    outside_model_domain: Option<String>,
     /// Print the full comparison as JSON instead of the table.
     #[arg(long)]
     json: bool,
@@ -87,6 +90,18 @@ pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
         refine_iterations: args.refine_iterations.unwrap_or(defaults.refine_iterations),
         ..defaults
     };
+    let outside_model_domain = args
+        .outside_model_domain
+        .as_deref()
+        .map(|name| {
+            DomainPolicy::parse(name).ok_or_else(|| {
+                CliError::input(format!(
+                    "--outside-model-domain {name:?}: expected avoid or allow"
+                ))
+            })
+        })
+        .transpose()?
+        .unwrap_or_default();
     let moves = families::random_moves(&robot, args.moves, (lo, hi), args.seed);
     let comparison = families::compare(
         &robot,
@@ -94,8 +109,11 @@ pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
         &truth,
         &moves,
         &args.degrees,
-        energy_model,
-        optimizer,
+        families::PlanSettings {
+            energy_model,
+            optimizer,
+            outside_model_domain,
+        },
     )
     .map_err(CliError::input)?;
     let text = if args.json {

@@ -94,6 +94,10 @@ pub struct PlanArgs {
     /// samples on them.
     #[arg(long, value_name = "S")]
     control_period: Option<f64>,
+    /// With an identified model that carries its training data's coverage: avoid keeps the
+    /// plan inside its ranges of q and qd when the move allows; allow (default) does not.
+    #[arg(long, value_name = "POLICY")]
+    outside_model_domain: Option<String>,
     /// Start and goal are in degrees.
     #[arg(long)]
     degrees: bool,
@@ -161,6 +165,7 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
         polynomial_degree: args.polynomial_degree,
         rest_to_rest: args.rest_to_rest.clone(),
         control_period_s: args.control_period,
+        outside_model_domain: args.outside_model_domain.clone(),
     };
     let request = spec.to_request().map_err(CliError::input)?;
     let plan = planner::plan(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;

@@ -31,13 +31,27 @@ pub enum DynamicsError {
     },
 }
 
-/// Anything that maps a joint state to joint torques: the ground truth or an identified model.
 /// A model's domain of validity: how far a state lies outside the region its data covered.
 pub trait Domain: Send + Sync {
     /// Dimensionless distance of `(q, qd)` beyond the covered region; 0 inside.
     fn distance(&self, q: &[f64], qd: &[f64]) -> f64;
+
+    /// Per joint the `[min, max]` of `q`, `qd` and `qdd` the model has seen, if it knows them.
+    fn ranges(&self) -> Option<DomainRanges<'_>> {
+        None
+    }
 }
 
+/// Per-joint ranges of a model's training data (rad, rad/s, rad/s^2), one `[min, max]` per
+/// joint each.
+#[derive(Debug, Clone, Copy)]
+pub struct DomainRanges<'a> {
+    pub q: &'a [[f64; 2]],
+    pub qd: &'a [[f64; 2]],
+    pub qdd: &'a [[f64; 2]],
+}
+
+/// Anything that maps a joint state to joint torques: the ground truth or an identified model.
 pub trait InverseDynamics: Send + Sync {
     /// Number of joints.
     fn dof(&self) -> usize;

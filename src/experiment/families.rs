@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use crate::dynamics::InverseDynamics;
 use crate::energy::{EnergyModel, PowerModel, Quadrature};
-use crate::planner::{self, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
+use crate::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::robot::Robot;
 use crate::trajectory::{PolyFamily, RestToRest};
 
@@ -108,6 +108,14 @@ pub struct FamilyComparison {
     pub summary: Vec<DegreeSummary>,
 }
 
+/// How every plan of a comparison is made.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanSettings {
+    pub energy_model: EnergyModel,
+    pub optimizer: OptimizerSpec,
+    pub outside_model_domain: DomainPolicy,
+}
+
 /// Plans every move with the quartic and each of `degrees` (velocity rest) on `planning`,
 /// scores them on `truth`.
 ///
@@ -119,9 +127,13 @@ pub fn compare(
     truth: &dyn InverseDynamics,
     moves: &[Move],
     degrees: &[usize],
-    energy_model: EnergyModel,
-    optimizer: OptimizerSpec,
+    settings: PlanSettings,
 ) -> Result<FamilyComparison, PlanError> {
+    let PlanSettings {
+        energy_model,
+        optimizer,
+        outside_model_domain,
+    } = settings;
     let power = PowerModel::new(robot, energy_model)?;
     let quad = Quadrature::reporting();
     let mut all_degrees = vec![4];
@@ -146,6 +158,7 @@ pub fn compare(
                 time_weight: 0.0,
                 family,
                 control_period_s: None,
+                outside_model_domain,
             };
             let started = Instant::now();
             let plan = planner::plan(robot, planning, &request, None)?;

@@ -26,7 +26,9 @@ use crate::identify::model::Method;
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
 use crate::identify::{Errors, IdentifyError};
 use crate::optim::{BenchConfig, BenchReport, run_benchmark};
-use crate::planner::{self, AlgorithmName, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
+use crate::planner::{
+    self, AlgorithmName, DomainPolicy, DurationSpec, OptimizerSpec, PlanError, PlanRequest,
+};
 use crate::plot::{self, Panel, Series};
 use crate::robot::Robot;
 use crate::trajectory::PolyFamily;
@@ -309,6 +311,7 @@ pub fn run(
                 time_weight: 0.0,
                 family: PolyFamily::paper(),
                 control_period_s: None,
+                outside_model_domain: DomainPolicy::default(),
             };
             let planned: [(&dyn InverseDynamics, AlgorithmName, bool, usize); 3] = [
                 (iwoa_model, AlgorithmName::Iwoa, config.planner.polish, 0),
@@ -384,10 +387,13 @@ pub fn run(
         &truth,
         &moves,
         &[6, 8, 10],
-        EnergyModel::Paper,
-        OptimizerSpec {
-            seed: config.seed,
-            ..config.planner
+        families::PlanSettings {
+            energy_model: EnergyModel::Paper,
+            optimizer: OptimizerSpec {
+                seed: config.seed,
+                ..config.planner
+            },
+            outside_model_domain: DomainPolicy::default(),
         },
     )
     .map_err(|source| ExperimentError::Plan {

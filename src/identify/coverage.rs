@@ -269,6 +269,14 @@ impl crate::dynamics::Domain for Coverage {
     fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
         Coverage::distance(self, q, qd)
     }
+
+    fn ranges(&self) -> Option<crate::dynamics::DomainRanges<'_>> {
+        Some(crate::dynamics::DomainRanges {
+            q: &self.q,
+            qd: &self.qd,
+            qdd: &self.qdd,
+        })
+    }
 }
 
 #[cfg(test)]

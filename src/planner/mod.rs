@@ -33,7 +33,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{DomainRanges, InverseDynamics};
 use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::{self, Algorithm, Bounds, Cuckoo, Iwoa, Objective, Settings, Woa};
@@ -147,6 +147,46 @@ impl OptimizerSpec {
     }
 }
 
+/// What a plan made from a model that knows its training data's coverage may do outside it
+/// ([`InverseDynamics::domain`]).
+///
+/// The default is `allow`, because keeping plans inside the data's ranges helped in no case
+/// measured on the reference robot (README, "Domain of validity"): on the paper's 500 s
+/// excitation the energy-optimal moves use the outer tenth of the joint ranges the data never
+/// reached, where the paper's RBF model is still right, and `avoid` cost 4.5 % to 21 % true
+/// energy; on a production-like log the black-box model's errors lie inside the data's ranges
+/// (between the taught paths), so `avoid` did not help it, and it cost the grey-box model,
+/// which is the physical model away from the data, accuracy it had.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DomainPolicy {
+    /// Keep the plan inside the per-joint ranges of `q` and `qd` (the inputs the models are
+    /// nonlinear in) the training data covered, widened to take in the start and goal, as hard
+    /// limits exactly like the robot's own ratings, whenever the move is feasible within them;
+    /// otherwise plan within the robot's ratings and say so.
+    Avoid,
+    /// Plan within the robot's ratings only; the plan reports how far it left the data.
+    #[default]
+    Allow,
+}
+
+impl DomainPolicy {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "avoid" => Some(Self::Avoid),
+            "allow" => Some(Self::Allow),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Avoid => "avoid",
+            Self::Allow => "allow",
+        }
+    }
+}
+
 /// A planning task.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanRequest {
@@ -166,6 +206,8 @@ pub struct PlanRequest {
     /// The controller's tick, s: the duration is rounded up to a whole number of ticks and
     /// samples fall exactly on them (the last one at the goal, at rest).
     pub control_period_s: Option<f64>,
+    /// Whether the plan may leave the model's training data coverage (see [`DomainPolicy`]).
+    pub outside_model_domain: DomainPolicy,
 }
 
 /// Peak magnitudes per joint.
@@ -342,6 +384,13 @@ pub struct Plan {
 /// How far a plan's states lie outside the region the model's training data covered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DomainReport {
+    /// The policy the plan was made under (`allow` for plans stored before there was one).
+    #[serde(default = "no_policy")]
+    pub policy: DomainPolicy,
+    /// Whether the plan was kept inside the training data's per-joint ranges of `q` and `qd`
+    /// (policy `avoid`, when the move is feasible within them).
+    #[serde(default)]
+    pub within_ranges: bool,
     /// Largest distance beyond the covered region over the move (dimensionless: positions per
     /// joint half-range, velocities per rating; 0 inside).
     pub max_distance: f64,
@@ -351,8 +400,17 @@ pub struct DomainReport {
     pub outside: bool,
 }
 
+fn no_policy() -> DomainPolicy {
+    DomainPolicy::Allow
+}
+
 /// The plan's states at the reporting nodes against the model's domain.
-fn domain_report(traj: &Trajectory, domain: &dyn crate::dynamics::Domain) -> DomainReport {
+fn domain_report(
+    traj: &Trajectory,
+    domain: &dyn crate::dynamics::Domain,
+    policy: DomainPolicy,
+    within_ranges: bool,
+) -> DomainReport {
     let n = traj.dof();
     let quad = Quadrature::reporting();
     let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
@@ -370,6 +428,8 @@ fn domain_report(traj: &Trajectory, domain: &dyn crate::dynamics::Domain) -> Dom
         }
     }
     DomainReport {
+        policy,
+        within_ranges,
         max_distance,
         outside_fraction,
         outside: max_distance > 0.0,
@@ -421,6 +481,36 @@ impl JointRatings {
                 qd_max: j.limits.qd_max,
                 qdd_max: j.limits.qdd_max,
                 jerk_max: j.limits.jerk_max,
+            })
+            .collect();
+        Self { limits }
+    }
+
+    /// These ratings narrowed to the ranges a model's training data covered, widened to take
+    /// in `start` and `goal`: positions within the data's `[min, max]` per joint, velocity
+    /// ratings at most the largest speed the data reached. Accelerations are not narrowed: the
+    /// models are linear in `qdd` (`M(q) qdd`), nonlinear in `(q, qd)` only, as in
+    /// [`crate::identify::coverage`].
+    pub fn within(&self, ranges: &DomainRanges<'_>, start: &[f64], goal: &[f64]) -> Self {
+        let limits = self
+            .limits
+            .iter()
+            .enumerate()
+            .map(|(j, l)| {
+                let (a, b) = (start[j], goal[j]);
+                let magnitude = |r: &[[f64; 2]]| r.get(j).map(|[lo, hi]| lo.abs().max(hi.abs()));
+                let tighter = |rating: Option<f64>, data: Option<f64>| match (rating, data) {
+                    (Some(r), Some(d)) => Some(r.min(d)),
+                    (r, d) => r.or(d),
+                };
+                let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
+                JointLimits1D {
+                    q_min: l.q_min.max(lo.min(a).min(b)),
+                    q_max: l.q_max.min(hi.max(a).max(b)),
+                    qd_max: tighter(l.qd_max, magnitude(ranges.qd)),
+                    qdd_max: l.qdd_max,
+                    jerk_max: l.jerk_max,
+                }
             })
             .collect();
         Self { limits }
@@ -570,9 +660,46 @@ pub fn plan(
 ) -> Result<Plan, PlanError> {
     check_request(robot, dynamics, req)?;
     let started = Instant::now();
+    let own = JointRatings::of(robot);
+    let policy = req.outside_model_domain;
+    let ranges = dynamics.domain().and_then(|d| d.ranges());
+    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
+        let covered = own.within(&ranges, &req.start, &req.goal);
+        match plan_within(
+            robot,
+            dynamics,
+            req,
+            &own,
+            Some(&covered),
+            policy,
+            started,
+            cancel,
+        ) {
+            // The move needs more than the data covered: plan within the robot's own ratings.
+            Err(PlanError::Infeasible { .. }) => {}
+            other => return other,
+        }
+    }
+    plan_within(robot, dynamics, req, &own, None, policy, started, cancel)
+}
+
+/// [`plan`] within the robot's own ratings `own`, or within `covered` (narrowed to a model's
+/// coverage) if given; the baselines keep `own` (a controller's profiles know nothing of the
+/// model).
+fn plan_within(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &PlanRequest,
+    own: &JointRatings,
+    covered: Option<&JointRatings>,
+    policy: DomainPolicy,
+    started: Instant,
+    cancel: Option<&AtomicBool>,
+) -> Result<Plan, PlanError> {
     let power = PowerModel::new(robot, req.energy_model)?;
-    let ratings = JointRatings::of(robot);
+    let ratings = covered.unwrap_or(own);
     let limits = &ratings.limits;
+    let within_ranges = covered.is_some();
     let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, limits)
         .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
     // With acceleration rest the search starts from the quintic: it must be feasible.
@@ -705,7 +832,7 @@ pub fn plan(
             integrand,
             req.family,
             &start,
-            &ratings,
+            ratings,
             o.refine_iterations,
             cancel,
         )?
@@ -784,8 +911,9 @@ pub fn plan(
     };
     let goal_err =
         |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
-    let trapezoid = trajectory::trapezoid(&req.start, &req.goal, tf, limits).map_err(goal_err)?;
-    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, limits).map_err(goal_err)?;
+    let trapezoid =
+        trajectory::trapezoid(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
+    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
     let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
         || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
         || rayon::join(|| profile(trapezoid), || profile(s_curve)),
@@ -810,7 +938,9 @@ pub fn plan(
         .or(req.control_period_s)
         .map(|p| sample(&best, dynamics, &power, p));
     let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
-    let model_domain = dynamics.domain().map(|d| domain_report(&best, d));
+    let model_domain = dynamics
+        .domain()
+        .map(|d| domain_report(&best, d, policy, within_ranges));
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),
@@ -1214,6 +1344,10 @@ pub struct PlanSpec {
     /// the samples fall on them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
+    /// `avoid` (default) or `allow`: whether the plan may leave the model's training data
+    /// coverage ([`DomainPolicy`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outside_model_domain: Option<String>,
 }
 
 fn default_energy_model() -> String {
@@ -1275,6 +1409,19 @@ impl PlanSpec {
         });
         let family = PolyFamily::new(degree, rest)
             .map_err(|e| PlanError::invalid(FieldPath::key("polynomial_degree"), e.to_string()))?;
+        let outside_model_domain = self
+            .outside_model_domain
+            .as_deref()
+            .map(|name| {
+                DomainPolicy::parse(name).ok_or_else(|| {
+                    PlanError::invalid(
+                        FieldPath::key("outside_model_domain"),
+                        format!("unknown policy {name:?}: expected avoid or allow"),
+                    )
+                })
+            })
+            .transpose()?
+            .unwrap_or_default();
         Ok(PlanRequest {
             start: self.start.clone(),
             goal: self.goal.clone(),
@@ -1285,6 +1432,7 @@ impl PlanSpec {
             time_weight: self.time_weight,
             family,
             control_period_s: self.control_period_s,
+            outside_model_domain,
         })
     }
 }

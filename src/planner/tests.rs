@@ -24,6 +24,7 @@ fn request(duration: DurationSpec) -> PlanRequest {
         time_weight: 0.0,
         family: PolyFamily::paper(),
         control_period_s: None,
+        outside_model_domain: DomainPolicy::default(),
     }
 }
 
@@ -404,6 +405,7 @@ fn bad_family_settings_name_the_field() {
         polynomial_degree: degree,
         rest_to_rest: rest.map(str::to_owned),
         control_period_s: None,
+        outside_model_domain: DomainPolicy::default(),
     };
     for (degree, rest, field) in [
         (Some(3), None, "polynomial_degree"),
@@ -417,6 +419,19 @@ fn bad_family_settings_name_the_field() {
         };
         assert_eq!(f.to_string(), field, "{reason}");
     }
+    let mut bad = spec(None, None);
+    bad.outside_model_domain = Some("ignore".into());
+    let err = bad.to_request().unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("outside_model_domain: unknown policy"),
+        "{err}"
+    );
+    bad.outside_model_domain = Some("allow".into());
+    assert_eq!(
+        bad.to_request().unwrap().outside_model_domain,
+        DomainPolicy::Allow
+    );
     let ok = spec(None, Some("acceleration")).to_request().unwrap();
     assert_eq!(ok.family.degree(), 6);
     assert!(spec(None, None).to_request().unwrap().family.is_quartic());
@@ -546,6 +561,8 @@ fn plans_report_how_far_they_leave_the_model_domain() {
         .model_domain
         .unwrap();
     assert!(d.outside);
+    assert_eq!(d.policy, DomainPolicy::Allow);
+    assert!(!d.within_ranges);
     assert!((d.max_distance - 0.6).abs() < 1e-3, "{d:?}");
     assert!(
         d.outside_fraction > 0.1 && d.outside_fraction < 0.9,
@@ -560,4 +577,98 @@ fn plans_report_how_far_they_leave_the_model_domain() {
         .model_domain
         .unwrap();
     assert!(!d.outside && d.max_distance == 0.0 && d.outside_fraction == 0.0);
+}
+
+/// With `avoid` a plan stays inside the ranges of q, qd and qdd the model's data
+/// covered, exactly; with `allow` the search may leave them; a move that cannot stay inside
+/// is planned within the robot's ratings and says so. The ranges here are the box spanned by
+/// start and goal, which the energy-optimal degree-8 move leaves (it swings joints past the
+/// goal).
+#[test]
+fn plans_stay_inside_the_model_ranges_unless_allowed() {
+    struct Boxed {
+        inner: RigidBodyModel,
+        q: Vec<[f64; 2]>,
+        qd: Vec<[f64; 2]>,
+        qdd: Vec<[f64; 2]>,
+    }
+    impl crate::dynamics::Domain for Boxed {
+        fn distance(&self, q: &[f64], _qd: &[f64]) -> f64 {
+            q.iter()
+                .zip(&self.q)
+                .map(|(q, [lo, hi])| (lo - q).max(q - hi).max(0.0))
+                .fold(0.0, f64::max)
+        }
+        fn ranges(&self) -> Option<crate::dynamics::DomainRanges<'_>> {
+            Some(crate::dynamics::DomainRanges {
+                q: &self.q,
+                qd: &self.qd,
+                qdd: &self.qdd,
+            })
+        }
+    }
+    impl InverseDynamics for Boxed {
+        fn dof(&self) -> usize {
+            self.inner.dof()
+        }
+        fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
+            Some(self)
+        }
+        fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+            self.inner.inverse_dynamics(q, qd, qdd, tau);
+        }
+    }
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(6.0));
+    req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
+    let q: Vec<[f64; 2]> = req
+        .start
+        .iter()
+        .zip(&req.goal)
+        .map(|(a, b)| [a.min(*b), a.max(*b)])
+        .collect();
+    let boxed = Boxed {
+        qd: vec![[-10.0, 10.0]; 6],
+        qdd: vec![[-10.0, 10.0]; 6],
+        q: q.clone(),
+        inner: model,
+    };
+    let outside = |p: &Plan| {
+        let t = p.trajectory().unwrap();
+        t.joints
+            .iter()
+            .zip(&q)
+            .map(|(j, [lo, hi])| {
+                let x = j.extrema(t.duration);
+                (lo - x.position.min.value).max(x.position.max.value - hi)
+            })
+            .fold(0.0, f64::max)
+    };
+    // Allow is the default.
+    assert_eq!(req.outside_model_domain, DomainPolicy::Allow);
+    let allowed = plan(&robot, &boxed, &req, None).unwrap();
+    let report = allowed.model_domain.clone().unwrap();
+    assert_eq!(report.policy, DomainPolicy::Allow);
+    assert!(!report.within_ranges);
+    // The premise: left free, the search goes outside.
+    assert!(outside(&allowed) > 0.01, "{}", outside(&allowed));
+    assert!(report.max_distance > 0.01, "{report:?}");
+    req.outside_model_domain = DomainPolicy::Avoid;
+    let avoided = plan(&robot, &boxed, &req, None).unwrap();
+    let report = avoided.model_domain.clone().unwrap();
+    assert_eq!(report.policy, DomainPolicy::Avoid);
+    assert!(report.within_ranges);
+    // The same tolerance as the robot's own position limits (1e-9, relative).
+    assert!(outside(&avoided) <= 1e-8, "{}", outside(&avoided));
+    // The controller's baselines keep the robot's own ratings.
+    assert_eq!(avoided.baselines.trapezoid, allowed.baselines.trapezoid);
+    // Data that never moved a joint faster than 0.01 rad/s cannot hold this move: it is planned
+    // within the robot's ratings and says so.
+    let slow = Boxed {
+        qd: vec![[-0.01, 0.01]; 6],
+        ..boxed
+    };
+    let fallback = plan(&robot, &slow, &req, None).unwrap();
+    assert!(!fallback.model_domain.unwrap().within_ranges);
+    assert!(fallback.margins.position.iter().all(|m| *m >= -1e-9));
 }

@@ -156,6 +156,13 @@ pub struct PlanBody {
     #[schema(minimum = 0.0001, maximum = 1.0, example = 0.004)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
+    /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
+    /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
+    /// when the move is feasible within them; `allow` (default) plans within the robot's
+    /// ratings only. `model_domain` in the plan says where it went either way.
+    #[schema(example = "allow")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outside_model_domain: Option<String>,
 }
 
 impl PlanBody {
@@ -196,6 +203,7 @@ impl PlanBody {
             polynomial_degree: self.polynomial_degree,
             rest_to_rest: self.rest_to_rest.clone(),
             control_period_s: self.control_period_s,
+            outside_model_domain: self.outside_model_domain.clone(),
         })
     }
 }
@@ -246,6 +254,12 @@ pub struct PlanDocument {
 /// How far a plan's states lie outside the region the model's training data covered.
 #[derive(ToSchema)]
 pub struct PlanDomain {
+    /// `avoid` or `allow`: the request's `outside_model_domain`.
+    #[schema(example = "allow")]
+    pub policy: String,
+    /// Whether the data's ranges of q and qd held the plan (`avoid`, and the move was feasible
+    /// within them).
+    pub within_ranges: bool,
     /// Largest distance beyond the covered region (dimensionless; 0 inside).
     pub max_distance: f64,
     /// Share of the move's time outside the covered region.

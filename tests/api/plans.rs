@@ -369,6 +369,10 @@ async fn a_richer_family_plan_and_its_bad_settings() {
         ),
         (json!({"rest_to_rest": "jerk"}), "/rest_to_rest"),
         (
+            json!({"outside_model_domain": "ignore"}),
+            "/outside_model_domain",
+        ),
+        (
             json!({"optimizer": {"refine_iterations": 20000}}),
             "/optimizer/refine_iterations",
         ),
@@ -602,6 +606,9 @@ async fn the_plan_document_matches_its_openapi_schema() {
     );
     let plan = app.post_json(&plans_uri(REF), &body).await.ok();
     assert!(plan["solver"]["refinement"].is_object());
+    // The seeded model carries its training data's coverage: the plan says where it went.
+    assert_eq!(plan["model_domain"]["policy"], "allow");
+    assert!(plan["model_domain"]["max_distance"].as_f64().unwrap() >= 0.0);
     assert!(plan["baselines"]["trapezoid"]["pieces"].is_array());
     let doc = serde_json::to_value(jouleplan::service::openapi()).unwrap();
     let schema = &doc["components"]["schemas"]["PlanDocument"];
@@ -609,11 +616,6 @@ async fn the_plan_document_matches_its_openapi_schema() {
     assert_documented(&doc, schema, &plan, "");
     // And the other way round: every documented top-level member is there.
     for name in properties(&doc, schema) {
-        // model_domain: only for models that carry their data's coverage (the seeded one does
-        // not; the planner's tests cover it).
-        if name == "model_domain" {
-            continue;
-        }
         assert!(plan.get(&name).is_some(), "{name} documented but not sent");
     }
 }
