@@ -1095,8 +1095,17 @@ mod held_out {
 
     #[test]
     fn older_documents_without_coverage_still_load() {
+        // The shipped model as documents were written before coverage, split and peak ratios.
         let text = include_str!("../../fixtures/models/food-robot-6dof.json");
-        let doc = crate::identify::model::ModelDocument::from_json(text).unwrap();
+        let mut older: serde_json::Value = serde_json::from_str(text).unwrap();
+        let root = older.as_object_mut().unwrap();
+        assert!(root.remove("coverage").is_some());
+        let metrics = root["metrics"].as_object_mut().unwrap();
+        metrics.remove("split");
+        for set in ["train", "validation", "test"] {
+            metrics[set].as_object_mut().unwrap().remove("peak_ratio");
+        }
+        let doc = crate::identify::model::ModelDocument::from_json(&older.to_string()).unwrap();
         assert!(doc.coverage.is_none());
         assert_eq!(doc.metrics.split, None);
         assert!(doc.metrics.test.peak_ratio.is_none());

@@ -405,7 +405,7 @@ fn bad_family_settings_name_the_field() {
         polynomial_degree: degree,
         rest_to_rest: rest.map(str::to_owned),
         control_period_s: None,
-        outside_model_domain: DomainPolicy::default(),
+        outside_model_domain: None,
     };
     for (degree, rest, field) in [
         (Some(3), None, "polynomial_degree"),
