@@ -11,7 +11,9 @@
 //! job can be canceled at once; a running one gets its cancel flag raised, which
 //! [`pipeline::train`] checks after every optimiser iteration, so it ends `canceled` within
 //! one iteration. A succeeded job's model is inserted as the robot's next model version and,
-//! unless its settings say `activate: false`, made the active one in the same transaction;
+//! unless its settings say `activate: false`, made the active one, in the same transaction
+//! that marks the job succeeded ([`Store::finish_job_with_model`]): a crash or a failed write
+//! never leaves a stored model behind a job that is queued again and trains a duplicate;
 //! older versions stay. A job whose training fails or panics ends `failed` with the reason
 //! (the panic is caught; the worker carries on).
 //!
@@ -84,7 +86,7 @@ use crate::identify::train::TrainingProgress;
 use crate::robot::Robot;
 use crate::store::{
     DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
-    MAX_LIST, NewDataset, NewJob, NewModel, RobotId, Store, StoreError, StoreResult,
+    MAX_LIST, ModelInfo, NewDataset, NewJob, NewModel, RobotId, Store, StoreError, StoreResult,
 };
 
 /// The job kind of identifier training.
@@ -419,9 +421,30 @@ struct Claimed {
     cancel: Arc<AtomicBool>,
 }
 
+/// A trained model ready to be stored, with what the job's result says about it.
+struct Trained {
+    model: NewModel,
+    iterations: usize,
+    termination: String,
+}
+
+impl Trained {
+    fn result(&self, stored: &ModelInfo) -> TrainResult {
+        TrainResult {
+            model_version: stored.version,
+            method: self.model.method.clone(),
+            activated: self.model.activate,
+            metrics: self.model.metrics.clone(),
+            iterations: self.iterations,
+            termination: self.termination.clone(),
+        }
+    }
+}
+
 /// How an execution ended.
 enum Outcome {
-    Succeeded(TrainResult),
+    /// Trained; the model is stored together with the job's end ([`Inner::finish`]).
+    Succeeded(Box<Trained>),
     Failed(String),
     Canceled,
     /// Stopped by a shutdown.
@@ -734,6 +757,29 @@ pub fn parse_stored(record: &DatasetRecord, joints: Option<usize>) -> Result<Dat
     parsed.map_err(|e: DatasetError| e.to_string())
 }
 
+/// The model document of a training run as the store's [`NewModel`], with what the job's result
+/// reports.
+fn prepare_model(
+    robot_id: &RobotId,
+    document: &ModelDocument,
+    activate: bool,
+) -> Result<Trained, String> {
+    let text = serde_json::to_string(document).map_err(|e| e.to_string())?;
+    let metrics = serde_json::to_value(&document.metrics).map_err(|e| e.to_string())?;
+    Ok(Trained {
+        model: NewModel {
+            robot_id: robot_id.clone(),
+            method: document.method.name().to_owned(),
+            // Stored verbatim: exporting the model gives back exactly these bytes.
+            document: text,
+            metrics,
+            activate,
+        },
+        iterations: document.training.iterations,
+        termination: document.training.termination.clone(),
+    })
+}
+
 fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
         .downcast_ref::<&str>()
@@ -969,14 +1015,10 @@ impl Inner {
             .is_some_and(|l| l.user_cancel);
         match trained {
             Ok(_) if user_cancel => Outcome::Canceled,
-            Ok(document) => {
-                match self.store_model(&record.robot_id, &document, settings.activate) {
-                    Ok(result) => Outcome::Succeeded(result),
-                    Err(e) => {
-                        Outcome::Failed(format!("the trained model could not be stored: {e}"))
-                    }
-                }
-            }
+            Ok(document) => match prepare_model(&record.robot_id, &document, settings.activate) {
+                Ok(trained) => Outcome::Succeeded(Box::new(trained)),
+                Err(e) => Outcome::Failed(format!("the trained model could not be stored: {e}")),
+            },
             Err(IdentifyError::Cancelled) if user_cancel => Outcome::Canceled,
             Err(IdentifyError::Cancelled) => Outcome::Interrupted(settings.on_restart),
             Err(e) => Outcome::Failed(format!("training failed: {e}")),
@@ -1034,36 +1076,6 @@ impl Inner {
         }
     }
 
-    /// Inserts the trained model as the robot's next version.
-    fn store_model(
-        &self,
-        robot_id: &RobotId,
-        document: &ModelDocument,
-        activate: bool,
-    ) -> Result<TrainResult, String> {
-        let text = serde_json::to_string(document).map_err(|e| e.to_string())?;
-        let metrics = serde_json::to_value(&document.metrics).map_err(|e| e.to_string())?;
-        let stored = self
-            .store
-            .insert_model(&NewModel {
-                robot_id: robot_id.clone(),
-                method: document.method.name().to_owned(),
-                // Stored verbatim: exporting the model gives back exactly these bytes.
-                document: text,
-                metrics: metrics.clone(),
-                activate,
-            })
-            .map_err(|e| e.to_string())?;
-        Ok(TrainResult {
-            model_version: stored.version,
-            method: document.method.name().to_owned(),
-            activated: activate,
-            metrics,
-            iterations: document.training.iterations,
-            termination: document.training.termination.clone(),
-        })
-    }
-
     fn finish(&self, claimed: &Claimed, outcome: Outcome, elapsed: Duration) {
         let id = &claimed.record.id;
         let mut shared = self.lock();
@@ -1084,12 +1096,26 @@ impl Inner {
             );
         }
         let (label, ended) = match outcome {
-            Outcome::Succeeded(result) => {
-                let value = serde_json::to_value(&result).unwrap_or(Value::Null);
-                (
-                    "succeeded",
-                    self.store.finish_job(id, &JobOutcome::Succeeded(value)),
-                )
+            Outcome::Succeeded(trained) => {
+                // One transaction: a crash or a failed write never leaves the model stored and
+                // the job running (to be queued again and train a duplicate version).
+                let stored = self
+                    .store
+                    .finish_job_with_model(id, &trained.model, &|info| {
+                        serde_json::to_value(trained.result(info)).unwrap_or(Value::Null)
+                    });
+                match stored {
+                    Ok((_, record)) => ("succeeded", Ok(record)),
+                    Err(e @ StoreError::Backend(_)) => {
+                        let reason = format!("the trained model could not be stored: {e}");
+                        tracing::warn!(%reason, "job failed");
+                        (
+                            "failed",
+                            self.store.finish_job(id, &JobOutcome::Failed(reason)),
+                        )
+                    }
+                    Err(e) => ("failed", Err(e)),
+                }
             }
             Outcome::Failed(reason) => {
                 tracing::warn!(%reason, "job failed");

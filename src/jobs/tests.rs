@@ -482,3 +482,28 @@ fn eta_covers_the_search_and_then_the_refinement() {
     let capped = JobProgress::of(&refining, Some(1.5));
     assert!((capped.eta_s.unwrap() - 0.5).abs() < 1e-12);
 }
+
+/// A write failure recording the job's success (as a full disk would give) must not leave the
+/// trained model stored and active behind a job that never succeeded.
+#[test]
+fn a_failure_recording_success_stores_no_model() {
+    let sqlite = Arc::new(SqliteStore::in_memory().unwrap());
+    seed_defaults(sqlite.as_ref()).unwrap();
+    sqlite
+        .execute_batch(
+            "CREATE TEMP TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
+             WHEN NEW.status = 'succeeded' BEGIN SELECT RAISE(ABORT, 'injected failure'); END;",
+        )
+        .unwrap();
+    let store: Arc<dyn Store> = sqlite;
+    let before = store.list_models(&robot()).unwrap();
+    let runner = JobRunner::start(store.clone(), config(0));
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    assert_eq!(runner.run_pending(), 1);
+    let record = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(record.status, JobStatus::Failed, "{record:?}");
+    let error = record.error.unwrap_or_default();
+    assert!(error.contains("could not be stored"), "{error}");
+    assert!(error.contains("injected failure"), "{error}");
+    assert_eq!(store.list_models(&robot()).unwrap(), before);
+}

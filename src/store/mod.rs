@@ -372,6 +372,17 @@ pub trait Store: Send + Sync {
     fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord>;
     /// Ends a queued or running job; `Conflict` if it has already ended.
     fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord>;
+    /// Stores a trained model as its robot's next version (active if `model.activate`) and ends
+    /// the job that trained it `succeeded` with `result(&stored)` as its result, in one
+    /// transaction: both happen or neither, so a crash or a failed write can never leave a
+    /// stored model behind a job that would run again. `Conflict` (nothing stored) if the job
+    /// has already ended or belongs to another robot; `NotFound` if the job or robot is gone.
+    fn finish_job_with_model(
+        &self,
+        job_id: &str,
+        model: &NewModel,
+        result: &dyn Fn(&ModelInfo) -> Value,
+    ) -> StoreResult<(ModelInfo, JobRecord)>;
     /// Cancels a queued job at once, or flags a running one for its runner to stop; an ended
     /// job is returned unchanged.
     fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord>;

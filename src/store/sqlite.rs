@@ -134,6 +134,12 @@ impl SqliteStore {
             .pragma_query_value(None, "user_version", |r| r.get(0))?)
     }
 
+    /// Runs SQL on the connection that writes (tests: failures injected with `TEMP` triggers).
+    #[cfg(test)]
+    pub(crate) fn execute_batch(&self, sql: &str) -> StoreResult<()> {
+        Ok(self.conn().execute_batch(sql)?)
+    }
+
     pub(super) fn conn(&self) -> MutexGuard<'_, Connection> {
         // A panic while holding the lock cannot leave a half-done transaction behind (rusqlite
         // rolls back on drop), so a poisoned lock is still usable.
@@ -395,6 +401,63 @@ fn require_job(conn: &Connection, id: &str) -> StoreResult<JobRecord> {
     get_job(conn, id)?.ok_or_else(|| StoreError::not_found("job", id))
 }
 
+/// Inserts a model as its robot's next version (and makes it the active one if asked), inside
+/// the caller's transaction.
+fn insert_model(tx: &Connection, model: &NewModel) -> StoreResult<ModelInfo> {
+    let version: i64 = tx
+        .query_row(
+            "UPDATE robots SET next_model_version = next_model_version + 1 WHERE id = ?1 \
+             RETURNING next_model_version - 1",
+            [model.robot_id.as_str()],
+            |r| r.get(0),
+        )
+        .optional()?
+        .ok_or_else(|| StoreError::not_found("robot", &model.robot_id))?;
+    if model.activate {
+        tx.execute(
+            "UPDATE models SET active = 0 WHERE robot_id = ?1 AND active = 1",
+            [model.robot_id.as_str()],
+        )?;
+    }
+    tx.execute(
+        "INSERT INTO models (robot_id, version, method, document, metrics, active, created_at) \
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        params![
+            model.robot_id.as_str(),
+            version,
+            model.method,
+            model.document,
+            to_json(&model.metrics)?,
+            model.activate,
+            now_ms()
+        ],
+    )?;
+    get_model_info(tx, &model.robot_id, version)?
+        .ok_or_else(|| StoreError::not_found("model", version))
+}
+
+/// Ends a queued or running job; `Conflict` if it has already ended.
+fn finish_job(conn: &Connection, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
+    let (status, result, error) = match outcome {
+        JobOutcome::Succeeded(v) => (JobStatus::Succeeded, Some(to_json(v)?), None),
+        JobOutcome::Failed(e) => (JobStatus::Failed, None, Some(e.as_str())),
+        JobOutcome::Canceled => (JobStatus::Canceled, None, None),
+    };
+    let changed = conn.execute(
+        "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
+         updated_at = ?5 WHERE id = ?1 AND status IN ('queued', 'running')",
+        params![id, status.as_str(), result, error, now_ms()],
+    )?;
+    let job = require_job(conn, id)?;
+    if changed == 0 {
+        return Err(StoreError::Conflict(format!(
+            "job {id} has already ended ({})",
+            job.status.as_str()
+        )));
+    }
+    Ok(job)
+}
+
 /// The filter's robot, kind, status and limit as SQL parameters.
 fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&str>, i64) {
     (
@@ -483,38 +546,37 @@ impl Store for SqliteStore {
     fn insert_model(&self, model: &NewModel) -> StoreResult<ModelInfo> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
-        let version: i64 = tx
-            .query_row(
-                "UPDATE robots SET next_model_version = next_model_version + 1 WHERE id = ?1 \
-                 RETURNING next_model_version - 1",
-                [model.robot_id.as_str()],
-                |r| r.get(0),
-            )
-            .optional()?
-            .ok_or_else(|| StoreError::not_found("robot", &model.robot_id))?;
-        if model.activate {
-            tx.execute(
-                "UPDATE models SET active = 0 WHERE robot_id = ?1 AND active = 1",
-                [model.robot_id.as_str()],
-            )?;
-        }
-        tx.execute(
-            "INSERT INTO models (robot_id, version, method, document, metrics, active, created_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
-            params![
-                model.robot_id.as_str(),
-                version,
-                model.method,
-                model.document,
-                to_json(&model.metrics)?,
-                model.activate,
-                now_ms()
-            ],
-        )?;
-        let info = get_model_info(&tx, &model.robot_id, version)?
-            .ok_or_else(|| StoreError::not_found("model", version))?;
+        let info = insert_model(&tx, model)?;
         tx.commit()?;
         Ok(info)
+    }
+
+    fn finish_job_with_model(
+        &self,
+        job_id: &str,
+        model: &NewModel,
+        result: &dyn Fn(&ModelInfo) -> Value,
+    ) -> StoreResult<(ModelInfo, JobRecord)> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let job = require_job(&tx, job_id)?;
+        if job.status.is_terminal() {
+            return Err(StoreError::Conflict(format!(
+                "job {job_id} has already ended ({})",
+                job.status.as_str()
+            )));
+        }
+        if job.robot_id != model.robot_id {
+            return Err(StoreError::Conflict(format!(
+                "job {job_id} belongs to robot {}, not {}",
+                job.robot_id, model.robot_id
+            )));
+        }
+        let info = insert_model(&tx, model)?;
+        let job = finish_job(&tx, job_id, &JobOutcome::Succeeded(result(&info)))?;
+        // Dropping `tx` on an error above rolls the model back with the job's end.
+        tx.commit()?;
+        Ok((info, job))
     }
 
     fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
@@ -802,25 +864,7 @@ impl Store for SqliteStore {
     }
 
     fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
-        let conn = self.conn();
-        let (status, result, error) = match outcome {
-            JobOutcome::Succeeded(v) => (JobStatus::Succeeded, Some(to_json(v)?), None),
-            JobOutcome::Failed(e) => (JobStatus::Failed, None, Some(e.as_str())),
-            JobOutcome::Canceled => (JobStatus::Canceled, None, None),
-        };
-        let changed = conn.execute(
-            "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
-             updated_at = ?5 WHERE id = ?1 AND status IN ('queued', 'running')",
-            params![id, status.as_str(), result, error, now_ms()],
-        )?;
-        let job = require_job(&conn, id)?;
-        if changed == 0 {
-            return Err(StoreError::Conflict(format!(
-                "job {id} has already ended ({})",
-                job.status.as_str()
-            )));
-        }
-        Ok(job)
+        finish_job(&self.conn(), id, outcome)
     }
 
     fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord> {

@@ -401,3 +401,122 @@ fn a_running_job_can_be_put_back_in_the_queue() {
         Err(StoreError::NotFound { .. })
     ));
 }
+
+/// A `TEMP` trigger that makes every write ending a job `succeeded` fail, as a full disk would
+/// in the middle of the transaction.
+const FAIL_SUCCEEDED: &str = "CREATE TEMP TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
+     WHEN NEW.status = 'succeeded' BEGIN SELECT RAISE(ABORT, 'injected failure'); END;";
+
+fn running_job(store: &SqliteStore, robot: &RobotId) -> JobRecord {
+    let job = store
+        .insert_job(&NewJob {
+            robot_id: robot.clone(),
+            kind: "train".into(),
+            settings: json!({}),
+        })
+        .unwrap();
+    let claimed = store.claim_next_job(&[]).unwrap().unwrap();
+    assert_eq!(claimed.id, job.id);
+    claimed
+}
+
+fn result_of(info: &ModelInfo) -> Value {
+    json!({"model_version": info.version})
+}
+
+#[test]
+fn a_trained_model_and_its_job_end_are_stored_together() {
+    let (store, rid) = store_with_robot();
+    let job = running_job(&store, &rid);
+    let (info, ended) = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap();
+    assert_eq!(info.version, 1);
+    assert!(info.active);
+    assert_eq!(ended.status, JobStatus::Succeeded);
+    assert_eq!(ended.result, Some(json!({"model_version": 1})));
+    assert_eq!(store.get_job(&job.id).unwrap().unwrap(), ended);
+    assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 1);
+}
+
+#[test]
+fn a_failure_ending_the_job_leaves_no_model() {
+    let (store, rid) = store_with_robot();
+    store.insert_model(&model(&rid, true)).unwrap();
+    let job = running_job(&store, &rid);
+    store.execute_batch(FAIL_SUCCEEDED).unwrap();
+    let err = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Backend(_)), "{err:?}");
+    assert!(err.to_string().contains("injected failure"), "{err}");
+    // Neither half happened: no version 2, version 1 still active, the job still running.
+    let models = store.list_models(&rid).unwrap();
+    assert_eq!(models.len(), 1, "{models:?}");
+    assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 1);
+    assert_eq!(
+        store.get_job(&job.id).unwrap().unwrap().status,
+        JobStatus::Running
+    );
+    // The version number was not used up either.
+    store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+    let (info, _) = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap();
+    assert_eq!(info.version, 2);
+}
+
+#[test]
+fn a_model_is_not_stored_for_a_job_that_has_ended() {
+    let (store, rid) = store_with_robot();
+    let job = running_job(&store, &rid);
+    store.finish_job(&job.id, &JobOutcome::Canceled).unwrap();
+    let err = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Conflict(_)), "{err:?}");
+    assert!(store.list_models(&rid).unwrap().is_empty());
+    let gone = store
+        .finish_job_with_model("job_missing", &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(gone, StoreError::NotFound { .. }), "{gone:?}");
+    assert!(store.list_models(&rid).unwrap().is_empty());
+}
+
+/// Whatever the job's state, a job is succeeded exactly when its model is stored.
+#[test]
+fn a_job_is_succeeded_iff_its_model_exists() {
+    let (store, rid) = store_with_robot();
+    for inject in [false, true, false] {
+        let job = running_job(&store, &rid);
+        if inject {
+            store.execute_batch(FAIL_SUCCEEDED).unwrap();
+        }
+        let stored = store.finish_job_with_model(&job.id, &model(&rid, false), &result_of);
+        if inject {
+            store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+        }
+        let status = store.get_job(&job.id).unwrap().unwrap().status;
+        assert_eq!(stored.is_ok(), !inject);
+        let version = stored.ok().map(|(info, _)| info.version);
+        let model_exists = version
+            .map(|v| store.get_model(&rid, v).unwrap().is_some())
+            .unwrap_or(false);
+        assert_eq!(status == JobStatus::Succeeded, model_exists);
+        // Clean up a job left running so the next iteration claims its own.
+        if status == JobStatus::Running {
+            store
+                .finish_job(&job.id, &JobOutcome::Failed("x".into()))
+                .unwrap();
+        }
+    }
+    assert_eq!(
+        store
+            .list_models(&rid)
+            .unwrap()
+            .iter()
+            .map(|m| m.version)
+            .collect::<Vec<_>>(),
+        vec![2, 1]
+    );
+}
