@@ -13,7 +13,7 @@ use clap::{Args, FromArgMatches, ValueEnum};
 use tracing_subscriber::EnvFilter;
 
 use super::CliError;
-use crate::service::{self, AppConfig, AppState};
+use crate::service::{self, AppConfig, AppState, ServerConfig};
 use crate::store::{SqliteStore, Store};
 
 /// Runs the HTTP API (the default command).
@@ -48,6 +48,16 @@ pub struct ServeArgs {
     /// Longest a request may take before it is answered 503: seconds, or with a unit (ms, s, min).
     #[arg(long, env = "JOULEPLAN_REQUEST_TIMEOUT", default_value = "30s", value_parser = parse_duration)]
     pub request_timeout: Duration,
+    /// Longest a request's headers may take to arrive (from their first byte; a new connection
+    /// from its accept), else the connection is closed: seconds, or with a unit (ms, s, min).
+    #[arg(long, env = "JOULEPLAN_HEADER_READ_TIMEOUT", default_value = "10s", value_parser = parse_duration)]
+    pub header_read_timeout: Duration,
+    /// Longest a keep-alive connection may wait for its next request before it is closed.
+    #[arg(long, env = "JOULEPLAN_IDLE_TIMEOUT", default_value = "60s", value_parser = parse_duration)]
+    pub idle_timeout: Duration,
+    /// Connections served at once; beyond it new ones wait to be accepted.
+    #[arg(long, env = "JOULEPLAN_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub max_connections: u32,
     /// An accepted API key for /v1 (repeat for several; the variable takes a comma-separated
     /// list). Without keys /v1 is open.
     #[arg(
@@ -83,6 +93,21 @@ impl ServeArgs {
         Self::from_arg_matches(&matches).map_err(|e| CliError::input(e.to_string().trim()))
     }
 
+    /// The connection bounds from these arguments.
+    pub fn server_config(&self) -> Result<ServerConfig, CliError> {
+        if self.header_read_timeout.is_zero() {
+            return Err(CliError::input("--header-read-timeout must be positive"));
+        }
+        if self.idle_timeout.is_zero() {
+            return Err(CliError::input("--idle-timeout must be positive"));
+        }
+        Ok(ServerConfig {
+            header_read_timeout: self.header_read_timeout,
+            idle_timeout: self.idle_timeout,
+            max_connections: usize::try_from(self.max_connections).unwrap_or(usize::MAX),
+        })
+    }
+
     /// The app's settings from these arguments.
     pub fn app_config(&self) -> Result<AppConfig, CliError> {
         let mut api_keys = Vec::with_capacity(self.api_keys.len());
@@ -116,6 +141,7 @@ impl ServeArgs {
 pub fn run(args: ServeArgs) -> Result<(), CliError> {
     init_logging(args.log_format);
     let config = args.app_config()?;
+    let server = args.server_config()?;
     let store = open_store(&args.db)?;
     // Jobs a previous run left running are recovered by the job runner (`AppState::new`).
     service::seed_defaults(store.as_ref()).map_err(CliError::other)?;
@@ -127,6 +153,9 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         plan_workers = config.plan_workers,
         train_workers = config.train_workers,
         max_queued_jobs = config.max_queued_jobs,
+        header_read_timeout_s = server.header_read_timeout.as_secs_f64(),
+        idle_timeout_s = server.idle_timeout.as_secs_f64(),
+        max_connections = server.max_connections,
         "starting"
     );
     let state = AppState::new(store, config);
@@ -149,7 +178,7 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
             service::shutdown_signal().await;
             stopping.begin_shutdown();
         };
-        let served = service::serve(listener, service::app(state), shutdown).await;
+        let served = service::serve_with(listener, service::app(state), server, shutdown).await;
         upkeep.abort();
         // Running jobs stop within one iteration and go back to the queue for the next start.
         let stopped = tokio::task::spawn_blocking(move || jobs.shutdown(JOB_SHUTDOWN))
@@ -286,6 +315,46 @@ mod tests {
         assert!(config.api_keys.is_empty());
         assert_eq!(config.train_workers, 1);
         assert_eq!(config.max_queued_jobs, 16);
+        assert_eq!(args.server_config().unwrap(), ServerConfig::default());
+        assert_eq!(
+            ServerConfig::default(),
+            ServerConfig {
+                header_read_timeout: Duration::from_secs(10),
+                idle_timeout: Duration::from_secs(60),
+                max_connections: 1024,
+            }
+        );
+    }
+
+    #[test]
+    fn connection_bounds_come_from_flags() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let w = Wrapper::try_parse_from([
+            "x",
+            "--header-read-timeout",
+            "500ms",
+            "--idle-timeout",
+            "2min",
+            "--max-connections",
+            "8",
+        ])
+        .unwrap();
+        assert_eq!(
+            w.serve.server_config().unwrap(),
+            ServerConfig {
+                header_read_timeout: Duration::from_millis(500),
+                idle_timeout: Duration::from_secs(120),
+                max_connections: 8,
+            }
+        );
+        let w = Wrapper::try_parse_from(["x", "--idle-timeout", "0s"]).unwrap();
+        assert!(w.serve.server_config().is_err());
+        assert!(Wrapper::try_parse_from(["x", "--max-connections", "0"]).is_err());
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //!
 //! [`app`] builds the whole router from an [`AppState`], so tests drive it with
 //! `tower::ServiceExt::oneshot` and no socket; [`serve`] runs it on a listener until a shutdown
-//! signal, letting in-flight requests finish. Routes are declared with `#[utoipa::path]` and
+//! signal, letting in-flight requests finish, with a header-read timeout, an idle keep-alive
+//! timeout and a bound on concurrent connections ([`server`]). Routes are declared with `#[utoipa::path]` and
 //! registered through utoipa-axum's `OpenApiRouter`, so [`openapi`] (served at `/openapi.json`,
 //! checked into `openapi/openapi.json`) always matches the router.
 //!
@@ -38,6 +39,7 @@ pub mod predict;
 pub mod resolve;
 pub mod robots;
 mod seed;
+pub mod server;
 pub mod simulate;
 
 pub mod datasets;
@@ -76,6 +78,7 @@ use crate::store::{RobotId, Store, StoreError};
 use cache::ModelCache;
 pub use error::{ApiError, PROBLEM_JSON, Problem};
 pub use seed::{REFERENCE_MODEL, REFERENCE_ROBOT_ID, seed_defaults};
+pub use server::{ServerConfig, serve as serve_with};
 
 /// Settings of the app itself (the listener and database are the caller's business).
 #[derive(Debug, Clone, PartialEq)]
@@ -440,15 +443,14 @@ where
     router.layer(layers)
 }
 
-/// Serves `app` on `listener` until `shutdown` resolves; in-flight requests then finish.
+/// Serves `app` on `listener` with the default connection bounds ([`ServerConfig`]) until
+/// `shutdown` resolves; in-flight requests then finish. [`serve_with`] takes the bounds.
 pub async fn serve(
     listener: TcpListener,
     app: Router,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
-        .await
+    server::serve(listener, app, ServerConfig::default(), shutdown).await
 }
 
 /// Resolves on SIGINT (Ctrl-C) or SIGTERM.

@@ -5,9 +5,9 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use jouleplan::service::{self, AppConfig, AppState};
+use jouleplan::service::{self, AppConfig, AppState, ServerConfig};
 use jouleplan::store::{SqliteStore, Store};
 use serde_json::{Value, json};
 
@@ -206,4 +206,247 @@ fn the_binary_without_arguments_serves_and_stops_on_sigterm() {
     );
     // Nothing answers any more.
     assert!(TcpStream::connect(addr).is_err());
+}
+
+/// A server on a free port with the given connection bounds; dropping the sender stops it.
+async fn start_bounded(
+    config: ServerConfig,
+) -> (
+    SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<std::io::Result<()>>,
+) {
+    let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
+    service::seed_defaults(store.as_ref()).unwrap();
+    let app = service::app(AppState::new(store, AppConfig::default()));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(service::serve_with(listener, app, config, async {
+        let _ = stopped.await;
+    }));
+    (addr, stop, server)
+}
+
+fn bounds(header_read_ms: u64, idle_ms: u64, max_connections: usize) -> ServerConfig {
+    ServerConfig {
+        header_read_timeout: Duration::from_millis(header_read_ms),
+        idle_timeout: Duration::from_millis(idle_ms),
+        max_connections,
+    }
+}
+
+/// Reads one HTTP/1.1 response with a `Content-Length`; `None` if the connection closes or
+/// nothing complete arrives within the stream's read timeout.
+fn read_response(stream: &mut TcpStream) -> Option<(u16, String)> {
+    let mut data = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        if let Some(end) = data.windows(4).position(|w| w == b"\r\n\r\n") {
+            let head = String::from_utf8_lossy(&data[..end]).to_string();
+            let length: usize = head
+                .lines()
+                .find_map(|l| {
+                    let (name, value) = l.split_once(':')?;
+                    name.eq_ignore_ascii_case("content-length")
+                        .then(|| value.trim().parse().ok())?
+                })
+                .unwrap_or(0);
+            if data.len() >= end + 4 + length {
+                let status = head.split(' ').nth(1)?.parse().ok()?;
+                let body = String::from_utf8_lossy(&data[end + 4..end + 4 + length]).to_string();
+                return Some((status, body));
+            }
+        }
+        match stream.read(&mut buf) {
+            Ok(0) | Err(_) => return None,
+            Ok(n) => data.extend_from_slice(&buf[..n]),
+        }
+    }
+}
+
+/// How long until the server closes `stream` (a read gives end of file or a reset), waiting at
+/// most `limit`; `None` if it is still open then, `Some(Err(bytes))` if it sent something.
+fn time_to_close(stream: &mut TcpStream, limit: Duration) -> Option<Result<Duration, String>> {
+    let start = Instant::now();
+    stream
+        .set_read_timeout(Some(Duration::from_millis(20)))
+        .unwrap();
+    let mut buf = [0u8; 1024];
+    while start.elapsed() < limit {
+        match stream.read(&mut buf) {
+            Ok(0) => return Some(Ok(start.elapsed())),
+            Ok(n) => return Some(Err(String::from_utf8_lossy(&buf[..n]).to_string())),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => return Some(Ok(start.elapsed())),
+        }
+    }
+    None
+}
+
+fn keep_alive_get(addr: SocketAddr, path: &str) -> String {
+    format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_client_sending_a_partial_header_is_disconnected() {
+    let (addr, _stop, _server) = start_bounded(bounds(500, 30_000, 16)).await;
+    let outcome = tokio::task::spawn_blocking(move || {
+        let mut stream = TcpStream::connect(addr).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_millis(20)))
+            .unwrap();
+        let start = Instant::now();
+        stream
+            .write_all(format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nX-Slow: ").as_bytes())
+            .unwrap();
+        let mut buf = [0u8; 1024];
+        // A byte every 50 ms, never finishing the header, for at most 10 s.
+        while start.elapsed() < Duration::from_secs(10) {
+            if stream.write_all(b"a").is_err() {
+                return Ok(start.elapsed());
+            }
+            match stream.read(&mut buf) {
+                Ok(0) => return Ok(start.elapsed()),
+                Ok(n) => return Err(String::from_utf8_lossy(&buf[..n]).to_string()),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => return Ok(start.elapsed()),
+            }
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        Err("still open after 10 s".to_owned())
+    })
+    .await
+    .unwrap();
+    let elapsed = outcome.expect("the slow client was not disconnected");
+    assert!(
+        elapsed >= Duration::from_millis(450),
+        "closed after {elapsed:?}"
+    );
+    assert!(elapsed < Duration::from_secs(5), "closed after {elapsed:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_sends_nothing_is_closed_after_the_header_timeout() {
+    let (addr, _stop, _server) = start_bounded(bounds(500, 30_000, 16)).await;
+    let closed = tokio::task::spawn_blocking(move || {
+        let mut stream = TcpStream::connect(addr).unwrap();
+        time_to_close(&mut stream, Duration::from_secs(10))
+    })
+    .await
+    .unwrap();
+    let elapsed = closed.expect("still open after 10 s").unwrap();
+    assert!(
+        elapsed >= Duration::from_millis(450),
+        "closed after {elapsed:?}"
+    );
+    assert!(elapsed < Duration::from_secs(5), "closed after {elapsed:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_keep_alive_connection_is_closed_after_the_idle_timeout() {
+    // The header timeout is shorter than the idle one: waiting between requests is not reading
+    // a header.
+    let (addr, _stop, _server) = start_bounded(bounds(300, 1500, 16)).await;
+    let (second, closed) = tokio::task::spawn_blocking(move || {
+        let mut stream = TcpStream::connect(addr).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(5)))
+            .unwrap();
+        stream
+            .write_all(keep_alive_get(addr, "/healthz").as_bytes())
+            .unwrap();
+        let first = read_response(&mut stream);
+        assert_eq!(first.map(|r| r.0), Some(200));
+        // Idle for longer than the header timeout, less than the idle one: still served.
+        std::thread::sleep(Duration::from_millis(700));
+        stream
+            .write_all(keep_alive_get(addr, "/healthz").as_bytes())
+            .unwrap();
+        let second = read_response(&mut stream);
+        (second, time_to_close(&mut stream, Duration::from_secs(10)))
+    })
+    .await
+    .unwrap();
+    assert_eq!(second.map(|r| r.0), Some(200));
+    let elapsed = closed.expect("still open after 10 s").unwrap();
+    assert!(
+        elapsed >= Duration::from_millis(1300),
+        "closed after {elapsed:?}"
+    );
+    assert!(elapsed < Duration::from_secs(6), "closed after {elapsed:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_in_flight_is_not_cut_by_the_timeouts() {
+    let (addr, _stop, _server) = start_bounded(bounds(300, 300, 16)).await;
+    let answer = tokio::task::spawn_blocking(move || {
+        let body = json!({"id": "slow", "robot": small_robot("Slow")}).to_string();
+        let (first, second) = body.as_bytes().split_at(body.len() / 2);
+        let mut stream = TcpStream::connect(addr).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
+        write!(
+            stream,
+            "POST /v1/robots HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\n\
+             Content-Length: {}\r\n\r\n",
+            body.len()
+        )
+        .unwrap();
+        stream.write_all(first).unwrap();
+        // The body's second half comes after both timeouts: the request is in flight.
+        std::thread::sleep(Duration::from_millis(900));
+        stream.write_all(second).unwrap();
+        read_response(&mut stream)
+    })
+    .await
+    .unwrap();
+    let (status, body) = answer.expect("no answer");
+    assert_eq!(status, 201, "{body}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_limit_wait_until_one_closes() {
+    let (addr, _stop, _server) = start_bounded(bounds(10_000, 10_000, 2)).await;
+    tokio::task::spawn_blocking(move || {
+        let open = || {
+            let mut stream = TcpStream::connect(addr).unwrap();
+            stream
+                .set_read_timeout(Some(Duration::from_secs(5)))
+                .unwrap();
+            stream
+                .write_all(keep_alive_get(addr, "/healthz").as_bytes())
+                .unwrap();
+            stream
+        };
+        let mut first = open();
+        assert_eq!(read_response(&mut first).map(|r| r.0), Some(200));
+        let mut second = open();
+        assert_eq!(read_response(&mut second).map(|r| r.0), Some(200));
+        // Both are idle and kept alive: a third gets no answer while they are open...
+        let mut third = open();
+        third
+            .set_read_timeout(Some(Duration::from_millis(700)))
+            .unwrap();
+        assert_eq!(read_response(&mut third), None);
+        // ... and its answer once one of them closes.
+        drop(first);
+        third
+            .set_read_timeout(Some(Duration::from_secs(5)))
+            .unwrap();
+        let mut third = third;
+        let _ = &mut second;
+        assert_eq!(read_response(&mut third).map(|r| r.0), Some(200));
+    })
+    .await
+    .unwrap();
 }
