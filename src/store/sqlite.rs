@@ -1,16 +1,20 @@
 //! [`Store`] on SQLite (rusqlite with SQLite compiled in).
 //!
-//! One connection behind a mutex: the service's writes are small and SQLite serialises writers
-//! anyway; reads are short. A file database runs in WAL mode (readers do not block the writer,
-//! a crash loses at most the last transaction) with foreign keys on. The schema is a list of
-//! migrations; `PRAGMA user_version` records how many have run, and [`SqliteStore::open`] runs
-//! the missing ones in order, each in its own transaction.
+//! One writing connection behind a mutex (SQLite serialises writers anyway) and, for a file
+//! database, a small pool of read-only connections ([`READERS`]): a file database runs in WAL
+//! mode, where readers see the last committed state without waiting for a write in progress, so
+//! reads (listings, `/readyz`, the job runner's look-ups) never queue behind a slow write or a
+//! long transaction (a crash loses at most the last transaction); foreign keys are on. An
+//! in-memory database is private to its one connection, which then serves reads too. The schema
+//! is a list of migrations; `PRAGMA user_version` records how many have run, and
+//! [`SqliteStore::open`] runs the missing ones in order, each in its own transaction.
 
 use std::path::Path;
-use std::sync::{Mutex, MutexGuard};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Duration;
 
-use rusqlite::{Connection, OptionalExtension, TransactionBehavior, params};
+use rusqlite::{Connection, OpenFlags, OptionalExtension, TransactionBehavior, params};
 use serde_json::Value;
 
 use super::time::now_ms;
@@ -89,9 +93,17 @@ const MIGRATIONS: &[&str] = &[
 /// The schema version this build writes.
 pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
 
+/// Read-only connections of a file database.
+pub const READERS: usize = 4;
+
 /// The SQLite store.
 pub struct SqliteStore {
+    /// Read-only connections (none in memory: reads use `conn`). Declared first so that they
+    /// close before the writer, which as the last connection checkpoints the WAL.
+    readers: Vec<Mutex<Connection>>,
     conn: Mutex<Connection>,
+    /// Where a read that finds every reader busy waits.
+    next_reader: AtomicUsize,
 }
 
 impl SqliteStore {
@@ -110,7 +122,20 @@ impl SqliteStore {
             tracing::warn!(journal_mode = %mode, "SQLite did not switch to WAL");
         }
         conn.pragma_update(None, "synchronous", "NORMAL")?;
-        Self::setup(conn)
+        let mut store = Self::setup(conn)?;
+        // After the migrations, so that readers see the current schema.
+        for _ in 0..READERS {
+            let reader = Connection::open_with_flags(
+                path,
+                OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+            )
+            .map_err(|e| {
+                StoreError::Backend(format!("cannot open database {}: {e}", path.display()))
+            })?;
+            reader.busy_timeout(Duration::from_secs(5))?;
+            store.readers.push(Mutex::new(reader));
+        }
+        Ok(store)
     }
 
     /// A fresh database in memory (tests, `--db :memory:`).
@@ -123,7 +148,9 @@ impl SqliteStore {
         conn.pragma_update(None, "foreign_keys", "ON")?;
         migrate(&mut conn)?;
         Ok(Self {
+            readers: Vec::new(),
             conn: Mutex::new(conn),
+            next_reader: AtomicUsize::new(0),
         })
     }
 
@@ -140,6 +167,24 @@ impl SqliteStore {
         Ok(self.conn().execute_batch(sql)?)
     }
 
+    /// A connection for reads: a free reader, else (all busy) one of them in turn; the writer
+    /// for an in-memory database.
+    pub(super) fn reader(&self) -> MutexGuard<'_, Connection> {
+        for reader in &self.readers {
+            match reader.try_lock() {
+                Ok(guard) => return guard,
+                Err(TryLockError::Poisoned(e)) => return e.into_inner(),
+                Err(TryLockError::WouldBlock) => {}
+            }
+        }
+        if self.readers.is_empty() {
+            return self.conn();
+        }
+        let i = self.next_reader.fetch_add(1, Ordering::Relaxed) % self.readers.len();
+        self.readers[i].lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The connection that writes.
     pub(super) fn conn(&self) -> MutexGuard<'_, Connection> {
         // A panic while holding the lock cannot leave a half-done transaction behind (rusqlite
         // rolls back on drop), so a poisoned lock is still usable.
@@ -470,13 +515,13 @@ fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&st
 
 impl Store for SqliteStore {
     fn ping(&self) -> StoreResult<()> {
-        self.conn().query_row("SELECT 1", [], |_| Ok(()))?;
+        self.reader().query_row("SELECT 1", [], |_| Ok(()))?;
         Ok(())
     }
 
     fn get_meta(&self, key: &str) -> StoreResult<Option<String>> {
         Ok(self
-            .conn()
+            .reader()
             .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
             .optional()?)
     }
@@ -508,11 +553,11 @@ impl Store for SqliteStore {
     }
 
     fn get_robot(&self, id: &RobotId) -> StoreResult<Option<RobotRecord>> {
-        get_robot(&self.conn(), id)
+        get_robot(&self.reader(), id)
     }
 
     fn list_robots(&self) -> StoreResult<Vec<RobotRecord>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let mut stmt = conn.prepare(&format!("{ROBOT_SELECT} ORDER BY r.id"))?;
         let rows = stmt
             .query_map([], columns::<RobotRow>)?
@@ -521,7 +566,7 @@ impl Store for SqliteStore {
     }
 
     fn robot_exists(&self, id: &RobotId) -> StoreResult<bool> {
-        robot_exists(&self.conn(), id)
+        robot_exists(&self.reader(), id)
     }
 
     fn replace_robot(&self, id: &RobotId, spec: &RobotSpec) -> StoreResult<RobotRecord> {
@@ -580,15 +625,15 @@ impl Store for SqliteStore {
     }
 
     fn get_model(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelRecord>> {
-        get_model(&self.conn(), robot_id, version)
+        get_model(&self.reader(), robot_id, version)
     }
 
     fn get_model_info(&self, robot_id: &RobotId, version: i64) -> StoreResult<Option<ModelInfo>> {
-        get_model_info(&self.conn(), robot_id, version)
+        get_model_info(&self.reader(), robot_id, version)
     }
 
     fn list_models(&self, robot_id: &RobotId) -> StoreResult<Vec<ModelInfo>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let mut stmt = conn.prepare(&format!(
             "{MODEL_INFO_SELECT} WHERE robot_id = ?1 ORDER BY version DESC"
         ))?;
@@ -599,7 +644,7 @@ impl Store for SqliteStore {
     }
 
     fn active_model(&self, robot_id: &RobotId) -> StoreResult<Option<ModelRecord>> {
-        self.conn()
+        self.reader()
             .query_row(
                 &format!("{MODEL_SELECT} WHERE robot_id = ?1 AND active = 1"),
                 [robot_id.as_str()],
@@ -667,7 +712,7 @@ impl Store for SqliteStore {
     }
 
     fn get_plan(&self, id: &str) -> StoreResult<Option<PlanRecord>> {
-        self.conn()
+        self.reader()
             .query_row(
                 "SELECT id, robot_id, request, plan, created_at FROM plans WHERE id = ?1",
                 [id],
@@ -679,7 +724,7 @@ impl Store for SqliteStore {
     }
 
     fn list_plans(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let (robot, _, _, limit) = filter_params(filter);
         let mut stmt = conn.prepare(
             "SELECT id, robot_id, request, plan, created_at FROM plans \
@@ -693,7 +738,7 @@ impl Store for SqliteStore {
     }
 
     fn list_plan_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let (robot, _, _, limit) = filter_params(filter);
         let mut stmt = conn.prepare(
             "SELECT id, robot_id, request, json_remove(plan, '$.samples'), created_at FROM plans \
@@ -742,7 +787,9 @@ impl Store for SqliteStore {
     }
 
     fn get_dataset(&self, id: &str) -> StoreResult<Option<DatasetRecord>> {
-        let conn = self.conn();
+        let mut conn = self.reader();
+        // One snapshot for both queries: a delete in between cannot split them.
+        let conn = conn.transaction()?;
         let Some(row) = conn
             .query_row(
                 &format!("{DATASET_INFO_SELECT} WHERE id = ?1"),
@@ -764,7 +811,7 @@ impl Store for SqliteStore {
     }
 
     fn list_datasets(&self, filter: &ListFilter) -> StoreResult<Vec<DatasetInfo>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let (robot, _, _, limit) = filter_params(filter);
         let mut stmt = conn.prepare(&format!(
             "{DATASET_INFO_SELECT} WHERE (?1 IS NULL OR robot_id = ?1) \
@@ -805,11 +852,11 @@ impl Store for SqliteStore {
     }
 
     fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>> {
-        get_job(&self.conn(), id)
+        get_job(&self.reader(), id)
     }
 
     fn list_jobs(&self, filter: &ListFilter) -> StoreResult<Vec<JobRecord>> {
-        let conn = self.conn();
+        let conn = self.reader();
         let (robot, kind, status, limit) = filter_params(filter);
         let mut stmt = conn.prepare(&format!(
             "{JOB_SELECT} WHERE (?1 IS NULL OR robot_id = ?1) AND (?2 IS NULL OR kind = ?2) \

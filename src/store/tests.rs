@@ -520,3 +520,59 @@ fn a_job_is_succeeded_iff_its_model_exists() {
         vec![2, 1]
     );
 }
+
+/// Reads go to the read connections of a file database: they answer, with the last committed
+/// state, while a write transaction holds the writing connection.
+#[test]
+fn reads_do_not_wait_for_a_write_in_progress() {
+    use std::sync::{Arc, mpsc};
+    use std::time::Duration;
+
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap());
+    let rid = id("arm");
+    store.create_robot(&rid, &spec()).unwrap();
+    // A write made just before is visible to the reads at once.
+    assert!(store.robot_exists(&rid).unwrap());
+
+    let (held_tx, held_rx) = mpsc::channel();
+    let (release_tx, release_rx) = mpsc::channel::<()>();
+    let writer = {
+        let store = store.clone();
+        std::thread::spawn(move || {
+            let conn = store.conn();
+            conn.execute_batch("BEGIN IMMEDIATE; DELETE FROM robots;")
+                .unwrap();
+            held_tx.send(()).unwrap();
+            let _ = release_rx.recv_timeout(Duration::from_secs(30));
+            conn.execute_batch("ROLLBACK").unwrap();
+        })
+    };
+    held_rx.recv().unwrap();
+    let (done_tx, done_rx) = mpsc::channel();
+    let reader = {
+        let store = store.clone();
+        let rid = rid.clone();
+        std::thread::spawn(move || {
+            let answers = (
+                store.ping().is_ok(),
+                store.list_robots().map(|r| r.len()).ok(),
+                store.get_robot(&rid).map(|r| r.is_some()).ok(),
+                store
+                    .list_jobs(&ListFilter::default())
+                    .map(|j| j.len())
+                    .ok(),
+            );
+            let _ = done_tx.send(answers);
+        })
+    };
+    let answers = done_rx.recv_timeout(Duration::from_secs(2));
+    release_tx.send(()).unwrap();
+    writer.join().unwrap();
+    reader.join().unwrap();
+    let answers = answers.expect("the reads waited for the write transaction");
+    // The uncommitted delete is not seen.
+    assert_eq!(answers, (true, Some(1), Some(true), Some(0)));
+    // And rolled back it never happened.
+    assert!(store.robot_exists(&rid).unwrap());
+}
