@@ -401,3 +401,178 @@ fn a_running_job_can_be_put_back_in_the_queue() {
         Err(StoreError::NotFound { .. })
     ));
 }
+
+/// A `TEMP` trigger that makes every write ending a job `succeeded` fail, as a full disk would
+/// in the middle of the transaction.
+const FAIL_SUCCEEDED: &str = "CREATE TEMP TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
+     WHEN NEW.status = 'succeeded' BEGIN SELECT RAISE(ABORT, 'injected failure'); END;";
+
+fn running_job(store: &SqliteStore, robot: &RobotId) -> JobRecord {
+    let job = store
+        .insert_job(&NewJob {
+            robot_id: robot.clone(),
+            kind: "train".into(),
+            settings: json!({}),
+        })
+        .unwrap();
+    let claimed = store.claim_next_job(&[]).unwrap().unwrap();
+    assert_eq!(claimed.id, job.id);
+    claimed
+}
+
+fn result_of(info: &ModelInfo) -> Value {
+    json!({"model_version": info.version})
+}
+
+#[test]
+fn a_trained_model_and_its_job_end_are_stored_together() {
+    let (store, rid) = store_with_robot();
+    let job = running_job(&store, &rid);
+    let (info, ended) = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap();
+    assert_eq!(info.version, 1);
+    assert!(info.active);
+    assert_eq!(ended.status, JobStatus::Succeeded);
+    assert_eq!(ended.result, Some(json!({"model_version": 1})));
+    assert_eq!(store.get_job(&job.id).unwrap().unwrap(), ended);
+    assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 1);
+}
+
+#[test]
+fn a_failure_ending_the_job_leaves_no_model() {
+    let (store, rid) = store_with_robot();
+    store.insert_model(&model(&rid, true)).unwrap();
+    let job = running_job(&store, &rid);
+    store.execute_batch(FAIL_SUCCEEDED).unwrap();
+    let err = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Backend(_)), "{err:?}");
+    assert!(err.to_string().contains("injected failure"), "{err}");
+    // Neither half happened: no version 2, version 1 still active, the job still running.
+    let models = store.list_models(&rid).unwrap();
+    assert_eq!(models.len(), 1, "{models:?}");
+    assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 1);
+    assert_eq!(
+        store.get_job(&job.id).unwrap().unwrap().status,
+        JobStatus::Running
+    );
+    // The version number was not used up either.
+    store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+    let (info, _) = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap();
+    assert_eq!(info.version, 2);
+}
+
+#[test]
+fn a_model_is_not_stored_for_a_job_that_has_ended() {
+    let (store, rid) = store_with_robot();
+    let job = running_job(&store, &rid);
+    store.finish_job(&job.id, &JobOutcome::Canceled).unwrap();
+    let err = store
+        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Conflict(_)), "{err:?}");
+    assert!(store.list_models(&rid).unwrap().is_empty());
+    let gone = store
+        .finish_job_with_model("job_missing", &model(&rid, true), &result_of)
+        .unwrap_err();
+    assert!(matches!(gone, StoreError::NotFound { .. }), "{gone:?}");
+    assert!(store.list_models(&rid).unwrap().is_empty());
+}
+
+/// Whatever the job's state, a job is succeeded exactly when its model is stored.
+#[test]
+fn a_job_is_succeeded_iff_its_model_exists() {
+    let (store, rid) = store_with_robot();
+    for inject in [false, true, false] {
+        let job = running_job(&store, &rid);
+        if inject {
+            store.execute_batch(FAIL_SUCCEEDED).unwrap();
+        }
+        let stored = store.finish_job_with_model(&job.id, &model(&rid, false), &result_of);
+        if inject {
+            store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+        }
+        let status = store.get_job(&job.id).unwrap().unwrap().status;
+        assert_eq!(stored.is_ok(), !inject);
+        let version = stored.ok().map(|(info, _)| info.version);
+        let model_exists = version
+            .map(|v| store.get_model(&rid, v).unwrap().is_some())
+            .unwrap_or(false);
+        assert_eq!(status == JobStatus::Succeeded, model_exists);
+        // Clean up a job left running so the next iteration claims its own.
+        if status == JobStatus::Running {
+            store
+                .finish_job(&job.id, &JobOutcome::Failed("x".into()))
+                .unwrap();
+        }
+    }
+    assert_eq!(
+        store
+            .list_models(&rid)
+            .unwrap()
+            .iter()
+            .map(|m| m.version)
+            .collect::<Vec<_>>(),
+        vec![2, 1]
+    );
+}
+
+/// Reads go to the read connections of a file database: they answer, with the last committed
+/// state, while a write transaction holds the writing connection.
+#[test]
+fn reads_do_not_wait_for_a_write_in_progress() {
+    use std::sync::{Arc, mpsc};
+    use std::time::Duration;
+
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap());
+    let rid = id("arm");
+    store.create_robot(&rid, &spec()).unwrap();
+    // A write made just before is visible to the reads at once.
+    assert!(store.robot_exists(&rid).unwrap());
+
+    let (held_tx, held_rx) = mpsc::channel();
+    let (release_tx, release_rx) = mpsc::channel::<()>();
+    let writer = {
+        let store = store.clone();
+        std::thread::spawn(move || {
+            let conn = store.conn();
+            conn.execute_batch("BEGIN IMMEDIATE; DELETE FROM robots;")
+                .unwrap();
+            held_tx.send(()).unwrap();
+            let _ = release_rx.recv_timeout(Duration::from_secs(30));
+            conn.execute_batch("ROLLBACK").unwrap();
+        })
+    };
+    held_rx.recv().unwrap();
+    let (done_tx, done_rx) = mpsc::channel();
+    let reader = {
+        let store = store.clone();
+        let rid = rid.clone();
+        std::thread::spawn(move || {
+            let answers = (
+                store.ping().is_ok(),
+                store.list_robots().map(|r| r.len()).ok(),
+                store.get_robot(&rid).map(|r| r.is_some()).ok(),
+                store
+                    .list_jobs(&ListFilter::default())
+                    .map(|j| j.len())
+                    .ok(),
+            );
+            let _ = done_tx.send(answers);
+        })
+    };
+    let answers = done_rx.recv_timeout(Duration::from_secs(2));
+    release_tx.send(()).unwrap();
+    writer.join().unwrap();
+    reader.join().unwrap();
+    let answers = answers.expect("the reads waited for the write transaction");
+    // The uncommitted delete is not seen.
+    assert_eq!(answers, (true, Some(1), Some(true), Some(0)));
+    // And rolled back it never happened.
+    assert!(store.robot_exists(&rid).unwrap());
+}
