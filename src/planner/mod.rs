@@ -661,26 +661,16 @@ pub fn plan(
     check_request(robot, dynamics, req)?;
     let started = Instant::now();
     let own = JointRatings::of(robot);
-    let policy = req.outside_model_domain;
     let ranges = dynamics.domain().and_then(|d| d.ranges());
-    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
+    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, req.outside_model_domain) {
         let covered = own.within(&ranges, &req.start, &req.goal);
-        match plan_within(
-            robot,
-            dynamics,
-            req,
-            &own,
-            Some(&covered),
-            policy,
-            started,
-            cancel,
-        ) {
+        match plan_within(robot, dynamics, req, &own, Some(&covered), started, cancel) {
             // The move needs more than the data covered: plan within the robot's own ratings.
             Err(PlanError::Infeasible { .. }) => {}
             other => return other,
         }
     }
-    plan_within(robot, dynamics, req, &own, None, policy, started, cancel)
+    plan_within(robot, dynamics, req, &own, None, started, cancel)
 }
 
 /// [`plan`] within the robot's own ratings `own`, or within `covered` (narrowed to a model's
@@ -692,7 +682,6 @@ fn plan_within(
     req: &PlanRequest,
     own: &JointRatings,
     covered: Option<&JointRatings>,
-    policy: DomainPolicy,
     started: Instant,
     cancel: Option<&AtomicBool>,
 ) -> Result<Plan, PlanError> {
@@ -940,7 +929,7 @@ fn plan_within(
     let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
     let model_domain = dynamics
         .domain()
-        .map(|d| domain_report(&best, d, policy, within_ranges));
+        .map(|d| domain_report(&best, d, req.outside_model_domain, within_ranges));
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),
