@@ -178,13 +178,6 @@ impl DomainPolicy {
             _ => None,
         }
     }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Avoid => "avoid",
-            Self::Allow => "allow",
-        }
-    }
 }
 
 /// A planning task.
@@ -497,13 +490,16 @@ impl JointRatings {
             .iter()
             .enumerate()
             .map(|(j, l)| {
-                let (a, b) = (start[j], goal[j]);
+                let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
+                let (a, b) = (
+                    start.get(j).copied().unwrap_or(lo),
+                    goal.get(j).copied().unwrap_or(hi),
+                );
                 let magnitude = |r: &[[f64; 2]]| r.get(j).map(|[lo, hi]| lo.abs().max(hi.abs()));
                 let tighter = |rating: Option<f64>, data: Option<f64>| match (rating, data) {
                     (Some(r), Some(d)) => Some(r.min(d)),
                     (r, d) => r.or(d),
                 };
-                let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
                 JointLimits1D {
                     q_min: l.q_min.max(lo.min(a).min(b)),
                     q_max: l.q_max.min(hi.max(a).max(b)),

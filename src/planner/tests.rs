@@ -520,27 +520,33 @@ fn jerk_rating_is_enforced_exactly() {
     assert!(err.to_string().contains("joints[2].jerk_max"), "{err}");
 }
 
+/// The known dynamics presented as a model with a domain of validity.
+struct WithDomain<D> {
+    inner: RigidBodyModel,
+    domain: D,
+}
+
+impl<D: crate::dynamics::Domain> InverseDynamics for WithDomain<D> {
+    fn dof(&self) -> usize {
+        self.inner.dof()
+    }
+    fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
+        Some(&self.domain)
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.inner.inverse_dynamics(q, qd, qdd, tau);
+    }
+}
+
 /// A model's domain of validity: the plan says how far it leaves it.
 #[test]
 fn plans_report_how_far_they_leave_the_model_domain() {
     struct Bounded {
-        inner: RigidBodyModel,
         q0_max: f64,
     }
     impl crate::dynamics::Domain for Bounded {
         fn distance(&self, q: &[f64], _qd: &[f64]) -> f64 {
             (q[0] - self.q0_max).max(0.0)
-        }
-    }
-    impl InverseDynamics for Bounded {
-        fn dof(&self) -> usize {
-            self.inner.dof()
-        }
-        fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
-            Some(self)
-        }
-        fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
-            self.inner.inverse_dynamics(q, qd, qdd, tau);
         }
     }
     let (robot, model) = setup();
@@ -552,9 +558,9 @@ fn plans_report_how_far_they_leave_the_model_domain() {
             .is_none()
     );
     // Joint 0 moves from 0 to 1.2 rad: a domain ending at 0.6 rad is left for part of it.
-    let bounded = Bounded {
+    let bounded = WithDomain {
         inner: model,
-        q0_max: 0.6,
+        domain: Bounded { q0_max: 0.6 },
     };
     let d = plan(&robot, &bounded, &req, None)
         .unwrap()
@@ -568,8 +574,8 @@ fn plans_report_how_far_they_leave_the_model_domain() {
         d.outside_fraction > 0.1 && d.outside_fraction < 0.9,
         "{d:?}"
     );
-    let wide = Bounded {
-        q0_max: 2.0,
+    let wide = WithDomain {
+        domain: Bounded { q0_max: 2.0 },
         ..bounded
     };
     let d = plan(&robot, &wide, &req, None)
@@ -587,7 +593,6 @@ fn plans_report_how_far_they_leave_the_model_domain() {
 #[test]
 fn plans_stay_inside_the_model_ranges_unless_allowed() {
     struct Boxed {
-        inner: RigidBodyModel,
         q: Vec<[f64; 2]>,
         qd: Vec<[f64; 2]>,
         qdd: Vec<[f64; 2]>,
@@ -607,17 +612,6 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
             })
         }
     }
-    impl InverseDynamics for Boxed {
-        fn dof(&self) -> usize {
-            self.inner.dof()
-        }
-        fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
-            Some(self)
-        }
-        fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
-            self.inner.inverse_dynamics(q, qd, qdd, tau);
-        }
-    }
     let (robot, model) = setup();
     let mut req = request(DurationSpec::Fixed(6.0));
     req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
@@ -627,10 +621,12 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
         .zip(&req.goal)
         .map(|(a, b)| [a.min(*b), a.max(*b)])
         .collect();
-    let boxed = Boxed {
-        qd: vec![[-10.0, 10.0]; 6],
-        qdd: vec![[-10.0, 10.0]; 6],
-        q: q.clone(),
+    let boxed = WithDomain {
+        domain: Boxed {
+            qd: vec![[-10.0, 10.0]; 6],
+            qdd: vec![[-10.0, 10.0]; 6],
+            q: q.clone(),
+        },
         inner: model,
     };
     let outside = |p: &Plan| {
@@ -664,8 +660,11 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
     assert_eq!(avoided.baselines.trapezoid, allowed.baselines.trapezoid);
     // Data that never moved a joint faster than 0.01 rad/s cannot hold this move: it is planned
     // within the robot's ratings and says so.
-    let slow = Boxed {
-        qd: vec![[-0.01, 0.01]; 6],
+    let slow = WithDomain {
+        domain: Boxed {
+            qd: vec![[-0.01, 0.01]; 6],
+            ..boxed.domain
+        },
         ..boxed
     };
     let fallback = plan(&robot, &slow, &req, None).unwrap();
