@@ -41,6 +41,12 @@ fn http(addr: SocketAddr, method: &str, path: &str, body: Option<&str>) -> (u16,
     (status, body)
 }
 
+/// The connection closed no sooner than `lo` (the timeout, less scheduling slack) and well
+/// before `hi`.
+fn assert_closed_between(elapsed: Duration, lo: Duration, hi: Duration) {
+    assert!(elapsed >= lo && elapsed < hi, "closed after {elapsed:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serves_on_a_real_port_and_shuts_down_gracefully() {
     let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
@@ -327,11 +333,7 @@ async fn a_slow_client_sending_a_partial_header_is_disconnected() {
     .await
     .unwrap();
     let elapsed = outcome.expect("the slow client was not disconnected");
-    assert!(
-        elapsed >= Duration::from_millis(450),
-        "closed after {elapsed:?}"
-    );
-    assert!(elapsed < Duration::from_secs(5), "closed after {elapsed:?}");
+    assert_closed_between(elapsed, Duration::from_millis(450), Duration::from_secs(5));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -344,11 +346,7 @@ async fn a_connection_that_sends_nothing_is_closed_after_the_header_timeout() {
     .await
     .unwrap();
     let elapsed = closed.expect("still open after 10 s").unwrap();
-    assert!(
-        elapsed >= Duration::from_millis(450),
-        "closed after {elapsed:?}"
-    );
-    assert!(elapsed < Duration::from_secs(5), "closed after {elapsed:?}");
+    assert_closed_between(elapsed, Duration::from_millis(450), Duration::from_secs(5));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -378,11 +376,7 @@ async fn an_idle_keep_alive_connection_is_closed_after_the_idle_timeout() {
     .unwrap();
     assert_eq!(second.map(|r| r.0), Some(200));
     let elapsed = closed.expect("still open after 10 s").unwrap();
-    assert!(
-        elapsed >= Duration::from_millis(1300),
-        "closed after {elapsed:?}"
-    );
-    assert!(elapsed < Duration::from_secs(6), "closed after {elapsed:?}");
+    assert_closed_between(elapsed, Duration::from_millis(1300), Duration::from_secs(6));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
