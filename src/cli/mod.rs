@@ -8,6 +8,7 @@
 
 mod bench;
 mod bench_identify;
+mod cycle;
 mod dynamics;
 mod families;
 mod healthcheck;
@@ -46,6 +47,7 @@ enum Command {
     Train(train::TrainArgs),
     Predict(train::PredictArgs),
     Plan(plan::PlanArgs),
+    Cycle(cycle::CycleArgs),
     Evaluate(plan::EvaluateArgs),
     BenchOptimizers(bench::BenchArgs),
     BenchFamilies(families::FamiliesArgs),
@@ -84,6 +86,7 @@ pub fn main() -> ExitCode {
         Some(Command::Train(args)) => train::run(&args),
         Some(Command::Predict(args)) => train::predict(&args),
         Some(Command::Plan(args)) => plan::run(&args),
+        Some(Command::Cycle(args)) => cycle::run(&args),
         Some(Command::Evaluate(args)) => plan::evaluate(&args),
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
         Some(Command::BenchFamilies(args)) => families::run(&args),

@@ -8,7 +8,7 @@ use super::{CliError, io};
 use crate::dynamics::{InverseDynamics, RigidBodyModel};
 use crate::energy::{EnergyModel, PowerModel, Quadrature};
 use crate::identify::model::ModelDocument;
-use crate::planner::{self, AlgorithmName, OptimizerSpec, Plan, PlanSpec};
+use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec};
 
 /// Plans an energy-optimal point-to-point motion and prints the plan as JSON.
 ///
@@ -192,16 +192,28 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
     let truth = RigidBodyModel::new(&robot).map_err(CliError::input)?;
     let text = io::read_text(&args.plan)?;
-    let plan: Plan = serde_json::from_str(&text)
-        .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
-    let model = match &args.energy_model {
-        Some(name) => EnergyModel::parse(name).ok_or_else(|| {
+    let chosen = match &args.energy_model {
+        Some(name) => Some(EnergyModel::parse(name).ok_or_else(|| {
             CliError::input(format!(
                 "--energy-model {name:?}: expected paper, mechanical or electrical"
             ))
-        })?,
-        None => plan.energy_model,
+        })?),
+        None => None,
     };
+    let document: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
+    if document.get("waypoints").is_some() {
+        let planned: Cycle = serde_json::from_value(document)
+            .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
+        let out = super::cycle::evaluate(&robot, &truth, &planned, chosen)?;
+        return io::write_output(
+            None,
+            &(serde_json::to_string_pretty(&out).map_err(CliError::other)? + "\n"),
+        );
+    }
+    let plan: Plan = serde_json::from_value(document)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
+    let model = chosen.unwrap_or(plan.energy_model);
     let traj = plan
         .trajectory()
         .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;

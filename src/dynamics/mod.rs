@@ -9,9 +9,11 @@
 //! plan can be made from the ground truth or from an identified model alike.
 
 pub mod kinematics;
+pub mod payload;
 pub mod rnea;
 
 pub use kinematics::{Kinematics, Pose};
+pub use payload::{Payload, WithPayload};
 pub use rnea::{LinkParams, RigidBodyModel, sign};
 
 use thiserror::Error;

@@ -22,6 +22,8 @@
 //! energy uses [`Quadrature::reporting`] (800 nodes), which agrees with a 10 000-point dense
 //! integration to well within 0.1 %.
 
+pub mod cycle;
+pub use cycle::{Cycle, CycleRequest, SegmentRequest, Waypoint, plan_cycle};
 mod objective;
 mod refine;
 #[cfg(test)]
@@ -32,6 +34,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+use utoipa::ToSchema;
 
 use crate::dynamics::{DomainRanges, InverseDynamics};
 use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
@@ -79,7 +82,7 @@ pub enum DurationSpec {
 }
 
 /// The optimiser of the search.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum AlgorithmName {
     #[default]
@@ -100,7 +103,7 @@ impl AlgorithmName {
 }
 
 /// Optimiser settings of a plan request (every field has a default).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimizerSpec {
     pub algorithm: AlgorithmName,
@@ -683,8 +686,117 @@ fn plan_within(
 ) -> Result<Plan, PlanError> {
     let power = PowerModel::new(robot, req.energy_model)?;
     let ratings = covered.unwrap_or(own);
-    let limits = &ratings.limits;
     let within_ranges = covered.is_some();
+    let Searched {
+        trajectory: best,
+        assessment,
+        mut solver,
+    } = search(robot, dynamics, &power, req, ratings, cancel)?;
+    let quad = Quadrature::reporting();
+    let tf = best.duration;
+    let cubic = Trajectory::cubic(&req.start, &req.goal, tf)
+        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    let quintic = Trajectory::quintic(&req.start, &req.goal, tf)
+        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
+    let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
+        Ok(Baseline {
+            polynomials: coefficients(t),
+            pieces: Vec::new(),
+            assessment: assess(robot, dynamics, &power, t, &quad)?,
+        })
+    };
+    let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
+        let Some(p) = p else {
+            return Ok(None);
+        };
+        Ok(Some(Baseline {
+            polynomials: Vec::new(),
+            pieces: p
+                .pieces
+                .iter()
+                .zip(&p.starts)
+                .map(|(piece, &start_s)| BaselinePiece {
+                    start_s,
+                    duration_s: piece.duration,
+                    polynomials: coefficients(piece),
+                })
+                .collect(),
+            assessment: assess(robot, dynamics, &power, &p, &quad)?,
+        }))
+    };
+    let goal_err =
+        |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
+    let trapezoid =
+        trajectory::trapezoid(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
+    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
+    let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
+        || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
+        || rayon::join(|| profile(trapezoid), || profile(s_curve)),
+    );
+    let baselines = Baselines {
+        cubic: cubic?,
+        quintic: quintic?,
+        trapezoid: trapezoid?,
+        s_curve: s_curve?,
+    };
+    let saving = |b: &Baseline| {
+        100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j
+    };
+    let saving_percent = Savings {
+        vs_cubic: saving(&baselines.cubic),
+        vs_quintic: saving(&baselines.quintic),
+        vs_trapezoid: baselines.trapezoid.as_ref().map(saving),
+        vs_s_curve: baselines.s_curve.as_ref().map(saving),
+    };
+    let samples = req
+        .sample_period_s
+        .or(req.control_period_s)
+        .map(|p| sample(&best, dynamics, &power, p));
+    let model_domain = dynamics
+        .domain()
+        .map(|d| domain_report(&best, d, req.outside_model_domain, within_ranges));
+    Ok(Plan {
+        duration_s: tf,
+        polynomial_degree: req.family.degree(),
+        rest_to_rest: req.family.rest(),
+        control_period_s: req.control_period_s,
+        polynomials: coefficients(&best),
+        energy_model: req.energy_model,
+        energy_j: assessment.energy_j,
+        energy_per_joint_j: assessment.energy_per_joint_j,
+        peaks: assessment.peaks,
+        margins: assessment.margins,
+        baselines,
+        saving_percent,
+        solver: {
+            solver.solve_time_s = started.elapsed().as_secs_f64();
+            solver
+        },
+        samples,
+        model_domain,
+    })
+}
+
+/// The best trajectory found for one move, its assessment and how the search went (the
+/// solve time is the caller's to fill in).
+pub(super) struct Searched {
+    pub trajectory: Trajectory,
+    pub assessment: Assessment,
+    pub solver: SolverReport,
+}
+
+/// The search of one move within `ratings`: IWOA on the quartic (duration too, for a range),
+/// the pair grid and polish, the controller's clock, then the refinement in a richer family.
+/// Shared by plans and by every segment of a cycle.
+pub(super) fn search(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    req: &PlanRequest,
+    ratings: &JointRatings,
+    cancel: Option<&AtomicBool>,
+) -> Result<Searched, PlanError> {
+    let limits = &ratings.limits;
     let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, limits)
         .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
     // With acceleration rest the search starts from the quintic: it must be feasible.
@@ -716,7 +828,7 @@ fn plan_within(
     let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
     let integrand = |quad, smooth| Integrand {
         dynamics,
-        power: &power,
+        power,
         tau_max: &tau_max,
         time_weight: req.time_weight,
         quad,
@@ -809,7 +921,7 @@ fn plan_within(
                 .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?
         }
     };
-    let start_assessment = assess(robot, dynamics, &power, &start, &quad)?;
+    let start_assessment = assess(robot, dynamics, power, &start, &quad)?;
     let (best, assessment, refinement) = if req.family.is_quartic() {
         (start, start_assessment, None)
     } else {
@@ -822,7 +934,7 @@ fn plan_within(
             cancel,
         )?
         .map(|r| {
-            let a = assess(robot, dynamics, &power, &r.trajectory, &quad);
+            let a = assess(robot, dynamics, power, &r.trajectory, &quad);
             (r, a)
         });
         let start_energy_j = start_assessment.energy_j;
@@ -863,82 +975,10 @@ fn plan_within(
             shortest_duration_s: Some(shortest),
         });
     }
-    let tf = best.duration;
-    let cubic = Trajectory::cubic(&req.start, &req.goal, tf)
-        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
-    let quintic = Trajectory::quintic(&req.start, &req.goal, tf)
-        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
-    let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
-        Ok(Baseline {
-            polynomials: coefficients(t),
-            pieces: Vec::new(),
-            assessment: assess(robot, dynamics, &power, t, &quad)?,
-        })
-    };
-    let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
-        let Some(p) = p else {
-            return Ok(None);
-        };
-        Ok(Some(Baseline {
-            polynomials: Vec::new(),
-            pieces: p
-                .pieces
-                .iter()
-                .zip(&p.starts)
-                .map(|(piece, &start_s)| BaselinePiece {
-                    start_s,
-                    duration_s: piece.duration,
-                    polynomials: coefficients(piece),
-                })
-                .collect(),
-            assessment: assess(robot, dynamics, &power, &p, &quad)?,
-        }))
-    };
-    let goal_err =
-        |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
-    let trapezoid =
-        trajectory::trapezoid(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
-    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
-    let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
-        || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
-        || rayon::join(|| profile(trapezoid), || profile(s_curve)),
-    );
-    let baselines = Baselines {
-        cubic: cubic?,
-        quintic: quintic?,
-        trapezoid: trapezoid?,
-        s_curve: s_curve?,
-    };
-    let saving = |b: &Baseline| {
-        100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j
-    };
-    let saving_percent = Savings {
-        vs_cubic: saving(&baselines.cubic),
-        vs_quintic: saving(&baselines.quintic),
-        vs_trapezoid: baselines.trapezoid.as_ref().map(saving),
-        vs_s_curve: baselines.s_curve.as_ref().map(saving),
-    };
-    let samples = req
-        .sample_period_s
-        .or(req.control_period_s)
-        .map(|p| sample(&best, dynamics, &power, p));
     let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
-    let model_domain = dynamics
-        .domain()
-        .map(|d| domain_report(&best, d, req.outside_model_domain, within_ranges));
-    Ok(Plan {
-        duration_s: tf,
-        polynomial_degree: req.family.degree(),
-        rest_to_rest: req.family.rest(),
-        control_period_s: req.control_period_s,
-        polynomials: coefficients(&best),
-        energy_model: req.energy_model,
-        energy_j: assessment.energy_j,
-        energy_per_joint_j: assessment.energy_per_joint_j,
-        peaks: assessment.peaks,
-        margins: assessment.margins,
-        baselines,
-        saving_percent,
+    Ok(Searched {
+        trajectory: best,
+        assessment,
         solver: SolverReport {
             algorithm: o.algorithm,
             population: o.population,
@@ -946,12 +986,10 @@ fn plan_within(
             seed: o.seed,
             evaluations: result.evaluations + polish_evaluations + refinement_evaluations,
             termination: result.termination,
-            solve_time_s: started.elapsed().as_secs_f64(),
+            solve_time_s: 0.0,
             history: result.history,
             refinement,
         },
-        samples,
-        model_domain,
     })
 }
 
@@ -1329,7 +1367,7 @@ pub struct PlanSpec {
     /// the samples fall on them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
-    /// `avoid` (default) or `allow`: whether the plan may leave the model's training data
+    /// `allow` (default) or `avoid`: whether the plan may leave the model's training data
     /// coverage ([`DomainPolicy`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
@@ -1337,6 +1375,40 @@ pub struct PlanSpec {
 
 fn default_energy_model() -> String {
     "paper".into()
+}
+
+/// The energy model a document names (`regeneration` for the electrical one only).
+pub(crate) fn parse_energy_model(
+    name: &str,
+    regeneration: Option<f64>,
+) -> Result<EnergyModel, PlanError> {
+    match (EnergyModel::parse(name), regeneration) {
+        (Some(EnergyModel::Electrical { .. }), Some(r)) => {
+            Ok(EnergyModel::Electrical { regeneration: r })
+        }
+        (Some(_), Some(_)) => Err(PlanError::invalid(
+            FieldPath::key("regeneration"),
+            "applies to the electrical energy model only",
+        )),
+        (Some(m), None) => Ok(m),
+        (None, _) => Err(PlanError::invalid(
+            FieldPath::key("energy_model"),
+            format!("unknown energy model {name:?}: expected paper, mechanical or electrical"),
+        )),
+    }
+}
+
+/// The rest condition a document names (`velocity` when absent).
+pub(crate) fn parse_rest(name: Option<&str>) -> Result<RestToRest, PlanError> {
+    match name {
+        None => Ok(RestToRest::default()),
+        Some(name) => RestToRest::parse(name).ok_or_else(|| {
+            PlanError::invalid(
+                FieldPath::key("rest_to_rest"),
+                format!("unknown rest condition {name:?}: expected velocity or acceleration"),
+            )
+        }),
+    }
 }
 
 impl PlanSpec {
@@ -1358,36 +1430,8 @@ impl PlanSpec {
                 ));
             }
         };
-        let energy_model = match (EnergyModel::parse(&self.energy_model), self.regeneration) {
-            (Some(EnergyModel::Electrical { .. }), Some(r)) => {
-                EnergyModel::Electrical { regeneration: r }
-            }
-            (Some(_), Some(_)) => {
-                return Err(PlanError::invalid(
-                    FieldPath::key("regeneration"),
-                    "applies to the electrical energy model only",
-                ));
-            }
-            (Some(m), None) => m,
-            (None, _) => {
-                return Err(PlanError::invalid(
-                    FieldPath::key("energy_model"),
-                    format!(
-                        "unknown energy model {:?}: expected paper, mechanical or electrical",
-                        self.energy_model
-                    ),
-                ));
-            }
-        };
-        let rest = match self.rest_to_rest.as_deref() {
-            None => RestToRest::default(),
-            Some(name) => RestToRest::parse(name).ok_or_else(|| {
-                PlanError::invalid(
-                    FieldPath::key("rest_to_rest"),
-                    format!("unknown rest condition {name:?}: expected velocity or acceleration"),
-                )
-            })?,
-        };
+        let energy_model = parse_energy_model(&self.energy_model, self.regeneration)?;
+        let rest = parse_rest(self.rest_to_rest.as_deref())?;
         let degree = self.polynomial_degree.unwrap_or(match rest {
             RestToRest::Velocity => 4,
             RestToRest::Acceleration => 6,

@@ -56,16 +56,16 @@ pub(super) struct Smoothing {
 /// Per-thread working memory of the objectives: joint-major state blocks and the model's own
 /// scratch. Grown on first use, then reused: an evaluation allocates nothing.
 #[derive(Default)]
-struct Scratch {
-    q: Vec<f64>,
-    qd: Vec<f64>,
-    qdd: Vec<f64>,
+pub(super) struct Scratch {
+    pub(super) q: Vec<f64>,
+    pub(super) qd: Vec<f64>,
+    pub(super) qdd: Vec<f64>,
     tau: Vec<f64>,
     model: Vec<f64>,
     /// Per candidate: its duration, or NaN when it decodes to no trajectory.
-    tf: Vec<f64>,
+    pub(super) tf: Vec<f64>,
     /// Per candidate: a penalty added to its value (kinematic limits of the shape search).
-    penalty: Vec<f64>,
+    pub(super) penalty: Vec<f64>,
     /// Per joint shape coefficients of one candidate.
     shape: Vec<f64>,
 }
@@ -74,7 +74,7 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
 }
 
-fn with_scratch(f: impl FnOnce(&mut Scratch)) {
+pub(super) fn with_scratch(f: impl FnOnce(&mut Scratch)) {
     SCRATCH.with(|cell| match cell.try_borrow_mut() {
         Ok(mut scratch) => f(&mut scratch),
         // Only reachable if the dynamics re-entered the planner; stay correct regardless.
@@ -93,7 +93,7 @@ impl Integrand<'_> {
     }
 
     /// Sizes the state blocks for `count` candidates and clears the per-candidate lists.
-    fn prepare(&self, sc: &mut Scratch, count: usize) -> usize {
+    pub(super) fn prepare(&self, sc: &mut Scratch, count: usize) -> usize {
         let len = count * self.quad.nodes.len();
         let n = self.n();
         for v in [&mut sc.q, &mut sc.qd, &mut sc.qdd, &mut sc.tau] {
@@ -107,7 +107,7 @@ impl Integrand<'_> {
     }
 
     /// Marks candidate `c` as decoding to nothing (its states: any finite ones).
-    fn reject(&self, sc: &mut Scratch, c: usize, len: usize, q0: &[f64]) {
+    pub(super) fn reject(&self, sc: &mut Scratch, c: usize, len: usize, q0: &[f64]) {
         let nodes = self.quad.nodes.len();
         sc.tf.push(f64::NAN);
         sc.penalty.push(0.0);
@@ -120,7 +120,7 @@ impl Integrand<'_> {
     }
 
     /// The torques of every filled state in one batch, then each candidate's value.
-    fn finish(&self, sc: &mut Scratch, out: &mut [f64]) {
+    pub(super) fn finish(&self, sc: &mut Scratch, out: &mut [f64]) {
         let n = self.n();
         let nodes = self.quad.nodes.len();
         let len = out.len() * nodes;
@@ -190,7 +190,7 @@ impl Integrand<'_> {
     /// `evaluate` over a population in groups, the groups in parallel. A candidate's value
     /// does not depend on its group (each state's torque depends on that state alone), so the
     /// result is independent of thread count.
-    fn values(
+    pub(super) fn values(
         &self,
         dim: usize,
         xs: &[f64],

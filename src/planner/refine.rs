@@ -35,10 +35,10 @@ use crate::trajectory::{Family, PolyFamily, RestToRest, Trajectory};
 const PANELS: usize = 6;
 const POINTS: usize = 2;
 /// Smoothing of `|tau|`: this fraction of each joint's mean power on the start trajectory.
-const SMOOTHING: f64 = 0.01;
+pub(super) const SMOOTHING: f64 = 0.01;
 /// Weights of the squared relative limit excess, in units of the start's energy, one per stage
 /// of the penalty continuation, and the share of the iteration budget each stage gets.
-const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)];
+pub(super) const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)];
 /// Bisection steps of the pull-back towards the start.
 const PULL_BACK_STEPS: usize = 16;
 

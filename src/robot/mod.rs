@@ -349,7 +349,7 @@ impl<'de> Deserialize<'de> for Robot {
     }
 }
 
-fn finite(field: FieldPath, v: f64) -> Result<f64, RobotError> {
+pub(crate) fn finite(field: FieldPath, v: f64) -> Result<f64, RobotError> {
     if v.is_finite() {
         Ok(v)
     } else {
@@ -372,7 +372,7 @@ fn positive(field: FieldPath, v: f64) -> Result<f64, RobotError> {
     }
 }
 
-fn non_negative(field: FieldPath, v: f64) -> Result<f64, RobotError> {
+pub(crate) fn non_negative(field: FieldPath, v: f64) -> Result<f64, RobotError> {
     finite(field.clone(), v)?;
     if v >= 0.0 {
         Ok(v)
@@ -384,7 +384,7 @@ fn non_negative(field: FieldPath, v: f64) -> Result<f64, RobotError> {
     }
 }
 
-fn bounded(field: FieldPath, v: f64, limit: f64, unit: &str) -> Result<f64, RobotError> {
+pub(crate) fn bounded(field: FieldPath, v: f64, limit: f64, unit: &str) -> Result<f64, RobotError> {
     finite(field.clone(), v)?;
     if v.abs() <= limit {
         Ok(v)
@@ -469,7 +469,7 @@ fn validate_link(path: FieldPath, ls: &LinkSpec) -> Result<LinkInertia, RobotErr
 
 /// A rotational inertia about the centre of mass is physical when its principal moments are
 /// positive and satisfy the triangle inequality (each at most the sum of the other two).
-fn check_inertia(path: &FieldPath, inertia: &Matrix3<f64>) -> Result<(), RobotError> {
+pub(crate) fn check_inertia(path: &FieldPath, inertia: &Matrix3<f64>) -> Result<(), RobotError> {
     let eig = SymmetricEigen::new(*inertia).eigenvalues;
     let mut p = [eig[0], eig[1], eig[2]];
     p.sort_by(f64::total_cmp);

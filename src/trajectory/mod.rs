@@ -38,6 +38,7 @@ mod feasible;
 mod poly;
 mod profile;
 mod roots;
+mod segment;
 mod shape;
 #[cfg(test)]
 mod test_util;
@@ -52,6 +53,7 @@ pub use feasible::{
 pub use poly::{Family, JointPolynomial, MotionExtrema};
 pub use profile::{Piecewise, S_CURVE_RAMP, s_curve, trapezoid};
 pub use roots::{Bounds, Extremum, MAX_COEFFS, Roots, polynomial_bounds, real_roots_in};
+pub use segment::{EndState, SegmentBasis, SegmentFamily, end_weights};
 pub use shape::{Anchored, MAX_DEGREE, MAX_FREE, MIN_DEGREE, PolyFamily, RestToRest, ShapeBasis};
 
 use serde::{Deserialize, Serialize};

@@ -137,7 +137,7 @@ impl ShapeBasis {
     }
 }
 
-fn binomial(n: usize, k: usize) -> f64 {
+pub(super) fn binomial(n: usize, k: usize) -> f64 {
     if k > n {
         return 0.0;
     }
@@ -158,7 +158,7 @@ fn shape_monomials(p: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
 }
 
 /// Value and first three derivatives of the polynomial `a` (lowest power first) at `s`.
-fn derivatives(a: &[f64], s: f64) -> [f64; 4] {
+pub(super) fn derivatives(a: &[f64], s: f64) -> [f64; 4] {
     let mut d = [0.0; 4];
     // Horner for the value and the derivatives at once (d[k] holds the k-th derivative / k!).
     for &ak in a.iter().rev() {

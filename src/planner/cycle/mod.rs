@@ -1,0 +1,1759 @@
+//! Work cycles: several waypoints, a takt time, fly-by points and payloads, planned together.
+//!
+//! A cycle is a sequence of segments between consecutive waypoints; a single move is the cycle
+//! of one segment, and every segment is searched by the same core as a plan ([`super::search`]:
+//! IWOA on the quartic, then the refinement in the requested family). What a cycle adds:
+//!
+//! 1. **Time allocation (stop at every point).** With a takt `cycle_time_s`, the move time left
+//!    after the dwells is shared among the segments without a fixed duration. Each such
+//!    segment's least energy `E_i(d)` is sampled at [`SPLIT_GRID`] durations between its
+//!    shortest feasible duration (or its range) and what the others leave it (quartic search,
+//!    which ranks durations as the richer families do), and the split minimising
+//!    `sum_i E_i(d_i)` with `sum_i d_i` equal to the budget is found by dynamic programming over
+//!    [`SPLIT_STEPS`] steps of the budget (piecewise-linear `E_i` between the samples). Every
+//!    segment is then planned at its duration in the requested family. Without a takt every
+//!    segment has its own duration or range (a range is searched with the duration, as in a
+//!    plan). This is the `stop_optimal_split` baseline; `stop_equal_split` gives every
+//!    segment without a fixed duration the same share.
+//! 2. **Fly-by points** (`stop: false`). The robot passes through with a velocity and an
+//!    acceleration the search chooses; position, velocity and acceleration are continuous
+//!    there. Segments then carry non-zero end data: each joint of a segment is a degree-N
+//!    polynomial with position and velocity given at both ends, and the acceleration given at
+//!    a fly-by end ([`SegmentFamily`]: `N + 1 - p0 - p1` free shape coefficients, so a fly-by
+//!    needs `polynomial_degree >= 5` next to a stop and `>= 6` between two fly-by points; the
+//!    default degree of a cycle with fly-by points is 6). From the stop plan (every fly-by
+//!    velocity and acceleration zero, every segment's shape fitted to its stop plan), an
+//!    L-BFGS search ([`crate::optim::lbfgs`], as the refinement of a plan) moves the segment
+//!    durations (the takt is kept exactly: one segment takes what the others leave), the fly-by
+//!    velocities and accelerations and every shape coefficient together, on the sum of the
+//!    segments' smoothed energies with the kinematic limits, duration bounds and torque ratings
+//!    as penalties of rising stiffness. The result is checked exactly (real-root extrema per
+//!    segment, torques at 800 nodes); if it leans past a limit it is pulled back towards the
+//!    start along the segment between them.
+//! 3. **Payloads** on segments ([`crate::dynamics::Payload`], `tau = model + tau_payload`): each
+//!    segment is evaluated with its own dynamics.
+//!
+//! Energies: each segment's energy is the reporting rule's integral over its duration; the
+//! cycle's `energy_j` adds the energy of holding still during the dwells (the power at rest at
+//! that waypoint, with the payload of the segment that arrives there; the first waypoint's
+//! with the first segment's), which is the same for every plan of the cycle.
+
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::objective::{Integrand, Smoothing, with_scratch};
+use super::refine::{SMOOTHING, STAGES};
+use super::{
+    Assessment, DomainPolicy, DurationSpec, JointRatings, LIMIT_TOL, OptimizerSpec, PlanError,
+    PlanRequest, PlanSample, assess, sample_times, search,
+};
+use crate::dynamics::{InverseDynamics, Payload, WithPayload};
+use crate::energy::{self, EnergyModel, PowerModel, Quadrature};
+use crate::field::FieldPath;
+use crate::optim::Objective;
+use crate::optim::lbfgs::{self, LbfgsSettings};
+use crate::robot::{MAX_JOINTS, Robot};
+use crate::trajectory::{
+    self, EndState, JointPolynomial, Motion, Piecewise, PolyFamily, RestToRest, SegmentBasis,
+    SegmentFamily, Trajectory,
+};
+
+/// Waypoints of a cycle, at least and at most.
+pub const MIN_WAYPOINTS: usize = 2;
+pub const MAX_WAYPOINTS: usize = 32;
+/// Durations at which each segment's energy is sampled for the time split.
+pub const SPLIT_GRID: usize = 6;
+/// Steps of the move-time budget in the dynamic programme of the split.
+pub const SPLIT_STEPS: usize = 240;
+/// Phases per segment at which the fly-by search's kinematic penalty looks at the limits.
+const CHECK_PHASES: usize = 48;
+/// Bisection steps of the pull-back towards the start.
+const PULL_BACK_STEPS: usize = 16;
+/// The fly-by search's penalties start this fraction inside every limit, so that its result
+/// passes the exact check without a pull-back (the penalty looks at a finite set of phases).
+const MARGIN: f64 = 1e-2;
+/// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations:
+/// it moves more coordinates than a single move's refinement.
+const FLY_BY_ITERATIONS_FACTOR: usize = 8;
+
+/// One waypoint of a cycle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Waypoint {
+    /// Joint configuration, rad.
+    pub q: Vec<f64>,
+    /// Whether the robot stops here (the first and last waypoints always stop).
+    pub stop: bool,
+    /// Time spent at rest here, s (counted in the takt; only at stops).
+    pub dwell_s: f64,
+}
+
+/// What a request says of one segment.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SegmentRequest {
+    pub payload: Option<Payload>,
+    /// Fixed duration or a range; `None`: a share of the takt.
+    pub duration: Option<DurationSpec>,
+}
+
+/// A cycle planning task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CycleRequest {
+    pub waypoints: Vec<Waypoint>,
+    /// One per pair of consecutive waypoints (empty: all defaults).
+    pub segments: Vec<SegmentRequest>,
+    /// The takt: all segment durations plus all dwells, s.
+    pub cycle_time_s: Option<f64>,
+    pub energy_model: EnergyModel,
+    pub optimizer: OptimizerSpec,
+    /// Degree and rest condition of the segments (the rest condition applies at stops).
+    pub family: PolyFamily,
+    /// The controller's tick, s: samples fall on it.
+    pub control_period_s: Option<f64>,
+    /// Output samples every this many seconds (the control period if absent and given).
+    pub sample_period_s: Option<f64>,
+}
+
+/// One planned segment of a cycle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleSegment {
+    /// Time at rest at the segment's first waypoint before it starts, s.
+    pub dwell_before_s: f64,
+    /// When the segment starts, s from the start of the cycle.
+    pub start_s: f64,
+    pub duration_s: f64,
+    /// Per joint the coefficients, highest power first, in the segment's own time from 0.
+    pub polynomials: Vec<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub payload: Option<Payload>,
+    #[serde(flatten)]
+    pub assessment: Assessment,
+}
+
+/// A waypoint as planned: the velocity and acceleration the robot passes it with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleWaypoint {
+    pub q: Vec<f64>,
+    pub stop: bool,
+    pub dwell_s: f64,
+    /// Velocity through the waypoint, rad/s (zero at stops).
+    pub qd: Vec<f64>,
+    /// Acceleration through the waypoint, rad/s^2 (at a stop: none, the segments meet at rest).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qdd: Option<Vec<f64>>,
+    /// Energy of holding still during the dwell, J.
+    pub dwell_energy_j: f64,
+}
+
+/// A baseline cycle on the same waypoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleBaseline {
+    pub energy_j: f64,
+    /// Per segment its duration, s.
+    pub durations_s: Vec<f64>,
+    /// Per segment its energy, J.
+    pub segment_energy_j: Vec<f64>,
+    /// Whether every segment respects every limit.
+    pub within_limits: bool,
+}
+
+/// The baselines of a cycle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleBaselines {
+    /// Stop at every waypoint, every segment without a fixed duration given the same share of
+    /// the takt (absent without a takt, or when a share is infeasible for a segment).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_equal_split: Option<CycleBaseline>,
+    /// Stop at every waypoint with the least-energy split of the takt.
+    pub stop_optimal_split: CycleBaseline,
+    /// The synchronised trapezoid per segment at the plan's durations (stopping at every
+    /// waypoint; absent when a segment has no trapezoid of its duration within the ratings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trapezoid: Option<CycleBaseline>,
+}
+
+/// Energy saved against each baseline, percent of the baseline's energy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleSavings {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_stop_equal_split: Option<f64>,
+    pub vs_stop_optimal_split: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_trapezoid: Option<f64>,
+}
+
+/// How the fly-by search went.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FlyByReport {
+    /// Whether the fly-by motion is the plan: it is kept only when it uses less energy than
+    /// stopping at every waypoint (the `stop_optimal_split` baseline), and when it is not, the
+    /// plan stops at the fly-by points and `reason` says why.
+    pub accepted: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// Predicted energy of the fly-by motion's segments, J (absent if none was found).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub energy_j: Option<f64>,
+    pub iterations: usize,
+    pub evaluations: u64,
+    /// Coordinates searched together.
+    pub coordinates: usize,
+    /// Energy of the search's start (the stop plan's path, fitted with zero fly-by
+    /// velocities), J.
+    pub start_energy_j: f64,
+    /// Scale of the search's step from the start that the exact limit check kept (1: all).
+    pub kept_fraction: f64,
+}
+
+/// How the cycle's search went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CycleSolverReport {
+    /// Segment searches run (grid samples of the split, baselines and final plans).
+    pub segment_searches: usize,
+    pub evaluations: u64,
+    pub solve_time_s: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fly_by: Option<FlyByReport>,
+}
+
+/// An energy-optimal cycle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cycle {
+    /// The takt: all segment durations plus all dwells, s.
+    pub cycle_time_s: f64,
+    /// Predicted energy of the whole cycle (segments and dwells), J.
+    pub energy_j: f64,
+    pub energy_model: EnergyModel,
+    pub polynomial_degree: usize,
+    pub rest_to_rest: RestToRest,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_period_s: Option<f64>,
+    pub waypoints: Vec<CycleWaypoint>,
+    pub segments: Vec<CycleSegment>,
+    pub baselines: CycleBaselines,
+    pub saving_percent: CycleSavings,
+    pub solver: CycleSolverReport,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<Vec<PlanSample>>,
+}
+
+impl Cycle {
+    /// Every segment's trajectory, in order.
+    ///
+    /// # Errors
+    /// A segment's coefficients are not a valid polynomial.
+    pub fn trajectories(&self) -> Result<Vec<Trajectory>, trajectory::TrajectoryError> {
+        self.segments
+            .iter()
+            .map(|s| {
+                let joints = s
+                    .polynomials
+                    .iter()
+                    .map(|c| JointPolynomial::from_coefficients(c))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Trajectory::new(s.duration_s, joints)
+            })
+            .collect()
+    }
+}
+
+fn invalid(field: FieldPath, reason: impl Into<String>) -> PlanError {
+    PlanError::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// Per segment: the bounds of its duration and whether it is fixed.
+#[derive(Debug, Clone, Copy)]
+struct Span {
+    lo: f64,
+    hi: f64,
+    fixed: bool,
+}
+
+fn check_cycle(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &CycleRequest,
+) -> Result<(), PlanError> {
+    let wp = FieldPath::key("waypoints");
+    if !(MIN_WAYPOINTS..=MAX_WAYPOINTS).contains(&req.waypoints.len()) {
+        return Err(invalid(
+            wp,
+            format!(
+                "must hold {MIN_WAYPOINTS} to {MAX_WAYPOINTS} waypoints, got {}",
+                req.waypoints.len()
+            ),
+        ));
+    }
+    let last = req.waypoints.len() - 1;
+    for (k, w) in req.waypoints.iter().enumerate() {
+        let at = wp.index(k);
+        robot
+            .check_configuration(&at.at("q"), &w.q)
+            .map_err(|e| invalid(e.field().clone(), reason_of(&e.to_string())))?;
+        if !(w.dwell_s.is_finite() && (0.0..=3600.0).contains(&w.dwell_s)) {
+            return Err(invalid(
+                at.at("dwell_s"),
+                format!(
+                    "must be a number of seconds in [0, 3600], got {}",
+                    w.dwell_s
+                ),
+            ));
+        }
+        if !w.stop && (k == 0 || k == last) {
+            return Err(invalid(
+                at.at("stop"),
+                "the first and last waypoints always stop",
+            ));
+        }
+        if !w.stop && w.dwell_s > 0.0 {
+            return Err(invalid(
+                at.at("dwell_s"),
+                "a fly-by point (stop: false) cannot dwell",
+            ));
+        }
+    }
+    if !req.segments.is_empty() && req.segments.len() != last {
+        return Err(invalid(
+            FieldPath::key("segments"),
+            format!(
+                "must hold one entry per pair of consecutive waypoints ({last}), got {}",
+                req.segments.len()
+            ),
+        ));
+    }
+    let duration_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
+    for (k, s) in req.segments.iter().enumerate() {
+        let at = FieldPath::key("segments").index(k);
+        if let Some(p) = &s.payload {
+            p.validate(&at.at("payload"))
+                .map_err(|e| invalid(e.field().clone(), reason_of(&e.to_string())))?;
+        }
+        match s.duration {
+            Some(DurationSpec::Fixed(t)) if !duration_ok(t) => {
+                return Err(invalid(
+                    at.at("duration_s"),
+                    format!("must be a finite number of seconds in (0, 3600], got {t}"),
+                ));
+            }
+            Some(DurationSpec::Range(a, b)) if !(duration_ok(a) && duration_ok(b) && a < b) => {
+                return Err(invalid(
+                    at.at("duration_range_s"),
+                    format!("must be [min, max] with 0 < min < max <= 3600 s, got [{a}, {b}]"),
+                ));
+            }
+            _ => {}
+        }
+    }
+    if let Some(t) = req.cycle_time_s
+        && !(t.is_finite() && t > 0.0 && t <= 36_000.0)
+    {
+        return Err(invalid(
+            FieldPath::key("cycle_time_s"),
+            format!("must be a finite number of seconds in (0, 36000], got {t}"),
+        ));
+    }
+    if req.cycle_time_s.is_none() {
+        for k in 0..last {
+            if req.segments.get(k).and_then(|s| s.duration).is_none() {
+                let field = if req.segments.is_empty() {
+                    FieldPath::key("cycle_time_s")
+                } else {
+                    FieldPath::key("segments").index(k).at("duration_s")
+                };
+                return Err(invalid(
+                    field,
+                    "is required: give cycle_time_s, or every segment a duration_s or \
+                     duration_range_s",
+                ));
+            }
+        }
+    }
+    let fly_by = req.waypoints.iter().any(|w| !w.stop);
+    if fly_by {
+        let lowest = match req.family.rest() {
+            RestToRest::Velocity => 6,
+            RestToRest::Acceleration => 6,
+        };
+        if req.family.degree() < lowest {
+            return Err(invalid(
+                FieldPath::key("polynomial_degree"),
+                format!(
+                    "a cycle with fly-by points needs polynomial_degree >= {lowest} (a segment \
+                     between two fly-by points fixes position, velocity and acceleration at both \
+                     ends), got {}",
+                    req.family.degree()
+                ),
+            ));
+        }
+    }
+    // The single-move checks of everything else (optimizer, control period, model size).
+    let probe = segment_request(req, 0, DurationSpec::Fixed(1.0));
+    super::check_request(robot, dynamics, &probe)?;
+    if let Some(p) = req.sample_period_s {
+        let total = req.cycle_time_s.unwrap_or(3600.0);
+        if !(p.is_finite() && p > 0.0) || total / p > super::MAX_SAMPLES as f64 {
+            return Err(invalid(
+                FieldPath::key("sample_period_s"),
+                format!(
+                    "must be positive and give at most {} samples, got {p}",
+                    super::MAX_SAMPLES
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn reason_of(message: &str) -> String {
+    message
+        .split_once(": ")
+        .map(|(_, r)| r.to_owned())
+        .unwrap_or_else(|| message.to_owned())
+}
+
+/// The plan request of segment `k` at `duration`.
+fn segment_request(req: &CycleRequest, k: usize, duration: DurationSpec) -> PlanRequest {
+    PlanRequest {
+        start: req.waypoints[k].q.clone(),
+        goal: req.waypoints[k + 1].q.clone(),
+        duration,
+        energy_model: req.energy_model,
+        optimizer: req.optimizer,
+        sample_period_s: None,
+        time_weight: 0.0,
+        family: req.family,
+        control_period_s: None,
+        outside_model_domain: DomainPolicy::Allow,
+    }
+}
+
+/// One segment searched at a duration (or within a range).
+struct Stop {
+    trajectory: Trajectory,
+    assessment: Assessment,
+}
+
+/// Plans an energy-optimal cycle (see the module docs).
+///
+/// # Errors
+/// [`PlanError::Invalid`] naming the field, [`PlanError::Infeasible`] with the shortest
+/// feasible takt, [`PlanError::Cancelled`].
+pub fn plan_cycle(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &CycleRequest,
+    cancel: Option<&AtomicBool>,
+) -> Result<Cycle, PlanError> {
+    check_cycle(robot, dynamics, req)?;
+    let started = Instant::now();
+    let power = PowerModel::new(robot, req.energy_model)?;
+    let ratings = JointRatings::of(robot);
+    let m = req.waypoints.len() - 1;
+    let seg_req = |k: usize| req.segments.get(k).cloned().unwrap_or_default();
+    let models: Vec<Box<dyn InverseDynamics + '_>> = (0..m)
+        .map(|k| match seg_req(k).payload.filter(|p| !p.is_empty()) {
+            Some(p) => Box::new(WithPayload::new(dynamics, robot, &p)) as Box<dyn InverseDynamics>,
+            None => Box::new(Borrowed(dynamics)) as Box<dyn InverseDynamics>,
+        })
+        .collect();
+    let mut searches = 0usize;
+    let mut evaluations = 0u64;
+    let mut run =
+        |k: usize, duration: DurationSpec, family: PolyFamily| -> Result<Stop, PlanError> {
+            let mut r = segment_request(req, k, duration);
+            r.family = family;
+            let s = search(robot, models[k].as_ref(), &power, &r, &ratings, cancel)
+                .map_err(|e| at_segment(e, k))?;
+            searches += 1;
+            evaluations += s.solver.evaluations;
+            Ok(Stop {
+                trajectory: s.trajectory,
+                assessment: s.assessment,
+            })
+        };
+
+    // Duration bounds per segment: its own, and never below the shortest feasible duration.
+    let shortest: Vec<f64> = (0..m)
+        .map(|k| shortest_duration(req, k, &ratings))
+        .collect::<Result<_, _>>()?;
+    let spans: Vec<Span> = (0..m)
+        .map(|k| match seg_req(k).duration {
+            Some(DurationSpec::Fixed(t)) => Span {
+                lo: t,
+                hi: t,
+                fixed: true,
+            },
+            Some(DurationSpec::Range(a, b)) => Span {
+                lo: a.max(shortest[k] * (1.0 + 1e-9)),
+                hi: b,
+                fixed: false,
+            },
+            None => Span {
+                lo: shortest[k] * (1.0 + 1e-9),
+                hi: f64::INFINITY,
+                fixed: false,
+            },
+        })
+        .collect();
+    let dwell: f64 = req.waypoints.iter().map(|w| w.dwell_s).sum();
+    // The shortest takt with a stop at every waypoint.
+    let shortest_takt = dwell
+        + spans
+            .iter()
+            .zip(&shortest)
+            .map(|(s, &t)| if s.fixed { s.lo } else { s.lo.max(t) })
+            .sum::<f64>();
+    for (k, (s, &t)) in spans.iter().zip(&shortest).enumerate() {
+        if s.fixed && s.lo < t || s.hi < s.lo {
+            return Err(PlanError::Infeasible {
+                reason: format!(
+                    "segment {k} cannot be done within its duration within the velocity and \
+                     acceleration ratings: its shortest feasible duration is {t:.6} s"
+                ),
+                shortest_duration_s: Some(t),
+            });
+        }
+    }
+    let budget = req.cycle_time_s.map(|t| t - dwell);
+    if let Some(b) = budget {
+        let fixed: f64 = spans.iter().filter(|s| s.fixed).map(|s| s.lo).sum();
+        let free_hi: f64 = spans.iter().filter(|s| !s.fixed).map(|s| s.hi).sum();
+        let all_fixed = spans.iter().all(|s| s.fixed);
+        if b + 1e-9 * b.abs() < shortest_takt - dwell {
+            return Err(PlanError::Infeasible {
+                reason: format!(
+                    "the takt {} s is shorter than the ratings allow with a stop at every \
+                     waypoint: the shortest feasible cycle_time_s is {shortest_takt:.6} s",
+                    req.cycle_time_s.unwrap_or_default()
+                ),
+                shortest_duration_s: Some(shortest_takt),
+            });
+        }
+        if (all_fixed && (b - fixed).abs() > 1e-9 * b.max(1.0)) || fixed + free_hi < b {
+            return Err(invalid(
+                FieldPath::key("cycle_time_s"),
+                format!(
+                    "the segments' durations cannot add up to the takt: the dwells take {dwell} \
+                     s, fixed durations {fixed} s, and the others at most {free_hi} s"
+                ),
+            ));
+        }
+    }
+
+    // 1. Stop at every waypoint: the split, then every segment in the requested family.
+    let free: Vec<usize> = (0..m).filter(|&k| !spans[k].fixed).collect();
+    let mut durations: Vec<Option<f64>> = spans.iter().map(|s| s.fixed.then_some(s.lo)).collect();
+    let mut equal: Option<Vec<f64>> = None;
+    if let Some(b) = budget {
+        let left = b - spans.iter().filter(|s| s.fixed).map(|s| s.lo).sum::<f64>();
+        match free.len() {
+            0 => {}
+            1 => durations[free[0]] = Some(left),
+            _ => {
+                let share = left / free.len() as f64;
+                if free
+                    .iter()
+                    .all(|&k| spans[k].lo <= share && share <= spans[k].hi)
+                {
+                    let mut e: Vec<f64> = durations.iter().map(|d| d.unwrap_or(share)).collect();
+                    e.iter_mut().for_each(|d| *d = d.max(0.0));
+                    equal = Some(e);
+                }
+                // Each free segment's energy on a grid of durations (the quartic ranks them).
+                let others_lo: f64 = free.iter().map(|&k| spans[k].lo).sum();
+                let mut grids = Vec::with_capacity(free.len());
+                for &k in &free {
+                    let lo = spans[k].lo;
+                    let hi = spans[k].hi.min(left - (others_lo - lo)).max(lo);
+                    let mut samples = Vec::with_capacity(SPLIT_GRID);
+                    for g in 0..SPLIT_GRID {
+                        let d = if hi > lo {
+                            lo + (hi - lo) * g as f64 / (SPLIT_GRID - 1) as f64
+                        } else {
+                            lo
+                        };
+                        let e = run(k, DurationSpec::Fixed(d), PolyFamily::paper()).map_or(
+                            f64::INFINITY,
+                            |s| {
+                                if s.assessment.within_limits {
+                                    s.assessment.energy_j
+                                } else {
+                                    f64::INFINITY
+                                }
+                            },
+                        );
+                        samples.push((d, e));
+                        if hi <= lo {
+                            break;
+                        }
+                    }
+                    grids.push(samples);
+                }
+                let split = split_budget(&grids, left).ok_or_else(|| PlanError::Infeasible {
+                    reason: format!(
+                        "no split of the takt lets every segment respect the ratings; the \
+                         shortest feasible cycle_time_s with a stop at every waypoint is \
+                         {shortest_takt:.6} s"
+                    ),
+                    shortest_duration_s: Some(shortest_takt),
+                })?;
+                for (&k, d) in free.iter().zip(split) {
+                    durations[k] = Some(d);
+                }
+            }
+        }
+    }
+    let mut stops = Vec::with_capacity(m);
+    for k in 0..m {
+        let spec = match durations[k] {
+            Some(d) => DurationSpec::Fixed(d),
+            None => match seg_req(k).duration {
+                Some(d) => d,
+                None => DurationSpec::Fixed(spans[k].lo),
+            },
+        };
+        stops.push(run(k, spec, req.family)?);
+    }
+    let stop_baseline = baseline_of(&stops);
+    let equal_baseline = match &equal {
+        Some(e) => {
+            let mut v = Vec::with_capacity(m);
+            for (k, &d) in e.iter().enumerate() {
+                v.push(run(k, DurationSpec::Fixed(d), req.family)?);
+            }
+            Some(baseline_of(&v))
+        }
+        None => None,
+    };
+
+    // 2. Fly-by points: everything together, from the stop plan.
+    let quad = Quadrature::reporting();
+    let fly_by = req.waypoints.iter().any(|w| !w.stop);
+    let stop_ends: Vec<Vec<EndState>> = req
+        .waypoints
+        .iter()
+        .map(|w| {
+            w.q.iter()
+                .map(|&q| EndState { q, v: 0.0, a: 0.0 })
+                .collect()
+        })
+        .collect();
+    let stopping = || {
+        (
+            stops
+                .iter()
+                .map(|s| s.trajectory.clone())
+                .collect::<Vec<_>>(),
+            stops
+                .iter()
+                .map(|s| s.assessment.clone())
+                .collect::<Vec<_>>(),
+            stop_ends.clone(),
+        )
+    };
+    let (trajectories, assessments, ends, fly_report) = if fly_by {
+        let stop_energy: f64 = stops.iter().map(|s| s.assessment.energy_j).sum();
+        match fly_by_search(
+            robot, &models, &power, req, &ratings, &spans, budget, &stops, cancel,
+        ) {
+            Ok(mut outcome) => {
+                evaluations += outcome.report.evaluations;
+                let energy: f64 = outcome.assessments.iter().map(|a| a.energy_j).sum();
+                outcome.report.energy_j = Some(energy);
+                if energy < stop_energy {
+                    outcome.report.accepted = true;
+                    (
+                        outcome.trajectories,
+                        outcome.assessments,
+                        outcome.ends,
+                        Some(outcome.report),
+                    )
+                } else {
+                    outcome.report.reason = Some(format!(
+                        "stopping at every waypoint uses less energy ({stop_energy:.3} J for the \
+                         segments against {energy:.3} J passing through)"
+                    ));
+                    let (t, a, e) = stopping();
+                    (t, a, e, Some(outcome.report))
+                }
+            }
+            Err(PlanError::Infeasible { reason, .. }) => {
+                let (t, a, e) = stopping();
+                let report = FlyByReport {
+                    accepted: false,
+                    reason: Some(reason),
+                    ..FlyByReport::default()
+                };
+                (t, a, e, Some(report))
+            }
+            Err(e) => return Err(e),
+        }
+    } else {
+        let (t, a, e) = stopping();
+        (t, a, e, None)
+    };
+    if let Some((k, a)) = assessments
+        .iter()
+        .enumerate()
+        .find(|(_, a)| !a.within_limits)
+    {
+        return Err(PlanError::Infeasible {
+            reason: format!(
+                "segment {k}: no plan within the ratings was found: {}",
+                a.violations.join("; ")
+            ),
+            shortest_duration_s: Some(shortest_takt),
+        });
+    }
+
+    // Dwells: holding still at each waypoint.
+    let dwell_energy: Vec<f64> = req
+        .waypoints
+        .iter()
+        .enumerate()
+        .map(|(w, wp)| {
+            if wp.dwell_s == 0.0 {
+                return 0.0;
+            }
+            let model = models[w.saturating_sub(1).min(m - 1)].as_ref();
+            holding_power(model, &power, &wp.q) * wp.dwell_s
+        })
+        .collect();
+    let dwell_total: f64 = dwell_energy.iter().sum();
+    let trapezoid =
+        trapezoid_baseline(robot, &models, &power, req, &ratings, &trajectories, &quad)?;
+    let total = |b: &CycleBaseline| b.energy_j + dwell_total;
+    let mut stop_baseline = stop_baseline;
+    stop_baseline.energy_j = total(&stop_baseline);
+    let equal_baseline = equal_baseline.map(|mut b| {
+        b.energy_j = total(&b);
+        b
+    });
+    let trapezoid = trapezoid.map(|mut b| {
+        b.energy_j = total(&b);
+        b
+    });
+    let energy_j = assessments.iter().map(|a| a.energy_j).sum::<f64>() + dwell_total;
+    let saving = |b: &CycleBaseline| 100.0 * (b.energy_j - energy_j) / b.energy_j;
+    let saving_percent = CycleSavings {
+        vs_stop_equal_split: equal_baseline.as_ref().map(saving),
+        vs_stop_optimal_split: saving(&stop_baseline),
+        vs_trapezoid: trapezoid.as_ref().map(saving),
+    };
+    let mut segments = Vec::with_capacity(m);
+    let mut t = 0.0;
+    for (k, (traj, a)) in trajectories.iter().zip(assessments).enumerate() {
+        let dwell_before_s = req.waypoints[k].dwell_s;
+        t += dwell_before_s;
+        segments.push(CycleSegment {
+            dwell_before_s,
+            start_s: t,
+            duration_s: traj.duration,
+            polynomials: traj
+                .joints
+                .iter()
+                .map(|j| j.coefficients().to_vec())
+                .collect(),
+            payload: seg_req(k).payload,
+            assessment: a,
+        });
+        t += traj.duration;
+    }
+    // The takt as given (the durations add up to it to round-off), else the sum.
+    let cycle_time_s = req.cycle_time_s.unwrap_or(t + req.waypoints[m].dwell_s);
+    let waypoints = req
+        .waypoints
+        .iter()
+        .zip(&ends)
+        .zip(&dwell_energy)
+        .map(|((w, e), &dwell_energy_j)| CycleWaypoint {
+            q: w.q.clone(),
+            stop: w.stop,
+            dwell_s: w.dwell_s,
+            qd: e.iter().map(|s: &EndState| s.v).collect(),
+            qdd: (!w.stop).then(|| e.iter().map(|s| s.a).collect()),
+            dwell_energy_j,
+        })
+        .collect();
+    let samples = req
+        .sample_period_s
+        .or(req.control_period_s)
+        .map(|p| sample_cycle(req, &trajectories, &models, &power, cycle_time_s, p));
+    Ok(Cycle {
+        cycle_time_s,
+        energy_j,
+        energy_model: req.energy_model,
+        polynomial_degree: req.family.degree(),
+        rest_to_rest: req.family.rest(),
+        control_period_s: req.control_period_s,
+        waypoints,
+        segments,
+        baselines: CycleBaselines {
+            stop_equal_split: equal_baseline,
+            stop_optimal_split: stop_baseline,
+            trapezoid,
+        },
+        saving_percent,
+        solver: CycleSolverReport {
+            segment_searches: searches,
+            evaluations,
+            solve_time_s: started.elapsed().as_secs_f64(),
+            fly_by: fly_report,
+        },
+        samples,
+    })
+}
+
+/// A borrowed model as a boxed one.
+struct Borrowed<'a>(&'a dyn InverseDynamics);
+
+impl InverseDynamics for Borrowed<'_> {
+    fn dof(&self) -> usize {
+        self.0.dof()
+    }
+    fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
+        self.0.domain()
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.0.inverse_dynamics(q, qd, qdd, tau);
+    }
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.0.inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+    }
+}
+
+fn at_segment(e: PlanError, k: usize) -> PlanError {
+    match e {
+        PlanError::Infeasible {
+            reason,
+            shortest_duration_s,
+        } => PlanError::Infeasible {
+            reason: format!("segment {k}: {reason}"),
+            shortest_duration_s,
+        },
+        PlanError::Invalid { field, reason } if field == FieldPath::key("goal") => {
+            PlanError::Invalid {
+                field: FieldPath::key("waypoints").index(k + 1).at("q"),
+                reason,
+            }
+        }
+        other => other,
+    }
+}
+
+fn shortest_duration(
+    req: &CycleRequest,
+    k: usize,
+    ratings: &JointRatings,
+) -> Result<f64, PlanError> {
+    let (a, b) = (&req.waypoints[k].q, &req.waypoints[k + 1].q);
+    let t = trajectory::shortest_feasible_duration_joints(a, b, &ratings.limits).map_err(|e| {
+        invalid(
+            FieldPath::key("waypoints").index(k + 1).at("q"),
+            e.to_string(),
+        )
+    })?;
+    Ok(match req.family.rest() {
+        RestToRest::Velocity => t,
+        RestToRest::Acceleration => t.max(super::quintic_shortest(a, b, &ratings.limits)),
+    })
+}
+
+/// The split of `budget` over the segments sampled in `grids` (per segment `(duration,
+/// energy)` pairs, increasing durations) that minimises the sum of the piecewise-linear
+/// energies, by dynamic programming over [`SPLIT_STEPS`] steps; `None` if no split is finite.
+fn split_budget(grids: &[Vec<(f64, f64)>], budget: f64) -> Option<Vec<f64>> {
+    let steps = SPLIT_STEPS;
+    let h = budget / steps as f64;
+    let interp = |g: &[(f64, f64)], d: f64| -> f64 {
+        let (lo, hi) = (g[0].0, g[g.len() - 1].0);
+        if d < lo * (1.0 - 1e-12) || d > hi * (1.0 + 1e-12) {
+            return f64::INFINITY;
+        }
+        if g.len() == 1 {
+            return g[0].1;
+        }
+        let j = g.partition_point(|p| p.0 <= d).clamp(1, g.len() - 1);
+        let ((d0, e0), (d1, e1)) = (g[j - 1], g[j]);
+        let w = ((d - d0) / (d1 - d0)).clamp(0.0, 1.0);
+        e0 + w * (e1 - e0)
+    };
+    // best[i][u]: least energy of the first i segments using u steps.
+    let n = grids.len();
+    let mut best = vec![vec![f64::INFINITY; steps + 1]; n + 1];
+    let mut choice = vec![vec![0usize; steps + 1]; n + 1];
+    best[0][0] = 0.0;
+    for i in 0..n {
+        // A segment's share in steps; its lowest duration rounds up, so shares never fall below it.
+        let costs: Vec<f64> = (0..=steps)
+            .map(|u| {
+                let d = u as f64 * h;
+                let lo = grids[i][0].0;
+                if u > 0 && d < lo && (u as f64 + 1.0) * h > lo {
+                    interp(&grids[i], lo)
+                } else {
+                    interp(&grids[i], d)
+                }
+            })
+            .collect();
+        for used in 0..=steps {
+            if !best[i][used].is_finite() {
+                continue;
+            }
+            for u in 1..=steps - used {
+                let v = best[i][used] + costs[u];
+                if v < best[i + 1][used + u] {
+                    best[i + 1][used + u] = v;
+                    choice[i + 1][used + u] = u;
+                }
+            }
+        }
+    }
+    if !best[n][steps].is_finite() {
+        return None;
+    }
+    let mut shares = vec![0usize; n];
+    let mut used = steps;
+    for i in (0..n).rev() {
+        shares[i] = choice[i + 1][used];
+        used -= shares[i];
+    }
+    // Durations: the shares, each raised to its lowest sample if the rounding left it below,
+    // the difference taken from the largest; they add up to the budget.
+    let mut d: Vec<f64> = shares
+        .iter()
+        .zip(grids)
+        .map(|(&u, g)| (u as f64 * h).max(g[0].0))
+        .collect();
+    let excess = d.iter().sum::<f64>() - budget;
+    if let Some(big) = (0..n).max_by(|&a, &b| d[a].total_cmp(&d[b])) {
+        d[big] -= excess;
+    }
+    Some(d)
+}
+
+fn baseline_of(stops: &[Stop]) -> CycleBaseline {
+    CycleBaseline {
+        energy_j: stops.iter().map(|s| s.assessment.energy_j).sum(),
+        durations_s: stops.iter().map(|s| s.trajectory.duration).collect(),
+        segment_energy_j: stops.iter().map(|s| s.assessment.energy_j).collect(),
+        within_limits: stops.iter().all(|s| s.assessment.within_limits),
+    }
+}
+
+/// The energy of holding still at `q` for `seconds` (the power at rest times the time).
+#[must_use]
+pub fn holding_energy(
+    model: &dyn InverseDynamics,
+    power: &PowerModel,
+    q: &[f64],
+    seconds: f64,
+) -> f64 {
+    holding_power(model, power, q) * seconds
+}
+
+fn holding_power(model: &dyn InverseDynamics, power: &PowerModel, q: &[f64]) -> f64 {
+    let n = q.len();
+    let zero = [0.0; MAX_JOINTS];
+    let mut tau = [0.0; MAX_JOINTS];
+    model.inverse_dynamics(q, &zero[..n], &zero[..n], &mut tau[..n]);
+    (0..n).map(|i| power.power(i, tau[i], 0.0)).sum()
+}
+
+fn trapezoid_baseline(
+    robot: &Robot,
+    models: &[Box<dyn InverseDynamics + '_>],
+    power: &PowerModel,
+    req: &CycleRequest,
+    ratings: &JointRatings,
+    plan: &[Trajectory],
+    quad: &Quadrature,
+) -> Result<Option<CycleBaseline>, PlanError> {
+    let mut energies = Vec::with_capacity(plan.len());
+    let mut within = true;
+    for (k, t) in plan.iter().enumerate() {
+        let (a, b) = (&req.waypoints[k].q, &req.waypoints[k + 1].q);
+        let Some(p) = trajectory::trapezoid(a, b, t.duration, &ratings.limits).map_err(|e| {
+            invalid(
+                FieldPath::key("waypoints").index(k + 1).at("q"),
+                e.to_string(),
+            )
+        })?
+        else {
+            return Ok(None);
+        };
+        let assessment = assess(robot, models[k].as_ref(), power, &p as &Piecewise, quad)?;
+        within &= assessment.within_limits;
+        energies.push(assessment.energy_j);
+    }
+    Ok(Some(CycleBaseline {
+        energy_j: energies.iter().sum(),
+        durations_s: plan.iter().map(|t| t.duration).collect(),
+        segment_energy_j: energies,
+        within_limits: within,
+    }))
+}
+
+/// Samples across the whole cycle every `period` seconds (dwells included, at rest, with the
+/// holding torque), the end point included.
+fn sample_cycle(
+    req: &CycleRequest,
+    trajectories: &[Trajectory],
+    models: &[Box<dyn InverseDynamics + '_>],
+    power: &PowerModel,
+    cycle_time: f64,
+    period: f64,
+) -> Vec<PlanSample> {
+    let n = req.waypoints[0].q.len();
+    // Pieces of the timeline: (start, duration, segment or dwell).
+    let mut pieces: Vec<(f64, f64, Option<usize>, usize)> = Vec::new();
+    let mut t = 0.0;
+    for (k, w) in req.waypoints.iter().enumerate() {
+        if w.dwell_s > 0.0 {
+            pieces.push((t, w.dwell_s, None, k));
+            t += w.dwell_s;
+        }
+        if let Some(traj) = trajectories.get(k) {
+            pieces.push((t, traj.duration, Some(k), k));
+            t += traj.duration;
+        }
+    }
+    let times = sample_times(cycle_time, period);
+    let mut out = Vec::with_capacity(times.len());
+    let (mut q, mut qd, mut qdd, mut tau) =
+        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let mut piece = 0;
+    for &time in &times {
+        while piece + 1 < pieces.len() && time >= pieces[piece + 1].0 {
+            piece += 1;
+        }
+        let (start, _, seg, w) = pieces[piece];
+        let model_index = match seg {
+            Some(k) => k,
+            None => w.saturating_sub(1).min(trajectories.len() - 1),
+        };
+        match seg {
+            Some(k) => {
+                let local = (time - start).clamp(0.0, trajectories[k].duration);
+                if trajectories[k]
+                    .eval(local, &mut q, &mut qd, &mut qdd)
+                    .is_err()
+                {
+                    continue;
+                }
+            }
+            None => {
+                q.copy_from_slice(&req.waypoints[w].q);
+                qd.iter_mut().for_each(|v| *v = 0.0);
+                qdd.iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
+        models[model_index].inverse_dynamics(&q, &qd, &qdd, &mut tau);
+        let p = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
+        out.push(PlanSample {
+            t: time,
+            q: q.clone(),
+            qd: qd.clone(),
+            qdd: qdd.clone(),
+            tau: tau.clone(),
+            power: p,
+        });
+    }
+    out
+}
+
+/// The result of the fly-by search.
+struct FlyBy {
+    trajectories: Vec<Trajectory>,
+    assessments: Vec<Assessment>,
+    /// Per waypoint, per joint: position, velocity, acceleration.
+    ends: Vec<Vec<EndState>>,
+    report: FlyByReport,
+}
+
+/// Where each quantity lives in a fly-by candidate.
+struct Layout {
+    n: usize,
+    /// Per segment: its duration's coordinate, if searched.
+    dur_var: Vec<Option<usize>>,
+    /// Per segment: its duration at coordinate 0.
+    d0: Vec<f64>,
+    /// The segment whose duration is what the takt leaves (if there is a takt and a free
+    /// segment), and the move time the free segments share.
+    eliminated: Option<(usize, f64)>,
+    /// Per waypoint: the first of its `2 n` coordinates (velocities, then accelerations).
+    fly_var: Vec<Option<usize>>,
+    vscale: Vec<f64>,
+    ascale: Vec<f64>,
+    /// Per segment: the first of its shape coordinates.
+    shape_var: Vec<usize>,
+    families: Vec<SegmentFamily>,
+    q: Vec<Vec<f64>>,
+    dim: usize,
+}
+
+impl Layout {
+    fn durations(&self, x: &[f64], out: &mut [f64]) {
+        for (k, o) in out.iter_mut().enumerate() {
+            *o = match self.dur_var[k] {
+                Some(v) => self.d0[k] * (1.0 + x[v]),
+                None => self.d0[k],
+            };
+        }
+        if let Some((k, left)) = self.eliminated {
+            let others: f64 = out
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != k && self.dur_var[*j].is_some())
+                .map(|(_, d)| d)
+                .sum();
+            out[k] = left - others;
+        }
+    }
+
+    fn end(&self, x: &[f64], w: usize, i: usize) -> EndState {
+        let q = self.q[w][i];
+        match self.fly_var[w] {
+            Some(v) => EndState {
+                q,
+                v: self.vscale[i] * x[v + i],
+                a: self.ascale[i] * x[v + self.n + i],
+            },
+            None => EndState { q, v: 0.0, a: 0.0 },
+        }
+    }
+
+    fn shape<'x>(&self, x: &'x [f64], k: usize, i: usize) -> &'x [f64] {
+        let m = self.families[k].free();
+        let at = self.shape_var[k] + i * m;
+        &x[at..at + m]
+    }
+
+    fn trajectories(&self, x: &[f64]) -> Option<Vec<Trajectory>> {
+        let mut d = vec![0.0; self.families.len()];
+        self.durations(x, &mut d);
+        (0..self.families.len())
+            .map(|k| {
+                let joints = (0..self.n)
+                    .map(|i| {
+                        self.families[k]
+                            .member(
+                                self.end(x, k, i),
+                                self.end(x, k + 1, i),
+                                d[k],
+                                self.shape(x, k, i),
+                            )
+                            .ok()
+                    })
+                    .collect::<Option<Vec<_>>>()?;
+                Trajectory::new(d[k], joints).ok()
+            })
+            .collect()
+    }
+}
+
+/// The fly-by objective: the sum of every segment's smoothed energy and penalties.
+struct CycleObjective<'a> {
+    layout: &'a Layout,
+    integrands: Vec<Integrand<'a>>,
+    /// Per segment the basis at the quadrature nodes and at the check phases.
+    nodes: Vec<Vec<SegmentBasis>>,
+    checks: Vec<Vec<SegmentBasis>>,
+    limits: &'a [trajectory::JointLimits1D],
+    spans: &'a [Span],
+    penalty: f64,
+}
+
+impl CycleObjective<'_> {
+    /// Squared relative excess over the limits of segment `k` at the check phases.
+    fn kinematic_excess(&self, x: &[f64], k: usize, tf: f64) -> f64 {
+        let l = self.layout;
+        let mut total = 0.0;
+        for i in 0..l.n {
+            let (a, b) = (l.end(x, k, i), l.end(x, k + 1, i));
+            let e = trajectory::end_weights(a, b, tf);
+            let c = l.shape(x, k, i);
+            let lim = &self.limits[i];
+            let span = (lim.q_max - lim.q_min).max(f64::MIN_POSITIVE);
+            let (q_lo, q_hi) = (
+                lim.q_min + 0.1 * MARGIN * span,
+                lim.q_max - 0.1 * MARGIN * span,
+            );
+            let inside = 1.0 - MARGIN;
+            for basis in &self.checks[k] {
+                let q = a.q + basis.eval(0, &e, c);
+                let ex = ((q - q_hi).max(q_lo - q)).max(0.0) / span;
+                total += ex * ex;
+                if let Some(v) = lim.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
+                    let ex = (basis.eval(1, &e, c).abs() / tf - inside * v).max(0.0) / v;
+                    total += ex * ex;
+                }
+                if let Some(acc) = lim.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
+                    let ex = (basis.eval(2, &e, c).abs() / (tf * tf) - inside * acc).max(0.0) / acc;
+                    total += ex * ex;
+                }
+                if let Some(j) = lim.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
+                    let ex =
+                        (basis.eval(3, &e, c).abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
+                    total += ex * ex;
+                }
+            }
+        }
+        total / self.checks[k].len() as f64
+    }
+
+    fn evaluate(&self, xs: &[f64], out: &mut [f64]) {
+        let l = self.layout;
+        let dim = l.dim;
+        out.iter_mut().for_each(|o| *o = 0.0);
+        let mut part = vec![0.0; out.len()];
+        let mut d = vec![0.0; l.families.len()];
+        for (k, integrand) in self.integrands.iter().enumerate() {
+            with_scratch(|sc| {
+                let len = integrand.prepare(sc, out.len());
+                let nodes = self.nodes[k].len();
+                for (c, x) in xs.chunks_exact(dim).enumerate() {
+                    l.durations(x, &mut d);
+                    let tf = d[k];
+                    if !(tf.is_finite() && tf > 1e-6) || x.iter().any(|v| !v.is_finite()) {
+                        integrand.reject(sc, c, len, &l.q[k]);
+                        continue;
+                    }
+                    let s = &self.spans[k];
+                    let mut pen = 0.0;
+                    let lo = s.lo * (1.0 + MARGIN);
+                    for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
+                        pen += bound * bound;
+                    }
+                    pen += self.kinematic_excess(x, k, tf);
+                    sc.tf.push(tf);
+                    sc.penalty.push(self.penalty * pen);
+                    for i in 0..l.n {
+                        let (a, b) = (l.end(x, k, i), l.end(x, k + 1, i));
+                        let e = trajectory::end_weights(a, b, tf);
+                        let cs = l.shape(x, k, i);
+                        for (j, basis) in self.nodes[k].iter().enumerate() {
+                            let at = i * len + c * nodes + j;
+                            sc.q[at] = a.q + basis.eval(0, &e, cs);
+                            sc.qd[at] = basis.eval(1, &e, cs) / tf;
+                            sc.qdd[at] = basis.eval(2, &e, cs) / (tf * tf);
+                        }
+                    }
+                }
+                integrand.finish(sc, &mut part);
+            });
+            for (o, p) in out.iter_mut().zip(&part) {
+                *o += p;
+            }
+        }
+    }
+}
+
+impl Objective for CycleObjective<'_> {
+    fn dim(&self) -> usize {
+        self.layout.dim
+    }
+    fn value(&self, x: &[f64]) -> f64 {
+        let mut out = [0.0];
+        self.evaluate(x, &mut out);
+        out[0]
+    }
+    fn values(&self, xs: &[f64], out: &mut [f64]) {
+        self.integrands[0].values(self.layout.dim, xs, out, &|x, o| self.evaluate(x, o));
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fly_by_search(
+    robot: &Robot,
+    models: &[Box<dyn InverseDynamics + '_>],
+    power: &PowerModel,
+    req: &CycleRequest,
+    ratings: &JointRatings,
+    spans: &[Span],
+    budget: Option<f64>,
+    stops: &[Stop],
+    cancel: Option<&AtomicBool>,
+) -> Result<FlyBy, PlanError> {
+    let m = stops.len();
+    let n = robot.dof();
+    let acc_rest = req.family.rest() == RestToRest::Acceleration;
+    let order3 = |w: usize| !req.waypoints[w].stop || acc_rest;
+    // Every segment keeps the requested family's number of free shape coefficients: an end
+    // that also fixes the acceleration raises the segment's degree by one.
+    let families = (0..m)
+        .map(|k| {
+            let extra =
+                usize::from(order3(k) && !acc_rest) + usize::from(order3(k + 1) && !acc_rest);
+            SegmentFamily::new(req.family.degree() + extra, order3(k), order3(k + 1))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| invalid(FieldPath::key("polynomial_degree"), e.to_string()))?;
+    // Coordinates: durations, fly-by velocities and accelerations, shapes.
+    let mut dim = 0;
+    let mut dur_var = vec![None; m];
+    let searched: Vec<usize> = (0..m).filter(|&k| !spans[k].fixed).collect();
+    let eliminated = match (budget, searched.last()) {
+        (Some(b), Some(&last)) => {
+            let fixed: f64 = spans.iter().filter(|s| s.fixed).map(|s| s.lo).sum();
+            Some((last, b - fixed))
+        }
+        _ => None,
+    };
+    for &k in &searched {
+        if eliminated.is_some_and(|(e, _)| e == k) {
+            // Its duration is what the others leave; it still counts as searched.
+            dur_var[k] = None;
+            continue;
+        }
+        dur_var[k] = Some(dim);
+        dim += 1;
+    }
+    let mut fly_var = vec![None; m + 1];
+    for (w, wp) in req.waypoints.iter().enumerate() {
+        if !wp.stop {
+            fly_var[w] = Some(dim);
+            dim += 2 * n;
+        }
+    }
+    let mut shape_var = Vec::with_capacity(m);
+    for f in &families {
+        shape_var.push(dim);
+        dim += n * f.free();
+    }
+    let vscale: Vec<f64> = ratings
+        .limits
+        .iter()
+        .map(|l| {
+            l.qd_max
+                .filter(|v| v.is_finite() && *v > 0.0)
+                .unwrap_or(1.0)
+        })
+        .collect();
+    let ascale: Vec<f64> = ratings
+        .limits
+        .iter()
+        .map(|l| {
+            l.qdd_max
+                .filter(|v| v.is_finite() && *v > 0.0)
+                .unwrap_or(1.0)
+        })
+        .collect();
+    let mut layout = Layout {
+        n,
+        dur_var,
+        d0: stops.iter().map(|s| s.trajectory.duration).collect(),
+        eliminated: None,
+        fly_var,
+        vscale,
+        ascale,
+        shape_var,
+        families,
+        q: req.waypoints.iter().map(|w| w.q.clone()).collect(),
+        dim,
+    };
+    layout.eliminated = eliminated;
+    // Start: zero fly-by data, every segment's shape fitted to its stop plan.
+    let mut x0 = vec![0.0; dim];
+    // At a fly-by point the stop plans arrive and leave with different accelerations: start
+    // from their mean (at zero velocity).
+    for w in 1..m {
+        if let Some(v) = layout.fly_var[w] {
+            let (before, after) = (&stops[w - 1].trajectory, &stops[w].trajectory);
+            for i in 0..n {
+                let a = 0.5
+                    * (before.joints[i].acceleration(before.duration)
+                        + after.joints[i].acceleration(0.0));
+                x0[v + n + i] = a / layout.ascale[i];
+            }
+        }
+    }
+    for (k, stop) in stops.iter().enumerate() {
+        let tf = stop.trajectory.duration;
+        for i in 0..n {
+            let (a, b) = (layout.end(&x0, k, i), layout.end(&x0, k + 1, i));
+            let joint = stop.trajectory.joints[i];
+            let c = layout.families[k].fit(a, b, tf, |s| joint.position(s * tf), 48);
+            let at = layout.shape_var[k] + i * layout.families[k].free();
+            x0[at..at + c.len()].copy_from_slice(&c);
+        }
+    }
+    // The exact check of a candidate: durations within bounds, kinematics by real-root
+    // extrema, torques at the reporting nodes.
+    let quad = Quadrature::reporting();
+    let check = |x: &[f64]| -> Result<Option<(Vec<Trajectory>, Vec<Assessment>)>, PlanError> {
+        let Some(trajs) = layout.trajectories(x) else {
+            return Ok(None);
+        };
+        for (k, t) in trajs.iter().enumerate() {
+            let s = &spans[k];
+            let tol = LIMIT_TOL * s.lo.max(1.0);
+            if t.duration < s.lo - tol
+                || t.duration > s.hi + tol
+                || !ratings.kinematics_respected(t)
+            {
+                return Ok(None);
+            }
+        }
+        let mut out = Vec::with_capacity(trajs.len());
+        for (k, t) in trajs.iter().enumerate() {
+            let a = assess(robot, models[k].as_ref(), power, t, &quad)?;
+            if !a.within_limits {
+                return Ok(None);
+            }
+            out.push(a);
+        }
+        Ok(Some((trajs, out)))
+    };
+    // The feasible point nearest `to` on the segment from the feasible `from`, by bisection:
+    // the scale kept, the point and its check.
+    type Checked = (Vec<Trajectory>, Vec<Assessment>);
+    let pull_back =
+        |from: &[f64], to: &[f64]| -> Result<Option<(f64, Vec<f64>, Checked)>, PlanError> {
+            let blend = |lambda: f64| -> Vec<f64> {
+                from.iter()
+                    .zip(to)
+                    .map(|(a, b)| a + lambda * (b - a))
+                    .collect()
+            };
+            if let Some(r) = check(to)? {
+                return Ok(Some((1.0, to.to_vec(), r)));
+            }
+            let (mut lo, mut hi) = (0.0, 1.0);
+            let mut best = None;
+            for _ in 0..PULL_BACK_STEPS {
+                let mid = 0.5 * (lo + hi);
+                let x = blend(mid);
+                match check(&x)? {
+                    Some(r) => {
+                        lo = mid;
+                        best = Some((mid, x, r));
+                    }
+                    None => hi = mid,
+                }
+            }
+            match best {
+                Some(b) => Ok(Some(b)),
+                None => Ok(check(from)?.map(|r| (0.0, from.to_vec(), r))),
+            }
+        };
+    let no_fly_by = || PlanError::Infeasible {
+        reason: "no fly-by motion through the waypoints within the ratings was found from the \
+                 stop plan; try stop: true at the fly-by points or a longer takt"
+            .into(),
+        shortest_duration_s: None,
+    };
+    // The start: the fitted shapes if they are feasible, else the feasible point nearest them
+    // from the plain Hermite motions (every shape coefficient zero: each joint at rest at the
+    // fly-by points too, moving monotonically between waypoints).
+    let mut anchor = x0.clone();
+    for (k, f) in layout.families.iter().enumerate() {
+        let at = layout.shape_var[k];
+        anchor[at..at + n * f.free()]
+            .iter_mut()
+            .for_each(|v| *v = 0.0);
+    }
+    // (If neither is feasible, the search starts from the fitted shapes and the penalties
+    // lead it into the limits.)
+    let (x0, feasible_start) = match check(&x0)? {
+        Some(_) => (x0, true),
+        None => match check(&anchor)? {
+            Some(_) => (pull_back(&anchor, &x0)?.ok_or_else(no_fly_by)?.1, true),
+            None => (x0, false),
+        },
+    };
+    let rule = Quadrature::composite(6, 2);
+    let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
+    let e0: f64 = stops
+        .iter()
+        .map(|s| s.assessment.energy_j)
+        .sum::<f64>()
+        .max(1e-9);
+    let power_eps: Vec<Vec<f64>> = stops
+        .iter()
+        .map(|s| {
+            let tf = s.trajectory.duration;
+            let mean = (s.assessment.energy_j / tf).max(1e-9);
+            s.assessment
+                .energy_per_joint_j
+                .iter()
+                .map(|e| SMOOTHING * (e / tf).max(1e-3 * mean))
+                .collect()
+        })
+        .collect();
+    let nodes: Vec<Vec<SegmentBasis>> = layout
+        .families
+        .iter()
+        .map(|f| rule.nodes.iter().map(|&s| f.basis_at(s)).collect())
+        .collect();
+    let checks: Vec<Vec<SegmentBasis>> = layout
+        .families
+        .iter()
+        .map(|f| {
+            (0..=CHECK_PHASES)
+                .map(|j| f.basis_at(j as f64 / CHECK_PHASES as f64))
+                .collect()
+        })
+        .collect();
+    let budget_iterations = (req.optimizer.refine_iterations * FLY_BY_ITERATIONS_FACTOR).max(1);
+    let mut x = x0.clone();
+    let (mut iterations, mut evaluations) = (0usize, 0u64);
+    let mut best: Option<(Vec<f64>, Checked, f64)> = None;
+    for &(weight, share) in &STAGES {
+        let penalty = weight * e0;
+        let integrands = (0..m)
+            .map(|k| Integrand {
+                dynamics: models[k].as_ref(),
+                power,
+                tau_max: &tau_max,
+                time_weight: 0.0,
+                quad: rule.clone(),
+                smooth: Some(Smoothing {
+                    power_eps: power_eps[k].clone(),
+                    penalty,
+                }),
+            })
+            .collect();
+        let objective = CycleObjective {
+            layout: &layout,
+            integrands,
+            nodes: nodes.clone(),
+            checks: checks.clone(),
+            limits: &ratings.limits,
+            spans,
+            penalty,
+        };
+        let settings = LbfgsSettings {
+            first_step: 0.02,
+            max_iterations: ((budget_iterations as f64 * share).round() as usize).max(1),
+            ..LbfgsSettings::default()
+        };
+        let result = lbfgs::minimize(&objective, &x, None, &settings, cancel);
+        if result.cancelled {
+            return Err(PlanError::Cancelled);
+        }
+        iterations += result.iterations;
+        evaluations += result.evaluations;
+        x = result.x;
+        // The least-energy feasible point of any stage is the answer (a stiffer stage can
+        // only trade energy for feasibility).
+        if let Some(r) = check(&x)? {
+            let e: f64 = r.1.iter().map(|a| a.energy_j).sum();
+            if best.as_ref().is_none_or(|(_, _, be)| e < *be) {
+                best = Some((x.clone(), r, e));
+            }
+        }
+    }
+    let (kept, xf, (trajectories, assessments)) = match (best, feasible_start) {
+        (Some((x, r, _)), _) => (1.0, x, r),
+        (None, true) => pull_back(&x0, &x)?.ok_or_else(no_fly_by)?,
+        (None, false) => return Err(no_fly_by()),
+    };
+    let ends = (0..=m)
+        .map(|w| (0..n).map(|i| layout.end(&xf, w, i)).collect())
+        .collect();
+    let start_energy_j = match layout.trajectories(&x0) {
+        Some(trajs) => {
+            let mut total = 0.0;
+            for (k, t) in trajs.iter().enumerate() {
+                total += energy::energy(t, models[k].as_ref(), power, &quad)?.total_j;
+            }
+            total
+        }
+        None => f64::NAN,
+    };
+    Ok(FlyBy {
+        trajectories,
+        assessments,
+        ends,
+        report: FlyByReport {
+            accepted: false,
+            reason: None,
+            energy_j: None,
+            iterations,
+            evaluations,
+            coordinates: dim,
+            start_energy_j,
+            kept_fraction: kept,
+        },
+    })
+}
+
+/// The energy of a motion of a cycle's segment under a model (for `evaluate`).
+///
+/// # Errors
+/// As [`energy::energy`].
+pub fn segment_energy(
+    motion: &dyn Motion,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+) -> Result<f64, PlanError> {
+    Ok(energy::energy(motion, dynamics, power, &Quadrature::reporting())?.total_j)
+}
+
+/// A waypoint as a document.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WaypointSpec {
+    /// Joint configuration, rad.
+    pub q: Vec<f64>,
+    /// `false`: a fly-by point (not the first or last waypoint).
+    #[serde(default = "yes")]
+    pub stop: bool,
+    /// Time at rest here, s (counted in the takt).
+    #[serde(default)]
+    pub dwell_s: f64,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// A segment's payload: given here, or the name of one in the body's `payloads`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum PayloadRef {
+    Named(String),
+    Given(Payload),
+}
+
+/// What a cycle document says of one segment (all optional).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SegmentSpec {
+    /// The payload carried on this segment (none if absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub payload: Option<PayloadRef>,
+    /// Fixed duration, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    /// `[min, max]` duration, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_range_s: Option<[f64; 2]>,
+}
+
+/// The cycle request as a document: what the API and the CLI accept (SI units, rad, s).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CycleSpec {
+    /// 2 to 32 waypoints; the first and last always stop.
+    pub waypoints: Vec<WaypointSpec>,
+    /// One per pair of consecutive waypoints, in order (or none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<SegmentSpec>,
+    /// Payloads named once and referred to by `segments[i].payload`.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub payloads: std::collections::BTreeMap<String, Payload>,
+    /// The takt: all segment durations plus all dwells, s. Without it every segment needs a
+    /// duration or range.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cycle_time_s: Option<f64>,
+    /// `paper` (default), `mechanical` or `electrical`.
+    #[serde(default = "super::default_energy_model")]
+    pub energy_model: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub regeneration: Option<f64>,
+    #[serde(default)]
+    pub optimizer: OptimizerSpec,
+    /// Degree of every segment's polynomials: 4 to 12; default 4, or 6 with fly-by points
+    /// (which need at least 6).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polynomial_degree: Option<usize>,
+    /// `velocity` (default) or `acceleration`: what is pinned to zero at stops.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rest_to_rest: Option<String>,
+    /// The controller's tick, s: samples fall on it across the cycle.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_period_s: Option<f64>,
+    /// Output samples every this many seconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_period_s: Option<f64>,
+}
+
+impl CycleSpec {
+    /// The request this document describes.
+    ///
+    /// # Errors
+    /// [`PlanError::Invalid`] naming the field.
+    pub fn to_request(&self) -> Result<CycleRequest, PlanError> {
+        let energy_model = super::parse_energy_model(&self.energy_model, self.regeneration)?;
+        let rest = super::parse_rest(self.rest_to_rest.as_deref())?;
+        let fly_by = self.waypoints.iter().any(|w| !w.stop);
+        let degree = self.polynomial_degree.unwrap_or(match (rest, fly_by) {
+            (_, true) | (RestToRest::Acceleration, _) => 6,
+            (RestToRest::Velocity, false) => 4,
+        });
+        let family = PolyFamily::new(degree, rest)
+            .map_err(|e| invalid(FieldPath::key("polynomial_degree"), e.to_string()))?;
+        for (name, p) in &self.payloads {
+            p.validate(&FieldPath::key("payloads").at(name))
+                .map_err(|e| invalid(e.field().clone(), reason_of(&e.to_string())))?;
+        }
+        let segments = self
+            .segments
+            .iter()
+            .enumerate()
+            .map(|(k, s)| {
+                let at = FieldPath::key("segments").index(k);
+                let payload = match &s.payload {
+                    None => None,
+                    Some(PayloadRef::Given(p)) => Some(p.clone()),
+                    Some(PayloadRef::Named(name)) => {
+                        Some(self.payloads.get(name).cloned().ok_or_else(|| {
+                            invalid(
+                                at.at("payload"),
+                                format!("names no entry of payloads: {name:?}"),
+                            )
+                        })?)
+                    }
+                };
+                let duration = match (s.duration_s, s.duration_range_s) {
+                    (Some(t), None) => Some(DurationSpec::Fixed(t)),
+                    (None, Some([a, b])) => Some(DurationSpec::Range(a, b)),
+                    (None, None) => None,
+                    (Some(_), Some(_)) => {
+                        return Err(invalid(
+                            at.at("duration_range_s"),
+                            "give either duration_s or duration_range_s, not both",
+                        ));
+                    }
+                };
+                Ok(SegmentRequest { payload, duration })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(CycleRequest {
+            waypoints: self
+                .waypoints
+                .iter()
+                .map(|w| Waypoint {
+                    q: w.q.clone(),
+                    stop: w.stop,
+                    dwell_s: w.dwell_s,
+                })
+                .collect(),
+            segments,
+            cycle_time_s: self.cycle_time_s,
+            energy_model,
+            optimizer: self.optimizer,
+            family,
+            control_period_s: self.control_period_s,
+            sample_period_s: self.sample_period_s,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,361 @@
+use super::*;
+use crate::dynamics::RigidBodyModel;
+
+const FIXTURE: &str = include_str!("../../../fixtures/robots/food-robot-6dof.json");
+
+fn setup() -> (Robot, RigidBodyModel) {
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let model = RigidBodyModel::new(&robot).unwrap();
+    (robot, model)
+}
+
+fn small() -> OptimizerSpec {
+    OptimizerSpec {
+        population: 8,
+        iterations: 8,
+        refine_iterations: 12,
+        ..OptimizerSpec::default()
+    }
+}
+
+fn waypoint(q: [f64; 6], stop: bool, dwell_s: f64) -> Waypoint {
+    Waypoint {
+        q: q.to_vec(),
+        stop,
+        dwell_s,
+    }
+}
+
+/// Home, above the pick, pick, above the place, place (a pick-and-place line's cycle, open).
+fn pick_and_place(fly_by: bool) -> CycleRequest {
+    CycleRequest {
+        waypoints: vec![
+            waypoint([0.0, 0.3, -0.6, 0.0, 0.4, 0.0], true, 0.0),
+            waypoint([0.8, 0.6, -0.3, 0.2, 0.6, 0.5], !fly_by, 0.0),
+            waypoint([0.9, 0.9, -0.1, 0.2, 0.8, 0.6], true, 0.3),
+            waypoint([-0.4, 0.6, -0.4, -0.1, 0.5, -0.3], !fly_by, 0.0),
+            waypoint([-0.5, 0.9, -0.2, -0.1, 0.7, -0.4], true, 0.2),
+        ],
+        segments: vec![
+            SegmentRequest::default(),
+            SegmentRequest::default(),
+            carrying(),
+            carrying(),
+        ],
+        cycle_time_s: Some(9.0),
+        energy_model: EnergyModel::Paper,
+        optimizer: small(),
+        family: PolyFamily::new(6, RestToRest::Velocity).unwrap(),
+        control_period_s: None,
+        sample_period_s: None,
+    }
+}
+
+fn carrying() -> SegmentRequest {
+    SegmentRequest {
+        payload: Some(Payload {
+            mass_kg: 2.0,
+            com_m: [0.0, 0.0, 0.08],
+            inertia_kg_m2: [0.004, 0.004, 0.002, 0.0, 0.0, 0.0],
+        }),
+        duration: None,
+    }
+}
+
+#[test]
+fn a_cycle_of_two_waypoints_is_the_single_plan() {
+    let (robot, model) = setup();
+    let (a, b) = (
+        [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+        [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+    );
+    for degree in [4, 8] {
+        let family = PolyFamily::new(degree, RestToRest::Velocity).unwrap();
+        let req = CycleRequest {
+            waypoints: vec![waypoint(a, true, 0.5), waypoint(b, true, 0.0)],
+            segments: vec![],
+            cycle_time_s: Some(3.5),
+            energy_model: EnergyModel::Paper,
+            optimizer: small(),
+            family,
+            control_period_s: None,
+            sample_period_s: None,
+        };
+        let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+        let single = super::super::plan(
+            &robot,
+            &model,
+            &PlanRequest {
+                start: a.to_vec(),
+                goal: b.to_vec(),
+                duration: DurationSpec::Fixed(3.0),
+                energy_model: EnergyModel::Paper,
+                optimizer: small(),
+                sample_period_s: None,
+                time_weight: 0.0,
+                family,
+                control_period_s: None,
+                outside_model_domain: DomainPolicy::Allow,
+            },
+            None,
+        )
+        .unwrap();
+        assert_eq!(cycle.segments.len(), 1);
+        let seg = &cycle.segments[0];
+        assert_eq!(seg.duration_s, 3.0);
+        assert_eq!(seg.polynomials, single.polynomials, "degree {degree}");
+        assert_eq!(seg.assessment.energy_j, single.energy_j);
+        // The cycle adds the holding energy of the dwell, a constant.
+        let dwell = cycle.waypoints[0].dwell_energy_j;
+        assert!(dwell > 0.0);
+        assert!((cycle.energy_j - single.energy_j - dwell).abs() < 1e-9 * cycle.energy_j);
+        assert!((cycle.cycle_time_s - 3.5).abs() < 1e-12);
+    }
+}
+
+/// Position, velocity and acceleration at the end of segment k and the start of k + 1.
+fn junction(cycle: &Cycle, k: usize) -> [(f64, f64); 18] {
+    let trajs = cycle.trajectories().unwrap();
+    let (a, b) = (&trajs[k], &trajs[k + 1]);
+    let mut out = [(0.0, 0.0); 18];
+    for i in 0..6 {
+        let (p, q) = (a.joints[i], b.joints[i]);
+        let t = a.duration;
+        out[i] = (p.position(t), q.position(0.0));
+        out[6 + i] = (p.velocity(t), q.velocity(0.0));
+        out[12 + i] = (p.acceleration(t), q.acceleration(0.0));
+    }
+    out
+}
+
+/// Three points on a line in joint space, passed through at the middle.
+fn through_the_middle(energy_model: EnergyModel) -> CycleRequest {
+    let (a, b) = (
+        [-0.4, 0.2, -0.6, -0.4, 0.3, -0.8],
+        [0.8, 0.9, 0.2, 0.5, 1.1, 0.9],
+    );
+    let mid: Vec<f64> = a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect();
+    CycleRequest {
+        waypoints: vec![
+            waypoint(a, true, 0.0),
+            Waypoint {
+                q: mid,
+                stop: false,
+                dwell_s: 0.0,
+            },
+            waypoint(b, true, 0.0),
+        ],
+        segments: vec![],
+        cycle_time_s: Some(3.0),
+        energy_model,
+        optimizer: small(),
+        family: PolyFamily::new(6, RestToRest::Velocity).unwrap(),
+        control_period_s: None,
+        sample_period_s: None,
+    }
+}
+
+#[test]
+fn fly_by_points_are_continuous_and_the_takt_is_kept() {
+    let (robot, model) = setup();
+    let mut req = through_the_middle(EnergyModel::Mechanical);
+    // The fly-by search converges slowly from the stop plan (see the module docs).
+    req.optimizer.refine_iterations = 200;
+    let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+    let report = cycle.solver.fly_by.as_ref().unwrap();
+    assert!(report.accepted, "{report:?}");
+    assert!(report.coordinates > 0 && report.iterations > 0);
+    let total: f64 = cycle.segments.iter().map(|s| s.duration_s).sum();
+    assert!((total - 3.0).abs() < 1e-9, "takt {total}");
+    for (x, y) in junction(&cycle, 0) {
+        assert!((x - y).abs() < 1e-9, "fly-by: {x} vs {y}");
+    }
+    let moving = cycle.waypoints[1]
+        .qd
+        .iter()
+        .fold(0.0f64, |m, v| m.max(v.abs()));
+    assert!(
+        moving > 0.1,
+        "the robot passes the fly-by point moving: {moving}"
+    );
+    // Every waypoint is reached exactly and every segment is within the limits.
+    let trajs = cycle.trajectories().unwrap();
+    for (k, t) in trajs.iter().enumerate() {
+        for i in 0..6 {
+            assert!((t.joints[i].position(0.0) - req.waypoints[k].q[i]).abs() < 1e-9);
+            assert!((t.joints[i].position(t.duration) - req.waypoints[k + 1].q[i]).abs() < 1e-9);
+            assert!(t.joints[i].velocity(0.0).abs() < 1e-12 || k > 0);
+        }
+        assert!(cycle.segments[k].assessment.within_limits);
+    }
+    // Kept only because it saves energy against stopping at the same takt.
+    assert!(cycle.saving_percent.vs_stop_optimal_split > 0.0);
+}
+
+#[test]
+fn a_fly_by_that_saves_nothing_stops_and_says_why() {
+    let (robot, model) = setup();
+    let req = pick_and_place(true);
+    let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+    let report = cycle.solver.fly_by.as_ref().unwrap();
+    if report.accepted {
+        assert!(cycle.saving_percent.vs_stop_optimal_split > 0.0);
+    } else {
+        assert!(report.reason.is_some());
+        assert_eq!(cycle.energy_j, cycle.baselines.stop_optimal_split.energy_j);
+        assert!(
+            cycle
+                .waypoints
+                .iter()
+                .all(|w| w.qd.iter().all(|v| *v == 0.0))
+        );
+    }
+}
+
+#[test]
+fn the_optimal_split_is_no_worse_than_the_equal_split() {
+    let (robot, model) = setup();
+    let mut req = pick_and_place(false);
+    req.family = PolyFamily::paper();
+    let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+    let b = &cycle.baselines;
+    let equal = b.stop_equal_split.as_ref().unwrap();
+    assert!(
+        equal
+            .durations_s
+            .windows(2)
+            .all(|w| (w[0] - w[1]).abs() < 1e-12)
+    );
+    assert!(b.stop_optimal_split.energy_j < equal.energy_j);
+    // Without fly-by points the plan is the optimal split.
+    assert_eq!(cycle.energy_j, b.stop_optimal_split.energy_j);
+    let sum: f64 = b.stop_optimal_split.durations_s.iter().sum();
+    assert!((sum + 0.5 - 9.0).abs() < 1e-9);
+    assert!(cycle.saving_percent.vs_trapezoid.is_some_and(|s| s > 0.0));
+}
+
+#[test]
+fn samples_cover_the_cycle_with_dwells_at_rest() {
+    let (robot, model) = setup();
+    let mut req = pick_and_place(false);
+    req.family = PolyFamily::paper();
+    req.control_period_s = Some(0.25);
+    let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+    let samples = cycle.samples.as_ref().unwrap();
+    assert_eq!(samples.len(), 37);
+    let last = samples.last().unwrap();
+    assert_eq!(last.t, 9.0);
+    assert!(last.qd.iter().all(|v| v.abs() < 1e-12));
+    for (a, b) in last.q.iter().zip(&req.waypoints[4].q) {
+        assert!((a - b).abs() < 1e-9);
+    }
+    // The pick's dwell starts when segment 1 ends.
+    let arrive = cycle.segments[1].start_s + cycle.segments[1].duration_s;
+    for s in samples
+        .iter()
+        .filter(|s| s.t > arrive && s.t < arrive + 0.3)
+    {
+        assert!(s.qd.iter().all(|v| *v == 0.0));
+        assert_eq!(s.q, req.waypoints[2].q);
+    }
+}
+
+#[test]
+fn a_takt_too_short_names_the_shortest_feasible_takt() {
+    let (robot, model) = setup();
+    let mut req = pick_and_place(false);
+    req.cycle_time_s = Some(1.0);
+    match plan_cycle(&robot, &model, &req, None) {
+        Err(PlanError::Infeasible {
+            shortest_duration_s: Some(t),
+            reason,
+        }) => {
+            assert!(t > 1.0 && reason.contains("cycle_time_s"), "{reason}");
+            // The takt it names is feasible.
+            req.cycle_time_s = Some(t * 1.05);
+            req.optimizer.iterations = 4;
+            assert!(plan_cycle(&robot, &model, &req, None).is_ok());
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+fn field_of(r: Result<Cycle, PlanError>) -> String {
+    match r {
+        Err(PlanError::Invalid { field, .. }) => field.json_pointer(),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn bad_cycles_are_rejected_with_the_field_named() {
+    let (robot, model) = setup();
+    let plan = |req: &CycleRequest| plan_cycle(&robot, &model, req, None);
+    let mut req = pick_and_place(true);
+    req.waypoints[0].stop = false;
+    assert_eq!(field_of(plan(&req)), "/waypoints/0/stop");
+    let mut req = pick_and_place(true);
+    req.family = PolyFamily::paper();
+    assert_eq!(field_of(plan(&req)), "/polynomial_degree");
+    let mut req = pick_and_place(false);
+    req.segments.pop();
+    assert_eq!(field_of(plan(&req)), "/segments");
+    let mut req = pick_and_place(false);
+    req.cycle_time_s = None;
+    assert_eq!(field_of(plan(&req)), "/segments/0/duration_s");
+    let mut req = pick_and_place(false);
+    req.waypoints[3].q[2] = f64::NAN;
+    assert_eq!(field_of(plan(&req)), "/waypoints/3/q/2");
+    let mut req = pick_and_place(false);
+    req.waypoints[1].dwell_s = -1.0;
+    assert_eq!(field_of(plan(&req)), "/waypoints/1/dwell_s");
+    let mut req = pick_and_place(false);
+    req.segments[2].payload.as_mut().unwrap().mass_kg = -2.0;
+    assert_eq!(field_of(plan(&req)), "/segments/2/payload/mass_kg");
+    let mut req = pick_and_place(false);
+    req.waypoints.truncate(1);
+    req.segments.clear();
+    assert_eq!(field_of(plan(&req)), "/waypoints");
+}
+
+#[test]
+fn the_document_names_payloads_once_and_checks_references() {
+    let text = r#"{
+        "waypoints": [{"q": [0, 0.3, -0.6, 0, 0.4, 0]}, {"q": [0.8, 0.6, -0.3, 0.2, 0.6, 0.5], "stop": false},
+                      {"q": [0.9, 0.9, -0.1, 0.2, 0.8, 0.6], "dwell_s": 0.3}],
+        "payloads": {"tray": {"mass_kg": 2.0, "com_m": [0, 0, 0.1]}},
+        "segments": [{"payload": "tray"}, {"payload": {"mass_kg": 1.0}, "duration_s": 2.0}],
+        "cycle_time_s": 6.0
+    }"#;
+    let spec: CycleSpec = serde_json::from_str(text).unwrap();
+    let req = spec.to_request().unwrap();
+    assert_eq!(req.family.degree(), 6, "fly-by points default to degree 6");
+    assert_eq!(req.segments[0].payload.as_ref().unwrap().mass_kg, 2.0);
+    assert_eq!(req.segments[1].duration, Some(DurationSpec::Fixed(2.0)));
+    assert!(!req.waypoints[1].stop && req.waypoints[2].stop);
+    let bad = text.replace(r#""payload": "tray""#, r#""payload": "box""#);
+    let spec: CycleSpec = serde_json::from_str(&bad).unwrap();
+    match spec.to_request() {
+        Err(PlanError::Invalid { field, reason }) => {
+            assert_eq!(field.json_pointer(), "/segments/0/payload");
+            assert!(reason.contains("box"));
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn the_split_shares_the_budget_by_least_energy() {
+    // Two segments: one is cheap when long, the other flat: the first takes the time.
+    let a = vec![(1.0, 10.0), (2.0, 4.0), (3.0, 2.0)];
+    let b = vec![(1.0, 5.0), (2.0, 5.0), (3.0, 5.0)];
+    let d = split_budget(&[a, b], 4.0).unwrap();
+    assert!((d[0] + d[1] - 4.0).abs() < 1e-12);
+    assert!(
+        (d[0] - 3.0).abs() < 0.05 && (d[1] - 1.0).abs() < 0.05,
+        "{d:?}"
+    );
+    // Infeasible: the lowest durations exceed the budget.
+    let a = vec![(3.0, 1.0), (4.0, 1.0)];
+    assert!(split_budget(&[a.clone(), a], 5.0).is_none());
+}
