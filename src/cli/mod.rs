@@ -7,6 +7,7 @@
 //! service.
 
 mod bench;
+mod bench_cycle;
 mod bench_identify;
 mod cycle;
 mod dynamics;
@@ -52,6 +53,7 @@ enum Command {
     BenchOptimizers(bench::BenchArgs),
     BenchFamilies(families::FamiliesArgs),
     BenchIdentify(bench_identify::BenchIdentifyArgs),
+    BenchCycle(bench_cycle::BenchCycleArgs),
     Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
@@ -91,6 +93,7 @@ pub fn main() -> ExitCode {
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
         Some(Command::BenchFamilies(args)) => families::run(&args),
         Some(Command::BenchIdentify(args)) => bench_identify::run(&args),
+        Some(Command::BenchCycle(args)) => bench_cycle::run(&args),
         Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),

@@ -29,6 +29,7 @@
 
 pub mod auth;
 pub mod cache;
+pub mod cycles;
 pub mod error;
 pub mod extract;
 pub mod metrics;
@@ -292,6 +293,7 @@ impl AppState {
         (name = "robots", description = "Robot descriptions"),
         (name = "models", description = "Identified dynamics models: import, export, activate"),
         (name = "plans", description = "Energy-optimal point-to-point trajectories"),
+        (name = "cycles", description = "Energy-optimal work cycles: waypoints, takt, fly-by points, payloads"),
         (name = "dynamics", description = "Torque prediction and simulated datasets"),
         (name = "datasets", description = "Logged samples: upload, download, train on them"),
         (name = "jobs", description = "Background training jobs: progress, live events, cancel"),
@@ -326,6 +328,7 @@ fn routes() -> OpenApiRouter<AppState> {
     let v1 = robots::router()
         .merge(models::router())
         .merge(plans::router())
+        .merge(cycles::router())
         .merge(predict::router())
         .merge(simulate::router())
         .merge(datasets::router())

@@ -989,7 +989,7 @@ pub async fn plan_plot(
 }
 
 /// Samples per chunk of a streamed sample listing (one blocking computation each).
-const STREAM_CHUNK: usize = 1000;
+pub(super) const STREAM_CHUNK: usize = 1000;
 /// The most samples one stream may hold (a day of motion at 1 kHz would not fit anyway).
 pub const MAX_STREAM_SAMPLES: f64 = 10_000_000.0;
 
@@ -1006,7 +1006,7 @@ pub struct SamplesParams {
 }
 
 /// One chunk of samples as CSV rows or NDJSON lines.
-fn format_samples(samples: &[planner::PlanSample], csv: bool) -> String {
+pub(super) fn format_samples(samples: &[planner::PlanSample], csv: bool) -> String {
     let mut out = String::with_capacity(samples.len() * 200);
     for s in samples {
         if csv {

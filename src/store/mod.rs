@@ -353,6 +353,12 @@ pub trait Store: Send + Sync {
     fn list_plan_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>>;
     fn delete_plan(&self, id: &str) -> StoreResult<bool>;
 
+    // Cycles: stored like plans (the document in `plan`), listed without samples.
+    fn insert_cycle(&self, cycle: &NewPlan) -> StoreResult<PlanRecord>;
+    fn get_cycle(&self, id: &str) -> StoreResult<Option<PlanRecord>>;
+    fn list_cycle_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>>;
+    fn delete_cycle(&self, id: &str) -> StoreResult<bool>;
+
     // Datasets.
     fn insert_dataset(&self, dataset: &NewDataset) -> StoreResult<DatasetInfo>;
     fn get_dataset(&self, id: &str) -> StoreResult<Option<DatasetRecord>>;

@@ -88,6 +88,17 @@ const MIGRATIONS: &[&str] = &[
     CREATE INDEX jobs_status ON jobs(status, created_at);
     CREATE INDEX jobs_robot ON jobs(robot_id, created_at);
     "#,
+    // 2: work cycles, stored like plans.
+    r#"
+    CREATE TABLE cycles (
+        id         TEXT PRIMARY KEY,
+        robot_id   TEXT NOT NULL REFERENCES robots(id) ON DELETE CASCADE,
+        request    TEXT NOT NULL,
+        plan       TEXT NOT NULL,
+        created_at INTEGER NOT NULL
+    );
+    CREATE INDEX cycles_robot ON cycles(robot_id, created_at);
+    "#,
 ];
 
 /// The schema version this build writes.
@@ -513,6 +524,108 @@ fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&st
     )
 }
 
+/// The tables of stored planning documents (plans and cycles share one layout).
+#[derive(Clone, Copy)]
+enum Documents {
+    Plans,
+    Cycles,
+}
+
+impl Documents {
+    fn table(self) -> &'static str {
+        match self {
+            Self::Plans => "plans",
+            Self::Cycles => "cycles",
+        }
+    }
+
+    fn id_prefix(self) -> &'static str {
+        match self {
+            Self::Plans => "plan",
+            Self::Cycles => "cycle",
+        }
+    }
+}
+
+impl SqliteStore {
+    fn insert_document(&self, kind: Documents, doc: &NewPlan) -> StoreResult<PlanRecord> {
+        let conn = self.conn();
+        if !robot_exists(&conn, &doc.robot_id)? {
+            return Err(StoreError::not_found("robot", &doc.robot_id));
+        }
+        let record = PlanRecord {
+            id: new_id(kind.id_prefix()),
+            robot_id: doc.robot_id.clone(),
+            request: doc.request.clone(),
+            plan: doc.plan.clone(),
+            created_at: now_ms(),
+        };
+        conn.execute(
+            &format!(
+                "INSERT INTO {} (id, robot_id, request, plan, created_at) \
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+                kind.table()
+            ),
+            params![
+                record.id,
+                record.robot_id.as_str(),
+                to_json(&record.request)?,
+                to_json(&record.plan)?,
+                record.created_at
+            ],
+        )?;
+        Ok(record)
+    }
+
+    fn get_document(&self, kind: Documents, id: &str) -> StoreResult<Option<PlanRecord>> {
+        self.reader()
+            .query_row(
+                &format!(
+                    "SELECT id, robot_id, request, plan, created_at FROM {} WHERE id = ?1",
+                    kind.table()
+                ),
+                [id],
+                columns::<PlanRow>,
+            )
+            .optional()?
+            .map(plan_record)
+            .transpose()
+    }
+
+    /// Newest first; `summaries`: each document without its bulky `samples` member.
+    fn list_documents(
+        &self,
+        kind: Documents,
+        filter: &ListFilter,
+        summaries: bool,
+    ) -> StoreResult<Vec<PlanRecord>> {
+        let conn = self.reader();
+        let (robot, _, _, limit) = filter_params(filter);
+        let document = if summaries {
+            "json_remove(plan, '$.samples')"
+        } else {
+            "plan"
+        };
+        let mut stmt = conn.prepare(&format!(
+            "SELECT id, robot_id, request, {document}, created_at FROM {} \
+             WHERE (?1 IS NULL OR robot_id = ?1) \
+             ORDER BY created_at DESC, rowid DESC LIMIT ?2",
+            kind.table()
+        ))?;
+        let rows = stmt
+            .query_map(params![robot, limit], columns::<PlanRow>)?
+            .collect::<Result<Vec<_>, _>>()?;
+        rows.into_iter().map(plan_record).collect()
+    }
+
+    fn delete_document(&self, kind: Documents, id: &str) -> StoreResult<bool> {
+        Ok(self
+            .conn()
+            .execute(&format!("DELETE FROM {} WHERE id = ?1", kind.table()), [id])?
+            > 0)
+    }
+}
+
 impl Store for SqliteStore {
     fn ping(&self) -> StoreResult<()> {
         self.reader().query_row("SELECT 1", [], |_| Ok(()))?;
@@ -686,76 +799,39 @@ impl Store for SqliteStore {
     }
 
     fn insert_plan(&self, plan: &NewPlan) -> StoreResult<PlanRecord> {
-        let conn = self.conn();
-        if !robot_exists(&conn, &plan.robot_id)? {
-            return Err(StoreError::not_found("robot", &plan.robot_id));
-        }
-        let record = PlanRecord {
-            id: new_id("plan"),
-            robot_id: plan.robot_id.clone(),
-            request: plan.request.clone(),
-            plan: plan.plan.clone(),
-            created_at: now_ms(),
-        };
-        conn.execute(
-            "INSERT INTO plans (id, robot_id, request, plan, created_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![
-                record.id,
-                record.robot_id.as_str(),
-                to_json(&record.request)?,
-                to_json(&record.plan)?,
-                record.created_at
-            ],
-        )?;
-        Ok(record)
+        self.insert_document(Documents::Plans, plan)
     }
 
     fn get_plan(&self, id: &str) -> StoreResult<Option<PlanRecord>> {
-        self.reader()
-            .query_row(
-                "SELECT id, robot_id, request, plan, created_at FROM plans WHERE id = ?1",
-                [id],
-                columns::<PlanRow>,
-            )
-            .optional()?
-            .map(plan_record)
-            .transpose()
+        self.get_document(Documents::Plans, id)
     }
 
     fn list_plans(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
-        let conn = self.reader();
-        let (robot, _, _, limit) = filter_params(filter);
-        let mut stmt = conn.prepare(
-            "SELECT id, robot_id, request, plan, created_at FROM plans \
-             WHERE (?1 IS NULL OR robot_id = ?1) \
-             ORDER BY created_at DESC, rowid DESC LIMIT ?2",
-        )?;
-        let rows = stmt
-            .query_map(params![robot, limit], columns::<PlanRow>)?
-            .collect::<Result<Vec<_>, _>>()?;
-        rows.into_iter().map(plan_record).collect()
+        self.list_documents(Documents::Plans, filter, false)
     }
 
     fn list_plan_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
-        let conn = self.reader();
-        let (robot, _, _, limit) = filter_params(filter);
-        let mut stmt = conn.prepare(
-            "SELECT id, robot_id, request, json_remove(plan, '$.samples'), created_at FROM plans \
-             WHERE (?1 IS NULL OR robot_id = ?1) \
-             ORDER BY created_at DESC, rowid DESC LIMIT ?2",
-        )?;
-        let rows = stmt
-            .query_map(params![robot, limit], columns::<PlanRow>)?
-            .collect::<Result<Vec<_>, _>>()?;
-        rows.into_iter().map(plan_record).collect()
+        self.list_documents(Documents::Plans, filter, true)
     }
 
     fn delete_plan(&self, id: &str) -> StoreResult<bool> {
-        Ok(self
-            .conn()
-            .execute("DELETE FROM plans WHERE id = ?1", [id])?
-            > 0)
+        self.delete_document(Documents::Plans, id)
+    }
+
+    fn insert_cycle(&self, cycle: &NewPlan) -> StoreResult<PlanRecord> {
+        self.insert_document(Documents::Cycles, cycle)
+    }
+
+    fn get_cycle(&self, id: &str) -> StoreResult<Option<PlanRecord>> {
+        self.get_document(Documents::Cycles, id)
+    }
+
+    fn list_cycle_summaries(&self, filter: &ListFilter) -> StoreResult<Vec<PlanRecord>> {
+        self.list_documents(Documents::Cycles, filter, true)
+    }
+
+    fn delete_cycle(&self, id: &str) -> StoreResult<bool> {
+        self.delete_document(Documents::Cycles, id)
     }
 
     fn insert_dataset(&self, dataset: &NewDataset) -> StoreResult<DatasetInfo> {

@@ -3,6 +3,7 @@
 //! `server` that bind a real port or reopen a database file. `jobs` and `datasets` drive the
 //! training-job runner through `jobs::JobsApp`.
 
+mod cycles;
 mod datasets;
 mod errors;
 mod helpers;

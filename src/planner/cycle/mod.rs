@@ -766,6 +766,7 @@ pub fn plan_cycle(
     }
     // The takt as given (the durations add up to it to round-off), else the sum.
     let cycle_time_s = req.cycle_time_s.unwrap_or(t + req.waypoints[m].dwell_s);
+    let flew = fly_report.as_ref().is_some_and(|r| r.accepted);
     let waypoints = req
         .waypoints
         .iter()
@@ -776,15 +777,11 @@ pub fn plan_cycle(
             stop: w.stop,
             dwell_s: w.dwell_s,
             qd: e.iter().map(|s: &EndState| s.v).collect(),
-            qdd: (!w.stop).then(|| e.iter().map(|s| s.a).collect()),
+            qdd: (!w.stop && flew).then(|| e.iter().map(|s| s.a).collect()),
             dwell_energy_j,
         })
         .collect();
-    let samples = req
-        .sample_period_s
-        .or(req.control_period_s)
-        .map(|p| sample_cycle(req, &trajectories, &models, &power, cycle_time_s, p));
-    Ok(Cycle {
+    let mut cycle = Cycle {
         cycle_time_s,
         energy_j,
         energy_model: req.energy_model,
@@ -805,8 +802,14 @@ pub fn plan_cycle(
             solve_time_s: started.elapsed().as_secs_f64(),
             fly_by: fly_report,
         },
-        samples,
-    })
+        samples: None,
+    };
+    if let Some(p) = req.sample_period_s.or(req.control_period_s) {
+        let times = sample_times(cycle.cycle_time_s, p);
+        cycle.samples = Some(cycle_samples(robot, dynamics, &power, &cycle, &times)?);
+    }
+    cycle.solver.solve_time_s = started.elapsed().as_secs_f64();
+    Ok(cycle)
 }
 
 /// A borrowed model as a boxed one.
@@ -1007,64 +1010,72 @@ fn trapezoid_baseline(
     }))
 }
 
-/// Samples across the whole cycle every `period` seconds (dwells included, at rest, with the
-/// holding torque), the end point included.
-fn sample_cycle(
-    req: &CycleRequest,
-    trajectories: &[Trajectory],
-    models: &[Box<dyn InverseDynamics + '_>],
+/// A cycle's samples at `times` (s from the start of the cycle, clamped to it): on a segment
+/// its motion, during a dwell at rest at the waypoint; torques from `dynamics` with each
+/// segment's payload (a dwell's: the arriving segment's, the first waypoint's: the first
+/// segment's).
+///
+/// # Errors
+/// A segment's coefficients or payload are invalid (a document not made by [`plan_cycle`]).
+pub fn cycle_samples(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
     power: &PowerModel,
-    cycle_time: f64,
-    period: f64,
-) -> Vec<PlanSample> {
-    let n = req.waypoints[0].q.len();
-    // Pieces of the timeline: (start, duration, segment or dwell).
-    let mut pieces: Vec<(f64, f64, Option<usize>, usize)> = Vec::new();
-    let mut t = 0.0;
-    for (k, w) in req.waypoints.iter().enumerate() {
-        if w.dwell_s > 0.0 {
-            pieces.push((t, w.dwell_s, None, k));
-            t += w.dwell_s;
-        }
-        if let Some(traj) = trajectories.get(k) {
-            pieces.push((t, traj.duration, Some(k), k));
-            t += traj.duration;
-        }
+    cycle: &Cycle,
+    times: &[f64],
+) -> Result<Vec<PlanSample>, PlanError> {
+    let trajectories = cycle
+        .trajectories()
+        .map_err(|e| invalid(FieldPath::key("segments"), e.to_string()))?;
+    let m = trajectories.len();
+    if m == 0 || cycle.waypoints.len() != m + 1 {
+        return Err(invalid(
+            FieldPath::key("waypoints"),
+            "a cycle has one more waypoint than segments, and at least one segment",
+        ));
     }
-    let times = sample_times(cycle_time, period);
+    let mut models: Vec<Box<dyn InverseDynamics + '_>> = Vec::with_capacity(m);
+    for (k, s) in cycle.segments.iter().enumerate() {
+        models.push(match s.payload.as_ref().filter(|p| !p.is_empty()) {
+            Some(p) => {
+                p.validate(&FieldPath::key("segments").index(k).at("payload"))
+                    .map_err(|e| invalid(e.field().clone(), reason_of(&e.to_string())))?;
+                Box::new(WithPayload::new(dynamics, robot, p))
+            }
+            None => Box::new(Borrowed(dynamics)),
+        });
+    }
+    let n = robot.dof();
     let mut out = Vec::with_capacity(times.len());
     let (mut q, mut qd, mut qdd, mut tau) =
         (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    let mut piece = 0;
-    for &time in &times {
-        while piece + 1 < pieces.len() && time >= pieces[piece + 1].0 {
-            piece += 1;
-        }
-        let (start, _, seg, w) = pieces[piece];
-        let model_index = match seg {
-            Some(k) => k,
-            None => w.saturating_sub(1).min(trajectories.len() - 1),
+    for &t in times {
+        let t = t.clamp(0.0, cycle.cycle_time_s);
+        // The last segment that has started by t.
+        let k = cycle
+            .segments
+            .partition_point(|s| s.start_s <= t)
+            .saturating_sub(1);
+        let seg = &cycle.segments[k];
+        let local = t - seg.start_s;
+        let model = if local >= 0.0 && local <= seg.duration_s {
+            trajectories[k]
+                .eval(local, &mut q, &mut qd, &mut qdd)
+                .map_err(|e| invalid(FieldPath::key("segments"), e.to_string()))?;
+            k
+        } else {
+            // Dwelling: before the first segment at waypoint 0, else at the waypoint segment k
+            // arrived at.
+            let w = if local < 0.0 { 0 } else { k + 1 };
+            q.copy_from_slice(&cycle.waypoints[w].q);
+            qd.iter_mut().for_each(|v| *v = 0.0);
+            qdd.iter_mut().for_each(|v| *v = 0.0);
+            k
         };
-        match seg {
-            Some(k) => {
-                let local = (time - start).clamp(0.0, trajectories[k].duration);
-                if trajectories[k]
-                    .eval(local, &mut q, &mut qd, &mut qdd)
-                    .is_err()
-                {
-                    continue;
-                }
-            }
-            None => {
-                q.copy_from_slice(&req.waypoints[w].q);
-                qd.iter_mut().for_each(|v| *v = 0.0);
-                qdd.iter_mut().for_each(|v| *v = 0.0);
-            }
-        }
-        models[model_index].inverse_dynamics(&q, &qd, &qdd, &mut tau);
+        models[model].inverse_dynamics(&q, &qd, &qdd, &mut tau);
         let p = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
         out.push(PlanSample {
-            t: time,
+            t,
             q: q.clone(),
             qd: qd.clone(),
             qdd: qdd.clone(),
@@ -1072,7 +1083,7 @@ fn sample_cycle(
             power: p,
         });
     }
-    out
+    Ok(out)
 }
 
 /// The result of the fly-by search.

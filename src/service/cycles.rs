@@ -1,0 +1,515 @@
+//! `/v1/robots/{id}/cycles`: energy-optimal work cycles (waypoints, a takt, fly-by points and
+//! payloads), stored like plans.
+//!
+//! The body of `POST .../cycles` is the planner's cycle document
+//! ([`CycleSpec`](crate::planner::cycle::CycleSpec), the same file `jouleplan cycle --cycle`
+//! reads) plus the service's `dynamics` and `model_version`, as for plans. The answer is 200
+//! with the cycle document ([`Cycle`](crate::planner::Cycle)) plus `id`, `robot_id`,
+//! `created_at`, `dynamics` and `model_version`; `GET .../cycles/{cycle_id}` returns the same.
+//! A takt shorter than the ratings allow is 422 `infeasible` with `shortest_duration_s` (the
+//! shortest feasible `cycle_time_s`, stopping at every waypoint) and the pointer
+//! `/cycle_time_s`.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::header::CONTENT_TYPE;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::error::{ApiError, Problem, responses};
+use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
+use super::plans::{
+    DEFAULT_LIST_LIMIT, ListParams, MAX_LIST_LIMIT, MAX_STREAM_SAMPLES, STREAM_CHUNK,
+    SamplesParams, format_samples,
+};
+use super::resolve::{self, DynamicsChoice, RobotContext};
+use super::robots::path_id;
+use crate::planner::cycle::{self, Cycle, CycleSpec};
+use crate::planner::{self, PlanError};
+use crate::store::time::rfc3339;
+use crate::store::{ListFilter, NewPlan, PlanRecord};
+
+pub(super) fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create_cycle, list_cycles))
+        .routes(routes!(get_cycle, delete_cycle))
+        .routes(routes!(cycle_samples))
+}
+
+/// The most output samples one cycle may ask for in its document (`cycle_time_s /
+/// sample_period_s`); stream more with `GET .../samples`.
+pub const MAX_CYCLE_SAMPLES: f64 = 10_000.0;
+
+/// A cycle request: the cycle document and the dynamics to plan with.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CycleBody {
+    /// `model` (default): an identified model; `known`: the robot's known dynamics.
+    #[serde(default)]
+    pub dynamics: DynamicsChoice,
+    /// The model version for `dynamics: model`; default the active one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_version: Option<i64>,
+    #[serde(flatten)]
+    pub cycle: CycleSpec,
+}
+
+impl CycleBody {
+    /// The body from its members: serde's `flatten` cannot reject unknown members, so the
+    /// service's own two are taken out and the rest must be exactly a cycle document.
+    fn parse(mut raw: serde_json::Map<String, Value>) -> Result<Self, ApiError> {
+        let mut own = serde_json::Map::new();
+        for key in ["dynamics", "model_version"] {
+            if let Some(v) = raw.remove(key) {
+                own.insert(key.to_owned(), v);
+            }
+        }
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Own {
+            #[serde(default)]
+            dynamics: DynamicsChoice,
+            #[serde(default)]
+            model_version: Option<i64>,
+        }
+        let bytes = |m: serde_json::Map<String, Value>| {
+            serde_json::to_vec(&Value::Object(m))
+                .map_err(|e| ApiError::Internal(format!("cycle body: {e}")))
+        };
+        let Own {
+            dynamics,
+            model_version,
+        } = parse_json(&bytes(own)?)?;
+        let cycle: CycleSpec = parse_json(&bytes(raw)?)?;
+        Ok(Self {
+            dynamics,
+            model_version,
+            cycle,
+        })
+    }
+}
+
+/// One stored cycle in a listing.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CycleSummary {
+    pub id: String,
+    pub created_at: String,
+    pub dynamics: Option<String>,
+    pub model_version: Option<i64>,
+    pub waypoints: usize,
+    pub cycle_time_s: Option<f64>,
+    pub energy_j: Option<f64>,
+}
+
+/// A robot's stored cycles, newest first.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CycleList {
+    pub robot_id: String,
+    pub cycles: Vec<CycleSummary>,
+}
+
+fn cycle_view(record: &PlanRecord) -> Result<Value, ApiError> {
+    let Value::Object(mut map) = record.plan.clone() else {
+        return Err(ApiError::Internal(format!(
+            "stored cycle {} is not an object",
+            record.id
+        )));
+    };
+    map.insert("id".into(), Value::from(record.id.clone()));
+    map.insert("robot_id".into(), Value::from(record.robot_id.to_string()));
+    map.insert("created_at".into(), Value::from(rfc3339(record.created_at)));
+    Ok(Value::Object(map))
+}
+
+fn cycle_error(err: &PlanError) -> ApiError {
+    match ApiError::plan(err, "") {
+        ApiError::Infeasible {
+            detail,
+            field: None,
+            shortest_duration_s,
+        } => ApiError::Infeasible {
+            detail,
+            field: Some("/cycle_time_s".to_owned()),
+            shortest_duration_s,
+        },
+        other => other,
+    }
+}
+
+/// Plan an energy-optimal work cycle.
+///
+/// Waypoints (2 to 32; `stop: false` for fly-by points), optional per-segment payloads and
+/// durations, and a takt `cycle_time_s` shared among the segments for least energy. Plans with
+/// the robot's active identified model (or `model_version`, or `dynamics: known`), stores the
+/// cycle and returns it with its baselines (stopping at every point with an equal and with the
+/// optimal split of the takt, the synchronised trapezoid per segment). CPU-bound: runs on the
+/// plan workers.
+#[utoipa::path(
+    post,
+    path = "/robots/{id}/cycles",
+    tag = "cycles",
+    params(("id" = String, Path, description = "Robot id")),
+    request_body = CycleBody,
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "Planned and stored: the cycle document with `id`, \
+                                      `robot_id`, `created_at`, `dynamics`, `model_version`",
+         body = Object),
+        (status = 400, description = "The body is not JSON", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 409, description = "`dynamics: model` but the robot has no active model",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Wrong shape or invalid value (`field` names it); a takt \
+                                      too short (`infeasible`, with `shortest_duration_s`)",
+         body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Not done within the request timeout", body = Problem,
+         content_type = "application/problem+json"),
+        responses::JsonBody,
+        responses::EveryCall
+    )
+)]
+pub async fn create_cycle(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiJson(raw): ApiJson<serde_json::Map<String, Value>>,
+) -> Result<Json<Value>, ApiError> {
+    let body = CycleBody::parse(raw)?;
+    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
+    let request = body.cycle.to_request().map_err(|e| cycle_error(&e))?;
+    if let Some(p) = request.sample_period_s.or(request.control_period_s)
+        && p.is_finite()
+        && p > 0.0
+        && request.cycle_time_s.unwrap_or(0.0) / p > MAX_CYCLE_SAMPLES
+    {
+        return Err(ApiError::InvalidField {
+            detail: format!(
+                "sample_period_s: {p} s gives more than {MAX_CYCLE_SAMPLES} samples; stream them \
+                 with GET .../cycles/{{cycle_id}}/samples"
+            ),
+            field: "/sample_period_s".to_owned(),
+        });
+    }
+    let resolved = resolve::resolve(&state, &ctx, body.dynamics, body.model_version, "").await?;
+    let robot = ctx.robot.clone();
+    let model = resolved.dynamics.clone();
+    let planned = state
+        .compute("cycle", move |cancel| {
+            cycle::plan_cycle(&robot, model.as_ref(), &request, Some(cancel))
+        })
+        .await?
+        .map_err(|e| cycle_error(&e))?;
+    let mut document = serde_json::to_value(&planned)
+        .map_err(|e| ApiError::Internal(format!("cycle document: {e}")))?;
+    if let Value::Object(map) = &mut document {
+        map.insert("dynamics".into(), Value::from(resolved.choice.as_str()));
+        map.insert(
+            "model_version".into(),
+            resolved.model_version.map_or(Value::Null, Value::from),
+        );
+    }
+    let mut sent = body;
+    sent.model_version = resolved.model_version;
+    let row = NewPlan {
+        robot_id: ctx.id.clone(),
+        request: serde_json::to_value(&sent)
+            .map_err(|e| ApiError::Internal(format!("cycle request: {e}")))?,
+        plan: document,
+    };
+    let record = state
+        .store("insert_cycle", move |s| s.insert_cycle(&row))
+        .await?;
+    cycle_view(&record).map(Json)
+}
+
+/// List a robot's stored cycles, newest first.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/cycles",
+    tag = "cycles",
+    params(("id" = String, Path, description = "Robot id"), ListParams),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The robot's cycles", body = CycleList),
+        (status = 400, description = "Malformed path or query parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn list_cycles(
+    State(state): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+    ApiQuery(params): ApiQuery<ListParams>,
+) -> Result<Json<CycleList>, ApiError> {
+    let rid = path_id(&id)?;
+    let limit = params.limit.unwrap_or(DEFAULT_LIST_LIMIT);
+    if !(1..=MAX_LIST_LIMIT).contains(&limit) {
+        return Err(ApiError::InvalidParameter(format!(
+            "limit must be 1 to {MAX_LIST_LIMIT}, got {limit}"
+        )));
+    }
+    let key = rid.clone();
+    let records = state
+        .store("list_cycles", move |s| {
+            if !s.robot_exists(&key)? {
+                return Err(crate::store::StoreError::not_found("robot", &key));
+            }
+            let filter = ListFilter {
+                limit: Some(limit),
+                ..ListFilter::robot(&key)
+            };
+            s.list_cycle_summaries(&filter)
+        })
+        .await?;
+    let summary = |r: &PlanRecord| CycleSummary {
+        id: r.id.clone(),
+        created_at: rfc3339(r.created_at),
+        dynamics: r
+            .plan
+            .get("dynamics")
+            .and_then(Value::as_str)
+            .map(str::to_owned),
+        model_version: r.plan.get("model_version").and_then(Value::as_i64),
+        waypoints: r
+            .plan
+            .get("waypoints")
+            .and_then(Value::as_array)
+            .map_or(0, Vec::len),
+        cycle_time_s: r.plan.get("cycle_time_s").and_then(Value::as_f64),
+        energy_j: r.plan.get("energy_j").and_then(Value::as_f64),
+    };
+    Ok(Json(CycleList {
+        robot_id: rid.to_string(),
+        cycles: records.iter().map(summary).collect(),
+    }))
+}
+
+async fn stored_cycle(
+    state: &AppState,
+    id: &str,
+    cycle_id: String,
+) -> Result<PlanRecord, ApiError> {
+    let rid = path_id(id)?;
+    let key = cycle_id.clone();
+    state
+        .store("get_cycle", move |s| s.get_cycle(&key))
+        .await?
+        .filter(|p| p.robot_id == rid)
+        .ok_or(ApiError::NotFound {
+            what: "cycle",
+            id: cycle_id,
+        })
+}
+
+/// Read a stored cycle.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/cycles/{cycle_id}",
+    tag = "cycles",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("cycle_id" = String, Path, description = "Cycle id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The cycle document", body = Object),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or cycle", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn get_cycle(
+    State(state): State<AppState>,
+    ApiPath((id, cycle_id)): ApiPath<(String, String)>,
+) -> Result<Json<Value>, ApiError> {
+    let record = stored_cycle(&state, &id, cycle_id).await?;
+    cycle_view(&record).map(Json)
+}
+
+/// Delete a stored cycle.
+#[utoipa::path(
+    delete,
+    path = "/robots/{id}/cycles/{cycle_id}",
+    tag = "cycles",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("cycle_id" = String, Path, description = "Cycle id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or cycle", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn delete_cycle(
+    State(state): State<AppState>,
+    ApiPath((id, cycle_id)): ApiPath<(String, String)>,
+) -> Result<axum::http::StatusCode, ApiError> {
+    let record = stored_cycle(&state, &id, cycle_id).await?;
+    let key = record.id.clone();
+    if state
+        .store("delete_cycle", move |s| s.delete_cycle(&key))
+        .await?
+    {
+        Ok(axum::http::StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::NotFound {
+            what: "cycle",
+            id: record.id,
+        })
+    }
+}
+
+/// Stream a stored cycle's samples on a controller's clock across the whole cycle (dwells
+/// included, at rest): `t, q, qd, qdd, tau, power` at every tick `k * control_period_s` from
+/// the start of the cycle, and its end. Torques come from the dynamics the cycle was made with,
+/// each segment with its payload. Chunked as it is computed.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/cycles/{cycle_id}/samples",
+    tag = "cycles",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("cycle_id" = String, Path, description = "Cycle id"),
+        SamplesParams
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The samples, CSV or NDJSON, chunked",
+         content((String = "text/csv"), (String = "application/x-ndjson"))),
+        (status = 400, description = "Malformed path or query parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or cycle", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 409, description = "The cycle's model is gone", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 422, description = "A bad or missing control_period_s or format", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn cycle_samples(
+    State(state): State<AppState>,
+    ApiPath((id, cycle_id)): ApiPath<(String, String)>,
+    ApiQuery(params): ApiQuery<SamplesParams>,
+) -> Result<Response, ApiError> {
+    let record = stored_cycle(&state, &id, cycle_id).await?;
+    let planned: Cycle = serde_json::from_value(record.plan.clone())
+        .map_err(|e| ApiError::Internal(format!("stored cycle {}: {e}", record.id)))?;
+    let invalid = |field: &str, detail: String| ApiError::InvalidField {
+        detail,
+        field: field.to_owned(),
+    };
+    let csv = match params.format.as_deref() {
+        None | Some("csv") => true,
+        Some("ndjson") => false,
+        Some(other) => {
+            return Err(invalid(
+                "/format",
+                format!("format: unknown format {other:?}: expected csv or ndjson"),
+            ));
+        }
+    };
+    let period = params
+        .control_period_s
+        .or(planned.control_period_s)
+        .ok_or_else(|| {
+            invalid(
+                "/control_period_s",
+                "control_period_s: is required (the cycle was made without one)".to_owned(),
+            )
+        })?;
+    if !(period.is_finite() && (planner::MIN_CONTROL_PERIOD..=1.0).contains(&period))
+        || planned.cycle_time_s / period > MAX_STREAM_SAMPLES
+    {
+        return Err(invalid(
+            "/control_period_s",
+            format!(
+                "control_period_s: must be a number of seconds in [{}, 1] giving at most {} \
+                 samples, got {period}",
+                planner::MIN_CONTROL_PERIOD,
+                MAX_STREAM_SAMPLES
+            ),
+        ));
+    }
+    let choice = match record.plan.get("dynamics").and_then(Value::as_str) {
+        Some("known") => DynamicsChoice::Known,
+        _ => DynamicsChoice::Model,
+    };
+    let version = record.plan.get("model_version").and_then(Value::as_i64);
+    let ctx = RobotContext::load(&state, record.robot_id.clone()).await?;
+    let resolved = resolve::resolve(&state, &ctx, choice, version, "").await?;
+    let power = crate::energy::PowerModel::new(&ctx.robot, planned.energy_model)
+        .map_err(|e| ApiError::Internal(format!("stored cycle {}: {e}", record.id)))?;
+    let n = ctx.robot.dof();
+    let times = Arc::new(planner::sample_times(planned.cycle_time_s, period));
+    let work = Arc::new((ctx.robot.clone(), resolved.dynamics, power, planned));
+    let header = csv.then(|| {
+        let mut cols = vec!["t".to_owned()];
+        for prefix in ["q", "qd", "qdd", "tau"] {
+            cols.extend((1..=n).map(|i| format!("{prefix}{i}")));
+        }
+        cols.push("power".to_owned());
+        cols.join(",") + "\n"
+    });
+    let stream = futures_util::stream::unfold((0usize, header), move |(start, header)| {
+        let (times, work) = (times.clone(), work.clone());
+        async move {
+            if let Some(h) = header {
+                return Some((Ok::<_, std::io::Error>(h), (start, None)));
+            }
+            if start >= times.len() {
+                return None;
+            }
+            let end = (start + STREAM_CHUNK).min(times.len());
+            let chunk = tokio::task::spawn_blocking(move || {
+                let (robot, dynamics, power, planned) = &*work;
+                cycle::cycle_samples(robot, dynamics.as_ref(), power, planned, &times[start..end])
+                    .map(|samples| format_samples(&samples, csv))
+            })
+            .await;
+            match chunk {
+                Ok(Ok(text)) => Some((Ok(text), (end, None))),
+                Ok(Err(e)) => {
+                    tracing::error!("streaming cycle samples: {e}");
+                    Some((
+                        Err(std::io::Error::other(e.to_string())),
+                        (usize::MAX, None),
+                    ))
+                }
+                Err(e) => {
+                    tracing::error!("streaming cycle samples: {e}");
+                    Some((
+                        Err(std::io::Error::other(e.to_string())),
+                        (usize::MAX, None),
+                    ))
+                }
+            }
+        }
+    });
+    let content_type = if csv {
+        "text/csv; charset=utf-8"
+    } else {
+        "application/x-ndjson"
+    };
+    Ok((
+        [(CONTENT_TYPE, content_type)],
+        axum::body::Body::from_stream(stream),
+    )
+        .into_response())
+}

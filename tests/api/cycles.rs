@@ -1,0 +1,115 @@
+//! The cycle endpoints: plan, store, read, list, stream samples, delete, and the errors.
+
+use serde_json::{Value, json};
+
+use crate::helpers::{REF, TestApp, fast, with};
+
+const CYCLE: &str = include_str!("../../fixtures/cycles/pick-and-place.json");
+
+fn cycles_uri(robot: &str) -> String {
+    format!("/v1/robots/{robot}/cycles")
+}
+
+/// The shipped pick-and-place cycle with a small budget and known dynamics.
+fn body() -> Value {
+    let cycle: Value = serde_json::from_str(CYCLE).unwrap();
+    with(
+        &cycle,
+        json!({"optimizer": with(&fast(), json!({"refine_iterations": 4})), "dynamics": "known"}),
+    )
+}
+
+#[tokio::test]
+async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
+    let app = TestApp::new();
+    let cycle = app.post_json(&cycles_uri(REF), &body()).await.ok();
+    let id = cycle["id"].as_str().unwrap().to_owned();
+    assert!(id.starts_with("cycle_"));
+    assert_eq!(cycle["dynamics"], "known");
+    assert_eq!(cycle["cycle_time_s"], 11.0);
+    let segments = cycle["segments"].as_array().unwrap();
+    assert_eq!(segments.len(), 5);
+    let total: f64 = segments
+        .iter()
+        .map(|s| s["duration_s"].as_f64().unwrap() + s["dwell_before_s"].as_f64().unwrap())
+        .sum();
+    assert!((total + 0.0 - 11.0).abs() < 1e-9, "{total}");
+    assert_eq!(segments[2]["payload"]["mass_kg"], 2.0);
+    assert!(segments[0].get("payload").is_none());
+    assert!(
+        cycle["baselines"]["stop_optimal_split"]["energy_j"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    assert!(cycle["saving_percent"]["vs_stop_optimal_split"].is_number());
+    assert!(cycle["solver"]["fly_by"]["accepted"].is_boolean());
+
+    let read = app.get(&format!("{}/{id}", cycles_uri(REF))).await.ok();
+    assert_eq!(read, cycle);
+    let list = app.get(&cycles_uri(REF)).await.ok();
+    assert_eq!(list["cycles"][0]["id"], id.as_str());
+    assert_eq!(list["cycles"][0]["waypoints"], 6);
+
+    let csv = app
+        .get(&format!(
+            "{}/{id}/samples?control_period_s=0.5",
+            cycles_uri(REF)
+        ))
+        .await;
+    assert_eq!(csv.status, 200);
+    let text = csv.text();
+    let lines: Vec<&str> = text.lines().collect();
+    // Header, then ticks 0, 0.5, ..., 11.
+    assert_eq!(lines.len(), 1 + 23);
+    assert!(lines[0].starts_with("t,q1,"));
+    assert!(lines[23].starts_with("11,"));
+
+    assert_eq!(
+        app.delete(&format!("{}/{id}", cycles_uri(REF)))
+            .await
+            .status,
+        204
+    );
+    app.get(&format!("{}/{id}", cycles_uri(REF)))
+        .await
+        .problem(404);
+}
+
+#[tokio::test]
+async fn bad_cycles_get_422_naming_the_field() {
+    let app = TestApp::new();
+    let uri = cycles_uri(REF);
+    let mut first_flies = body();
+    first_flies["waypoints"][0]["stop"] = json!(false);
+    let p = app.post_json(&uri, &first_flies).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/waypoints/0/stop"));
+
+    let mut unknown_payload = body();
+    unknown_payload["segments"][2]["payload"] = json!("box");
+    let p = app.post_json(&uri, &unknown_payload).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/segments/2/payload"));
+
+    let mut bad_mass = body();
+    bad_mass["payloads"]["tray"]["mass_kg"] = json!(-1.0);
+    let p = app.post_json(&uri, &bad_mass).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/payloads/tray/mass_kg"));
+
+    let mut too_short = body();
+    too_short["cycle_time_s"] = json!(2.0);
+    let p = app.post_json(&uri, &too_short).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/cycle_time_s"));
+    assert!(p.shortest_duration_s.unwrap() > 2.0, "{}", p.detail);
+
+    let unknown_member = with(&body(), json!({"takt": 3}));
+    let p = app.post_json(&uri, &unknown_member).await.problem(422);
+    assert!(p.detail.contains("takt"), "{}", p.detail);
+
+    let mut nan = body();
+    nan["waypoints"][1]["q"][0] = json!("NaN");
+    app.post_json(&uri, &nan).await.problem(422);
+
+    app.post_json(&cycles_uri("no-such-robot"), &body())
+        .await
+        .problem(404);
+}
