@@ -9,7 +9,8 @@
 //!
 //! * [`robot`]: the validated robot description (D-H kinematics, limits, drives, optional
 //!   known dynamics);
-//! * [`dynamics`]: forward kinematics and the recursive Newton-Euler ground truth;
+//! * [`kinematics`]: tool poses, forward kinematics and every inverse-kinematics branch;
+//! * [`dynamics`]: the recursive Newton-Euler ground truth (on the D-H frames of [`kinematics`]);
 //! * [`dataset`]: logged samples, their CSV/JSON formats and the excitation simulator;
 //! * [`identify`]: RBF, BP and physical identifiers trained from datasets;
 //! * [`optim`]: WOA, the paper's IWOA and Cuckoo Search over box bounds;
@@ -36,6 +37,7 @@ pub mod experiment;
 pub mod field;
 pub mod identify;
 pub mod jobs;
+pub mod kinematics;
 pub mod optim;
 pub mod planner;
 pub mod plot;

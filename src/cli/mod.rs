@@ -12,6 +12,7 @@ mod dynamics;
 mod families;
 mod healthcheck;
 mod io;
+mod kinematics;
 mod openapi;
 mod plan;
 mod reproduce;
@@ -42,6 +43,8 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     Dynamics(dynamics::DynamicsArgs),
+    Fk(kinematics::FkArgs),
+    Ik(kinematics::IkArgs),
     Simulate(simulate::SimulateArgs),
     Train(train::TrainArgs),
     Predict(train::PredictArgs),
@@ -50,6 +53,7 @@ enum Command {
     BenchOptimizers(bench::BenchArgs),
     BenchFamilies(families::FamiliesArgs),
     BenchIdentify(bench_identify::BenchIdentifyArgs),
+    BenchIk(kinematics::BenchIkArgs),
     Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
@@ -80,6 +84,8 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Dynamics(args)) => dynamics::run(&args),
+        Some(Command::Fk(args)) => kinematics::fk(&args),
+        Some(Command::Ik(args)) => kinematics::ik(&args),
         Some(Command::Simulate(args)) => simulate::run(&args),
         Some(Command::Train(args)) => train::run(&args),
         Some(Command::Predict(args)) => train::predict(&args),
@@ -88,6 +94,7 @@ pub fn main() -> ExitCode {
         Some(Command::BenchOptimizers(args)) => bench::run(&args),
         Some(Command::BenchFamilies(args)) => families::run(&args),
         Some(Command::BenchIdentify(args)) => bench_identify::run(&args),
+        Some(Command::BenchIk(args)) => kinematics::bench(&args),
         Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),

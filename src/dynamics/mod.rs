@@ -8,10 +8,11 @@
 //! The planner and the identifiers see dynamics only through the [`InverseDynamics`] trait, so a
 //! plan can be made from the ground truth or from an identified model alike.
 
-pub mod kinematics;
 pub mod rnea;
 
-pub use kinematics::{Kinematics, Pose};
+/// The D-H chain's forward kinematics, which live in [`crate::kinematics`].
+pub use crate::kinematics::chain as kinematics;
+pub use kinematics::{Kinematics, Transform};
 pub use rnea::{LinkParams, RigidBodyModel, sign};
 
 use thiserror::Error;

@@ -5,7 +5,9 @@
 //! later layer re-checks it. Every rejection names the field (`joints[3].q_max`) and the reason.
 //!
 //! Kinematics are standard (distal) Denavit-Hartenberg rows, `T_i = Rz(q_i + offset_i) Tz(d_i)
-//! Tx(a_i) Rx(alpha_i)`; link i is the body carried by joint i and is described in frame i.
+//! Tx(a_i) Rx(alpha_i)`; link i is the body carried by joint i and is described in frame i. The
+//! optional `tool` is the pose of the tool centre point in the flange frame (frame n); the pose
+//! conventions are stated in [`crate::kinematics`].
 
 pub mod spec;
 
@@ -16,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::field::FieldPath;
+use crate::kinematics::{KinematicsError, Pose};
 pub use spec::{DriveSpec, JointSpec, KnownDynamicsSpec, LinkSpec, RobotSpec};
 
 /// The most joints a robot may have.
@@ -133,6 +136,8 @@ pub struct Robot {
     gravity: Vector3<f64>,
     joints: Vec<Joint>,
     links: Option<Vec<LinkInertia>>,
+    /// The TCP in the flange frame, when the document gives one.
+    tool: Option<Pose>,
 }
 
 impl Robot {
@@ -206,12 +211,18 @@ impl Robot {
                 Some(links)
             }
         };
+        let tool = spec
+            .tool
+            .as_ref()
+            .map(|t| validate_tool(&FieldPath::key("tool"), t))
+            .transpose()?;
         Ok(Self {
             name,
             description: spec.description,
             gravity,
             joints,
             links,
+            tool,
         })
     }
 
@@ -264,6 +275,7 @@ impl Robot {
                     })
                     .collect(),
             }),
+            tool: self.tool.map(|t| t.to_spec()),
         }
     }
 
@@ -292,6 +304,12 @@ impl Robot {
     /// Link inertias and friction, when the robot's dynamics are known.
     pub fn links(&self) -> Option<&[LinkInertia]> {
         self.links.as_deref()
+    }
+
+    /// The tool centre point in the flange frame (the identity when the document has no
+    /// `tool`).
+    pub fn tool(&self) -> Pose {
+        self.tool.unwrap_or_default()
     }
 
     /// Whether the robot carries known dynamics (a simulator can run it).
@@ -443,6 +461,16 @@ fn validate_joint(path: FieldPath, i: usize, js: &JointSpec) -> Result<Joint, Ro
         dh,
         limits,
         drive,
+    })
+}
+
+fn validate_tool(path: &FieldPath, spec: &crate::kinematics::PoseSpec) -> Result<Pose, RobotError> {
+    for (k, v) in spec.position_m.iter().enumerate() {
+        bounded(path.at("position_m").index(k), *v, MAX_LENGTH_M, "m")?;
+    }
+    Pose::from_spec(spec, path).map_err(|e| match e {
+        KinematicsError::Invalid { field, reason } => RobotError::Invalid { field, reason },
+        other => RobotError::invalid(path.clone(), other.to_string()),
     })
 }
 

@@ -22,12 +22,15 @@
 //!       {"mass": 6.0, "com": [-0.0586, 0.0, 0.0], "inertia": [0.03, 0.04, 0.035, 0.0, 0.0, 0.0],
 //!        "armature": 0.3, "viscous_friction": 1.5, "coulomb_friction": 2.0}
 //!     ]
-//!   }
+//!   },
+//!   "tool": {"position_m": [0.0, 0.0, 0.12], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
 //! }
 //! ```
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
+
+use crate::kinematics::PoseSpec;
 
 /// A robot description as a document.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -47,6 +50,11 @@ pub struct RobotSpec {
     /// Masses, inertias and friction, when known (a simulator); absent in the paper's case.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub known_dynamics: Option<KnownDynamicsSpec>,
+    /// The tool centre point (TCP) relative to the flange (the last D-H frame), in the
+    /// flange's frame: position, m, and unit quaternion `[w, x, y, z]`. Absent: the TCP is the
+    /// flange. Poses given to and returned by `fk` and `ik` are the TCP's, in the base frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tool: Option<PoseSpec>,
 }
 
 fn default_gravity() -> [f64; 3] {

@@ -1,14 +1,15 @@
 //! Forward kinematics of standard (distal) D-H chains.
 //!
 //! `T_i = Rz(q_i + offset_i) Tz(d_i) Tx(a_i) Rx(alpha_i)` maps frame i to frame i-1, so
-//! `^0T_i = T_1 T_2 ... T_i` and the end effector is frame n.
+//! `^0T_i = T_1 T_2 ... T_i` and the flange is frame n (the tool, if any, is applied by
+//! [`fk`](super::fk), not here). The dynamics ([`crate::dynamics`]) use the same frames.
 
 use nalgebra::{Matrix3, Translation3, Vector3};
 
 use crate::robot::{DhRow, Robot};
 
 /// A rigid transform: `p_parent = rotation * p_child + translation`.
-pub type Pose = nalgebra::IsometryMatrix3<f64>;
+pub type Transform = nalgebra::IsometryMatrix3<f64>;
 
 /// The D-H constants of one joint, precomputed for the hot loops.
 #[derive(Debug, Clone, Copy)]
@@ -43,17 +44,17 @@ impl DhConst {
     }
 
     /// `^{i-1}T_i` at joint angle `q`.
-    pub fn transform(&self, q: f64) -> Pose {
+    pub fn transform(&self, q: f64) -> Transform {
         let (st, ct) = (q + self.offset).sin_cos();
         let r = self.rotation(st, ct);
-        Pose::from_parts(
+        Transform::from_parts(
             Translation3::new(self.a * ct, self.a * st, self.d),
             nalgebra::Rotation3::from_matrix_unchecked(r),
         )
     }
 }
 
-/// Forward kinematics of a robot's D-H chain.
+/// Forward kinematics of a robot's D-H chain (to the flange).
 #[derive(Debug, Clone)]
 pub struct Kinematics {
     dh: Vec<DhConst>,
@@ -70,14 +71,19 @@ impl Kinematics {
         self.dh.len()
     }
 
+    /// The precomputed D-H constants of joint `i` (0-based).
+    pub(crate) fn dh_const(&self, i: usize) -> DhConst {
+        self.dh[i]
+    }
+
     /// Poses `^0T_1 .. ^0T_n` of every D-H frame in the base frame.
     ///
     /// # Panics
     /// If `q.len()` differs from the joint count (a programming error: callers check lengths).
-    pub fn frames(&self, q: &[f64]) -> Vec<Pose> {
+    pub fn frames(&self, q: &[f64]) -> Vec<Transform> {
         assert_eq!(q.len(), self.dof(), "joint vector length");
         let mut out = Vec::with_capacity(self.dof());
-        let mut t = Pose::identity();
+        let mut t = Transform::identity();
         for (dh, &qi) in self.dh.iter().zip(q) {
             t *= dh.transform(qi);
             out.push(t);
@@ -85,8 +91,8 @@ impl Kinematics {
         out
     }
 
-    /// Pose of the end effector (frame n) in the base frame.
-    pub fn end_effector(&self, q: &[f64]) -> Pose {
-        self.frames(q).pop().unwrap_or_else(Pose::identity)
+    /// Transform of the end effector (frame n) in the base frame.
+    pub fn end_effector(&self, q: &[f64]) -> Transform {
+        self.frames(q).pop().unwrap_or_else(Transform::identity)
     }
 }
