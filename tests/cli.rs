@@ -191,3 +191,93 @@ fn plan_with_a_duration_range_as_documented() {
         "{msg}"
     );
 }
+
+#[test]
+fn fk_and_ik_round_trip_through_json_lines() {
+    let qs = [
+        [0.4, 0.6, -0.5, 0.3, 0.8, -1.2],
+        [1.0, 0.2, -1.0, -1.5, 1.5, 3.0],
+    ];
+    let input: String = qs
+        .iter()
+        .map(|q| format!("{}\n\n", serde_json::json!({ "q": q })))
+        .collect();
+    let out = jouleplan(&["fk", "--robot", ROBOT], Some(&input));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let poses: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(poses.len(), 2);
+    assert!(poses[0]["pose"]["position_m"].as_array().unwrap().len() == 3);
+
+    // ik of those poses (the second with a seed) contains the joint vectors they came from.
+    let input = format!(
+        "{}\n{}\n",
+        serde_json::json!({"pose": poses[0]["pose"]}),
+        serde_json::json!({"pose": poses[1]["pose"], "seed": qs[1]})
+    );
+    let out = jouleplan(&["ik", "--robot", ROBOT], Some(&input));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    for (line, q) in lines.iter().zip(&qs) {
+        let solutions = line["solutions"].as_array().unwrap();
+        assert!(
+            solutions.iter().any(|s| {
+                let got: Vec<f64> = serde_json::from_value(s["q"].clone()).unwrap();
+                got.iter().zip(q).all(|(a, b)| (a - b).abs() < 1e-7)
+            }),
+            "{line}"
+        );
+        for s in solutions {
+            assert!(s["position_error_m"].as_f64().unwrap() <= 1e-9);
+            assert!(s["orientation_error_rad"].as_f64().unwrap() <= 1e-9);
+        }
+    }
+    // With the seed, its own solution comes first.
+    let first: Vec<f64> = serde_json::from_value(lines[1]["solutions"][0]["q"].clone()).unwrap();
+    assert!(first.iter().zip(&qs[1]).all(|(a, b)| (a - b).abs() < 1e-9));
+
+    // An unreachable pose is an answer, not an error.
+    let far = r#"{"pose": {"position_m": [4, 0, 0], "quaternion_wxyz": [1, 0, 0, 0]}}"#;
+    let out = jouleplan(&["ik", "--robot", ROBOT], Some(far));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(line["solutions"], serde_json::json!([]));
+    assert!(line["unreachable"]["distance_m"].as_f64().unwrap() > 2.0, "{line}");
+}
+
+#[test]
+fn fk_and_ik_name_the_bad_line_and_field() {
+    let out = jouleplan(
+        &["fk", "--robot", ROBOT],
+        Some("{\"q\": [0,0,0,0,0,0]}\n{\"q\": [0,0]}\n"),
+    );
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(err.contains("line 2: q: has 2 entries"), "{err}");
+    assert_eq!(String::from_utf8(out.stdout).unwrap().lines().count(), 1);
+
+    let bad_quaternion = r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 1, 0, 0]}}"#;
+    let out = jouleplan(&["ik", "--robot", ROBOT], Some(bad_quaternion));
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(err.contains("line 1: pose.quaternion_wxyz: must be a unit quaternion"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+
+    let short = r#"{"pose": {"position_m": [0.9, 0], "quaternion_wxyz": [1, 0, 0, 0]}}"#;
+    let out = jouleplan(&["ik", "--robot", ROBOT], Some(short));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("line 1: pose.position_m"), "{}", stderr(&out));
+
+    let seed = r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 0, 0, 0]}, "seed": [0]}"#;
+    let out = jouleplan(&["ik", "--robot", ROBOT], Some(seed));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("line 1: seed: has 1 entries"), "{}", stderr(&out));
+}

@@ -27,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::energy::EnergyError;
+use crate::kinematics::KinematicsError;
 use crate::planner::PlanError;
 use crate::robot::RobotError;
 use crate::store::StoreError;
@@ -47,7 +48,8 @@ pub struct Problem {
     /// The kind of problem: `urn:jouleplan:problem:<name>` or `about:blank`. Names:
     /// `malformed-json`, `invalid-body`, `invalid-field`, `invalid-parameter`,
     /// `unsupported-media-type`, `payload-too-large`, `not-found`, `conflict`, `no-model`,
-    /// `no-known-dynamics`, `infeasible`, `unauthorized`, `timeout`, `unavailable`, `internal`.
+    /// `no-known-dynamics`, `infeasible`, `unreachable`, `unsupported-robot`, `unauthorized`,
+    /// `timeout`, `unavailable`, `internal`.
     #[serde(rename = "type")]
     pub problem_type: String,
     /// A short summary of the kind of problem.
@@ -63,6 +65,17 @@ pub struct Problem {
     /// velocity and acceleration ratings allow from this start to this goal.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shortest_duration_s: Option<f64>,
+    /// Extension member of `unreachable` problems: by how far, m, the closest configuration
+    /// the inverse-kinematics search found misses the pose's position.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_m: Option<f64>,
+    /// Extension member of `unreachable` problems: by how much, rad, that configuration misses
+    /// the pose's orientation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_rad: Option<f64>,
+    /// Extension member of `unreachable` problems: that configuration, rad.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closest_q: Option<Vec<f64>>,
 }
 
 /// Why a request failed.
@@ -120,6 +133,19 @@ pub enum ApiError {
         field: Option<String>,
         shortest_duration_s: Option<f64>,
     },
+    /// No joint vector inside the limits reaches a pose (inverse kinematics).
+    #[error("{detail}")]
+    Unreachable {
+        detail: String,
+        field: Option<String>,
+        distance_m: f64,
+        angle_rad: f64,
+        closest_q: Vec<f64>,
+    },
+    /// The robot does not support the operation (inverse kinematics of a robot that has not
+    /// 6 joints).
+    #[error("{0}")]
+    UnsupportedRobot(String),
     /// Missing or wrong API key.
     #[error("{detail}")]
     Unauthorized { detail: String, invalid_token: bool },
@@ -145,7 +171,9 @@ impl ApiError {
             Self::InvalidBody { .. }
             | Self::InvalidField { .. }
             | Self::NoKnownDynamics { .. }
-            | Self::Infeasible { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            | Self::Infeasible { .. }
+            | Self::Unreachable { .. }
+            | Self::UnsupportedRobot(_) => StatusCode::UNPROCESSABLE_ENTITY,
             Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::NotFound { .. } | Self::NoRoute(_) => StatusCode::NOT_FOUND,
@@ -175,6 +203,11 @@ impl ApiError {
                 ("no-known-dynamics", "The robot has no known dynamics")
             }
             Self::Infeasible { .. } => ("infeasible", "No feasible trajectory"),
+            Self::Unreachable { .. } => ("unreachable", "The pose is unreachable"),
+            Self::UnsupportedRobot(_) => (
+                "unsupported-robot",
+                "The robot does not support this operation",
+            ),
             Self::Unauthorized { .. } => ("unauthorized", "Authentication required"),
             Self::Timeout(_) => ("timeout", "Request timed out"),
             Self::Unavailable(_) => ("unavailable", "Service unavailable"),
@@ -209,7 +242,8 @@ impl ApiError {
         let field = match self {
             Self::InvalidBody { field, .. }
             | Self::NoKnownDynamics { field, .. }
-            | Self::Infeasible { field, .. } => field.clone(),
+            | Self::Infeasible { field, .. }
+            | Self::Unreachable { field, .. } => field.clone(),
             Self::InvalidField { field, .. } => Some(field.clone()),
             _ => None,
         };
@@ -220,6 +254,15 @@ impl ApiError {
             } => *shortest_duration_s,
             _ => None,
         };
+        let (distance_m, angle_rad, closest_q) = match self {
+            Self::Unreachable {
+                distance_m,
+                angle_rad,
+                closest_q,
+                ..
+            } => (Some(*distance_m), Some(*angle_rad), Some(closest_q.clone())),
+            _ => (None, None, None),
+        };
         Problem {
             problem_type,
             title: title.to_owned(),
@@ -227,6 +270,9 @@ impl ApiError {
             detail,
             field,
             shortest_duration_s,
+            distance_m,
+            angle_rad,
+            closest_q,
         }
     }
 
@@ -265,6 +311,19 @@ impl ApiError {
                 field: field.map(under),
                 shortest_duration_s,
             },
+            Self::Unreachable {
+                detail,
+                field,
+                distance_m,
+                angle_rad,
+                closest_q,
+            } => Self::Unreachable {
+                detail,
+                field: field.map(under),
+                distance_m,
+                angle_rad,
+                closest_q,
+            },
             other => other,
         }
     }
@@ -297,6 +356,29 @@ impl ApiError {
             }
             // Only a request whose client went away (or timed out) is cancelled.
             PlanError::Cancelled => Self::Unavailable("planning was cancelled".to_owned()),
+        }
+    }
+
+    /// A kinematics error of the core; `prefix` is the pointer of the request in the body, and
+    /// `pose` the pointer of the pose an unreachable error is about.
+    pub fn kinematics(err: &KinematicsError, prefix: &str, pose: &str) -> Self {
+        match err {
+            KinematicsError::Invalid { field, reason } => Self::InvalidField {
+                detail: format!("{field}: {reason}"),
+                field: format!("{prefix}{}", field.json_pointer()),
+            },
+            KinematicsError::Unsupported(detail) => Self::UnsupportedRobot(detail.clone()),
+            KinematicsError::Unreachable {
+                distance_m,
+                angle_rad,
+                closest_q,
+            } => Self::Unreachable {
+                detail: err.to_string(),
+                field: Some(format!("{prefix}{pose}")),
+                distance_m: *distance_m,
+                angle_rad: *angle_rad,
+                closest_q: closest_q.clone(),
+            },
         }
     }
 }

@@ -14,7 +14,7 @@
 //!
 //! Handlers stay small: parse (the core validates), call the store through
 //! [`AppState::store`] (on the blocking pool), run CPU-heavy work (planning, prediction,
-//! simulation) through [`AppState::compute`], map errors to [`ApiError`].
+//! kinematics, simulation) through [`AppState::compute`], map errors to [`ApiError`].
 //!
 //! `compute` runs the work with `spawn_blocking` behind a semaphore of `--plan-workers`
 //! permits: at most that many CPU-heavy calls run at once, later ones wait in FIFO order (the
@@ -31,6 +31,7 @@ pub mod auth;
 pub mod cache;
 pub mod error;
 pub mod extract;
+pub mod kinematics;
 pub mod metrics;
 pub mod models;
 mod ops;
@@ -293,6 +294,7 @@ impl AppState {
         (name = "models", description = "Identified dynamics models: import, export, activate"),
         (name = "plans", description = "Energy-optimal point-to-point trajectories"),
         (name = "dynamics", description = "Torque prediction and simulated datasets"),
+        (name = "kinematics", description = "Tool poses: forward and inverse kinematics"),
         (name = "datasets", description = "Logged samples: upload, download, train on them"),
         (name = "jobs", description = "Background training jobs: progress, live events, cancel"),
         (name = "ops", description = "Health, readiness and metrics")
@@ -327,6 +329,7 @@ fn routes() -> OpenApiRouter<AppState> {
         .merge(models::router())
         .merge(plans::router())
         .merge(predict::router())
+        .merge(kinematics::router())
         .merge(simulate::router())
         .merge(datasets::router())
         .merge(jobs::router());

@@ -7,6 +7,7 @@ mod datasets;
 mod errors;
 mod helpers;
 mod jobs;
+mod kinematics;
 mod models;
 mod openapi;
 mod ops;
