@@ -59,7 +59,7 @@ async fn fk_uses_the_robot_tool() {
         "{stored}"
     );
     let answer = app
-        .post_json(&uri("tooled", "fk"), &json!({"q": [[0.0; 6]]}))
+        .post_json(&uri("tooled", "fk"), &json!({"q": [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]}))
         .await
         .ok();
     let p: Pose = serde_json::from_value(answer["poses"][0].clone()).unwrap();
