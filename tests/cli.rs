@@ -250,7 +250,10 @@ fn fk_and_ik_round_trip_through_json_lines() {
     assert!(out.status.success(), "{}", stderr(&out));
     let line: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(line["solutions"], serde_json::json!([]));
-    assert!(line["unreachable"]["distance_m"].as_f64().unwrap() > 2.0, "{line}");
+    assert!(
+        line["unreachable"]["distance_m"].as_f64().unwrap() > 2.0,
+        "{line}"
+    );
 }
 
 #[test]
@@ -264,20 +267,33 @@ fn fk_and_ik_name_the_bad_line_and_field() {
     assert!(err.contains("line 2: q: has 2 entries"), "{err}");
     assert_eq!(String::from_utf8(out.stdout).unwrap().lines().count(), 1);
 
-    let bad_quaternion = r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 1, 0, 0]}}"#;
+    let bad_quaternion =
+        r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 1, 0, 0]}}"#;
     let out = jouleplan(&["ik", "--robot", ROBOT], Some(bad_quaternion));
     assert_eq!(out.status.code(), Some(2));
     let err = stderr(&out);
-    assert!(err.contains("line 1: pose.quaternion_wxyz: must be a unit quaternion"), "{err}");
+    assert!(
+        err.contains("line 1: pose.quaternion_wxyz: must be a unit quaternion"),
+        "{err}"
+    );
     assert_eq!(err.lines().count(), 1, "{err}");
 
     let short = r#"{"pose": {"position_m": [0.9, 0], "quaternion_wxyz": [1, 0, 0, 0]}}"#;
     let out = jouleplan(&["ik", "--robot", ROBOT], Some(short));
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("line 1: pose.position_m"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("line 1: pose.position_m"),
+        "{}",
+        stderr(&out)
+    );
 
-    let seed = r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 0, 0, 0]}, "seed": [0]}"#;
+    let seed =
+        r#"{"pose": {"position_m": [0.9, 0, -0.5], "quaternion_wxyz": [1, 0, 0, 0]}, "seed": [0]}"#;
     let out = jouleplan(&["ik", "--robot", ROBOT], Some(seed));
     assert_eq!(out.status.code(), Some(2));
-    assert!(stderr(&out).contains("line 1: seed: has 1 entries"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("line 1: seed: has 1 entries"),
+        "{}",
+        stderr(&out)
+    );
 }

@@ -7,12 +7,12 @@ use std::time::Instant;
 use clap::Args;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Deserialize;
 use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
 use super::{CliError, io};
 use crate::field::FieldPath;
-use crate::kinematics::{Arm, IkSettings, KinematicsError, Pose, PoseSpec};
+use crate::kinematics::{Arm, IkSettings, IkSolution, KinematicsError, Pose, PoseSpec};
 
 /// Forward kinematics: tool poses for joint vectors read from stdin.
 ///
@@ -110,7 +110,7 @@ fn parse<T: DeserializeOwned>(number: usize, line: &str) -> Result<T, CliError> 
 
 /// Runs `each` on every non-blank stdin line and prints what it returns, one line each.
 fn json_lines(
-    mut each: impl FnMut(usize, &str) -> Result<serde_json::Value, CliError>,
+    mut each: impl FnMut(usize, &str) -> Result<String, CliError>,
 ) -> Result<(), CliError> {
     let stdin = std::io::stdin().lock();
     let mut out = BufWriter::new(std::io::stdout().lock());
@@ -129,6 +129,25 @@ fn json_lines(
         .map_err(|e| CliError::other(format!("cannot write to stdout: {e}")))
 }
 
+/// One output line of `ik` (fields in this order).
+#[derive(Serialize)]
+struct IkOut<'a> {
+    solutions: &'a [IkSolution],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    unreachable: Option<Unreachable<'a>>,
+}
+
+#[derive(Serialize)]
+struct Unreachable<'a> {
+    distance_m: f64,
+    angle_rad: f64,
+    closest_q: &'a [f64],
+}
+
+fn to_line(value: &impl Serialize) -> Result<String, CliError> {
+    serde_json::to_string(value).map_err(CliError::other)
+}
+
 fn line_error(number: usize, e: KinematicsError) -> CliError {
     CliError::input(format!("line {number}: {e}"))
 }
@@ -138,7 +157,7 @@ pub fn fk(args: &FkArgs) -> Result<(), CliError> {
     json_lines(|number, line| {
         let FkLine { q } = parse(number, line)?;
         let pose = arm.fk(&q).map_err(|e| line_error(number, e))?;
-        Ok(serde_json::json!({ "pose": pose }))
+        to_line(&serde_json::json!({ "pose": pose }))
     })
 }
 
@@ -153,16 +172,22 @@ pub fn ik(args: &IkArgs) -> Result<(), CliError> {
         let pose =
             Pose::from_spec(&pose, &FieldPath::key("pose")).map_err(|e| line_error(number, e))?;
         match arm.ik(&pose, seed.as_deref(), &settings) {
-            Ok(solutions) => Ok(serde_json::json!({ "solutions": solutions })),
+            Ok(solutions) => to_line(&IkOut {
+                solutions: &solutions,
+                unreachable: None,
+            }),
             Err(KinematicsError::Unreachable {
                 distance_m,
                 angle_rad,
                 closest_q,
-            }) => Ok(serde_json::json!({
-                "solutions": [],
-                "unreachable": {"distance_m": distance_m, "angle_rad": angle_rad,
-                                "closest_q": closest_q},
-            })),
+            }) => to_line(&IkOut {
+                solutions: &[],
+                unreachable: Some(Unreachable {
+                    distance_m,
+                    angle_rad,
+                    closest_q: &closest_q,
+                }),
+            }),
             Err(e) => Err(line_error(number, e)),
         }
     })

@@ -159,12 +159,21 @@ fn bad_quaternions_are_errors_naming_the_field() {
         .to_string()
     };
     let e = bad([1.0, 1.0, 0.0, 0.0]);
-    assert!(e.starts_with("pose.quaternion_wxyz: must be a unit quaternion"), "{e}");
+    assert!(
+        e.starts_with("pose.quaternion_wxyz: must be a unit quaternion"),
+        "{e}"
+    );
     assert!(e.contains("1.414"), "{e}");
     let e = bad([0.0, 0.0, 0.0, 0.0]);
-    assert!(e.starts_with("pose.quaternion_wxyz: must be a unit quaternion"), "{e}");
+    assert!(
+        e.starts_with("pose.quaternion_wxyz: must be a unit quaternion"),
+        "{e}"
+    );
     let e = bad([1.0, 0.0, f64::INFINITY, 0.0]);
-    assert!(e.starts_with("pose.quaternion_wxyz[2]: must be a finite"), "{e}");
+    assert!(
+        e.starts_with("pose.quaternion_wxyz[2]: must be a finite"),
+        "{e}"
+    );
     // Degrees or x-first mistakes with norm near 1 cannot be told apart; a wrong component can.
     let e = bad([0.7, 0.0, 0.0, 0.7]);
     assert!(e.contains("0.98994"), "{e}");
@@ -247,11 +256,19 @@ fn small_budget() -> IkSettings {
 fn check_solutions(robot: &Robot, pose: &Pose, solutions: &[IkSolution]) {
     let (lo, hi) = robot.position_limits();
     for s in solutions {
-        assert!(s.position_error_m <= 1e-9 && s.orientation_error_rad <= 1e-9, "{s:?}");
+        assert!(
+            s.position_error_m <= 1e-9 && s.orientation_error_rad <= 1e-9,
+            "{s:?}"
+        );
         let again = fk(robot, &s.q).unwrap();
         assert!((again.position_error(pose) - s.position_error_m).abs() < 1e-15);
         assert!(again.position_error(pose) <= 1e-9 && again.orientation_error(pose) <= 1e-9);
-        assert!(s.q.iter().zip(&lo).zip(&hi).all(|((q, l), h)| q >= l && q <= h));
+        assert!(
+            s.q.iter()
+                .zip(&lo)
+                .zip(&hi)
+                .all(|((q, l), h)| q >= l && q <= h)
+        );
     }
     for (i, a) in solutions.iter().enumerate() {
         for b in &solutions[i + 1..] {
@@ -340,7 +357,10 @@ fn joints_spanning_more_than_a_turn_report_every_whole_turn_variant() {
     let q = [0.4, 0.6, -0.5, 0.3, 0.8, PI];
     let pose = fk(&robot, &q).unwrap();
     let solutions = ik(&robot, &pose, None, &small_budget()).unwrap();
-    assert!(solutions.iter().any(|s| close(&s.q, &q, 1e-7)), "{solutions:?}");
+    assert!(
+        solutions.iter().any(|s| close(&s.q, &q, 1e-7)),
+        "{solutions:?}"
+    );
 }
 
 #[test]
@@ -388,8 +408,13 @@ fn ik_checks_its_input() {
     let pose = fk(&robot, &[0.1; 6]).unwrap();
     let err = ik(&robot, &pose, Some(&[0.0; 4]), &small_budget()).unwrap_err();
     assert!(matches!(&err, IkError::Invalid { field, .. } if field.to_string() == "seed"));
-    let err = ik(&robot, &pose, Some(&[0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0]), &small_budget())
-        .unwrap_err();
+    let err = ik(
+        &robot,
+        &pose,
+        Some(&[0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0]),
+        &small_budget(),
+    )
+    .unwrap_err();
     assert!(err.to_string().starts_with("seed[1]:"), "{err}");
     // A seed outside the limits is a start moved inside them.
     let seeded = ik(&robot, &pose, Some(&[7.0; 6]), &small_budget()).unwrap();

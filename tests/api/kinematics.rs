@@ -23,11 +23,12 @@ fn pose_json(q: &[f64]) -> Value {
 #[tokio::test]
 async fn fk_answers_the_core_poses_in_order() {
     let app = TestApp::new();
-    let qs = vec![vec![0.0; 6], Q.to_vec(), vec![1.0, 0.2, -1.0, -1.5, 1.5, 3.0]];
-    let answer = app
-        .post_json(&uri(REF, "fk"), &json!({"q": qs}))
-        .await
-        .ok();
+    let qs = vec![
+        vec![0.0; 6],
+        Q.to_vec(),
+        vec![1.0, 0.2, -1.0, -1.5, 1.5, 3.0],
+    ];
+    let answer = app.post_json(&uri(REF, "fk"), &json!({"q": qs})).await.ok();
     assert_eq!(answer["robot_id"], REF);
     let poses = answer["poses"].as_array().unwrap();
     assert_eq!(poses.len(), 3);
@@ -37,10 +38,7 @@ async fn fk_answers_the_core_poses_in_order() {
     // The zero configuration: the flange below the base, turned half a turn about x.
     let p: Pose = serde_json::from_value(poses[0].clone()).unwrap();
     assert!((p.position()[0] - 0.9294).abs() < 1e-12 && (p.position()[2] + 0.5594).abs() < 1e-12);
-    let empty = app
-        .post_json(&uri(REF, "fk"), &json!({"q": []}))
-        .await
-        .ok();
+    let empty = app.post_json(&uri(REF, "fk"), &json!({"q": []})).await.ok();
     assert_eq!(empty["poses"], json!([]));
 }
 
@@ -59,7 +57,10 @@ async fn fk_uses_the_robot_tool() {
         "{stored}"
     );
     let answer = app
-        .post_json(&uri("tooled", "fk"), &json!({"q": [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]}))
+        .post_json(
+            &uri("tooled", "fk"),
+            &json!({"q": [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]}),
+        )
         .await
         .ok();
     let p: Pose = serde_json::from_value(answer["poses"][0].clone()).unwrap();
@@ -76,9 +77,7 @@ async fn fk_rejects_bad_joint_vectors_naming_them() {
         .problem(422);
     assert_eq!(problem.field.as_deref(), Some("/q/1"));
     assert!(problem.detail.contains("6 joints"), "{}", problem.detail);
-    let text = json!({"q": [Q]})
-        .to_string()
-        .replacen("0.3,", "1e999,", 1);
+    let text = json!({"q": [Q]}).to_string().replacen("0.3,", "1e999,", 1);
     let problem = app.post_raw(&uri(REF, "fk"), &text).await.problem(422);
     assert_eq!(problem.field.as_deref(), Some("/q/0/3"));
     let many: Vec<[f64; 6]> = (0..10_001).map(|_| [0.0; 6]).collect();
@@ -121,7 +120,10 @@ async fn ik_answers_every_branch_with_the_source_among_them() {
         .ok();
     let first: Vec<f64> = serde_json::from_value(seeded["solutions"][0]["q"].clone()).unwrap();
     assert!(first.iter().zip(&Q).all(|(a, b)| (a - b).abs() < 1e-9));
-    assert_eq!(seeded["solutions"].as_array().unwrap().len(), solutions.len());
+    assert_eq!(
+        seeded["solutions"].as_array().unwrap().len(),
+        solutions.len()
+    );
     let again = app
         .post_json(&uri(REF, "ik"), &json!({"pose": pose}))
         .await
@@ -133,9 +135,7 @@ async fn ik_answers_every_branch_with_the_source_among_them() {
 async fn an_unreachable_pose_is_422_naming_the_distance() {
     let app = TestApp::new();
     let far = json!({"position_m": [4.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]});
-    let response = app
-        .post_json(&uri(REF, "ik"), &json!({"pose": far}))
-        .await;
+    let response = app.post_json(&uri(REF, "ik"), &json!({"pose": far})).await;
     let problem = response.problem(422);
     assert_eq!(problem.problem_type, "urn:jouleplan:problem:unreachable");
     assert_eq!(problem.field.as_deref(), Some("/pose"));
@@ -153,13 +153,23 @@ async fn ik_rejects_bad_input_naming_the_field() {
     let app = TestApp::new();
     let pose = |q: Value| json!({"position_m": [0.9, 0.0, -0.5], "quaternion_wxyz": q});
     let problem = app
-        .post_json(&uri(REF, "ik"), &json!({"pose": pose(json!([1.0, 1.0, 0.0, 0.0]))}))
+        .post_json(
+            &uri(REF, "ik"),
+            &json!({"pose": pose(json!([1.0, 1.0, 0.0, 0.0]))}),
+        )
         .await
         .problem(422);
     assert_eq!(problem.field.as_deref(), Some("/pose/quaternion_wxyz"));
-    assert!(problem.detail.contains("unit quaternion"), "{}", problem.detail);
+    assert!(
+        problem.detail.contains("unit quaternion"),
+        "{}",
+        problem.detail
+    );
     let problem = app
-        .post_json(&uri(REF, "ik"), &json!({"pose": pose(json!([1.0, 0.0, 0.0]))}))
+        .post_json(
+            &uri(REF, "ik"),
+            &json!({"pose": pose(json!([1.0, 0.0, 0.0]))}),
+        )
         .await
         .problem(422);
     assert_eq!(problem.field.as_deref(), Some("/pose/quaternion_wxyz"));
@@ -189,10 +199,16 @@ async fn ik_rejects_bad_input_naming_the_field() {
     )
     .await;
     let problem = app
-        .post_json(&uri("arm", "ik"), &json!({"pose": pose(json!([1.0, 0.0, 0.0, 0.0]))}))
+        .post_json(
+            &uri("arm", "ik"),
+            &json!({"pose": pose(json!([1.0, 0.0, 0.0, 0.0]))}),
+        )
         .await
         .problem(422);
-    assert_eq!(problem.problem_type, "urn:jouleplan:problem:unsupported-robot");
+    assert_eq!(
+        problem.problem_type,
+        "urn:jouleplan:problem:unsupported-robot"
+    );
     // A robot whose tool is not a unit quaternion is refused when registered.
     let mut spec = robot_spec();
     spec["name"] = json!("Bad tool");
@@ -201,5 +217,8 @@ async fn ik_rejects_bad_input_naming_the_field() {
         .post_json("/v1/robots", &json!({"id": "bad-tool", "robot": spec}))
         .await
         .problem(422);
-    assert_eq!(problem.field.as_deref(), Some("/robot/tool/quaternion_wxyz"));
+    assert_eq!(
+        problem.field.as_deref(),
+        Some("/robot/tool/quaternion_wxyz")
+    );
 }
