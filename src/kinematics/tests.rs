@@ -120,6 +120,7 @@ fn fk_checks_its_input() {
 }
 
 #[test]
+#[allow(clippy::approx_constant)] // 0.7071: a rounded 1/sqrt(2) is the point
 fn poses_round_trip_through_json_with_w_first_and_non_negative() {
     let text = r#"{"position_m": [0.1, -0.2, 0.3], "quaternion_wxyz": [-0.5, 0.5, -0.5, 0.5]}"#;
     let pose: Pose = serde_json::from_str(text).unwrap();
