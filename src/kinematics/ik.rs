@@ -117,7 +117,7 @@ struct Solver<'a> {
 
 impl Arm {
     /// Every distinct joint vector inside the position limits that puts the TCP at `pose`
-    /// (see the [module](self) documentation for the method), ordered by distance to `seed`
+    /// (see [the module `ik`](mod@crate::kinematics::ik) for the method), ordered by distance to `seed`
     /// (or lexicographically without one). `seed` needs one finite entry per joint; it may lie
     /// outside the limits (it is moved inside to start from).
     ///

@@ -21,14 +21,14 @@
 //!
 //! [`Arm::ik`] returns every distinct joint vector inside the position limits that puts the TCP
 //! at a pose. The reference robot's wrist is not spherical (`a4`, `a5` are not zero), so there
-//! is no closed form; the solver is numerical and deterministic (see [`ik`](Arm::ik) for the
+//! is no closed form; the solver is numerical and deterministic (see [`ik`](mod@ik) for the
 //! method). It serves 6-joint robots: with fewer joints a pose is generically unreachable, with
 //! more the solutions form a continuum.
 //!
 //! This module is numeric core: no HTTP, no async runtime, no storage.
 
 pub mod chain;
-mod ik;
+pub mod ik;
 mod pose;
 
 use thiserror::Error;
@@ -62,7 +62,7 @@ pub enum KinematicsError {
     },
 }
 
-/// The error of [`ik`]: the same type as for [`fk`].
+/// The error of [`ik()`]: the same type as for [`fk()`].
 pub type IkError = KinematicsError;
 
 impl KinematicsError {
