@@ -297,3 +297,22 @@ fn fk_and_ik_name_the_bad_line_and_field() {
         stderr(&out)
     );
 }
+
+#[test]
+fn bench_ik_reports_recall_and_time() {
+    let out = jouleplan(
+        &[
+            "bench-ik", "--robot", ROBOT, "--poses", "5", "--starts", "8,24",
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let runs = report.as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert_eq!(runs[1]["starts"], 24);
+    assert_eq!(runs[1]["poses"], 5);
+    assert!(runs[1]["recall"].as_f64().unwrap() <= 1.0);
+    assert!(runs[1]["median_ms"].as_f64().unwrap() > 0.0);
+    assert!(runs[1]["worst_position_error_m"].as_f64().unwrap() <= 1e-9);
+}

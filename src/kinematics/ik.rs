@@ -33,7 +33,6 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::chain::DhConst;
-use super::pose::rotation_angle;
 use super::{Arm, IkError, KinematicsError, Pose, Transform};
 use crate::field::FieldPath;
 
@@ -81,6 +80,10 @@ pub struct IkSolution {
     pub orientation_error_rad: f64,
 }
 
+/// Largest pose coordinate accepted, m: farther is a unit mistake, and the residuals would
+/// overflow.
+pub const MAX_TARGET_M: f64 = 1e6;
+
 /// The LM stage hands over to the polish below these residuals (m, rad).
 const LM_TOLERANCE: f64 = 1e-10;
 
@@ -111,7 +114,6 @@ struct Solver<'a> {
     hi: [f64; N],
     target_p: Vector3<f64>,
     target_r: Matrix3<f64>,
-    target_q: UnitQuaternion<f64>,
     settings: &'a IkSettings,
 }
 
@@ -139,10 +141,10 @@ impl Arm {
             self.check_q(&FieldPath::key("seed"), seed)?;
         }
         let p = pose.position();
-        if let Some(i) = (0..3).find(|&i| !p[i].is_finite()) {
+        if let Some(i) = (0..3).find(|&i| !p[i].is_finite() || p[i].abs() > MAX_TARGET_M) {
             return Err(KinematicsError::invalid(
                 FieldPath::key("pose").at("position_m").index(i),
-                "must be a finite number",
+                format!("{} m is beyond any reach (at most {MAX_TARGET_M} m)", p[i]),
             ));
         }
         let solver = Solver::new(self, pose, settings);
@@ -166,7 +168,6 @@ impl<'a> Solver<'a> {
             hi: std::array::from_fn(|i| q_max[i]),
             target_p: pose.position(),
             target_r: *pose.rotation_matrix().matrix(),
-            target_q: pose.rotation(),
             settings,
         }
     }
@@ -247,16 +248,14 @@ impl<'a> Solver<'a> {
         let dr = rotation_log(&r_err);
         let s = self.settings.orientation_scale_m;
         let e = Vector6::new(dp.x, dp.y, dp.z, s * dr.x, s * dr.y, s * dr.z);
-        // The reported orientation error, from quaternions with atan2 (accurate near zero).
-        let q_tcp = UnitQuaternion::from_rotation_matrix(&tcp.rotation);
-        let orientation_error = rotation_angle(&(self.target_q.inverse() * q_tcp));
         Eval {
             q,
             frames,
             p,
             e,
             position_error: dp.norm(),
-            orientation_error,
+            // The angle of R* R^T, that of R^T R* too: the angle between the orientations.
+            orientation_error: dr.norm(),
         }
     }
 
@@ -390,9 +389,9 @@ impl<'a> Solver<'a> {
                 variants.extend(more);
             }
             for q in variants {
-                // A variant turns a joint by whole turns: the same pose up to round-off, so
-                // report its own residuals.
-                let ev = if q == u.q { *u } else { self.eval(q) };
+                // Turning a joint by whole turns gives the same pose up to round-off: report
+                // each variant's own residuals.
+                let ev = self.eval(q);
                 out.push(IkSolution {
                     q: q.to_vec(),
                     position_error_m: ev.position_error,

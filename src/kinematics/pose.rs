@@ -177,7 +177,7 @@ impl Pose {
 }
 
 /// The angle of a unit quaternion's rotation, in `[0, pi]`.
-pub(crate) fn rotation_angle(q: &UnitQuaternion<f64>) -> f64 {
+fn rotation_angle(q: &UnitQuaternion<f64>) -> f64 {
     let q = q.quaternion();
     2.0 * q.imag().norm().atan2(q.w.abs())
 }

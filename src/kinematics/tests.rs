@@ -389,7 +389,7 @@ fn an_unreachable_pose_names_the_distance_it_is_missed_by() {
         }
         other => panic!("{other:?}"),
     }
-    // Reachable position, orientation not: the tool pointing up at a point below the base.
+    // A reachable position with the tool turned half a turn about its x axis: unreachable.
     let q = [0.4, 0.6, -0.5, 0.3, 0.8, -1.2];
     let p = fk(&robot, &q).unwrap();
     let flipped = Pose::new(
@@ -397,10 +397,20 @@ fn an_unreachable_pose_names_the_distance_it_is_missed_by() {
         p.rotation() * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI),
     );
     match ik(&robot, &flipped, None, &small_budget()) {
-        Err(IkError::Unreachable { angle_rad, .. }) => assert!(angle_rad > 1e-3, "{angle_rad}"),
-        Ok(solutions) => check_solutions(&robot, &flipped, &solutions),
-        Err(other) => panic!("{other:?}"),
+        Err(IkError::Unreachable {
+            distance_m,
+            angle_rad,
+            ..
+        }) => assert!(
+            distance_m > 1e-3 || angle_rad > 1e-3,
+            "{distance_m} {angle_rad}"
+        ),
+        other => panic!("{other:?}"),
     }
+    // Beyond any meaningful distance: an error naming the coordinate, not an overflow.
+    let absurd = Pose::new(Vector3::new(0.0, 2e6, 0.0), UnitQuaternion::identity());
+    let err = ik(&robot, &absurd, None, &small_budget()).unwrap_err();
+    assert!(err.to_string().starts_with("pose.position_m[1]:"), "{err}");
 }
 
 #[test]
