@@ -194,15 +194,17 @@ impl<'a> Solver<'a> {
                 found.push(end);
             }
         }
+        let Some(closest) = closest else {
+            return Err(KinematicsError::invalid(
+                FieldPath::key("starts"),
+                "no start to search from: give at least one start or a seed",
+            ));
+        };
         if found.is_empty() {
-            let (distance_m, angle_rad, closest_q) = closest.map_or_else(
-                || (f64::INFINITY, f64::INFINITY, Vec::new()),
-                |c| (c.position_error, c.orientation_error, c.q.to_vec()),
-            );
             return Err(KinematicsError::Unreachable {
-                distance_m,
-                angle_rad,
-                closest_q,
+                distance_m: closest.position_error,
+                angle_rad: closest.orientation_error,
+                closest_q: closest.q.to_vec(),
             });
         }
         Ok(self.distinct(found, seed))

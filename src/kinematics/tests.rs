@@ -430,6 +430,20 @@ fn ik_checks_its_input() {
     // A seed outside the limits is a start moved inside them.
     let seeded = ik(&robot, &pose, Some(&[7.0; 6]), &small_budget()).unwrap();
     assert!(seeded.iter().any(|s| close(&s.q, &[0.1; 6], 1e-7)));
+    // No start at all is an error, not an unreachable pose.
+    let none = IkSettings {
+        starts: 0,
+        ..IkSettings::default()
+    };
+    assert!(matches!(
+        ik(&robot, &pose, None, &none),
+        Err(IkError::Invalid { field, .. }) if field.to_string() == "starts"
+    ));
+    assert!(
+        !ik(&robot, &pose, Some(&[0.1; 6]), &none)
+            .unwrap()
+            .is_empty()
+    );
     // Inverse kinematics is for 6-joint robots.
     let mut s = spec();
     s.joints.truncate(2);
