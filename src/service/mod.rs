@@ -14,7 +14,7 @@
 //!
 //! Handlers stay small: parse (the core validates), call the store through
 //! [`AppState::store`] (on the blocking pool), run CPU-heavy work (planning, prediction,
-//! simulation) through [`AppState::compute`], map errors to [`ApiError`].
+//! kinematics, simulation) through [`AppState::compute`], map errors to [`ApiError`].
 //!
 //! `compute` runs the work with `spawn_blocking` behind a semaphore of `--plan-workers`
 //! permits: at most that many CPU-heavy calls run at once, later ones wait in FIFO order (the
@@ -32,6 +32,7 @@ pub mod cache;
 pub mod cycles;
 pub mod error;
 pub mod extract;
+pub mod kinematics;
 pub mod metrics;
 pub mod models;
 mod ops;
@@ -295,6 +296,7 @@ impl AppState {
         (name = "plans", description = "Energy-optimal point-to-point trajectories"),
         (name = "cycles", description = "Energy-optimal work cycles: waypoints, takt, fly-by points, payloads"),
         (name = "dynamics", description = "Torque prediction and simulated datasets"),
+        (name = "kinematics", description = "Tool poses: forward and inverse kinematics"),
         (name = "datasets", description = "Logged samples: upload, download, train on them"),
         (name = "jobs", description = "Background training jobs: progress, live events, cancel"),
         (name = "ops", description = "Health, readiness and metrics")
@@ -330,6 +332,7 @@ fn routes() -> OpenApiRouter<AppState> {
         .merge(plans::router())
         .merge(cycles::router())
         .merge(predict::router())
+        .merge(kinematics::router())
         .merge(simulate::router())
         .merge(datasets::router())
         .merge(jobs::router());
