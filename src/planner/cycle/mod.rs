@@ -66,6 +66,10 @@ pub const MIN_WAYPOINTS: usize = 2;
 pub const MAX_WAYPOINTS: usize = 32;
 /// Durations at which each segment's energy is sampled for the time split.
 pub const SPLIT_GRID: usize = 6;
+/// The quartic searches of the split's grid use at most this swarm (they rank durations; the
+/// segments are then searched with the request's settings at the chosen durations).
+const GRID_POPULATION: usize = 8;
+const GRID_ITERATIONS: usize = 10;
 /// Steps of the move-time budget in the dynamic programme of the split.
 pub const SPLIT_STEPS: usize = 240;
 /// Phases per segment at which the fly-by search's kinematic penalty looks at the limits.
@@ -75,6 +79,9 @@ const PULL_BACK_STEPS: usize = 16;
 /// The fly-by search's penalties start this fraction inside every limit, so that its result
 /// passes the exact check without a pull-back (the penalty looks at a finite set of phases).
 const MARGIN: f64 = 1e-2;
+/// Fractions of the spline velocity through the neighbouring waypoints tried as the fly-by
+/// search's start.
+const START_FRACTIONS: [f64; 3] = [0.0, 0.5, 1.0];
 /// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations:
 /// it moves more coordinates than a single move's refinement.
 const FLY_BY_ITERATIONS_FACTOR: usize = 8;
@@ -467,6 +474,11 @@ pub fn plan_cycle(
         |k: usize, duration: DurationSpec, family: PolyFamily| -> Result<Stop, PlanError> {
             let mut r = segment_request(req, k, duration);
             r.family = family;
+            if family.is_quartic() && !req.family.is_quartic() {
+                // A sample of the split's grid: a quick quartic search ranks durations.
+                r.optimizer.population = r.optimizer.population.min(GRID_POPULATION);
+                r.optimizer.iterations = r.optimizer.iterations.min(GRID_ITERATIONS);
+            }
             let s = search(robot, models[k].as_ref(), &power, &r, &ratings, cancel)
                 .map_err(|e| at_segment(e, k))?;
             searches += 1;
@@ -1086,6 +1098,9 @@ pub fn cycle_samples(
     Ok(out)
 }
 
+/// Every segment's trajectory and assessment of a candidate that passed the exact check.
+type Checked = (Vec<Trajectory>, Vec<Assessment>);
+
 /// The result of the fly-by search.
 struct FlyBy {
     trajectories: Vec<Trajectory>,
@@ -1378,34 +1393,45 @@ fn fly_by_search(
     };
     layout.eliminated = eliminated;
     // Start: zero fly-by data, every segment's shape fitted to its stop plan.
-    let mut x0 = vec![0.0; dim];
-    // At a fly-by point the stop plans arrive and leave with different accelerations: start
-    // from their mean (at zero velocity).
-    for w in 1..m {
-        if let Some(v) = layout.fly_var[w] {
-            let (before, after) = (&stops[w - 1].trajectory, &stops[w].trajectory);
-            for i in 0..n {
-                let a = 0.5
-                    * (before.joints[i].acceleration(before.duration)
-                        + after.joints[i].acceleration(0.0));
-                x0[v + n + i] = a / layout.ascale[i];
+    // Starts: every segment's shape fitted to its stop plan, with the fly-by velocities a
+    // fraction `lambda` of the spline velocity through the neighbouring waypoints (capped at
+    // 0.9 of the rating), and accelerations at the mean of the stop plans' (`lambda` = 0) or
+    // zero. The search starts from the best of them that passes the exact check.
+    let start_for = |lambda: f64| -> Vec<f64> {
+        let mut x0 = vec![0.0; dim];
+        for w in 1..m {
+            if let Some(v) = layout.fly_var[w] {
+                let (before, after) = (&stops[w - 1].trajectory, &stops[w].trajectory);
+                let span = before.duration + after.duration;
+                for i in 0..n {
+                    let spline = (req.waypoints[w + 1].q[i] - req.waypoints[w - 1].q[i]) / span;
+                    let cap = 0.9 * layout.vscale[i];
+                    x0[v + i] = (lambda * spline).clamp(-cap, cap) / layout.vscale[i];
+                    if lambda == 0.0 {
+                        let a = 0.5
+                            * (before.joints[i].acceleration(before.duration)
+                                + after.joints[i].acceleration(0.0));
+                        x0[v + n + i] = a / layout.ascale[i];
+                    }
+                }
             }
         }
-    }
-    for (k, stop) in stops.iter().enumerate() {
-        let tf = stop.trajectory.duration;
-        for i in 0..n {
-            let (a, b) = (layout.end(&x0, k, i), layout.end(&x0, k + 1, i));
-            let joint = stop.trajectory.joints[i];
-            let c = layout.families[k].fit(a, b, tf, |s| joint.position(s * tf), 48);
-            let at = layout.shape_var[k] + i * layout.families[k].free();
-            x0[at..at + c.len()].copy_from_slice(&c);
+        for (k, stop) in stops.iter().enumerate() {
+            let tf = stop.trajectory.duration;
+            for i in 0..n {
+                let (a, b) = (layout.end(&x0, k, i), layout.end(&x0, k + 1, i));
+                let joint = stop.trajectory.joints[i];
+                let c = layout.families[k].fit(a, b, tf, |s| joint.position(s * tf), 48);
+                let at = layout.shape_var[k] + i * layout.families[k].free();
+                x0[at..at + c.len()].copy_from_slice(&c);
+            }
         }
-    }
+        x0
+    };
     // The exact check of a candidate: durations within bounds, kinematics by real-root
     // extrema, torques at the reporting nodes.
     let quad = Quadrature::reporting();
-    let check = |x: &[f64]| -> Result<Option<(Vec<Trajectory>, Vec<Assessment>)>, PlanError> {
+    let check = |x: &[f64]| -> Result<Option<Checked>, PlanError> {
         let Some(trajs) = layout.trajectories(x) else {
             return Ok(None);
         };
@@ -1431,7 +1457,6 @@ fn fly_by_search(
     };
     // The feasible point nearest `to` on the segment from the feasible `from`, by bisection:
     // the scale kept, the point and its check.
-    type Checked = (Vec<Trajectory>, Vec<Assessment>);
     let pull_back =
         |from: &[f64], to: &[f64]| -> Result<Option<(f64, Vec<f64>, Checked)>, PlanError> {
             let blend = |lambda: f64| -> Vec<f64> {
@@ -1470,6 +1495,18 @@ fn fly_by_search(
     // The start: the fitted shapes if they are feasible, else the feasible point nearest them
     // from the plain Hermite motions (every shape coefficient zero: each joint at rest at the
     // fly-by points too, moving monotonically between waypoints).
+    let mut x0 = start_for(0.0);
+    let mut best_start: Option<f64> = None;
+    for lambda in START_FRACTIONS {
+        let x = start_for(lambda);
+        if let Some((_, a)) = check(&x)? {
+            let e: f64 = a.iter().map(|a| a.energy_j).sum();
+            if best_start.is_none_or(|b| e < b) {
+                best_start = Some(e);
+                x0 = x;
+            }
+        }
+    }
     let mut anchor = x0.clone();
     for (k, f) in layout.families.iter().enumerate() {
         let at = layout.shape_var[k];
