@@ -2,9 +2,9 @@
 //! payloads), stored like plans.
 //!
 //! The body of `POST .../cycles` is the planner's cycle document
-//! ([`CycleSpec`](crate::planner::cycle::CycleSpec), the same file `jouleplan cycle --cycle`
+//! ([`crate::planner::cycle::CycleSpec`], the same file `jouleplan cycle --cycle`
 //! reads) plus the service's `dynamics` and `model_version`, as for plans. The answer is 200
-//! with the cycle document ([`Cycle`](crate::planner::Cycle)) plus `id`, `robot_id`,
+//! with the cycle document ([`crate::planner::Cycle`]) plus `id`, `robot_id`,
 //! `created_at`, `dynamics` and `model_version`; `GET .../cycles/{cycle_id}` returns the same.
 //! A takt shorter than the ratings allow is 422 `infeasible` with `shortest_duration_s` (the
 //! shortest feasible `cycle_time_s`, stopping at every waypoint) and the pointer

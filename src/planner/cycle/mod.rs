@@ -1,7 +1,7 @@
 //! Work cycles: several waypoints, a takt time, fly-by points and payloads, planned together.
 //!
 //! A cycle is a sequence of segments between consecutive waypoints; a single move is the cycle
-//! of one segment, and every segment is searched by the same core as a plan ([`super::search`]:
+//! of one segment, and every segment is searched by the same core as a plan (the planner's segment search:
 //! IWOA on the quartic, then the refinement in the requested family). What a cycle adds:
 //!
 //! 1. **Time allocation (stop at every point).** With a takt `cycle_time_s`, the move time left
