@@ -18,6 +18,8 @@ use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath};
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
+use crate::dynamics::{InverseDynamics, Payload, WithPayload};
+use crate::field::FieldPath;
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(predict))
@@ -54,6 +56,10 @@ pub struct PredictBody {
     pub model_version: Option<i64>,
     /// Up to 10 000 states.
     pub states: Vec<StateBody>,
+    /// A payload on the flange, added to the model's torques (its rigid-body torque from the
+    /// D-H kinematics; no retraining).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub payload: Option<Payload>,
 }
 
 /// Predicted torques, one row per state.
@@ -154,17 +160,33 @@ pub async fn predict(
     let ctx = RobotContext::load(&state, path_id(&id)?).await?;
     let dof = ctx.robot.dof();
     check_states(&body.states, dof)?;
+    if let Some(p) = &body.payload {
+        p.validate(&FieldPath::key("payload"))
+            .map_err(|e| ApiError::InvalidField {
+                detail: e.to_string(),
+                field: e.field().json_pointer(),
+            })?;
+    }
     let resolved = resolve::resolve(&state, &ctx, body.dynamics, body.model_version, "").await?;
     let model = resolved.dynamics.clone();
     let coverage = resolved.coverage.clone();
     let states = body.states;
+    let payload = body.payload;
+    let robot = ctx.robot.clone();
     let (tau, coverage) = state
         .compute("predict", move |_| {
+            let carrying = payload
+                .as_ref()
+                .map(|p| WithPayload::new(model.as_ref(), &robot, p));
+            let dynamics: &dyn InverseDynamics = match &carrying {
+                Some(c) => c,
+                None => model.as_ref(),
+            };
             let tau = states
                 .iter()
                 .map(|s| {
                     let mut tau = vec![0.0; dof];
-                    model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
+                    dynamics.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
                     tau
                 })
                 .collect::<Vec<_>>();

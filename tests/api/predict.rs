@@ -1,6 +1,6 @@
 //! `POST .../predict`: torques from the model or the known dynamics, and its errors.
 
-use jouleplan::dynamics::{InverseDynamics, RigidBodyModel};
+use jouleplan::dynamics::{InverseDynamics, Payload, RigidBodyModel, WithPayload};
 use jouleplan::identify::model::ModelDocument;
 use jouleplan::robot::Robot;
 use serde_json::{Value, json};
@@ -80,6 +80,28 @@ async fn predicts_with_the_known_dynamics() {
         .await
         .ok();
     assert_eq!(empty["tau"], json!([]));
+}
+
+#[tokio::test]
+async fn a_payload_adds_its_own_torque_to_the_model() {
+    let app = TestApp::new();
+    let states = states();
+    let tray = json!({"mass_kg": 2.0, "com_m": [0.0, 0.0, 0.08],
+                      "inertia_kg_m2": [0.004, 0.004, 0.002, 0.0, 0.0, 0.0]});
+    let answer = app
+        .post_json(&uri(REF), &json!({"states": states, "payload": tray}))
+        .await
+        .ok();
+    let model = ModelDocument::from_json(MODEL_FIXTURE).unwrap();
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let payload: Payload = serde_json::from_value(tray).unwrap();
+    let carrying = WithPayload::new(&model, &robot, &payload);
+    assert_eq!(answer["tau"], expected(&carrying, &states));
+    assert_ne!(answer["tau"], expected(&model, &states));
+    // A bad payload is 422 naming its field.
+    let bad = json!({"states": states, "payload": {"mass_kg": -2.0}});
+    let p = app.post_json(&uri(REF), &bad).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/payload/mass_kg"));
 }
 
 #[tokio::test]
