@@ -8,7 +8,6 @@ use clap::Args;
 
 use super::{CliError, io};
 use crate::dynamics::{InverseDynamics, RigidBodyModel};
-use crate::identify::model::ModelDocument;
 use crate::planner::cycle::{self, CycleSpec};
 
 /// Plan a cycle repeatedly and print its figures (medians of the solve time).
@@ -43,14 +42,10 @@ pub fn run(args: &BenchCycleArgs) -> Result<(), CliError> {
     }
     let mut models: Vec<(&str, Box<dyn InverseDynamics>)> =
         vec![("known", Box::new(truth.clone()))];
-    if let Some(path) = &args.model {
-        let text = io::read_text(path)?;
+    if args.model.is_some() {
         models.push((
             "model",
-            Box::new(
-                ModelDocument::from_json(&text)
-                    .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?,
-            ),
+            super::cycle::load_dynamics(&robot, false, args.model.as_ref())?,
         ));
     }
     println!(

@@ -5,9 +5,8 @@ use std::path::PathBuf;
 use clap::Args;
 
 use super::{CliError, io};
-use crate::dynamics::{InverseDynamics, RigidBodyModel};
+use crate::dynamics::RigidBodyModel;
 use crate::energy::{EnergyModel, PowerModel, Quadrature};
-use crate::identify::model::ModelDocument;
 use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec};
 
 /// Plans an energy-optimal point-to-point motion and prints the plan as JSON.
@@ -108,19 +107,7 @@ pub struct PlanArgs {
 
 pub fn run(args: &PlanArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
-    let dynamics: Box<dyn InverseDynamics> = if args.known_dynamics {
-        Box::new(RigidBodyModel::new(&robot).map_err(CliError::input)?)
-    } else {
-        let path = args
-            .model
-            .as_ref()
-            .ok_or_else(|| CliError::input("give --model FILE or --known-dynamics"))?;
-        let text = io::read_text(path)?;
-        Box::new(
-            ModelDocument::from_json(&text)
-                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?,
-        )
-    };
+    let dynamics = super::cycle::load_dynamics(&robot, args.known_dynamics, args.model.as_ref())?;
     let to_rad = |v: &[f64]| -> Vec<f64> {
         if args.degrees {
             v.iter().map(|d| d.to_radians()).collect()
