@@ -33,6 +33,11 @@ pub struct ServeArgs {
         value_name = "PATH"
     )]
     pub db: PathBuf,
+    /// Largest size of the database: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB). Beyond
+    /// it writes fail as on a full disk (503 unavailable; plans are returned unstored). At
+    /// least what the database already holds. No bound by default.
+    #[arg(long, env = "JOULEPLAN_DB_MAX_SIZE", value_parser = parse_size)]
+    pub db_max_size: Option<usize>,
     /// Planning jobs run at once [default: number of cores].
     #[arg(long, env = "JOULEPLAN_PLAN_WORKERS", value_parser = clap::value_parser!(u16).range(1..))]
     pub plan_workers: Option<u16>,
@@ -142,7 +147,7 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
     init_logging(args.log_format);
     let config = args.app_config()?;
     let server = args.server_config()?;
-    let store = open_store(&args.db)?;
+    let store = open_store(&args.db, args.db_max_size)?;
     // Jobs a previous run left running are recovered by the job runner (`AppState::new`).
     service::seed_defaults(store.as_ref()).map_err(CliError::other)?;
     tracing::info!(
@@ -196,15 +201,20 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
 /// How long a shutdown waits for running training jobs to stop.
 const JOB_SHUTDOWN: Duration = Duration::from_secs(10);
 
-fn open_store(db: &Path) -> Result<Arc<dyn Store>, CliError> {
+fn open_store(db: &Path, max_size: Option<usize>) -> Result<Arc<dyn Store>, CliError> {
     let store = if db == Path::new(":memory:") {
         SqliteStore::in_memory()
     } else {
         SqliteStore::open(db)
-    };
-    store
-        .map(|s| Arc::new(s) as Arc<dyn Store>)
-        .map_err(CliError::other)
+    }
+    .map_err(CliError::other)?;
+    if let Some(max) = max_size {
+        let bound = store
+            .limit_size(u64::try_from(max).unwrap_or(u64::MAX))
+            .map_err(CliError::other)?;
+        tracing::info!(max_bytes = bound, "database size bounded");
+    }
+    Ok(Arc::new(store))
 }
 
 fn init_logging(format: LogFormat) {

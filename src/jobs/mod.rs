@@ -1106,7 +1106,7 @@ impl Inner {
                     });
                 match stored {
                     Ok((_, record)) => ("succeeded", Ok(record)),
-                    Err(e @ StoreError::Backend(_)) => {
+                    Err(e @ (StoreError::Backend(_) | StoreError::Unavailable(_))) => {
                         let reason = format!("the trained model could not be stored: {e}");
                         tracing::warn!(%reason, "job failed");
                         (

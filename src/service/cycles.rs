@@ -27,7 +27,7 @@ use super::error::{ApiError, Problem, responses};
 use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::plans::{
     DEFAULT_LIST_LIMIT, ListParams, MAX_LIST_LIMIT, MAX_STREAM_SAMPLES, STREAM_CHUNK,
-    SamplesParams, format_samples,
+    SamplesParams, document_view, format_samples, store_document,
 };
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
@@ -112,19 +112,6 @@ pub struct CycleSummary {
 pub struct CycleList {
     pub robot_id: String,
     pub cycles: Vec<CycleSummary>,
-}
-
-fn cycle_view(record: &PlanRecord) -> Result<Value, ApiError> {
-    let Value::Object(mut map) = record.plan.clone() else {
-        return Err(ApiError::Internal(format!(
-            "stored cycle {} is not an object",
-            record.id
-        )));
-    };
-    map.insert("id".into(), Value::from(record.id.clone()));
-    map.insert("robot_id".into(), Value::from(record.robot_id.to_string()));
-    map.insert("created_at".into(), Value::from(rfc3339(record.created_at)));
-    Ok(Value::Object(map))
 }
 
 fn cycle_error(err: &PlanError) -> ApiError {
@@ -223,10 +210,9 @@ pub async fn create_cycle(
             .map_err(|e| ApiError::Internal(format!("cycle request: {e}")))?,
         plan: document,
     };
-    let record = state
-        .store("insert_cycle", move |s| s.insert_cycle(&row))
-        .await?;
-    cycle_view(&record).map(Json)
+    store_document(&state, "insert_cycle", |s, row| s.insert_cycle(row), row)
+        .await
+        .map(Json)
 }
 
 /// List a robot's stored cycles, newest first.
@@ -334,7 +320,7 @@ pub async fn get_cycle(
     ApiPath((id, cycle_id)): ApiPath<(String, String)>,
 ) -> Result<Json<Value>, ApiError> {
     let record = stored_cycle(&state, &id, cycle_id).await?;
-    cycle_view(&record).map(Json)
+    document_view(&record).map(Json)
 }
 
 /// Delete a stored cycle.

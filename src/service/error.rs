@@ -19,7 +19,7 @@
 
 use axum::body::Body;
 use axum::extract::Request;
-use axum::http::header::{ALLOW, CONTENT_TYPE, WWW_AUTHENTICATE};
+use axum::http::header::{ALLOW, CONTENT_TYPE, RETRY_AFTER, WWW_AUTHENTICATE};
 use axum::http::{HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -34,6 +34,28 @@ use crate::store::StoreError;
 
 /// The media type of every error body.
 pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// The longest `detail` a problem carries, bytes: error messages quote the input they reject
+/// (an unknown member's name, a path), and the input can be as large as the body limit.
+pub const MAX_DETAIL_BYTES: usize = 2048;
+/// The longest `field` pointer a problem carries, bytes.
+pub const MAX_FIELD_BYTES: usize = 512;
+
+/// Seconds a `503 unavailable` answer asks the client to wait (`Retry-After`).
+pub const UNAVAILABLE_RETRY_AFTER_S: u64 = 5;
+
+/// `text` cut to at most `max` bytes (on a character boundary) with a note of how much was
+/// left out, so that no error message repeats its input without a bound.
+pub fn bounded(text: String, max: usize) -> String {
+    if text.len() <= max {
+        return text;
+    }
+    let mut cut = max.saturating_sub(40);
+    while !text.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    format!("{}... ({} more bytes)", &text[..cut], text.len() - cut)
+}
 
 /// An RFC 9457 problem-details document: the body of every error response.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -267,8 +289,8 @@ impl ApiError {
             problem_type,
             title: title.to_owned(),
             status: status.as_u16(),
-            detail,
-            field,
+            detail: bounded(detail, MAX_DETAIL_BYTES),
+            field: field.map(|f| bounded(f, MAX_FIELD_BYTES)),
             shortest_duration_s,
             distance_m,
             angle_rad,
@@ -388,6 +410,9 @@ impl From<StoreError> for ApiError {
         match e {
             StoreError::NotFound { what, id } => Self::NotFound { what, id },
             StoreError::Conflict(detail) => Self::Conflict(detail),
+            StoreError::Unavailable(cause) => Self::Unavailable(format!(
+                "the store cannot take the request now ({cause}); retry later"
+            )),
             StoreError::Backend(cause) => Self::Internal(cause),
         }
     }
@@ -420,6 +445,9 @@ impl IntoResponse for ApiError {
                 allow: Some(allow), ..
             } => {
                 headers.insert(ALLOW, allow);
+            }
+            Self::Unavailable(_) => {
+                headers.insert(RETRY_AFTER, HeaderValue::from(UNAVAILABLE_RETRY_AFTER_S));
             }
             _ => {}
         }
@@ -544,5 +572,59 @@ pub mod responses {
                 (415, "The body is not application/json"),
             ])
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounded_keeps_short_text_and_cuts_long_text_on_a_character_boundary() {
+        assert_eq!(bounded("short".to_owned(), 64), "short");
+        let long = "é".repeat(10_000);
+        let cut = bounded(long.clone(), MAX_DETAIL_BYTES);
+        assert!(cut.len() <= MAX_DETAIL_BYTES, "{}", cut.len());
+        assert!(cut.ends_with("more bytes)"), "{cut}");
+        let kept = cut.split("... (").next().unwrap_or_default();
+        assert!(long.starts_with(kept));
+        let more: usize = cut
+            .rsplit("... (")
+            .next()
+            .and_then(|t| t.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(0);
+        assert_eq!(kept.len() + more, long.len());
+    }
+
+    #[test]
+    fn a_problem_never_repeats_more_than_its_bounds_of_the_input() {
+        let key = "k".repeat(1_000_000);
+        let error = ApiError::InvalidBody {
+            detail: format!("unknown field `{key}`"),
+            field: Some(format!("/{key}")),
+        };
+        let problem = error.problem();
+        assert!(problem.detail.len() <= MAX_DETAIL_BYTES);
+        assert!(problem.detail.starts_with("unknown field `kkk"));
+        let field = problem.field.unwrap_or_default();
+        assert!(
+            field.len() <= MAX_FIELD_BYTES && field.starts_with("/kkk"),
+            "{field}"
+        );
+    }
+
+    #[test]
+    fn a_store_that_cannot_take_a_write_is_503_with_retry_after() {
+        let error = ApiError::from(StoreError::Unavailable(
+            "database or disk is full".to_owned(),
+        ));
+        assert_eq!(error.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert!(error.to_string().contains("database or disk is full"));
+        let response = error.into_response();
+        assert_eq!(
+            response.headers().get(RETRY_AFTER),
+            Some(&HeaderValue::from(UNAVAILABLE_RETRY_AFTER_S))
+        );
     }
 }

@@ -129,6 +129,33 @@ pub struct AppState {
     models: Arc<ModelCache>,
     compute: Arc<tokio::sync::Semaphore>,
     jobs: Arc<JobRunner>,
+    store_health: Arc<StoreHealth>,
+}
+
+/// How long after a store call failed as unavailable (disk full, read-only, failing) `/readyz`
+/// still reports the store as not writable: a write that needs more room than the readiness
+/// probe's one-row update can fail while the probe succeeds.
+pub const STORE_FAILURE_WINDOW: Duration = Duration::from_secs(30);
+
+/// The last store call that failed as unavailable, for `/readyz`.
+#[derive(Debug, Default)]
+pub struct StoreHealth {
+    last_failure: std::sync::Mutex<Option<(std::time::Instant, String)>>,
+}
+
+impl StoreHealth {
+    fn record(&self, cause: &str) {
+        let mut last = self.last_failure.lock().unwrap_or_else(|e| e.into_inner());
+        *last = Some((std::time::Instant::now(), cause.to_owned()));
+    }
+
+    /// The cause of an unavailable failure within `window`, and how long ago it was.
+    pub fn recent_failure(&self, window: Duration) -> Option<(Duration, String)> {
+        let last = self.last_failure.lock().unwrap_or_else(|e| e.into_inner());
+        last.as_ref()
+            .map(|(at, cause)| (at.elapsed(), cause.clone()))
+            .filter(|(ago, _)| *ago <= window)
+    }
 }
 
 /// Raises a cancel flag when dropped: held by a request while its blocking work runs.
@@ -161,6 +188,7 @@ impl AppState {
             models: Arc::new(ModelCache::default()),
             compute: Arc::new(tokio::sync::Semaphore::new(workers)),
             jobs,
+            store_health: Arc::new(StoreHealth::default()),
         }
     }
 
@@ -243,6 +271,11 @@ impl AppState {
         &self.config
     }
 
+    /// What the store's recent failures say about it.
+    pub fn store_health(&self) -> &StoreHealth {
+        &self.store_health
+    }
+
     /// The store itself, for code that is already on a blocking thread.
     pub fn store_handle(&self) -> Arc<dyn Store> {
         self.store.clone()
@@ -261,9 +294,17 @@ impl AppState {
         match joined {
             Ok(Ok(value)) => Ok(value),
             Ok(Err(e)) => {
-                if let StoreError::Backend(cause) = &e {
-                    metrics::store_error(op);
-                    tracing::error!(op, %cause, "store call failed");
+                match &e {
+                    StoreError::Backend(cause) => {
+                        metrics::store_error(op);
+                        tracing::error!(op, %cause, "store call failed");
+                    }
+                    StoreError::Unavailable(cause) => {
+                        metrics::store_error(op);
+                        self.store_health.record(cause);
+                        tracing::warn!(op, %cause, "store unavailable");
+                    }
+                    StoreError::NotFound { .. } | StoreError::Conflict(_) => {}
                 }
                 Err(e.into())
             }

@@ -11,8 +11,8 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::AppState;
 use super::error::{ApiError, Problem};
+use super::{AppState, STORE_FAILURE_WINDOW};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -46,30 +46,43 @@ pub async fn healthz() -> Json<Health> {
     })
 }
 
-/// Readiness: the store answers.
+/// Readiness: the store answers and takes writes.
+///
+/// Not ready (503 `unavailable`, with `Retry-After`) when the store does not answer a read,
+/// refuses a one-row write, or failed a call as unavailable (disk or size limit full,
+/// read-only, failing) within the last 30 s: a larger write than the probe's can fail while
+/// the probe succeeds.
 #[utoipa::path(
     get,
     path = "/readyz",
     tag = "ops",
     responses(
         (status = 200, description = "The service can serve requests", body = Health),
-        (status = 503, description = "The store does not answer", body = Problem,
+        (status = 503, description = "The store does not answer or is not writable", body = Problem,
          content_type = "application/problem+json")
     )
 )]
 pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
-    match state.store("ping", |s| s.ping()).await {
-        Ok(()) => Ok(Json(Health {
-            status: "ready".to_owned(),
-            version: env!("CARGO_PKG_VERSION").to_owned(),
-        })),
-        Err(e) => {
-            tracing::warn!(error = %e, "not ready");
-            Err(ApiError::Unavailable(
-                "the store does not answer".to_owned(),
-            ))
-        }
+    let not_ready = |detail: String| {
+        tracing::warn!(%detail, "not ready");
+        ApiError::Unavailable(detail)
+    };
+    if let Err(e) = state.store("ping", |s| s.ping()).await {
+        return Err(not_ready(format!("the store does not answer: {e}")));
     }
+    if let Err(e) = state.store("probe_write", |s| s.probe_write()).await {
+        return Err(not_ready(format!("the store is not writable: {e}")));
+    }
+    if let Some((ago, cause)) = state.store_health().recent_failure(STORE_FAILURE_WINDOW) {
+        return Err(not_ready(format!(
+            "the store is not writable: a call failed {:.0} s ago ({cause})",
+            ago.as_secs_f64()
+        )));
+    }
+    Ok(Json(Health {
+        status: "ready".to_owned(),
+        version: env!("CARGO_PKG_VERSION").to_owned(),
+    }))
 }
 
 /// Prometheus metrics in the text exposition format.

@@ -44,7 +44,7 @@ use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
 use crate::planner::{self, AlgorithmName, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec};
 use crate::store::time::rfc3339;
-use crate::store::{ListFilter, NewPlan, PlanRecord};
+use crate::store::{ListFilter, NewPlan, PlanRecord, Store, StoreResult};
 use crate::trajectory::{JointPolynomial, Trajectory};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
@@ -212,12 +212,18 @@ impl PlanBody {
 /// the service's fields).
 #[derive(ToSchema)]
 pub struct PlanDocument {
+    /// Absent when the plan could not be stored (`stored: false`).
     #[schema(example = "plan_0193c5a1f0e2_7f3a9c01d2e4b5a6")]
-    pub id: String,
+    pub id: Option<String>,
     #[schema(example = "food-robot-6dof")]
     pub robot_id: String,
-    /// RFC 3339 UTC.
-    pub created_at: String,
+    /// RFC 3339 UTC; absent when the plan could not be stored.
+    pub created_at: Option<String>,
+    /// Whether the plan was stored. `false` when the store could not take it (disk full,
+    /// read-only): the plan is returned all the same, without `id`, and `store_error` says why.
+    pub stored: bool,
+    /// Why the plan was not stored (only with `stored: false`).
+    pub store_error: Option<String>,
     /// The dynamics the plan was made with.
     pub dynamics: DynamicsChoice,
     /// The model version used (`null` for known dynamics).
@@ -475,17 +481,46 @@ pub struct ListParams {
 }
 
 /// The plan document to return: the stored one with its id, robot and time.
-fn plan_view(record: &PlanRecord) -> Result<Value, ApiError> {
+/// A stored plan or cycle as the API returns it: the document with its id, robot and time.
+pub(super) fn document_view(record: &PlanRecord) -> Result<Value, ApiError> {
     let Value::Object(mut map) = record.plan.clone() else {
         return Err(ApiError::Internal(format!(
-            "stored plan {} is not an object",
+            "stored document {} is not an object",
             record.id
         )));
     };
     map.insert("id".into(), Value::from(record.id.clone()));
     map.insert("robot_id".into(), Value::from(record.robot_id.to_string()));
     map.insert("created_at".into(), Value::from(rfc3339(record.created_at)));
+    map.insert("stored".into(), Value::Bool(true));
     Ok(Value::Object(map))
+}
+
+/// Stores a computed plan or cycle (`insert` names the table) and returns its view. When the
+/// store cannot take it now (disk full, read-only: 503 `unavailable`), the computed document
+/// is still returned, with `stored: false`, no `id` and the reason in `store_error`, rather
+/// than thrown away after its CPU work.
+pub(super) async fn store_document(
+    state: &AppState,
+    op: &'static str,
+    insert: fn(&dyn Store, &NewPlan) -> StoreResult<PlanRecord>,
+    row: NewPlan,
+) -> Result<Value, ApiError> {
+    let robot_id = row.robot_id.to_string();
+    let document = row.plan.clone();
+    match state.store(op, move |s| insert(s, &row)).await {
+        Ok(record) => document_view(&record),
+        Err(error @ ApiError::Unavailable(_)) => {
+            let Value::Object(mut map) = document else {
+                return Err(error);
+            };
+            map.insert("robot_id".into(), Value::from(robot_id));
+            map.insert("stored".into(), Value::Bool(false));
+            map.insert("store_error".into(), Value::from(error.to_string()));
+            Ok(Value::Object(map))
+        }
+        Err(other) => Err(other),
+    }
 }
 
 fn plan_summary(record: &PlanRecord) -> PlanSummary {
@@ -626,10 +661,7 @@ async fn plan_and_store(
             .map_err(|e| ApiError::Internal(format!("plan request: {e}")))?,
         plan: document,
     };
-    let record = state
-        .store("insert_plan", move |s| s.insert_plan(&row))
-        .await?;
-    plan_view(&record)
+    store_document(state, "insert_plan", |s, row| s.insert_plan(row), row).await
 }
 
 /// Plan an energy-optimal move.
@@ -864,7 +896,7 @@ pub async fn get_plan(
     ApiPath((id, plan_id)): ApiPath<(String, String)>,
 ) -> Result<Json<Value>, ApiError> {
     let record = stored_plan(&state, &id, plan_id).await?;
-    plan_view(&record).map(Json)
+    document_view(&record).map(Json)
 }
 
 /// Delete a stored plan.

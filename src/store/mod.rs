@@ -37,6 +37,12 @@ pub enum StoreError {
     /// The change clashes with what is stored (duplicate id, job already finished, ...).
     #[error("{0}")]
     Conflict(String),
+    /// The database cannot take the call now, though nothing is wrong with the call: the disk
+    /// (or the database's configured size limit) is full, the file is read-only or failing, or
+    /// another process holds the lock past the busy timeout. Nothing was written; the same
+    /// call may succeed later.
+    #[error("store unavailable: {0}")]
+    Unavailable(String),
     /// The database failed or holds something this version cannot read.
     #[error("store failure: {0}")]
     Backend(String),
@@ -53,7 +59,27 @@ impl StoreError {
 
 impl From<rusqlite::Error> for StoreError {
     fn from(e: rusqlite::Error) -> Self {
-        Self::Backend(e.to_string())
+        use rusqlite::ErrorCode::{
+            CannotOpen, DatabaseBusy, DatabaseLocked, DiskFull, FileLockingProtocolFailed,
+            ReadOnly, SystemIoFailure,
+        };
+        match &e {
+            rusqlite::Error::SqliteFailure(failure, _)
+                if matches!(
+                    failure.code,
+                    DiskFull
+                        | SystemIoFailure
+                        | ReadOnly
+                        | CannotOpen
+                        | DatabaseBusy
+                        | DatabaseLocked
+                        | FileLockingProtocolFailed
+                ) =>
+            {
+                Self::Unavailable(e.to_string())
+            }
+            _ => Self::Backend(e.to_string()),
+        }
     }
 }
 
@@ -314,6 +340,10 @@ impl ListFilter {
 pub trait Store: Send + Sync {
     /// Checks that the database answers.
     fn ping(&self) -> StoreResult<()>;
+    /// Checks that the database takes a write: commits a one-row update (in place, so it
+    /// cannot tell whether a larger write would fit; the service also remembers recent write
+    /// failures, see [`crate::service`]).
+    fn probe_write(&self) -> StoreResult<()>;
 
     /// A small persistent key-value setting (e.g. which defaults were seeded).
     fn get_meta(&self, key: &str) -> StoreResult<Option<String>>;

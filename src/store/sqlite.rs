@@ -165,6 +165,20 @@ impl SqliteStore {
         })
     }
 
+    /// Bounds the database's size to about `max_bytes` (at least what it holds now): a write
+    /// that would grow it beyond fails as [`StoreError::Unavailable`], like a full disk.
+    /// Returns the bound in bytes, a whole number of pages.
+    pub fn limit_size(&self, max_bytes: u64) -> StoreResult<u64> {
+        let conn = self.conn();
+        let page_size: i64 = conn.pragma_query_value(None, "page_size", |r| r.get(0))?;
+        let page_size = u64::try_from(page_size).unwrap_or(4096).max(1);
+        let pages = (max_bytes / page_size).clamp(1, i64::MAX as u64);
+        let set: i64 = conn.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+            r.get(0)
+        })?;
+        Ok(u64::try_from(set).unwrap_or(0) * page_size)
+    }
+
     /// The schema version of the open database.
     pub fn schema_version(&self) -> StoreResult<i64> {
         Ok(self
@@ -629,6 +643,15 @@ impl SqliteStore {
 impl Store for SqliteStore {
     fn ping(&self) -> StoreResult<()> {
         self.reader().query_row("SELECT 1", [], |_| Ok(()))?;
+        Ok(())
+    }
+
+    fn probe_write(&self) -> StoreResult<()> {
+        self.conn().execute(
+            "INSERT INTO meta (key, value) VALUES ('write_probe', ?1) \
+             ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+            [now_ms().to_string()],
+        )?;
         Ok(())
     }
 

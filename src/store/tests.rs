@@ -576,3 +576,29 @@ fn reads_do_not_wait_for_a_write_in_progress() {
     // And rolled back it never happened.
     assert!(store.robot_exists(&rid).unwrap());
 }
+
+#[test]
+fn a_store_at_its_size_limit_fails_writes_as_unavailable_and_still_reads() {
+    let (store, rid) = store_with_robot();
+    store.limit_size(0).unwrap();
+    // A document of many pages cannot fit in the pages the database already has.
+    let big = NewPlan {
+        robot_id: rid.clone(),
+        request: json!({}),
+        plan: json!({"samples": vec![1.0_f64; 50_000]}),
+    };
+    let err = store.insert_plan(&big).unwrap_err();
+    assert!(matches!(err, StoreError::Unavailable(_)), "{err:?}");
+    assert!(err.to_string().contains("full"), "{err}");
+    assert!(store.get_robot(&rid).unwrap().is_some());
+    assert!(
+        store
+            .list_plans(&ListFilter::robot(&rid))
+            .unwrap()
+            .is_empty()
+    );
+    // Room again: the same write goes through.
+    store.limit_size(1 << 30).unwrap();
+    store.insert_plan(&big).unwrap();
+    store.probe_write().unwrap();
+}

@@ -343,3 +343,37 @@ async fn every_error_carries_a_request_id() {
         assert!(!got.is_empty() && got.len() <= jouleplan::service::MAX_REQUEST_ID_LEN);
     }
 }
+
+/// No error answer repeats a large input without a bound: an unknown member named by a
+/// megabyte-long key, in a plan body, a robot document and a JSON dataset upload, gives a 4xx
+/// of a few kilobytes that still names the member's start.
+#[tokio::test]
+async fn errors_quote_at_most_a_bounded_part_of_a_huge_input() {
+    let app = TestApp::new();
+    let key = "k".repeat(1 << 20);
+    let mut plan = crate::helpers::plan_body();
+    plan[key.as_str()] = json!(1);
+    let mut robot = robot_spec();
+    robot["joints"][0][key.as_str()] = json!(1);
+    let dataset = format!(r#"{{"samples": [], "{key}": 1}}"#);
+    let answers = [
+        app.post_json("/v1/robots/food-robot-6dof/plans", &plan)
+            .await,
+        app.post_json("/v1/robots", &json!({"id": "huge", "robot": robot}))
+            .await,
+        app.call(
+            Method::POST,
+            "/v1/robots/food-robot-6dof/datasets",
+            Some("application/json"),
+            dataset,
+        )
+        .await,
+    ];
+    for answer in answers {
+        assert_eq!(answer.status, 422, "{}", answer.text());
+        assert!(answer.body.len() < 4096, "{} bytes", answer.body.len());
+        let problem = answer.problem(422);
+        assert!(problem.detail.contains("kkkk"), "{}", problem.detail);
+        assert!(problem.detail.contains("more bytes"), "{}", problem.detail);
+    }
+}

@@ -72,7 +72,12 @@ impl TestApp {
     }
 
     pub fn with_config(config: AppConfig) -> Self {
-        let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
+        Self::over(Arc::new(SqliteStore::in_memory().unwrap()), config)
+    }
+
+    /// Over a store the test keeps a handle on (to limit its size, say), seeded.
+    pub fn over(store: Arc<SqliteStore>, config: AppConfig) -> Self {
+        let store: Arc<dyn Store> = store;
         service::seed_defaults(store.as_ref()).unwrap();
         let router = service::app(AppState::new(store.clone(), config));
         Self { router, store }

@@ -1,6 +1,10 @@
 //! Health, readiness, metrics and the docs page.
 
-use crate::helpers::TestApp;
+use jouleplan::service::AppConfig;
+use jouleplan::store::SqliteStore;
+use serde_json::json;
+
+use crate::helpers::{REF, TestApp, plan_body, robot_spec, with};
 
 #[tokio::test]
 async fn healthz_and_readyz_answer() {
@@ -61,4 +65,58 @@ async fn docs_page_is_served_offline() {
     let init = app.get("/docs/swagger-initializer.js").await;
     assert_eq!(init.status, 200);
     assert!(init.text().contains("/openapi.json"), "{}", init.text());
+}
+
+/// A store that cannot take writes (its size limit reached, as on a full disk): a plan is
+/// still returned, unstored and saying so; other writes are 503 `unavailable` with
+/// `Retry-After`; reads go on; readiness reports the store as not writable.
+#[tokio::test]
+async fn a_full_store_returns_plans_unstored_answers_503_and_is_not_ready() {
+    let sqlite = std::sync::Arc::new(SqliteStore::in_memory().unwrap());
+    let app = TestApp::over(sqlite.clone(), AppConfig::default());
+    assert_eq!(app.get("/readyz").await.status, 200);
+    sqlite.limit_size(0).unwrap();
+
+    let body = with(&plan_body(), json!({"sample_period_s": 0.01}));
+    let plan = app
+        .post_json(&format!("/v1/robots/{REF}/plans"), &body)
+        .await
+        .ok();
+    assert_eq!(plan["stored"], false, "{plan}");
+    assert!(plan.get("id").is_none());
+    assert_eq!(plan["robot_id"], REF);
+    assert!(plan["energy_j"].as_f64().unwrap() > 0.0);
+    let reason = plan["store_error"].as_str().unwrap();
+    assert!(reason.contains("full"), "{reason}");
+
+    let mut robot = robot_spec();
+    robot["description"] = json!("y".repeat(60_000));
+    let refused = app
+        .post_json("/v1/robots", &json!({"id": "full-arm", "robot": robot}))
+        .await;
+    let problem = refused.problem(503);
+    assert_eq!(problem.problem_type, "urn:jouleplan:problem:unavailable");
+    assert_eq!(refused.header("retry-after"), Some("5"));
+
+    let listed = app.get(&format!("/v1/robots/{REF}/plans")).await.ok();
+    assert_eq!(listed["plans"].as_array().unwrap().len(), 0, "{listed}");
+
+    let ready = app.get("/readyz").await;
+    let problem = ready.problem(503);
+    assert!(
+        problem.detail.contains("not writable"),
+        "{}",
+        problem.detail
+    );
+    assert!(problem.detail.contains("full"), "{}", problem.detail);
+    assert_eq!(ready.header("retry-after"), Some("5"));
+
+    // Room again: plans are stored as before.
+    sqlite.limit_size(1 << 30).unwrap();
+    let plan = app
+        .post_json(&format!("/v1/robots/{REF}/plans"), &plan_body())
+        .await
+        .ok();
+    assert_eq!(plan["stored"], true);
+    assert!(plan["id"].as_str().unwrap().starts_with("plan_"));
 }

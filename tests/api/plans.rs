@@ -615,8 +615,12 @@ async fn the_plan_document_matches_its_openapi_schema() {
     assert!(schema.is_object());
     assert_documented(&doc, schema, &plan, "");
     // And the other way round: every documented top-level member is there.
+    // (`store_error` is only in a plan the store could not take.)
     for name in properties(&doc, schema) {
-        assert!(plan.get(&name).is_some(), "{name} documented but not sent");
+        assert!(
+            plan.get(&name).is_some() || name == "store_error",
+            "{name} documented but not sent"
+        );
     }
 }
 
