@@ -28,6 +28,11 @@ pub const MAX_LENGTH_M: f64 = 50.0;
 /// Largest gravity magnitude accepted, m/s^2.
 pub const MAX_GRAVITY: f64 = 100.0;
 
+/// The longest joint name, characters.
+pub const MAX_JOINT_NAME_CHARS: usize = 64;
+/// The longest robot description, characters.
+pub const MAX_DESCRIPTION_CHARS: usize = 4096;
+
 /// Why a robot description was rejected.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RobotError {
@@ -161,6 +166,14 @@ impl Robot {
             return Err(RobotError::invalid(
                 FieldPath::key("name"),
                 "must be 1 to 200 characters",
+            ));
+        }
+        if let Some(d) = &spec.description
+            && d.chars().count() > MAX_DESCRIPTION_CHARS
+        {
+            return Err(RobotError::invalid(
+                FieldPath::key("description"),
+                format!("must be at most {MAX_DESCRIPTION_CHARS} characters"),
             ));
         }
         let gravity = Vector3::from(spec.gravity);
@@ -418,6 +431,12 @@ fn validate_joint(path: FieldPath, i: usize, js: &JointSpec) -> Result<Joint, Ro
     let name = match &js.name {
         Some(n) if n.trim().is_empty() => {
             return Err(RobotError::invalid(path.at("name"), "must not be empty"));
+        }
+        Some(n) if n.trim().chars().count() > MAX_JOINT_NAME_CHARS => {
+            return Err(RobotError::invalid(
+                path.at("name"),
+                format!("must be at most {MAX_JOINT_NAME_CHARS} characters"),
+            ));
         }
         Some(n) => n.trim().to_owned(),
         None => format!("j{}", i + 1),

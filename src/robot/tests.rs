@@ -177,3 +177,16 @@ fn configuration_checks_name_the_entry() {
         .unwrap_err();
     assert!(err.to_string().contains("finite"), "{err}");
 }
+
+#[test]
+fn rejects_names_and_descriptions_beyond_their_bounds() {
+    let mut s = spec();
+    s.joints[2].name = Some("n".repeat(MAX_JOINT_NAME_CHARS + 1));
+    rejects(s, "joints[2].name", "at most 64 characters");
+    let mut s = spec();
+    s.joints[2].name = Some("é".repeat(MAX_JOINT_NAME_CHARS));
+    Robot::from_spec(s).unwrap();
+    let mut s = spec();
+    s.description = Some("d".repeat(MAX_DESCRIPTION_CHARS + 1));
+    rejects(s, "description", "at most 4096 characters");
+}

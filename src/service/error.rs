@@ -50,11 +50,52 @@ pub fn bounded(text: String, max: usize) -> String {
     if text.len() <= max {
         return text;
     }
-    let mut cut = max.saturating_sub(40);
-    while !text.is_char_boundary(cut) {
+    display_bounded(&text, max)
+}
+
+/// `value` displayed in at most `max` bytes as [`bounded`] cuts it, without ever holding the
+/// whole text: for errors that quote a large input (serde's unknown-member messages, paths).
+pub fn display_bounded(value: &dyn std::fmt::Display, max: usize) -> String {
+    use std::fmt::Write;
+    /// Keeps the first `keep` bytes written (whole characters) and counts the rest.
+    struct Head {
+        text: String,
+        keep: usize,
+        dropped: usize,
+    }
+    impl Write for Head {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            let room = self.keep.saturating_sub(self.text.len());
+            let mut take = room.min(s.len());
+            while !s.is_char_boundary(take) {
+                take -= 1;
+            }
+            self.text.push_str(&s[..take]);
+            self.dropped += s.len() - take;
+            if take < s.len() {
+                // Nothing after a cut is kept, so the kept head stays a prefix.
+                self.keep = self.text.len();
+            }
+            Ok(())
+        }
+    }
+    let mut head = Head {
+        text: String::new(),
+        keep: max,
+        dropped: 0,
+    };
+    let _ = write!(head, "{value}");
+    if head.dropped == 0 {
+        return head.text;
+    }
+    // Room for the note: cut the head back to leave 40 bytes.
+    let mut cut = max.saturating_sub(40).min(head.text.len());
+    while !head.text.is_char_boundary(cut) {
         cut -= 1;
     }
-    format!("{}... ({} more bytes)", &text[..cut], text.len() - cut)
+    let more = head.dropped + head.text.len() - cut;
+    head.text.truncate(cut);
+    format!("{}... ({more} more bytes)", head.text)
 }
 
 /// An RFC 9457 problem-details document: the body of every error response.
@@ -595,6 +636,19 @@ mod tests {
             .and_then(|n| n.parse().ok())
             .unwrap_or(0);
         assert_eq!(kept.len() + more, long.len());
+    }
+
+    #[test]
+    fn display_bounded_agrees_with_bounded_and_keeps_a_prefix() {
+        for text in ["", "short", &"ab".repeat(5000), &"é€".repeat(3000)] {
+            assert_eq!(display_bounded(&text, 100), bounded(text.to_owned(), 100));
+        }
+        let pieces = format!("{}{}{}", "x".repeat(90), "é".repeat(10), "y".repeat(500));
+        let cut = display_bounded(
+            &format_args!("{}{}{}", "x".repeat(90), "é".repeat(10), "y".repeat(500)),
+            100,
+        );
+        assert_eq!(cut, bounded(pieces, 100));
     }
 
     #[test]

@@ -19,7 +19,7 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode};
 use serde::de::DeserializeOwned;
 
-use super::error::ApiError;
+use super::error::{ApiError, MAX_DETAIL_BYTES, MAX_FIELD_BYTES, display_bounded};
 use crate::field::FieldPath;
 
 /// The configured body limit, put in request extensions so extractors can name it.
@@ -96,7 +96,8 @@ fn check_json_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let value: T = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let path = e.path().to_string();
+        // Bounded from the start: an unknown member's name can be as long as the body.
+        let path = display_bounded(e.path(), MAX_FIELD_BYTES);
         body_error(bytes, &path, e.into_inner())
     })?;
     de.end().map_err(|e| body_error(bytes, ".", e))?;
@@ -107,7 +108,7 @@ fn body_error(bytes: &[u8], path: &str, e: serde_json::Error) -> ApiError {
     use serde_json::error::Category;
     match e.classify() {
         Category::Data => {
-            let message = e.to_string();
+            let message = display_bounded(&e, MAX_DETAIL_BYTES);
             let at = FieldPath::parse_dotted(path);
             let location = if at.segments().is_empty() {
                 String::new()

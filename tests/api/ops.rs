@@ -4,7 +4,7 @@ use jouleplan::service::AppConfig;
 use jouleplan::store::SqliteStore;
 use serde_json::json;
 
-use crate::helpers::{REF, TestApp, plan_body, robot_spec, with};
+use crate::helpers::{MODEL_FIXTURE, REF, TestApp, plan_body, with};
 
 #[tokio::test]
 async fn healthz_and_readyz_answer() {
@@ -89,10 +89,9 @@ async fn a_full_store_returns_plans_unstored_answers_503_and_is_not_ready() {
     let reason = plan["store_error"].as_str().unwrap();
     assert!(reason.contains("full"), "{reason}");
 
-    let mut robot = robot_spec();
-    robot["description"] = json!("y".repeat(60_000));
+    let model: serde_json::Value = serde_json::from_str(MODEL_FIXTURE).unwrap();
     let refused = app
-        .post_json("/v1/robots", &json!({"id": "full-arm", "robot": robot}))
+        .post_json(&format!("/v1/robots/{REF}/models"), &model)
         .await;
     let problem = refused.problem(503);
     assert_eq!(problem.problem_type, "urn:jouleplan:problem:unavailable");
