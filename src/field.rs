@@ -2,7 +2,8 @@
 //!
 //! Every validation error of the core names the offending field, e.g. `joints[3].q_max`. The
 //! HTTP layer turns the same path into an RFC 6901 JSON pointer (`/joints/3/q_max`) for the
-//! problem-details body, so both renderings live here.
+//! problem-details body, so both renderings live here. [`bounded`] and [`display_bounded`] keep
+//! an error message that quotes its input (an unknown member's name, a path) to a bounded size.
 
 use std::fmt;
 
@@ -105,6 +106,60 @@ impl fmt::Display for FieldPath {
         }
         Ok(())
     }
+}
+
+/// `text` cut to at most `max` bytes (on a character boundary) with a note of how much was
+/// left out, so that no error message repeats its input without a bound.
+pub fn bounded(text: String, max: usize) -> String {
+    if text.len() <= max {
+        return text;
+    }
+    display_bounded(&text, max)
+}
+
+/// `value` displayed in at most `max` bytes as [`bounded`] cuts it, without ever holding the
+/// whole text: for errors that quote a large input (serde's unknown-member messages, paths).
+pub fn display_bounded(value: &dyn std::fmt::Display, max: usize) -> String {
+    use std::fmt::Write;
+    /// Keeps the first `keep` bytes written (whole characters) and counts the rest.
+    struct Head {
+        text: String,
+        keep: usize,
+        dropped: usize,
+    }
+    impl Write for Head {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            let room = self.keep.saturating_sub(self.text.len());
+            let mut take = room.min(s.len());
+            while !s.is_char_boundary(take) {
+                take -= 1;
+            }
+            self.text.push_str(&s[..take]);
+            self.dropped += s.len() - take;
+            if take < s.len() {
+                // Nothing after a cut is kept, so the kept head stays a prefix.
+                self.keep = self.text.len();
+            }
+            Ok(())
+        }
+    }
+    let mut head = Head {
+        text: String::new(),
+        keep: max,
+        dropped: 0,
+    };
+    let _ = write!(head, "{value}");
+    if head.dropped == 0 {
+        return head.text;
+    }
+    // Room for the note: cut the head back to leave 40 bytes.
+    let mut cut = max.saturating_sub(40).min(head.text.len());
+    while !head.text.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    let more = head.dropped + head.text.len() - cut;
+    head.text.truncate(cut);
+    format!("{}... ({more} more bytes)", head.text)
 }
 
 #[cfg(test)]

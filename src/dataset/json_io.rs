@@ -9,6 +9,7 @@ use std::io;
 use serde::Deserialize;
 
 use super::{Dataset, DatasetError, DerivativeSource, Location, Parts, fmt_f64};
+use crate::field::display_bounded;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -34,11 +35,16 @@ struct JsonSample {
 #[serde(transparent)]
 struct Num(f64);
 
+/// The longest message a JSON error keeps, bytes: serde's messages quote the input (an unknown
+/// member's name), which can be as long as the upload.
+const MAX_MESSAGE_BYTES: usize = 2048;
+
 fn json_error(e: serde_json::Error) -> DatasetError {
-    let text = e.to_string();
     // serde_json appends " at line L column C"; the position is kept in fields instead.
-    let message = match text.rsplit_once(" at line ") {
-        Some((message, _)) => message.to_string(),
+    let suffix = format!(" at line {} column {}", e.line(), e.column());
+    let text = display_bounded(&e, MAX_MESSAGE_BYTES + suffix.len());
+    let message = match text.strip_suffix(&suffix) {
+        Some(message) => message.to_owned(),
         None => text,
     };
     DatasetError::Json {
@@ -332,6 +338,19 @@ mod tests {
             err(r#"{"samples": []}"#),
             DatasetError::TooFewSamples { found: 0, .. }
         ));
+    }
+
+    #[test]
+    fn an_unknown_member_with_a_huge_name_gives_a_bounded_message() {
+        let key = "k".repeat(1 << 20);
+        let e = err(&format!(r#"{{"samples": [], "{key}": 1}}"#));
+        let DatasetError::Json { line, message, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!(*line, 1);
+        assert!(message.len() <= MAX_MESSAGE_BYTES + 64, "{}", message.len());
+        assert!(message.starts_with("unknown field `kkk"), "{message}");
+        assert!(message.ends_with("more bytes)"), "{message}");
     }
 
     #[test]

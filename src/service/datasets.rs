@@ -31,7 +31,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, PROBLEM_JSON, Problem, responses};
+use super::error::{ApiError, MAX_DETAIL_BYTES, PROBLEM_JSON, Problem, display_bounded, responses};
 use super::extract::{ApiJson, ApiPath, BodyLimit, parse_json};
 use super::jobs::{JobView, Rejection, accepted, blocking};
 use crate::dataset::{self, Dataset, DatasetError, Location};
@@ -480,7 +480,7 @@ fn parse_upload(bytes: &[u8], format: DatasetFormat, joints: usize) -> Result<Da
         DatasetFormat::Json => dataset::parse_json(text, Some(joints)),
         _ => dataset::parse_csv(text, Some(joints)),
     };
-    parsed.map_err(|e| invalid_dataset(e.to_string(), location_members(&e)))
+    parsed.map_err(|e| invalid_dataset(display_bounded(&e, MAX_DETAIL_BYTES), location_members(&e)))
 }
 
 /// Upload a dataset (and train on it).
