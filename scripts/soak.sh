@@ -86,7 +86,7 @@ request() {
 
 plan_body() {
   local seed=$1 dynamics=$2
-  printf '{"start": [0, 0, 0, 0, 0, 0], "goal": [0.6, -0.4, 0.5, 0.3, -0.2, 0.4], "duration_s": 3, "dynamics": "%s", "optimizer": {"seed": %d}}' \
+  printf '{"start": [0, 0, 0, 0, 0, 0], "goal": [0.6, -0.4, 0.5, 0.3, 0.6, 0.4], "duration_s": 3, "dynamics": "%s", "optimizer": {"seed": %d}}' \
     "$dynamics" "$seed"
 }
 
