@@ -36,7 +36,7 @@ pub fn run(args: &BenchCycleArgs) -> Result<(), CliError> {
     let text = io::read_text(&args.cycle)?;
     let spec: CycleSpec = serde_json::from_str(&text)
         .map_err(|e| CliError::input(format!("{}: {e}", args.cycle.display())))?;
-    let request = spec.to_request().map_err(CliError::input)?;
+    let task = spec.to_task().map_err(CliError::input)?;
     if args.repeats == 0 {
         return Err(CliError::input("--repeats: must be at least 1"));
     }
@@ -57,7 +57,7 @@ pub fn run(args: &BenchCycleArgs) -> Result<(), CliError> {
         let mut last = None;
         for _ in 0..args.repeats {
             let started = Instant::now();
-            let planned = cycle::plan_cycle(&robot, model.as_ref(), &request, None)
+            let planned = cycle::plan_cycle_task(&robot, model.as_ref(), &task, None)
                 .map_err(CliError::input)?;
             times.push(started.elapsed().as_secs_f64() * 1e3);
             last = Some(planned);

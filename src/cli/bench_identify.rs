@@ -245,8 +245,8 @@ pub fn run(args: &BenchIdentifyArgs) -> Result<(), CliError> {
                 let (start, goal) = random_move(&robot, &mut rng);
                 let duration = quintic_duration(&robot, &start, &goal) * 1.2;
                 let spec = PlanSpec {
-                    start,
-                    goal,
+                    start: start.into(),
+                    goal: goal.into(),
                     duration_s: Some(duration),
                     duration_range_s: None,
                     energy_model: "paper".into(),

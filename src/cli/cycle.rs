@@ -63,9 +63,9 @@ pub fn run(args: &CycleArgs) -> Result<(), CliError> {
     let text = io::read_text(&args.cycle)?;
     let spec: CycleSpec = serde_json::from_str(&text)
         .map_err(|e| CliError::input(format!("{}: {e}", args.cycle.display())))?;
-    let request = spec.to_request().map_err(CliError::input)?;
+    let task = spec.to_task().map_err(CliError::input)?;
     let planned =
-        cycle::plan_cycle(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;
+        cycle::plan_cycle_task(&robot, dynamics.as_ref(), &task, None).map_err(CliError::input)?;
     let text = serde_json::to_string_pretty(&planned).map_err(CliError::other)? + "\n";
     io::write_output(args.output.as_deref(), &text)
 }

@@ -7,6 +7,7 @@
 //! service.
 
 mod bench;
+mod bench_branches;
 mod bench_cycle;
 mod bench_identify;
 mod cycle;
@@ -58,6 +59,7 @@ enum Command {
     BenchIdentify(bench_identify::BenchIdentifyArgs),
     BenchCycle(bench_cycle::BenchCycleArgs),
     BenchIk(kinematics::BenchIkArgs),
+    BenchBranches(bench_branches::BenchBranchesArgs),
     Reproduce(reproduce::ReproduceArgs),
     Serve(serve::ServeArgs),
     Openapi(openapi::OpenapiArgs),
@@ -101,6 +103,7 @@ pub fn main() -> ExitCode {
         Some(Command::BenchIdentify(args)) => bench_identify::run(&args),
         Some(Command::BenchCycle(args)) => bench_cycle::run(&args),
         Some(Command::BenchIk(args)) => kinematics::bench(&args),
+        Some(Command::BenchBranches(args)) => bench_branches::run(&args),
         Some(Command::Reproduce(args)) => reproduce::run(&args),
         Some(Command::Serve(args)) => serve::run(args),
         None => serve::ServeArgs::from_env_and_defaults().and_then(serve::run),

@@ -7,7 +7,8 @@ use clap::Args;
 use super::{CliError, io};
 use crate::dynamics::RigidBodyModel;
 use crate::energy::{EnergyModel, PowerModel, Quadrature};
-use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec};
+use crate::kinematics::PoseSpec;
+use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec, Target};
 
 /// Plans an energy-optimal point-to-point motion and prints the plan as JSON.
 ///
@@ -18,7 +19,7 @@ use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec};
 /// the degree-N family (N - 3 free coefficients per joint).
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Example:\n  jouleplan plan --robot fixtures/robots/food-robot-6dof.json --known-dynamics \\\n    --start 0,0.2,-0.8,-0.5,0.3,-1.0 --goal 1.2,1.0,0,0.6,1.2,1.5 --duration 3"
+    after_help = "Examples:\n  jouleplan plan --robot fixtures/robots/food-robot-6dof.json --known-dynamics \\\n    --start 0,0.2,-0.8,-0.5,0.3,-1.0 --goal 1.2,1.0,0,0.6,1.2,1.5 --duration 3\n  jouleplan plan --robot fixtures/robots/food-robot-6dof.json --known-dynamics \\\n    --start 0,0.2,-0.8,-0.5,0.3,-1.0 --duration 3 \\\n    --goal-pose '{\"position_m\": [1.12166, 0.343837, -0.123673], \"quaternion_wxyz\": [0.294825, -0.735005, 0.586406, -0.17022]}'"
 )]
 pub struct PlanArgs {
     /// Robot description (JSON).
@@ -40,17 +41,27 @@ pub struct PlanArgs {
         long,
         value_delimiter = ',',
         allow_hyphen_values = true,
-        required = true
+        required_unless_present = "start_pose",
+        conflicts_with = "start_pose"
     )]
     start: Vec<f64>,
+    /// Start as a tool pose instead, JSON: '{"position_m": [x, y, z], "quaternion_wxyz": [w, x,
+    /// y, z]}' (m, base frame). Every inverse-kinematics branch is planned.
+    #[arg(long, value_name = "POSE")]
+    start_pose: Option<String>,
     /// Goal configuration, comma-separated (rad unless --degrees).
     #[arg(
         long,
         value_delimiter = ',',
         allow_hyphen_values = true,
-        required = true
+        required_unless_present = "goal_pose",
+        conflicts_with = "goal_pose"
     )]
     goal: Vec<f64>,
+    /// Goal as a tool pose instead, JSON like --start-pose: every inverse-kinematics branch is
+    /// planned and the least-energy plan printed, with the branches compared in `branches`.
+    #[arg(long, value_name = "POSE")]
+    goal_pose: Option<String>,
     /// Fixed move time, s.
     #[arg(
         long,
@@ -131,10 +142,18 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
             )));
         }
     };
+    let target = |pose: &Option<String>, flag: &str, q: &[f64]| -> Result<Target, CliError> {
+        match pose {
+            Some(text) => serde_json::from_str::<PoseSpec>(text)
+                .map(Target::Pose)
+                .map_err(|e| CliError::input(format!("{flag}: {e}"))),
+            None => Ok(Target::Joints(to_rad(q))),
+        }
+    };
     let defaults = OptimizerSpec::default();
     let spec = PlanSpec {
-        start: to_rad(&args.start),
-        goal: to_rad(&args.goal),
+        start: target(&args.start_pose, "--start-pose", &args.start)?,
+        goal: target(&args.goal_pose, "--goal-pose", &args.goal)?,
         duration_s: args.duration,
         duration_range_s,
         energy_model: args.energy_model.clone(),
@@ -154,8 +173,9 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
         control_period_s: args.control_period,
         outside_model_domain: args.outside_model_domain.clone(),
     };
-    let request = spec.to_request().map_err(CliError::input)?;
-    let plan = planner::plan(&robot, dynamics.as_ref(), &request, None).map_err(CliError::input)?;
+    let task = spec.to_task().map_err(CliError::input)?;
+    let plan =
+        planner::plan_task(&robot, dynamics.as_ref(), &task, None).map_err(CliError::input)?;
     let text = serde_json::to_string_pretty(&plan).map_err(CliError::other)? + "\n";
     io::write_output(args.output.as_deref(), &text)
 }

@@ -23,9 +23,13 @@
 //! integration to well within 0.1 %.
 
 pub mod cycle;
-pub use cycle::{Cycle, CycleRequest, SegmentRequest, Waypoint, plan_cycle};
+pub use cycle::{
+    Cycle, CycleRequest, CycleTask, SegmentRequest, Waypoint, plan_cycle, plan_cycle_task,
+};
 mod objective;
 mod refine;
+pub mod target;
+pub use target::{BranchReport, MAX_BRANCH_PAIRS, PlanBranch, PlanTask, Target, plan_task};
 #[cfg(test)]
 mod tests;
 
@@ -63,6 +67,19 @@ pub enum PlanError {
     Energy(#[from] EnergyError),
     #[error("planning was cancelled")]
     Cancelled,
+    /// A pose (`field`) that no joint vector inside the limits reaches: the residuals of the
+    /// closest configuration inverse kinematics found (see
+    /// [`KinematicsError::Unreachable`](crate::kinematics::KinematicsError::Unreachable)).
+    #[error(
+        "{field}: the pose is unreachable within the joint limits: the closest configuration \
+         found misses it by {distance_m:.6} m and {angle_rad:.6} rad"
+    )]
+    Unreachable {
+        field: FieldPath,
+        distance_m: f64,
+        angle_rad: f64,
+        closest_q: Vec<f64>,
+    },
 }
 
 impl PlanError {
@@ -375,6 +392,10 @@ pub struct Plan {
     /// For a model that carries its training data's coverage: how far the plan leaves it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_domain: Option<DomainReport>,
+    /// With a pose for the start or the goal: the inverse-kinematics branches compared and the
+    /// one chosen ([`plan_task`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub branches: Option<BranchReport>,
 }
 
 /// How far a plan's states lie outside the region the model's training data covered.
@@ -774,6 +795,7 @@ fn plan_within(
         },
         samples,
         model_domain,
+        branches: None,
     })
 }
 
@@ -1333,10 +1355,10 @@ pub fn sample_at(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlanSpec {
-    /// Start configuration, rad.
-    pub start: Vec<f64>,
-    /// Goal configuration, rad.
-    pub goal: Vec<f64>,
+    /// Start: a joint vector, rad, or a tool pose ([`Target`]).
+    pub start: Target,
+    /// Goal: a joint vector, rad, or a tool pose.
+    pub goal: Target,
     /// Fixed move time, s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
@@ -1412,8 +1434,25 @@ pub(crate) fn parse_rest(name: Option<&str>) -> Result<RestToRest, PlanError> {
 }
 
 impl PlanSpec {
-    /// The request this document describes.
+    /// The request this document describes, when both ends are joint vectors (a pose needs the
+    /// robot's inverse kinematics: see [`PlanSpec::to_task`] and [`plan_task`]).
     pub fn to_request(&self) -> Result<PlanRequest, PlanError> {
+        let task = self.to_task()?;
+        for (name, end) in [("start", &task.start), ("goal", &task.goal)] {
+            if end.is_pose() {
+                return Err(PlanError::invalid(
+                    FieldPath::key(name),
+                    "is a pose: plan it with planner::plan_task, which resolves its \
+                     inverse-kinematics branches",
+                ));
+            }
+        }
+        Ok(task.request)
+    }
+
+    /// The task this document describes: its ends as given (joint vectors or poses) and the
+    /// request (whose `start` and `goal` are empty for poses, see [`PlanTask`]).
+    pub fn to_task(&self) -> Result<PlanTask, PlanError> {
         let duration = match (self.duration_s, self.duration_range_s) {
             (Some(t), None) => DurationSpec::Fixed(t),
             (None, Some([a, b])) => DurationSpec::Range(a, b),
@@ -1451,9 +1490,10 @@ impl PlanSpec {
             })
             .transpose()?
             .unwrap_or_default();
-        Ok(PlanRequest {
-            start: self.start.clone(),
-            goal: self.goal.clone(),
+        let joints = |t: &Target| t.joints().map(<[f64]>::to_vec).unwrap_or_default();
+        let request = PlanRequest {
+            start: joints(&self.start),
+            goal: joints(&self.goal),
             duration,
             energy_model,
             optimizer: self.optimizer,
@@ -1462,6 +1502,11 @@ impl PlanSpec {
             family,
             control_period_s: self.control_period_s,
             outside_model_domain,
+        };
+        Ok(PlanTask {
+            start: self.start.clone(),
+            goal: self.goal.clone(),
+            request,
         })
     }
 }

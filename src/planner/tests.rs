@@ -393,8 +393,8 @@ fn acceleration_rest_pins_end_accelerations() {
 #[test]
 fn bad_family_settings_name_the_field() {
     let spec = |degree: Option<usize>, rest: Option<&str>| PlanSpec {
-        start: vec![0.0; 6],
-        goal: vec![0.1; 6],
+        start: vec![0.0; 6].into(),
+        goal: vec![0.1; 6].into(),
         duration_s: Some(2.0),
         duration_range_s: None,
         energy_model: "paper".into(),
@@ -670,4 +670,198 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
     let fallback = plan(&robot, &slow, &req, None).unwrap();
     assert!(!fallback.model_domain.unwrap().within_ranges);
     assert!(fallback.margins.position.iter().all(|m| *m >= -1e-9));
+}
+
+/// A goal taught as a configuration whose pose has several inverse-kinematics branches inside
+/// the limits (the README's `jouleplan ik` example).
+const TAUGHT: [f64; 6] = [0.36, 0.33, 0.36, -1.08, 0.01, 2.79];
+
+fn pose_task(duration: DurationSpec) -> (Robot, RigidBodyModel, PlanTask) {
+    let (robot, model) = setup();
+    let pose = crate::kinematics::fk(&robot, &TAUGHT).unwrap().to_spec();
+    let mut req = request(duration);
+    req.sample_period_s = None;
+    req.goal = Vec::new();
+    let task = PlanTask {
+        start: Target::Joints(req.start.clone()),
+        goal: Target::Pose(pose),
+        request: req,
+    };
+    (robot, model, task)
+}
+
+#[test]
+fn a_pose_goal_is_planned_on_every_branch_and_the_least_energy_one_returned() {
+    let (robot, model, task) = pose_task(DurationSpec::Fixed(3.0));
+    let planned = plan_task(&robot, &model, &task, None).unwrap();
+    let report = planned.branches.as_ref().unwrap();
+    assert!(report.compared.len() >= 2, "{report:?}");
+    assert_eq!(report.goal_solutions, Some(report.compared.len()));
+    assert_eq!(report.start_solutions, None);
+    assert_eq!(report.skipped_pairs, 0);
+    // Nearest first, every start the given one, the taught configuration among the goals.
+    for w in report.compared.windows(2) {
+        assert!(w[0].distance_rad <= w[1].distance_rad);
+    }
+    assert!(
+        report
+            .compared
+            .iter()
+            .all(|b| b.start == task.request.start)
+    );
+    assert!(report.compared.iter().any(|b| {
+        b.goal
+            .iter()
+            .zip(&TAUGHT)
+            .all(|(a, t)| (a - t).abs() < 1e-6)
+    }));
+    // Chosen by energy: the least of the feasible branches, and the plan is that branch's.
+    let chosen = &report.compared[report.chosen];
+    assert!(chosen.feasible);
+    assert_eq!(chosen.energy_j, Some(planned.energy_j));
+    for b in report.compared.iter().filter(|b| b.feasible) {
+        assert!(planned.energy_j <= b.energy_j.unwrap(), "{report:?}");
+    }
+    // Each feasible branch's energy is what planning that configuration directly gives.
+    for b in report.compared.iter().filter(|b| b.feasible) {
+        let mut direct = task.request.clone();
+        direct.goal = b.goal.clone();
+        let p = plan(&robot, &model, &direct, None).unwrap();
+        assert_eq!(Some(p.energy_j), b.energy_j);
+    }
+    // The plan ends at the pose: forward kinematics of its final configuration.
+    let traj = planned.trajectory().unwrap();
+    let (mut q, mut qd, mut qdd) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    traj.eval(traj.duration, &mut q, &mut qd, &mut qdd).unwrap();
+    let Target::Pose(spec) = &task.goal else {
+        unreachable!()
+    };
+    let want = crate::kinematics::Pose::from_spec(spec, &FieldPath::root()).unwrap();
+    let got = crate::kinematics::fk(&robot, &q).unwrap();
+    assert!(
+        got.position_error(&want) < 1e-9,
+        "{}",
+        got.position_error(&want)
+    );
+    assert!(got.orientation_error(&want) < 1e-9);
+    assert!(qd.iter().all(|v| v.abs() < 1e-9));
+}
+
+#[test]
+fn branch_choice_is_deterministic_and_pose_to_pose_compares_pairs() {
+    let (robot, model, mut task) = pose_task(DurationSpec::Fixed(3.0));
+    let strip = |mut p: Plan| {
+        p.solver.solve_time_s = 0.0;
+        if let Some(b) = p.branches.as_mut() {
+            b.solve_time_s = 0.0;
+        }
+        p
+    };
+    let a = strip(plan_task(&robot, &model, &task, None).unwrap());
+    let b = strip(plan_task(&robot, &model, &task, None).unwrap());
+    assert_eq!(a, b);
+    // Both ends poses: every pair of branches, nearest first, at most MAX_BRANCH_PAIRS.
+    let start_pose = crate::kinematics::fk(&robot, &task.request.start)
+        .unwrap()
+        .to_spec();
+    task.start = Target::Pose(start_pose);
+    task.request.start = Vec::new();
+    let p = plan_task(&robot, &model, &task, None).unwrap();
+    let report = p.branches.as_ref().unwrap();
+    let pairs = report.start_solutions.unwrap() * report.goal_solutions.unwrap();
+    assert_eq!(
+        report.compared.len() + report.skipped_pairs,
+        pairs,
+        "{report:?}"
+    );
+    assert!(report.compared.len() <= MAX_BRANCH_PAIRS);
+    assert!(
+        p.energy_j <= a.energy_j + 1e-9,
+        "more starts cannot cost more"
+    );
+}
+
+#[test]
+fn an_unreachable_or_bad_pose_names_the_field() {
+    let (robot, model, mut task) = pose_task(DurationSpec::Fixed(3.0));
+    let far = crate::kinematics::PoseSpec {
+        position_m: [4.0, 0.0, 0.0],
+        quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+    };
+    task.goal = Target::Pose(far);
+    match plan_task(&robot, &model, &task, None) {
+        Err(PlanError::Unreachable {
+            field, distance_m, ..
+        }) => {
+            assert_eq!(field, FieldPath::key("goal"));
+            assert!(distance_m > 1.0, "{distance_m}");
+        }
+        other => panic!("{other:?}"),
+    }
+    task.goal = Target::Pose(crate::kinematics::PoseSpec {
+        position_m: [0.9, 0.0, 0.0],
+        quaternion_wxyz: [2.0, 0.0, 0.0, 0.0],
+    });
+    match plan_task(&robot, &model, &task, None) {
+        Err(PlanError::Invalid { field, .. }) => {
+            assert_eq!(field, FieldPath::key("goal").at("quaternion_wxyz"));
+        }
+        other => panic!("{other:?}"),
+    }
+    // No branch feasible: infeasible, with every branch's reason.
+    let (robot, model, mut task) = pose_task(DurationSpec::Fixed(0.2));
+    task.request.optimizer.iterations = 2;
+    match plan_task(&robot, &model, &task, None) {
+        Err(PlanError::Infeasible {
+            reason,
+            shortest_duration_s,
+        }) => {
+            assert!(reason.contains("branch 0"), "{reason}");
+            assert!(shortest_duration_s.unwrap() > 0.2);
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn plan_documents_take_joint_vectors_or_poses() {
+    let doc = |goal: serde_json::Value| {
+        serde_json::from_value::<PlanSpec>(serde_json::json!({
+            "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0], "goal": goal, "duration_s": 3.0
+        }))
+    };
+    let joints = doc(serde_json::json!([1.2, 1.0, 0.0, 0.6, 1.2, 1.5])).unwrap();
+    assert_eq!(
+        joints.goal,
+        Target::Joints(vec![1.2, 1.0, 0.0, 0.6, 1.2, 1.5])
+    );
+    assert_eq!(joints.to_request().unwrap().goal.len(), 6);
+    let pose = doc(serde_json::json!({
+        "position_m": [0.9, 0.3, 0.4], "quaternion_wxyz": [0.5, 0.5, 0.5, 0.5]
+    }))
+    .unwrap();
+    assert!(pose.goal.is_pose());
+    match pose.to_request() {
+        Err(PlanError::Invalid { field, .. }) => assert_eq!(field, FieldPath::key("goal")),
+        other => panic!("{other:?}"),
+    }
+    let task = pose.to_task().unwrap();
+    assert!(task.request.goal.is_empty() && task.goal.is_pose());
+    // Round trip of both forms.
+    let text = serde_json::to_string(&pose).unwrap();
+    assert_eq!(serde_json::from_str::<PlanSpec>(&text).unwrap(), pose);
+    // Anything else: a message that says what is expected.
+    let err = doc(serde_json::json!("home")).unwrap_err().to_string();
+    assert!(
+        err.contains("joint vector") && err.contains("pose"),
+        "{err}"
+    );
+    let err = doc(serde_json::json!({"position_m": [0.9, 0.3]}))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("3"), "{err}");
+    let err = doc(serde_json::json!({"position_m": [0.9, 0.3, 0.4]}))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("quaternion_wxyz"), "{err}");
 }

@@ -8,7 +8,10 @@
 //! `created_at`, `dynamics` and `model_version`; `GET .../cycles/{cycle_id}` returns the same.
 //! A takt shorter than the ratings allow is 422 `infeasible` with `shortest_duration_s` (the
 //! shortest feasible `cycle_time_s`, stopping at every waypoint) and the pointer
-//! `/cycle_time_s`.
+//! `/cycle_time_s`. A waypoint may be a tool pose (`{"pose": POSE}` instead of `{"q": [...]}`):
+//! its inverse-kinematics branch is chosen for least estimated energy
+//! ([`crate::planner::cycle::plan_cycle_task`]), and a pose out of reach is 422 `unreachable`
+//! naming it (`/waypoints/2/pose`).
 
 use std::sync::Arc;
 
@@ -155,7 +158,9 @@ fn cycle_error(err: &PlanError) -> ApiError {
         (status = 409, description = "`dynamics: model` but the robot has no active model",
          body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid value (`field` names it); a takt \
-                                      too short (`infeasible`, with `shortest_duration_s`)",
+                                      too short (`infeasible`, with `shortest_duration_s`); a \
+                                      pose waypoint out of reach (`unreachable`, with \
+                                      `distance_m`)",
          body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Not done within the request timeout", body = Problem,
          content_type = "application/problem+json"),
@@ -170,7 +175,8 @@ pub async fn create_cycle(
 ) -> Result<Json<Value>, ApiError> {
     let body = CycleBody::parse(raw)?;
     let ctx = RobotContext::load(&state, path_id(&id)?).await?;
-    let request = body.cycle.to_request().map_err(|e| cycle_error(&e))?;
+    let task = body.cycle.to_task().map_err(|e| cycle_error(&e))?;
+    let request = &task.request;
     if let Some(p) = request.sample_period_s.or(request.control_period_s)
         && p.is_finite()
         && p > 0.0
@@ -189,7 +195,7 @@ pub async fn create_cycle(
     let model = resolved.dynamics.clone();
     let planned = state
         .compute("cycle", move |cancel| {
-            cycle::plan_cycle(&robot, model.as_ref(), &request, Some(cancel))
+            cycle::plan_cycle_task(&robot, model.as_ref(), &task, Some(cancel))
         })
         .await?
         .map_err(|e| cycle_error(&e))?;

@@ -378,6 +378,18 @@ impl ApiError {
             }
             // Only a request whose client went away (or timed out) is cancelled.
             PlanError::Cancelled => Self::Unavailable("planning was cancelled".to_owned()),
+            PlanError::Unreachable {
+                field,
+                distance_m,
+                angle_rad,
+                closest_q,
+            } => Self::Unreachable {
+                detail: err.to_string(),
+                field: Some(format!("{prefix}{}", field.json_pointer())),
+                distance_m: *distance_m,
+                angle_rad: *angle_rad,
+                closest_q: closest_q.clone(),
+            },
         }
     }
 

@@ -9,8 +9,14 @@
 //! `created_at`, `dynamics` and `model_version`; the same document is stored and is what
 //! `GET .../plans/{plan_id}` returns.
 //!
+//! `start` and `goal` are each a joint vector or a tool pose ([`planner::Target`]): with a pose
+//! every inverse-kinematics branch is planned ([`planner::plan_task`]) and the least-energy
+//! plan returned, with the branches it compared in `branches`.
+//!
 //! Errors: a field the planner rejects is 422 with that field as the pointer (`/start/4`); no
-//! feasible move is 422 `infeasible` with the `shortest_duration_s` extension member; no model
+//! feasible move is 422 `infeasible` with the `shortest_duration_s` extension member; a pose no
+//! joint vector inside the limits reaches is 422 `unreachable` naming it (`/goal`) with
+//! `distance_m`, `angle_rad` and `closest_q`; no model
 //! for `dynamics: model` is 409 `no-model`; `dynamics: known` on a robot without masses and
 //! inertias is 422 `no-known-dynamics`.
 //!
@@ -42,7 +48,9 @@ use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::metrics;
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
-use crate::planner::{self, AlgorithmName, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec};
+use crate::planner::{
+    self, AlgorithmName, BranchReport, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec, Target,
+};
 use crate::store::time::rfc3339;
 use crate::store::{ListFilter, NewPlan, PlanRecord, Store, StoreResult};
 use crate::trajectory::{JointPolynomial, Trajectory};
@@ -108,10 +116,13 @@ pub struct OptimizerBody {
     "duration_s": 3.0
 }))]
 pub struct PlanBody {
-    /// Start configuration, rad, one entry per joint, within the position limits.
-    pub start: Vec<f64>,
-    /// Goal configuration, rad.
-    pub goal: Vec<f64>,
+    /// Start: a configuration, rad, one entry per joint, within the position limits; or a tool
+    /// pose `{"position_m": [x, y, z], "quaternion_wxyz": [w, x, y, z]}` (base frame), whose
+    /// inverse-kinematics branches are all planned.
+    pub start: Target,
+    /// Goal: a configuration, rad, or a tool pose (every branch planned, the least-energy plan
+    /// returned; `branches` in the plan lists them).
+    pub goal: Target,
     /// Fixed move time, s. Give this or `duration_range_s`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
@@ -255,6 +266,9 @@ pub struct PlanDocument {
     pub samples: Option<Vec<PlanSample>>,
     /// For a model that carries its training data's coverage: how far the plan leaves it.
     pub model_domain: Option<PlanDomain>,
+    /// With a pose for `start` or `goal`: the inverse-kinematics branch pairs compared (at
+    /// most 16, nearest in joint space first) and the one chosen (least energy).
+    pub branches: Option<BranchReport>,
 }
 
 /// How far a plan's states lie outside the region the model's training data covered.
@@ -608,7 +622,11 @@ fn outcome<T>(result: &Result<T, ApiError>) -> &'static str {
     match result {
         Ok(_) => "ok",
         Err(ApiError::Infeasible { .. }) => "infeasible",
-        Err(ApiError::InvalidField { .. } | ApiError::InvalidBody { .. }) => "invalid",
+        Err(
+            ApiError::InvalidField { .. }
+            | ApiError::InvalidBody { .. }
+            | ApiError::Unreachable { .. },
+        ) => "invalid",
         Err(ApiError::NoModel(_)) => "no_model",
         Err(ApiError::NoKnownDynamics { .. }) => "no_known_dynamics",
         Err(ApiError::Unavailable(_)) => "cancelled",
@@ -623,16 +641,16 @@ async fn plan_and_store(
     prefix: &str,
 ) -> Result<Value, ApiError> {
     let spec = body.to_spec(prefix)?;
-    let request = spec.to_request().map_err(|e| ApiError::plan(&e, prefix))?;
-    check_samples(&request, prefix)?;
+    let task = spec.to_task().map_err(|e| ApiError::plan(&e, prefix))?;
+    check_samples(&task.request, prefix)?;
     let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
     let robot = ctx.robot.clone();
     let model = resolved.dynamics.clone();
-    let planning = request.clone();
+    let planning = task.clone();
     let (planned, seconds) = state
         .compute("plan", move |cancel| {
             let started = Instant::now();
-            let planned = planner::plan(&robot, model.as_ref(), &planning, Some(cancel));
+            let planned = planner::plan_task(&robot, model.as_ref(), &planning, Some(cancel));
             (planned, started.elapsed().as_secs_f64())
         })
         .await?;
@@ -643,7 +661,7 @@ async fn plan_and_store(
         Err(_) => "invalid",
     };
     metrics::plan_seconds(resolved.choice.as_str(), result_label, seconds);
-    let plan = planned.map_err(|e| plan_error(&e, &request, prefix))?;
+    let plan = planned.map_err(|e| plan_error(&e, &task.request, prefix))?;
     let mut document = serde_json::to_value(&plan)
         .map_err(|e| ApiError::Internal(format!("plan document: {e}")))?;
     if let Value::Object(map) = &mut document {
@@ -687,7 +705,8 @@ async fn plan_and_store(
          content_type = "application/problem+json"),
         (status = 422, description = "Wrong shape or invalid value (`field` names it); no \
                                       feasible move (`infeasible`, with `shortest_duration_s`); \
-                                      `dynamics: known` without known dynamics \
+                                      a pose out of reach (`unreachable`, `field` names it, with \
+                                      `distance_m`); `dynamics: known` without known dynamics \
                                       (`no-known-dynamics`)",
          body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Not done within the request timeout", body = Problem,

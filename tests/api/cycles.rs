@@ -113,3 +113,59 @@ async fn bad_cycles_get_422_naming_the_field() {
         .await
         .problem(404);
 }
+
+#[tokio::test]
+async fn pose_waypoints_get_a_branch_each_and_bad_ones_422() {
+    let app = TestApp::new();
+    let uri = cycles_uri(REF);
+    // The pick waypoint as the pose of its configuration.
+    let fk = app
+        .post_json(
+            &format!("/v1/robots/{REF}/fk"),
+            &json!({"q": [[0.9, 0.9, -0.1, 0.2, 0.8, 0.6]]}),
+        )
+        .await
+        .ok();
+    let pose = fk["poses"][0].clone();
+    let mut posed = body();
+    posed["waypoints"][2] = json!({"pose": pose, "dwell_s": 0.3});
+    let cycle = app.post_json(&uri, &posed).await.ok();
+    let report = &cycle["branches"]["waypoints"][0];
+    assert_eq!(report["waypoint"], 2);
+    let candidates = report["candidates"].as_array().unwrap();
+    assert!(!candidates.is_empty());
+    let chosen = &candidates[report["chosen"].as_u64().unwrap() as usize];
+    assert_eq!(cycle["waypoints"][2]["q"], chosen["q"]);
+    assert_eq!(chosen["estimate_j"], cycle["branches"]["estimate_j"]);
+    let read = app
+        .get(&format!("{uri}/{}", cycle["id"].as_str().unwrap()))
+        .await
+        .ok();
+    assert_eq!(read, cycle);
+
+    let mut both = body();
+    both["waypoints"][2]["pose"] = pose.clone();
+    let p = app.post_json(&uri, &both).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/waypoints/2/pose"));
+
+    let mut far = body();
+    far["waypoints"][2] =
+        json!({"pose": {"position_m": [4.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}});
+    let p = app.post_json(&uri, &far).await.problem(422);
+    assert_eq!(p.problem_type, "urn:jouleplan:problem:unreachable");
+    assert_eq!(p.field.as_deref(), Some("/waypoints/2/pose"));
+    assert!(p.distance_m.unwrap() > 1.0);
+
+    let mut malformed = body();
+    malformed["waypoints"][2] = json!({"pose": {"position_m": [0.9, 0.3]}});
+    let p = app.post_json(&uri, &malformed).await.problem(422);
+    assert!(
+        p.field
+            .as_deref()
+            .unwrap_or_default()
+            .starts_with("/waypoints/2/pose"),
+        "{:?} {}",
+        p.field,
+        p.detail
+    );
+}

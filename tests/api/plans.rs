@@ -615,10 +615,11 @@ async fn the_plan_document_matches_its_openapi_schema() {
     assert!(schema.is_object());
     assert_documented(&doc, schema, &plan, "");
     // And the other way round: every documented top-level member is there.
-    // (`store_error` is only in a plan the store could not take.)
+    // (`store_error` is only in a plan the store could not take, `branches` only in a plan
+    // with a pose end.)
     for name in properties(&doc, schema) {
         assert!(
-            plan.get(&name).is_some() || name == "store_error",
+            plan.get(&name).is_some() || name == "store_error" || name == "branches",
             "{name} documented but not sent"
         );
     }
@@ -801,4 +802,112 @@ async fn samples_stream_on_the_controller_clock() {
         "/control_period_s",
     )
     .await;
+}
+
+/// The pose of the README's `jouleplan ik` example (several branches inside the limits).
+fn taught_pose() -> Value {
+    json!({
+        "position_m": [1.1216597699603295, 0.34383670384982384, -0.12367348191449258],
+        "quaternion_wxyz": [0.2948245778083011, -0.7350046891526943, 0.5864058051295369, -0.1702198782577632]
+    })
+}
+
+#[tokio::test]
+async fn a_pose_goal_is_planned_on_every_branch_and_the_least_energy_one_chosen() {
+    let app = TestApp::new();
+    let body = with(
+        &plan_body(),
+        json!({"goal": taught_pose(), "dynamics": "known"}),
+    );
+    let plan = app.post_json(&plans_uri(REF), &body).await.ok();
+    let branches = &plan["branches"];
+    let compared = branches["compared"].as_array().unwrap();
+    assert!(compared.len() >= 2, "{branches}");
+    assert_eq!(branches["goal_solutions"], json!(compared.len()));
+    let chosen = branches["chosen"].as_u64().unwrap() as usize;
+    assert_eq!(compared[chosen]["feasible"], true);
+    assert_eq!(compared[chosen]["energy_j"], plan["energy_j"]);
+    let least = compared
+        .iter()
+        .filter(|b| b["feasible"] == true)
+        .map(|b| b["energy_j"].as_f64().unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(plan["energy_j"].as_f64().unwrap(), least);
+    for b in compared {
+        assert_eq!(b["start"], body["start"]);
+        assert_eq!(b["goal"].as_array().unwrap().len(), 6);
+    }
+    // Its branch report is documented.
+    let doc = serde_json::to_value(jouleplan::service::openapi()).unwrap();
+    assert_documented(
+        &doc,
+        &doc["components"]["schemas"]["PlanDocument"],
+        &plan,
+        "",
+    );
+    // The stored document is the one returned, branches included.
+    let id = plan["id"].as_str().unwrap();
+    let fetched = app.get(&format!("{}/{id}", plans_uri(REF))).await.ok();
+    assert_eq!(fetched, plan);
+    // A plan of joint vectors has no branches.
+    let joints = app
+        .post_json(
+            &plans_uri(REF),
+            &with(&plan_body(), json!({"dynamics": "known"})),
+        )
+        .await
+        .ok();
+    assert!(joints.get("branches").is_none());
+}
+
+#[tokio::test]
+async fn an_unreachable_pose_is_422_unreachable_naming_the_field() {
+    let app = TestApp::new();
+    let far = json!({"position_m": [4.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]});
+    let body = with(&plan_body(), json!({"goal": far, "dynamics": "known"}));
+    let p = app.post_json(&plans_uri(REF), &body).await.problem(422);
+    assert_eq!(p.problem_type, "urn:jouleplan:problem:unreachable");
+    assert_eq!(p.field.as_deref(), Some("/goal"));
+    assert!(p.distance_m.unwrap() > 1.0, "{}", p.detail);
+    assert_eq!(p.closest_q.as_ref().map(Vec::len), Some(6));
+    // The start too, and in a batch under the task's pointer.
+    let body = with(&plan_body(), json!({"start": far, "dynamics": "known"}));
+    let p = app.post_json(&plans_uri(REF), &body).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/start"));
+    let batch = app
+        .post_json(
+            &format!("/v1/robots/{REF}/plan-batches"),
+            &json!({"tasks": [plan_body(), body]}),
+        )
+        .await
+        .ok();
+    assert_eq!(batch["results"][1]["status"], 422);
+    assert_eq!(batch["results"][1]["problem"]["field"], "/tasks/1/start");
+}
+
+#[tokio::test]
+async fn a_malformed_pose_is_422_naming_the_field() {
+    let app = TestApp::new();
+    let cases = [
+        (
+            json!({"position_m": [0.9, 0.3], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}),
+            "/goal/position_m",
+        ),
+        (json!({"position_m": [0.9, 0.3, 0.4]}), "/goal"),
+        (
+            json!({"position_m": [0.9, 0.3, 0.4], "quaternion_wxyz": [2.0, 0.0, 0.0, 0.0]}),
+            "/goal/quaternion_wxyz",
+        ),
+        (
+            json!({"position_m": [0.9, 0.3, 0.4], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0], "frame": "tool"}),
+            "/goal",
+        ),
+        (json!("home"), "/goal"),
+    ];
+    for (goal, field) in cases {
+        let body = with(&plan_body(), json!({"goal": goal, "dynamics": "known"}));
+        let p = app.post_json(&plans_uri(REF), &body).await.problem(422);
+        let got = p.field.as_deref().unwrap_or_default();
+        assert!(got.starts_with(field), "{goal}: {got} ({})", p.detail);
+    }
 }

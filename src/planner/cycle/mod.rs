@@ -53,12 +53,20 @@ use super::{
 use crate::dynamics::{InverseDynamics, Payload, WithPayload};
 use crate::energy::{self, EnergyModel, PowerModel, Quadrature};
 use crate::field::FieldPath;
+use crate::kinematics::PoseSpec;
 use crate::optim::Objective;
 use crate::optim::lbfgs::{self, LbfgsSettings};
+use crate::planner::target::Target;
 use crate::robot::{MAX_JOINTS, Robot};
 use crate::trajectory::{
     self, EndState, JointPolynomial, Motion, Piecewise, PolyFamily, RestToRest, SegmentBasis,
     SegmentFamily, Trajectory,
+};
+
+mod branches;
+pub use branches::{
+    BranchCandidate, CycleBranchReport, CycleTask, MAX_BRANCHES_PER_WAYPOINT, NOMINAL_MARGIN,
+    WaypointBranches, plan_cycle_task,
 };
 
 /// Waypoints of a cycle, at least and at most.
@@ -244,6 +252,10 @@ pub struct Cycle {
     pub solver: CycleSolverReport,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub samples: Option<Vec<PlanSample>>,
+    /// With pose waypoints: the inverse-kinematics branches compared per pose waypoint and the
+    /// ones chosen ([`plan_cycle_task`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub branches: Option<CycleBranchReport>,
 }
 
 impl Cycle {
@@ -815,6 +827,7 @@ pub fn plan_cycle(
             fly_by: fly_report,
         },
         samples: None,
+        branches: None,
     };
     if let Some(p) = req.sample_period_s.or(req.control_period_s) {
         let times = sample_times(cycle.cycle_time_s, p);
@@ -1652,12 +1665,18 @@ pub fn segment_energy(
     Ok(energy::energy(motion, dynamics, power, &Quadrature::reporting())?.total_j)
 }
 
-/// A waypoint as a document.
+/// A waypoint as a document: `{"q": [...]}` (a joint vector, rad) or `{"pose": POSE}` (a
+/// tool pose, whose inverse-kinematics branch is chosen for least energy, see
+/// [`plan_cycle_task`]), with `stop` and `dwell_s` either way.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WaypointSpec {
-    /// Joint configuration, rad.
-    pub q: Vec<f64>,
+    /// Joint configuration, rad. Give this or `pose`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q: Option<Vec<f64>>,
+    /// Pose of the tool centre point, base frame, instead of `q`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose: Option<PoseSpec>,
     /// `false`: a fly-by point (not the first or last waypoint).
     #[serde(default = "yes")]
     pub stop: bool,
@@ -1732,11 +1751,50 @@ pub struct CycleSpec {
 }
 
 impl CycleSpec {
-    /// The request this document describes.
+    /// The request this document describes, when every waypoint is a joint vector (a pose
+    /// needs the robot's inverse kinematics: see [`CycleSpec::to_task`] and
+    /// [`plan_cycle_task`]).
     ///
     /// # Errors
     /// [`PlanError::Invalid`] naming the field.
     pub fn to_request(&self) -> Result<CycleRequest, PlanError> {
+        let task = self.to_task()?;
+        if let Some(k) = task.targets.iter().position(Target::is_pose) {
+            return Err(invalid(
+                FieldPath::key("waypoints").index(k).at("pose"),
+                "is a pose: plan the cycle with planner::plan_cycle_task, which chooses its \
+                 inverse-kinematics branch",
+            ));
+        }
+        Ok(task.request)
+    }
+
+    /// The task this document describes: every waypoint's target (joint vector or pose) and
+    /// the request (the `q` of a pose waypoint empty, see [`CycleTask`]).
+    ///
+    /// # Errors
+    /// [`PlanError::Invalid`] naming the field.
+    pub fn to_task(&self) -> Result<CycleTask, PlanError> {
+        let mut targets = Vec::with_capacity(self.waypoints.len());
+        for (k, w) in self.waypoints.iter().enumerate() {
+            let at = FieldPath::key("waypoints").index(k);
+            targets.push(match (&w.q, &w.pose) {
+                (Some(q), None) => Target::Joints(q.clone()),
+                (None, Some(p)) => Target::Pose(*p),
+                (Some(_), Some(_)) => {
+                    return Err(invalid(
+                        at.at("pose"),
+                        "give either q (a joint vector, rad) or pose, not both",
+                    ));
+                }
+                (None, None) => {
+                    return Err(invalid(
+                        at.at("q"),
+                        "is required: a joint vector, rad (or give pose, a tool pose)",
+                    ));
+                }
+            });
+        }
         let energy_model = super::parse_energy_model(&self.energy_model, self.regeneration)?;
         let rest = super::parse_rest(self.rest_to_rest.as_deref())?;
         let fly_by = self.waypoints.iter().any(|w| !w.stop);
@@ -1782,12 +1840,13 @@ impl CycleSpec {
                 Ok(SegmentRequest { payload, duration })
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(CycleRequest {
+        let request = CycleRequest {
             waypoints: self
                 .waypoints
                 .iter()
-                .map(|w| Waypoint {
-                    q: w.q.clone(),
+                .zip(&targets)
+                .map(|(w, t)| Waypoint {
+                    q: t.joints().map(<[f64]>::to_vec).unwrap_or_default(),
                     stop: w.stop,
                     dwell_s: w.dwell_s,
                 })
@@ -1799,7 +1858,8 @@ impl CycleSpec {
             family,
             control_period_s: self.control_period_s,
             sample_period_s: self.sample_period_s,
-        })
+        };
+        Ok(CycleTask { targets, request })
     }
 }
 

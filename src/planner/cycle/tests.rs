@@ -359,3 +359,98 @@ fn the_split_shares_the_budget_by_least_energy() {
     let a = vec![(3.0, 1.0), (4.0, 1.0)];
     assert!(split_budget(&[a.clone(), a], 5.0).is_none());
 }
+
+fn pose_cycle(pick: serde_json::Value) -> CycleSpec {
+    serde_json::from_value(serde_json::json!({
+        "waypoints": [
+            {"q": [0.0, 0.3, -0.6, 0.0, 0.4, 0.0]},
+            pick,
+            {"q": [-0.5, 0.9, -0.2, -0.1, 0.7, -0.4]}
+        ],
+        "cycle_time_s": 7.0,
+        "optimizer": small()
+    }))
+    .unwrap()
+}
+
+#[test]
+fn a_pose_waypoint_gets_the_branch_of_least_estimated_energy() {
+    let (robot, model) = setup();
+    let taught = [0.36, 0.33, 0.36, -1.08, 0.01, 2.79];
+    let pose = crate::kinematics::fk(&robot, &taught).unwrap();
+    let spec = pose_cycle(serde_json::json!({"pose": pose.to_spec(), "dwell_s": 0.3}));
+    let task = spec.to_task().unwrap();
+    assert!(task.targets[1].is_pose() && task.request.waypoints[1].q.is_empty());
+    let strip = |mut c: Cycle| {
+        c.solver.solve_time_s = 0.0;
+        if let Some(b) = c.branches.as_mut() {
+            b.solve_time_s = 0.0;
+        }
+        c
+    };
+    let cycle = strip(plan_cycle_task(&robot, &model, &task, None).unwrap());
+    let report = cycle.branches.as_ref().unwrap();
+    assert_eq!(report.waypoints.len(), 1);
+    let w = &report.waypoints[0];
+    assert_eq!(w.waypoint, 1);
+    assert!(w.candidates.len() >= 2, "{report:?}");
+    assert!(w.candidates.len() <= MAX_BRANCHES_PER_WAYPOINT);
+    assert_eq!(
+        report.segment_searches,
+        2 * w.candidates.len(),
+        "one quick search per pair of candidates per segment"
+    );
+    // The chosen branch has the least estimate, which is the cycle's.
+    let chosen = &w.candidates[w.chosen];
+    assert_eq!(chosen.estimate_j, report.estimate_j);
+    for c in &w.candidates {
+        assert!(c.estimate_j.is_none_or(|e| e >= chosen.estimate_j.unwrap()));
+    }
+    // The cycle passes the chosen configuration, which reproduces the pose.
+    assert_eq!(cycle.waypoints[1].q, chosen.q);
+    let got = crate::kinematics::fk(&robot, &chosen.q).unwrap();
+    assert!(got.position_error(&pose) < 1e-9);
+    assert!(got.orientation_error(&pose) < 1e-9);
+    let end = &cycle.trajectories().unwrap()[0];
+    let (mut q, mut qd, mut qdd) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
+    end.eval(end.duration, &mut q, &mut qd, &mut qdd).unwrap();
+    let reached = crate::kinematics::fk(&robot, &q).unwrap();
+    assert!(reached.position_error(&pose) < 1e-9);
+    // Deterministic.
+    let again = strip(plan_cycle_task(&robot, &model, &task, None).unwrap());
+    assert_eq!(again, cycle);
+}
+
+#[test]
+fn pose_waypoints_are_checked_naming_the_field() {
+    let (robot, model) = setup();
+    let q = serde_json::json!([0.9, 0.9, -0.1, 0.2, 0.8, 0.6]);
+    let pose =
+        serde_json::json!({"position_m": [0.9, 0.3, 0.4], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]});
+    let field = |spec: CycleSpec| match spec.to_task() {
+        Err(PlanError::Invalid { field, .. }) => field,
+        other => panic!("{other:?}"),
+    };
+    let wp = FieldPath::key("waypoints").index(1);
+    assert_eq!(
+        field(pose_cycle(serde_json::json!({"q": q, "pose": pose}))),
+        wp.at("pose")
+    );
+    assert_eq!(
+        field(pose_cycle(serde_json::json!({"dwell_s": 0.1}))),
+        wp.at("q")
+    );
+    match pose_cycle(serde_json::json!({"pose": pose})).to_request() {
+        Err(PlanError::Invalid { field, .. }) => assert_eq!(field, wp.at("pose")),
+        other => panic!("{other:?}"),
+    }
+    let far =
+        serde_json::json!({"position_m": [4.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]});
+    let task = pose_cycle(serde_json::json!({"pose": far}))
+        .to_task()
+        .unwrap();
+    match plan_cycle_task(&robot, &model, &task, None) {
+        Err(PlanError::Unreachable { field, .. }) => assert_eq!(field, wp.at("pose")),
+        other => panic!("{other:?}"),
+    }
+}
