@@ -98,7 +98,10 @@ pub struct CycleBranchReport {
     pub solve_time_s: f64,
 }
 
-/// Plans a cycle whose waypoints may be poses (see the [module documentation](self)); a
+/// Plans a cycle whose waypoints may be poses: per pose waypoint at most
+/// [`MAX_BRANCHES_PER_WAYPOINT`] branches, a quick quartic estimate of every segment for every
+/// pair of candidates, a dynamic programme over the waypoints, then [`plan_cycle`] on the
+/// chosen configurations (the README, "Pose waypoints", has the details); a
 /// cycle of joint vectors only is [`plan_cycle`] itself, without `branches`.
 ///
 /// # Errors
