@@ -534,7 +534,11 @@ impl JointRatings {
     }
 }
 
-fn check_request(
+/// Checks a request against the robot and the dynamics before any search: what [`plan`] runs
+/// first. Public for the fuzz targets only (`fuzz/`), which check request bodies against the
+/// reference robot without planning.
+#[doc(hidden)]
+pub fn check_request(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     req: &PlanRequest,

@@ -462,8 +462,14 @@ fn location_members(e: &DatasetError) -> Map<String, Value> {
     m
 }
 
-/// Parses an upload with the robot's joint count; the 422 response on failure.
-fn parse_upload(bytes: &[u8], format: DatasetFormat, joints: usize) -> Result<Dataset, Response> {
+/// Parses an upload with the robot's joint count; the 422 response on failure. Public for the
+/// fuzz targets only (`fuzz/`).
+#[doc(hidden)]
+pub fn parse_upload(
+    bytes: &[u8],
+    format: DatasetFormat,
+    joints: usize,
+) -> Result<Dataset, Response> {
     let text = std::str::from_utf8(bytes).map_err(|e| {
         let valid = &bytes[..e.valid_up_to()];
         let line = valid.iter().filter(|b| **b == b'\n').count() + 1;
@@ -804,8 +810,10 @@ pub async fn delete_dataset(
     }
 }
 
-/// Splits a train body into the training request and `activate`, `on_restart`.
-fn train_body(
+/// Splits a train body into the training request and `activate`, `on_restart`, and checks the
+/// request. Public for the fuzz targets only (`fuzz/`).
+#[doc(hidden)]
+pub fn train_body(
     mut body: Map<String, Value>,
 ) -> Result<(TrainingRequest, bool, OnRestart), ApiError> {
     let activate = match body.remove("activate") {

@@ -534,6 +534,17 @@ fn check_samples(request: &PlanRequest, prefix: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// The planner's request a body describes, with the service's own bound on the samples; the
+/// robot and the dynamics are checked by the planner. Public for the fuzz targets only
+/// (`fuzz/`).
+#[doc(hidden)]
+pub fn request_of(body: &PlanBody, prefix: &str) -> Result<PlanRequest, ApiError> {
+    let spec = body.to_spec(prefix)?;
+    let request = spec.to_request().map_err(|e| ApiError::plan(&e, prefix))?;
+    check_samples(&request, prefix)?;
+    Ok(request)
+}
+
 /// A planner error, with an infeasible duration pointing at the duration field.
 fn plan_error(err: &planner::PlanError, request: &PlanRequest, prefix: &str) -> ApiError {
     match ApiError::plan(err, prefix) {
@@ -587,9 +598,7 @@ async fn plan_and_store(
     body: PlanBody,
     prefix: &str,
 ) -> Result<Value, ApiError> {
-    let spec = body.to_spec(prefix)?;
-    let request = spec.to_request().map_err(|e| ApiError::plan(&e, prefix))?;
-    check_samples(&request, prefix)?;
+    let request = request_of(&body, prefix)?;
     let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
     let robot = ctx.robot.clone();
     let model = resolved.dynamics.clone();
