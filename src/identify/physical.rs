@@ -14,7 +14,7 @@
 //! vector, which reproduces the identifiable combinations exactly. Only the D-H kinematics and
 //! gravity are needed, which every robot description has.
 
-use nalgebra::{DMatrix, DVector, Vector3};
+use nalgebra::{DMatrix, DVector, Dyn, SVD, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::{IdentifyError, Samples};
@@ -153,9 +153,34 @@ pub fn regressor_singular_values(
         };
         y.column_mut(c).scale_mut(s);
     }
-    let mut sv: Vec<f64> = y.singular_values().iter().copied().collect();
+    let mut sv: Vec<f64> = svd(y, false)?.singular_values.iter().copied().collect();
     sv.sort_by(|a, b| b.total_cmp(a));
     Ok(sv)
+}
+
+/// The SVD of a column-scaled regressor, or an error where nalgebra's would never return.
+///
+/// nalgebra's `svd` iterates until convergence without a bound, and a matrix with an infinite
+/// or NaN entry never converges: samples that are finite but huge (a velocity of 1e200 rad/s,
+/// squared in the regressor) made a dataset upload's quality report, and training, spin for
+/// ever. Such a matrix is refused, and the iterations are bounded (LAPACK's `dbdsqr` allows
+/// 6 n^2) for anything else that would not converge.
+fn svd(y: DMatrix<f64>, vectors: bool) -> Result<SVD<f64, Dyn, Dyn>, IdentifyError> {
+    if y.iter().any(|v| !v.is_finite()) {
+        return Err(IdentifyError::Numerical(
+            "the regressor of the samples is not finite: a joint position, velocity or \
+             acceleration is too large"
+                .into(),
+        ));
+    }
+    let dim = y.nrows().min(y.ncols());
+    let max_iterations = 6 * dim * dim + 1;
+    y.try_svd(vectors, vectors, f64::EPSILON, max_iterations)
+        .ok_or_else(|| {
+            IdentifyError::Numerical(
+                "the singular value decomposition of the regressor did not converge".into(),
+            )
+        })
 }
 
 impl PhysicalModel {
@@ -209,7 +234,7 @@ impl PhysicalModel {
         for (c, s) in scales.iter().enumerate() {
             y.column_mut(c).scale_mut(*s);
         }
-        let svd = y.svd(true, true);
+        let svd = svd(y, true)?;
         let smax = svd.singular_values.max();
         let eps = smax * RANK_TOLERANCE;
         let rank = svd.rank(eps);

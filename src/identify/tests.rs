@@ -88,6 +88,30 @@ fn physical_identification_recovers_noise_free_torques() {
     assert_eq!(a, b);
 }
 
+/// Samples that are finite but huge put infinities in the regressor; nalgebra's SVD of such a
+/// matrix never returned, so an upload's quality report (and training) spun for ever. Found by
+/// a CSV of huge values run through the `dataset_csv` fuzz target (README, "Fuzzing").
+#[test]
+fn huge_samples_give_a_numerical_error_not_an_endless_svd() {
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let mut data = synthetic(&robot, 40, 5);
+    for (k, v) in data.qd.iter_mut().enumerate() {
+        *v = if k % 2 == 0 { 1e200 } else { -1e200 };
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let view = data.view();
+        let sv = physical::regressor_singular_values(&robot, &view, 1).map(drop);
+        let fit = PhysicalModel::fit(&robot, &view).map(drop);
+        let _ = tx.send((sv, fit));
+    });
+    let (sv, fit) = rx
+        .recv_timeout(std::time::Duration::from_secs(60))
+        .expect("the regressor's SVD returns");
+    assert!(matches!(sv, Err(IdentifyError::Numerical(_))), "{sv:?}");
+    assert!(matches!(fit, Err(IdentifyError::Numerical(_))), "{fit:?}");
+}
+
 #[test]
 fn errors_are_zero_for_the_truth_and_relative_to_std() {
     let robot = Robot::from_json(FIXTURE).unwrap();
