@@ -158,9 +158,12 @@ impl HiddenLayer {
 
     fn validate(&self, name: &str) -> Result<(), IdentifyError> {
         let n = self.spreads.len();
+        // `checked_mul`: `dim` is the document's, and a huge one must be an error, not an
+        // overflow.
+        let coordinates = n.checked_mul(self.dim);
         if self.dim == 0
             || n > MAX_NEURONS
-            || self.centres.len() != n * self.dim
+            || coordinates != Some(self.centres.len())
             || self.kernels.len() != n
         {
             return Err(IdentifyError::Invalid(format!(
@@ -180,7 +183,7 @@ impl HiddenLayer {
         }
         if !(self.input_weights.is_empty()
             || self.input_weights.len() == self.dim
-            || self.input_weights.len() == n * self.dim)
+            || Some(self.input_weights.len()) == coordinates)
             || self
                 .input_weights
                 .iter()
@@ -189,7 +192,7 @@ impl HiddenLayer {
             return Err(IdentifyError::Invalid(format!(
                 "{name} layer: input weights must be empty, {} or {} finite values >= 0",
                 self.dim,
-                n * self.dim
+                self.centres.len()
             )));
         }
         Ok(())

@@ -112,6 +112,20 @@ fn huge_samples_give_a_numerical_error_not_an_endless_svd() {
     assert!(matches!(fit, Err(IdentifyError::Numerical(_))), "{fit:?}");
 }
 
+/// A layer's `dim` comes from the document: `neurons * dim` overflowed (a panic where overflow
+/// is checked) before the dimension was compared with the model's. Found by a document with a
+/// huge `dim` run through the `model_document` fuzz target (README, "Fuzzing").
+#[test]
+fn a_model_layer_of_huge_dimension_is_rejected() {
+    let mut doc: serde_json::Value =
+        serde_json::from_str(include_str!("../../fixtures/models/food-robot-6dof.json")).unwrap();
+    for dim in [u64::MAX, 1 << 63] {
+        doc["model"]["params"]["m_layer"]["dim"] = dim.into();
+        let err = model::ModelDocument::from_json(&doc.to_string()).unwrap_err();
+        assert!(err.to_string().contains("m layer"), "{err}");
+    }
+}
+
 #[test]
 fn errors_are_zero_for_the_truth_and_relative_to_std() {
     let robot = Robot::from_json(FIXTURE).unwrap();
