@@ -49,7 +49,8 @@ use super::metrics;
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
 use crate::planner::{
-    self, AlgorithmName, BranchReport, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec, Target,
+    self, AlgorithmName, BranchReport, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec,
+    PlanTask, Target,
 };
 use crate::store::time::rfc3339;
 use crate::store::{ListFilter, NewPlan, PlanRecord, Store, StoreResult};
@@ -583,6 +584,18 @@ fn check_samples(request: &PlanRequest, prefix: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// The planner's task a body describes (its ends, joint vectors or poses, and the request),
+/// with the service's own bound on the samples; the robot and the dynamics are checked by the
+/// planner. Public for the fuzz targets only
+/// (`fuzz/`).
+#[doc(hidden)]
+pub fn task_of(body: &PlanBody, prefix: &str) -> Result<PlanTask, ApiError> {
+    let spec = body.to_spec(prefix)?;
+    let task = spec.to_task().map_err(|e| ApiError::plan(&e, prefix))?;
+    check_samples(&task.request, prefix)?;
+    Ok(task)
+}
+
 /// A planner error, with an infeasible duration pointing at the duration field.
 fn plan_error(err: &planner::PlanError, request: &PlanRequest, prefix: &str) -> ApiError {
     match ApiError::plan(err, prefix) {
@@ -640,9 +653,7 @@ async fn plan_and_store(
     body: PlanBody,
     prefix: &str,
 ) -> Result<Value, ApiError> {
-    let spec = body.to_spec(prefix)?;
-    let task = spec.to_task().map_err(|e| ApiError::plan(&e, prefix))?;
-    check_samples(&task.request, prefix)?;
+    let task = task_of(&body, prefix)?;
     let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
     let robot = ctx.robot.clone();
     let model = resolved.dynamics.clone();
