@@ -342,7 +342,8 @@ pub trait Store: Send + Sync {
     fn ping(&self) -> StoreResult<()>;
     /// Checks that the database takes a write: commits a one-row update (in place, so it
     /// cannot tell whether a larger write would fit; the service also remembers recent write
-    /// failures, see [`crate::service`]).
+    /// failures, see [`crate::service`]). Does not wait behind a write in progress in this
+    /// process: it then returns `Ok` and leaves the verdict to that write.
     fn probe_write(&self) -> StoreResult<()>;
 
     /// A small persistent key-value setting (e.g. which defaults were seeded).

@@ -647,7 +647,14 @@ impl Store for SqliteStore {
     }
 
     fn probe_write(&self) -> StoreResult<()> {
-        self.conn().execute(
+        // Never wait behind a write in progress (readiness must not queue behind writes): that
+        // write's own outcome tells whether the store takes writes.
+        let conn = match self.conn.try_lock() {
+            Ok(conn) => conn,
+            Err(TryLockError::Poisoned(e)) => e.into_inner(),
+            Err(TryLockError::WouldBlock) => return Ok(()),
+        };
+        conn.execute(
             "INSERT INTO meta (key, value) VALUES ('write_probe', ?1) \
              ON CONFLICT (key) DO UPDATE SET value = excluded.value",
             [now_ms().to_string()],

@@ -555,7 +555,7 @@ fn reads_do_not_wait_for_a_write_in_progress() {
         let rid = rid.clone();
         std::thread::spawn(move || {
             let answers = (
-                store.ping().is_ok(),
+                store.ping().is_ok() && store.probe_write().is_ok(),
                 store.list_robots().map(|r| r.len()).ok(),
                 store.get_robot(&rid).map(|r| r.is_some()).ok(),
                 store
