@@ -274,8 +274,8 @@ pub fn plan_task(
         DurationSpec::Fixed(_) => p.energy_j,
     };
     let mut compared = Vec::with_capacity(pairs.len());
-    let mut best: Option<(usize, f64)> = None;
-    let mut plans = Vec::with_capacity(pairs.len());
+    // The best feasible plan so far: its index in `compared`, its objective, the plan.
+    let mut best: Option<(usize, f64, Plan)> = None;
     let mut shortest: Option<f64> = None;
     for (index, (&(i, j, distance_rad), result)) in pairs.iter().zip(results).enumerate() {
         let mut branch = PlanBranch {
@@ -293,10 +293,9 @@ pub fn plan_task(
                 branch.energy_j = Some(p.energy_j);
                 branch.duration_s = Some(p.duration_s);
                 let value = objective(&p);
-                if best.is_none_or(|(_, v)| value < v) {
-                    best = Some((index, value));
+                if best.as_ref().is_none_or(|(_, v, _)| value < *v) {
+                    best = Some((index, value, p));
                 }
-                plans.push(Some(p));
             }
             Err(PlanError::Infeasible {
                 reason,
@@ -306,14 +305,13 @@ pub fn plan_task(
                     shortest = Some(shortest.map_or(t, |s: f64| s.min(t)));
                 }
                 branch.reason = Some(reason);
-                plans.push(None);
             }
             // A request error or a cancellation is the same for every branch.
             Err(other) => return Err(other),
         }
         compared.push(branch);
     }
-    let Some((chosen, _)) = best else {
+    let Some((chosen, _, mut chosen_plan)) = best else {
         let reasons: Vec<String> = compared
             .iter()
             .enumerate()
@@ -328,13 +326,6 @@ pub fn plan_task(
             shortest_duration_s: shortest,
         });
     };
-    let mut chosen_plan = plans
-        .get_mut(chosen)
-        .and_then(Option::take)
-        .ok_or_else(|| PlanError::Infeasible {
-            reason: "the chosen branch has no plan".into(),
-            shortest_duration_s: None,
-        })?;
     chosen_plan.branches = Some(BranchReport {
         chosen,
         compared,

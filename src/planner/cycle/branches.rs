@@ -32,10 +32,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Borrowed, Cycle, CycleRequest, GRID_ITERATIONS, GRID_POPULATION, MAX_WAYPOINTS, MIN_WAYPOINTS,
-    check_cycle, holding_power, invalid, plan_cycle, segment_request,
+    Cycle, CycleRequest, GRID_ITERATIONS, GRID_POPULATION, MAX_WAYPOINTS, MIN_WAYPOINTS,
+    check_cycle, holding_power, invalid, plan_cycle, segment_models, segment_request,
 };
-use crate::dynamics::{InverseDynamics, WithPayload};
+use crate::dynamics::InverseDynamics;
 use crate::energy::PowerModel;
 use crate::field::FieldPath;
 use crate::kinematics::Arm;
@@ -168,21 +168,7 @@ pub fn plan_cycle_task(
     let ratings = JointRatings::of(robot);
     let m = n - 1;
     let seg_duration = |k: usize| req.segments.get(k).and_then(|s| s.duration);
-    let models: Vec<Box<dyn InverseDynamics + '_>> = (0..m)
-        .map(|k| {
-            match req
-                .segments
-                .get(k)
-                .and_then(|s| s.payload.clone())
-                .filter(|p| !p.is_empty())
-            {
-                Some(p) => {
-                    Box::new(WithPayload::new(dynamics, robot, &p)) as Box<dyn InverseDynamics>
-                }
-                None => Box::new(Borrowed(dynamics)) as Box<dyn InverseDynamics>,
-            }
-        })
-        .collect();
+    let models = segment_models(robot, dynamics, req);
     let dwell: f64 = req.waypoints.iter().map(|w| w.dwell_s).sum();
     let fixed: f64 = (0..m)
         .filter_map(|k| match seg_duration(k) {

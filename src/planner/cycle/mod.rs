@@ -457,6 +457,30 @@ struct Stop {
     assessment: Assessment,
 }
 
+/// Per segment of `req` the dynamics it is planned with: `dynamics` with the segment's
+/// payload, if it has one.
+pub(super) fn segment_models<'a>(
+    robot: &'a Robot,
+    dynamics: &'a dyn InverseDynamics,
+    req: &CycleRequest,
+) -> Vec<Box<dyn InverseDynamics + 'a>> {
+    (0..req.waypoints.len().saturating_sub(1))
+        .map(|k| {
+            match req
+                .segments
+                .get(k)
+                .and_then(|s| s.payload.as_ref())
+                .filter(|p| !p.is_empty())
+            {
+                Some(p) => {
+                    Box::new(WithPayload::new(dynamics, robot, p)) as Box<dyn InverseDynamics>
+                }
+                None => Box::new(Borrowed(dynamics)) as Box<dyn InverseDynamics>,
+            }
+        })
+        .collect()
+}
+
 /// Plans an energy-optimal cycle (see the module docs).
 ///
 /// # Errors
@@ -474,12 +498,7 @@ pub fn plan_cycle(
     let ratings = JointRatings::of(robot);
     let m = req.waypoints.len() - 1;
     let seg_req = |k: usize| req.segments.get(k).cloned().unwrap_or_default();
-    let models: Vec<Box<dyn InverseDynamics + '_>> = (0..m)
-        .map(|k| match seg_req(k).payload.filter(|p| !p.is_empty()) {
-            Some(p) => Box::new(WithPayload::new(dynamics, robot, &p)) as Box<dyn InverseDynamics>,
-            None => Box::new(Borrowed(dynamics)) as Box<dyn InverseDynamics>,
-        })
-        .collect();
+    let models = segment_models(robot, dynamics, req);
     let mut searches = 0usize;
     let mut evaluations = 0u64;
     let mut run =
