@@ -38,6 +38,9 @@ pub struct CycleArgs {
     /// Write the cycle document here instead of standard output.
     #[arg(short = 'o', long, value_name = "FILE")]
     output: Option<PathBuf>,
+    /// Also draw the cycle (positions, velocities, accelerations over the takt) as SVG here.
+    #[arg(long, value_name = "FILE")]
+    svg: Option<PathBuf>,
 }
 
 pub(super) fn load_dynamics(
@@ -67,6 +70,11 @@ pub fn run(args: &CycleArgs) -> Result<(), CliError> {
     let planned =
         cycle::plan_cycle_task(&robot, dynamics.as_ref(), &task, None).map_err(CliError::input)?;
     let text = serde_json::to_string_pretty(&planned).map_err(CliError::other)? + "\n";
+    if let Some(path) = &args.svg {
+        let names: Vec<String> = robot.joints().iter().map(|j| j.name.clone()).collect();
+        let svg = crate::plot::cycle_svg(&planned, &names).map_err(CliError::other)?;
+        io::write_output(Some(path), &svg)?;
+    }
     io::write_output(args.output.as_deref(), &text)
 }
 

@@ -7,9 +7,11 @@
 //! needs too many evaluations in 30 dimensions, and a quasi-Newton method needs about as many
 //! evaluations per step as there are coordinates. The objective has no analytic gradient (the
 //! identified model is a black box to the planner), so the gradient is a forward difference,
-//! and all `dim + 1` points of one gradient go to [`Objective::values`] in one batch (which the
-//! planner evaluates in parallel through the batched dynamics). The line search tries a few
-//! step lengths in one batch too and takes the longest that satisfies Armijo's condition.
+//! computed by [`Objective::forward_gradient`]: by default the `dim` perturbed points in one
+//! batch of [`Objective::values`] (which the planner evaluates in parallel through the batched
+//! dynamics); a work cycle evaluates each segment only at the perturbations it depends on.
+//! The line search tries a few step lengths in one batch too and takes the longest that
+//! satisfies Armijo's condition.
 //!
 //! The search never returns a point worse than its start, is deterministic (no randomness),
 //! and stops on the iteration budget, on a relative decrease below `tolerance` over three
@@ -96,22 +98,19 @@ pub fn minimize(
     if dim == 0 || !value.is_finite() {
         return result(x, value, 0, evaluations, false);
     }
-    let mut rows = vec![0.0; dim.max(STEPS.len()) * dim];
-    let mut vals = vec![0.0; dim.max(STEPS.len())];
-    let gradient = |x: &[f64], fx: f64, rows: &mut [f64], vals: &mut [f64]| -> Vec<f64> {
+    let mut rows = vec![0.0; STEPS.len() * dim];
+    let mut vals = vec![0.0; STEPS.len()];
+    let gradient = |x: &[f64], fx: f64| -> (Vec<f64>, u64) {
         let hs: Vec<f64> = x
             .iter()
             .map(|xi| settings.fd_step * (1.0 + xi.abs()))
             .collect();
-        for (i, row) in rows.chunks_exact_mut(dim).take(dim).enumerate() {
-            row.copy_from_slice(x);
-            row[i] += hs[i];
-        }
-        objective.values(&rows[..dim * dim], &mut vals[..dim]);
-        (0..dim).map(|i| (vals[i] - fx) / hs[i]).collect()
+        let mut g = vec![0.0; dim];
+        let cost = objective.forward_gradient(x, fx, &hs, &mut g);
+        (g, cost)
     };
-    let mut g = gradient(&x, value, &mut rows, &mut vals);
-    evaluations += dim as u64;
+    let (mut g, cost) = gradient(&x, value);
+    evaluations += cost;
     let mut pairs: Vec<(Vec<f64>, Vec<f64>, f64)> = Vec::new();
     let mut stalled = 0;
     let mut iterations = 0;
@@ -189,8 +188,8 @@ pub fn minimize(
         };
         let new_value = vals[k];
         let x_new: Vec<f64> = rows[k * dim..(k + 1) * dim].to_vec();
-        let g_new = gradient(&x_new, new_value, &mut rows, &mut vals);
-        evaluations += dim as u64;
+        let (g_new, cost) = gradient(&x_new, new_value);
+        evaluations += cost;
         let s: Vec<f64> = x_new.iter().zip(&x).map(|(a, b)| a - b).collect();
         let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
         let sy = dot(&s, &y);

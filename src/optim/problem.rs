@@ -152,6 +152,30 @@ pub trait Objective: Sync {
             .zip(out.par_iter_mut())
             .for_each(|(x, o)| *o = self.value(x));
     }
+
+    /// The forward-difference gradient at `x`, whose value is `fx`: `g[i] = (f(x + h[i] e_i)
+    /// - fx) / h[i]`, written into `g` (every slice of length [`dim`](Self::dim)). Returns
+    /// what it cost, in evaluations of the whole objective.
+    ///
+    /// The default evaluates the `dim` perturbed points in one batch of
+    /// [`values`](Self::values). An objective that is a sum of parts, each depending on a few
+    /// coordinates only (a work cycle's segments), overrides it to evaluate each part only at
+    /// the perturbations of its own coordinates; the result must be the same difference
+    /// quotients up to floating-point reassociation.
+    fn forward_gradient(&self, x: &[f64], fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
+        let dim = x.len();
+        let mut rows = vec![0.0; dim * dim];
+        for (i, row) in rows.chunks_exact_mut(dim).enumerate() {
+            row.copy_from_slice(x);
+            row[i] += h[i];
+        }
+        let mut vals = vec![0.0; dim];
+        self.values(&rows, &mut vals);
+        for ((gi, v), hi) in g.iter_mut().zip(&vals).zip(h) {
+            *gi = (v - fx) / hi;
+        }
+        dim as u64
+    }
 }
 
 impl<T: Objective + ?Sized> Objective for &T {
@@ -163,6 +187,9 @@ impl<T: Objective + ?Sized> Objective for &T {
     }
     fn values(&self, xs: &[f64], out: &mut [f64]) {
         (**self).values(xs, out)
+    }
+    fn forward_gradient(&self, x: &[f64], fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
+        (**self).forward_gradient(x, fx, h, g)
     }
 }
 

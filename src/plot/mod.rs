@@ -18,7 +18,7 @@ use plotters::prelude::*;
 use thiserror::Error;
 
 use crate::optim::{BenchEntry, BenchReport};
-pub use plan::{plan_svg, trajectory_svg};
+pub use plan::{cycle_svg, plan_svg, trajectory_svg};
 
 /// Smallest value drawn on a logarithmic axis: values `<= 0` (an exact optimum) and smaller
 /// positive values are drawn at this floor.

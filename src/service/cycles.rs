@@ -44,6 +44,7 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(create_cycle, list_cycles))
         .routes(routes!(get_cycle, delete_cycle))
         .routes(routes!(cycle_samples))
+        .routes(routes!(cycle_plot))
 }
 
 /// The most output samples one cycle may ask for in its document (`cycle_time_s /
@@ -365,6 +366,55 @@ pub async fn delete_cycle(
             id: record.id,
         })
     }
+}
+
+/// A cycle's figure (SVG).
+///
+/// Joint positions, velocities and accelerations over the whole takt, dwells included, one
+/// panel each, one line per joint (named as in the robot's description), with a dashed line
+/// where each segment starts and ends.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/cycles/{cycle_id}/plot.svg",
+    tag = "cycles",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("cycle_id" = String, Path, description = "Cycle id")
+    ),
+    security(("api_key" = [])),
+    responses(
+        (status = 200, description = "The figure", body = String, content_type = "image/svg+xml"),
+        (status = 400, description = "Malformed path parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or cycle", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn cycle_plot(
+    State(state): State<AppState>,
+    ApiPath((id, cycle_id)): ApiPath<(String, String)>,
+) -> Result<Response, ApiError> {
+    let record = stored_cycle(&state, &id, cycle_id).await?;
+    let planned: Cycle = serde_json::from_value(record.plan)
+        .map_err(|e| ApiError::Internal(format!("stored cycle {}: {e}", record.id)))?;
+    let rid = record.robot_id.clone();
+    let names: Vec<String> = state
+        .store("get_robot", move |s| s.get_robot(&rid))
+        .await?
+        .map(|r| {
+            r.spec
+                .joints
+                .iter()
+                .map(|j| j.name.clone().unwrap_or_default())
+                .collect()
+        })
+        .unwrap_or_default();
+    let svg = state
+        .compute("plot", move |_| crate::plot::cycle_svg(&planned, &names))
+        .await?
+        .map_err(|e| ApiError::Internal(format!("plot: {e}")))?;
+    Ok(([(CONTENT_TYPE, "image/svg+xml")], svg).into_response())
 }
 
 /// Stream a stored cycle's samples on a controller's clock across the whole cycle (dwells

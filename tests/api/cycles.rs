@@ -1,4 +1,4 @@
-//! The cycle endpoints: plan, store, read, list, stream samples, delete, and the errors.
+//! The cycle endpoints: plan, store, read, list, stream samples, plot, delete, and the errors.
 
 use serde_json::{Value, json};
 
@@ -64,6 +64,23 @@ async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
     assert_eq!(lines.len(), 1 + 23);
     assert!(lines[0].starts_with("t,q1,"));
     assert!(lines[23].starts_with("11,"));
+
+    let svg = app.get(&format!("{}/{id}/plot.svg", cycles_uri(REF))).await;
+    assert_eq!(svg.status, 200);
+    assert_eq!(svg.header("content-type"), Some("image/svg+xml"));
+    let text = svg.text();
+    assert!(text.starts_with("<svg"), "{}", &text[..80.min(text.len())]);
+    for needle in [
+        "Work cycle: 5 segments, 2 fly-by points, 11.000 s",
+        "Joint positions",
+        "Joint accelerations",
+        "time t (s)",
+    ] {
+        assert!(text.contains(needle), "missing {needle:?}");
+    }
+    app.get(&format!("{}/cycle_nothing/plot.svg", cycles_uri(REF)))
+        .await
+        .problem(404);
 
     assert_eq!(
         app.delete(&format!("{}/{id}", cycles_uri(REF)))

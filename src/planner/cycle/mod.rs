@@ -21,15 +21,23 @@
 //!    polynomial with position and velocity given at both ends, and the acceleration given at
 //!    a fly-by end ([`SegmentFamily`]: `N + 1 - p0 - p1` free shape coefficients, so a fly-by
 //!    needs `polynomial_degree >= 5` next to a stop and `>= 6` between two fly-by points; the
-//!    default degree of a cycle with fly-by points is 6). From the stop plan (every fly-by
-//!    velocity and acceleration zero, every segment's shape fitted to its stop plan), an
-//!    L-BFGS search ([`crate::optim::lbfgs`], as the refinement of a plan) moves the segment
-//!    durations (the takt is kept exactly: one segment takes what the others leave), the fly-by
-//!    velocities and accelerations and every shape coefficient together, on the sum of the
-//!    segments' smoothed energies with the kinematic limits, duration bounds and torque ratings
-//!    as penalties of rising stiffness. The result is checked exactly (real-root extrema per
-//!    segment, torques at 800 nodes); if it leans past a limit it is pulled back towards the
-//!    start along the segment between them.
+//!    default degree of a cycle with fly-by points is 6). An L-BFGS search
+//!    ([`crate::optim::lbfgs`], as the refinement of a plan) moves the segment durations (the
+//!    takt is kept exactly: one segment takes what the others leave), the fly-by velocities
+//!    and accelerations and every shape coefficient together, on the sum of the segments'
+//!    smoothed energies with the kinematic limits, duration bounds and torque ratings as
+//!    penalties of rising stiffness. It is a continuation from the stop plan itself: at the
+//!    start each fly-by point has a velocity of zero and *two* accelerations, the arriving and
+//!    the leaving segment's own (each segment's stop plan is then exactly a member of its
+//!    fly-by family, so the search starts at the stop plan's energy, not at a C2 fit of it);
+//!    the jump between them is a coordinate whose square is penalised more at every stage
+//!    ([`FLY_BY_STAGES`]), and the last stage ties it at zero. Only C2 candidates (jumps tied)
+//!    count as results: each stage's end, tied, is checked exactly (real-root extrema per
+//!    segment, torques at 800 nodes), the least-energy one is kept, and if none passes, the
+//!    last is pulled back towards a feasible C2 start along the segment between them. Each
+//!    segment's part of the objective depends only on its own coordinates, so the gradient's
+//!    forward differences evaluate each segment at its own perturbations only
+//!    ([`crate::optim::Objective::forward_gradient`]).
 //! 3. **Payloads** on segments ([`crate::dynamics::Payload`], `tau = model + tau_payload`): each
 //!    segment is evaluated with its own dynamics.
 //!
@@ -45,7 +53,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::objective::{Integrand, Smoothing, with_scratch};
-use super::refine::{SMOOTHING, STAGES};
+use super::refine::SMOOTHING;
 use super::{
     Assessment, DomainPolicy, DurationSpec, JointRatings, LIMIT_TOL, OptimizerSpec, PlanError,
     PlanRequest, PlanSample, assess, sample_times, search,
@@ -93,6 +101,16 @@ const START_FRACTIONS: [f64; 3] = [0.0, 0.5, 1.0];
 /// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations:
 /// it moves more coordinates than a single move's refinement.
 const FLY_BY_ITERATIONS_FACTOR: usize = 8;
+/// The fly-by search's continuation, per stage: the weight of the squared relative limit
+/// excess and of the squared acceleration jumps at the fly-by points (in units of the stop
+/// plan's energy; `None`: the jumps are tied at zero, as every result must have them), and the
+/// stage's share of the iteration budget.
+const FLY_BY_STAGES: [(f64, Option<f64>, f64); 4] = [
+    (1e2, Some(1e-2), 0.3),
+    (1e4, Some(1.0), 0.3),
+    (1e4, Some(1e2), 0.2),
+    (1e6, None, 0.2),
+];
 
 /// One waypoint of a cycle.
 #[derive(Debug, Clone, PartialEq)]
@@ -275,6 +293,60 @@ impl Cycle {
                 Trajectory::new(s.duration_s, joints)
             })
             .collect()
+    }
+
+    /// The state at time `t` of the cycle (clamped into it), into `q`, `qd` and `qdd`, from its
+    /// segments' `trajectories` (as [`trajectories`](Self::trajectories) gives them): on a
+    /// segment its motion, during a dwell at rest at the waypoint. Returns the index of the
+    /// segment whose dynamics apply (the one that has last started, the first one before it).
+    ///
+    /// # Errors
+    /// When `trajectories` does not match the segments, or a state cannot be evaluated.
+    pub fn state_at(
+        &self,
+        trajectories: &[Trajectory],
+        t: f64,
+        q: &mut [f64],
+        qd: &mut [f64],
+        qdd: &mut [f64],
+    ) -> Result<usize, trajectory::TrajectoryError> {
+        let m = trajectories.len();
+        let mismatch = |field, expected, found| {
+            Err(trajectory::TrajectoryError::LengthMismatch {
+                field,
+                expected,
+                found,
+            })
+        };
+        if m == 0 || m != self.segments.len() {
+            return mismatch("segments", self.segments.len().max(1), m);
+        }
+        if self.waypoints.len() != m + 1 {
+            return mismatch("waypoints", m + 1, self.waypoints.len());
+        }
+        let t = t.clamp(0.0, self.cycle_time_s);
+        // The last segment that has started by t.
+        let k = self
+            .segments
+            .partition_point(|s| s.start_s <= t)
+            .saturating_sub(1);
+        let seg = &self.segments[k];
+        let local = t - seg.start_s;
+        if (0.0..=seg.duration_s).contains(&local) {
+            trajectories[k].eval(local, q, qd, qdd)?;
+        } else {
+            // Dwelling: before the first segment at waypoint 0, else at the waypoint segment k
+            // arrived at.
+            let w = if local < 0.0 { 0 } else { k + 1 };
+            let at = &self.waypoints[w].q;
+            if at.len() != q.len() {
+                return mismatch("q", q.len(), at.len());
+            }
+            q.copy_from_slice(at);
+            qd.iter_mut().for_each(|v| *v = 0.0);
+            qdd.iter_mut().for_each(|v| *v = 0.0);
+        }
+        Ok(k)
     }
 }
 
@@ -1095,27 +1167,9 @@ pub fn cycle_samples(
         (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     for &t in times {
         let t = t.clamp(0.0, cycle.cycle_time_s);
-        // The last segment that has started by t.
-        let k = cycle
-            .segments
-            .partition_point(|s| s.start_s <= t)
-            .saturating_sub(1);
-        let seg = &cycle.segments[k];
-        let local = t - seg.start_s;
-        let model = if local >= 0.0 && local <= seg.duration_s {
-            trajectories[k]
-                .eval(local, &mut q, &mut qd, &mut qdd)
-                .map_err(|e| invalid(FieldPath::key("segments"), e.to_string()))?;
-            k
-        } else {
-            // Dwelling: before the first segment at waypoint 0, else at the waypoint segment k
-            // arrived at.
-            let w = if local < 0.0 { 0 } else { k + 1 };
-            q.copy_from_slice(&cycle.waypoints[w].q);
-            qd.iter_mut().for_each(|v| *v = 0.0);
-            qdd.iter_mut().for_each(|v| *v = 0.0);
-            k
-        };
+        let model = cycle
+            .state_at(&trajectories, t, &mut q, &mut qd, &mut qdd)
+            .map_err(|e| invalid(FieldPath::key("segments"), e.to_string()))?;
         models[model].inverse_dynamics(&q, &qd, &qdd, &mut tau);
         let p = (0..n).map(|i| power.power(i, tau[i], qd[i])).sum();
         out.push(PlanSample {
@@ -1143,6 +1197,7 @@ struct FlyBy {
 }
 
 /// Where each quantity lives in a fly-by candidate.
+#[derive(Clone)]
 struct Layout {
     n: usize,
     /// Per segment: its duration's coordinate, if searched.
@@ -1152,7 +1207,9 @@ struct Layout {
     /// The segment whose duration is what the takt leaves (if there is a takt and a free
     /// segment), and the move time the free segments share.
     eliminated: Option<(usize, f64)>,
-    /// Per waypoint: the first of its `2 n` coordinates (velocities, then accelerations).
+    /// Per waypoint: the first of its `3 n` coordinates: velocities, mean accelerations and
+    /// half jumps of the acceleration (arriving minus leaving, halved), joint after joint in
+    /// each group.
     fly_var: Vec<Option<usize>>,
     vscale: Vec<f64>,
     ascale: Vec<f64>,
@@ -1161,6 +1218,16 @@ struct Layout {
     families: Vec<SegmentFamily>,
     q: Vec<Vec<f64>>,
     dim: usize,
+    /// Whether the acceleration jumps are held at zero (the motion is C2 at every fly-by
+    /// point, what a result must be), or are coordinates of the continuation.
+    tied: bool,
+}
+
+/// The two ends of a segment at a waypoint: the segment arriving there or the one leaving.
+#[derive(Clone, Copy)]
+enum Side {
+    Arrive,
+    Leave,
 }
 
 impl Layout {
@@ -1182,16 +1249,65 @@ impl Layout {
         }
     }
 
-    fn end(&self, x: &[f64], w: usize, i: usize) -> EndState {
+    fn end(&self, x: &[f64], w: usize, i: usize, side: Side) -> EndState {
         let q = self.q[w][i];
         match self.fly_var[w] {
-            Some(v) => EndState {
-                q,
-                v: self.vscale[i] * x[v + i],
-                a: self.ascale[i] * x[v + self.n + i],
-            },
+            Some(v) => {
+                let jump = if self.tied {
+                    0.0
+                } else {
+                    x[v + 2 * self.n + i]
+                };
+                let a = match side {
+                    Side::Arrive => x[v + self.n + i] + jump,
+                    Side::Leave => x[v + self.n + i] - jump,
+                };
+                EndState {
+                    q,
+                    v: self.vscale[i] * x[v + i],
+                    a: self.ascale[i] * a,
+                }
+            }
             None => EndState { q, v: 0.0, a: 0.0 },
         }
+    }
+
+    /// Joint `i`'s end data of segment `k`: where it leaves waypoint `k` and arrives at `k + 1`.
+    fn ends(&self, x: &[f64], k: usize, i: usize) -> (EndState, EndState) {
+        (
+            self.end(x, k, i, Side::Leave),
+            self.end(x, k + 1, i, Side::Arrive),
+        )
+    }
+
+    /// The squared acceleration jumps (in units of the ratings) at the fly-by point segment `k`
+    /// arrives at; zero when tied.
+    fn jump_squared(&self, x: &[f64], k: usize) -> f64 {
+        match self.fly_var[k + 1] {
+            Some(v) if !self.tied => {
+                let at = v + 2 * self.n;
+                x[at..at + self.n].iter().map(|j| j * j).sum()
+            }
+            _ => 0.0,
+        }
+    }
+
+    /// The coordinates segment `k`'s part of the objective depends on.
+    fn coordinates_of(&self, k: usize) -> Vec<usize> {
+        let mut out = Vec::new();
+        match self.eliminated {
+            Some((e, _)) if e == k => out.extend(self.dur_var.iter().flatten()),
+            _ => out.extend(self.dur_var[k]),
+        }
+        let width = if self.tied { 2 * self.n } else { 3 * self.n };
+        for w in [k, k + 1] {
+            if let Some(v) = self.fly_var[w] {
+                out.extend(v..v + width);
+            }
+        }
+        let at = self.shape_var[k];
+        out.extend(at..at + self.n * self.families[k].free());
+        out
     }
 
     fn shape<'x>(&self, x: &'x [f64], k: usize, i: usize) -> &'x [f64] {
@@ -1207,13 +1323,9 @@ impl Layout {
             .map(|k| {
                 let joints = (0..self.n)
                     .map(|i| {
+                        let (a, b) = self.ends(x, k, i);
                         self.families[k]
-                            .member(
-                                self.end(x, k, i),
-                                self.end(x, k + 1, i),
-                                d[k],
-                                self.shape(x, k, i),
-                            )
+                            .member(a, b, d[k], self.shape(x, k, i))
                             .ok()
                     })
                     .collect::<Option<Vec<_>>>()?;
@@ -1233,6 +1345,8 @@ struct CycleObjective<'a> {
     limits: &'a [trajectory::JointLimits1D],
     spans: &'a [Span],
     penalty: f64,
+    /// Weight of the squared acceleration jumps at fly-by points (J), while they are not tied.
+    jump_penalty: f64,
 }
 
 impl CycleObjective<'_> {
@@ -1241,7 +1355,7 @@ impl CycleObjective<'_> {
         let l = self.layout;
         let mut total = 0.0;
         for i in 0..l.n {
-            let (a, b) = (l.end(x, k, i), l.end(x, k + 1, i));
+            let (a, b) = l.ends(x, k, i);
             let e = trajectory::end_weights(a, b, tf);
             let c = l.shape(x, k, i);
             let lim = &self.limits[i];
@@ -1273,46 +1387,53 @@ impl CycleObjective<'_> {
         total / self.checks[k].len() as f64
     }
 
-    fn evaluate(&self, xs: &[f64], out: &mut [f64]) {
+    /// Segment `k`'s part of the objective (its smoothed energy and penalties) at every row of
+    /// `xs`.
+    fn evaluate_segment(&self, k: usize, xs: &[f64], out: &mut [f64]) {
         let l = self.layout;
-        let dim = l.dim;
-        out.iter_mut().for_each(|o| *o = 0.0);
-        let mut part = vec![0.0; out.len()];
+        let integrand = &self.integrands[k];
         let mut d = vec![0.0; l.families.len()];
-        for (k, integrand) in self.integrands.iter().enumerate() {
-            with_scratch(|sc| {
-                let len = integrand.prepare(sc, out.len());
-                let nodes = self.nodes[k].len();
-                for (c, x) in xs.chunks_exact(dim).enumerate() {
-                    l.durations(x, &mut d);
-                    let tf = d[k];
-                    if !(tf.is_finite() && tf > 1e-6) || x.iter().any(|v| !v.is_finite()) {
-                        integrand.reject(sc, c, len, &l.q[k]);
-                        continue;
-                    }
-                    let s = &self.spans[k];
-                    let mut pen = 0.0;
-                    let lo = s.lo * (1.0 + MARGIN);
-                    for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
-                        pen += bound * bound;
-                    }
-                    pen += self.kinematic_excess(x, k, tf);
-                    sc.tf.push(tf);
-                    sc.penalty.push(self.penalty * pen);
-                    for i in 0..l.n {
-                        let (a, b) = (l.end(x, k, i), l.end(x, k + 1, i));
-                        let e = trajectory::end_weights(a, b, tf);
-                        let cs = l.shape(x, k, i);
-                        for (j, basis) in self.nodes[k].iter().enumerate() {
-                            let at = i * len + c * nodes + j;
-                            sc.q[at] = a.q + basis.eval(0, &e, cs);
-                            sc.qd[at] = basis.eval(1, &e, cs) / tf;
-                            sc.qdd[at] = basis.eval(2, &e, cs) / (tf * tf);
-                        }
+        with_scratch(|sc| {
+            let len = integrand.prepare(sc, out.len());
+            let nodes = self.nodes[k].len();
+            for (c, x) in xs.chunks_exact(l.dim).enumerate() {
+                l.durations(x, &mut d);
+                let tf = d[k];
+                if !(tf.is_finite() && tf > 1e-6) || x.iter().any(|v| !v.is_finite()) {
+                    integrand.reject(sc, c, len, &l.q[k]);
+                    continue;
+                }
+                let s = &self.spans[k];
+                let mut pen = 0.0;
+                let lo = s.lo * (1.0 + MARGIN);
+                for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
+                    pen += bound * bound;
+                }
+                pen += self.kinematic_excess(x, k, tf);
+                sc.tf.push(tf);
+                sc.penalty
+                    .push(self.penalty * pen + self.jump_penalty * l.jump_squared(x, k));
+                for i in 0..l.n {
+                    let (a, b) = l.ends(x, k, i);
+                    let e = trajectory::end_weights(a, b, tf);
+                    let cs = l.shape(x, k, i);
+                    for (j, basis) in self.nodes[k].iter().enumerate() {
+                        let at = i * len + c * nodes + j;
+                        sc.q[at] = a.q + basis.eval(0, &e, cs);
+                        sc.qd[at] = basis.eval(1, &e, cs) / tf;
+                        sc.qdd[at] = basis.eval(2, &e, cs) / (tf * tf);
                     }
                 }
-                integrand.finish(sc, &mut part);
-            });
+            }
+            integrand.finish(sc, out);
+        });
+    }
+
+    fn evaluate(&self, xs: &[f64], out: &mut [f64]) {
+        out.iter_mut().for_each(|o| *o = 0.0);
+        let mut part = vec![0.0; out.len()];
+        for k in 0..self.integrands.len() {
+            self.evaluate_segment(k, xs, &mut part);
             for (o, p) in out.iter_mut().zip(&part) {
                 *o += p;
             }
@@ -1331,6 +1452,35 @@ impl Objective for CycleObjective<'_> {
     }
     fn values(&self, xs: &[f64], out: &mut [f64]) {
         self.integrands[0].values(self.layout.dim, xs, out, &|x, o| self.evaluate(x, o));
+    }
+    /// Each segment's part depends only on its own shape, its duration (every searched
+    /// duration for the segment that takes what the takt leaves) and its ends' fly-by data, so
+    /// each part is evaluated at its own perturbations only: about `m` times fewer segment
+    /// evaluations than perturbing the whole cycle.
+    fn forward_gradient(&self, x: &[f64], _fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
+        let dim = self.layout.dim;
+        let segments = self.integrands.len();
+        g.iter_mut().for_each(|v| *v = 0.0);
+        let mut rows_evaluated = 0usize;
+        for (k, integrand) in self.integrands.iter().enumerate() {
+            let coordinates = self.layout.coordinates_of(k);
+            let mut rows = Vec::with_capacity((coordinates.len() + 1) * dim);
+            rows.extend_from_slice(x);
+            for &j in &coordinates {
+                rows.extend_from_slice(x);
+                let at = rows.len() - dim + j;
+                rows[at] += h[j];
+            }
+            let mut vals = vec![0.0; coordinates.len() + 1];
+            integrand.values(dim, &rows, &mut vals, &|xs, o| {
+                self.evaluate_segment(k, xs, o)
+            });
+            for (c, &j) in coordinates.iter().enumerate() {
+                g[j] += (vals[c + 1] - vals[0]) / h[j];
+            }
+            rows_evaluated += vals.len();
+        }
+        rows_evaluated.div_ceil(segments.max(1)) as u64
     }
 }
 
@@ -1384,7 +1534,7 @@ fn fly_by_search(
     for (w, wp) in req.waypoints.iter().enumerate() {
         if !wp.stop {
             fly_var[w] = Some(dim);
-            dim += 2 * n;
+            dim += 3 * n;
         }
     }
     let mut shape_var = Vec::with_capacity(m);
@@ -1422,13 +1572,18 @@ fn fly_by_search(
         families,
         q: req.waypoints.iter().map(|w| w.q.clone()).collect(),
         dim,
+        tied: false,
     };
     layout.eliminated = eliminated;
-    // Start: zero fly-by data, every segment's shape fitted to its stop plan.
+    let tied = Layout {
+        tied: true,
+        ..layout.clone()
+    };
     // Starts: every segment's shape fitted to its stop plan, with the fly-by velocities a
     // fraction `lambda` of the spline velocity through the neighbouring waypoints (capped at
-    // 0.9 of the rating), and accelerations at the mean of the stop plans' (`lambda` = 0) or
-    // zero. The search starts from the best of them that passes the exact check.
+    // 0.9 of the rating), and each side's acceleration that of its stop plan (the mean and the
+    // half jump). With `lambda` = 0 the fit is exact (the stop plan is a member of the fly-by
+    // family with its own end data), so the continuation starts at the stop plan itself.
     let start_for = |lambda: f64| -> Vec<f64> {
         let mut x0 = vec![0.0; dim];
         for w in 1..m {
@@ -1439,19 +1594,17 @@ fn fly_by_search(
                     let spline = (req.waypoints[w + 1].q[i] - req.waypoints[w - 1].q[i]) / span;
                     let cap = 0.9 * layout.vscale[i];
                     x0[v + i] = (lambda * spline).clamp(-cap, cap) / layout.vscale[i];
-                    if lambda == 0.0 {
-                        let a = 0.5
-                            * (before.joints[i].acceleration(before.duration)
-                                + after.joints[i].acceleration(0.0));
-                        x0[v + n + i] = a / layout.ascale[i];
-                    }
+                    let arrive = before.joints[i].acceleration(before.duration);
+                    let leave = after.joints[i].acceleration(0.0);
+                    x0[v + n + i] = 0.5 * (arrive + leave) / layout.ascale[i];
+                    x0[v + 2 * n + i] = 0.5 * (arrive - leave) / layout.ascale[i];
                 }
             }
         }
         for (k, stop) in stops.iter().enumerate() {
             let tf = stop.trajectory.duration;
             for i in 0..n {
-                let (a, b) = (layout.end(&x0, k, i), layout.end(&x0, k + 1, i));
+                let (a, b) = layout.ends(&x0, k, i);
                 let joint = stop.trajectory.joints[i];
                 let c = layout.families[k].fit(a, b, tf, |s| joint.position(s * tf), 48);
                 let at = layout.shape_var[k] + i * layout.families[k].free();
@@ -1463,7 +1616,7 @@ fn fly_by_search(
     // The exact check of a candidate: durations within bounds, kinematics by real-root
     // extrema, torques at the reporting nodes.
     let quad = Quadrature::reporting();
-    let check = |x: &[f64]| -> Result<Option<Checked>, PlanError> {
+    let check_in = |layout: &Layout, x: &[f64]| -> Result<Option<Checked>, PlanError> {
         let Some(trajs) = layout.trajectories(x) else {
             return Ok(None);
         };
@@ -1487,6 +1640,8 @@ fn fly_by_search(
         }
         Ok(Some((trajs, out)))
     };
+    // A result: C2 at every fly-by point (its jumps tied at zero).
+    let check = |x: &[f64]| check_in(&tied, x);
     // The feasible point nearest `to` on the segment from the feasible `from`, by bisection:
     // the scale kept, the point and its check.
     let pull_back =
@@ -1524,14 +1679,15 @@ fn fly_by_search(
             .into(),
         shortest_duration_s: None,
     };
-    // The start: the fitted shapes if they are feasible, else the feasible point nearest them
-    // from the plain Hermite motions (every shape coefficient zero: each joint at rest at the
-    // fly-by points too, moving monotonically between waypoints).
+    // The search starts from the least-energy start within the limits (its jumps free); the
+    // C2 point to fall back on is that start with its jumps tied if it is feasible, else the
+    // feasible point nearest it from the plain Hermite motions (every shape coefficient zero:
+    // each joint moving monotonically between waypoints).
     let mut x0 = start_for(0.0);
     let mut best_start: Option<f64> = None;
     for lambda in START_FRACTIONS {
         let x = start_for(lambda);
-        if let Some((_, a)) = check(&x)? {
+        if let Some((_, a)) = check_in(&layout, &x)? {
             let e: f64 = a.iter().map(|a| a.energy_j).sum();
             if best_start.is_none_or(|b| e < b) {
                 best_start = Some(e);
@@ -1546,13 +1702,11 @@ fn fly_by_search(
             .iter_mut()
             .for_each(|v| *v = 0.0);
     }
-    // (If neither is feasible, the search starts from the fitted shapes and the penalties
-    // lead it into the limits.)
-    let (x0, feasible_start) = match check(&x0)? {
-        Some(_) => (x0, true),
+    let fallback = match check(&x0)? {
+        Some(_) => Some(x0.clone()),
         None => match check(&anchor)? {
-            Some(_) => (pull_back(&anchor, &x0)?.ok_or_else(no_fly_by)?.1, true),
-            None => (x0, false),
+            Some(_) => pull_back(&anchor, &x0)?.map(|r| r.1),
+            None => None,
         },
     };
     let rule = Quadrature::composite(6, 2);
@@ -1592,8 +1746,9 @@ fn fly_by_search(
     let mut x = x0.clone();
     let (mut iterations, mut evaluations) = (0usize, 0u64);
     let mut best: Option<(Vec<f64>, Checked, f64)> = None;
-    for &(weight, share) in &STAGES {
+    for &(weight, jump, share) in &FLY_BY_STAGES {
         let penalty = weight * e0;
+        let stage_layout = if jump.is_some() { &layout } else { &tied };
         let integrands = (0..m)
             .map(|k| Integrand {
                 dynamics: models[k].as_ref(),
@@ -1608,13 +1763,14 @@ fn fly_by_search(
             })
             .collect();
         let objective = CycleObjective {
-            layout: &layout,
+            layout: stage_layout,
             integrands,
             nodes: nodes.clone(),
             checks: checks.clone(),
             limits: &ratings.limits,
             spans,
             penalty,
+            jump_penalty: jump.unwrap_or(0.0) * e0,
         };
         let settings = LbfgsSettings {
             first_step: 0.02,
@@ -1637,13 +1793,13 @@ fn fly_by_search(
             }
         }
     }
-    let (kept, xf, (trajectories, assessments)) = match (best, feasible_start) {
+    let (kept, xf, (trajectories, assessments)) = match (best, fallback) {
         (Some((x, r, _)), _) => (1.0, x, r),
-        (None, true) => pull_back(&x0, &x)?.ok_or_else(no_fly_by)?,
-        (None, false) => return Err(no_fly_by()),
+        (None, Some(from)) => pull_back(&from, &x)?.ok_or_else(no_fly_by)?,
+        (None, None) => return Err(no_fly_by()),
     };
     let ends = (0..=m)
-        .map(|w| (0..n).map(|i| layout.end(&xf, w, i)).collect())
+        .map(|w| (0..n).map(|i| tied.end(&xf, w, i, Side::Leave)).collect())
         .collect();
     let start_energy_j = match layout.trajectories(&x0) {
         Some(trajs) => {

@@ -454,3 +454,123 @@ fn pose_waypoints_are_checked_naming_the_field() {
         other => panic!("{other:?}"),
     }
 }
+
+/// The fly-by objective of three waypoints passed through at the middle (two segments, the
+/// second taking what the takt leaves), at a point away from any optimum.
+fn fly_by_objective_parts(tied: bool) -> (Layout, Vec<f64>) {
+    let n = 6;
+    let families = vec![
+        SegmentFamily::new(7, false, true).unwrap(),
+        SegmentFamily::new(7, true, false).unwrap(),
+    ];
+    let req = through_the_middle(EnergyModel::Paper);
+    let mut dim = 1 + 3 * n;
+    let mut shape_var = Vec::new();
+    for f in &families {
+        shape_var.push(dim);
+        dim += n * f.free();
+    }
+    let layout = Layout {
+        n,
+        dur_var: vec![Some(0), None],
+        d0: vec![1.5, 1.5],
+        eliminated: Some((1, 3.0)),
+        fly_var: vec![None, Some(1), None],
+        vscale: vec![1.0; n],
+        ascale: vec![2.0; n],
+        shape_var,
+        families,
+        q: req.waypoints.iter().map(|w| w.q.clone()).collect(),
+        dim,
+        tied,
+    };
+    let x: Vec<f64> = (0..dim)
+        .map(|j| 0.05 * ((j as f64 * 0.7).sin() + 0.3))
+        .collect();
+    (layout, x)
+}
+
+#[test]
+fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
+    let (robot, model) = setup();
+    let power = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
+    let ratings = JointRatings::of(&robot);
+    let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
+    let rule = Quadrature::composite(6, 2);
+    let spans = [
+        Span {
+            lo: 1.0,
+            hi: f64::INFINITY,
+            fixed: false,
+        },
+        Span {
+            lo: 1.0,
+            hi: f64::INFINITY,
+            fixed: false,
+        },
+    ];
+    for tied in [false, true] {
+        let (layout, x) = fly_by_objective_parts(tied);
+        let objective = CycleObjective {
+            layout: &layout,
+            integrands: (0..2)
+                .map(|_| Integrand {
+                    dynamics: &model,
+                    power: &power,
+                    tau_max: &tau_max,
+                    time_weight: 0.0,
+                    quad: rule.clone(),
+                    smooth: Some(Smoothing {
+                        power_eps: vec![1.0; 6],
+                        penalty: 1e3,
+                    }),
+                })
+                .collect(),
+            nodes: layout
+                .families
+                .iter()
+                .map(|f| rule.nodes.iter().map(|&s| f.basis_at(s)).collect())
+                .collect(),
+            checks: layout
+                .families
+                .iter()
+                .map(|f| (0..=8).map(|j| f.basis_at(j as f64 / 8.0)).collect())
+                .collect(),
+            limits: &ratings.limits,
+            spans: &spans,
+            penalty: 1e3,
+            jump_penalty: 50.0,
+        };
+        let dim = layout.dim;
+        let fx = objective.value(&x);
+        let h: Vec<f64> = x.iter().map(|v| 1e-6 * (1.0 + v.abs())).collect();
+        let mut sparse = vec![0.0; dim];
+        let cost = objective.forward_gradient(&x, fx, &h, &mut sparse);
+        assert!(cost > 0 && cost < dim as u64, "cost {cost} of {dim}");
+        let dense: Vec<f64> = (0..dim)
+            .map(|j| {
+                let mut y = x.clone();
+                y[j] += h[j];
+                (objective.value(&y) - fx) / h[j]
+            })
+            .collect();
+        let scale = dense.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        assert!(scale > 1.0, "a gradient to compare: {scale}");
+        for (j, (s, d)) in sparse.iter().zip(&dense).enumerate() {
+            assert!(
+                (s - d).abs() <= 1e-6 * scale,
+                "tied {tied}, coordinate {j}: {s} by segment, {d} whole"
+            );
+        }
+        // The duration of the first segment moves the second (the takt is kept), and the
+        // acceleration jumps count only while they are free.
+        assert!(dense[0].abs() > 0.0);
+        let jumps = 1 + 2 * 6..1 + 3 * 6;
+        assert_eq!(
+            sparse[jumps.clone()].iter().all(|g| *g == 0.0),
+            tied,
+            "{:?}",
+            &sparse[jumps]
+        );
+    }
+}
