@@ -153,9 +153,9 @@ pub trait Objective: Sync {
             .for_each(|(x, o)| *o = self.value(x));
     }
 
-    /// The forward-difference gradient at `x`, whose value is `fx`: `g[i] = (f(x + h[i] e_i)
-    /// - fx) / h[i]`, written into `g` (every slice of length [`dim`](Self::dim)). Returns
-    /// what it cost, in evaluations of the whole objective.
+    /// The forward-difference gradient at `x`, whose value is `fx`, written into `g`:
+    /// `g[i] = (f(x + h[i] e_i) - fx) / h[i]` (every slice of length [`dim`](Self::dim)).
+    /// Returns what it cost, in evaluations of the whole objective.
     ///
     /// The default evaluates the `dim` perturbed points in one batch of
     /// [`values`](Self::values). An objective that is a sum of parts, each depending on a few
