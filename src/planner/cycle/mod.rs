@@ -31,7 +31,7 @@
 //!    the leaving segment's own (each segment's stop plan is then exactly a member of its
 //!    fly-by family, so the search starts at the stop plan's energy, not at a C2 fit of it);
 //!    the jump between them is a coordinate whose square is penalised more at every stage
-//!    ([`FLY_BY_STAGES`]), and the last stage ties it at zero. Only C2 candidates (jumps tied)
+//!    (`FLY_BY_STAGES`), and the last stage ties it at zero. Only C2 candidates (jumps tied)
 //!    count as results: each stage's end, tied, is checked exactly (real-root extrema per
 //!    segment, torques at 800 nodes), the least-energy one is kept, and if none passes, the
 //!    last is pulled back towards a feasible C2 start along the segment between them. Each
