@@ -4,7 +4,7 @@
 //! the [`crate::dynamics::InverseDynamics`] trait like the ground truth.
 //!
 //! * [`rbf`]: the paper's multi-kernel RBF networks for M, C and G;
-//! * [`train`]: IWOA/WOA training of the RBF networks (hybrid and full encodings);
+//! * [`train`] (in [`rbf`]): IWOA/WOA training of the RBF networks (hybrid and full encodings);
 //! * [`pipeline`]: one entry point for every method, producing a [`model::ModelDocument`];
 //! * [`mlp`]: the BP baseline, a multilayer perceptron trained by backpropagation (Adam);
 //! * [`physical`]: classical linear-in-parameters least squares on the D-H kinematics;
@@ -26,7 +26,9 @@ pub mod physical;
 pub mod pipeline;
 pub mod quality;
 pub mod rbf;
-pub mod train;
+
+/// The RBF training, at its former path.
+pub use rbf::train;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;

@@ -35,6 +35,64 @@ impl<const WIDE: bool, const FMA: bool> Isa<WIDE, FMA> {
     }
 }
 
+/// Which kernels a computation runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernels {
+    /// The widest vectors the CPU has (AVX-512 or AVX2 with FMA, else portable).
+    Best,
+    /// The portable kernels whatever the CPU has (for tests).
+    #[cfg(test)]
+    Portable,
+}
+
+/// Work compiled for the kernels of an [`Isa`]: [`dispatch`] runs it inside a function with
+/// the CPU's features enabled, so that everything `run` inlines is vectorised for them.
+pub trait Vectorised {
+    type Output;
+
+    fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) -> Self::Output;
+}
+
+/// Runs `job` on the `kernels` asked for (detected once per call; the detection is cached).
+pub fn dispatch<J: Vectorised>(job: J, kernels: Kernels) -> J::Output {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if kernels == Kernels::Best && has!("fma") {
+            if has!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F and FMA, checked just above.
+                return unsafe { run_avx512(job) };
+            }
+            if has!("avx2") {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                return unsafe { run_avx2(job) };
+            }
+        }
+    }
+    let _ = kernels;
+    job.run(Isa::PORTABLE)
+}
+
+/// # Safety
+///
+/// The CPU supports AVX-512F and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn run_avx512<J: Vectorised>(job: J) -> J::Output {
+    // SAFETY: the caller checked the features.
+    job.run(unsafe { Isa::<true, true>::assume() })
+}
+
+/// # Safety
+///
+/// The CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_avx2<J: Vectorised>(job: J) -> J::Output {
+    // SAFETY: the caller checked the features.
+    job.run(unsafe { Isa::<false, true>::assume() })
+}
+
 /// `c = a b`: `a` is `ld x k` and `c` is `ld x m`, both column-major with leading dimension
 /// `ld` (a multiple of [`PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of 16
 /// states by 8 columns in 16 of its 32 vector registers), otherwise `FMA` uses AVX2 (8 states

@@ -1,0 +1,517 @@
+//! Fitting the output weights: the design matrix of (8), linear in the weights, built from
+//! the evaluation's activations ([`super::activation`]), and its exact ridge least-squares
+//! solution ([`fit_output_weights`]).
+
+use nalgebra::{DMatrix, DVector};
+
+use super::activation::{Ctx, LayerPrep};
+use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
+use super::linalg::{cholesky_lower, cholesky_solve, gemm_strided, gram_lower, tr_mul_fast, view};
+use super::model::{
+    Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams, Structure,
+    chain_allows, tri_index, tri_len, tri_pairs,
+};
+use crate::dynamics::sign;
+use crate::identify::{IdentifyError, Samples};
+
+/// Columns of G^ among the per-joint features: the G network's neurons and bias, or the
+/// potential's constant `g_0`.
+fn per_joint_g_columns(structure: &Structure) -> usize {
+    match structure.gravity {
+        Gravity::Network => structure.g.neurons() + 1,
+        Gravity::Potential => 1,
+    }
+}
+
+/// The samples' normalised inputs as blocks of all samples (column-major, `ld` rows: the
+/// samples, padded with zeros), as the evaluation lays out a block.
+struct Inputs {
+    ld: usize,
+    /// `x_q` (`n` columns) and `[x_q, x_v]` (`2n`).
+    xq: Vec<f64>,
+    xc: Vec<f64>,
+}
+
+impl Inputs {
+    fn new(norm: &Normalisation, samples: &Samples<'_>) -> Self {
+        let (n, count) = (samples.dof(), samples.len());
+        let ld = count.max(1).next_multiple_of(PAD);
+        let (mut xq, mut xc) = (vec![0.0; n * ld], vec![0.0; 2 * n * ld]);
+        for s in 0..count {
+            let (q, qd, _, _) = samples.row(s);
+            for i in 0..n {
+                let x = (q[i] - norm.q_centre[i]) / norm.q_half_range[i];
+                xq[i * ld + s] = x;
+                xc[i * ld + s] = x;
+                xc[(n + i) * ld + s] = qd[i] / norm.qd_scale[i];
+            }
+        }
+        Self { ld, xq, xc }
+    }
+}
+
+/// One layer's activations on every sample, computed by the evaluation's code
+/// ([`LayerPrep::activations`]).
+struct Activations {
+    ld: usize,
+    /// Column 0 the bias, column `1 + j` neuron j.
+    act: Vec<f64>,
+    /// Column j: neuron j's slope factor `2 psi_j' / sigma_j^2` (if asked for).
+    slope: Vec<f64>,
+}
+
+impl Activations {
+    fn of(layer: &LayerPrep, x: &[f64], ld: usize, slopes: bool) -> Self {
+        let nn = layer.neurons;
+        let mut out = Self {
+            ld,
+            act: vec![0.0; (nn + 1) * ld],
+            slope: vec![0.0; if slopes { nn * ld } else { 0 }],
+        };
+        let mut xw = vec![0.0; (layer.dim + 1) * ld];
+        let job = LayerJob {
+            layer,
+            x,
+            ld,
+            act: &mut out.act,
+            slope: slopes.then_some(&mut out.slope[..]),
+            xw: &mut xw,
+        };
+        dispatch(job, Kernels::Best);
+        out
+    }
+
+    /// Activation `j` (0 the bias) at sample `s`.
+    fn a(&self, j: usize, s: usize) -> f64 {
+        self.act[j * self.ld + s]
+    }
+
+    /// Neuron `j`'s slope factor at sample `s`.
+    fn f(&self, j: usize, s: usize) -> f64 {
+        self.slope[j * self.ld + s]
+    }
+}
+
+/// [`LayerPrep::activations`] on the CPU's kernels.
+struct LayerJob<'a> {
+    layer: &'a LayerPrep,
+    x: &'a [f64],
+    ld: usize,
+    act: &'a mut [f64],
+    slope: Option<&'a mut [f64]>,
+    xw: &'a mut [f64],
+}
+
+impl Vectorised for LayerJob<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
+        let ctx = Ctx { isa, ld: self.ld };
+        self.layer
+            .activations(ctx, self.x, self.act, self.xw, self.slope);
+    }
+}
+
+/// Features shared by every joint's equation, each with its own weights: `a^C_j qd_k`
+/// (column `j n + k`), then `a^G_j` ([`Gravity::Network`]; the bias neuron first) or the
+/// constant `1` of `g_0` ([`Gravity::Potential`]), then `sign(qd_k)` if friction. `S x b`.
+fn per_joint_features(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    inputs: &Inputs,
+) -> DMatrix<f64> {
+    let n = samples.dof();
+    let half = &norm.q_half_range;
+    let nc = structure.c.neurons() + 1;
+    let ng = per_joint_g_columns(structure);
+    let b = nc * n + ng + if structure.friction { n } else { 0 };
+    let ac = Activations::of(
+        &LayerPrep::new(&structure.c, half),
+        &inputs.xc,
+        inputs.ld,
+        false,
+    );
+    let ag = (structure.gravity == Gravity::Network).then(|| {
+        Activations::of(
+            &LayerPrep::new(&structure.g, half),
+            &inputs.xq,
+            inputs.ld,
+            false,
+        )
+    });
+    let mut v = DMatrix::zeros(samples.len(), b);
+    for s in 0..samples.len() {
+        let (_, qd, _, _) = samples.row(s);
+        for j in 0..nc {
+            let a = ac.a(j, s);
+            for k in 0..n {
+                v[(s, j * n + k)] = a * qd[k];
+            }
+        }
+        for j in 0..ng {
+            v[(s, nc * n + j)] = ag.as_ref().map_or(1.0, |g| g.a(j, s));
+        }
+        if structure.friction {
+            for k in 0..n {
+                v[(s, nc * n + ng + k)] = sign(qd[k]);
+            }
+        }
+    }
+    v
+}
+
+/// Network form: `S x (nM+1) n` shared M-features `a^M_j qdd_k` at column `j n + k`.
+fn network_m_features(
+    layer: &HiddenLayer,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    inputs: &Inputs,
+) -> DMatrix<f64> {
+    let n = samples.dof();
+    let nm = layer.neurons() + 1;
+    let prep = LayerPrep::new(layer, &norm.q_half_range);
+    let am = Activations::of(&prep, &inputs.xq, inputs.ld, false);
+    let mut u = DMatrix::zeros(samples.len(), nm * n);
+    for s in 0..samples.len() {
+        let (_, _, qdd, _) = samples.row(s);
+        for j in 0..nm {
+            let a = am.a(j, s);
+            for k in 0..n {
+                u[(s, j * n + k)] = a * qdd[k];
+            }
+        }
+    }
+    u
+}
+
+/// The free M-weights, as indices `j t + p(a, b)` into `m_weights`: all of them, or under
+/// [`Structure::m_chain`] the bias's and those of the neurons [`chain_allows`] for row `a`.
+fn m_columns(structure: &Structure, n: usize) -> Vec<usize> {
+    let t = tri_len(n);
+    let pairs = tri_pairs(n);
+    (0..(structure.m.neurons() + 1) * t)
+        .filter(|&c| {
+            let j = c / t;
+            !structure.m_chain || j == 0 || chain_allows(&structure.m, j - 1, pairs[c % t].0)
+        })
+        .collect()
+}
+
+/// Weights shared by every joint's equation: the free M-weights ([`m_columns`]), then, for
+/// [`Gravity::Potential`], the potential weights (`nG`).
+fn shared_dims(structure: &Structure, n: usize) -> (usize, usize) {
+    let p_m = m_columns(structure, n).len();
+    let p_g = match structure.gravity {
+        Gravity::Network => 0,
+        Gravity::Potential => structure.g.neurons(),
+    };
+    (p_m, p_g)
+}
+
+/// The `p x nS` buffer (column-major, column `i S + s` is joint i's equation at sample s) of
+/// the features of the shared weights ([`shared_dims`]).
+///
+/// M-weight `(j, p(a, b))`: in the network form `[i = a] a_j qdd_b + [i = b, a < b] a_j qdd_a`;
+/// in the Christoffel form `[i = a] z_jb + [i = b, a < b] z_ja - 1/2 (d a_j / d q_i) m_ab qd_a
+/// qd_b` with `z_jk = a_j qdd_k + (d a_j / dt) qd_k` and `m_ab = 1` on the diagonal, 2 off it.
+/// Potential weight `j`: `d a^G_j / d q_i`.
+fn shared_features(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    inputs: &Inputs,
+) -> Vec<f64> {
+    let n = samples.dof();
+    let half = &norm.q_half_range;
+    let ld = inputs.ld;
+    let s_count = samples.len();
+    let t = tri_len(n);
+    let nm = structure.m.neurons() + 1;
+    let (p_m, p_g) = shared_dims(structure, n);
+    let p = p_m + p_g;
+    let christoffel = structure.coriolis == Coriolis::Christoffel;
+    let layer = LayerPrep::new(&structure.m, half);
+    let am = Activations::of(&layer, &inputs.xq, ld, christoffel);
+    let g_layer = LayerPrep::new(&structure.g, half);
+    let ag = (p_g > 0).then(|| Activations::of(&g_layer, &inputs.xq, ld, true));
+    let pairs = tri_pairs(n);
+    let columns = m_columns(structure, n);
+    // One equation's features of every M-weight, before the free ones are gathered.
+    let mut full = vec![0.0; nm * t];
+    let mut xt = vec![0.0; p * n * s_count];
+    let mut grad = vec![0.0; nm * n];
+    let mut grad_g = vec![0.0; p_g * n];
+    let mut z = vec![0.0; nm * n];
+    let mut rho = vec![0.0; t];
+    for s in 0..s_count {
+        let (_, qd, qdd, _) = samples.row(s);
+        let x = |d: usize| inputs.xq[d * ld + s];
+        if christoffel {
+            for (r, &(a, b)) in rho.iter_mut().zip(&pairs) {
+                *r = if a == b { 1.0 } else { 2.0 } * qd[a] * qd[b];
+            }
+            // Bias neuron: a = 1, no gradient.
+            grad[..n].fill(0.0);
+            z[..n].copy_from_slice(qdd);
+            for j in 1..nm {
+                let g = &mut grad[j * n..(j + 1) * n];
+                layer.gradient(j - 1, am.f(j - 1, s), x, g);
+                let aj = am.a(j, s);
+                let adot: f64 = g.iter().zip(qd).map(|(g, v)| g * v).sum();
+                for k in 0..n {
+                    z[j * n + k] = aj * qdd[k] + adot * qd[k];
+                }
+            }
+        } else {
+            for j in 0..nm {
+                for k in 0..n {
+                    z[j * n + k] = am.a(j, s) * qdd[k];
+                }
+            }
+        }
+        if let Some(ag) = &ag {
+            for (j, g) in grad_g.chunks_exact_mut(n).enumerate() {
+                g_layer.gradient(j, ag.f(j, s), x, g);
+            }
+        }
+        for i in 0..n {
+            let col = &mut xt[(i * s_count + s) * p..(i * s_count + s + 1) * p];
+            for j in 0..nm {
+                let gji = if christoffel {
+                    -0.5 * grad[j * n + i]
+                } else {
+                    0.0
+                };
+                let zj = &z[j * n..(j + 1) * n];
+                for ((x, r), &(a, b)) in full[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
+                    let mut v = gji * r;
+                    if a == i {
+                        v += zj[b];
+                    } else if b == i {
+                        v += zj[a];
+                    }
+                    *x = v;
+                }
+            }
+            for (x, &c) in col[..p_m].iter_mut().zip(&columns) {
+                *x = full[c];
+            }
+            for (x, g) in col[p_m..].iter_mut().zip(grad_g.chunks_exact(n)) {
+                *x = g[i];
+            }
+        }
+    }
+    xt
+}
+
+/// Solves the output weights of `structure` by ridge least squares on `samples`:
+/// minimises `sum_s sum_i (tau^_i - tau_i)^2 + lambda S ||theta||^2` over all weights exactly.
+///
+/// The shared weights `theta` (the M-weights, since M^ is symmetric and in the Christoffel form
+/// its derivatives enter every joint, and the potential's weights in [`Gravity::Potential`])
+/// enter every joint's equation; the other weights `beta_i` are per joint over shared features
+/// `V` (C-network, G-network or `g_0`, friction). With `X_i` the features of `theta` in
+/// joint i's equation the normal equations are eliminated per joint
+/// (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T X_i theta)`), leaving
+/// `(sum_i X_i^T X_i - X_i^T V (V^T V + l)^-1 V^T X_i + l) theta = sum_i X_i^T r_i`.
+/// In the network forms of both `C^` and `G^`, `X_i = U P_i` (`U` the shared features
+/// `a^M_j qdd_k`, `P_i` the map from raw columns `(j, k)` to the symmetric weights
+/// `(j, p(i, k))`), so the Schur complement is formed once on `U`; otherwise `X_i` is dense and
+/// the Gram matrix of all `n S` equations is formed by blocked matrix products (lower half
+/// only).
+pub fn fit_output_weights(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    lambda: f64,
+) -> Result<RbfModel, IdentifyError> {
+    let n = samples.dof();
+    if n == 0 || n > MAX_DOF {
+        return Err(IdentifyError::Invalid(format!(
+            "dof {n} is outside 1..={MAX_DOF}"
+        )));
+    }
+    if !(lambda.is_finite() && lambda >= 0.0) {
+        return Err(IdentifyError::InvalidSetting {
+            name: "lambda".into(),
+            reason: format!("must be finite and non-negative, got {lambda}"),
+        });
+    }
+    let s_count = samples.len();
+    let inputs = Inputs::new(norm, samples);
+    let v = per_joint_features(structure, norm, samples, &inputs);
+    let mut y = DMatrix::zeros(s_count, n);
+    for s in 0..s_count {
+        let (_, _, _, tau) = samples.row(s);
+        for i in 0..n {
+            y[(s, i)] = tau[i];
+        }
+    }
+    let reg = lambda * s_count as f64 + 1e-12;
+    let b = v.ncols();
+    let mut vv = tr_mul_fast(&v, &v);
+    for d in 0..b {
+        vv[(d, d)] += reg;
+    }
+    let vv = vv
+        .cholesky()
+        .ok_or_else(|| IdentifyError::Numerical("V^T V is not positive-definite".into()))?;
+    let vy = tr_mul_fast(&v, &y); // b x n
+    let zy = vv.solve(&vy); // b x n
+
+    let nm = structure.m.neurons() + 1;
+    let t = tri_len(n);
+    let tri = tri_index(n);
+    let dim_m = nm * t;
+    let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
+    let factored = structure.coriolis == Coriolis::Network
+        && structure.gravity == Gravity::Network
+        && !structure.m_chain;
+    // theta and, per joint, beta_i = zy_i - z_i theta with z_i = (V^T V + l)^-1 V^T X_i.
+    let (theta, beta) = match factored {
+        true => {
+            let u = network_m_features(&structure.m, norm, samples, &inputs);
+            let mu = u.ncols();
+            let uv = tr_mul_fast(&u, &v); // mu x b
+            let uu = tr_mul_fast(&u, &u); // mu x mu
+            let uy = tr_mul_fast(&u, &y); // mu x n
+            let z = vv.solve(&uv.transpose()); // b x mu
+            let s_u = &uu - &uv * &z; // mu x mu
+            let r = &uy - &uv * &zy; // mu x n
+            // Global index of raw column (j, k) for joint i.
+            let g_idx = |j: usize, i: usize, k: usize| j * t + tri[i * n + k];
+            let mut a = DMatrix::zeros(dim_m, dim_m);
+            let mut rhs = DVector::zeros(dim_m);
+            for i in 0..n {
+                for c1 in 0..mu {
+                    let (j1, k1) = (c1 / n, c1 % n);
+                    let g1 = g_idx(j1, i, k1);
+                    rhs[g1] += r[(c1, i)];
+                    for c2 in 0..mu {
+                        let (j2, k2) = (c2 / n, c2 % n);
+                        a[(g1, g_idx(j2, i, k2))] += s_u[(c1, c2)];
+                    }
+                }
+            }
+            for d in 0..dim_m {
+                a[(d, d)] += reg;
+            }
+            let l = cholesky_lower(a).ok_or_else(not_pd)?;
+            let mut theta = rhs;
+            cholesky_solve(&l, &mut theta);
+            let mut beta = zy.clone();
+            let mut p_theta = DVector::zeros(mu);
+            for i in 0..n {
+                for c in 0..mu {
+                    p_theta[c] = theta[g_idx(c / n, i, c % n)];
+                }
+                let col = zy.column(i) - &z * &p_theta;
+                beta.set_column(i, &col);
+            }
+            (theta, beta)
+        }
+        false => {
+            let xt = shared_features(structure, norm, samples, &inputs);
+            let (p_m, p_g) = shared_dims(structure, n);
+            let p = p_m + p_g;
+            let mut a = gram_lower(&xt, p, n * s_count);
+            // With V^T V + l = L L^T: X_i^T V (V^T V + l)^-1 V^T X_i = Q_i Q_i^T for
+            // Q_i = X_i^T V L^-T, formed by matrix products with the explicit inverse of L.
+            let l_inv = vv
+                .l()
+                .solve_lower_triangular(&DMatrix::identity(b, b))
+                .ok_or_else(not_pd)?;
+            let l_inv_t = l_inv.transpose();
+            let wy = &l_inv * &vy; // b x n: L^-1 V^T y
+            let mut rhs = DVector::zeros(p);
+            let mut qs = Vec::with_capacity(n);
+            for i in 0..n {
+                let xti = view(
+                    &xt[i * s_count * p..(i + 1) * s_count * p],
+                    p,
+                    s_count,
+                    1,
+                    p,
+                );
+                let mut xtv = DMatrix::zeros(p, b);
+                gemm_strided(
+                    &mut xtv,
+                    1.0,
+                    &xti,
+                    &view(v.as_slice(), s_count, b, 1, s_count),
+                    0.0,
+                );
+                let q = &xtv * &l_inv_t; // p x b
+                rhs += xti * y.column(i) - &q * wy.column(i);
+                a.gemm(-1.0, &q, &q.transpose(), 1.0);
+                qs.push(q);
+            }
+            for d in 0..p {
+                a[(d, d)] += reg;
+            }
+            let l = cholesky_lower(a).ok_or_else(not_pd)?;
+            let mut theta = rhs;
+            cholesky_solve(&l, &mut theta);
+            // beta_i = L^-T (L^-1 V^T y_i - Q_i^T theta).
+            let mut beta = zy.clone();
+            for (i, q) in qs.iter().enumerate() {
+                let col = &l_inv_t * (wy.column(i) - q.tr_mul(&theta));
+                beta.set_column(i, &col);
+            }
+            (theta, beta)
+        }
+    };
+
+    // theta: the free M-weights (all of them in the factored path), then the potential's.
+    let mut m_weights = vec![0.0; dim_m];
+    let columns = if factored {
+        (0..dim_m).collect()
+    } else {
+        m_columns(structure, n)
+    };
+    for (&c, w) in columns.iter().zip(theta.iter()) {
+        m_weights[c] = *w;
+    }
+    let nc = structure.c.neurons() + 1;
+    let ng = per_joint_g_columns(structure);
+    let mut c_weights = vec![0.0; nc * n * n];
+    let mut g_weights = vec![0.0; ng * n];
+    if structure.gravity == Gravity::Potential {
+        g_weights.extend(theta.iter().skip(columns.len()));
+    }
+    let mut friction = if structure.friction {
+        vec![0.0; n * n]
+    } else {
+        Vec::new()
+    };
+    for i in 0..n {
+        for j in 0..nc {
+            for k in 0..n {
+                c_weights[j * n * n + i * n + k] = beta[(j * n + k, i)];
+            }
+        }
+        for j in 0..ng {
+            g_weights[j * n + i] = beta[(nc * n + j, i)];
+        }
+        if structure.friction {
+            for k in 0..n {
+                friction[i * n + k] = beta[(nc * n + ng + k, i)];
+            }
+        }
+    }
+    RbfModel::try_from(RbfParams {
+        dof: n,
+        normalisation: norm.clone(),
+        m_layer: structure.m.clone(),
+        c_layer: structure.c.clone(),
+        g_layer: structure.g.clone(),
+        m_weights,
+        c_weights,
+        g_weights,
+        friction,
+        coriolis: structure.coriolis,
+        gravity: structure.gravity,
+    })
+}

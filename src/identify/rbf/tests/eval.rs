@@ -1,0 +1,276 @@
+//! Agreement of every path of the evaluation in every form of (8): the batch on any length and
+//! block position, the single state (the batch of one), the portable kernels, and `M^(q)`,
+//! against the independent [`reference`](super::reference); and the shipped model's
+//! predictions against those it gave before the evaluation became one.
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{fixture, reference};
+use crate::dynamics::InverseDynamics;
+use crate::identify::rbf::eval::CHUNK;
+use crate::identify::rbf::gemm::Kernels;
+use crate::identify::rbf::{
+    Coriolis, Gravity, HiddenLayer, RbfModel, RbfParams, StateBatch, tri_len,
+};
+
+/// Random states in joint-major layout, some velocities exactly zero (friction's sign).
+fn states(n: usize, len: usize, seed: u64) -> [Vec<f64>; 3] {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut v = || -> Vec<f64> { (0..n * len).map(|_| rng.random_range(-2.0..2.0)).collect() };
+    let (q, mut qd, qdd) = (v(), v(), v());
+    for s in (0..len).step_by(7) {
+        qd[s] = 0.0;
+    }
+    [q, qd, qdd]
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-12 * (1.0 + b.abs())
+}
+
+/// Every path against the reference on `len` states.
+fn check(model: &RbfModel, len: usize) {
+    let n = model.dof();
+    let p = model.params();
+    let [q, qd, qdd] = states(n, len, len as u64);
+    let mut tau = vec![f64::NAN; n * len];
+    let mut scratch = Vec::new();
+    model.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+    let mut portable = vec![f64::NAN; n * len];
+    let batch = StateBatch::new(n, len, &q, &qd, &qdd);
+    model.predict(&batch, &mut portable, &mut scratch, Kernels::Portable);
+    let (mut a, mut b, mut c, mut one) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    for s in 0..len {
+        for i in 0..n {
+            a[i] = q[i * len + s];
+            b[i] = qd[i * len + s];
+            c[i] = qdd[i * len + s];
+        }
+        let want = reference::torque(p, &a, &b, &c);
+        model.inverse_dynamics(&a, &b, &c, &mut one);
+        for i in 0..n {
+            let (got, port) = (tau[i * len + s], portable[i * len + s]);
+            assert!(
+                close(got, want[i]) && close(one[i], want[i]) && close(port, want[i]),
+                "len {len}, state {s}, joint {i}: batch {got}, single {}, portable {port}, \
+                 reference {}",
+                one[i],
+                want[i]
+            );
+        }
+        if s % 16 == 0 {
+            let (m, want) = (model.mass_matrix(&a), reference::mass_matrix(p, &a));
+            for (x, y) in m.iter().zip(&want) {
+                assert!(close(*x, *y), "M^: {x} vs reference {y}");
+            }
+        }
+    }
+}
+
+fn lengths() -> [usize; 4] {
+    [1, 9, CHUNK, CHUNK + 5]
+}
+
+/// The fixture with `G^` in the given form (random weights of the right shape for the
+/// other form).
+fn with_gravity(gravity: Gravity) -> RbfParams {
+    let mut p: RbfParams = fixture().into();
+    if p.gravity != gravity {
+        let (n, ng) = (p.dof, p.g_layer.neurons());
+        let len = match gravity {
+            Gravity::Network => (ng + 1) * n,
+            Gravity::Potential => n + ng,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        p.g_weights = (0..len).map(|_| rng.random_range(-5.0..5.0)).collect();
+        p.gravity = gravity;
+    }
+    p
+}
+
+/// Gives every neuron of `h` its own input weights (some exactly zero, as the chain
+/// structure's are).
+fn per_neuron(h: &mut HiddenLayer, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    h.input_weights = (0..h.neurons() * h.dim)
+        .map(|k| {
+            if k % 5 == 0 {
+                0.0
+            } else {
+                rng.random_range(0.05..1.5)
+            }
+        })
+        .collect();
+}
+
+/// The M-weights zero in blocks (entry `p` from neuron `start(p)` on; neuron 3 serves
+/// nothing; entries 18.. only the bias), as the chain form's are.
+fn sparse_m(p: &mut RbfParams) {
+    let (nm, t) = (p.m_layer.neurons(), tri_len(p.dof));
+    for j in 1..=nm {
+        for e in 0..t {
+            let start = [1, 1, 9, 9, 9, 30, 30, 50][e.min(7)];
+            if j < start || j == 3 || e >= 18 {
+                p.m_weights[j * t + e] = 0.0;
+            }
+        }
+    }
+}
+
+/// Input weights: none, one vector per layer, or one per neuron.
+#[derive(Debug, Clone, Copy)]
+enum Weights {
+    None,
+    Layer,
+    PerNeuron,
+}
+
+/// One agreement test across the forms: both `C^` forms, both `G^` forms, dense and sparse
+/// (chain-like) M-weights, every kind of input weights, with and without friction.
+#[test]
+fn every_path_agrees_with_the_reference_in_every_form() {
+    let mut forms = 0;
+    for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
+        for gravity in [Gravity::Network, Gravity::Potential] {
+            for sparse in [false, true] {
+                for weights in [Weights::None, Weights::Layer, Weights::PerNeuron] {
+                    let mut p = with_gravity(gravity);
+                    p.coriolis = coriolis;
+                    if sparse {
+                        sparse_m(&mut p);
+                    } else {
+                        // The shipped model's chain zeros filled in.
+                        let mut rng = ChaCha8Rng::seed_from_u64(8);
+                        for w in p.m_weights.iter_mut().filter(|w| **w == 0.0) {
+                            *w = rng.random_range(-0.5..0.5);
+                        }
+                    }
+                    let layer: Vec<f64> = vec![0.0, 1.0, 0.7, 0.5, 0.5, 0.2];
+                    for (k, h) in [&mut p.m_layer, &mut p.g_layer].into_iter().enumerate() {
+                        match weights {
+                            Weights::None => h.input_weights.clear(),
+                            Weights::Layer => h.input_weights = layer.clone(),
+                            Weights::PerNeuron => per_neuron(h, 3 + k as u64),
+                        }
+                    }
+                    if let Weights::PerNeuron = weights {
+                        per_neuron(&mut p.c_layer, 6);
+                    }
+                    if forms % 2 == 1 {
+                        p.friction.clear();
+                    }
+                    let m = RbfModel::try_from(p).expect("valid model");
+                    assert_eq!(m.prep.m_sparse.is_some(), sparse, "the sparse blocks pay");
+                    let lens = lengths();
+                    for len in if forms == 0 { &lens[..] } else { &lens[..2] } {
+                        check(&m, *len);
+                    }
+                    forms += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(forms, 24);
+}
+
+/// The shipped model, as shipped, on batches that straddle blocks.
+#[test]
+fn the_shipped_model_agrees_with_the_reference() {
+    let m = fixture();
+    assert_eq!(m.params().coriolis, Coriolis::Christoffel);
+    for len in [5, 36, 3 * CHUNK + 17] {
+        check(&m, len);
+    }
+}
+
+/// The shipped model's torques on 64 seeded states as the project's previous build computed
+/// them (`jouleplan predict` before the evaluation became one; file made as
+/// `fixtures/README.md` says): unchanged to round-off, on every path.
+#[test]
+fn the_shipped_model_predicts_what_it_predicted_before() {
+    #[derive(serde::Deserialize)]
+    struct Line {
+        q: Vec<f64>,
+        qd: Vec<f64>,
+        qdd: Vec<f64>,
+        tau: Vec<f64>,
+    }
+    let m = fixture();
+    let n = m.dof();
+    let text = include_str!("../../../../fixtures/reference/rbf-model-predictions.jsonl");
+    let lines: Vec<Line> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a line of the fixture"))
+        .collect();
+    assert_eq!(lines.len(), 64);
+    let len = lines.len();
+    let joint_major = |f: &dyn Fn(&Line) -> &Vec<f64>| -> Vec<f64> {
+        (0..n)
+            .flat_map(|i| lines.iter().map(move |l| f(l)[i]))
+            .collect()
+    };
+    let (q, qd, qdd) = (
+        joint_major(&|l| &l.q),
+        joint_major(&|l| &l.qd),
+        joint_major(&|l| &l.qdd),
+    );
+    let mut tau = vec![0.0; n * len];
+    m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
+    let mut one = vec![0.0; n];
+    let mut worst: f64 = 0.0;
+    for (s, l) in lines.iter().enumerate() {
+        m.inverse_dynamics(&l.q, &l.qd, &l.qdd, &mut one);
+        for i in 0..n {
+            for got in [tau[i * len + s], one[i]] {
+                let e = (got - l.tau[i]).abs() / (1.0 + l.tau[i].abs());
+                worst = worst.max(e);
+            }
+        }
+    }
+    assert!(worst <= 1e-12, "largest relative change {worst:e}");
+}
+
+#[test]
+fn a_state_does_not_depend_on_its_neighbours_in_the_batch() {
+    let m = fixture();
+    let n = m.dof();
+    let len = 200;
+    let [q, qd, qdd] = states(n, len, 3);
+    let mut all = vec![0.0; n * len];
+    let mut scratch = Vec::new();
+    m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut all, &mut scratch);
+    // The last 50 states on their own.
+    let tail = |v: &[f64]| -> Vec<f64> {
+        (0..n)
+            .flat_map(|i| v[i * len + 150..(i + 1) * len].to_vec())
+            .collect()
+    };
+    let mut part = vec![0.0; n * 50];
+    m.inverse_dynamics_batch(
+        50,
+        &tail(&q),
+        &tail(&qd),
+        &tail(&qdd),
+        &mut part,
+        &mut scratch,
+    );
+    assert_eq!(part, tail(&all));
+}
+
+/// The single-state path reuses its thread's scratch: it gives the same bits every time, also
+/// after a larger model used the buffer.
+#[test]
+fn single_states_are_repeatable_on_a_shared_scratch() {
+    let m = fixture();
+    let n = m.dof();
+    let [q, qd, qdd] = states(n, 1, 5);
+    let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+    m.inverse_dynamics(&q, &qd, &qdd, &mut a);
+    let mut bigger: RbfParams = m.clone().into();
+    per_neuron(&mut bigger.m_layer, 9);
+    let bigger = RbfModel::try_from(bigger).expect("valid model");
+    bigger.inverse_dynamics(&q, &qd, &qdd, &mut b);
+    m.inverse_dynamics(&q, &qd, &qdd, &mut b);
+    assert_eq!(a, b);
+}
