@@ -127,6 +127,40 @@ impl<'a> Samples<'a> {
         )
     }
 
+    /// `model`'s torques on every sample, row-major like the samples, through
+    /// [`InverseDynamics::inverse_dynamics_batch`] in blocks (the RBF model's dense products;
+    /// the same values as one state at a time for every model here).
+    pub fn predict(&self, model: &dyn InverseDynamics) -> Vec<f64> {
+        const BLOCK: usize = 2 * rbf::BATCH_CHUNK;
+        let (n, len) = (self.dof, self.len());
+        let mut out = vec![0.0; n * len];
+        let mut buf = vec![0.0; 4 * n * BLOCK.min(len)];
+        let mut scratch = Vec::new();
+        let mut s0 = 0;
+        while s0 < len {
+            let m = BLOCK.min(len - s0);
+            let (states, tau) = buf.split_at_mut(3 * n * m);
+            let (q, rest) = states.split_at_mut(n * m);
+            let (qd, qdd) = rest.split_at_mut(n * m);
+            for s in 0..m {
+                let (a, b, c, _) = self.row(s0 + s);
+                for i in 0..n {
+                    q[i * m + s] = a[i];
+                    qd[i * m + s] = b[i];
+                    qdd[i * m + s] = c[i];
+                }
+            }
+            model.inverse_dynamics_batch(m, q, qd, qdd, &mut tau[..n * m], &mut scratch);
+            for s in 0..m {
+                for i in 0..n {
+                    out[(s0 + s) * n + i] = tau[i * m + s];
+                }
+            }
+            s0 += m;
+        }
+        out
+    }
+
     pub(crate) fn check_dof(&self, expected: usize) -> Result<(), IdentifyError> {
         if self.dof == expected {
             Ok(())
@@ -299,16 +333,15 @@ impl Errors {
     pub fn of(model: &dyn InverseDynamics, samples: &Samples<'_>) -> Self {
         let n = samples.dof();
         let m = samples.len().max(1) as f64;
-        let mut tau = vec![0.0; n];
         let mut sse = vec![0.0; n];
         let mut sum = vec![0.0; n];
         let mut sum2 = vec![0.0; n];
         let mut lo = vec![f64::INFINITY; n];
         let mut hi = vec![f64::NEG_INFINITY; n];
         let mut peak = vec![0.0f64; n];
-        for s in 0..samples.len() {
-            let (q, qd, qdd, measured) = samples.row(s);
-            model.inverse_dynamics(q, qd, qdd, &mut tau);
+        let predicted = samples.predict(model);
+        for (s, tau) in predicted.chunks_exact(n).enumerate() {
+            let (_, _, _, measured) = samples.row(s);
             for i in 0..n {
                 let e = tau[i] - measured[i];
                 sse[i] += e * e;

@@ -12,7 +12,7 @@
 
 use super::fastmath;
 use super::gemm::{Isa, gemm};
-use super::model::{HiddenLayer, Kernel};
+use super::model::{Accuracy, HiddenLayer, Kernel};
 
 /// The product kernels and the rows of a block: every product of a block goes through it.
 #[derive(Debug, Clone, Copy)]
@@ -20,6 +20,8 @@ pub(super) struct Ctx<const WIDE: bool, const FMA: bool> {
     pub isa: Isa<WIDE, FMA>,
     /// Rows per column (the states, padded).
     pub ld: usize,
+    /// How the kernels are evaluated.
+    pub accuracy: Accuracy,
 }
 
 impl<const WIDE: bool, const FMA: bool> Ctx<WIDE, FMA> {
@@ -27,6 +29,23 @@ impl<const WIDE: bool, const FMA: bool> Ctx<WIDE, FMA> {
     #[inline(always)]
     pub fn gemm(self, c: &mut [f64], a: &[f64], b: &[f64], k: usize, m: usize) {
         gemm(self.isa, c, a, b, self.ld, k, m);
+    }
+
+    /// `col = e^(-s/2)` for `s = max(col + n + cn, 0) inv`, in single precision
+    /// ([`fastmath::single`]): on 16 lanes with AVX-512, else as the compiler vectorises it.
+    #[inline(always)]
+    fn gaussians(self, col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
+        #[cfg(target_arch = "x86_64")]
+        if WIDE {
+            // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; columns are `ld` long, a
+            // multiple of 8, and so is `n`.
+            unsafe { fastmath::single::gaussians_avx512(col, &n[..col.len()], cn, inv) };
+            return;
+        }
+        for (o, n) in col.iter_mut().zip(n) {
+            let s = ((*o + n + cn).max(0.0) * inv) as f32;
+            *o = f64::from(fastmath::single::exp(-0.5 * s));
+        }
     }
 }
 
@@ -234,7 +253,7 @@ impl LayerPrep {
                 } else {
                     cols.fill(0.0);
                 }
-                self.finish(run.j0, &run.cn, act, xn, slope.as_deref_mut(), ld);
+                self.finish(ctx, run.j0, &run.cn, act, xn, slope.as_deref_mut());
             }
             return;
         }
@@ -250,28 +269,42 @@ impl LayerPrep {
             }
         }
         ctx.gemm(&mut act[ld..(nn + 1) * ld], xw, &self.cw_t, dim, nn);
-        self.finish(0, &self.cn, act, xn, slope, ld);
+        self.finish(ctx, 0, &self.cn, act, xn, slope);
     }
 
     /// Turns the distance products of neurons `j0 .. j0 + cn.len()` (columns `1 + j` of `act`)
     /// into activations, and their slopes' gradient factors into `slope` if given.
+    ///
+    /// With [`Accuracy::Single`] the Gaussians (most neurons of a trained model) are
+    /// evaluated in single precision, the other kernels as with [`Accuracy::Full`].
     #[inline(always)]
-    fn finish(
+    fn finish<const WIDE: bool, const FMA: bool>(
         &self,
+        ctx: Ctx<WIDE, FMA>,
         j0: usize,
         cn: &[f64],
         act: &mut [f64],
         xn: &[f64],
         mut slope: Option<&mut [f64]>,
-        ld: usize,
     ) {
+        let ld = ctx.ld;
         for (j, &cn) in (j0..).zip(cn) {
             let col = &mut act[(1 + j) * ld..(2 + j) * ld];
             let inv = self.inv_s2[j];
+            let kernel = self.kernels[j];
+            if ctx.accuracy == Accuracy::Single && kernel == Kernel::Gaussian {
+                ctx.gaussians(col, xn, cn, inv);
+                // psi' = -psi / 2, so 2 psi' / sigma^2 = -psi inv.
+                if let Some(slope) = slope.as_deref_mut() {
+                    for (f, a) in slope[j * ld..(j + 1) * ld].iter_mut().zip(col.iter()) {
+                        *f = -inv * a;
+                    }
+                }
+                continue;
+            }
             for (o, n) in col.iter_mut().zip(xn.iter()) {
                 *o = (*o + n + cn).max(0.0) * inv;
             }
-            let kernel = self.kernels[j];
             match slope.as_deref_mut() {
                 None => match kernel {
                     Kernel::Gaussian => col.iter_mut().for_each(|o| *o = fastmath::exp(-0.5 * *o)),

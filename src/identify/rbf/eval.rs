@@ -621,7 +621,11 @@ impl Vectorised for Torques<'_> {
             let s = CHUNK.min(len - s0);
             let mut b = Block::carve(self.scratch, p, s);
             let eval = Eval {
-                ctx: Ctx { isa, ld: b.ld },
+                ctx: Ctx {
+                    isa,
+                    ld: b.ld,
+                    accuracy: self.model.accuracy,
+                },
                 model: self.model,
             };
             eval.load(&mut b, self.states, s0);
@@ -657,7 +661,11 @@ impl Vectorised for MassTriangle<'_> {
         let states = StateBatch::new(n, 1, self.q, &zero[..n], &zero[..n]);
         let mut b = Block::carve(self.scratch, p, 1);
         let eval = Eval {
-            ctx: Ctx { isa, ld: b.ld },
+            ctx: Ctx {
+                isa,
+                ld: b.ld,
+                accuracy: self.model.accuracy,
+            },
             model: self.model,
         };
         eval.load(&mut b, &states, 0);

@@ -74,6 +74,118 @@ pub fn inv_sqrt(x: f64) -> f64 {
     y
 }
 
+/// Single-precision kernels: the Gaussian's `exp` in `f32` arithmetic on 16 lanes.
+///
+/// A model's own error (about 1 % of the torque) is some 1e5 times the `f32` round-off of an
+/// activation (about 1e-7 relative); the output weights are applied in `f64`, so the
+/// predictions move by round-off of that order times the weights' sum of magnitudes (about
+/// 2e-5 of the torque on the shipped model, bounded in the tests).
+pub mod single {
+    /// `log2 e` and `ln 2` split for the range reduction (Cephes' `expf`: `C1` has few bits,
+    /// so `k C1` is exact for the `k` that occur).
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    /// `1.5 * 2^23`: adding it rounds to an integer held in the low mantissa bits.
+    const ROUNDER: f32 = 12_582_912.0;
+    /// Cephes' minimax polynomial of `(e^r - 1 - r) / r^2` on `|r| <= ln 2 / 2`.
+    const P: [f32; 6] = [
+        1.987_569_2e-4,
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        5.000_000_1e-1,
+    ];
+
+    /// `e^x` for finite `x`, in `f32`: within 2e-7 relative on the kernels' range (tested);
+    /// arguments below -87 return about `e^-87` (1.6e-38).
+    #[inline(always)]
+    pub fn exp(x: f32) -> f32 {
+        let x = x.clamp(-87.0, 88.0);
+        let t = x * LOG2_E + ROUNDER;
+        let k = t - ROUNDER;
+        let r = (x - k * C1) - k * C2;
+        let mut p = P[0];
+        for c in &P[1..] {
+            p = p * r + c;
+        }
+        let e = (p * r * r + r) + 1.0;
+        // 2^k: the low 9 bits of (bits(t) + 127) are k + 127 (in 1..=254 for the clamped x).
+        e * f32::from_bits(t.to_bits().wrapping_add(127) << 23)
+    }
+
+    /// The kernels' Gaussian `psi = e^(-s/2)` of `s = max(d + n + cn, 0) inv` for a column of
+    /// distance products `d` (in place) and the inputs' squared norms `n`, 16 lanes at a time.
+    ///
+    /// # Safety
+    ///
+    /// The CPU supports AVX-512F and FMA; `col.len()` is a multiple of 8 and `n` at least as
+    /// long.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    pub(crate) unsafe fn gaussians_avx512(col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
+        use std::arch::x86_64::*;
+        let len = col.len();
+        debug_assert!(len.is_multiple_of(8) && n.len() >= len);
+        let (o, n) = (col.as_mut_ptr(), n.as_ptr());
+        // SAFETY (whole body): offsets stay below `len`, a multiple of 8 (the caller's).
+        unsafe {
+            let (vcn, vinv, zero) = (_mm512_set1_pd(cn), _mm512_set1_pd(inv), _mm512_setzero_pd());
+            let s = |i: usize| {
+                let d = _mm512_add_pd(
+                    _mm512_add_pd(_mm512_loadu_pd(o.add(i)), _mm512_loadu_pd(n.add(i))),
+                    vcn,
+                );
+                _mm512_cvtpd_ps(_mm512_mul_pd(_mm512_max_pd(d, zero), vinv))
+            };
+            let exp = |s: __m512| {
+                let x = _mm512_mul_ps(s, _mm512_set1_ps(-0.5));
+                let x = _mm512_min_ps(
+                    _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
+                    _mm512_set1_ps(88.0),
+                );
+                let t = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2_E), _mm512_set1_ps(ROUNDER));
+                let k = _mm512_sub_ps(t, _mm512_set1_ps(ROUNDER));
+                let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(C1), x);
+                let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(C2), r);
+                let mut p = _mm512_set1_ps(P[0]);
+                for c in &P[1..] {
+                    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(*c));
+                }
+                let e = _mm512_add_ps(
+                    _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r),
+                    _mm512_set1_ps(1.0),
+                );
+                let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
+                _mm512_mul_ps(e, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits)))
+            };
+            let halves = |e: __m512| {
+                let lo = _mm512_castps512_ps256(e);
+                let hi =
+                    _mm256_castsi256_ps(_mm512_extracti64x4_epi64::<1>(_mm512_castps_si512(e)));
+                (_mm512_cvtps_pd(lo), _mm512_cvtps_pd(hi))
+            };
+            let mut i = 0;
+            while i + 16 <= len {
+                let (a, b) = (s(i), s(i + 8));
+                let both = _mm512_inserti64x4::<1>(
+                    _mm512_castsi256_si512(_mm256_castps_si256(a)),
+                    _mm256_castps_si256(b),
+                );
+                let (lo, hi) = halves(exp(_mm512_castsi512_ps(both)));
+                _mm512_storeu_pd(o.add(i), lo);
+                _mm512_storeu_pd(o.add(i + 8), hi);
+                i += 16;
+            }
+            if i < len {
+                let (lo, _) = halves(exp(_mm512_castps256_ps512(s(i))));
+                _mm512_storeu_pd(o.add(i), lo);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,6 +227,21 @@ mod tests {
         assert!(worst <= 4, "worst error {worst} ulp");
         assert_eq!(inv_sqrt(1.0), 1.0);
         assert_eq!(inv_sqrt(4.0), 0.5);
+    }
+
+    #[test]
+    fn single_precision_exp_is_within_two_parts_in_ten_million() {
+        let mut worst: f64 = 0.0;
+        let mut x = -80.0f32;
+        while x <= 0.0 {
+            let want = (x as f64).exp();
+            worst = worst.max((single::exp(x) as f64 - want).abs() / want);
+            x += 1.0e-3;
+        }
+        assert!(worst <= 2.0e-7, "worst relative error {worst:e}");
+        assert_eq!(single::exp(0.0), 1.0);
+        let tiny = single::exp(-1.0e6);
+        assert!(tiny > 0.0 && tiny < 1.0e-37, "{tiny}");
     }
 
     #[test]

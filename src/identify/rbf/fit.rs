@@ -8,8 +8,8 @@ use super::activation::{Ctx, LayerPrep};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
 use super::linalg::{cholesky_lower, cholesky_solve, gemm_strided, gram_lower, tr_mul_fast, view};
 use super::model::{
-    Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams, Structure,
-    chain_allows, tri_index, tri_len, tri_pairs,
+    Accuracy, Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams,
+    Structure, chain_allows, tri_index, tri_len, tri_pairs,
 };
 use crate::dynamics::sign;
 use crate::identify::{IdentifyError, Samples};
@@ -107,7 +107,11 @@ impl Vectorised for LayerJob<'_> {
 
     #[inline(always)]
     fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
-        let ctx = Ctx { isa, ld: self.ld };
+        let ctx = Ctx {
+            isa,
+            ld: self.ld,
+            accuracy: Accuracy::Full,
+        };
         self.layer
             .activations(ctx, self.x, self.act, self.xw, self.slope);
     }

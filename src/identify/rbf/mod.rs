@@ -87,8 +87,8 @@ pub use eval::{CHUNK as BATCH_CHUNK, StateBatch};
 pub use fit::fit_output_weights;
 pub use linalg::{cholesky_lower, tr_mul_fast};
 pub use model::{
-    Coriolis, Gravity, HiddenLayer, Kernel, MAX_DOF, MAX_NEURONS, Mass, Normalisation, RbfModel,
-    RbfParams, Structure, chain_allows, tri_len,
+    Accuracy, Coriolis, Gravity, HiddenLayer, Kernel, MAX_DOF, MAX_NEURONS, Mass, Normalisation,
+    RbfModel, RbfParams, Structure, chain_allows, tri_len,
 };
 pub use train::centres::farthest_point_order;
 

@@ -147,6 +147,21 @@ impl HiddenLayer {
     }
 }
 
+/// How the kernels are evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Accuracy {
+    /// Every kernel in double precision (the fit, and the reference the tests hold the
+    /// evaluation to, 1e-12).
+    Full,
+    /// Gaussians in single precision (about 1e-7 relative per activation), the rest and all
+    /// products in double. The output weights cancel (sums of magnitudes about a hundred
+    /// times the torque), so predictions move by up to about 2e-5 of `1 + |tau|`: on the
+    /// shipped model at most about 1e-3 N*m, a hundredth of its test RMSE (tested). The
+    /// default for prediction; the fit always uses [`Accuracy::Full`].
+    #[default]
+    Single,
+}
+
 /// How `C^(q, qd) qd` is formed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -328,6 +343,8 @@ pub struct RbfModel {
     pub(super) tri: Vec<usize>,
     /// Per-layer constants of the batched evaluation.
     pub(super) prep: Prepared,
+    /// How predictions evaluate the kernels (not part of the document).
+    pub(super) accuracy: Accuracy,
 }
 
 impl From<RbfModel> for RbfParams {
@@ -402,6 +419,7 @@ impl TryFrom<RbfParams> for RbfModel {
         Ok(Self {
             tri: tri_index(n),
             prep: Prepared::new(&p),
+            accuracy: Accuracy::default(),
             p,
         })
     }
@@ -428,6 +446,16 @@ pub(super) fn tri_index(n: usize) -> Vec<usize> {
 impl RbfModel {
     pub fn params(&self) -> &RbfParams {
         &self.p
+    }
+
+    /// The model evaluating its kernels with `accuracy` ([`Accuracy::Single`] by default).
+    pub fn with_accuracy(mut self, accuracy: Accuracy) -> Self {
+        self.accuracy = accuracy;
+        self
+    }
+
+    pub fn accuracy(&self) -> Accuracy {
+        self.accuracy
     }
 
     /// Predicted `M^(q)` (symmetric by construction), row-major `n x n`: the same activations

@@ -11,7 +11,7 @@ use crate::dynamics::InverseDynamics;
 use crate::identify::rbf::eval::CHUNK;
 use crate::identify::rbf::gemm::Kernels;
 use crate::identify::rbf::{
-    Coriolis, Gravity, HiddenLayer, RbfModel, RbfParams, StateBatch, tri_len,
+    Accuracy, Coriolis, Gravity, HiddenLayer, RbfModel, RbfParams, StateBatch, tri_len,
 };
 
 /// Random states in joint-major layout, some velocities exactly zero (friction's sign).
@@ -29,8 +29,9 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-12 * (1.0 + b.abs())
 }
 
-/// Every path against the reference on `len` states.
+/// Every path against the reference on `len` states, with the kernels in full precision.
 fn check(model: &RbfModel, len: usize) {
+    let model = &model.clone().with_accuracy(Accuracy::Full);
     let n = model.dof();
     let p = model.params();
     let [q, qd, qdd] = states(n, len, len as u64);
@@ -196,8 +197,10 @@ fn the_shipped_model_predicts_what_it_predicted_before() {
         qdd: Vec<f64>,
         tau: Vec<f64>,
     }
-    let m = fixture();
-    let n = m.dof();
+    let full = fixture().with_accuracy(Accuracy::Full);
+    let single = fixture();
+    assert_eq!(single.accuracy(), Accuracy::Single, "the default");
+    let n = full.dof();
     let text = include_str!("../../../../fixtures/reference/rbf-model-predictions.jsonl");
     let lines: Vec<Line> = text
         .lines()
@@ -215,20 +218,34 @@ fn the_shipped_model_predicts_what_it_predicted_before() {
         joint_major(&|l| &l.qd),
         joint_major(&|l| &l.qdd),
     );
-    let mut tau = vec![0.0; n * len];
-    m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
-    let mut one = vec![0.0; n];
-    let mut worst: f64 = 0.0;
-    for (s, l) in lines.iter().enumerate() {
-        m.inverse_dynamics(&l.q, &l.qd, &l.qdd, &mut one);
-        for i in 0..n {
-            for got in [tau[i * len + s], one[i]] {
-                let e = (got - l.tau[i]).abs() / (1.0 + l.tau[i].abs());
-                worst = worst.max(e);
+    // The largest change relative to `1 + |tau|` over the batch and the single-state path.
+    let worst = |m: &RbfModel| {
+        let mut tau = vec![0.0; n * len];
+        m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
+        let mut one = vec![0.0; n];
+        let mut worst: f64 = 0.0;
+        for (s, l) in lines.iter().enumerate() {
+            m.inverse_dynamics(&l.q, &l.qd, &l.qdd, &mut one);
+            for i in 0..n {
+                for got in [tau[i * len + s], one[i]] {
+                    worst = worst.max((got - l.tau[i]).abs() / (1.0 + l.tau[i].abs()));
+                }
             }
         }
-    }
-    assert!(worst <= 1e-12, "largest relative change {worst:e}");
+        worst
+    };
+    let (full, single) = (worst(&full), worst(&single));
+    assert!(
+        full <= 1e-12,
+        "full precision: largest relative change {full:e}"
+    );
+    // Single-precision Gaussians: at most about 1e-3 N*m here, a hundredth of the model's own
+    // test RMSE (0.08 N*m, 0.8 % of the torque's spread).
+    assert!(
+        single <= 5e-5,
+        "single precision: largest relative change {single:e}"
+    );
+    assert!(single > 1e-12, "the single-precision path was taken");
 }
 
 #[test]
@@ -273,4 +290,41 @@ fn single_states_are_repeatable_on_a_shared_scratch() {
     bigger.inverse_dynamics(&q, &qd, &qdd, &mut b);
     m.inverse_dynamics(&q, &qd, &qdd, &mut b);
     assert_eq!(a, b);
+}
+
+/// Single-precision Gaussians: the AVX-512 lanes and the portable code against each other and
+/// against full precision, on the shipped model and the forms' variants.
+#[test]
+fn single_precision_kernels_stay_within_their_bound() {
+    for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
+        let mut p: RbfParams = fixture().into();
+        p.coriolis = coriolis;
+        let single = RbfModel::try_from(p).expect("valid model");
+        let full = single.clone().with_accuracy(Accuracy::Full);
+        let n = single.dof();
+        let len = CHUNK + 13;
+        let [q, qd, qdd] = states(n, len, 29);
+        let batch = StateBatch::new(n, len, &q, &qd, &qdd);
+        let mut scratch = Vec::new();
+        let mut run = |m: &RbfModel, kernels| {
+            let mut tau = vec![f64::NAN; n * len];
+            m.predict(&batch, &mut tau, &mut scratch, kernels);
+            tau
+        };
+        let (best, portable) = (run(&single, Kernels::Best), run(&single, Kernels::Portable));
+        let exact = run(&full, Kernels::Best);
+        let rel = |a: &[f64], b: &[f64]| {
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| (a - b).abs() / (1.0 + b.abs()))
+                .fold(0.0f64, f64::max)
+        };
+        assert!(rel(&best, &exact) <= 5e-5, "{:e}", rel(&best, &exact));
+        assert!(
+            rel(&portable, &exact) <= 5e-5,
+            "{:e}",
+            rel(&portable, &exact)
+        );
+        assert!(rel(&best, &portable) <= 5e-5, "{:e}", rel(&best, &portable));
+    }
 }

@@ -208,7 +208,9 @@ fn normal_equations_hold(coriolis: Coriolis, gravity: Gravity, weighted: bool, c
     let base = model.params().clone();
     let n = robot.dof();
     let predict = |p: &RbfParams, out: &mut Vec<f64>| {
-        let m = RbfModel::try_from(p.clone()).unwrap();
+        let m = RbfModel::try_from(p.clone())
+            .unwrap()
+            .with_accuracy(Accuracy::Full);
         out.clear();
         let mut tau = vec![0.0; n];
         for s in 0..data.len() {

@@ -51,6 +51,7 @@ fn random_model_with(seed: u64, gravity: Gravity) -> RbfModel {
         gravity,
     })
     .unwrap()
+    .with_accuracy(Accuracy::Full)
 }
 
 /// `dG^/dq` by central differences, row-major.
@@ -117,6 +118,7 @@ fn layer_gradient_matches_finite_differences() {
         let ctx = Ctx {
             isa: Isa::PORTABLE,
             ld,
+            accuracy: crate::identify::rbf::Accuracy::Full,
         };
         // One state in a block of `ld` rows (the rest zeros).
         let column = |v: &[f64]| -> Vec<f64> {

@@ -355,11 +355,10 @@ pub struct RbfTraining {
 /// RMSE of a model over all joints and samples, N*m.
 pub fn rmse(model: &dyn InverseDynamics, samples: &Samples<'_>) -> f64 {
     let n = samples.dof();
-    let mut tau = vec![0.0; n];
+    let predicted = samples.predict(model);
     let mut sse = 0.0;
-    for s in 0..samples.len() {
-        let (q, qd, qdd, measured) = samples.row(s);
-        model.inverse_dynamics(q, qd, qdd, &mut tau);
+    for (s, tau) in predicted.chunks_exact(n).enumerate() {
+        let (_, _, _, measured) = samples.row(s);
         for i in 0..n {
             let e = tau[i] - measured[i];
             sse += e * e;
