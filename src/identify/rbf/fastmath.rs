@@ -95,7 +95,7 @@ pub mod single {
         8.333_452e-3,
         4.166_579_6e-2,
         1.666_666_5e-1,
-        5.000_000_1e-1,
+        0.5,
     ];
 
     /// `e^x` for finite `x`, in `f32`: within 2e-7 relative on the kernels' range (tested);
