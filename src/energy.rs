@@ -35,6 +35,24 @@ pub enum EnergyError {
     JointCount { got: usize, expected: usize },
 }
 
+/// The names of the energy models, as documents spell them (`energy_model`); the schema of
+/// that field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EnergyModelName {
+    /// `(U D / K) |tau|`, the paper's (the default).
+    Paper,
+    /// Positive mechanical power.
+    Mechanical,
+    /// Mechanical power plus copper losses, with `regeneration`.
+    Electrical,
+}
+
+impl EnergyModelName {
+    /// Every name.
+    pub const ALL: [Self; 3] = [Self::Paper, Self::Mechanical, Self::Electrical];
+}
+
 /// How joint torque and velocity become power.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case", tag = "name")]
@@ -345,6 +363,15 @@ pub fn energy(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_documented_energy_model_name_parses() {
+        for name in EnergyModelName::ALL {
+            let text = serde_json::to_value(name).unwrap();
+            let text = text.as_str().unwrap();
+            assert_eq!(EnergyModel::parse(text).map(|m| m.name()), Some(text));
+        }
+    }
     use crate::dynamics::RigidBodyModel;
     use crate::trajectory::Trajectory;
 

@@ -31,7 +31,7 @@ robot = json.loads((ROOT / "fixtures/robots/food-robot-6dof.json").read_text())
 def dh_fixed(j):
     """The constant part Rz(offset) Tz(d) Tx(a) Rx(alpha) of a distal D-H transform."""
     rz = pin.SE3(pin.utils.rotate("z", j["offset"]), np.zeros(3))
-    tz = pin.SE3(np.eye(3), np.array([0.0, 0.0, j["d"]]))
+    tz = pin.SE3(np.eye(3), np.array([0.0, 0.0, j.get("d_m", j.get("d"))]))
     tx = pin.SE3(np.eye(3), np.array([j["a"], 0.0, 0.0]))
     rx = pin.SE3(pin.utils.rotate("x", j["alpha"]), np.zeros(3))
     return rz * tz * tx * rx

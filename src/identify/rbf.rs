@@ -288,7 +288,7 @@ pub enum Coriolis {
 }
 
 /// How `G^(q)` is formed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Gravity {
     /// `G^ = RBF_G(q)`, one output per joint (the paper's (7) as printed).
@@ -310,7 +310,7 @@ impl Gravity {
 }
 
 /// How `M^(q)`'s hidden layer serves its entries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Mass {
     /// One layer of neurons over all joint positions, shared by every entry (the paper's (5)).

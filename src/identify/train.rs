@@ -84,7 +84,7 @@ use crate::dynamics::InverseDynamics;
 use crate::optim::{self, Algorithm, Bounds, Iwoa, LambdaSchedule, Objective, Settings, Woa};
 
 /// How a whale encodes the networks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Encoding {
     /// Nonlinear structure in the whale, output weights by least squares.

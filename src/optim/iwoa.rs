@@ -40,8 +40,14 @@ use super::random::uniform_open;
 use super::woa::{check_spiral, coefficients, sweep};
 use super::{Bounds, Objective, OptimError};
 
+/// The range of the Singer map's parameter `mu` in which the map stays chaotic and in (0, 1).
+pub const MIN_MU: f64 = 0.9;
+pub const MAX_MU: f64 = 1.08;
+
 /// Which reading of eq. (11) sets the weight of the neighbourhood best.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum LambdaSchedule {
     /// `lambda = 1 - exp(t - Tmax)`: stays within 1e-2 of 1 until the last five iterations.
@@ -311,10 +317,10 @@ impl Iwoa {
 
     /// Sets the Singer-map parameter `mu` (`0.9..=1.08`, the paper's chaotic range).
     pub fn with_mu(mut self, mu: f64) -> Result<Self, OptimError> {
-        if !(0.9..=1.08).contains(&mu) {
+        if !(MIN_MU..=MAX_MU).contains(&mu) {
             return Err(OptimError::setting(
                 "mu",
-                format!("must lie in 0.9..=1.08, got {mu}"),
+                format!("must lie in {MIN_MU}..={MAX_MU}, got {mu}"),
             ));
         }
         self.mu = mu;

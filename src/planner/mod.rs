@@ -177,7 +177,7 @@ impl OptimizerSpec {
 /// energy; on a production-like log the black-box model's errors lie inside the data's ranges
 /// (between the taught paths), so `avoid` did not help it, and it cost the grey-box model,
 /// which is the physical model away from the data, accuracy it had.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum DomainPolicy {
     /// Keep the plan inside the per-joint ranges of `q` and `qd` (the inputs the models are
@@ -470,6 +470,21 @@ pub const MAX_SAMPLES: usize = 100_000;
 
 /// The shortest controller tick accepted, s.
 pub const MIN_CONTROL_PERIOD: f64 = 1e-4;
+/// The longest controller tick accepted, s.
+pub const MAX_CONTROL_PERIOD: f64 = 1.0;
+/// The longest move time, s (a fixed `duration_s` and either end of a range).
+pub const MAX_DURATION_S: f64 = 3600.0;
+/// The smallest swarm of WOA and Cuckoo Search, and of IWOA (whose neighbourhood needs four).
+pub const MIN_POPULATION: usize = 2;
+pub const MIN_IWOA_POPULATION: usize = 4;
+/// The largest swarm.
+pub const MAX_POPULATION: usize = 10_000;
+/// The most optimiser iterations.
+pub const MAX_ITERATIONS: usize = 100_000;
+/// The most refinement iterations in a richer family.
+pub const MAX_REFINE_ITERATIONS: usize = 10_000;
+/// The range of IWOA's Singer-map parameter `mu`.
+pub use crate::optim::iwoa::{MAX_MU, MIN_MU};
 
 /// `t` rounded up to a whole number of ticks of `period` (a relative 1e-9 below a tick counts
 /// as on it), as `ticks * period` exactly.
@@ -589,59 +604,68 @@ pub fn check_request(
             ),
         ));
     }
-    let duration_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
+    let duration_ok = |v: f64| v.is_finite() && v > 0.0 && v <= MAX_DURATION_S;
     match req.duration {
         DurationSpec::Fixed(t) if !duration_ok(t) => {
             return Err(PlanError::invalid(
                 FieldPath::key("duration_s"),
-                format!("must be a finite number of seconds in (0, 3600], got {t}"),
+                format!("must be a finite number of seconds in (0, {MAX_DURATION_S}], got {t}"),
             ));
         }
         DurationSpec::Range(a, b) if !(duration_ok(a) && duration_ok(b) && a < b) => {
             return Err(PlanError::invalid(
                 FieldPath::key("duration_range_s"),
-                format!("must be [min, max] with 0 < min < max <= 3600 s, got [{a}, {b}]"),
+                format!(
+                    "must be [min, max] with 0 < min < max <= {MAX_DURATION_S} s, got [{a}, {b}]"
+                ),
             ));
         }
         _ => {}
     }
     let o = &req.optimizer;
     let opt = FieldPath::key("optimizer");
-    if !(2..=10_000).contains(&o.population)
-        || (o.algorithm == AlgorithmName::Iwoa && o.population < 4)
+    if !(MIN_POPULATION..=MAX_POPULATION).contains(&o.population)
+        || (o.algorithm == AlgorithmName::Iwoa && o.population < MIN_IWOA_POPULATION)
     {
         return Err(PlanError::invalid(
             opt.at("population"),
             format!(
-                "must be 4 to 10000 (2 for woa/cuckoo), got {}",
+                "must be {MIN_IWOA_POPULATION} to {MAX_POPULATION} ({MIN_POPULATION} for \
+                 woa/cuckoo), got {}",
                 o.population
             ),
         ));
     }
-    if !(1..=100_000).contains(&o.iterations) {
+    if !(1..=MAX_ITERATIONS).contains(&o.iterations) {
         return Err(PlanError::invalid(
             opt.at("iterations"),
-            format!("must be 1 to 100000, got {}", o.iterations),
+            format!("must be 1 to {MAX_ITERATIONS}, got {}", o.iterations),
         ));
     }
-    if o.refine_iterations > 10_000 {
+    if o.refine_iterations > MAX_REFINE_ITERATIONS {
         return Err(PlanError::invalid(
             opt.at("refine_iterations"),
-            format!("must be 0 to 10000, got {}", o.refine_iterations),
+            format!(
+                "must be 0 to {MAX_REFINE_ITERATIONS}, got {}",
+                o.refine_iterations
+            ),
         ));
     }
-    if !(0.9..=1.08).contains(&o.mu) {
+    if !(MIN_MU..=MAX_MU).contains(&o.mu) {
         return Err(PlanError::invalid(
             opt.at("mu"),
-            format!("must be within [0.9, 1.08], got {}", o.mu),
+            format!("must be within [{MIN_MU}, {MAX_MU}], got {}", o.mu),
         ));
     }
     if let Some(p) = req.control_period_s
-        && !(p.is_finite() && (MIN_CONTROL_PERIOD..=1.0).contains(&p))
+        && !(p.is_finite() && (MIN_CONTROL_PERIOD..=MAX_CONTROL_PERIOD).contains(&p))
     {
         return Err(PlanError::invalid(
             FieldPath::key("control_period_s"),
-            format!("must be a number of seconds in [{MIN_CONTROL_PERIOD}, 1], got {p}"),
+            format!(
+                "must be a number of seconds in [{MIN_CONTROL_PERIOD}, {MAX_CONTROL_PERIOD}], \
+                 got {p}"
+            ),
         ));
     }
     if let Some(p) = req.sample_period_s {

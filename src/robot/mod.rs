@@ -30,6 +30,8 @@ pub const MAX_GRAVITY: f64 = 100.0;
 
 /// The longest joint name, characters.
 pub const MAX_JOINT_NAME_CHARS: usize = 64;
+/// The longest robot name, characters (after trimming white space).
+pub const MAX_NAME_CHARS: usize = 200;
 /// The longest robot description, characters.
 pub const MAX_DESCRIPTION_CHARS: usize = 4096;
 
@@ -162,10 +164,10 @@ impl Robot {
     /// Validates a robot document.
     pub fn from_spec(spec: RobotSpec) -> Result<Self, RobotError> {
         let name = spec.name.trim().to_owned();
-        if name.is_empty() || name.len() > 200 {
+        if name.is_empty() || name.chars().count() > MAX_NAME_CHARS {
             return Err(RobotError::invalid(
                 FieldPath::key("name"),
-                "must be 1 to 200 characters",
+                format!("must be 1 to {MAX_NAME_CHARS} characters"),
             ));
         }
         if let Some(d) = &spec.description
@@ -442,7 +444,7 @@ fn validate_joint(path: FieldPath, i: usize, js: &JointSpec) -> Result<Joint, Ro
         None => format!("j{}", i + 1),
     };
     let dh = DhRow {
-        d: bounded(path.at("d"), js.d, MAX_LENGTH_M, "m")?,
+        d: bounded(path.at("d_m"), js.d, MAX_LENGTH_M, "m")?,
         a: bounded(path.at("a"), js.a, MAX_LENGTH_M, "m")?,
         alpha: bounded(path.at("alpha"), js.alpha, TAU, "rad")?,
         offset: bounded(path.at("offset"), js.offset, TAU, "rad")?,

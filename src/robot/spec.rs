@@ -12,7 +12,7 @@
 //!   "name": "food-robot-6dof",
 //!   "gravity": [0.0, 0.0, -9.81],
 //!   "joints": [
-//!     {"d": 0.0, "a": 0.1172, "alpha": 1.5707963267948966, "offset": 0.0,
+//!     {"d_m": 0.0, "a": 0.1172, "alpha": 1.5707963267948966, "offset": 0.0,
 //!      "q_min": -0.5235987755982988, "q_max": 1.5707963267948966,
 //!      "qd_max": 2.0, "qdd_max": 5.0, "tau_max": 150.0,
 //!      "drive": {"voltage": 48.0, "transmission": 0.01, "torque_constant": 0.12}}
@@ -70,7 +70,9 @@ pub struct JointSpec {
     /// Optional joint name (default `j1`, `j2`, ...).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
-    /// Link offset along z_{i-1}, m.
+    /// Link offset along z_{i-1}, m. Documents used to call it `d`, which is still read
+    /// (deprecated: it will stop being read in the next release); they are written `d_m`.
+    #[serde(rename = "d_m", alias = "d")]
     pub d: f64,
     /// Link length along x_i, m.
     pub a: f64,

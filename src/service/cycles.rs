@@ -146,7 +146,6 @@ fn cycle_error(err: &PlanError) -> ApiError {
     tag = "cycles",
     params(("id" = String, Path, description = "Robot id")),
     request_body = CycleBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Planned and stored: the cycle document with `id`, \
                                       `robot_id`, `created_at`, `dynamics`, `model_version`",
@@ -221,13 +220,15 @@ pub async fn create_cycle(
         .map(Json)
 }
 
-/// List a robot's stored cycles, newest first.
+/// List a robot's stored cycles.
+///
+/// Newest first, each with its dynamics, model version, waypoint count, takt and energy
+/// (without samples).
 #[utoipa::path(
     get,
     path = "/robots/{id}/cycles",
     tag = "cycles",
     params(("id" = String, Path, description = "Robot id"), ListParams),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot's cycles", body = CycleList),
         (status = 400, description = "Malformed path or query parameter", body = Problem,
@@ -303,6 +304,9 @@ async fn stored_cycle(
 }
 
 /// Read a stored cycle.
+///
+/// The cycle document `POST .../cycles` returned: segments, waypoints, energy, baselines and
+/// the solver's report.
 #[utoipa::path(
     get,
     path = "/robots/{id}/cycles/{cycle_id}",
@@ -311,7 +315,6 @@ async fn stored_cycle(
         ("id" = String, Path, description = "Robot id"),
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The cycle document", body = Object),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -330,6 +333,8 @@ pub async fn get_cycle(
 }
 
 /// Delete a stored cycle.
+///
+/// Answers 204 with no body; the robot and its other cycles and plans stay.
 #[utoipa::path(
     delete,
     path = "/robots/{id}/cycles/{cycle_id}",
@@ -338,7 +343,6 @@ pub async fn get_cycle(
         ("id" = String, Path, description = "Robot id"),
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -367,7 +371,9 @@ pub async fn delete_cycle(
     }
 }
 
-/// Stream a stored cycle's samples on a controller's clock across the whole cycle (dwells
+/// Stream a stored cycle's samples.
+///
+/// On a controller's clock across the whole cycle (dwells
 /// included, at rest): `t, q, qd, qdd, tau, power` at every tick `k * control_period_s` from
 /// the start of the cycle, and its end. Torques come from the dynamics the cycle was made with,
 /// each segment with its payload. Chunked as it is computed.
@@ -380,7 +386,6 @@ pub async fn delete_cycle(
         ("cycle_id" = String, Path, description = "Cycle id"),
         SamplesParams
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The samples, CSV or NDJSON, chunked",
          content((String = "text/csv"), (String = "application/x-ndjson"))),

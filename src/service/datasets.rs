@@ -31,7 +31,9 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, MAX_DETAIL_BYTES, PROBLEM_JSON, Problem, display_bounded, responses};
+use super::error::{
+    ApiError, Binary, MAX_DETAIL_BYTES, PROBLEM_JSON, Problem, display_bounded, responses,
+};
 use super::extract::{ApiJson, ApiPath, BodyLimit, parse_json};
 use super::jobs::{JobView, Rejection, accepted, blocking};
 use crate::dataset::{self, Dataset, DatasetError, Location};
@@ -47,6 +49,7 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(upload_dataset, list_datasets))
         .routes(routes!(get_dataset, delete_dataset))
+        .routes(routes!(get_dataset_content))
         .routes(routes!(train_dataset))
 }
 
@@ -203,13 +206,15 @@ pub enum DownloadFormat {
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 pub struct DatasetQuery {
-    /// Download the content in this format instead of the summary (also `Accept: text/csv`).
+    /// The content's format: `csv` or `json` (default: as uploaded).
+    #[param(inline)]
     pub format: Option<DownloadFormat>,
 }
 
 /// The body of `POST /v1/robots/{id}/datasets/{dataset_id}/train`: a training request (every
 /// member optional) plus `activate` and `on_restart`. Unknown members are rejected.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 #[schema(example = json!({"method": "iwoa-rbf", "preset": "default", "seed": 7,
                           "population": 16, "iterations": 30, "activate": true}))]
 pub struct TrainBody {
@@ -218,21 +223,21 @@ pub struct TrainBody {
     /// `time` (default) or `random`.
     pub split: Option<TrainingSplit>,
     /// Budget preset (default `default`).
+    #[schema(nullable = false)]
     pub preset: Option<TrainingPreset>,
     /// Seed of the split and of every random draw of training (default 0).
+    #[schema(nullable = false)]
     pub seed: Option<u64>,
     /// Whales (RBF methods).
-    #[schema(minimum = 1)]
     pub population: Option<usize>,
     /// Iteration budget (RBF methods) or epoch limit (BP).
-    #[schema(minimum = 1)]
     pub iterations: Option<usize>,
     /// Singer map parameter (IWOA).
     pub mu: Option<f64>,
     /// IWOA's learning-target schedule: `as_printed` or `normalised`.
-    pub lambda_schedule: Option<String>,
+    pub lambda_schedule: Option<crate::optim::iwoa::LambdaSchedule>,
     /// `hybrid` (default) or `full`.
-    pub encoding: Option<String>,
+    pub encoding: Option<crate::identify::train::Encoding>,
     /// Neuron counts `[M, C, G]` (upper bounds for hybrid, fixed for full).
     #[schema(min_items = 3, max_items = 3)]
     pub neurons: Option<Vec<usize>>,
@@ -240,10 +245,10 @@ pub struct TrainBody {
     pub friction: Option<bool>,
     /// Hybrid: how `G^` is formed: `network` (default, one output per joint) or `potential`
     /// (the gradient of a scalar RBF network; `neurons` then defaults to `[64, 8, 480]`).
-    pub gravity: Option<String>,
+    pub gravity: Option<crate::identify::rbf::Gravity>,
     /// Hybrid: how `M^`'s neurons serve its entries: `chain` (default, grouped by the serial
     /// chain's structure) or `shared` (one layer for every entry, the paper's).
-    pub mass: Option<String>,
+    pub mass: Option<crate::identify::rbf::Mass>,
     /// Hybrid: largest M network during the search (0 = the final size; default 24).
     pub search_m_neurons: Option<usize>,
     /// Hybrid: training samples each whale is fitted on during the search (0 = all; default
@@ -309,9 +314,11 @@ fn setting_error(e: IdentifyError, in_body: bool) -> ApiError {
     }
 }
 
-/// The upload's format from its content type.
-fn upload_format(headers: &HeaderMap) -> Result<DatasetFormat, ApiError> {
-    const SEND: &str = "send the samples as text/csv or application/json";
+/// The upload's format from its content type; `None` for `application/octet-stream` (a file
+/// of either format, told apart by [`sniff_format`]).
+fn upload_format(headers: &HeaderMap) -> Result<Option<DatasetFormat>, ApiError> {
+    const SEND: &str =
+        "send the samples as text/csv, application/json or application/octet-stream (a file)";
     let Some(value) = headers.get(CONTENT_TYPE) else {
         return Err(ApiError::UnsupportedMediaType(format!(
             "the request has no Content-Type: {SEND}"
@@ -325,12 +332,23 @@ fn upload_format(headers: &HeaderMap) -> Result<DatasetFormat, ApiError> {
         .trim()
         .to_ascii_lowercase();
     match essence.as_str() {
-        "text/csv" => Ok(DatasetFormat::Csv),
-        "application/json" => Ok(DatasetFormat::Json),
-        e if e.starts_with("application/") && e.ends_with("+json") => Ok(DatasetFormat::Json),
+        "text/csv" => Ok(Some(DatasetFormat::Csv)),
+        "application/json" => Ok(Some(DatasetFormat::Json)),
+        "application/octet-stream" => Ok(None),
+        e if e.starts_with("application/") && e.ends_with("+json") => Ok(Some(DatasetFormat::Json)),
         _ => Err(ApiError::UnsupportedMediaType(format!(
             "Content-Type {text:?} is not supported: {SEND}"
         ))),
+    }
+}
+
+/// The format of an uploaded file: JSON when its first character other than white space (or
+/// a byte-order mark) is `{`, else CSV (a CSV header starts with a column name).
+fn sniff_format(bytes: &[u8]) -> DatasetFormat {
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+        Some(b'{') => DatasetFormat::Json,
+        _ => DatasetFormat::Csv,
     }
 }
 
@@ -500,6 +518,11 @@ pub fn parse_upload(
 /// 202 with the job (and the stored dataset) and `Location: /v1/jobs/{id}`; follow it with
 /// `GET /v1/jobs/{id}/events`. With `train=false`: 201 with the dataset.
 ///
+/// A file of either format can be sent as `application/octet-stream` (what generated clients
+/// send for a file): it is JSON when its first character other than white space is `{`, else
+/// CSV. `text/csv` is accepted as well (`curl --data-binary @data.csv -H 'content-type:
+/// text/csv'`), the same as a CSV file sent as `application/octet-stream`.
+///
 /// A rejected upload stores nothing. 422 problems of a malformed upload name the place in
 /// `detail` and in extension members: `line`, `column`, `column_name` (CSV), `field` and
 /// `sample` (JSON), `line` and `column` (JSON syntax).
@@ -509,16 +532,15 @@ pub fn parse_upload(
     tag = "datasets",
     params(("id" = String, Path, description = "Robot id"), UploadQuery),
     request_body(
-        description = "The samples, CSV or JSON",
+        description = "The samples: a CSV or JSON file (`application/octet-stream`; `text/csv` \
+                       is accepted too), or the dataset JSON",
         content(
-            (String = "text/csv",
-             example = "t,q1,q2,qd1,qd2,qdd1,qdd2,tau1,tau2\n0,0.1,-0.2,0,0,0,0,1.5,-3.25\n"),
+            (Binary = "application/octet-stream"),
             (Object = "application/json",
              example = json!({"samples": [{"t": 0, "q": [0.1, -0.2], "qd": [0, 0],
                                            "qdd": [0, 0], "tau": [1.5, -3.25]}]}))
         )
     ),
-    security(("api_key" = [])),
     responses(
         (status = 201, description = "Stored (`train=false`)", body = DatasetView,
          headers(("Location" = String, description = "The dataset's URL"))),
@@ -530,7 +552,8 @@ pub fn parse_upload(
          content_type = "application/problem+json"),
         (status = 413, description = "The body is too large", body = Problem,
          content_type = "application/problem+json"),
-        (status = 415, description = "The body is neither text/csv nor application/json",
+        (status = 415, description = "The body is not text/csv, application/json or \
+                                      application/octet-stream",
          body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Malformed samples: `detail` names the line and column \
                                       (extension members `line`, `column`, `column_name`, or \
@@ -559,6 +582,7 @@ pub async fn upload_dataset(
         jobs::validate_request(&training).map_err(|e| setting_error(e, false))?;
     }
     let body = read_body(request).await?;
+    let format = format.unwrap_or_else(|| sniff_format(&body));
     let key = rid.clone();
     let robot = state
         .store("get_robot", move |s| s.get_robot(&key))
@@ -641,7 +665,6 @@ pub async fn upload_dataset(
     path = "/robots/{id}/datasets",
     tag = "datasets",
     params(("id" = String, Path, description = "Robot id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot's datasets, newest first", body = DatasetList),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -680,24 +703,22 @@ fn accepts_csv(headers: &HeaderMap) -> bool {
         .is_some_and(|essence| essence.eq_ignore_ascii_case("text/csv"))
 }
 
-/// Read a dataset's summary, or download its content.
+/// Read a dataset's summary.
 ///
-/// Without `format`, the summary (JSON) - or the CSV content when the request's `Accept`
-/// starts with `text/csv`. With `format=csv` or `format=json` the content in that format: the
-/// uploaded bytes when the format is the one uploaded, else converted (derivatives that were
-/// estimated at upload are then written out as columns).
+/// Samples, time span, per-joint ranges, where `qd` and `qdd` come from, fingerprint and the
+/// quality report. The content is downloaded from `GET .../datasets/{dataset_id}/content`.
+/// (Deprecated, still served for one release: `?format=csv|json` here, or an `Accept` starting
+/// with `text/csv`, answers the content as `.../content` does.)
 #[utoipa::path(
     get,
     path = "/robots/{id}/datasets/{dataset_id}",
     tag = "datasets",
     params(
         ("id" = String, Path, description = "Robot id"),
-        ("dataset_id" = String, Path, description = "Dataset id"),
-        DatasetQuery
+        ("dataset_id" = String, Path, description = "Dataset id")
     ),
-    security(("api_key" = [])),
     responses(
-        (status = 200, description = "The summary, or the content when downloading",
+        (status = 200, description = "The summary",
          content(
             (DatasetView = "application/json"),
             (String = "text/csv")
@@ -726,17 +747,69 @@ pub async fn get_dataset(
         .await?
         .filter(|d| d.info.robot_id == rid)
         .ok_or_else(|| dataset_not_found(&dataset_id))?;
-    let Some(download) = download else {
-        return Ok(Json(DatasetView::from(record.info)).into_response());
-    };
-    let (content_type, extension) = match download {
-        DownloadFormat::Csv => ("text/csv; charset=utf-8", "csv"),
-        DownloadFormat::Json => ("application/json", "json"),
-    };
+    match download {
+        None => Ok(Json(DatasetView::from(record.info)).into_response()),
+        Some(download) => content_response(record, Some(download)).await,
+    }
+}
+
+/// Download a dataset's content.
+///
+/// In `format` (`csv` or `json`; default: the format it was uploaded in): the uploaded bytes
+/// when the format is the one uploaded, else converted (derivatives that were estimated at
+/// upload are then written out as columns). CSV is `text/csv`, JSON the dataset JSON as
+/// `application/json`; generated clients get the text either way.
+#[utoipa::path(
+    get,
+    path = "/robots/{id}/datasets/{dataset_id}/content",
+    tag = "datasets",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("dataset_id" = String, Path, description = "Dataset id"),
+        DatasetQuery
+    ),
+    responses(
+        (status = 200, description = "The content, CSV or the dataset JSON",
+         headers(("Content-Disposition" = String,
+                  description = "`attachment; filename=\"<dataset id>.csv\"` (or `.json`)")),
+         content((String = "text/csv"), (Object = "application/json"))),
+        (status = 400, description = "Malformed parameter", body = Problem,
+         content_type = "application/problem+json"),
+        (status = 404, description = "No such robot or dataset", body = Problem,
+         content_type = "application/problem+json"),
+        responses::EveryCall
+    )
+)]
+pub async fn get_dataset_content(
+    State(state): State<AppState>,
+    ApiPath((id, dataset_id)): ApiPath<(String, String)>,
+    params: Result<Query<DatasetQuery>, QueryRejection>,
+) -> Result<Response, ApiError> {
+    let rid = robot_id(&id)?;
+    let params = query(params)?;
+    let key = dataset_id.clone();
+    let record = state
+        .store("get_dataset", move |s| s.get_dataset(&key))
+        .await?
+        .filter(|d| d.info.robot_id == rid)
+        .ok_or_else(|| dataset_not_found(&dataset_id))?;
+    content_response(record, params.format).await
+}
+
+/// A stored dataset's content in `download` (default: as stored).
+async fn content_response(
+    record: crate::store::DatasetRecord,
+    download: Option<DownloadFormat>,
+) -> Result<Response, ApiError> {
     let stored_as = match record.info.format {
         DatasetFormat::Csv => Some(DownloadFormat::Csv),
         DatasetFormat::Json => Some(DownloadFormat::Json),
         _ => None,
+    };
+    let download = download.or(stored_as).unwrap_or(DownloadFormat::Csv);
+    let (content_type, extension) = match download {
+        DownloadFormat::Csv => ("text/csv; charset=utf-8", "csv"),
+        DownloadFormat::Json => ("application/json", "json"),
     };
     let disposition = HeaderValue::try_from(format!(
         "attachment; filename=\"{}.{extension}\"",
@@ -784,7 +857,6 @@ pub async fn get_dataset(
         ("id" = String, Path, description = "Robot id"),
         ("dataset_id" = String, Path, description = "Dataset id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -856,7 +928,6 @@ pub fn train_body(
         ("dataset_id" = String, Path, description = "Dataset id")
     ),
     request_body = TrainBody,
-    security(("api_key" = [])),
     responses(
         (status = 202, description = "A training job is queued", body = JobView,
          headers(("Location" = String, description = "The job's URL"))),

@@ -89,6 +89,12 @@ pub struct Problem {
     pub closest_q: Option<Vec<f64>>,
 }
 
+/// The schema of a binary body (`type: string`, `format: binary`): a file's bytes, which
+/// generated clients type as a file.
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+pub struct Binary(pub Vec<u8>);
+
 /// Why a request failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ApiError {

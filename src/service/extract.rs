@@ -138,6 +138,15 @@ fn body_error(bytes: &[u8], path: &str, e: serde_json::Error) -> ApiError {
                 field: Some(at.json_pointer()),
             }
         }
+        // A fixed-length array with more items (`"duration_range_s": [1, 2, 3]`) is valid JSON
+        // that serde_json reports as trailing characters inside the array: a 422 naming it.
+        Category::Syntax if e.to_string().starts_with("trailing characters") && path != "." => {
+            let at = FieldPath::parse_dotted(path);
+            ApiError::InvalidBody {
+                detail: format!("{at}: the array has more items than this field takes"),
+                field: Some(at.json_pointer()),
+            }
+        }
         Category::Syntax | Category::Eof | Category::Io => {
             let mut detail = format!("the request body is not valid JSON: {e}");
             if let Some(hint) = non_finite_hint(bytes, &e) {
@@ -209,4 +218,15 @@ where
             .map(|p| ApiPath(p.0))
             .map_err(|e: PathRejection| ApiError::InvalidParameter(e.body_text()))
     }
+}
+
+/// Whether the first media type of the request's `Accept` is `essence` (no parameters, case
+/// insensitive).
+pub fn first_accepted(headers: &HeaderMap, essence: &str) -> bool {
+    headers
+        .get(axum::http::header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(',').next())
+        .map(|first| first.split(';').next().unwrap_or("").trim())
+        .is_some_and(|first| first.eq_ignore_ascii_case(essence))
 }

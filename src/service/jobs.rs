@@ -121,7 +121,6 @@ pub struct JobsQuery {
     /// Only jobs of this kind (`train`).
     pub kind: Option<String>,
     /// At most this many (default 100, at most 1000).
-    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
 }
 
@@ -220,7 +219,6 @@ fn not_found(id: &str) -> ApiError {
     path = "/jobs",
     tag = "jobs",
     params(JobsQuery),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The jobs, newest first", body = JobList),
         (status = 400, description = "Malformed query parameter", body = Problem,
@@ -267,7 +265,6 @@ pub async fn list_jobs(
     path = "/jobs/{id}",
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The job", body = JobView),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -320,7 +317,6 @@ async fn cancel(state: AppState, id: String) -> Result<Response, ApiError> {
     path = "/jobs/{id}/cancel",
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The queued job is canceled", body = JobView),
         (status = 202, description = "The running job will stop within one iteration",
@@ -349,7 +345,6 @@ pub async fn cancel_job(
     path = "/jobs/{id}",
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The queued job is canceled", body = JobView),
         (status = 202, description = "The running job will stop within one iteration",
@@ -432,7 +427,6 @@ async fn next_event(state: Follow) -> Option<(Result<Event, Infallible>, Follow)
     path = "/jobs/{id}/events",
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Server-sent events until the job ends", body = String,
          content_type = "text/event-stream",

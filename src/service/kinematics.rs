@@ -83,7 +83,6 @@ pub struct IkAnswer {
     tag = "kinematics",
     params(("id" = String, Path, description = "Robot id")),
     request_body = FkBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The poses", body = FkAnswer),
         (status = 400, description = "The body is not JSON", body = Problem,
@@ -147,7 +146,6 @@ pub async fn fk(
     tag = "kinematics",
     params(("id" = String, Path, description = "Robot id")),
     request_body = IkBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The solutions", body = IkAnswer),
         (status = 400, description = "The body is not JSON", body = Problem,

@@ -29,6 +29,7 @@
 
 pub mod auth;
 pub mod cache;
+pub mod contract;
 pub mod cycles;
 pub mod error;
 pub mod extract;
@@ -384,7 +385,9 @@ fn routes() -> OpenApiRouter<AppState> {
 
 /// The OpenAPI 3.1 document of the service.
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    routes().into_openapi()
+    let mut api = routes().into_openapi();
+    let _ = contract::finish(&mut api);
+    api
 }
 
 /// The OpenAPI document as the pretty JSON text that `openapi/openapi.json` holds.
@@ -398,7 +401,8 @@ pub fn openapi_json() -> String {
 
 /// The whole service as a router.
 pub fn app(state: AppState) -> Router {
-    let (router, api) = routes().split_for_parts();
+    let (router, mut api) = routes().split_for_parts();
+    let _ = contract::finish(&mut api);
     let mut document = api
         .to_pretty_json()
         .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));

@@ -172,9 +172,15 @@ pub fn parse_document(bytes: &[u8]) -> Result<(String, ModelDocument), ApiError>
     Ok((text.to_owned(), document))
 }
 
-/// A model version path parameter; one that is not a number names no model.
+/// A model version path parameter: an integer (one that is not is a 400, as for any other
+/// malformed parameter; a number that names no version is a 404).
 fn parse_version(text: &str) -> Result<i64, ApiError> {
-    text.parse::<i64>().map_err(|_| model_not_found(text))
+    text.parse::<i64>().map_err(|_| {
+        ApiError::InvalidParameter(format!(
+            "version: must be an integer (a model version such as 1), got {:?}",
+            crate::field::bounded(text.to_owned(), 64)
+        ))
+    })
 }
 
 pub(super) fn model_not_found(version: impl ToString) -> ApiError {
@@ -201,7 +207,6 @@ fn robot_not_found(rid: &RobotId) -> StoreError {
     params(("id" = String, Path, description = "Robot id"), ImportParams),
     request_body(content = Object, description = "A model document (`jouleplan train -o`)",
                  content_type = "application/json"),
-    security(("api_key" = [])),
     responses(
         (status = 201, description = "Stored as the next version", body = ModelView,
          headers(("Location" = String, description = "The model's URL"))),
@@ -271,7 +276,6 @@ pub async fn import_model(
     path = "/robots/{id}/models",
     tag = "models",
     params(("id" = String, Path, description = "Robot id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot's models", body = ModelList),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -318,6 +322,9 @@ async fn model_info(state: &AppState, id: &str, version: &str) -> Result<ModelIn
 }
 
 /// Read a model's summary and metrics.
+///
+/// The version's method, active flag, creation time, size and its full metrics: RMSE per
+/// joint and overall on the training, validation and test sets, absolute and relative.
 #[utoipa::path(
     get,
     path = "/robots/{id}/models/{version}",
@@ -326,7 +333,6 @@ async fn model_info(state: &AppState, id: &str, version: &str) -> Result<ModelIn
         ("id" = String, Path, description = "Robot id"),
         ("version" = i64, Path, description = "Model version")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The model", body = ModelView),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -357,7 +363,6 @@ pub async fn get_model(
         ("id" = String, Path, description = "Robot id"),
         ("version" = i64, Path, description = "Model version")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The model document", body = Object,
          content_type = "application/json"),
@@ -398,7 +403,6 @@ pub async fn export_model(
         ("id" = String, Path, description = "Robot id"),
         ("version" = i64, Path, description = "Model version")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Now the active model", body = ModelView),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -441,7 +445,6 @@ pub async fn activate_model(
         ("id" = String, Path, description = "Robot id"),
         ("version" = i64, Path, description = "Model version")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,

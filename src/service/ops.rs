@@ -33,6 +33,9 @@ pub struct Health {
 }
 
 /// Liveness: the process answers.
+///
+/// Always 200 while the process runs, with the service's version; it does not touch the
+/// store (see `/readyz`). Never needs an API key.
 #[utoipa::path(
     get,
     path = "/healthz",
@@ -85,7 +88,11 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiEr
     }))
 }
 
-/// Prometheus metrics in the text exposition format.
+/// Prometheus metrics.
+///
+/// The text exposition format: request counts and durations by route template and status,
+/// store errors, panics, plans by dynamics and outcome, training-job gauges and counters.
+/// Never needs an API key.
 #[utoipa::path(
     get,
     path = "/metrics",

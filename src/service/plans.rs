@@ -43,7 +43,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem, responses};
+use super::error::{ApiError, Binary, Problem, responses};
 use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::metrics;
 use super::resolve::{self, DynamicsChoice, RobotContext};
@@ -79,21 +79,22 @@ pub const MAX_LIST_LIMIT: u32 = 100;
 #[serde(deny_unknown_fields)]
 pub struct OptimizerBody {
     /// `iwoa` (default), `woa` or `cuckoo`.
-    #[schema(example = "iwoa")]
+    #[schema(example = "iwoa", value_type = Option<AlgorithmName>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub algorithm: Option<String>,
-    /// Whales (nests) `Q`, default 20.
-    #[schema(example = 20, minimum = 2, maximum = 10000)]
+    /// Whales (nests) `Q`, default 20: 4 to 10 000 for `iwoa`, 2 to 10 000 for `woa` and
+    /// `cuckoo`.
+    #[schema(example = 20)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub population: Option<usize>,
     /// Iterations `Tmax`, default 40.
-    #[schema(example = 40, minimum = 1, maximum = 100000)]
+    #[schema(example = 40)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub iterations: Option<usize>,
     /// Seed of the search, default 0: the same request gives the same plan.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
-    /// Singer map parameter of IWOA, default 1.03.
+    /// Singer map parameter of IWOA, default 1.03, within [0.9, 1.08].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mu: Option<f64>,
     /// Refine the swarm's best point (a grid over pairs of coordinates, then coordinate line
@@ -102,7 +103,6 @@ pub struct OptimizerBody {
     pub polish: Option<bool>,
     /// Gradient iterations of the refinement in a richer family (`polynomial_degree` above 4),
     /// default 32; 0 keeps the quartic optimum.
-    #[schema(minimum = 0, maximum = 10000)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refine_iterations: Option<usize>,
 }
@@ -127,11 +127,12 @@ pub struct PlanBody {
     /// Fixed move time, s. Give this or `duration_range_s`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
-    /// `[min, max]` move time, s, searched together with the trajectory.
+    /// `[min, max]` move time, s, searched together with the trajectory (`min < max`).
+    #[schema(min_items = 2, max_items = 2)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_range_s: Option<[f64; 2]>,
     /// `paper` (default), `mechanical` or `electrical`.
-    #[schema(example = "paper")]
+    #[schema(example = "paper", value_type = Option<crate::energy::EnergyModelName>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub energy_model: Option<String>,
     /// Regeneration efficiency of the electrical model, in [0, 1].
@@ -154,25 +155,25 @@ pub struct PlanBody {
     /// Degree of the trajectory family: 4 (default, the paper's quartic) to 12; a degree-N
     /// member has N - 3 free coefficients per joint (N - 5 with `rest_to_rest: acceleration`)
     /// and contains the quartic.
-    #[schema(minimum = 4, maximum = 12, example = 8)]
+    #[schema(example = 8)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub polynomial_degree: Option<usize>,
     /// `velocity` (default): zero end velocities; `acceleration`: zero end velocities and
     /// accelerations (degree 6 to 12, default 6).
-    #[schema(example = "velocity")]
+    #[schema(example = "velocity", value_type = Option<crate::trajectory::RestToRest>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rest_to_rest: Option<String>,
     /// The controller's tick, s, in [0.0001, 1] (e.g. 0.004): the duration is rounded up to a
     /// whole number of ticks and `samples` fall exactly on them, the last at the goal at rest
     /// (stream them with `GET .../plans/{plan_id}/samples`).
-    #[schema(minimum = 0.0001, maximum = 1.0, example = 0.004)]
+    #[schema(example = 0.004)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
     /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
     /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
     /// when the move is feasible within them; `allow` (default) plans within the robot's
     /// ratings only. `model_domain` in the plan says where it went either way.
-    #[schema(example = "allow")]
+    #[schema(example = "allow", value_type = Option<crate::planner::DomainPolicy>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
 }
@@ -704,7 +705,6 @@ async fn plan_and_store(
     tag = "plans",
     params(("id" = String, Path, description = "Robot id")),
     request_body = PlanBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Planned and stored", body = PlanDocument),
         (status = 400, description = "The body is not JSON", body = Problem,
@@ -745,7 +745,6 @@ pub async fn create_plan(
     tag = "plans",
     params(("id" = String, Path, description = "Robot id")),
     request_body = BatchBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "One result per task", body = BatchResponse),
         (status = 400, description = "The body is not JSON", body = Problem,
@@ -846,7 +845,6 @@ pub async fn create_plan_batch(
     path = "/robots/{id}/plans",
     tag = "plans",
     params(("id" = String, Path, description = "Robot id"), ListParams),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot's plans", body = PlanList),
         (status = 400, description = "Malformed path or query parameter", body = Problem,
@@ -903,6 +901,9 @@ async fn stored_plan(state: &AppState, id: &str, plan_id: String) -> Result<Plan
 }
 
 /// Read a stored plan.
+///
+/// The plan document `POST .../plans` returned, with its id, robot, dynamics and model
+/// version.
 #[utoipa::path(
     get,
     path = "/robots/{id}/plans/{plan_id}",
@@ -911,7 +912,6 @@ async fn stored_plan(state: &AppState, id: &str, plan_id: String) -> Result<Plan
         ("id" = String, Path, description = "Robot id"),
         ("plan_id" = String, Path, description = "Plan id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The plan", body = PlanDocument),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -930,6 +930,8 @@ pub async fn get_plan(
 }
 
 /// Delete a stored plan.
+///
+/// Answers 204 with no body; the robot and its other plans stay.
 #[utoipa::path(
     delete,
     path = "/robots/{id}/plans/{plan_id}",
@@ -938,7 +940,6 @@ pub async fn get_plan(
         ("id" = String, Path, description = "Robot id"),
         ("plan_id" = String, Path, description = "Plan id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -982,7 +983,9 @@ struct PlotInput {
 /// A plan's figure (SVG).
 ///
 /// Joint positions, velocities and accelerations over time, one panel each, one line per joint
-/// (named as in the robot's description).
+/// (named as in the robot's description). The body is `image/svg+xml`; a request whose
+/// `Accept` starts with `application/octet-stream` gets the same bytes under that type (for
+/// clients that type binary bodies as files).
 #[utoipa::path(
     get,
     path = "/robots/{id}/plans/{plan_id}/plot.svg",
@@ -991,9 +994,9 @@ struct PlotInput {
         ("id" = String, Path, description = "Robot id"),
         ("plan_id" = String, Path, description = "Plan id")
     ),
-    security(("api_key" = [])),
     responses(
-        (status = 200, description = "The figure", body = String, content_type = "image/svg+xml"),
+        (status = 200, description = "The figure (SVG)",
+         content((String = "image/svg+xml"), (Binary = "application/octet-stream"))),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot or plan", body = Problem,
@@ -1004,7 +1007,13 @@ struct PlotInput {
 pub async fn plan_plot(
     State(state): State<AppState>,
     ApiPath((id, plan_id)): ApiPath<(String, String)>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
+    let content_type = if super::extract::first_accepted(&headers, "application/octet-stream") {
+        "application/octet-stream"
+    } else {
+        "image/svg+xml"
+    };
     let record = stored_plan(&state, &id, plan_id).await?;
     let rid = record.robot_id.clone();
     let names: Vec<String> = state
@@ -1047,7 +1056,7 @@ pub async fn plan_plot(
         })
         .await?
         .map_err(|e| ApiError::Internal(format!("plot: {e}")))?;
-    Ok(([(CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+    Ok(([(CONTENT_TYPE, content_type)], svg).into_response())
 }
 
 /// Samples per chunk of a streamed sample listing (one blocking computation each).
@@ -1086,7 +1095,9 @@ pub(super) fn format_samples(samples: &[planner::PlanSample], csv: bool) -> Stri
     out
 }
 
-/// Stream a stored plan's samples on a controller's clock: `t, q, qd, qdd, tau, power` at every
+/// Stream a stored plan's samples.
+///
+/// On a controller's clock: `t, q, qd, qdd, tau, power` at every
 /// tick `k * control_period_s` (and the end point, if the duration is not a whole number of
 /// ticks; a plan made with that `control_period_s` ends exactly on a tick, at the goal at
 /// rest). Torques come from the dynamics the plan was made with. The body is streamed in
@@ -1100,7 +1111,6 @@ pub(super) fn format_samples(samples: &[planner::PlanSample], csv: bool) -> Stri
         ("plan_id" = String, Path, description = "Plan id"),
         SamplesParams
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The samples, CSV or NDJSON, chunked",
          content((String = "text/csv"), (String = "application/x-ndjson"))),

@@ -136,7 +136,6 @@ fn check_states(states: &[StateBody], dof: usize) -> Result<(), ApiError> {
     tag = "dynamics",
     params(("id" = String, Path, description = "Robot id")),
     request_body = PredictBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The torques", body = Prediction),
         (status = 400, description = "The body is not JSON", body = Problem,

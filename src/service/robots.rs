@@ -146,7 +146,6 @@ pub(super) fn not_found(id: &str) -> ApiError {
     path = "/robots",
     tag = "robots",
     request_body = RobotBody,
-    security(("api_key" = [])),
     responses(
         (status = 201, description = "Stored", body = RobotView,
          headers(("Location" = String, description = "The robot's URL"))),
@@ -196,11 +195,13 @@ pub async fn create_robot(
 }
 
 /// List robots.
+///
+/// Every registered robot's id, name, joint count, whether it has known dynamics, its active
+/// model version and timestamps (not the descriptions: read one robot for that).
 #[utoipa::path(
     get,
     path = "/robots",
     tag = "robots",
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "All robots, by id", body = RobotList),
         responses::EveryCall
@@ -214,12 +215,14 @@ pub async fn list_robots(State(state): State<AppState>) -> Result<Json<RobotList
 }
 
 /// Read a robot.
+///
+/// The robot's id, timestamps, active model version and its description as stored (normalised:
+/// defaults filled in, quaternions normalised), the same document `POST` and `PUT` take.
 #[utoipa::path(
     get,
     path = "/robots/{id}",
     tag = "robots",
     params(("id" = String, Path, description = "Robot id")),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot", body = RobotView),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -251,7 +254,6 @@ pub async fn get_robot(
     tag = "robots",
     params(("id" = String, Path, description = "Robot id")),
     request_body = RobotBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Replaced", body = RobotView),
         (status = 400, description = "The body is not JSON", body = Problem,
@@ -293,12 +295,14 @@ pub async fn replace_robot(
 }
 
 /// Delete a robot with its models, plans, datasets and jobs.
+///
+/// Everything stored for the robot goes with it; running jobs of the robot are cancelled.
+/// Answers 204 with no body.
 #[utoipa::path(
     delete,
     path = "/robots/{id}",
     tag = "robots",
     params(("id" = String, Path, description = "Robot id")),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,

@@ -19,6 +19,13 @@
 //! (`--request-timeout`) bounds the handler, and streamed responses (job events, samples) may
 //! last longer than the idle timeout.
 //!
+//! A request head hyper cannot take (not HTTP/1.1: 400; a URI over 65 534 bytes: 414; more
+//! than [`MAX_HEADERS`] headers or a head over hyper's read buffer, about 400 KiB: 431) is
+//! answered by hyper itself before the router sees it, with an empty body. Those answers are the
+//! only bytes written while no request is in flight, so the connection's writer replaces each
+//! with the same status and an RFC 9457 problem-details body ([`automatic_answer`]); hyper
+//! closes the connection after it.
+//!
 //! On shutdown the server stops accepting, lets every connection finish its request in flight
 //! (idle ones close at once) and returns when all are closed.
 
@@ -60,6 +67,8 @@ pub const DEFAULT_HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
 pub const DEFAULT_IDLE_TIMEOUT: Duration = Duration::from_secs(60);
 /// The default bound on concurrent connections.
 pub const DEFAULT_MAX_CONNECTIONS: usize = 1024;
+/// The most header fields a request may have (hyper's default; more is 431).
+pub const MAX_HEADERS: usize = 100;
 
 impl Default for ServerConfig {
     fn default() -> Self {
@@ -229,6 +238,7 @@ async fn serve_connection(
     let io = TokioIo::new(Watched {
         inner: stream,
         watch: watch.clone(),
+        replacing: None,
     });
     let requests = watch.clone();
     let service = hyper::service::service_fn(move |request: Request<Incoming>| {
@@ -244,7 +254,9 @@ async fn serve_connection(
             }))
         }
     });
-    let conn = hyper::server::conn::http1::Builder::new().serve_connection(io, service);
+    let conn = hyper::server::conn::http1::Builder::new()
+        .max_headers(MAX_HEADERS)
+        .serve_connection(io, service);
     let mut conn = std::pin::pin!(conn);
     let mut stopping = *stop.borrow();
     if stopping {
@@ -284,10 +296,84 @@ async fn serve_connection(
     }
 }
 
-/// The connection's socket, reporting what it reads to its [`Watch`].
+/// The connection's socket, reporting what it reads to its [`Watch`], and replacing hyper's
+/// automatic error answers by problem details (see the module documentation).
 struct Watched {
     inner: TcpStream,
     watch: Arc<Watch>,
+    replacing: Option<Replacement>,
+}
+
+/// A problem-details answer being written in place of hyper's empty one.
+struct Replacement {
+    bytes: Vec<u8>,
+    written: usize,
+}
+
+/// The problem-details answer replacing `head` when it is one of hyper's automatic error
+/// answers: a 4xx status line with no `Content-Type` (every answer of the router has one), sent
+/// while no request is in flight.
+fn automatic_answer(head: &[u8]) -> Option<Vec<u8>> {
+    let rest = head.strip_prefix(b"HTTP/1.1 4")?;
+    let end = head.windows(4).position(|w| w == b"\r\n\r\n")?;
+    let text = std::str::from_utf8(&head[..end]).ok()?;
+    if text
+        .lines()
+        .any(|l| l.to_ascii_lowercase().starts_with("content-type:"))
+    {
+        return None;
+    }
+    let code: u16 = std::str::from_utf8(rest.get(..2)?)
+        .ok()
+        .and_then(|d| format!("4{d}").parse().ok())?;
+    let status = axum::http::StatusCode::from_u16(code).ok()?;
+    let detail = match code {
+        414 => "the request's URI is longer than this server takes (65534 bytes)".to_owned(),
+        431 => format!(
+            "the request's headers are larger than this server takes (at most {MAX_HEADERS} \
+             header fields, and about 400 KiB for the request line and headers together)"
+        ),
+        _ => "the request's head is not valid HTTP/1.1".to_owned(),
+    };
+    let body = serde_json::to_vec(&super::ApiError::Http(status, detail).problem()).ok()?;
+    let mut bytes = format!(
+        "HTTP/1.1 {code} {}\r\ncontent-type: {}\r\ncontent-length: {}\r\n\
+         connection: close\r\n\r\n",
+        status.canonical_reason().unwrap_or("Client Error"),
+        super::PROBLEM_JSON,
+        body.len()
+    )
+    .into_bytes();
+    bytes.extend_from_slice(&body);
+    Some(bytes)
+}
+
+impl Watched {
+    /// Starts replacing `buf` if it is an automatic error answer.
+    fn check_automatic(&mut self, buf: &[u8]) {
+        if self.replacing.is_none() && self.watch.lock().in_flight == 0 {
+            if let Some(bytes) = automatic_answer(buf) {
+                self.replacing = Some(Replacement { bytes, written: 0 });
+            }
+        }
+    }
+
+    /// Writes what is left of the replacement; `Ready(Ok(()))` once it is all written (every
+    /// later write is then discarded: hyper closes the connection after such an answer).
+    fn poll_replacement(&mut self, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        let Some(r) = self.replacing.as_mut() else {
+            return Poll::Ready(Ok(()));
+        };
+        while r.written < r.bytes.len() {
+            match Pin::new(&mut self.inner).poll_write(cx, &r.bytes[r.written..]) {
+                Poll::Ready(Ok(0)) => return Poll::Ready(Err(io::ErrorKind::WriteZero.into())),
+                Poll::Ready(Ok(n)) => r.written += n,
+                Poll::Ready(Err(e)) => return Poll::Ready(Err(e)),
+                Poll::Pending => return Poll::Pending,
+            }
+        }
+        Poll::Ready(Ok(()))
+    }
 }
 
 impl AsyncRead for Watched {
@@ -312,7 +398,12 @@ impl AsyncWrite for Watched {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.get_mut().inner).poll_write(cx, buf)
+        let this = self.get_mut();
+        this.check_automatic(buf);
+        if this.replacing.is_some() {
+            return this.poll_replacement(cx).map_ok(|()| buf.len());
+        }
+        Pin::new(&mut this.inner).poll_write(cx, buf)
     }
 
     fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
@@ -328,7 +419,15 @@ impl AsyncWrite for Watched {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.get_mut().inner).poll_write_vectored(cx, bufs)
+        let this = self.get_mut();
+        if let Some(first) = bufs.iter().find(|b| !b.is_empty()) {
+            this.check_automatic(first);
+        }
+        if this.replacing.is_some() {
+            let all = bufs.iter().map(|b| b.len()).sum();
+            return this.poll_replacement(cx).map_ok(|()| all);
+        }
+        Pin::new(&mut this.inner).poll_write_vectored(cx, bufs)
     }
 
     fn is_write_vectored(&self) -> bool {

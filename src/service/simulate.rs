@@ -169,11 +169,10 @@ fn dataset_error(e: DatasetError) -> ApiError {
     tag = "dynamics",
     params(("id" = String, Path, description = "Robot id")),
     request_body = SimulateBody,
-    security(("api_key" = [])),
     responses(
-        (status = 200, description = "The dataset: the dataset JSON (`format: json`) or CSV \
-                                      (`format: csv`)",
-         content((Object = "application/json"), (String = "text/csv"))),
+        (status = 200, description = "The dataset: CSV (`format: csv`) or the dataset JSON \
+                                      (`format: json`), as text",
+         content((String = "text/csv"), (Object = "application/json"))),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,

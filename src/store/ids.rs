@@ -14,6 +14,8 @@ use super::time::now_ms;
 
 /// The longest robot id.
 pub const MAX_ROBOT_ID_LEN: usize = 63;
+/// What [`RobotId::parse`] accepts, as a regular expression (the OpenAPI document's `pattern`).
+pub const ROBOT_ID_PATTERN: &str = "^[a-z0-9][a-z0-9-]{0,62}$";
 
 /// A robot id: a slug of 1 to 63 characters `a-z`, `0-9` and `-`, starting with a letter or digit.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -181,9 +181,6 @@ async fn unknown_robots_and_versions_are_404() {
         .await
         .problem(404);
     assert!(problem.detail.contains('7'), "{}", problem.detail);
-    app.get(&format!("/v1/robots/{REF}/models/seven"))
-        .await
-        .problem(404);
     app.get(&format!("/v1/robots/{REF}/models/7/document"))
         .await
         .problem(404);
@@ -336,4 +333,30 @@ async fn a_recreated_robot_does_not_see_its_predecessors_models() {
     app.post_json("/v1/robots/six/plans", &with_version)
         .await
         .problem(422);
+}
+
+/// A version that is not a number is a malformed path parameter (400 `invalid-parameter`, as
+/// the errors table says), on every operation that takes one; a number that names no version
+/// is 404.
+#[tokio::test]
+async fn a_version_that_is_not_a_number_is_400() {
+    let app = TestApp::new();
+    let base = format!("/v1/robots/{REF}/models");
+    for response in [
+        app.get(&format!("{base}/abc")).await,
+        app.get(&format!("{base}/abc/document")).await,
+        app.post_empty(&format!("{base}/abc/activate")).await,
+        app.delete(&format!("{base}/abc")).await,
+        app.get(&format!("{base}/1.5")).await,
+    ] {
+        let problem = response.problem(400);
+        assert_eq!(
+            problem.problem_type, "urn:jouleplan:problem:invalid-parameter",
+            "{problem:?}"
+        );
+        assert!(problem.detail.contains("version"), "{}", problem.detail);
+    }
+    app.get(&format!("{base}/99")).await.problem(404);
+    // The active model is untouched by the rejected calls.
+    app.get(&format!("{base}/1")).await.ok();
 }

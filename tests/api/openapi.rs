@@ -76,6 +76,7 @@ fn every_error_response_is_a_problem_and_v1_needs_a_key() {
         doc["components"]["securitySchemes"]["api_key"]["scheme"],
         "bearer"
     );
+    assert_eq!(doc["security"], json!([{}, {"api_key": []}]));
     for (method, path, op) in operations(&doc) {
         let responses = op["responses"].as_object().unwrap();
         for (status, response) in responses {
@@ -89,8 +90,11 @@ fn every_error_response_is_a_problem_and_v1_needs_a_key() {
         }
         if path.starts_with("/v1/") {
             assert!(responses.contains_key("401"), "{method} {path}");
-            assert_eq!(op["security"], json!([{"api_key": []}]), "{method} {path}");
+            // Inherits the document's "no key, or the bearer key": keys are optional.
+            assert!(op.get("security").is_none(), "{method} {path}");
             assert!(responses.contains_key("500"), "{method} {path}");
+        } else {
+            assert_eq!(op["security"], json!([]), "{method} {path}");
         }
         if op.get("requestBody").is_some() {
             for status in ["400", "413", "415", "422"] {
@@ -498,4 +502,80 @@ async fn every_status_of_the_model_plan_predict_and_simulate_endpoints_is_docume
     for s in ["200", "201", "204", "400", "404", "409", "422"] {
         assert!(seen.contains(s), "no case produced {s}: {seen:?}");
     }
+}
+
+/// Every `$ref` names a schema the document has (a dangling one stops validators, and
+/// generators drop the operation).
+#[test]
+fn every_reference_resolves() {
+    fn walk(value: &Value, doc: &Value, refs: &mut usize) {
+        match value {
+            Value::Object(map) => {
+                if let Some(Value::String(target)) = map.get("$ref") {
+                    let pointer = target.trim_start_matches('#');
+                    assert!(doc.pointer(pointer).is_some(), "dangling $ref {target}");
+                    *refs += 1;
+                }
+                map.values().for_each(|v| walk(v, doc, refs));
+            }
+            Value::Array(items) => items.iter().for_each(|v| walk(v, doc, refs)),
+            _ => {}
+        }
+    }
+    let doc = doc();
+    let mut refs = 0;
+    walk(&doc, &doc, &mut refs);
+    assert!(refs > 100, "{refs} references");
+}
+
+/// Document-wide settings: servers, contact, a description on every operation, and the
+/// request id as a request and a response header everywhere.
+#[test]
+fn every_operation_is_described_and_documents_the_request_id() {
+    let doc = doc();
+    assert!(
+        doc["servers"][0]["url"]
+            .as_str()
+            .is_some_and(|u| u.starts_with("http"))
+    );
+    assert!(doc["info"]["contact"]["name"].as_str().is_some());
+    for (method, path, op) in operations(&doc) {
+        let description = op["description"].as_str().unwrap_or("");
+        assert!(description.len() > 20, "{method} {path}: {description:?}");
+        assert!(op["summary"].as_str().is_some(), "{method} {path}");
+        let params = op["parameters"].as_array().cloned().unwrap_or_default();
+        assert!(
+            params
+                .iter()
+                .any(|p| p["name"] == "x-request-id" && p["in"] == "header"),
+            "{method} {path}"
+        );
+        for (status, response) in op["responses"].as_object().unwrap() {
+            assert!(
+                response["headers"].get("x-request-id").is_some(),
+                "{method} {path} {status}"
+            );
+        }
+    }
+}
+
+/// Field names that break mainstream generators are not used: openapi-python-client's
+/// `from_dict` has a local `d` that a property named `d` shadows.
+#[test]
+fn no_property_is_named_d() {
+    fn walk(value: &Value, at: &str) {
+        match value {
+            Value::Object(map) => {
+                if let Some(Value::Object(props)) = map.get("properties") {
+                    assert!(!props.contains_key("d"), "a property `d` in {at}");
+                }
+                for (k, v) in map {
+                    walk(v, &format!("{at}/{k}"));
+                }
+            }
+            Value::Array(items) => items.iter().for_each(|v| walk(v, at)),
+            _ => {}
+        }
+    }
+    walk(&doc(), "");
 }

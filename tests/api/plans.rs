@@ -248,6 +248,16 @@ async fn invalid_requests_are_422_naming_the_field() {
     let mut none = base.clone();
     none.as_object_mut().unwrap().remove("duration_s");
     rejected(&app, &none, "/duration_s").await;
+    // A range of three or one entries is valid JSON of the wrong shape: 422, not 400.
+    for range in [json!([1.0, 2.0, 3.0]), json!([1.0])] {
+        let problem = rejected(
+            &app,
+            &with(&none, json!({"duration_range_s": range})),
+            "/duration_range_s",
+        )
+        .await;
+        assert_eq!(problem.problem_type, "urn:jouleplan:problem:invalid-body");
+    }
     rejected(
         &app,
         &with(&none, json!({"duration_range_s": [3.0, 2.0]})),

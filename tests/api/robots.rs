@@ -238,3 +238,38 @@ async fn head_works_where_get_does() {
     assert_eq!(response.status, 200);
     assert!(response.body.is_empty());
 }
+
+/// The D-H offset is written `d_m` (a bare `d` breaks openapi-python-client); documents with
+/// the old name `d` are still read, for one release, to the same robot.
+#[tokio::test]
+async fn the_dh_offset_is_d_m_and_the_old_name_d_is_still_read() {
+    let app = TestApp::new();
+    let old = small_robot("old");
+    assert!(old["joints"][0].get("d").is_some());
+    let mut new = small_robot("new");
+    for joint in new["joints"].as_array_mut().unwrap() {
+        let d = joint.as_object_mut().unwrap().remove("d").unwrap();
+        joint["d_m"] = d;
+    }
+    for (id, robot) in [("old", &old), ("new", &new)] {
+        let created = app
+            .post_json("/v1/robots", &json!({"id": id, "robot": robot}))
+            .await;
+        assert_eq!(created.status, 201, "{}", created.text());
+        let view = app.get(&format!("/v1/robots/{id}")).await.ok();
+        let joint = &view["robot"]["joints"][0];
+        assert_eq!(joint["d_m"], json!(0.1), "{view}");
+        assert!(joint.get("d").is_none(), "{view}");
+    }
+    // The reference robot's fixture still uses `d` and loads.
+    let reference = app.get("/v1/robots/food-robot-6dof").await.ok();
+    assert!(reference["robot"]["joints"][0].get("d_m").is_some());
+    // Both names at once is ambiguous: 422.
+    let mut both = new.clone();
+    both["joints"][0]["d"] = json!(0.2);
+    let problem = app
+        .post_json("/v1/robots", &json!({"id": "both", "robot": both}))
+        .await
+        .problem(422);
+    assert!(problem.detail.contains("d_m"), "{}", problem.detail);
+}

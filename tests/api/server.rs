@@ -444,3 +444,68 @@ async fn connections_beyond_the_limit_wait_until_one_closes() {
     .await
     .unwrap();
 }
+
+/// Sends `head` (a raw request head) and reads the answer until the server closes.
+fn raw_answer(addr: SocketAddr, head: &str) -> (u16, String, String) {
+    let mut stream = TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    // The server may answer and close before it has read everything.
+    let _ = stream.write_all(head.as_bytes());
+    let mut response = Vec::new();
+    let _ = stream.read_to_end(&mut response);
+    let response = String::from_utf8_lossy(&response).to_string();
+    let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
+    let status = head
+        .split(' ')
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    (status, head.to_ascii_lowercase(), body.to_owned())
+}
+
+/// hyper's own answers to heads it refuses (414, 431, 400) come with problem-details bodies.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refused_request_heads_are_answered_with_problem_details() {
+    let (addr, stop, server) = start_bounded(ServerConfig::default()).await;
+    let long_uri = format!("/v1/robots?x={}", "a".repeat(70_000));
+    let many_headers: String = (0..150).map(|i| format!("x-h{i}: v\r\n")).collect();
+    let cases = [
+        (
+            414,
+            format!("GET {long_uri} HTTP/1.1\r\nHost: {addr}\r\n\r\n"),
+        ),
+        (
+            431,
+            format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\n{many_headers}\r\n"),
+        ),
+        (400, "GET /healthz BAD\r\n\r\n".to_owned()),
+    ];
+    let results = tokio::task::spawn_blocking(move || {
+        cases
+            .into_iter()
+            .map(|(want, head)| (want, raw_answer(addr, &head)))
+            .collect::<Vec<_>>()
+    })
+    .await
+    .unwrap();
+    for (want, (status, head, body)) in results {
+        assert_eq!(status, want, "{head}\n{body}");
+        assert!(
+            head.contains("content-type: application/problem+json"),
+            "{want}: {head}"
+        );
+        let problem: Value = serde_json::from_str(&body).unwrap_or_default();
+        assert_eq!(problem["status"], want, "{body}");
+        assert_eq!(problem["type"], "about:blank", "{body}");
+        assert!(problem["detail"].as_str().is_some_and(|d| !d.is_empty()));
+    }
+    // An ordinary request on a new connection is unaffected.
+    let (status, _) = tokio::task::spawn_blocking(move || http(addr, "GET", "/healthz", None))
+        .await
+        .unwrap();
+    assert_eq!(status, 200);
+    drop(stop);
+    server.await.unwrap().unwrap();
+}

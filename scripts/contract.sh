@@ -1,0 +1,100 @@
+#!/usr/bin/env bash
+# The API contract check (issue 20): the OpenAPI document is what the service does, and what
+# clients generated from it can use.
+#
+# 1. Starts the debug service (`target/debug/jouleplan`, built if missing) on a free loopback
+#    port with an API key and a throw-away SQLite file; no training workers, so uploaded
+#    datasets queue jobs that never take the cores (the queue bound then answers 429).
+# 2. schemathesis (all checks, with the key, bounded examples and time) against the served
+#    document: every generated case must pass.
+# 3. openapi-python-client generates a client from `openapi/openapi.json`; any warning fails.
+# 4. `tools/contract_workflow.py` drives every operation through that client (a CSV upload and
+#    the SVG figure included) and checks the answers.
+#
+# Both tools are installed with pip into a virtual environment under target/contract (reused
+# on the next run). Settings (environment): EXAMPLES (schemathesis examples per operation,
+# default 40), ST_SECONDS (schemathesis wall-time bound, default 240), ST_WORKERS (default 2),
+# BIN (the service binary), WORK (the working directory).
+#
+# Loopback only: nothing leaves the machine but pip's downloads.
+set -euo pipefail
+
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+WORK=${WORK:-$ROOT/target/contract}
+BIN=${BIN:-$ROOT/target/debug/jouleplan}
+EXAMPLES=${EXAMPLES:-40}
+ST_SECONDS=${ST_SECONDS:-240}
+ST_WORKERS=${ST_WORKERS:-2}
+KEY=contract-check-key
+SCHEMATHESIS=${SCHEMATHESIS:-schemathesis==4.32.5}
+GENERATOR=${GENERATOR:-openapi-python-client==0.29.1}
+
+mkdir -p "$WORK"
+start=$(date +%s)
+step() { echo "== $* ($(($(date +%s) - start)) s)"; }
+
+step "virtual environment"
+if [ ! -x "$WORK/venv/bin/st" ] || [ ! -x "$WORK/venv/bin/openapi-python-client" ]; then
+    python3 -m venv "$WORK/venv"
+    "$WORK/venv/bin/pip" install -q "$SCHEMATHESIS" "$GENERATOR"
+fi
+
+if [ ! -x "$BIN" ]; then
+    step "building the service"
+    cargo build -q
+fi
+
+step "starting the service"
+port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+db=$(mktemp -d)
+"$BIN" serve --addr "127.0.0.1:$port" --db "$db/contract.sqlite3" --api-key "$KEY" \
+    --train-workers 0 --max-queued-jobs 4 --request-timeout 20s \
+    >"$WORK/service.log" 2>&1 &
+service=$!
+cleanup() {
+    kill "$service" 2>/dev/null || true
+    wait "$service" 2>/dev/null || true
+    rm -rf "$db"
+}
+trap cleanup EXIT
+base="http://127.0.0.1:$port"
+for _ in $(seq 100); do
+    curl -sf "$base/healthz" >/dev/null && break
+    sleep 0.1
+done
+curl -sf "$base/healthz" >/dev/null
+
+step "schemathesis ($EXAMPLES examples per operation, at most $ST_SECONDS s)"
+status=0
+"$WORK/venv/bin/st" --no-color --config-file "$ROOT/scripts/schemathesis.toml" \
+    run "$base/openapi.json" \
+    --url "$base" \
+    --checks all \
+    --header "Authorization: Bearer $KEY" \
+    --max-examples "$EXAMPLES" \
+    --max-time "$ST_SECONDS" \
+    --workers "$ST_WORKERS" \
+    --seed 1 \
+    --report junit --report-dir "$WORK/schemathesis" \
+    >"$WORK/schemathesis.log" 2>&1 || status=$?
+tail -n 40 "$WORK/schemathesis.log"
+[ "$status" = 0 ] || { echo "schemathesis failed (status $status): $WORK/schemathesis.log"; exit 1; }
+
+step "openapi-python-client"
+rm -rf "$WORK/client"
+mkdir -p "$WORK/client"
+"$WORK/venv/bin/openapi-python-client" generate --path "$ROOT/openapi/openapi.json" \
+    --config "$ROOT/scripts/openapi-python-client.yaml" \
+    --output-path "$WORK/client/jouleplan_client" --meta none >"$WORK/generator.log" 2>&1
+cat "$WORK/generator.log"
+if grep -qi "warning\|error" "$WORK/generator.log"; then
+    echo "the generator warned: $WORK/generator.log"
+    exit 1
+fi
+
+step "the workflow through the generated client"
+PYTHONPATH="$WORK/client" "$WORK/venv/bin/python" "$ROOT/tools/contract_workflow.py" \
+    --url "$base" --key "$KEY"
+
+step "contract check passed"

@@ -1,0 +1,374 @@
+//! The finishing touches of the OpenAPI document that no single handler can add, applied once
+//! the routes are merged ([`finish`]).
+//!
+//! - **Security**: API keys are optional (a server without `--api-key` is open), so the
+//!   document's default requirement is "none, or the bearer key" (`[{}, {"api_key": []}]`),
+//!   which the `/v1` operations inherit; health, readiness and metrics never need a key and say
+//!   `security: []`. Generated clients then let every call go with or without a token.
+//! - **Request ids**: every operation takes an optional `x-request-id` header and every
+//!   response carries one (the client's, if it is 1 to [`MAX_REQUEST_ID_LEN`] printable ASCII
+//!   characters, otherwise a generated one).
+//! - `servers` and `info.contact`.
+//! - **Limits**: the bounds the service enforces (ranges, lengths, item counts, the robot-id
+//!   pattern) are declared on the schemas and parameters from the same constants the
+//!   validation uses ([`LIMITS`], [`PARAMETER_LIMITS`]): schema attributes take only literals,
+//!   so the numbers live in the core and the service, and nowhere else.
+
+use utoipa::Number;
+use utoipa::openapi::header::HeaderBuilder;
+use utoipa::openapi::info::ContactBuilder;
+use utoipa::openapi::path::{Operation, ParameterBuilder, ParameterIn, PathItem};
+use utoipa::openapi::schema::ArrayItems;
+use utoipa::openapi::security::SecurityRequirement;
+use utoipa::openapi::server::ServerBuilder;
+use utoipa::openapi::{ObjectBuilder, OpenApi, RefOr, Required, Schema, Type};
+
+use super::MAX_REQUEST_ID_LEN;
+use crate::planner::{
+    MAX_CONTROL_PERIOD, MAX_DURATION_S, MAX_ITERATIONS, MAX_MU, MAX_POPULATION,
+    MAX_REFINE_ITERATIONS, MIN_CONTROL_PERIOD, MIN_MU, MIN_POPULATION,
+};
+use crate::robot::{MAX_DESCRIPTION_CHARS, MAX_JOINT_NAME_CHARS, MAX_LENGTH_M, MAX_NAME_CHARS};
+use crate::store::ids::ROBOT_ID_PATTERN;
+use crate::trajectory::{MAX_DEGREE, MIN_DEGREE};
+
+/// One bound of a schema.
+#[derive(Debug, Clone, Copy)]
+pub enum Bound {
+    Min(f64),
+    /// Greater than.
+    Above(f64),
+    Max(f64),
+    MinInt(usize),
+    MaxInt(usize),
+    MinItems(usize),
+    MaxItems(usize),
+    MinLength(usize),
+    MaxLength(usize),
+    Pattern(&'static str),
+}
+
+use Bound::{Above, Max, MaxInt, MaxItems, MaxLength, Min, MinInt, MinItems, MinLength, Pattern};
+
+/// Bounds of component schemas: the schema's name, the path to the property (`items` for an
+/// array's items), the bounds.
+pub const LIMITS: &[(&str, &[&str], &[Bound])] = &[
+    (
+        "PlanBody",
+        &["duration_s"],
+        &[Above(0.0), Max(MAX_DURATION_S)],
+    ),
+    (
+        "PlanBody",
+        &["duration_range_s", "items"],
+        &[Above(0.0), Max(MAX_DURATION_S)],
+    ),
+    ("PlanBody", &["regeneration"], &[Min(0.0), Max(1.0)]),
+    (
+        "PlanBody",
+        &["polynomial_degree"],
+        &[MinInt(MIN_DEGREE), MaxInt(MAX_DEGREE)],
+    ),
+    (
+        "PlanBody",
+        &["control_period_s"],
+        &[Min(MIN_CONTROL_PERIOD), Max(MAX_CONTROL_PERIOD)],
+    ),
+    ("PlanBody", &["sample_period_s"], &[Above(0.0)]),
+    ("PlanBody", &["time_weight"], &[Min(0.0)]),
+    (
+        "OptimizerBody",
+        &["population"],
+        &[MinInt(MIN_POPULATION), MaxInt(MAX_POPULATION)],
+    ),
+    (
+        "OptimizerBody",
+        &["iterations"],
+        &[MinInt(1), MaxInt(MAX_ITERATIONS)],
+    ),
+    (
+        "OptimizerBody",
+        &["refine_iterations"],
+        &[MinInt(0), MaxInt(MAX_REFINE_ITERATIONS)],
+    ),
+    ("OptimizerBody", &["mu"], &[Min(MIN_MU), Max(MAX_MU)]),
+    (
+        "BatchBody",
+        &["tasks"],
+        &[MinItems(1), MaxItems(super::plans::MAX_BATCH)],
+    ),
+    (
+        "PredictBody",
+        &["states"],
+        &[MaxItems(super::predict::MAX_STATES)],
+    ),
+    (
+        "FkBody",
+        &["q"],
+        &[MaxItems(super::kinematics::MAX_CONFIGURATIONS)],
+    ),
+    (
+        "SimulateBody",
+        &["samples"],
+        &[
+            MinInt(crate::dataset::MIN_SAMPLES),
+            MaxInt(super::simulate::MAX_SIMULATED_SAMPLES),
+        ],
+    ),
+    (
+        "RobotSpec",
+        &["name"],
+        &[MinLength(1), MaxLength(MAX_NAME_CHARS)],
+    ),
+    (
+        "RobotSpec",
+        &["description"],
+        &[MaxLength(MAX_DESCRIPTION_CHARS)],
+    ),
+    (
+        "JointSpec",
+        &["name"],
+        &[MinLength(1), MaxLength(MAX_JOINT_NAME_CHARS)],
+    ),
+    (
+        "JointSpec",
+        &["d_m"],
+        &[Min(-MAX_LENGTH_M), Max(MAX_LENGTH_M)],
+    ),
+    (
+        "JointSpec",
+        &["a"],
+        &[Min(-MAX_LENGTH_M), Max(MAX_LENGTH_M)],
+    ),
+    ("RobotBody", &["id"], &[Pattern(ROBOT_ID_PATTERN)]),
+];
+
+/// Which parameters a [`PARAMETER_LIMITS`] entry bounds.
+#[derive(Debug, Clone, Copy)]
+pub enum Where {
+    /// The named parameter of every operation whose path starts with the prefix.
+    Under(&'static str),
+    /// The named parameter of the operations of exactly this path.
+    At(&'static str),
+}
+
+/// Bounds of operation parameters: where, the parameter's name, the bounds.
+pub const PARAMETER_LIMITS: &[(Where, &str, &[Bound])] = &[
+    (
+        Where::Under("/v1/robots/{id}"),
+        "id",
+        &[Pattern(ROBOT_ID_PATTERN)],
+    ),
+    (
+        Where::At("/v1/jobs"),
+        "robot_id",
+        &[Pattern(ROBOT_ID_PATTERN)],
+    ),
+    (
+        Where::At("/v1/jobs"),
+        "limit",
+        &[MinInt(1), MaxInt(crate::store::MAX_LIST as usize)],
+    ),
+    (
+        Where::At("/v1/robots/{id}/plans"),
+        "limit",
+        &[MinInt(1), MaxInt(super::plans::MAX_LIST_LIMIT as usize)],
+    ),
+    (
+        Where::Under("/v1/robots/{id}/models/{version}"),
+        "version",
+        &[MinInt(1)],
+    ),
+];
+
+/// The request-id header's name.
+pub const REQUEST_ID: &str = "x-request-id";
+
+/// Applies the document-wide settings of the module documentation; returns the limits whose
+/// schema or parameter is not in the document (a test keeps this empty).
+pub fn finish(api: &mut OpenApi) -> Vec<String> {
+    let mut missing = Vec::new();
+    if let Some(components) = api.components.as_mut() {
+        for (name, path, bounds) in LIMITS {
+            match components
+                .schemas
+                .get_mut(*name)
+                .and_then(|s| schema_at(s, path))
+            {
+                Some(schema) => bounds.iter().for_each(|b| apply(schema, *b)),
+                None => missing.push(format!("{name}/{}", path.join("/"))),
+            }
+        }
+    }
+    for (at, param, bounds) in PARAMETER_LIMITS {
+        let mut found = false;
+        for (path, item) in api.paths.paths.iter_mut() {
+            let applies = match at {
+                Where::Under(prefix) => path.starts_with(*prefix),
+                Where::At(exact) => path.as_str() == *exact,
+            };
+            if !applies {
+                continue;
+            }
+            for operation in operations(item) {
+                for p in operation.parameters.iter_mut().flatten() {
+                    if let RefOr::T(p) = p
+                        && p.name == *param
+                        && let Some(schema) = p.schema.as_mut().and_then(|s| schema_at(s, &[]))
+                    {
+                        bounds.iter().for_each(|b| apply(schema, *b));
+                        found = true;
+                    }
+                }
+            }
+        }
+        if !found {
+            missing.push(format!("{at:?} {param}"));
+        }
+    }
+    api.servers = Some(vec![
+        ServerBuilder::new()
+            .url("http://127.0.0.1:8080")
+            .description(Some(
+                "`jouleplan serve` on its default address (`--addr` changes it)",
+            ))
+            .build(),
+    ]);
+    api.info.contact = Some(
+        ContactBuilder::new()
+            .name(Some("jouleplan maintainers"))
+            .url(Some("http://127.0.0.1:8080/docs"))
+            .build(),
+    );
+    api.security = Some(vec![
+        SecurityRequirement::default(),
+        SecurityRequirement::new("api_key", Vec::<String>::new()),
+    ]);
+    for (path, item) in api.paths.paths.iter_mut() {
+        let v1 = path == "/v1" || path.starts_with("/v1/");
+        for operation in operations(item) {
+            // `/v1` inherits the document's "no key or the bearer key"; the rest is open.
+            operation.security = if v1 { None } else { Some(Vec::new()) };
+            operation
+                .parameters
+                .get_or_insert_with(Vec::new)
+                .push(RefOr::T(request_id_parameter()));
+            for response in operation.responses.responses.values_mut() {
+                if let RefOr::T(response) = response {
+                    response
+                        .headers
+                        .insert(REQUEST_ID.to_owned(), RefOr::T(request_id_header()));
+                }
+            }
+        }
+    }
+    missing
+}
+
+/// The schema at `path` below `schema` (properties by name, `items` for an array's items).
+fn schema_at<'a>(schema: &'a mut RefOr<Schema>, path: &[&str]) -> Option<&'a mut Schema> {
+    let RefOr::T(schema) = schema else {
+        return None;
+    };
+    let Some((first, rest)) = path.split_first() else {
+        return Some(schema);
+    };
+    let next = match (schema, *first) {
+        (Schema::Array(array), "items") => match &mut array.items {
+            ArrayItems::RefOrSchema(items) => items.as_mut(),
+            ArrayItems::False => return None,
+        },
+        (Schema::Object(object), name) => object.properties.get_mut(name)?,
+        _ => return None,
+    };
+    schema_at(next, rest)
+}
+
+fn apply(schema: &mut Schema, bound: Bound) {
+    match schema {
+        Schema::Object(o) => match bound {
+            Min(v) => o.minimum = Some(Number::Float(v)),
+            Above(v) => o.exclusive_minimum = Some(Number::Float(v)),
+            Max(v) => o.maximum = Some(Number::Float(v)),
+            MinInt(v) => o.minimum = Some(Number::UInt(v)),
+            MaxInt(v) => o.maximum = Some(Number::UInt(v)),
+            MinLength(v) => o.min_length = Some(v),
+            MaxLength(v) => o.max_length = Some(v),
+            Pattern(p) => o.pattern = Some(p.to_owned()),
+            MinItems(_) | MaxItems(_) => {}
+        },
+        Schema::Array(a) => match bound {
+            MinItems(v) => a.min_items = Some(v),
+            MaxItems(v) => a.max_items = Some(v),
+            _ => {}
+        },
+        _ => {}
+    }
+}
+
+/// The operations of a path item.
+fn operations(item: &mut PathItem) -> impl Iterator<Item = &mut Operation> {
+    [
+        &mut item.get,
+        &mut item.put,
+        &mut item.post,
+        &mut item.delete,
+        &mut item.patch,
+        &mut item.head,
+        &mut item.options,
+        &mut item.trace,
+    ]
+    .into_iter()
+    .filter_map(Option::as_mut)
+}
+
+fn string_schema() -> ObjectBuilder {
+    ObjectBuilder::new().schema_type(Type::String)
+}
+
+fn request_id_parameter() -> utoipa::openapi::path::Parameter {
+    ParameterBuilder::new()
+        .name(REQUEST_ID)
+        .parameter_in(ParameterIn::Header)
+        .required(Required::False)
+        .description(Some(format!(
+            "The request's id, echoed in the response's `x-request-id` and written in the \
+             service's logs. Kept when it is 1 to {MAX_REQUEST_ID_LEN} printable ASCII \
+             characters; any other value is replaced by a generated id (never rejected)."
+        )))
+        .schema(Some(string_schema()))
+        .build()
+}
+
+fn request_id_header() -> utoipa::openapi::header::Header {
+    HeaderBuilder::new()
+        .schema(Some(string_schema().max_length(Some(MAX_REQUEST_ID_LEN))))
+        .description(Some(
+            "The request's id: the client's `x-request-id` if it was acceptable, otherwise a \
+             generated one; the service's log lines of the request carry it",
+        ))
+        .build()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_limit_finds_its_schema_or_parameter() {
+        let mut api = super::super::routes().into_openapi();
+        let missing = super::finish(&mut api);
+        assert!(missing.is_empty(), "{missing:?}");
+    }
+
+    #[test]
+    fn the_robot_id_pattern_says_what_robot_id_parse_accepts() {
+        use crate::store::RobotId;
+        use crate::store::ids::MAX_ROBOT_ID_LEN;
+        assert!(super::ROBOT_ID_PATTERN.ends_with(&format!("{{0,{}}}$", MAX_ROBOT_ID_LEN - 1)));
+        for ok in ["a", "0", "food-robot-6dof", &"a".repeat(MAX_ROBOT_ID_LEN)] {
+            assert!(RobotId::parse(ok).is_ok(), "{ok}");
+        }
+        for bad in ["", "-a", "A", "a_b", &"a".repeat(MAX_ROBOT_ID_LEN + 1)] {
+            assert!(RobotId::parse(bad).is_err(), "{bad}");
+        }
+    }
+}
