@@ -3,8 +3,8 @@
 # clients generated from it can use.
 #
 # 1. Starts the debug service (`target/debug/jouleplan`, built if missing) on a free loopback
-#    port with an API key and a throw-away SQLite file; no training workers, so uploaded
-#    datasets queue jobs that never take the cores (the queue bound then answers 429).
+#    port with an API key and a throw-away SQLite file; one training worker and a short job
+#    queue (beyond it uploads are answered 429).
 # 2. schemathesis (all checks, with the key, bounded examples and time) against the served
 #    document: every generated case must pass.
 # 3. openapi-python-client generates a client from `openapi/openapi.json`; any warning fails.
@@ -49,7 +49,7 @@ step "starting the service"
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 db=$(mktemp -d)
 "$BIN" serve --addr "127.0.0.1:$port" --db "$db/contract.sqlite3" --api-key "$KEY" \
-    --train-workers 0 --max-queued-jobs 4 --request-timeout 20s \
+    --train-workers 1 --max-queued-jobs 4 --request-timeout 20s \
     >"$WORK/service.log" 2>&1 &
 service=$!
 cleanup() {

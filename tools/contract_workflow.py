@@ -14,6 +14,7 @@ import io
 import json
 import pathlib
 import sys
+import time
 
 from jouleplan_client import AuthenticatedClient, Client
 from jouleplan_client import models as m
@@ -114,7 +115,7 @@ def main():
     reference = json.loads((ROOT / "fixtures/robots/food-robot-6dof.json").read_text())
     robots = call(list_robots, client=client, expect=200)
     check(any(r.id == REF for r in robots.robots), "reference robot listed")
-    call(delete_robot, ARM, client=client, expect=404)
+    delete_robot.sync_detailed(ARM, client=client)  # a previous run's, if any
     created = call(
         create_robot,
         client=client,
@@ -196,14 +197,15 @@ def main():
         ),
         expect=200,
     )
+    cycle_id = cycle.to_dict()["id"]
     cycles = call(list_cycles, REF, client=client, expect=200)
-    check(any(c.id == cycle.id for c in cycles.cycles), "cycle listed")
-    call(get_cycle, REF, cycle.id, client=client, expect=200)
+    check(any(c.id == cycle_id for c in cycles.cycles), "cycle listed")
+    call(get_cycle, REF, cycle_id, client=client, expect=200)
     text = call(
-        cycle_samples, REF, cycle.id, client=client, control_period_s=0.5, format_="ndjson", expect=200
+        cycle_samples, REF, cycle_id, client=client, control_period_s=0.5, format_="ndjson", expect=200
     )
     check(json.loads(text.splitlines()[0])["t"] == 0, "cycle samples NDJSON")
-    call(delete_cycle, REF, cycle.id, client=client, expect=204)
+    call(delete_cycle, REF, cycle_id, client=client, expect=204)
 
     # Dynamics and kinematics.
     state = {"q": START, "qd": [0.0] * 6, "qdd": [0.0] * 6}
@@ -228,8 +230,8 @@ def main():
     )
     check(csv.startswith("t,") and len(csv.splitlines()) == 201, "simulated CSV")
 
-    # Datasets: a CSV file upload (stored only), an upload that queues a job, download, train,
-    # cancel and delete. The contract service runs no training workers: jobs stay queued.
+    # Datasets: a CSV file upload (stored only), an upload that queues a long training job,
+    # download, train (a second job, queued behind the first on the one worker), cancel both.
     def upload(**query):
         return upload_dataset.sync_detailed(
             REF,
@@ -243,9 +245,9 @@ def main():
     check(int(stored.status_code) == 201, f"upload stored: {stored.content[:300]!r}")
     stored = stored.parsed
     check(stored.summary["samples"] == 200, "uploaded samples")
-    queued = upload(method=m.TrainingMethod.PHYSICAL)
-    check(int(queued.status_code) == 202, f"upload queued: {queued.content[:300]!r}")
-    queued = queued.parsed
+    long = upload(method=m.TrainingMethod.IWOA_RBF, preset=m.TrainingPreset.PAPER)
+    check(int(long.status_code) == 202, f"upload queued: {long.content[:300]!r}")
+    long = long.parsed
     print("ok   upload_dataset -> 201, 202")
     datasets = call(list_datasets, REF, client=client, expect=200)
     check(any(d.id == stored.id for d in datasets.datasets), "dataset listed")
@@ -272,12 +274,23 @@ def main():
     check(any(j.id == job.id for j in jobs.jobs), "job listed")
     call(get_job, job.id, client=client, expect=200)
     canceled = call(cancel_job, job.id, client=client, expect=200)
-    check(canceled.status == m.JobStatus.CANCELED, "job canceled")
+    check(canceled.status == m.JobStatus.CANCELED, "queued job canceled at once")
     events = call(job_events, job.id, client=client, expect=200)
     check("event: end" in events, "events of an ended job")
-    call(delete_job, queued.id, client=client, expect=200)
+    called.add("delete_job")
+    gone = delete_job.sync_detailed(long.id, client=client)
+    check(int(gone.status_code) in (200, 202), f"delete_job: {gone.content[:300]!r}")
+    print(f"ok   delete_job -> {int(gone.status_code)}")
+    for _ in range(240):
+        if get_job.sync(long.id, client=client).status == m.JobStatus.CANCELED:
+            break
+        time.sleep(0.5)
+    else:
+        check(False, "the long job did not stop within 120 s")
     call(delete_dataset, REF, stored.id, client=client, expect=204)
+    call(delete_dataset, REF, long.dataset.id, client=client, expect=204)
     call(delete_robot, ARM, client=client, expect=204)
+    call(delete_robot, ARM, client=client, expect=404)
 
     # Every operation of the document was called.
     spec = json.loads((ROOT / "openapi/openapi.json").read_text())

@@ -41,6 +41,11 @@ pub use coverage::{Coverage, CoverageCheck};
 /// The longest training time budget accepted, s (a week): longer budgets are a mistake, and
 /// no `Duration` conversion may overflow on what a request sends.
 pub const MAX_TIME_BUDGET_S: f64 = 7.0 * 24.0 * 3600.0;
+/// The smallest and the largest swarm of the RBF trainers (IWOA's neighbourhood needs four).
+pub const MIN_TRAIN_POPULATION: usize = 4;
+pub const MAX_TRAIN_POPULATION: usize = 10_000;
+/// The largest iteration budget of the RBF trainers.
+pub const MAX_TRAIN_ITERATIONS: usize = 100_000;
 
 /// Errors of identification.
 #[derive(Debug, Clone, PartialEq, Error)]

@@ -230,16 +230,23 @@ impl RbfSettings {
                 reason,
             })
         };
-        if !(4..=10_000).contains(&self.population) {
+        use crate::identify::{MAX_TRAIN_ITERATIONS, MAX_TRAIN_POPULATION, MIN_TRAIN_POPULATION};
+        if !(MIN_TRAIN_POPULATION..=MAX_TRAIN_POPULATION).contains(&self.population) {
             return bad(
                 "population",
-                format!("must be 4 to 10000, got {}", self.population),
+                format!(
+                    "must be {MIN_TRAIN_POPULATION} to {MAX_TRAIN_POPULATION}, got {}",
+                    self.population
+                ),
             );
         }
-        if !(1..=100_000).contains(&self.iterations) {
+        if !(1..=MAX_TRAIN_ITERATIONS).contains(&self.iterations) {
             return bad(
                 "iterations",
-                format!("must be 1 to 100000, got {}", self.iterations),
+                format!(
+                    "must be 1 to {MAX_TRAIN_ITERATIONS}, got {}",
+                    self.iterations
+                ),
             );
         }
         if !(0.9..=1.08).contains(&self.mu) {

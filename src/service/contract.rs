@@ -13,17 +13,23 @@
 //!   pattern) are declared on the schemas and parameters from the same constants the
 //!   validation uses ([`LIMITS`], [`PARAMETER_LIMITS`]): schema attributes take only literals,
 //!   so the numbers live in the core and the service, and nowhere else.
+//! - **Unsigned integers** (seeds, counts: `u64` and `usize` in the types) are declared
+//!   `format: uint64`, not `int64`: the service takes values up to 2^64 - 1, which `int64`
+//!   says it refuses.
 
 use utoipa::Number;
 use utoipa::openapi::header::HeaderBuilder;
 use utoipa::openapi::info::ContactBuilder;
 use utoipa::openapi::path::{Operation, ParameterBuilder, ParameterIn, PathItem};
-use utoipa::openapi::schema::ArrayItems;
+use utoipa::openapi::schema::{ArrayItems, KnownFormat, SchemaFormat};
 use utoipa::openapi::security::SecurityRequirement;
 use utoipa::openapi::server::ServerBuilder;
 use utoipa::openapi::{ObjectBuilder, OpenApi, RefOr, Required, Schema, Type};
 
 use super::MAX_REQUEST_ID_LEN;
+use crate::identify::{
+    MAX_TIME_BUDGET_S, MAX_TRAIN_ITERATIONS, MAX_TRAIN_POPULATION, MIN_TRAIN_POPULATION,
+};
 use crate::planner::{
     MAX_CONTROL_PERIOD, MAX_DURATION_S, MAX_ITERATIONS, MAX_MU, MAX_POPULATION,
     MAX_REFINE_ITERATIONS, MIN_CONTROL_PERIOD, MIN_MU, MIN_POPULATION,
@@ -141,6 +147,22 @@ pub const LIMITS: &[(&str, &[&str], &[Bound])] = &[
         &[Min(-MAX_LENGTH_M), Max(MAX_LENGTH_M)],
     ),
     ("RobotBody", &["id"], &[Pattern(ROBOT_ID_PATTERN)]),
+    (
+        "TrainBody",
+        &["population"],
+        &[MinInt(MIN_TRAIN_POPULATION), MaxInt(MAX_TRAIN_POPULATION)],
+    ),
+    (
+        "TrainBody",
+        &["iterations"],
+        &[MinInt(1), MaxInt(MAX_TRAIN_ITERATIONS)],
+    ),
+    ("TrainBody", &["mu"], &[Min(MIN_MU), Max(MAX_MU)]),
+    (
+        "TrainBody",
+        &["time_budget_s"],
+        &[Min(0.0), Max(MAX_TIME_BUDGET_S)],
+    ),
 ];
 
 /// Which parameters a [`PARAMETER_LIMITS`] entry bounds.
@@ -175,6 +197,26 @@ pub const PARAMETER_LIMITS: &[(Where, &str, &[Bound])] = &[
         &[MinInt(1), MaxInt(super::plans::MAX_LIST_LIMIT as usize)],
     ),
     (
+        Where::At("/v1/robots/{id}/cycles"),
+        "limit",
+        &[MinInt(1), MaxInt(super::plans::MAX_LIST_LIMIT as usize)],
+    ),
+    (
+        Where::At("/v1/robots/{id}/datasets"),
+        "population",
+        &[MinInt(MIN_TRAIN_POPULATION), MaxInt(MAX_TRAIN_POPULATION)],
+    ),
+    (
+        Where::At("/v1/robots/{id}/datasets"),
+        "iterations",
+        &[MinInt(1), MaxInt(MAX_TRAIN_ITERATIONS)],
+    ),
+    (
+        Where::At("/v1/robots/{id}/datasets"),
+        "time_budget_s",
+        &[Min(0.0), Max(MAX_TIME_BUDGET_S)],
+    ),
+    (
         Where::Under("/v1/robots/{id}/models/{version}"),
         "version",
         &[MinInt(1)],
@@ -197,6 +239,20 @@ pub fn finish(api: &mut OpenApi) -> Vec<String> {
             {
                 Some(schema) => bounds.iter().for_each(|b| apply(schema, *b)),
                 None => missing.push(format!("{name}/{}", path.join("/"))),
+            }
+        }
+    }
+    if let Some(components) = api.components.as_mut() {
+        components.schemas.values_mut().for_each(unsigned_formats);
+    }
+    for (_, item) in api.paths.paths.iter_mut() {
+        for operation in operations(item) {
+            for p in operation.parameters.iter_mut().flatten() {
+                if let RefOr::T(p) = p
+                    && let Some(schema) = p.schema.as_mut()
+                {
+                    unsigned_formats(schema);
+                }
             }
         }
     }
@@ -263,6 +319,36 @@ pub fn finish(api: &mut OpenApi) -> Vec<String> {
         }
     }
     missing
+}
+
+/// Declares every `int64` with `minimum: 0` in and below `schema` as `uint64` (utoipa's
+/// rendering of `u64` and `usize`).
+fn unsigned_formats(schema: &mut RefOr<Schema>) {
+    let RefOr::T(schema) = schema else {
+        return;
+    };
+    match schema {
+        Schema::Object(o) => {
+            let int64 = matches!(
+                o.format,
+                Some(SchemaFormat::KnownFormat(KnownFormat::Int64))
+            );
+            let unsigned = matches!(o.minimum, Some(Number::Int(0) | Number::UInt(0)));
+            if int64 && unsigned {
+                o.format = Some(SchemaFormat::Custom("uint64".to_owned()));
+            }
+            o.properties.values_mut().for_each(unsigned_formats);
+        }
+        Schema::Array(a) => {
+            if let ArrayItems::RefOrSchema(items) = &mut a.items {
+                unsigned_formats(items);
+            }
+        }
+        Schema::OneOf(o) => o.items.iter_mut().for_each(unsigned_formats),
+        Schema::AllOf(o) => o.items.iter_mut().for_each(unsigned_formats),
+        Schema::AnyOf(o) => o.items.iter_mut().for_each(unsigned_formats),
+        _ => {}
+    }
 }
 
 /// The schema at `path` below `schema` (properties by name, `items` for an array's items).

@@ -712,3 +712,55 @@ async fn every_status_of_the_dataset_and_job_routes_is_documented() {
         assert!(seen.iter().any(|x| x == s), "no request gave {s}: {seen:?}");
     }
 }
+
+/// A file sent as `application/octet-stream` (what generated clients send) is stored in the
+/// format its first character says, and `GET .../content` gives the content back: as uploaded
+/// by default, converted on request; the deprecated `?format=` of the summary still works.
+#[tokio::test]
+async fn a_file_upload_is_stored_in_its_format_and_its_content_downloaded() {
+    let app = JobsApp::new(manual());
+    let octet = Some("application/octet-stream");
+    let csv = app
+        .call(Method::POST, &format!("{UPLOAD}?train=false"), octet, CSV)
+        .await;
+    assert_eq!(csv.status, 201, "{}", csv.text());
+    let csv = csv.json();
+    assert_eq!(csv["format"], "csv");
+    let id = csv["id"].as_str().unwrap();
+    let content = app.get(&format!("{UPLOAD}/{id}/content")).await;
+    assert_eq!(content.status, 200);
+    assert!(
+        content
+            .header("content-type")
+            .is_some_and(|t| t.starts_with("text/csv"))
+    );
+    assert_eq!(content.text(), CSV);
+    let json = app.get(&format!("{UPLOAD}/{id}/content?format=json")).await;
+    assert_eq!(json.header("content-type"), Some("application/json"));
+    let samples = json.json()["samples"].as_array().unwrap().len();
+    assert_eq!(
+        samples,
+        csv["summary"]["samples"].as_u64().unwrap() as usize
+    );
+    // The same JSON, sent back as a file (white space and all before its `{`), is JSON.
+    let file = format!("\n  {}", json.text());
+    let stored = app
+        .call(Method::POST, &format!("{UPLOAD}?train=false"), octet, file)
+        .await;
+    assert_eq!(stored.status, 201, "{}", stored.text());
+    let stored = stored.json();
+    assert_eq!(stored["format"], "json");
+    assert_eq!(
+        stored["summary"]["fingerprint"], csv["summary"]["fingerprint"],
+        "the same samples"
+    );
+    // The summary's deprecated download still answers the content.
+    let old = app.get(&format!("{UPLOAD}/{id}?format=csv")).await;
+    assert_eq!(old.text(), CSV);
+    app.get(&format!("{UPLOAD}/{id}/content?format=xml"))
+        .await
+        .problem(400);
+    app.get(&format!("{UPLOAD}/nope/content"))
+        .await
+        .problem(404);
+}

@@ -93,6 +93,19 @@ async fn create_robot_import_model_plan_fetch_and_plot() {
     ] {
         assert!(text.contains(needle), "missing {needle:?}");
     }
+    // Clients that type binary bodies as files ask for the same bytes as octet-stream.
+    let request = axum::http::Request::builder()
+        .uri(format!("{}/{id}/plot.svg", plans_uri("arm-2")))
+        .header("accept", "application/octet-stream")
+        .body(axum::body::Body::empty())
+        .unwrap();
+    let bytes = app.send(request).await;
+    assert_eq!(bytes.status, 200);
+    assert_eq!(
+        bytes.header("content-type"),
+        Some("application/octet-stream")
+    );
+    assert_eq!(bytes.text(), text);
     // Six joints in three panels.
     assert!(text.matches("<polyline").count() >= 18);
 
