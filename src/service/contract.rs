@@ -245,7 +245,7 @@ pub fn finish(api: &mut OpenApi) -> Vec<String> {
     if let Some(components) = api.components.as_mut() {
         components.schemas.values_mut().for_each(unsigned_formats);
     }
-    for (_, item) in api.paths.paths.iter_mut() {
+    for item in api.paths.paths.values_mut() {
         for operation in operations(item) {
             for p in operation.parameters.iter_mut().flatten() {
                 if let RefOr::T(p) = p

@@ -23,7 +23,7 @@
 //! than [`MAX_HEADERS`] headers or a head over hyper's read buffer, about 400 KiB: 431) is
 //! answered by hyper itself before the router sees it, with an empty body. Those answers are the
 //! only bytes written while no request is in flight, so the connection's writer replaces each
-//! with the same status and an RFC 9457 problem-details body ([`automatic_answer`]); hyper
+//! with the same status and an RFC 9457 problem-details body (`automatic_answer`); hyper
 //! closes the connection after it.
 //!
 //! On shutdown the server stops accepting, lets every connection finish its request in flight
@@ -351,10 +351,11 @@ fn automatic_answer(head: &[u8]) -> Option<Vec<u8>> {
 impl Watched {
     /// Starts replacing `buf` if it is an automatic error answer.
     fn check_automatic(&mut self, buf: &[u8]) {
-        if self.replacing.is_none() && self.watch.lock().in_flight == 0 {
-            if let Some(bytes) = automatic_answer(buf) {
-                self.replacing = Some(Replacement { bytes, written: 0 });
-            }
+        if self.replacing.is_none()
+            && self.watch.lock().in_flight == 0
+            && let Some(bytes) = automatic_answer(buf)
+        {
+            self.replacing = Some(Replacement { bytes, written: 0 });
         }
     }
 

@@ -434,12 +434,18 @@ async fn too_few_samples_is_422() {
 #[tokio::test]
 async fn a_wrong_content_type_is_415() {
     let app = JobsApp::new(manual());
-    for content_type in [Some("text/plain"), Some("application/octet-stream"), None] {
+    // (`application/octet-stream` is a file of either format: see the file-upload test.)
+    for content_type in [Some("text/plain"), Some("image/png"), None] {
         let problem = app
             .call(Method::POST, UPLOAD, content_type, CSV.to_owned())
             .await
             .problem(415);
         assert!(problem.detail.contains("text/csv"), "{}", problem.detail);
+        assert!(
+            problem.detail.contains("application/octet-stream"),
+            "{}",
+            problem.detail
+        );
     }
     nothing_stored(&app).await;
 }
