@@ -13,8 +13,10 @@
 #
 # Both tools are installed with pip into a virtual environment under target/contract (reused
 # on the next run). Settings (environment): EXAMPLES (schemathesis examples per operation,
-# default 40), ST_SECONDS (schemathesis wall-time bound, default 240), ST_WORKERS (default 2),
-# BIN (the service binary), WORK (the working directory).
+# default 40), ST_SECONDS (schemathesis wall-time bound, default 240), ST_WORKERS (default 1:
+# with more, schemathesis's coverage phase can hit CPython 3.11's "AST constructor recursion
+# depth mismatch" in its threads, a runtime error of the tool, not of the service), BIN (the
+# service binary), WORK (the working directory).
 #
 # Loopback only: nothing leaves the machine but pip's downloads.
 set -euo pipefail
@@ -25,7 +27,7 @@ WORK=${WORK:-$ROOT/target/contract}
 BIN=${BIN:-$ROOT/target/debug/jouleplan}
 EXAMPLES=${EXAMPLES:-40}
 ST_SECONDS=${ST_SECONDS:-240}
-ST_WORKERS=${ST_WORKERS:-2}
+ST_WORKERS=${ST_WORKERS:-1}
 KEY=contract-check-key
 SCHEMATHESIS=${SCHEMATHESIS:-schemathesis==4.32.5}
 GENERATOR=${GENERATOR:-openapi-python-client==0.29.1}

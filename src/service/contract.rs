@@ -14,14 +14,14 @@
 //!   validation uses ([`LIMITS`], [`PARAMETER_LIMITS`]): schema attributes take only literals,
 //!   so the numbers live in the core and the service, and nowhere else.
 //! - **Unsigned integers** (seeds, counts: `u64` and `usize` in the types) are declared
-//!   `format: uint64`, not `int64`: the service takes values up to 2^64 - 1, which `int64`
-//!   says it refuses.
+//!   `format: uint64` with a maximum of 2^64 - 1 unless a lower one is set: the service
+//!   takes values up to that, beyond what `int64` says, and refuses larger ones.
 
 use utoipa::Number;
 use utoipa::openapi::header::HeaderBuilder;
 use utoipa::openapi::info::ContactBuilder;
 use utoipa::openapi::path::{Operation, ParameterBuilder, ParameterIn, PathItem};
-use utoipa::openapi::schema::{ArrayItems, KnownFormat, SchemaFormat};
+use utoipa::openapi::schema::{ArrayItems, KnownFormat, SchemaFormat, SchemaType};
 use utoipa::openapi::security::SecurityRequirement;
 use utoipa::openapi::server::ServerBuilder;
 use utoipa::openapi::{ObjectBuilder, OpenApi, RefOr, Required, Schema, Type};
@@ -329,13 +329,24 @@ fn unsigned_formats(schema: &mut RefOr<Schema>) {
     };
     match schema {
         Schema::Object(o) => {
-            let int64 = matches!(
+            let integer = match &o.schema_type {
+                SchemaType::Type(t) => *t == Type::Integer,
+                SchemaType::Array(types) => types.contains(&Type::Integer),
+                SchemaType::AnyValue => false,
+            };
+            let unsigned = match o.minimum {
+                Some(Number::Int(0) | Number::UInt(0)) => true,
+                Some(Number::Float(f)) => f.abs() < f64::MIN_POSITIVE,
+                _ => false,
+            };
+            let plain = matches!(
                 o.format,
-                Some(SchemaFormat::KnownFormat(KnownFormat::Int64))
+                None | Some(SchemaFormat::KnownFormat(KnownFormat::Int64))
             );
-            let unsigned = matches!(o.minimum, Some(Number::Int(0) | Number::UInt(0)));
-            if int64 && unsigned {
+            if integer && unsigned && plain {
                 o.format = Some(SchemaFormat::Custom("uint64".to_owned()));
+                // `u64` and `usize` (64 bits on the targets served) take up to 2^64 - 1.
+                o.maximum.get_or_insert(Number::UInt(usize::MAX));
             }
             o.properties.values_mut().for_each(unsigned_formats);
         }
