@@ -134,9 +134,10 @@ fn rejects_lengths_beyond_reason() {
 
 #[test]
 fn syntax_errors_name_the_field() {
-    let text = FIXTURE.replacen("\"d\": 0.1447", "\"d\": \"0.1447\"", 1);
+    let text = FIXTURE.replacen("\"d_m\": 0.1447", "\"d_m\": \"0.1447\"", 1);
+    assert_ne!(text, FIXTURE);
     let err = Robot::from_json(&text).unwrap_err();
-    assert_eq!(err.field().to_string(), "joints[1].d", "{err}");
+    assert_eq!(err.field().to_string(), "joints[1].d_m", "{err}");
     assert!(matches!(err, RobotError::Syntax { .. }));
 
     let text = FIXTURE.replacen("\"qd_max\": 2.0,", "\"qd_max\": 2.0, \"qd_maks\": 3.0,", 1);
