@@ -147,7 +147,6 @@ fn cycle_error(err: &PlanError) -> ApiError {
     tag = "cycles",
     params(("id" = String, Path, description = "Robot id")),
     request_body = CycleBody,
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "Planned and stored: the cycle document with `id`, \
                                       `robot_id`, `created_at`, `dynamics`, `model_version`",
@@ -222,13 +221,15 @@ pub async fn create_cycle(
         .map(Json)
 }
 
-/// List a robot's stored cycles, newest first.
+/// List a robot's stored cycles.
+///
+/// Newest first, each with its dynamics, model version, waypoint count, takt and energy
+/// (without samples).
 #[utoipa::path(
     get,
     path = "/robots/{id}/cycles",
     tag = "cycles",
     params(("id" = String, Path, description = "Robot id"), ListParams),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The robot's cycles", body = CycleList),
         (status = 400, description = "Malformed path or query parameter", body = Problem,
@@ -304,6 +305,9 @@ async fn stored_cycle(
 }
 
 /// Read a stored cycle.
+///
+/// The cycle document `POST .../cycles` returned: segments, waypoints, energy, baselines and
+/// the solver's report.
 #[utoipa::path(
     get,
     path = "/robots/{id}/cycles/{cycle_id}",
@@ -312,7 +316,6 @@ async fn stored_cycle(
         ("id" = String, Path, description = "Robot id"),
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The cycle document", body = Object),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -331,6 +334,8 @@ pub async fn get_cycle(
 }
 
 /// Delete a stored cycle.
+///
+/// Answers 204 with no body; the robot and its other cycles and plans stay.
 #[utoipa::path(
     delete,
     path = "/robots/{id}/cycles/{cycle_id}",
@@ -339,7 +344,6 @@ pub async fn get_cycle(
         ("id" = String, Path, description = "Robot id"),
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
-    security(("api_key" = [])),
     responses(
         (status = 204, description = "Deleted"),
         (status = 400, description = "Malformed path parameter", body = Problem,
@@ -372,7 +376,8 @@ pub async fn delete_cycle(
 ///
 /// Joint positions, velocities and accelerations over the whole takt, dwells included, one
 /// panel each, one line per joint (named as in the robot's description), with a dashed line
-/// where each segment starts and ends.
+/// where each segment starts and ends. The body is `image/svg+xml`; a request whose `Accept`
+/// starts with `application/octet-stream` gets the same bytes under that type.
 #[utoipa::path(
     get,
     path = "/robots/{id}/cycles/{cycle_id}/plot.svg",
@@ -381,9 +386,9 @@ pub async fn delete_cycle(
         ("id" = String, Path, description = "Robot id"),
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
-    security(("api_key" = [])),
     responses(
-        (status = 200, description = "The figure", body = String, content_type = "image/svg+xml"),
+        (status = 200, description = "The figure (SVG)",
+         content((String = "image/svg+xml"), (Binary = "application/octet-stream"))),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot or cycle", body = Problem,
@@ -394,7 +399,13 @@ pub async fn delete_cycle(
 pub async fn cycle_plot(
     State(state): State<AppState>,
     ApiPath((id, cycle_id)): ApiPath<(String, String)>,
+    headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
+    let content_type = if super::extract::first_accepted(&headers, "application/octet-stream") {
+        "application/octet-stream"
+    } else {
+        "image/svg+xml"
+    };
     let record = stored_cycle(&state, &id, cycle_id).await?;
     let planned: Cycle = serde_json::from_value(record.plan)
         .map_err(|e| ApiError::Internal(format!("stored cycle {}: {e}", record.id)))?;
@@ -414,10 +425,12 @@ pub async fn cycle_plot(
         .compute("plot", move |_| crate::plot::cycle_svg(&planned, &names))
         .await?
         .map_err(|e| ApiError::Internal(format!("plot: {e}")))?;
-    Ok(([(CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+    Ok(([(CONTENT_TYPE, content_type)], svg).into_response())
 }
 
-/// Stream a stored cycle's samples on a controller's clock across the whole cycle (dwells
+/// Stream a stored cycle's samples.
+///
+/// On a controller's clock across the whole cycle (dwells
 /// included, at rest): `t, q, qd, qdd, tau, power` at every tick `k * control_period_s` from
 /// the start of the cycle, and its end. Torques come from the dynamics the cycle was made with,
 /// each segment with its payload. Chunked as it is computed.
@@ -430,7 +443,6 @@ pub async fn cycle_plot(
         ("cycle_id" = String, Path, description = "Cycle id"),
         SamplesParams
     ),
-    security(("api_key" = [])),
     responses(
         (status = 200, description = "The samples, CSV or NDJSON, chunked",
          content((String = "text/csv"), (String = "application/x-ndjson"))),

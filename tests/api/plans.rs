@@ -93,6 +93,19 @@ async fn create_robot_import_model_plan_fetch_and_plot() {
     ] {
         assert!(text.contains(needle), "missing {needle:?}");
     }
+    // Clients that type binary bodies as files ask for the same bytes as octet-stream.
+    let request = axum::http::Request::builder()
+        .uri(format!("{}/{id}/plot.svg", plans_uri("arm-2")))
+        .header("accept", "application/octet-stream")
+        .body(axum::body::Body::empty())
+        .unwrap();
+    let bytes = app.send(request).await;
+    assert_eq!(bytes.status, 200);
+    assert_eq!(
+        bytes.header("content-type"),
+        Some("application/octet-stream")
+    );
+    assert_eq!(bytes.text(), text);
     // Six joints in three panels.
     assert!(text.matches("<polyline").count() >= 18);
 
@@ -248,6 +261,16 @@ async fn invalid_requests_are_422_naming_the_field() {
     let mut none = base.clone();
     none.as_object_mut().unwrap().remove("duration_s");
     rejected(&app, &none, "/duration_s").await;
+    // A range of three or one entries is valid JSON of the wrong shape: 422, not 400.
+    for range in [json!([1.0, 2.0, 3.0]), json!([1.0])] {
+        let problem = rejected(
+            &app,
+            &with(&none, json!({"duration_range_s": range})),
+            "/duration_range_s",
+        )
+        .await;
+        assert_eq!(problem.problem_type, "urn:jouleplan:problem:invalid-body");
+    }
     rejected(
         &app,
         &with(&none, json!({"duration_range_s": [3.0, 2.0]})),
