@@ -123,8 +123,9 @@ pub struct MlpSettings {
     pub weight_decay: f64,
     /// Seed of the initial weights and of the minibatch shuffles.
     pub seed: u64,
-    /// Stop after this many epochs without a better validation RMSE (`None`: run all epochs).
-    /// The best-validation weights are returned either way.
+    /// Stop after this many epochs without a better validation RMSE (`None` or 0: run all
+    /// epochs, as a patience of 0 means for the RBF methods). The best-validation weights are
+    /// returned either way.
     pub patience: Option<usize>,
     /// Stop once this much wall time has elapsed (`None`: no limit).
     pub time_budget: Option<Duration>,
@@ -224,9 +225,6 @@ impl MlpSettings {
                     self.weight_decay
                 ),
             );
-        }
-        if self.patience == Some(0) {
-            return bad("patience", "must be at least one epoch (or none)".into());
         }
         if self.time_budget == Some(Duration::ZERO) {
             return bad("time_budget", "must be positive (or none)".into());
@@ -655,7 +653,7 @@ pub fn fit(
         }
         let stalled = settings
             .patience
-            .is_some_and(|p| best_epoch > 0 && epoch - best_epoch >= p);
+            .is_some_and(|p| p > 0 && best_epoch > 0 && epoch - best_epoch >= p);
         if out_of_time || stalled || !train_loss.is_finite() {
             break 'epochs;
         }

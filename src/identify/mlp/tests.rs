@@ -260,12 +260,14 @@ fn settings_are_validated_by_name() {
         }),
         "weight_decay"
     );
-    assert_eq!(
-        name_of(MlpSettings {
+    // A patience of 0 means no early stop, as for the RBF methods.
+    assert!(
+        MlpSettings {
             patience: Some(0),
             ..d()
-        }),
-        "patience"
+        }
+        .validate()
+        .is_ok()
     );
     assert_eq!(
         name_of(MlpSettings {
