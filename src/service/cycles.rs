@@ -26,7 +26,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::error::{ApiError, Problem, responses};
+use super::error::{ApiError, Binary, Problem, responses};
 use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::plans::{
     DEFAULT_LIST_LIMIT, ListParams, MAX_LIST_LIMIT, MAX_STREAM_SAMPLES, STREAM_CHUNK,
