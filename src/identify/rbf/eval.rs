@@ -6,22 +6,22 @@
 //! ([`InverseDynamics::inverse_dynamics`](crate::dynamics::InverseDynamics)) is the block of
 //! one, and [`RbfModel::mass_matrix`] runs the first steps on it. Per block of `S` states
 //! stored column by column (state index fastest, `S` padded to a multiple of 8 rows), in the
-//! order [`Eval::torques`] takes them:
+//! order `Eval::torques` takes them:
 //!
-//! 1. [`Eval::load`]: inputs normalised into `S x n` (`x_q`) and `S x 2n` (`[x_q, x_v]`) blocks,
+//! 1. `Eval::load`: inputs normalised into `S x n` (`x_q`) and `S x 2n` (`[x_q, x_v]`) blocks,
 //!    the velocities and accelerations copied beside them;
-//! 2. [`Eval::gravity`]: `G^ = A_G W_G`, or for the potential form the contraction of the G
+//! 2. `Eval::gravity`: `G^ = A_G W_G`, or for the potential form the contraction of the G
 //!    layer's gradients with its weights, straight into the output;
-//! 3. [`Eval::mass`]: the M layer's activations (with `2 psi'(r) / sigma^2` beside them for the
+//! 3. `Eval::mass`: the M layer's activations (with `2 psi'(r) / sigma^2` beside them for the
 //!    Christoffel form) and the triangle of `M^ = A_M W_M`;
-//! 4. [`Eval::christoffel`] (that form only): `kappa = rho W_M^T` (`rho_p = qd_a qd_b` over the
+//! 4. `Eval::christoffel` (that form only): `kappa = rho W_M^T` (`rho_p = qd_a qd_b` over the
 //!    triangle), whose contraction with the activation gradients gives
 //!    `-1/2 d(qd^T M^ qd)/dq`, and `dM^/dt = Adot_M W_M`, with their torques;
-//! 5. [`Eval::inertia`]: `M^ qdd`;
-//! 6. [`Eval::velocity`]: `C^ qd = (A_C W_C) qd` (a residual in the Christoffel form) and the
+//! 5. `Eval::inertia`: `M^ qdd`;
+//! 6. `Eval::velocity`: `C^ qd = (A_C W_C) qd` (a residual in the Christoffel form) and the
 //!    friction extension.
 //!
-//! The layers' work is in [`super::activation`], the products in [`super::gemm`] (register tiles
+//! The layers' work is in `activation`, the products in `gemm` (register tiles
 //! over weights transposed once when the model is built, AVX-512 or AVX2 when present). A
 //! state's torque depends on that state alone, not on its block. No allocation once `scratch`
 //! has grown to one block's size.

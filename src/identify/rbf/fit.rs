@@ -1,5 +1,5 @@
 //! Fitting the output weights: the design matrix of (8), linear in the weights, built from
-//! the evaluation's activations ([`super::activation`]), and its exact ridge least-squares
+//! the evaluation's activations (the `activation` module), and its exact ridge least-squares
 //! solution ([`fit_output_weights`]).
 
 use nalgebra::{DMatrix, DVector};

@@ -141,7 +141,7 @@ pub(super) fn layer_from_order(
     }
 }
 
-/// Neurons of chain group `a` ([`Mass::Chain`]) for `count` neurons in group 0: halved from
+/// Neurons of chain group `a` ([`Mass::Chain`](crate::identify::rbf::Mass::Chain)) for `count` neurons in group 0: halved from
 /// group to group (entries further down the chain depend on fewer joints), at least one.
 pub fn chain_group_size(count: usize, a: usize) -> usize {
     (count >> a.min(usize::BITS as usize - 1)).max(1)

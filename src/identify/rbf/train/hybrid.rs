@@ -32,7 +32,7 @@ pub struct HybridObjective<'a> {
 }
 
 impl<'a> HybridObjective<'a> {
-    /// The objective [`train_rbf`] minimises for the hybrid encoding (public for benchmarks).
+    /// The objective [`train_rbf`](super::train_rbf) minimises for the hybrid encoding (public for benchmarks).
     pub fn new(
         norm: Normalisation,
         train: Samples<'a>,
