@@ -30,7 +30,7 @@ use super::error::{ApiError, Binary, Problem, responses};
 use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::plans::{
     DEFAULT_LIST_LIMIT, ListParams, MAX_LIST_LIMIT, MAX_STREAM_SAMPLES, STREAM_CHUNK,
-    SamplesParams, document_view, format_samples, store_document,
+    SamplesParams, document_view, figure_content_type, format_samples, joint_names, store_document,
 };
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
@@ -401,26 +401,11 @@ pub async fn cycle_plot(
     ApiPath((id, cycle_id)): ApiPath<(String, String)>,
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
-    let content_type = if super::extract::first_accepted(&headers, "application/octet-stream") {
-        "application/octet-stream"
-    } else {
-        "image/svg+xml"
-    };
+    let content_type = figure_content_type(&headers);
     let record = stored_cycle(&state, &id, cycle_id).await?;
     let planned: Cycle = serde_json::from_value(record.plan)
         .map_err(|e| ApiError::Internal(format!("stored cycle {}: {e}", record.id)))?;
-    let rid = record.robot_id.clone();
-    let names: Vec<String> = state
-        .store("get_robot", move |s| s.get_robot(&rid))
-        .await?
-        .map(|r| {
-            r.spec
-                .joints
-                .iter()
-                .map(|j| j.name.clone().unwrap_or_default())
-                .collect()
-        })
-        .unwrap_or_default();
+    let names = joint_names(&state, record.robot_id.clone()).await?;
     let svg = state
         .compute("plot", move |_| crate::plot::cycle_svg(&planned, &names))
         .await?

@@ -980,6 +980,36 @@ struct PlotInput {
     dynamics: Option<String>,
 }
 
+/// The content type of a figure: `image/svg+xml`, or the same bytes as
+/// `application/octet-stream` when `Accept` starts with it (for clients that type binary
+/// bodies as files).
+pub(super) fn figure_content_type(headers: &axum::http::HeaderMap) -> &'static str {
+    if super::extract::first_accepted(headers, "application/octet-stream") {
+        "application/octet-stream"
+    } else {
+        "image/svg+xml"
+    }
+}
+
+/// The robot's joint names as its description gives them (empty where one has none, or for
+/// every joint if the robot is gone), to label a figure's lines.
+pub(super) async fn joint_names(
+    state: &AppState,
+    robot_id: crate::store::RobotId,
+) -> Result<Vec<String>, ApiError> {
+    Ok(state
+        .store("get_robot", move |s| s.get_robot(&robot_id))
+        .await?
+        .map(|r| {
+            r.spec
+                .joints
+                .iter()
+                .map(|j| j.name.clone().unwrap_or_default())
+                .collect()
+        })
+        .unwrap_or_default())
+}
+
 /// A plan's figure (SVG).
 ///
 /// Joint positions, velocities and accelerations over time, one panel each, one line per joint
@@ -1009,24 +1039,9 @@ pub async fn plan_plot(
     ApiPath((id, plan_id)): ApiPath<(String, String)>,
     headers: axum::http::HeaderMap,
 ) -> Result<Response, ApiError> {
-    let content_type = if super::extract::first_accepted(&headers, "application/octet-stream") {
-        "application/octet-stream"
-    } else {
-        "image/svg+xml"
-    };
+    let content_type = figure_content_type(&headers);
     let record = stored_plan(&state, &id, plan_id).await?;
-    let rid = record.robot_id.clone();
-    let names: Vec<String> = state
-        .store("get_robot", move |s| s.get_robot(&rid))
-        .await?
-        .map(|r| {
-            r.spec
-                .joints
-                .iter()
-                .map(|j| j.name.clone().unwrap_or_default())
-                .collect()
-        })
-        .unwrap_or_default();
+    let names = joint_names(&state, record.robot_id.clone()).await?;
     let input: PlotInput = serde_json::from_value(record.plan)
         .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
     let svg = state
