@@ -69,7 +69,7 @@ pub struct BenchIdentifyArgs {
     /// Trajectory family degree of those plans (4: the paper's quartic).
     #[arg(long, value_name = "N")]
     polynomial_degree: Option<usize>,
-    /// Whether those plans may leave the model's coverage: avoid or allow (default).
+    /// Whether those plans may leave the model's coverage: auto (default), avoid or allow.
     #[arg(long, value_name = "POLICY")]
     outside_model_domain: Option<String>,
     /// Keep the RBF search box's fixed ridge floor (the trainer before the noise-tied floor;

@@ -43,7 +43,8 @@ pub struct FamiliesArgs {
     /// Refinement iterations (default: the planner's).
     #[arg(long)]
     refine_iterations: Option<usize>,
-    /// With --model: whether plans may leave the model's coverage, avoid or allow (default).
+    /// With --model: whether plans may leave the model's coverage: auto (default: avoid for a
+    /// black-box model, allow for a physical or grey-box one), avoid or allow.
     #[arg(long, value_name = "POLICY")]
     outside_model_domain: Option<String>,
     /// Print the full comparison as JSON instead of the table.
@@ -96,7 +97,7 @@ pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
         .map(|name| {
             DomainPolicy::parse(name).ok_or_else(|| {
                 CliError::input(format!(
-                    "--outside-model-domain {name:?}: expected avoid or allow"
+                    "--outside-model-domain {name:?}: expected auto, avoid or allow"
                 ))
             })
         })

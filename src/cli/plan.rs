@@ -105,7 +105,8 @@ pub struct PlanArgs {
     #[arg(long, value_name = "S")]
     control_period: Option<f64>,
     /// With an identified model that carries its training data's coverage: avoid keeps the
-    /// plan inside its ranges of q and qd when the move allows; allow (default) does not.
+    /// plan inside its ranges of q and qd when the move allows; allow does not; auto (default)
+    /// avoids for a black-box model (iwoa-rbf, woa-rbf, bp) and allows for grey-box and physical.
     #[arg(long, value_name = "POLICY")]
     outside_model_domain: Option<String>,
     /// Start and goal are in degrees.

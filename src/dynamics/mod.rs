@@ -65,6 +65,16 @@ pub trait InverseDynamics: Send + Sync {
         None
     }
 
+    /// Whether the model is a physical model away from its data: a rigid-body model (known
+    /// dynamics, the linear-in-parameters identifier) or one that fades to such a model outside
+    /// its training data's coverage (the grey-box identifier). `false` for black-box models
+    /// (RBF networks, MLPs), whose predictions off the data are extrapolation with nothing to
+    /// hold them. The planner's default domain policy keeps plans made from a black-box model
+    /// inside its coverage and lets the others leave it.
+    fn physical_away_from_data(&self) -> bool {
+        true
+    }
+
     /// Joint torques for the state `(q, qd, qdd)`, written into `tau` (all slices of length
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);

@@ -142,6 +142,10 @@ impl InverseDynamics for WithPayload<'_> {
         self.inner.domain()
     }
 
+    fn physical_away_from_data(&self) -> bool {
+        self.inner.physical_away_from_data()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.inner.inverse_dynamics(q, qd, qdd, tau);
         let n = self.dh.len();

@@ -311,7 +311,8 @@ pub fn run(
                 time_weight: 0.0,
                 family: PolyFamily::paper(),
                 control_period_s: None,
-                outside_model_domain: DomainPolicy::default(),
+                // The paper plans from its identified models without a domain restriction.
+                outside_model_domain: DomainPolicy::Allow,
             };
             let planned: [(&dyn InverseDynamics, AlgorithmName, bool, usize); 3] = [
                 (iwoa_model, AlgorithmName::Iwoa, config.planner.polish, 0),

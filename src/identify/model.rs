@@ -202,6 +202,10 @@ impl InverseDynamics for ModelDocument {
             .map(|c| c as &dyn crate::dynamics::Domain)
     }
 
+    fn physical_away_from_data(&self) -> bool {
+        self.model.as_dynamics().physical_away_from_data()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }

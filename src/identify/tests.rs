@@ -268,6 +268,14 @@ mod held_out {
         };
         let rbf = pipeline::train(&robot, &data, &rbf_request, &mut |_| {}, None).unwrap();
         let rbf_ratio = peak_ratio(&rbf, &far, &range);
+        // So the planner's default domain policy lets plans from the grey-box model leave the
+        // data and keeps those from the black box inside.
+        assert!(doc.physical_away_from_data());
+        assert!(!rbf.physical_away_from_data());
+        use crate::planner::DomainPolicy;
+        assert_eq!(DomainPolicy::Auto.applied_to(&doc), DomainPolicy::Allow);
+        assert_eq!(DomainPolicy::Auto.applied_to(&rbf), DomainPolicy::Avoid);
+        assert_eq!(DomainPolicy::Allow.applied_to(&rbf), DomainPolicy::Allow);
         assert!(
             rbf_ratio < 4.0 * true_ratio,
             "iwoa-rbf: {rbf_ratio:.2} vs {true_ratio:.2}"

@@ -170,32 +170,47 @@ impl OptimizerSpec {
 /// What a plan made from a model that knows its training data's coverage may do outside it
 /// ([`InverseDynamics::domain`]).
 ///
-/// The default is `allow`, because keeping plans inside the data's ranges helped in no case
-/// measured on the reference robot (README, "Domain of validity"): on the paper's 500 s
-/// excitation the energy-optimal moves use the outer tenth of the joint ranges the data never
-/// reached, where the paper's RBF model is still right, and `avoid` cost 4.5 % to 21 % true
-/// energy; on a production-like log the black-box model's errors lie inside the data's ranges
-/// (between the taught paths), so `avoid` did not help it, and it cost the grey-box model,
-/// which is the physical model away from the data, accuracy it had.
+/// The default, `auto`, keeps a plan made from a black-box model (the paper's RBF networks,
+/// the MLP) inside the data's ranges, because nothing holds such a model's predictions away
+/// from its data, and lets a plan made from a physical or grey-box model leave them, because
+/// away from the data that model is the rigid-body model on the robot's D-H kinematics
+/// ([`InverseDynamics::physical_away_from_data`]). Measured on the reference robot (README,
+/// "Domain of validity"): on the paper's 500 s excitation the energy-optimal moves use the
+/// outer tenth of the joint ranges, where the paper's RBF model happens still to be right, and
+/// keeping it inside cost 4.5 % to 21 % true energy (`allow` takes that back, at the user's
+/// risk); on a production-like log keeping the grey-box model inside cost it accuracy it had.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum DomainPolicy {
+    /// `avoid` for a black-box model, `allow` for a physical or grey-box one; the plan's
+    /// `model_domain.policy` says which was applied.
+    #[default]
+    Auto,
     /// Keep the plan inside the per-joint ranges of `q` and `qd` (the inputs the models are
     /// nonlinear in) the training data covered, widened to take in the start and goal, as hard
     /// limits exactly like the robot's own ratings, whenever the move is feasible within them;
     /// otherwise plan within the robot's ratings and say so.
     Avoid,
     /// Plan within the robot's ratings only; the plan reports how far it left the data.
-    #[default]
     Allow,
 }
 
 impl DomainPolicy {
     pub fn parse(name: &str) -> Option<Self> {
         match name {
+            "auto" => Some(Self::Auto),
             "avoid" => Some(Self::Avoid),
             "allow" => Some(Self::Allow),
             _ => None,
+        }
+    }
+
+    /// The policy applied to plans made from `dynamics`: `auto` decided, the others as given.
+    pub fn applied_to(self, dynamics: &dyn InverseDynamics) -> Self {
+        match self {
+            Self::Auto if dynamics.physical_away_from_data() => Self::Allow,
+            Self::Auto => Self::Avoid,
+            other => other,
         }
     }
 }
@@ -401,7 +416,8 @@ pub struct Plan {
 /// How far a plan's states lie outside the region the model's training data covered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DomainReport {
-    /// The policy the plan was made under (`allow` for plans stored before there was one).
+    /// The policy the plan was made under, `avoid` or `allow` (`auto` decided for the model;
+    /// `allow` for plans stored before there was a policy).
     #[serde(default = "no_policy")]
     pub policy: DomainPolicy,
     /// Whether the plan was kept inside the training data's per-joint ranges of `q` and `qd`
@@ -710,7 +726,8 @@ pub fn plan(
     let started = Instant::now();
     let own = JointRatings::of(robot);
     let ranges = dynamics.domain().and_then(|d| d.ranges());
-    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, req.outside_model_domain) {
+    let policy = req.outside_model_domain.applied_to(dynamics);
+    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
         let covered = own.within(&ranges, &req.start, &req.goal);
         match plan_within(robot, dynamics, req, &own, Some(&covered), started, cancel) {
             // The move needs more than the data covered: plan within the robot's own ratings.
@@ -801,9 +818,10 @@ fn plan_within(
         .sample_period_s
         .or(req.control_period_s)
         .map(|p| sample(&best, dynamics, &power, p));
-    let model_domain = dynamics
-        .domain()
-        .map(|d| domain_report(&best, d, req.outside_model_domain, within_ranges));
+    let model_domain = dynamics.domain().map(|d| {
+        let policy = req.outside_model_domain.applied_to(dynamics);
+        domain_report(&best, d, policy, within_ranges)
+    });
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),
@@ -1417,8 +1435,8 @@ pub struct PlanSpec {
     /// the samples fall on them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
-    /// `allow` (default) or `avoid`: whether the plan may leave the model's training data
-    /// coverage ([`DomainPolicy`]).
+    /// `auto` (default), `avoid` or `allow`: whether the plan may leave the model's training
+    /// data coverage ([`DomainPolicy`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
 }
@@ -1512,7 +1530,7 @@ impl PlanSpec {
                 DomainPolicy::parse(name).ok_or_else(|| {
                     PlanError::invalid(
                         FieldPath::key("outside_model_domain"),
-                        format!("unknown policy {name:?}: expected avoid or allow"),
+                        format!("unknown policy {name:?}: expected auto, avoid or allow"),
                     )
                 })
             })

@@ -524,6 +524,8 @@ fn jerk_rating_is_enforced_exactly() {
 struct WithDomain<D> {
     inner: RigidBodyModel,
     domain: D,
+    /// What the model says it is away from its data.
+    physical: bool,
 }
 
 impl<D: crate::dynamics::Domain> InverseDynamics for WithDomain<D> {
@@ -532,6 +534,9 @@ impl<D: crate::dynamics::Domain> InverseDynamics for WithDomain<D> {
     }
     fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
         Some(&self.domain)
+    }
+    fn physical_away_from_data(&self) -> bool {
+        self.physical
     }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.inner.inverse_dynamics(q, qd, qdd, tau);
@@ -561,6 +566,7 @@ fn plans_report_how_far_they_leave_the_model_domain() {
     let bounded = WithDomain {
         inner: model,
         domain: Bounded { q0_max: 0.6 },
+        physical: true,
     };
     let d = plan(&robot, &bounded, &req, None)
         .unwrap()
@@ -628,6 +634,7 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
             q: q.clone(),
         },
         inner: model,
+        physical: true,
     };
     let outside = |p: &Plan| {
         let t = p.trajectory().unwrap();
@@ -640,8 +647,8 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
             })
             .fold(0.0, f64::max)
     };
-    // Allow is the default.
-    assert_eq!(req.outside_model_domain, DomainPolicy::Allow);
+    // Auto is the default: a model that is physical away from its data may leave it.
+    assert_eq!(req.outside_model_domain, DomainPolicy::Auto);
     let allowed = plan(&robot, &boxed, &req, None).unwrap();
     let report = allowed.model_domain.clone().unwrap();
     assert_eq!(report.policy, DomainPolicy::Allow);
@@ -649,13 +656,42 @@ fn plans_stay_inside_the_model_ranges_unless_allowed() {
     // The premise: left free, the search goes outside.
     assert!(outside(&allowed) > 0.01, "{}", outside(&allowed));
     assert!(report.max_distance > 0.01, "{report:?}");
-    req.outside_model_domain = DomainPolicy::Avoid;
-    let avoided = plan(&robot, &boxed, &req, None).unwrap();
+    // A black box is kept inside by default, exactly as by an explicit `avoid`.
+    let black_box = WithDomain {
+        physical: false,
+        ..boxed
+    };
+    let avoided = plan(&robot, &black_box, &req, None).unwrap();
     let report = avoided.model_domain.clone().unwrap();
     assert_eq!(report.policy, DomainPolicy::Avoid);
     assert!(report.within_ranges);
     // The same tolerance as the robot's own position limits (1e-9, relative).
     assert!(outside(&avoided) <= 1e-8, "{}", outside(&avoided));
+    req.outside_model_domain = DomainPolicy::Avoid;
+    let boxed = WithDomain {
+        physical: true,
+        ..black_box
+    };
+    let explicit = plan(&robot, &boxed, &req, None).unwrap();
+    assert_eq!(explicit.polynomials, avoided.polynomials);
+    assert_eq!(explicit.model_domain, avoided.model_domain);
+    // `allow` lets the black box leave.
+    req.outside_model_domain = DomainPolicy::Allow;
+    let black_box = WithDomain {
+        physical: false,
+        ..boxed
+    };
+    let left = plan(&robot, &black_box, &req, None).unwrap();
+    assert_eq!(
+        left.model_domain.as_ref().unwrap().policy,
+        DomainPolicy::Allow
+    );
+    assert_eq!(left.polynomials, allowed.polynomials);
+    req.outside_model_domain = DomainPolicy::Avoid;
+    let boxed = WithDomain {
+        physical: true,
+        ..black_box
+    };
     // The controller's baselines keep the robot's own ratings.
     assert_eq!(avoided.baselines.trapezoid, allowed.baselines.trapezoid);
     // Data that never moved a joint faster than 0.01 rad/s cannot hold this move: it is planned

@@ -171,9 +171,11 @@ pub struct PlanBody {
     pub control_period_s: Option<f64>,
     /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
     /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
-    /// when the move is feasible within them; `allow` (default) plans within the robot's
-    /// ratings only. `model_domain` in the plan says where it went either way.
-    #[schema(example = "allow", value_type = Option<crate::planner::DomainPolicy>)]
+    /// when the move is feasible within them; `allow` plans within the robot's ratings only;
+    /// `auto` (default) is `avoid` for a black-box model (`iwoa-rbf`, `woa-rbf`, `bp`) and
+    /// `allow` for `grey-box` and `physical`, which are the physical model away from the data.
+    /// `model_domain` in the plan says which was applied and where the plan went.
+    #[schema(example = "auto", value_type = Option<crate::planner::DomainPolicy>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
 }
@@ -276,8 +278,9 @@ pub struct PlanDocument {
 /// How far a plan's states lie outside the region the model's training data covered.
 #[derive(ToSchema)]
 pub struct PlanDomain {
-    /// `avoid` or `allow`: the request's `outside_model_domain`.
-    #[schema(example = "allow")]
+    /// `avoid` or `allow`: the policy applied (the request's `outside_model_domain`, `auto`
+    /// decided for the model).
+    #[schema(example = "avoid")]
     pub policy: String,
     /// Whether the data's ranges of q and qd held the plan (`avoid`, and the move was feasible
     /// within them).

@@ -630,7 +630,8 @@ async fn the_plan_document_matches_its_openapi_schema() {
     let plan = app.post_json(&plans_uri(REF), &body).await.ok();
     assert!(plan["solver"]["refinement"].is_object());
     // The seeded model carries its training data's coverage: the plan says where it went.
-    assert_eq!(plan["model_domain"]["policy"], "allow");
+    // It is the paper's black-box RBF model, so by default the plan is kept inside.
+    assert_eq!(plan["model_domain"]["policy"], "avoid");
     assert!(plan["model_domain"]["max_distance"].as_f64().unwrap() >= 0.0);
     assert!(plan["baselines"]["trapezoid"]["pieces"].is_array());
     let doc = serde_json::to_value(jouleplan::service::openapi()).unwrap();

@@ -195,6 +195,11 @@ impl InverseDynamics for MlpModel {
         self.params.output_mean.len()
     }
 
+    /// A black box: nothing holds its predictions away from the training data.
+    fn physical_away_from_data(&self) -> bool {
+        false
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         let n = self.dof();
         let p = &self.params;

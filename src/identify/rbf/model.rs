@@ -501,6 +501,11 @@ impl InverseDynamics for RbfModel {
         self.p.dof
     }
 
+    /// A black box: nothing holds its predictions away from the training data.
+    fn physical_away_from_data(&self) -> bool {
+        false
+    }
+
     fn inverse_dynamics_batch(
         &self,
         len: usize,

@@ -938,6 +938,9 @@ impl InverseDynamics for Borrowed<'_> {
     fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
         self.0.domain()
     }
+    fn physical_away_from_data(&self) -> bool {
+        self.0.physical_away_from_data()
+    }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.0.inverse_dynamics(q, qd, qdd, tau);
     }
