@@ -31,7 +31,7 @@ mod refine;
 pub mod target;
 pub use target::{BranchReport, MAX_BRANCH_PAIRS, PlanBranch, PlanTask, Target, plan_task};
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -193,6 +193,20 @@ pub enum DomainPolicy {
     Avoid,
     /// Plan within the robot's ratings only; the plan reports how far it left the data.
     Allow,
+}
+
+/// A request's `outside_model_domain`: the default when absent.
+pub(crate) fn parse_domain_policy(name: Option<&str>) -> Result<DomainPolicy, PlanError> {
+    name.map(|name| {
+        DomainPolicy::parse(name).ok_or_else(|| {
+            PlanError::invalid(
+                FieldPath::key("outside_model_domain"),
+                format!("unknown policy {name:?}: expected auto, avoid or allow"),
+            )
+        })
+    })
+    .transpose()
+    .map(Option::unwrap_or_default)
 }
 
 impl DomainPolicy {
@@ -437,34 +451,42 @@ fn no_policy() -> DomainPolicy {
     DomainPolicy::Allow
 }
 
-/// The plan's states at the reporting nodes against the model's domain.
-fn domain_report(
-    traj: &Trajectory,
+/// The plan's states at the reporting nodes against the model's domain: one trajectory, or a
+/// cycle's segments in order (the outside fraction weighted by their durations).
+pub(crate) fn domain_report(
+    segments: &[&Trajectory],
     domain: &dyn crate::dynamics::Domain,
     policy: DomainPolicy,
     within_ranges: bool,
 ) -> DomainReport {
-    let n = traj.dof();
     let quad = Quadrature::reporting();
-    let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    let (mut max_distance, mut outside_fraction) = (0.0f64, 0.0);
-    for (x, w) in quad.nodes.iter().zip(&quad.weights) {
-        if traj
-            .eval(x * traj.duration, &mut q, &mut qd, &mut qdd)
-            .is_ok()
-        {
-            let d = domain.distance(&q, &qd);
-            max_distance = max_distance.max(d);
-            if d > 0.0 {
-                outside_fraction += w;
+    let (mut max_distance, mut outside_time, mut total_time) = (0.0f64, 0.0, 0.0);
+    for traj in segments {
+        let n = traj.dof();
+        let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        for (x, w) in quad.nodes.iter().zip(&quad.weights) {
+            if traj
+                .eval(x * traj.duration, &mut q, &mut qd, &mut qdd)
+                .is_ok()
+            {
+                let d = domain.distance(&q, &qd);
+                max_distance = max_distance.max(d);
+                if d > 0.0 {
+                    outside_time += w * traj.duration;
+                }
             }
         }
+        total_time += traj.duration;
     }
     DomainReport {
         policy,
         within_ranges,
         max_distance,
-        outside_fraction,
+        outside_fraction: if total_time > 0.0 {
+            outside_time / total_time
+        } else {
+            0.0
+        },
         outside: max_distance > 0.0,
     }
 }
@@ -540,24 +562,30 @@ impl JointRatings {
     /// models are linear in `qdd` (`M(q) qdd`), nonlinear in `(q, qd)` only, as in
     /// [`crate::identify::coverage`].
     pub fn within(&self, ranges: &DomainRanges<'_>, start: &[f64], goal: &[f64]) -> Self {
+        self.within_points(ranges, &[start, goal])
+    }
+
+    /// [`within`](Self::within), widened to take in every one of `points` (a cycle's
+    /// waypoints).
+    pub fn within_points(&self, ranges: &DomainRanges<'_>, points: &[&[f64]]) -> Self {
         let limits = self
             .limits
             .iter()
             .enumerate()
             .map(|(j, l)| {
                 let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
-                let (a, b) = (
-                    start.get(j).copied().unwrap_or(lo),
-                    goal.get(j).copied().unwrap_or(hi),
-                );
+                let (a, b) = points
+                    .iter()
+                    .filter_map(|p| p.get(j).copied())
+                    .fold((lo, hi), |(a, b), x| (a.min(x), b.max(x)));
                 let magnitude = |r: &[[f64; 2]]| r.get(j).map(|[lo, hi]| lo.abs().max(hi.abs()));
                 let tighter = |rating: Option<f64>, data: Option<f64>| match (rating, data) {
                     (Some(r), Some(d)) => Some(r.min(d)),
                     (r, d) => r.or(d),
                 };
                 JointLimits1D {
-                    q_min: l.q_min.max(lo.min(a).min(b)),
-                    q_max: l.q_max.min(hi.max(a).max(b)),
+                    q_min: l.q_min.max(a),
+                    q_max: l.q_max.min(b),
                     qd_max: tighter(l.qd_max, magnitude(ranges.qd)),
                     qdd_max: l.qdd_max,
                     jerk_max: l.jerk_max,
@@ -820,7 +848,7 @@ fn plan_within(
         .map(|p| sample(&best, dynamics, &power, p));
     let model_domain = dynamics.domain().map(|d| {
         let policy = req.outside_model_domain.applied_to(dynamics);
-        domain_report(&best, d, policy, within_ranges)
+        domain_report(&[&best], d, policy, within_ranges)
     });
     Ok(Plan {
         duration_s: tf,
@@ -1523,19 +1551,7 @@ impl PlanSpec {
         });
         let family = PolyFamily::new(degree, rest)
             .map_err(|e| PlanError::invalid(FieldPath::key("polynomial_degree"), e.to_string()))?;
-        let outside_model_domain = self
-            .outside_model_domain
-            .as_deref()
-            .map(|name| {
-                DomainPolicy::parse(name).ok_or_else(|| {
-                    PlanError::invalid(
-                        FieldPath::key("outside_model_domain"),
-                        format!("unknown policy {name:?}: expected auto, avoid or allow"),
-                    )
-                })
-            })
-            .transpose()?
-            .unwrap_or_default();
+        let outside_model_domain = parse_domain_policy(self.outside_model_domain.as_deref())?;
         let joints = |t: &Target| t.joints().map(<[f64]>::to_vec).unwrap_or_default();
         let request = PlanRequest {
             start: joints(&self.start),

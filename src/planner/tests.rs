@@ -520,12 +520,35 @@ fn jerk_rating_is_enforced_exactly() {
     assert!(err.to_string().contains("joints[2].jerk_max"), "{err}");
 }
 
-/// The known dynamics presented as a model with a domain of validity.
-struct WithDomain<D> {
-    inner: RigidBodyModel,
-    domain: D,
+/// The known dynamics presented as a model with a domain of validity (also used by the cycle
+/// tests).
+pub(crate) struct WithDomain<D> {
+    pub(crate) inner: RigidBodyModel,
+    pub(crate) domain: D,
     /// What the model says it is away from its data.
-    physical: bool,
+    pub(crate) physical: bool,
+}
+
+/// A domain of validity that is a box of per-joint ranges (also used by the cycle tests).
+pub(crate) struct Boxed {
+    pub(crate) q: Vec<[f64; 2]>,
+    pub(crate) qd: Vec<[f64; 2]>,
+    pub(crate) qdd: Vec<[f64; 2]>,
+}
+impl crate::dynamics::Domain for Boxed {
+    fn distance(&self, q: &[f64], _qd: &[f64]) -> f64 {
+        q.iter()
+            .zip(&self.q)
+            .map(|(q, [lo, hi])| (lo - q).max(q - hi).max(0.0))
+            .fold(0.0, f64::max)
+    }
+    fn ranges(&self) -> Option<crate::dynamics::DomainRanges<'_>> {
+        Some(crate::dynamics::DomainRanges {
+            q: &self.q,
+            qd: &self.qd,
+            qdd: &self.qdd,
+        })
+    }
 }
 
 impl<D: crate::dynamics::Domain> InverseDynamics for WithDomain<D> {
@@ -598,26 +621,6 @@ fn plans_report_how_far_they_leave_the_model_domain() {
 /// goal).
 #[test]
 fn plans_stay_inside_the_model_ranges_unless_allowed() {
-    struct Boxed {
-        q: Vec<[f64; 2]>,
-        qd: Vec<[f64; 2]>,
-        qdd: Vec<[f64; 2]>,
-    }
-    impl crate::dynamics::Domain for Boxed {
-        fn distance(&self, q: &[f64], _qd: &[f64]) -> f64 {
-            q.iter()
-                .zip(&self.q)
-                .map(|(q, [lo, hi])| (lo - q).max(q - hi).max(0.0))
-                .fold(0.0, f64::max)
-        }
-        fn ranges(&self) -> Option<crate::dynamics::DomainRanges<'_>> {
-            Some(crate::dynamics::DomainRanges {
-                q: &self.q,
-                qd: &self.qd,
-                qdd: &self.qdd,
-            })
-        }
-    }
     let (robot, model) = setup();
     let mut req = request(DurationSpec::Fixed(6.0));
     req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();

@@ -301,6 +301,7 @@ mod tests {
             family: PolyFamily::paper(),
             control_period_s: None,
             sample_period_s: None,
+            outside_model_domain: crate::planner::DomainPolicy::Auto,
         };
         let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
         let names = vec!["base".to_owned()];

@@ -93,6 +93,27 @@ async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
         .problem(404);
 }
 
+/// A cycle from the seeded model (the paper's black-box RBF networks) is kept inside the
+/// model's data by default and says so; `allow` lets it leave; known dynamics have no domain.
+#[tokio::test]
+async fn a_cycle_from_a_model_reports_its_domain_policy() {
+    let app = TestApp::new();
+    let uri = cycles_uri(REF);
+    let model = with(&body(), json!({"dynamics": "model"}));
+    let cycle = app.post_json(&uri, &model).await.ok();
+    assert_eq!(cycle["model_domain"]["policy"], "avoid");
+    assert!(cycle["model_domain"]["max_distance"].as_f64().unwrap() >= 0.0);
+    let allowed = with(&model, json!({"outside_model_domain": "allow"}));
+    let cycle = app.post_json(&uri, &allowed).await.ok();
+    assert_eq!(cycle["model_domain"]["policy"], "allow");
+    assert_eq!(cycle["model_domain"]["within_ranges"], false);
+    let known = app.post_json(&uri, &body()).await.ok();
+    assert!(known.get("model_domain").is_none());
+    let bad = with(&model, json!({"outside_model_domain": "never"}));
+    let p = app.post_json(&uri, &bad).await.problem(422);
+    assert_eq!(p.field.as_deref(), Some("/outside_model_domain"));
+}
+
 #[tokio::test]
 async fn bad_cycles_get_422_naming_the_field() {
     let app = TestApp::new();

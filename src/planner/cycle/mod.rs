@@ -55,8 +55,8 @@ use utoipa::ToSchema;
 use super::objective::{Integrand, Smoothing, with_scratch};
 use super::refine::SMOOTHING;
 use super::{
-    Assessment, DomainPolicy, DurationSpec, JointRatings, LIMIT_TOL, OptimizerSpec, PlanError,
-    PlanRequest, PlanSample, assess, sample_times, search,
+    Assessment, DomainPolicy, DomainReport, DurationSpec, JointRatings, LIMIT_TOL, OptimizerSpec,
+    PlanError, PlanRequest, PlanSample, assess, domain_report, sample_times, search,
 };
 use crate::dynamics::{InverseDynamics, Payload, WithPayload};
 use crate::energy::{self, EnergyModel, PowerModel, Quadrature};
@@ -147,6 +147,9 @@ pub struct CycleRequest {
     pub control_period_s: Option<f64>,
     /// Output samples every this many seconds (the control period if absent and given).
     pub sample_period_s: Option<f64>,
+    /// Whether the cycle may leave the model's training data coverage, as for a plan
+    /// ([`DomainPolicy`]).
+    pub outside_model_domain: DomainPolicy,
 }
 
 /// One planned segment of a cycle.
@@ -274,6 +277,10 @@ pub struct Cycle {
     /// ones chosen ([`plan_cycle_task`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub branches: Option<CycleBranchReport>,
+    /// For a model that carries its training data's coverage: how far the cycle's segments
+    /// leave it, as in a plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_domain: Option<DomainReport>,
 }
 
 impl Cycle {
@@ -566,8 +573,34 @@ pub fn plan_cycle(
 ) -> Result<Cycle, PlanError> {
     check_cycle(robot, dynamics, req)?;
     let started = Instant::now();
+    let own = JointRatings::of(robot);
+    let ranges = dynamics.domain().and_then(|d| d.ranges());
+    let policy = req.outside_model_domain.applied_to(dynamics);
+    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
+        let points: Vec<&[f64]> = req.waypoints.iter().map(|w| w.q.as_slice()).collect();
+        let covered = own.within_points(&ranges, &points);
+        match plan_cycle_within(robot, dynamics, req, &own, Some(&covered), started, cancel) {
+            // The cycle needs more than the data covered: plan it within the robot's ratings.
+            Err(PlanError::Infeasible { .. }) => {}
+            other => return other,
+        }
+    }
+    plan_cycle_within(robot, dynamics, req, &own, None, started, cancel)
+}
+
+/// [`plan_cycle`] within the robot's own ratings `own`, or within `covered` (narrowed to a
+/// model's coverage) if given; the trapezoid baseline keeps `own`.
+fn plan_cycle_within(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    req: &CycleRequest,
+    own: &JointRatings,
+    covered: Option<&JointRatings>,
+    started: Instant,
+    cancel: Option<&AtomicBool>,
+) -> Result<Cycle, PlanError> {
     let power = PowerModel::new(robot, req.energy_model)?;
-    let ratings = JointRatings::of(robot);
+    let ratings = covered.unwrap_or(own);
     let m = req.waypoints.len() - 1;
     let seg_req = |k: usize| req.segments.get(k).cloned().unwrap_or_default();
     let models = segment_models(robot, dynamics, req);
@@ -840,8 +873,7 @@ pub fn plan_cycle(
         })
         .collect();
     let dwell_total: f64 = dwell_energy.iter().sum();
-    let trapezoid =
-        trapezoid_baseline(robot, &models, &power, req, &ratings, &trajectories, &quad)?;
+    let trapezoid = trapezoid_baseline(robot, &models, &power, req, own, &trajectories, &quad)?;
     let total = |b: &CycleBaseline| b.energy_j + dwell_total;
     let mut stop_baseline = stop_baseline;
     stop_baseline.energy_j = total(&stop_baseline);
@@ -919,7 +951,13 @@ pub fn plan_cycle(
         },
         samples: None,
         branches: None,
+        model_domain: None,
     };
+    if let Some(d) = dynamics.domain() {
+        let policy = req.outside_model_domain.applied_to(dynamics);
+        let segments: Vec<&Trajectory> = trajectories.iter().collect();
+        cycle.model_domain = Some(domain_report(&segments, d, policy, covered.is_some()));
+    }
     if let Some(p) = req.sample_period_s.or(req.control_period_s) {
         let times = sample_times(cycle.cycle_time_s, p);
         cycle.samples = Some(cycle_samples(robot, dynamics, &power, &cycle, &times)?);
@@ -1926,6 +1964,12 @@ pub struct CycleSpec {
     /// Output samples every this many seconds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sample_period_s: Option<f64>,
+    /// `auto` (default), `avoid` or `allow`: whether the cycle may leave the model's training
+    /// data coverage, as for a plan (`avoid` keeps every segment inside the data's ranges of q
+    /// and qd, widened to take in the waypoints, when the cycle is feasible within them).
+    #[schema(value_type = Option<DomainPolicy>)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outside_model_domain: Option<String>,
 }
 
 impl CycleSpec {
@@ -2036,6 +2080,7 @@ impl CycleSpec {
             family,
             control_period_s: self.control_period_s,
             sample_period_s: self.sample_period_s,
+            outside_model_domain: super::parse_domain_policy(self.outside_model_domain.as_deref())?,
         };
         Ok(CycleTask { targets, request })
     }

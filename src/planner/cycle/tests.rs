@@ -48,6 +48,7 @@ fn pick_and_place(fly_by: bool) -> CycleRequest {
         family: PolyFamily::new(6, RestToRest::Velocity).unwrap(),
         control_period_s: None,
         sample_period_s: None,
+        outside_model_domain: DomainPolicy::Auto,
     }
 }
 
@@ -80,6 +81,7 @@ fn a_cycle_of_two_waypoints_is_the_single_plan() {
             family,
             control_period_s: None,
             sample_period_s: None,
+            outside_model_domain: DomainPolicy::Auto,
         };
         let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
         let single = super::super::plan(
@@ -152,6 +154,7 @@ fn through_the_middle(energy_model: EnergyModel) -> CycleRequest {
         family: PolyFamily::new(6, RestToRest::Velocity).unwrap(),
         control_period_s: None,
         sample_period_s: None,
+        outside_model_domain: DomainPolicy::Auto,
     }
 }
 
@@ -573,4 +576,87 @@ fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
             &sparse[jumps]
         );
     }
+}
+
+/// A cycle made from a black-box model stays inside the ranges its data covered (widened to
+/// the waypoints) by default, as a plan does; a physical model's cycle may leave them, and the
+/// document says which policy was applied and how far the segments went.
+#[test]
+fn a_cycle_from_a_black_box_stays_inside_its_data_by_default() {
+    use crate::planner::tests::{Boxed, WithDomain};
+    let (robot, model) = setup();
+    let mut req = pick_and_place(false);
+    req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
+    req.segments = vec![SegmentRequest::default(); 4];
+    // The data covered exactly the box of the waypoints, and every speed the ratings allow.
+    let q: Vec<[f64; 2]> = (0..6)
+        .map(|j| {
+            req.waypoints
+                .iter()
+                .fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], w| {
+                    [lo.min(w.q[j]), hi.max(w.q[j])]
+                })
+        })
+        .collect();
+    let outside = |c: &Cycle| {
+        c.trajectories()
+            .unwrap()
+            .iter()
+            .flat_map(|t| {
+                t.joints.iter().zip(&q).map(|(j, [lo, hi])| {
+                    let x = j.extrema(t.duration);
+                    (lo - x.position.min.value).max(x.position.max.value - hi)
+                })
+            })
+            .fold(0.0, f64::max)
+    };
+    let physical = WithDomain {
+        inner: model,
+        domain: Boxed {
+            q: q.clone(),
+            qd: vec![[-10.0, 10.0]; 6],
+            qdd: vec![[-100.0, 100.0]; 6],
+        },
+        physical: true,
+    };
+    assert_eq!(req.outside_model_domain, DomainPolicy::Auto);
+    let free = plan_cycle(&robot, &physical, &req, None).unwrap();
+    let report = free.model_domain.clone().unwrap();
+    assert_eq!(report.policy, DomainPolicy::Allow);
+    assert!(!report.within_ranges);
+    // The premise: left free, the degree-8 segments swing past the waypoints' box.
+    assert!(outside(&free) > 0.01, "{}", outside(&free));
+    assert!(
+        report.outside && report.outside_fraction > 0.0,
+        "{report:?}"
+    );
+    let black_box = WithDomain {
+        physical: false,
+        ..physical
+    };
+    let kept = plan_cycle(&robot, &black_box, &req, None).unwrap();
+    let report = kept.model_domain.clone().unwrap();
+    assert_eq!(report.policy, DomainPolicy::Avoid);
+    assert!(report.within_ranges, "{report:?}");
+    assert!(outside(&kept) <= 1e-8, "{}", outside(&kept));
+    assert!(kept.segments.iter().all(|s| s.assessment.within_limits));
+    // The fence costs energy (the free cycle is the better one on the true dynamics); the
+    // controller's trapezoid baseline runs at the fenced cycle's durations.
+    assert!(kept.energy_j >= free.energy_j - 1e-9 * free.energy_j);
+    let trapezoid = kept.baselines.trapezoid.as_ref().unwrap();
+    let durations: Vec<f64> = kept.segments.iter().map(|s| s.duration_s).collect();
+    assert_eq!(trapezoid.durations_s, durations);
+    // A bad policy names the field.
+    let spec: CycleSpec = serde_json::from_value(serde_json::json!({
+        "waypoints": [{"q": [0, 0, 0, 0, 0, 0]}, {"q": [0.1, 0.1, 0.1, 0.1, 0.1, 0.1]}],
+        "cycle_time_s": 3.0,
+        "outside_model_domain": "never"
+    }))
+    .unwrap();
+    let err = spec.to_request().unwrap_err();
+    assert!(
+        err.to_string()
+            .starts_with("outside_model_domain: unknown policy"),
+        "{err}"
+    );
 }
