@@ -272,6 +272,32 @@ fn the_plan_does_not_depend_on_the_thread_count() {
     }
 }
 
+/// The richer family's gradient refinement works on an identified model as on the known
+/// dynamics: from the shipped RBF model the degree-8 plan of the README's first move is found
+/// well below the quartic optimum (known dynamics: 6.4 % below the swarm's start). A model
+/// evaluated in reduced precision once made the forward differences noise and the
+/// refinement find nothing; this is the guard.
+#[test]
+fn the_degree_8_refinement_improves_a_plan_from_the_shipped_model() {
+    let (robot, _) = setup();
+    let model = crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap();
+    let mut req = request(DurationSpec::Fixed(3.0));
+    req.sample_period_s = None;
+    req.outside_model_domain = DomainPolicy::Allow;
+    req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
+    let planned = plan(&robot, &model, &req, None).unwrap();
+    let refinement = planned.solver.refinement.as_ref().unwrap();
+    assert!(refinement.accepted, "{refinement:?}");
+    assert!(
+        refinement.improvement_percent > 3.0,
+        "the refinement gained {} %",
+        refinement.improvement_percent
+    );
+}
+
 /// Two basins, at (0, 0, c) with value 0.1 and at (1, 1, c) with value 0: from the first no
 /// single coordinate can move without a loss, so the coordinate polish stays, while the pair
 /// grid finds the second (a point of its grid) and never makes anything worse.

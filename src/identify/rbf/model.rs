@@ -148,17 +148,24 @@ impl HiddenLayer {
 }
 
 /// How the kernels are evaluated.
+///
+/// Full precision is the default because the planner's refinement and the cycle's fly-by
+/// search take forward-difference gradients (relative step 1e-6) of energies computed from
+/// the model: single precision's rounding is not smooth in the state, so its 1e-5-level noise
+/// divided by the step swamps the gradient (measured: the degree-8 refinement from the
+/// shipped model then found nothing, 0.0 % against 6.4 % in full precision on the README's
+/// first move). Single precision stays for whoever evaluates without differencing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Accuracy {
-    /// Every kernel in double precision (the fit, and the reference the tests hold the
-    /// evaluation to, 1e-12).
+    /// Every kernel in double precision (the fit, every prediction by default, and the
+    /// reference the tests hold the evaluation to, 1e-12).
+    #[default]
     Full,
     /// Gaussians in single precision (about 1e-7 relative per activation), the rest and all
     /// products in double. The output weights cancel (sums of magnitudes about a hundred
     /// times the torque), so predictions move by up to about 2e-5 of `1 + |tau|`: on the
-    /// shipped model at most about 1e-3 N*m, a hundredth of its test RMSE (tested). The
-    /// default for prediction; the fit always uses [`Accuracy::Full`].
-    #[default]
+    /// shipped model at most about 1e-3 N*m, a hundredth of its test RMSE (tested), but not
+    /// smoothly, so finite differences of it are noise. Opt-in ([`RbfModel::with_accuracy`]).
     Single,
 }
 
@@ -448,7 +455,7 @@ impl RbfModel {
         &self.p
     }
 
-    /// The model evaluating its kernels with `accuracy` ([`Accuracy::Single`] by default).
+    /// The model evaluating its kernels with `accuracy` ([`Accuracy::Full`] by default).
     pub fn with_accuracy(mut self, accuracy: Accuracy) -> Self {
         self.accuracy = accuracy;
         self

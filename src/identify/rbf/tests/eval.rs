@@ -197,9 +197,9 @@ fn the_shipped_model_predicts_what_it_predicted_before() {
         qdd: Vec<f64>,
         tau: Vec<f64>,
     }
-    let full = fixture().with_accuracy(Accuracy::Full);
-    let single = fixture();
-    assert_eq!(single.accuracy(), Accuracy::Single, "the default");
+    let full = fixture();
+    assert_eq!(full.accuracy(), Accuracy::Full, "the default");
+    let single = fixture().with_accuracy(Accuracy::Single);
     let n = full.dof();
     let text = include_str!("../../../../fixtures/reference/rbf-model-predictions.jsonl");
     let lines: Vec<Line> = text
