@@ -51,6 +51,7 @@ if [ -z "${BIN:-}" ]; then
     cargo build --locked -q
     BIN=$ROOT/target/debug/jouleplan
 fi
+[ -x "$BIN" ] || { echo "no service binary at $BIN"; exit 1; }
 
 # The running service: its pid, its database's directory, its base URL.
 service=""
