@@ -54,7 +54,7 @@ impl EnergyModelName {
 }
 
 /// How joint torque and velocity become power.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case", tag = "name")]
 pub enum EnergyModel {
     /// `(U D / K) |tau|`.

@@ -198,10 +198,22 @@ def main():
         ),
         expect=200,
     )
-    cycle_id = cycle.to_dict()["id"]
+    # A typed cycle document: its members are attributes, its segments typed models.
+    check(isinstance(cycle, m.CycleDocument), f"cycle typed: {type(cycle).__name__}")
+    check(cycle.stored and cycle.dynamics == m.DynamicsChoice.KNOWN, "cycle stored, known")
+    check(abs(cycle.cycle_time_s - 7.0) < 1e-9, "cycle takt")
+    check(len(cycle.segments) == 2 and len(cycle.waypoints) == 3, "cycle segments")
+    check(
+        abs(sum(s.energy_j for s in cycle.segments) + sum(w.dwell_energy_j for w in cycle.waypoints)
+            - cycle.energy_j) < 1e-6 * max(1.0, abs(cycle.energy_j)),
+        "cycle energy is its segments' and dwells'",
+    )
+    cycle_id = cycle.id
     cycles = call(list_cycles, REF, client=client, expect=200)
     check(any(c.id == cycle_id for c in cycles.cycles), "cycle listed")
-    call(get_cycle, REF, cycle_id, client=client, expect=200)
+    again = call(get_cycle, REF, cycle_id, client=client, expect=200)
+    check(again.id == cycle_id and again.energy_j == cycle.energy_j, "cycle read back")
+    check(again.baselines.stop_optimal_split.energy_j > 0, "cycle baseline typed")
     text = call(
         cycle_samples, REF, cycle_id, client=client, control_period_s=0.5, format_="ndjson", expect=200
     )

@@ -1,4 +1,5 @@
-//! A plan body (`POST /v1/robots/{id}/plans`) for the reference robot: `parse_json`, the
+//! A plan body (`POST /v1/robots/{id}/plans`) for the reference robot: `PlanBody::from_json`
+//! (`parse_json` and the split into the service's members and the plan document), the
 //! service's request (`plans::task_of`), then the planner's checks against the robot and
 //! its dynamics (`planner::check_request`), the power model and the shortest feasible duration
 //! the search starts from. No search runs.
@@ -10,7 +11,6 @@ use jouleplan::dynamics::RigidBodyModel;
 use jouleplan::energy::PowerModel;
 use jouleplan::planner::{self, JointRatings};
 use jouleplan::robot::Robot;
-use jouleplan::service::extract::parse_json;
 use jouleplan::service::plans::{PlanBody, task_of};
 use jouleplan::trajectory::shortest_feasible_duration_joints;
 use libfuzzer_sys::fuzz_target;
@@ -24,7 +24,7 @@ static REFERENCE: LazyLock<(Robot, RigidBodyModel)> = LazyLock::new(|| {
 
 fuzz_target!(|data: &[u8]| {
     let (robot, model) = &*REFERENCE;
-    let Ok(body) = parse_json::<PlanBody>(data) else {
+    let Ok(body) = PlanBody::from_json(data) else {
         return;
     };
     // A pose end leaves the request's joint vector empty (IK runs when planning): the checks

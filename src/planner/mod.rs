@@ -119,20 +119,22 @@ impl AlgorithmName {
     }
 }
 
-/// Optimiser settings of a plan request (every field has a default).
+/// Optimiser settings of a plan or cycle request (every field has a default).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimizerSpec {
+    /// `iwoa` (default), `woa` or `cuckoo`.
     pub algorithm: AlgorithmName,
-    /// Whales (nests) `Q`.
+    /// Whales (nests) `Q`: 4 to 10 000 for `iwoa`, 2 to 10 000 for `woa` and `cuckoo`.
     pub population: usize,
     /// Iterations `Tmax`.
     pub iterations: usize,
+    /// Seed of the search: the same request gives the same plan.
     pub seed: u64,
-    /// Singer map parameter (IWOA).
+    /// Singer map parameter of IWOA.
     pub mu: f64,
-    /// Refine the swarm's best by a grid over pairs of coordinates ([`pair_grid`]) and
-    /// coordinate-wise line searches ([`polish`]).
+    /// Refine the swarm's best point: a grid over pairs of coordinates, then coordinate line
+    /// searches.
     pub polish: bool,
     /// Gradient iterations of the refinement in a richer family (`polynomial_degree > 4`);
     /// 0 keeps the quartic optimum.
@@ -224,7 +226,7 @@ pub struct PlanRequest {
 }
 
 /// Peak magnitudes per joint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Peaks {
     /// max |qd|, rad/s (exact).
     pub qd: Vec<f64>,
@@ -238,7 +240,7 @@ pub struct Peaks {
 }
 
 /// Distance from each peak to its limit (positive = inside); `None` where there is no rating.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Margins {
     /// Smallest distance of the position to either limit, rad.
     pub position: Vec<f64>,
@@ -251,7 +253,7 @@ pub struct Margins {
 }
 
 /// Energy, peaks and limit margins of one trajectory under one model.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Assessment {
     pub energy_j: f64,
     pub energy_per_joint_j: Vec<f64>,
@@ -264,7 +266,7 @@ pub struct Assessment {
 }
 
 /// A baseline trajectory of the same duration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Baseline {
     /// Per joint the coefficients, highest power first (one polynomial over the whole move).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -277,7 +279,7 @@ pub struct Baseline {
 }
 
 /// One piece of a piecewise baseline: per joint a polynomial in the piece's own time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct BaselinePiece {
     /// When the piece starts, s from the start of the move.
     pub start_s: f64,
@@ -288,8 +290,8 @@ pub struct BaselinePiece {
 
 /// The baselines: the cubic and quintic of the same duration, and the synchronised trapezoidal
 /// and seven-segment S-curve profiles a robot controller runs (absent when no such profile of
-/// this duration respects the ratings; see [`trajectory::trapezoid`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// this duration respects the ratings; see `trajectory::trapezoid`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Baselines {
     pub cubic: Baseline,
     pub quintic: Baseline,
@@ -300,7 +302,7 @@ pub struct Baselines {
 }
 
 /// Energy saved relative to each baseline, percent of the baseline's energy.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Savings {
     pub vs_cubic: f64,
     pub vs_quintic: f64,
@@ -315,7 +317,7 @@ fn quartic_degree() -> usize {
 }
 
 /// How the refinement in a richer family went.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct RefinementReport {
     /// Gradient iterations.
     pub iterations: usize,
@@ -334,7 +336,7 @@ pub struct RefinementReport {
 }
 
 /// How the search went.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct SolverReport {
     pub algorithm: AlgorithmName,
     pub population: usize,
@@ -351,7 +353,7 @@ pub struct SolverReport {
 }
 
 /// One output sample of a plan.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct PlanSample {
     pub t: f64,
     pub q: Vec<f64>,
@@ -363,7 +365,7 @@ pub struct PlanSample {
 }
 
 /// An energy-optimal plan.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Plan {
     pub duration_s: f64,
     /// Degree of the trajectory family (4: the paper's quartic).
@@ -393,13 +395,13 @@ pub struct Plan {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_domain: Option<DomainReport>,
     /// With a pose for the start or the goal: the inverse-kinematics branches compared and the
-    /// one chosen ([`plan_task`]).
+    /// one chosen (`planner::plan_task`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub branches: Option<BranchReport>,
 }
 
 /// How far a plan's states lie outside the region the model's training data covered.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct DomainReport {
     /// The policy the plan was made under (`allow` for plans stored before there was one).
     #[serde(default = "no_policy")]
@@ -465,8 +467,37 @@ impl Plan {
     }
 }
 
-/// The smallest number of samples a plan's output may be asked for, and the largest.
-pub const MAX_SAMPLES: usize = 100_000;
+/// The most output samples a plan or cycle document may hold: samples every
+/// `sample_period_s` (or, without one, every `control_period_s`) over the longest move time of
+/// a plan or the takt of a cycle. The service declares it in its API document; a controller
+/// streams longer sample series from the service's `.../samples` instead.
+pub const MAX_SAMPLES: usize = 10_000;
+
+/// Checks a document's output samples against [`MAX_SAMPLES`]: every `sample_period_s`, or
+/// every `control_period_s` without one, over `span` s. Periods that are not positive numbers
+/// are left to the checks of their own fields.
+pub(crate) fn check_sample_count(
+    sample_period_s: Option<f64>,
+    control_period_s: Option<f64>,
+    span: f64,
+) -> Result<(), PlanError> {
+    let (field, period) = match (sample_period_s, control_period_s) {
+        (Some(p), _) => ("sample_period_s", p),
+        (None, Some(p)) => ("control_period_s", p),
+        (None, None) => return Ok(()),
+    };
+    if period.is_finite() && period > 0.0 && span.is_finite() && span / period > MAX_SAMPLES as f64
+    {
+        return Err(PlanError::invalid(
+            FieldPath::key(field),
+            format!(
+                "{period} s gives more than {MAX_SAMPLES} output samples over {span} s (stream \
+                 longer series from the samples endpoint)"
+            ),
+        ));
+    }
+    Ok(())
+}
 
 /// The shortest controller tick accepted, s.
 pub const MIN_CONTROL_PERIOD: f64 = 1e-4;
@@ -1379,21 +1410,27 @@ pub fn sample_at(
 
 /// The plan request as a document: what the API and the CLI accept (SI units, rad, s).
 ///
-/// Exactly one of `duration_s` and `duration_range_s` is given.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Exactly one of `duration_s` and `duration_range_s` is given. Its schema is the one the
+/// service's plan body declares (with the service's `dynamics` and `model_version`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlanSpec {
-    /// Start: a joint vector, rad, or a tool pose ([`Target`]).
+    /// Start: a configuration, rad, one entry per joint, within the position limits; or a tool
+    /// pose `{"position_m": [x, y, z], "quaternion_wxyz": [w, x, y, z]}` (base frame), whose
+    /// inverse-kinematics branches are all planned.
     pub start: Target,
-    /// Goal: a joint vector, rad, or a tool pose.
+    /// Goal: a configuration, rad, or a tool pose (every branch planned, the least-energy plan
+    /// returned; `branches` in the plan lists them).
     pub goal: Target,
-    /// Fixed move time, s.
+    /// Fixed move time, s. Give this or `duration_range_s`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
-    /// `[min, max]` move time, s, searched together with K.
+    /// `[min, max]` move time, s, searched together with the trajectory (`min < max`).
+    #[schema(min_items = 2, max_items = 2)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_range_s: Option<[f64; 2]>,
     /// `paper` (default), `mechanical` or `electrical`.
+    #[schema(value_type = energy::EnergyModelName, default = "paper", example = "paper")]
     #[serde(default = "default_energy_model")]
     pub energy_model: String,
     /// Regeneration efficiency of the electrical model, in [0, 1].
@@ -1401,24 +1438,33 @@ pub struct PlanSpec {
     pub regeneration: Option<f64>,
     #[serde(default)]
     pub optimizer: OptimizerSpec,
-    /// Output samples every this many seconds.
+    /// Return samples of `t, q, qd, qdd, tau, power` every this many seconds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sample_period_s: Option<f64>,
-    /// Joules per second of move time added to the objective (free duration only).
+    /// Joules per second of move time added to the objective (free duration only), default 0.
     #[serde(default)]
     pub time_weight: f64,
-    /// Degree of the trajectory family, 4 (the paper's quartic, default) to 12.
+    /// Degree of the trajectory family: 4 (default, the paper's quartic) to 12; a degree-N
+    /// member has N - 3 free coefficients per joint (N - 5 with `rest_to_rest: acceleration`)
+    /// and contains the quartic.
+    #[schema(example = 8)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub polynomial_degree: Option<usize>,
-    /// `velocity` (default): zero end velocities; `acceleration`: zero end accelerations too.
+    /// `velocity` (default): zero end velocities; `acceleration`: zero end velocities and
+    /// accelerations (degree 6 to 12, default 6).
+    #[schema(value_type = Option<RestToRest>, example = "velocity")]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rest_to_rest: Option<String>,
-    /// The controller's tick, s (e.g. 0.004): the duration becomes a whole number of ticks and
-    /// the samples fall on them.
+    /// The controller's tick, s, in [0.0001, 1] (e.g. 0.004): the duration is rounded up to a
+    /// whole number of ticks and `samples` fall exactly on them, the last at the goal at rest.
+    #[schema(example = 0.004)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
-    /// `allow` (default) or `avoid`: whether the plan may leave the model's training data
-    /// coverage ([`DomainPolicy`]).
+    /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
+    /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
+    /// when the move is feasible within them; `allow` (default) plans within the robot's
+    /// ratings only. `model_domain` in the plan says where it went either way.
+    #[schema(value_type = Option<DomainPolicy>, example = "allow")]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
 }
@@ -1518,6 +1564,10 @@ impl PlanSpec {
             })
             .transpose()?
             .unwrap_or_default();
+        let longest = match duration {
+            DurationSpec::Fixed(t) | DurationSpec::Range(_, t) => t,
+        };
+        check_sample_count(self.sample_period_s, self.control_period_s, longest)?;
         let joints = |t: &Target| t.joints().map(<[f64]>::to_vec).unwrap_or_default();
         let request = PlanRequest {
             start: joints(&self.start),

@@ -865,3 +865,58 @@ fn plan_documents_take_joint_vectors_or_poses() {
         .to_string();
     assert!(err.contains("quaternion_wxyz"), "{err}");
 }
+
+#[test]
+fn a_document_with_more_output_samples_than_max_samples_is_invalid_before_planning() {
+    let spec = |extra: serde_json::Value| -> PlanSpec {
+        let mut doc = serde_json::json!({
+            "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+            "goal": [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+        });
+        if let (Some(d), serde_json::Value::Object(e)) = (doc.as_object_mut(), extra) {
+            d.extend(e);
+        }
+        serde_json::from_value(doc).unwrap()
+    };
+    let field = |extra| match spec(extra).to_task() {
+        Err(PlanError::Invalid { field, reason }) => {
+            assert!(reason.contains(&MAX_SAMPLES.to_string()), "{reason}");
+            field.to_string()
+        }
+        other => panic!("{other:?}"),
+    };
+    // 2 s at twice the bound's rate; the sample period counts, else the control period.
+    let fine = 2.0 / (MAX_SAMPLES as f64 * 2.0);
+    let fixed = |extra: serde_json::Value| {
+        let mut e = serde_json::json!({"duration_s": 2.0});
+        if let (Some(d), serde_json::Value::Object(x)) = (e.as_object_mut(), extra) {
+            d.extend(x);
+        }
+        e
+    };
+    assert_eq!(
+        field(fixed(serde_json::json!({"sample_period_s": fine}))),
+        "sample_period_s"
+    );
+    assert_eq!(
+        field(fixed(serde_json::json!({"control_period_s": fine}))),
+        "control_period_s"
+    );
+    assert_eq!(
+        field(fixed(
+            serde_json::json!({"sample_period_s": fine, "control_period_s": 0.5})
+        )),
+        "sample_period_s"
+    );
+    // A range counts with its longest duration (2 s would be within the bound, 4 s is not).
+    let period = 3.0 / MAX_SAMPLES as f64;
+    let range = serde_json::json!({"duration_range_s": [0.5, 4.0], "sample_period_s": period});
+    assert_eq!(field(range), "sample_period_s");
+    // Just under the bound is accepted, and a sample period overrides a fine control period.
+    let under = 2.0 / MAX_SAMPLES as f64 * 1.001;
+    let ok = |extra| spec(fixed(extra)).to_task().is_ok();
+    assert!(ok(serde_json::json!({"sample_period_s": under})));
+    assert!(ok(
+        serde_json::json!({"sample_period_s": 0.5, "control_period_s": fine})
+    ));
+}

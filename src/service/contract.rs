@@ -8,11 +8,24 @@
 //! - **Request ids**: every operation takes an optional `x-request-id` header and every
 //!   response carries one (the client's, if it is 1 to [`MAX_REQUEST_ID_LEN`] printable ASCII
 //!   characters, otherwise a generated one).
+//! - **The server's own answers**: a request head the HTTP server cannot take is answered
+//!   before any route sees it, 414 (a URI over 65 534 bytes) or 431 (too many or too large
+//!   headers), as problem details without `x-request-id` (`super::server`); every operation,
+//!   health, readiness and metrics included, lists both.
 //! - `servers` and `info.contact`.
 //! - **Limits**: the bounds the service enforces (ranges, lengths, item counts, the robot-id
 //!   pattern) are declared on the schemas and parameters from the same constants the
 //!   validation uses ([`LIMITS`], [`PARAMETER_LIMITS`]): schema attributes take only literals,
 //!   so the numbers live in the core and the service, and nowhere else.
+//! - **Closed extensions**: a plan or cycle body is the planner's document plus the service's
+//!   `dynamics` and `model_version` (a flattened field, which utoipa renders as `allOf` of the
+//!   document and the extra members). The document rejects unknown members
+//!   (`additionalProperties: false`), so under `allOf` it would reject the service's two as
+//!   well; the bodies of [`CLOSED_EXTENSIONS`] are therefore written as one object with every
+//!   member, closed, and the document's own schema is dropped when nothing else refers to it.
+//! - **Output samples**: the bound on the samples a plan or cycle document holds
+//!   ([`MAX_SAMPLES`]) is not a bound of one field (it is a move time over a period), so the
+//!   period fields say it in their descriptions, from the constant.
 //! - **Unsigned integers** (seeds, counts: `u64` and `usize` in the types) are declared
 //!   `format: uint64` with a maximum of 2^64 - 1 unless a lower one is set: the service
 //!   takes values up to that, beyond what `int64` says, and refuses larger ones.
@@ -32,7 +45,7 @@ use crate::identify::{
 };
 use crate::planner::{
     MAX_CONTROL_PERIOD, MAX_DURATION_S, MAX_ITERATIONS, MAX_MU, MAX_POPULATION,
-    MAX_REFINE_ITERATIONS, MIN_CONTROL_PERIOD, MIN_MU, MIN_POPULATION,
+    MAX_REFINE_ITERATIONS, MAX_SAMPLES, MIN_CONTROL_PERIOD, MIN_MU, MIN_POPULATION,
 };
 use crate::robot::{MAX_DESCRIPTION_CHARS, MAX_JOINT_NAME_CHARS, MAX_LENGTH_M, MAX_NAME_CHARS};
 use crate::store::ids::ROBOT_ID_PATTERN;
@@ -52,9 +65,18 @@ pub enum Bound {
     MinLength(usize),
     MaxLength(usize),
     Pattern(&'static str),
+    /// A period whose output samples (the longest move time or the takt over the period) are
+    /// at most this many: said in the description.
+    MaxSamples(usize),
 }
 
-use Bound::{Above, Max, MaxInt, MaxItems, MaxLength, Min, MinInt, MinItems, MinLength, Pattern};
+use Bound::{
+    Above, Max, MaxInt, MaxItems, MaxLength, MaxSamples, Min, MinInt, MinItems, MinLength, Pattern,
+};
+
+/// Request bodies that extend a closed planner document with the service's members, written
+/// as one closed object (see the module documentation).
+pub const CLOSED_EXTENSIONS: &[&str] = &["PlanBody", "CycleBody"];
 
 /// Bounds of component schemas: the schema's name, the path to the property (`items` for an
 /// array's items), the bounds.
@@ -78,26 +100,48 @@ pub const LIMITS: &[(&str, &[&str], &[Bound])] = &[
     (
         "PlanBody",
         &["control_period_s"],
-        &[Min(MIN_CONTROL_PERIOD), Max(MAX_CONTROL_PERIOD)],
+        &[
+            Min(MIN_CONTROL_PERIOD),
+            Max(MAX_CONTROL_PERIOD),
+            MaxSamples(MAX_SAMPLES),
+        ],
     ),
-    ("PlanBody", &["sample_period_s"], &[Above(0.0)]),
+    (
+        "CycleBody",
+        &["sample_period_s"],
+        &[Above(0.0), MaxSamples(MAX_SAMPLES)],
+    ),
+    (
+        "CycleBody",
+        &["control_period_s"],
+        &[
+            Min(MIN_CONTROL_PERIOD),
+            Max(MAX_CONTROL_PERIOD),
+            MaxSamples(MAX_SAMPLES),
+        ],
+    ),
+    (
+        "PlanBody",
+        &["sample_period_s"],
+        &[Above(0.0), MaxSamples(MAX_SAMPLES)],
+    ),
     ("PlanBody", &["time_weight"], &[Min(0.0)]),
     (
-        "OptimizerBody",
+        "OptimizerSpec",
         &["population"],
         &[MinInt(MIN_POPULATION), MaxInt(MAX_POPULATION)],
     ),
     (
-        "OptimizerBody",
+        "OptimizerSpec",
         &["iterations"],
         &[MinInt(1), MaxInt(MAX_ITERATIONS)],
     ),
     (
-        "OptimizerBody",
+        "OptimizerSpec",
         &["refine_iterations"],
         &[MinInt(0), MaxInt(MAX_REFINE_ITERATIONS)],
     ),
-    ("OptimizerBody", &["mu"], &[Min(MIN_MU), Max(MAX_MU)]),
+    ("OptimizerSpec", &["mu"], &[Min(MIN_MU), Max(MAX_MU)]),
     (
         "BatchBody",
         &["tasks"],
@@ -230,6 +274,11 @@ pub const REQUEST_ID: &str = "x-request-id";
 /// schema or parameter is not in the document (a test keeps this empty).
 pub fn finish(api: &mut OpenApi) -> Vec<String> {
     let mut missing = Vec::new();
+    for name in CLOSED_EXTENSIONS {
+        if !close_extension(api, name) {
+            missing.push(format!("{name} (not an extension of a document)"));
+        }
+    }
     if let Some(components) = api.components.as_mut() {
         for (name, path, bounds) in LIMITS {
             match components
@@ -316,9 +365,95 @@ pub fn finish(api: &mut OpenApi) -> Vec<String> {
                         .insert(REQUEST_ID.to_owned(), RefOr::T(request_id_header()));
                 }
             }
+            // After the request-id header: the server's own answers do not carry one.
+            for (status, description) in SERVER_ANSWERS {
+                operation
+                    .responses
+                    .responses
+                    .entry(status.to_string())
+                    .or_insert_with(|| RefOr::T(problem_response(description)));
+            }
         }
     }
     missing
+}
+
+/// What the HTTP server answers itself, for any path, before routing (see the module
+/// documentation).
+pub const SERVER_ANSWERS: [(u16, &str); 2] = [
+    (
+        414,
+        "The URI is longer than the server takes (65 534 bytes); answered by the server itself, \
+         without `x-request-id`",
+    ),
+    (
+        431,
+        "Too many header fields, or the request line and headers together too large; answered \
+         by the server itself, without `x-request-id`",
+    ),
+];
+
+/// A problem-details response.
+fn problem_response(description: &str) -> utoipa::openapi::Response {
+    let content = utoipa::openapi::ContentBuilder::new()
+        .schema(Some(utoipa::openapi::Ref::from_schema_name("Problem")))
+        .build();
+    utoipa::openapi::ResponseBuilder::new()
+        .description(description)
+        .content(super::PROBLEM_JSON, content)
+        .build()
+}
+
+/// Writes the component schema `name`, an `allOf` of a referenced object schema (the planner's
+/// document) and inline objects (the service's members), as one closed object; drops the
+/// referenced schema when nothing else in the document refers to it. False when `name` is not
+/// of that form.
+fn close_extension(api: &mut OpenApi, name: &str) -> bool {
+    let Some(components) = api.components.as_mut() else {
+        return false;
+    };
+    let Some(RefOr::T(Schema::AllOf(all_of))) = components.schemas.get(name) else {
+        return false;
+    };
+    let mut merged = utoipa::openapi::schema::Object::new();
+    let mut referenced = Vec::new();
+    for item in &all_of.items {
+        let object = match item {
+            RefOr::Ref(r) => {
+                let Some(target) = r.ref_location.strip_prefix("#/components/schemas/") else {
+                    return false;
+                };
+                referenced.push(target.to_owned());
+                match components.schemas.get(target) {
+                    Some(RefOr::T(Schema::Object(o))) => o,
+                    _ => return false,
+                }
+            }
+            RefOr::T(Schema::Object(o)) => o,
+            RefOr::T(_) => return false,
+        };
+        merged.properties.extend(object.properties.clone());
+        merged.required.extend(object.required.iter().cloned());
+    }
+    merged.schema_type = SchemaType::Type(Type::Object);
+    merged.description = all_of.description.clone();
+    merged.example = all_of.example.clone();
+    merged.examples = all_of.examples.clone();
+    merged.additional_properties = Some(Box::new(
+        utoipa::openapi::schema::AdditionalProperties::FreeForm(false),
+    ));
+    components
+        .schemas
+        .insert(name.to_owned(), RefOr::T(Schema::Object(merged)));
+    for target in referenced {
+        let location = format!("\"#/components/schemas/{target}\"");
+        if !serde_json::to_string(&*api).is_ok_and(|text| text.contains(&location))
+            && let Some(components) = api.components.as_mut()
+        {
+            components.schemas.remove(&target);
+        }
+    }
+    true
 }
 
 /// Declares every `int64` with `minimum: 0` in and below `schema` as `uint64` (utoipa's
@@ -392,6 +527,17 @@ fn apply(schema: &mut Schema, bound: Bound) {
             MinLength(v) => o.min_length = Some(v),
             MaxLength(v) => o.max_length = Some(v),
             Pattern(p) => o.pattern = Some(p.to_owned()),
+            MaxSamples(n) => {
+                let note = format!(
+                    "A plan or cycle document holds at most {n} output samples (its longest move \
+                     time or its takt over this period); stream longer series from \
+                     `.../samples`."
+                );
+                o.description = Some(match o.description.take() {
+                    Some(text) => format!("{text} {note}"),
+                    None => note,
+                });
+            }
             MinItems(_) | MaxItems(_) => {}
         },
         Schema::Array(a) => match bound {
@@ -454,6 +600,65 @@ mod tests {
         let mut api = super::super::routes().into_openapi();
         let missing = super::finish(&mut api);
         assert!(missing.is_empty(), "{missing:?}");
+    }
+
+    #[test]
+    fn a_plan_or_cycle_body_is_one_closed_object_with_the_services_members() {
+        let doc = serde_json::to_value(super::super::openapi()).unwrap();
+        let schemas = &doc["components"]["schemas"];
+        for name in super::CLOSED_EXTENSIONS {
+            let schema = &schemas[name];
+            assert_eq!(schema["type"], "object", "{name}");
+            assert_eq!(schema["additionalProperties"], false, "{name}");
+            assert!(schema.get("allOf").is_none(), "{name}");
+            for member in ["dynamics", "model_version", "optimizer", "sample_period_s"] {
+                assert!(
+                    schema["properties"].get(member).is_some(),
+                    "{name}.{member}"
+                );
+            }
+            // The bound on the output samples, from the planner's constant.
+            for period in ["sample_period_s", "control_period_s"] {
+                let text = schema["properties"][period]["description"]
+                    .as_str()
+                    .unwrap();
+                let bound = format!("at most {} output samples", super::MAX_SAMPLES);
+                assert!(text.contains(&bound), "{name}.{period}: {text}");
+            }
+        }
+        assert_eq!(
+            schemas["PlanBody"]["required"],
+            serde_json::json!(["start", "goal"])
+        );
+        assert_eq!(
+            schemas["CycleBody"]["required"],
+            serde_json::json!(["waypoints"])
+        );
+        // The planner's documents are not left behind unreferenced.
+        assert!(schemas.get("PlanSpec").is_none() && schemas.get("CycleSpec").is_none());
+    }
+
+    #[test]
+    fn every_operation_lists_the_servers_own_answers_as_problems() {
+        let doc = serde_json::to_value(super::super::openapi()).unwrap();
+        let mut seen = 0;
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, operation) in item.as_object().unwrap() {
+                for (status, _) in super::SERVER_ANSWERS {
+                    let response = &operation["responses"][status.to_string()];
+                    let schema = &response["content"][super::super::PROBLEM_JSON]["schema"];
+                    assert_eq!(
+                        schema["$ref"], "#/components/schemas/Problem",
+                        "{method} {path} {status}"
+                    );
+                    assert!(response["headers"].get(super::REQUEST_ID).is_none());
+                }
+                seen += 1;
+            }
+        }
+        // Health, readiness and metrics among them.
+        assert!(seen > 40, "{seen}");
+        assert!(doc["paths"]["/healthz"]["get"]["responses"]["414"].is_object());
     }
 
     #[test]

@@ -27,7 +27,7 @@ use utoipa_axum::routes;
 
 use super::AppState;
 use super::error::{ApiError, Binary, Problem, responses};
-use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
+use super::extract::{ApiJson, ApiPath, ApiQuery};
 use super::plans::{
     DEFAULT_LIST_LIMIT, ListParams, MAX_LIST_LIMIT, MAX_STREAM_SAMPLES, STREAM_CHUNK,
     SamplesParams, document_view, figure_content_type, format_samples, joint_names, store_document,
@@ -47,12 +47,9 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(cycle_plot))
 }
 
-/// The most output samples one cycle may ask for in its document (`cycle_time_s /
-/// sample_period_s`); stream more with `GET .../samples`.
-pub const MAX_CYCLE_SAMPLES: f64 = 10_000.0;
-
-/// A cycle request: the cycle document and the dynamics to plan with.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+/// A cycle request: the cycle document and the dynamics to plan with. Unknown members are
+/// rejected.
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct CycleBody {
     /// `model` (default): an identified model; `known`: the robot's known dynamics.
     #[serde(default)]
@@ -65,38 +62,43 @@ pub struct CycleBody {
 }
 
 impl CycleBody {
-    /// The body from its members: serde's `flatten` cannot reject unknown members, so the
-    /// service's own two are taken out and the rest must be exactly a cycle document.
-    fn parse(mut raw: serde_json::Map<String, Value>) -> Result<Self, ApiError> {
-        let mut own = serde_json::Map::new();
-        for key in ["dynamics", "model_version"] {
-            if let Some(v) = raw.remove(key) {
-                own.insert(key.to_owned(), v);
-            }
-        }
-        #[derive(Deserialize)]
-        #[serde(deny_unknown_fields)]
-        struct Own {
-            #[serde(default)]
-            dynamics: DynamicsChoice,
-            #[serde(default)]
-            model_version: Option<i64>,
-        }
-        let bytes = |m: serde_json::Map<String, Value>| {
-            serde_json::to_vec(&Value::Object(m))
-                .map_err(|e| ApiError::Internal(format!("cycle body: {e}")))
-        };
-        let Own {
-            dynamics,
-            model_version,
-        } = parse_json(&bytes(own)?)?;
-        let cycle: CycleSpec = parse_json(&bytes(raw)?)?;
+    /// The body from its members (the service's two and exactly a cycle document).
+    fn parse(raw: serde_json::Map<String, Value>) -> Result<Self, ApiError> {
+        let (dynamics, model_version, cycle) = resolve::split_body::<CycleSpec>(raw)?;
         Ok(Self {
             dynamics,
             model_version,
             cycle,
         })
     }
+}
+
+/// A cycle as the API returns it (and `GET .../cycles/{cycle_id}` reads back): the planner's
+/// cycle document with the members the service adds.
+// The handlers write these members into the stored JSON document; this type is their schema
+// (the API tests check a cycle against it).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct CycleDocument {
+    /// Absent when the cycle could not be stored (`stored: false`).
+    #[schema(example = "cycle_0193c5a1f0e2_7f3a9c01d2e4b5a6")]
+    pub id: Option<String>,
+    #[schema(example = "food-robot-6dof")]
+    pub robot_id: String,
+    /// RFC 3339 UTC; absent when the cycle could not be stored.
+    pub created_at: Option<String>,
+    /// Whether the cycle was stored. `false` when the store could not take it (disk full,
+    /// read-only): the cycle is returned all the same, without `id`, and `store_error` says
+    /// why.
+    pub stored: bool,
+    /// Why the cycle was not stored (only with `stored: false`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub store_error: Option<String>,
+    /// The dynamics the cycle was planned with.
+    pub dynamics: DynamicsChoice,
+    /// The model version used (`null` for known dynamics).
+    pub model_version: Option<i64>,
+    #[serde(flatten)]
+    pub cycle: Cycle,
 }
 
 /// One stored cycle in a listing.
@@ -150,7 +152,7 @@ fn cycle_error(err: &PlanError) -> ApiError {
     responses(
         (status = 200, description = "Planned and stored: the cycle document with `id`, \
                                       `robot_id`, `created_at`, `dynamics`, `model_version`",
-         body = Object),
+         body = CycleDocument),
         (status = 400, description = "The body is not JSON", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot", body = Problem,
@@ -173,23 +175,12 @@ pub async fn create_cycle(
     ApiPath(id): ApiPath<String>,
     ApiJson(raw): ApiJson<serde_json::Map<String, Value>>,
 ) -> Result<Json<Value>, ApiError> {
+    let rid = path_id(&id)?;
+    // Parsed and checked in full before the robot is loaded, the model resolved or a worker
+    // taken (the output samples' bound, planner::MAX_SAMPLES, included).
     let body = CycleBody::parse(raw)?;
-    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
     let task = body.cycle.to_task().map_err(|e| cycle_error(&e))?;
-    let request = &task.request;
-    if let Some(p) = request.sample_period_s.or(request.control_period_s)
-        && p.is_finite()
-        && p > 0.0
-        && request.cycle_time_s.unwrap_or(0.0) / p > MAX_CYCLE_SAMPLES
-    {
-        return Err(ApiError::InvalidField {
-            detail: format!(
-                "sample_period_s: {p} s gives more than {MAX_CYCLE_SAMPLES} samples; stream them \
-                 with GET .../cycles/{{cycle_id}}/samples"
-            ),
-            field: "/sample_period_s".to_owned(),
-        });
-    }
+    let ctx = RobotContext::load(&state, rid).await?;
     let resolved = resolve::resolve(&state, &ctx, body.dynamics, body.model_version, "").await?;
     let robot = ctx.robot.clone();
     let model = resolved.dynamics.clone();
@@ -317,7 +308,7 @@ async fn stored_cycle(
         ("cycle_id" = String, Path, description = "Cycle id")
     ),
     responses(
-        (status = 200, description = "The cycle document", body = Object),
+        (status = 200, description = "The cycle document", body = CycleDocument),
         (status = 400, description = "Malformed path parameter", body = Problem,
          content_type = "application/problem+json"),
         (status = 404, description = "No such robot or cycle", body = Problem,

@@ -48,10 +48,7 @@ use super::extract::{ApiJson, ApiPath, ApiQuery, parse_json};
 use super::metrics;
 use super::resolve::{self, DynamicsChoice, RobotContext};
 use super::robots::path_id;
-use crate::planner::{
-    self, AlgorithmName, BranchReport, DurationSpec, OptimizerSpec, PlanRequest, PlanSpec,
-    PlanTask, Target,
-};
+use crate::planner::{self, DurationSpec, PlanRequest, PlanSpec, PlanTask};
 use crate::store::time::rfc3339;
 use crate::store::{ListFilter, NewPlan, PlanRecord, Store, StoreResult};
 use crate::trajectory::{JointPolynomial, Trajectory};
@@ -67,163 +64,87 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
 
 /// The most tasks one batch may hold.
 pub const MAX_BATCH: usize = 100;
-/// The most output samples one plan may ask for (`duration / sample_period_s`); a stored plan
-/// stays a few MB at most.
-pub const MAX_PLAN_SAMPLES: usize = 10_000;
 /// The default and the largest `limit` of a plan listing.
 pub const DEFAULT_LIST_LIMIT: u32 = 20;
 pub const MAX_LIST_LIMIT: u32 = 100;
 
-/// Optimiser settings of a plan; every field is optional.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct OptimizerBody {
-    /// `iwoa` (default), `woa` or `cuckoo`.
-    #[schema(example = "iwoa", value_type = Option<AlgorithmName>)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub algorithm: Option<String>,
-    /// Whales (nests) `Q`, default 20: 4 to 10 000 for `iwoa`, 2 to 10 000 for `woa` and
-    /// `cuckoo`.
-    #[schema(example = 20)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub population: Option<usize>,
-    /// Iterations `Tmax`, default 40.
-    #[schema(example = 40)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub iterations: Option<usize>,
-    /// Seed of the search, default 0: the same request gives the same plan.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub seed: Option<u64>,
-    /// Singer map parameter of IWOA, default 1.03, within [0.9, 1.08].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mu: Option<f64>,
-    /// Refine the swarm's best point (a grid over pairs of coordinates, then coordinate line
-    /// searches), default true.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub polish: Option<bool>,
-    /// Gradient iterations of the refinement in a richer family (`polynomial_degree` above 4),
-    /// default 32; 0 keeps the quartic optimum.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub refine_iterations: Option<usize>,
-}
-
-/// A planning request: the planner's request document plus the dynamics to use (SI units:
-/// rad, s).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+/// A planning request: the planner's request document (`start`, `goal`, `duration_s` or
+/// `duration_range_s`, the energy model, the optimiser, ...) plus the dynamics to plan with
+/// (SI units: rad, s). Unknown members are rejected.
+// In the API document its schema is one closed object: the plan document's members and the
+// service's two (`contract::CLOSED_EXTENSIONS`).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[schema(example = json!({
     "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
     "goal": [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
     "duration_s": 3.0
 }))]
 pub struct PlanBody {
-    /// Start: a configuration, rad, one entry per joint, within the position limits; or a tool
-    /// pose `{"position_m": [x, y, z], "quaternion_wxyz": [w, x, y, z]}` (base frame), whose
-    /// inverse-kinematics branches are all planned.
-    pub start: Target,
-    /// Goal: a configuration, rad, or a tool pose (every branch planned, the least-energy plan
-    /// returned; `branches` in the plan lists them).
-    pub goal: Target,
-    /// Fixed move time, s. Give this or `duration_range_s`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub duration_s: Option<f64>,
-    /// `[min, max]` move time, s, searched together with the trajectory (`min < max`).
-    #[schema(min_items = 2, max_items = 2)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub duration_range_s: Option<[f64; 2]>,
-    /// `paper` (default), `mechanical` or `electrical`.
-    #[schema(example = "paper", value_type = Option<crate::energy::EnergyModelName>)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub energy_model: Option<String>,
-    /// Regeneration efficiency of the electrical model, in [0, 1].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub regeneration: Option<f64>,
-    #[serde(default)]
-    pub optimizer: OptimizerBody,
-    /// Return samples of `t, q, qd, qdd, tau, power` every this many seconds (at most 10 000).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sample_period_s: Option<f64>,
-    /// Joules per second of move time added to the objective (free duration only), default 0.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub time_weight: Option<f64>,
     /// `model` (default): an identified model; `known`: the robot's known dynamics.
     #[serde(default)]
     pub dynamics: DynamicsChoice,
     /// The model version for `dynamics: model`; default the active one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_version: Option<i64>,
-    /// Degree of the trajectory family: 4 (default, the paper's quartic) to 12; a degree-N
-    /// member has N - 3 free coefficients per joint (N - 5 with `rest_to_rest: acceleration`)
-    /// and contains the quartic.
-    #[schema(example = 8)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub polynomial_degree: Option<usize>,
-    /// `velocity` (default): zero end velocities; `acceleration`: zero end velocities and
-    /// accelerations (degree 6 to 12, default 6).
-    #[schema(example = "velocity", value_type = Option<crate::trajectory::RestToRest>)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub rest_to_rest: Option<String>,
-    /// The controller's tick, s, in [0.0001, 1] (e.g. 0.004): the duration is rounded up to a
-    /// whole number of ticks and `samples` fall exactly on them, the last at the goal at rest
-    /// (stream them with `GET .../plans/{plan_id}/samples`).
-    #[schema(example = 0.004)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub control_period_s: Option<f64>,
-    /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
-    /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
-    /// when the move is feasible within them; `allow` (default) plans within the robot's
-    /// ratings only. `model_domain` in the plan says where it went either way.
-    #[schema(example = "allow", value_type = Option<crate::planner::DomainPolicy>)]
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub outside_model_domain: Option<String>,
+    #[serde(flatten)]
+    pub spec: PlanSpec,
 }
 
 impl PlanBody {
-    /// The planner's request document; `prefix` is the body's pointer (`/tasks/3` in a batch).
-    pub fn to_spec(&self, prefix: &str) -> Result<PlanSpec, ApiError> {
-        let defaults = OptimizerSpec::default();
-        let o = &self.optimizer;
-        let algorithm = match o.algorithm.as_deref() {
-            None => defaults.algorithm,
-            Some(name) => AlgorithmName::parse(name).ok_or_else(|| ApiError::InvalidField {
-                detail: format!(
-                    "optimizer.algorithm: unknown algorithm {name:?}: expected iwoa, woa or cuckoo"
-                ),
-                field: format!("{prefix}/optimizer/algorithm"),
-            })?,
-        };
-        Ok(PlanSpec {
-            start: self.start.clone(),
-            goal: self.goal.clone(),
-            duration_s: self.duration_s,
-            duration_range_s: self.duration_range_s,
-            energy_model: self
-                .energy_model
-                .clone()
-                .unwrap_or_else(|| "paper".to_owned()),
-            regeneration: self.regeneration,
-            optimizer: OptimizerSpec {
-                algorithm,
-                population: o.population.unwrap_or(defaults.population),
-                iterations: o.iterations.unwrap_or(defaults.iterations),
-                seed: o.seed.unwrap_or(defaults.seed),
-                mu: o.mu.unwrap_or(defaults.mu),
-                polish: o.polish.unwrap_or(defaults.polish),
-                refine_iterations: o.refine_iterations.unwrap_or(defaults.refine_iterations),
-            },
-            sample_period_s: self.sample_period_s,
-            time_weight: self.time_weight.unwrap_or(0.0),
-            polynomial_degree: self.polynomial_degree,
-            rest_to_rest: self.rest_to_rest.clone(),
-            control_period_s: self.control_period_s,
-            outside_model_domain: self.outside_model_domain.clone(),
+    /// The body from its members (the service's two and exactly a plan document); errors
+    /// name their field.
+    pub fn parse(raw: serde_json::Map<String, Value>) -> Result<Self, ApiError> {
+        let (dynamics, model_version, spec) = resolve::split_body::<PlanSpec>(raw)?;
+        Ok(Self {
+            dynamics,
+            model_version,
+            spec,
         })
+    }
+
+    /// The body of a JSON document (as [`parse_json`] reads it). Public for the fuzz targets
+    /// (`fuzz/`).
+    #[doc(hidden)]
+    pub fn from_json(bytes: &[u8]) -> Result<Self, ApiError> {
+        Self::parse(parse_json(bytes)?)
     }
 }
 
-/// Schema of a plan as the API returns it (documentation of the planner's `Plan` document plus
-/// the service's fields).
-#[derive(ToSchema)]
+/// A plan body checked as far as it can be without the robot and its dynamics: what the
+/// handlers plan. Made once per request (per task of a batch), before the robot is loaded,
+/// the model resolved or a worker permit taken.
+#[derive(Debug, Clone)]
+pub struct ValidPlan {
+    /// The body as sent (stored with the plan, its `model_version` resolved).
+    pub body: PlanBody,
+    /// The planner's task: both ends and the checked request.
+    pub task: PlanTask,
+}
+
+impl ValidPlan {
+    /// Parses and checks a body; `prefix` is its pointer (`/tasks/3` in a batch).
+    /// A body that fails is counted in the plan metrics as `invalid` (under its dynamics when
+    /// it got as far as naming them).
+    fn new(raw: serde_json::Map<String, Value>, prefix: &str) -> Result<Self, ApiError> {
+        let body = PlanBody::parse(raw).map_err(|e| {
+            metrics::plan_outcome("unknown", "invalid");
+            e.prefixed(prefix)
+        })?;
+        match task_of(&body, prefix) {
+            Ok(task) => Ok(Self { body, task }),
+            Err(e) => {
+                metrics::plan_outcome(body.dynamics.as_str(), "invalid");
+                Err(e)
+            }
+        }
+    }
+}
+
+/// A plan as the API returns it (and `GET .../plans/{plan_id}` reads back): the planner's plan
+/// document with the members the service adds.
+// The handlers write these members into the stored JSON document; this type is their schema
+// (the API tests check a plan against it).
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PlanDocument {
     /// Absent when the plan could not be stored (`stored: false`).
     #[schema(example = "plan_0193c5a1f0e2_7f3a9c01d2e4b5a6")]
@@ -236,193 +157,14 @@ pub struct PlanDocument {
     /// read-only): the plan is returned all the same, without `id`, and `store_error` says why.
     pub stored: bool,
     /// Why the plan was not stored (only with `stored: false`).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub store_error: Option<String>,
     /// The dynamics the plan was made with.
     pub dynamics: DynamicsChoice,
     /// The model version used (`null` for known dynamics).
     pub model_version: Option<i64>,
-    /// Move time, s.
-    pub duration_s: f64,
-    /// Degree of the trajectory family (4: the paper's quartic).
-    pub polynomial_degree: usize,
-    /// `velocity` or `acceleration`: the end conditions besides start and goal.
-    pub rest_to_rest: String,
-    /// The controller's tick the duration was rounded to, s (when the request had one).
-    pub control_period_s: Option<f64>,
-    /// Per joint the polynomial coefficients, highest power first, `polynomial_degree + 1` of
-    /// them: `[a, b, k, d, e]` of `q(t) = a t^4 + b t^3 + k t^2 + d t + e` for the quartic
-    /// (rad, t in s).
-    pub polynomials: Vec<Vec<f64>>,
-    pub energy_model: PlanEnergyModel,
-    /// Predicted energy, J.
-    pub energy_j: f64,
-    pub energy_per_joint_j: Vec<f64>,
-    pub peaks: PlanPeaks,
-    pub margins: PlanMargins,
-    /// The cubic, quintic, trapezoid and S-curve of the same duration, assessed the same way.
-    pub baselines: PlanBaselines,
-    /// Energy saved relative to each baseline, percent of the baseline's energy.
-    pub saving_percent: PlanSavings,
-    pub solver: PlanSolver,
-    /// Present when the request had `sample_period_s` or `control_period_s`.
-    pub samples: Option<Vec<PlanSample>>,
-    /// For a model that carries its training data's coverage: how far the plan leaves it.
-    pub model_domain: Option<PlanDomain>,
-    /// With a pose for `start` or `goal`: the inverse-kinematics branch pairs compared (at
-    /// most 16, nearest in joint space first) and the one chosen (least energy).
-    pub branches: Option<BranchReport>,
-}
-
-/// How far a plan's states lie outside the region the model's training data covered.
-#[derive(ToSchema)]
-pub struct PlanDomain {
-    /// `avoid` or `allow`: the request's `outside_model_domain`.
-    #[schema(example = "allow")]
-    pub policy: String,
-    /// Whether the data's ranges of q and qd held the plan (`avoid`, and the move was feasible
-    /// within them).
-    pub within_ranges: bool,
-    /// Largest distance beyond the covered region (dimensionless; 0 inside).
-    pub max_distance: f64,
-    /// Share of the move's time outside the covered region.
-    pub outside_fraction: f64,
-    /// Whether any state of the move lies outside.
-    pub outside: bool,
-}
-
-/// The energy model used.
-#[derive(ToSchema)]
-pub struct PlanEnergyModel {
-    /// `paper`, `mechanical` or `electrical`.
-    #[schema(example = "paper")]
-    pub name: String,
-    /// Electrical model only.
-    pub regeneration: Option<f64>,
-}
-
-/// Peak magnitudes per joint.
-#[derive(ToSchema)]
-pub struct PlanPeaks {
-    /// max |qd|, rad/s.
-    pub qd: Vec<f64>,
-    /// max |qdd|, rad/s^2.
-    pub qdd: Vec<f64>,
-    /// max |tau|, N*m.
-    pub tau: Vec<f64>,
-    /// max |jerk|, rad/s^3.
-    pub jerk: Vec<f64>,
-}
-
-/// Distance from each peak to its limit (positive: inside); `null` where there is no rating.
-#[derive(ToSchema)]
-pub struct PlanMargins {
-    /// rad.
-    pub position: Vec<f64>,
-    /// rad/s.
-    pub qd: Vec<Option<f64>>,
-    /// rad/s^2.
-    pub qdd: Vec<Option<f64>>,
-    /// N*m.
-    pub tau: Vec<Option<f64>>,
-    /// rad/s^3.
-    pub jerk: Vec<Option<f64>>,
-}
-
-/// A baseline trajectory and its assessment.
-#[derive(ToSchema)]
-pub struct PlanBaseline {
-    /// Per joint the coefficients, highest power first (the cubic and quintic).
-    pub polynomials: Option<Vec<Vec<f64>>>,
-    /// The pieces of a piecewise baseline (trapezoid, S-curve), in order.
-    pub pieces: Option<Vec<PlanBaselinePiece>>,
-    pub energy_j: f64,
-    pub energy_per_joint_j: Vec<f64>,
-    pub peaks: PlanPeaks,
-    pub margins: PlanMargins,
-    /// Every limit respected.
-    pub within_limits: bool,
-    /// The limits broken, for a person.
-    pub violations: Vec<String>,
-}
-
-/// One piece of a piecewise baseline.
-#[derive(ToSchema)]
-pub struct PlanBaselinePiece {
-    /// Start of the piece, s from the start of the move.
-    pub start_s: f64,
-    pub duration_s: f64,
-    /// Per joint the coefficients, highest power first, in the piece's own time from 0.
-    pub polynomials: Vec<Vec<f64>>,
-}
-
-/// The baselines at the same duration: cubic, quintic, and the synchronised trapezoid and
-/// S-curve a robot controller runs (absent when no such profile respects the ratings).
-#[derive(ToSchema)]
-pub struct PlanBaselines {
-    pub cubic: PlanBaseline,
-    pub quintic: PlanBaseline,
-    pub trapezoid: Option<PlanBaseline>,
-    pub s_curve: Option<PlanBaseline>,
-}
-
-/// Energy saved relative to the baselines, percent.
-#[derive(ToSchema)]
-pub struct PlanSavings {
-    pub vs_cubic: f64,
-    pub vs_quintic: f64,
-    pub vs_trapezoid: Option<f64>,
-    pub vs_s_curve: Option<f64>,
-}
-
-/// How the search went.
-#[derive(ToSchema)]
-pub struct PlanSolver {
-    /// `iwoa`, `woa` or `cuckoo`.
-    pub algorithm: String,
-    pub population: usize,
-    pub iterations: usize,
-    pub seed: u64,
-    pub evaluations: u64,
-    /// `max_iterations`, `target_reached`, `time_budget` or `cancelled`.
-    pub termination: String,
-    pub solve_time_s: f64,
-    /// Best objective value (J) after each iteration.
-    pub history: Vec<f64>,
-    /// The refinement in a richer family (`polynomial_degree` above 4).
-    pub refinement: Option<PlanRefinement>,
-}
-
-/// How the refinement in a richer family went.
-#[derive(ToSchema)]
-pub struct PlanRefinement {
-    /// Gradient iterations.
-    pub iterations: usize,
-    pub evaluations: u64,
-    /// Energy of the start (the quartic optimum; the quintic with acceleration rest), J.
-    pub start_energy_j: f64,
-    /// Energy saved against the start, percent.
-    pub improvement_percent: f64,
-    /// Whether the refined member was kept.
-    pub accepted: bool,
-    /// Share of the way to the search's result kept by the exact limit check.
-    pub kept_fraction: f64,
-}
-
-/// One output sample.
-#[derive(ToSchema)]
-pub struct PlanSample {
-    /// s.
-    pub t: f64,
-    /// rad.
-    pub q: Vec<f64>,
-    /// rad/s.
-    pub qd: Vec<f64>,
-    /// rad/s^2.
-    pub qdd: Vec<f64>,
-    /// N*m.
-    pub tau: Vec<f64>,
-    /// Total power, W.
-    pub power: f64,
+    #[serde(flatten)]
+    pub plan: planner::Plan,
 }
 
 /// A batch of plan requests.
@@ -568,33 +310,12 @@ fn longest(request: &PlanRequest) -> f64 {
     }
 }
 
-fn check_samples(request: &PlanRequest, prefix: &str) -> Result<(), ApiError> {
-    if let Some(p) = request.sample_period_s
-        && p.is_finite()
-        && p > 0.0
-        && longest(request) / p > MAX_PLAN_SAMPLES as f64
-    {
-        return Err(ApiError::InvalidField {
-            detail: format!(
-                "sample_period_s: {p} s gives more than {MAX_PLAN_SAMPLES} samples over {} s",
-                longest(request)
-            ),
-            field: format!("{prefix}/sample_period_s"),
-        });
-    }
-    Ok(())
-}
-
-/// The planner's task a body describes (its ends, joint vectors or poses, and the request),
-/// with the service's own bound on the samples; the robot and the dynamics are checked by the
-/// planner. Public for the fuzz targets only
-/// (`fuzz/`).
+/// The planner's task a body describes (its ends, joint vectors or poses, and the request,
+/// with the bound on the output samples); the robot and the dynamics are checked by the
+/// planner. Public for the fuzz targets only (`fuzz/`).
 #[doc(hidden)]
 pub fn task_of(body: &PlanBody, prefix: &str) -> Result<PlanTask, ApiError> {
-    let spec = body.to_spec(prefix)?;
-    let task = spec.to_task().map_err(|e| ApiError::plan(&e, prefix))?;
-    check_samples(&task.request, prefix)?;
-    Ok(task)
+    body.spec.to_task().map_err(|e| ApiError::plan(&e, prefix))
 }
 
 /// A planner error, with an infeasible duration pointing at the duration field.
@@ -623,11 +344,11 @@ fn plan_error(err: &planner::PlanError, request: &PlanRequest, prefix: &str) -> 
 async fn plan_one(
     state: &AppState,
     ctx: &RobotContext,
-    body: PlanBody,
+    valid: ValidPlan,
     prefix: &str,
 ) -> Result<Value, ApiError> {
-    let dynamics = body.dynamics;
-    let result = plan_and_store(state, ctx, body, prefix).await;
+    let dynamics = valid.body.dynamics;
+    let result = plan_and_store(state, ctx, valid, prefix).await;
     metrics::plan_outcome(dynamics.as_str(), outcome(&result));
     result
 }
@@ -651,10 +372,10 @@ fn outcome<T>(result: &Result<T, ApiError>) -> &'static str {
 async fn plan_and_store(
     state: &AppState,
     ctx: &RobotContext,
-    body: PlanBody,
+    valid: ValidPlan,
     prefix: &str,
 ) -> Result<Value, ApiError> {
-    let task = task_of(&body, prefix)?;
+    let ValidPlan { body, task } = valid;
     let resolved = resolve::resolve(state, ctx, body.dynamics, body.model_version, prefix).await?;
     let robot = ctx.robot.clone();
     let model = resolved.dynamics.clone();
@@ -729,10 +450,12 @@ async fn plan_and_store(
 pub async fn create_plan(
     State(state): State<AppState>,
     ApiPath(id): ApiPath<String>,
-    ApiJson(body): ApiJson<PlanBody>,
+    ApiJson(raw): ApiJson<serde_json::Map<String, Value>>,
 ) -> Result<Json<Value>, ApiError> {
-    let ctx = RobotContext::load(&state, path_id(&id)?).await?;
-    plan_one(&state, &ctx, body, "").await.map(Json)
+    let rid = path_id(&id)?;
+    let valid = ValidPlan::new(raw, "")?;
+    let ctx = RobotContext::load(&state, rid).await?;
+    plan_one(&state, &ctx, valid, "").await.map(Json)
 }
 
 /// Plan many moves at once.
@@ -785,12 +508,15 @@ pub async fn create_plan_batch(
         let ctx = ctx.clone();
         running.spawn(async move {
             let prefix = format!("/tasks/{index}");
-            let result = match parse_json::<PlanBody>(task.get().as_bytes()) {
-                Ok(body) => plan_one(&state, &ctx, body, &prefix).await,
-                Err(e) => {
+            let valid = parse_json::<serde_json::Map<String, Value>>(task.get().as_bytes())
+                .map_err(|e| {
                     metrics::plan_outcome("unknown", "invalid");
-                    Err(e.prefixed(&prefix))
-                }
+                    e.prefixed(&prefix)
+                })
+                .and_then(|raw| ValidPlan::new(raw, &prefix));
+            let result = match valid {
+                Ok(valid) => plan_one(&state, &ctx, valid, &prefix).await,
+                Err(e) => Err(e),
             };
             (index, result)
         });

@@ -36,6 +36,39 @@ impl DynamicsChoice {
     }
 }
 
+/// A plan or cycle body split into the service's members (`dynamics`, `model_version`) and
+/// the planner's document `T`, which must be exactly the rest: serde's `flatten` cannot reject
+/// unknown members, so the service's two are taken out first. Every error names its field
+/// (the body's members are the document's, so the pointers are the same).
+pub(super) fn split_body<T: serde::de::DeserializeOwned>(
+    mut raw: serde_json::Map<String, serde_json::Value>,
+) -> Result<(DynamicsChoice, Option<i64>, T), ApiError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Own {
+        #[serde(default)]
+        dynamics: DynamicsChoice,
+        #[serde(default)]
+        model_version: Option<i64>,
+    }
+    let mut own = serde_json::Map::new();
+    for key in ["dynamics", "model_version"] {
+        if let Some(v) = raw.remove(key) {
+            own.insert(key.to_owned(), v);
+        }
+    }
+    let bytes = |m: serde_json::Map<String, serde_json::Value>| {
+        serde_json::to_vec(&serde_json::Value::Object(m))
+            .map_err(|e| ApiError::Internal(format!("request body: {e}")))
+    };
+    let Own {
+        dynamics,
+        model_version,
+    } = super::extract::parse_json(&bytes(own)?)?;
+    let document = super::extract::parse_json(&bytes(raw)?)?;
+    Ok((dynamics, model_version, document))
+}
+
 /// The stored robot a request works on, built once per request.
 pub struct RobotContext {
     pub id: RobotId,

@@ -44,6 +44,47 @@ async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
     );
     assert!(cycle["saving_percent"]["vs_stop_optimal_split"].is_number());
     assert!(cycle["solver"]["fly_by"]["accepted"].is_boolean());
+    // The answer is typed in the OpenAPI document (the core's cycle document and the service's
+    // members): every member sent is documented, every required member is sent.
+    let doc = serde_json::to_value(jouleplan::service::openapi()).unwrap();
+    let schema = &doc["components"]["schemas"]["CycleDocument"];
+    crate::plans::assert_documented(&doc, schema, &cycle, "");
+    let required = crate::plans::required(&doc, schema);
+    for name in [
+        "robot_id",
+        "stored",
+        "dynamics",
+        "cycle_time_s",
+        "energy_j",
+        "segments",
+    ] {
+        assert!(
+            required.contains(&name.to_owned()),
+            "{name} not required: {required:?}"
+        );
+    }
+    for name in &required {
+        assert!(cycle.get(name).is_some(), "{name} required but not sent");
+    }
+    for name in crate::plans::properties(&doc, schema) {
+        assert!(
+            cycle.get(&name).is_some()
+                || ["store_error", "branches", "samples", "control_period_s"]
+                    .contains(&name.as_str()),
+            "{name} documented but not sent"
+        );
+    }
+    for op in ["post", "get"] {
+        let path = if op == "post" {
+            "/v1/robots/{id}/cycles"
+        } else {
+            "/v1/robots/{id}/cycles/{cycle_id}"
+        };
+        assert_eq!(
+            doc["paths"][path][op]["responses"]["200"]["content"]["application/json"]["schema"]["$ref"],
+            "#/components/schemas/CycleDocument"
+        );
+    }
 
     let read = app.get(&format!("{}/{id}", cycles_uri(REF))).await.ok();
     assert_eq!(read, cycle);
@@ -125,6 +166,22 @@ async fn bad_cycles_get_422_naming_the_field() {
     let mut nan = body();
     nan["waypoints"][1]["q"][0] = json!("NaN");
     app.post_json(&uri, &nan).await.problem(422);
+
+    // More output samples than a document holds (planner::MAX_SAMPLES): 11 s every 1 ms,
+    // whether the samples come from sample_period_s or, without it, control_period_s.
+    for member in ["sample_period_s", "control_period_s"] {
+        let mut too_many = body();
+        too_many[member] = json!(0.001);
+        let p = app.post_json(&uri, &too_many).await.problem(422);
+        assert_eq!(
+            p.field.as_deref(),
+            Some(format!("/{member}").as_str()),
+            "{}",
+            p.detail
+        );
+        let bound = jouleplan::planner::MAX_SAMPLES.to_string();
+        assert!(p.detail.contains(&bound), "{}", p.detail);
+    }
 
     app.post_json(&cycles_uri("no-such-robot"), &body())
         .await

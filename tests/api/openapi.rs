@@ -551,8 +551,12 @@ fn every_operation_is_described_and_documents_the_request_id() {
             "{method} {path}"
         );
         for (status, response) in op["responses"].as_object().unwrap() {
-            assert!(
+            // 414 and 431 are the HTTP server's own answers, written before any middleware
+            // sees the request: they carry no request id, and the document says so.
+            let from_server = status == "414" || status == "431";
+            assert_eq!(
                 response["headers"].get("x-request-id").is_some(),
+                !from_server,
                 "{method} {path} {status}"
             );
         }

@@ -323,6 +323,21 @@ async fn invalid_requests_are_422_naming_the_field() {
         "/sample_period_s",
     )
     .await;
+    // A control period gives the document's samples too when there is no sample period: 3 s
+    // every 0.1 ms is 30 000, beyond planner::MAX_SAMPLES.
+    let problem = rejected(
+        &app,
+        &with(&base, json!({"control_period_s": 0.0001})),
+        "/control_period_s",
+    )
+    .await;
+    assert!(
+        problem
+            .detail
+            .contains(&jouleplan::planner::MAX_SAMPLES.to_string()),
+        "{}",
+        problem.detail
+    );
     rejected(
         &app,
         &with(&base, json!({"model_version": 9})),
@@ -546,8 +561,28 @@ fn deref<'a>(doc: &'a Value, schema: &'a Value) -> &'a Value {
     }
 }
 
+/// The required property names of a schema (following `$ref` and `allOf`).
+pub(crate) fn required(doc: &Value, schema: &Value) -> Vec<String> {
+    let schema = deref(doc, schema);
+    let mut out: Vec<String> = schema["required"]
+        .as_array()
+        .map(|r| {
+            r.iter()
+                .filter_map(Value::as_str)
+                .map(str::to_owned)
+                .collect()
+        })
+        .unwrap_or_default();
+    if let Some(parts) = schema["allOf"].as_array() {
+        for part in parts {
+            out.extend(required(doc, part));
+        }
+    }
+    out
+}
+
 /// The property names of a schema (following `$ref`, `oneOf` with null, and `allOf`).
-fn properties(doc: &Value, schema: &Value) -> Vec<String> {
+pub(crate) fn properties(doc: &Value, schema: &Value) -> Vec<String> {
     let schema = deref(doc, schema);
     let mut out: Vec<String> = schema["properties"]
         .as_object()
@@ -583,7 +618,7 @@ fn property<'a>(doc: &'a Value, schema: &'a Value, name: &str) -> &'a Value {
 }
 
 /// Every member of `value` (recursively, objects only, first array element) is in `schema`.
-fn assert_documented(doc: &Value, schema: &Value, value: &Value, at: &str) {
+pub(crate) fn assert_documented(doc: &Value, schema: &Value, value: &Value, at: &str) {
     let Some(object) = value.as_object() else {
         return;
     };
@@ -645,6 +680,23 @@ async fn the_plan_document_matches_its_openapi_schema() {
             plan.get(&name).is_some() || name == "store_error" || name == "branches",
             "{name} documented but not sent"
         );
+    }
+    let required = required(&doc, schema);
+    for name in [
+        "robot_id",
+        "stored",
+        "dynamics",
+        "energy_j",
+        "polynomials",
+        "solver",
+    ] {
+        assert!(
+            required.contains(&name.to_owned()),
+            "{name} not required: {required:?}"
+        );
+    }
+    for name in &required {
+        assert!(plan.get(name).is_some(), "{name} required but not sent");
     }
 }
 

@@ -30,6 +30,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use super::{
     Cycle, CycleRequest, GRID_ITERATIONS, GRID_POPULATION, MAX_WAYPOINTS, MIN_WAYPOINTS,
@@ -61,7 +62,7 @@ pub struct CycleTask {
 }
 
 /// One candidate branch of a pose waypoint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct BranchCandidate {
     /// Joint configuration, rad.
     pub q: Vec<f64>,
@@ -72,7 +73,7 @@ pub struct BranchCandidate {
 }
 
 /// The branches of one pose waypoint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct WaypointBranches {
     /// The waypoint's index.
     pub waypoint: usize,
@@ -84,7 +85,7 @@ pub struct WaypointBranches {
 }
 
 /// How the branches of a cycle's pose waypoints were chosen.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleBranchReport {
     /// Per pose waypoint, in order.
     pub waypoints: Vec<WaypointBranches>,

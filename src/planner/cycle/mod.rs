@@ -150,7 +150,7 @@ pub struct CycleRequest {
 }
 
 /// One planned segment of a cycle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleSegment {
     /// Time at rest at the segment's first waypoint before it starts, s.
     pub dwell_before_s: f64,
@@ -166,7 +166,7 @@ pub struct CycleSegment {
 }
 
 /// A waypoint as planned: the velocity and acceleration the robot passes it with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleWaypoint {
     pub q: Vec<f64>,
     pub stop: bool,
@@ -181,7 +181,7 @@ pub struct CycleWaypoint {
 }
 
 /// A baseline cycle on the same waypoints.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleBaseline {
     pub energy_j: f64,
     /// Per segment its duration, s.
@@ -193,7 +193,7 @@ pub struct CycleBaseline {
 }
 
 /// The baselines of a cycle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleBaselines {
     /// Stop at every waypoint, every segment without a fixed duration given the same share of
     /// the takt (absent without a takt, or when a share is infeasible for a segment).
@@ -208,7 +208,7 @@ pub struct CycleBaselines {
 }
 
 /// Energy saved against each baseline, percent of the baseline's energy.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleSavings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vs_stop_equal_split: Option<f64>,
@@ -218,7 +218,7 @@ pub struct CycleSavings {
 }
 
 /// How the fly-by search went.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FlyByReport {
     /// Whether the fly-by motion is the plan: it is kept only when it uses less energy than
     /// stopping at every waypoint (the `stop_optimal_split` baseline), and when it is not, the
@@ -241,7 +241,7 @@ pub struct FlyByReport {
 }
 
 /// How the cycle's search went.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CycleSolverReport {
     /// Segment searches run (grid samples of the split, baselines and final plans).
     pub segment_searches: usize,
@@ -252,7 +252,7 @@ pub struct CycleSolverReport {
 }
 
 /// An energy-optimal cycle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Cycle {
     /// The takt: all segment durations plus all dwells, s.
     pub cycle_time_s: f64,
@@ -271,7 +271,7 @@ pub struct Cycle {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub samples: Option<Vec<PlanSample>>,
     /// With pose waypoints: the inverse-kinematics branches compared per pose waypoint and the
-    /// ones chosen ([`plan_cycle_task`]).
+    /// ones chosen (`planner::cycle::plan_cycle_task`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub branches: Option<CycleBranchReport>,
 }
@@ -1969,6 +1969,9 @@ impl CycleSpec {
                     ));
                 }
             });
+        }
+        if let Some(takt) = self.cycle_time_s {
+            super::check_sample_count(self.sample_period_s, self.control_period_s, takt)?;
         }
         let energy_model = super::parse_energy_model(&self.energy_model, self.regeneration)?;
         let rest = super::parse_rest(self.rest_to_rest.as_deref())?;
