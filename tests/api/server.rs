@@ -497,7 +497,10 @@ async fn refused_request_heads_are_answered_with_problem_details() {
             "{want}: {head}"
         );
         // As the OpenAPI document says of 414 and 431: no request id on these answers.
-        assert!(!head.to_ascii_lowercase().contains("x-request-id"), "{head}");
+        assert!(
+            !head.to_ascii_lowercase().contains("x-request-id"),
+            "{head}"
+        );
         let problem: Value = serde_json::from_str(&body).unwrap_or_default();
         assert_eq!(problem["status"], want, "{body}");
         assert_eq!(problem["type"], "about:blank", "{body}");
