@@ -69,8 +69,15 @@ async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
     for name in crate::plans::properties(&doc, schema) {
         assert!(
             cycle.get(&name).is_some()
-                || ["store_error", "branches", "samples", "control_period_s"]
-                    .contains(&name.as_str()),
+                || [
+                    "store_error",
+                    "branches",
+                    "samples",
+                    "control_period_s",
+                    // Only from a model with a domain (this cycle used known dynamics).
+                    "model_domain",
+                ]
+                .contains(&name.as_str()),
             "{name} documented but not sent"
         );
     }
