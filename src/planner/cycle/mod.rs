@@ -615,7 +615,7 @@ fn plan_cycle_within(
                 r.optimizer.population = r.optimizer.population.min(GRID_POPULATION);
                 r.optimizer.iterations = r.optimizer.iterations.min(GRID_ITERATIONS);
             }
-            let s = search(robot, models[k].as_ref(), &power, &r, &ratings, cancel)
+            let s = search(robot, models[k].as_ref(), &power, &r, ratings, cancel)
                 .map_err(|e| at_segment(e, k))?;
             searches += 1;
             evaluations += s.solver.evaluations;
@@ -627,7 +627,7 @@ fn plan_cycle_within(
 
     // Duration bounds per segment: its own, and never below the shortest feasible duration.
     let shortest: Vec<f64> = (0..m)
-        .map(|k| shortest_duration(req, k, &ratings))
+        .map(|k| shortest_duration(req, k, ratings))
         .collect::<Result<_, _>>()?;
     let spans: Vec<Span> = (0..m)
         .map(|k| match seg_req(k).duration {
@@ -807,7 +807,7 @@ fn plan_cycle_within(
     let (trajectories, assessments, ends, fly_report) = if fly_by {
         let stop_energy: f64 = stops.iter().map(|s| s.assessment.energy_j).sum();
         match fly_by_search(
-            robot, &models, &power, req, &ratings, &spans, budget, &stops, cancel,
+            robot, &models, &power, req, ratings, &spans, budget, &stops, cancel,
         ) {
             Ok(mut outcome) => {
                 evaluations += outcome.report.evaluations;
