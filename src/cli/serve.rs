@@ -5,7 +5,7 @@
 
 use std::io::IsTerminal;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -14,7 +14,10 @@ use tracing_subscriber::EnvFilter;
 
 use super::CliError;
 use crate::service::{self, AppConfig, AppState, ServerConfig};
-use crate::store::{SqliteStore, Store};
+use crate::store::{
+    DEFAULT_POOL_SIZE, PostgresOptions, PostgresStore, SqliteStore, Store, is_postgres_url,
+    redact_url,
+};
 
 /// Runs the HTTP API (the default command).
 #[derive(Debug, Clone, Args)]
@@ -25,19 +28,27 @@ pub struct ServeArgs {
     /// Address to listen on.
     #[arg(long, env = "JOULEPLAN_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
-    /// SQLite database file (created with its directory); `:memory:` for a throw-away store.
+    /// The database: an SQLite file (created with its directory), `:memory:` for a throw-away
+    /// store, or a PostgreSQL URL (`postgres://user:password@host:5432/database`) for several
+    /// replicas sharing one database.
     #[arg(
         long,
         env = "JOULEPLAN_DB",
         default_value = "./data/jouleplan.sqlite3",
-        value_name = "PATH"
+        value_name = "PATH|URL",
+        hide_env_values = true
     )]
-    pub db: PathBuf,
-    /// Largest size of the database: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB). Beyond
-    /// it writes fail as on a full disk (503 unavailable; plans are returned unstored). At
-    /// least what the database already holds. No bound by default.
+    pub db: String,
+    /// Largest size of an SQLite database: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB).
+    /// Beyond it writes fail as on a full disk (503 unavailable; plans are returned unstored).
+    /// At least what the database already holds. No bound by default. (PostgreSQL: use the
+    /// server's own limits.)
     #[arg(long, env = "JOULEPLAN_DB_MAX_SIZE", value_parser = parse_size)]
     pub db_max_size: Option<usize>,
+    /// PostgreSQL only: the most database connections this process opens; a call that finds
+    /// all busy waits up to 5 s, then fails as unavailable (503).
+    #[arg(long, env = "JOULEPLAN_DB_POOL_SIZE", default_value_t = DEFAULT_POOL_SIZE, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub db_pool_size: u32,
     /// Planning jobs run at once [default: number of cores].
     #[arg(long, env = "JOULEPLAN_PLAN_WORKERS", value_parser = clap::value_parser!(u16).range(1..))]
     pub plan_workers: Option<u16>,
@@ -147,11 +158,11 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
     init_logging(args.log_format);
     let config = args.app_config()?;
     let server = args.server_config()?;
-    let store = open_store(&args.db, args.db_max_size)?;
+    let store = open_store(&args.db, args.db_max_size, args.db_pool_size)?;
     // Jobs a previous run left running are recovered by the job runner (`AppState::new`).
     service::seed_defaults(store.as_ref()).map_err(CliError::other)?;
     tracing::info!(
-        db = %args.db.display(),
+        db = %redact_url(&args.db),
         api_keys = config.api_keys.len(),
         body_limit = config.body_limit,
         request_timeout_s = config.request_timeout.as_secs_f64(),
@@ -201,11 +212,31 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
 /// How long a shutdown waits for running training jobs to stop.
 const JOB_SHUTDOWN: Duration = Duration::from_secs(10);
 
-fn open_store(db: &Path, max_size: Option<usize>) -> Result<Arc<dyn Store>, CliError> {
-    let store = if db == Path::new(":memory:") {
+/// The store `--db` names: PostgreSQL for a `postgres://` URL, else SQLite.
+fn open_store(
+    db: &str,
+    max_size: Option<usize>,
+    pool_size: u32,
+) -> Result<Arc<dyn Store>, CliError> {
+    if is_postgres_url(db) {
+        if max_size.is_some() {
+            return Err(CliError::input(
+                "--db-max-size bounds an SQLite database only; bound a PostgreSQL database \
+                 with the server's own means (quotas, a volume of its own)",
+            ));
+        }
+        let options = PostgresOptions {
+            pool_size,
+            ..PostgresOptions::default()
+        };
+        let store = PostgresStore::open(db, &options).map_err(CliError::other)?;
+        tracing::info!(pool_size, "connected to PostgreSQL");
+        return Ok(Arc::new(store));
+    }
+    let store = if db == ":memory:" {
         SqliteStore::in_memory()
     } else {
-        SqliteStore::open(db)
+        SqliteStore::open(Path::new(db))
     }
     .map_err(CliError::other)?;
     if let Some(max) = max_size {
@@ -318,7 +349,8 @@ mod tests {
         }
         let args = ServeArgs::from_env_and_defaults().unwrap();
         assert_eq!(args.addr, "127.0.0.1:8080".parse().unwrap());
-        assert_eq!(args.db, PathBuf::from("./data/jouleplan.sqlite3"));
+        assert_eq!(args.db, "./data/jouleplan.sqlite3");
+        assert_eq!(args.db_pool_size, DEFAULT_POOL_SIZE);
         let config = args.app_config().unwrap();
         assert_eq!(config.body_limit, 16 * 1024 * 1024);
         assert_eq!(config.request_timeout, Duration::from_secs(30));

@@ -1,20 +1,31 @@
 //! Persistence for the service: robots, identified models, plans, datasets and jobs.
 //!
 //! [`Store`] is the one interface the HTTP layer sees (as `Arc<dyn Store>`). Its methods are
-//! synchronous on purpose: the only back end is SQLite through rusqlite, which blocks, and a
-//! plain trait stays object-safe without boxing futures (`async_trait`). The service calls it
-//! through `tokio::task::spawn_blocking`, the same way it will run CPU-heavy planning, and the
-//! CLI and tests can call it directly.
+//! synchronous on purpose: both back ends block (rusqlite, and the synchronous `postgres`
+//! client), and a plain trait stays object-safe without boxing futures (`async_trait`). The
+//! service calls it through `tokio::task::spawn_blocking`, the same way it runs CPU-heavy
+//! planning, and the CLI and tests can call it directly.
 //!
-//! [`SqliteStore`] is the implementation, on a file (WAL journal, schema migrations versioned by
-//! `PRAGMA user_version`) or in memory for tests. Documents (robot specs, model documents,
-//! plans, settings, results) are stored as JSON text, so later modules define their shapes
-//! without a schema migration.
+//! Two implementations with the same semantics (one test-suite runs against both):
+//!
+//! - [`SqliteStore`], the embedded default: a file (WAL journal, schema migrations versioned by
+//!   `PRAGMA user_version`) or memory for tests. One process per file.
+//! - [`PostgresStore`] (`--db postgres://...`): several service replicas on one database, with
+//!   a bounded connection pool, migrations recorded in a `schema_migrations` table and applied
+//!   under an advisory lock, and jobs claimed with `FOR UPDATE SKIP LOCKED`.
+//!
+//! Documents (robot specs, model documents, plans, settings, results) are stored as JSON text,
+//! so later modules define their shapes without a schema migration, and a model document comes
+//! back byte for byte.
 //!
 //! Deleting a robot deletes everything that refers to it (models, plans, datasets, jobs):
-//! foreign keys with `ON DELETE CASCADE`.
+//! foreign keys with `ON DELETE CASCADE`. [`StoreError`] means the same on both back ends; in
+//! particular [`StoreError::Unavailable`] is trouble that may pass (disk full, lock timeouts,
+//! a database server that does not answer), which the API answers 503 with `Retry-After`.
 
 pub mod ids;
+mod postgres;
+pub mod scratch;
 mod sqlite;
 pub mod time;
 
@@ -24,6 +35,9 @@ mod tests;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+pub use self::postgres::{
+    DEFAULT_POOL_SIZE, PostgresOptions, PostgresStore, is_postgres_url, redact_url,
+};
 use crate::robot::RobotSpec;
 pub use ids::{InvalidRobotId, RobotId, new_id};
 pub use sqlite::SqliteStore;
@@ -86,6 +100,55 @@ impl From<rusqlite::Error> for StoreError {
 impl From<serde_json::Error> for StoreError {
     fn from(e: serde_json::Error) -> Self {
         Self::Backend(format!("stored JSON cannot be read: {e}"))
+    }
+}
+
+fn to_json(v: &impl serde::Serialize) -> StoreResult<String> {
+    Ok(serde_json::to_string(v)?)
+}
+
+fn from_json<T: serde::de::DeserializeOwned>(text: &str) -> StoreResult<T> {
+    Ok(serde_json::from_str(text)?)
+}
+
+fn opt_json(text: Option<String>) -> StoreResult<Option<Value>> {
+    text.map(|t| from_json(&t)).transpose()
+}
+
+fn robot_id(text: String) -> StoreResult<RobotId> {
+    RobotId::parse(&text).map_err(|e| StoreError::Backend(format!("stored robot id: {e}")))
+}
+
+/// The filter's robot, kind, status and limit as SQL parameters.
+fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&str>, i64) {
+    (
+        filter.robot_id.as_ref().map(RobotId::as_str),
+        filter.kind.as_deref(),
+        filter.status.map(JobStatus::as_str),
+        i64::from(filter.effective_limit()),
+    )
+}
+
+/// The tables of stored planning documents (plans and cycles share one layout).
+#[derive(Clone, Copy)]
+enum Documents {
+    Plans,
+    Cycles,
+}
+
+impl Documents {
+    fn table(self) -> &'static str {
+        match self {
+            Self::Plans => "plans",
+            Self::Cycles => "cycles",
+        }
+    }
+
+    fn id_prefix(self) -> &'static str {
+        match self {
+            Self::Plans => "plan",
+            Self::Cycles => "cycle",
+        }
     }
 }
 

@@ -19,9 +19,10 @@ use serde_json::Value;
 
 use super::time::now_ms;
 use super::{
-    DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
-    ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId,
-    RobotRecord, Store, StoreError, StoreResult, new_id,
+    DatasetFormat, DatasetInfo, DatasetRecord, Documents, JobOutcome, JobRecord, JobStatus,
+    ListFilter, ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId,
+    RobotRecord, Store, StoreError, StoreResult, filter_params, from_json, new_id, opt_json,
+    robot_id, to_json,
 };
 use crate::robot::RobotSpec;
 
@@ -237,22 +238,6 @@ fn migrate(conn: &mut Connection) -> StoreResult<()> {
         tracing::info!(schema_version = i + 1, "migrated the database");
     }
     Ok(())
-}
-
-fn to_json(v: &impl serde::Serialize) -> StoreResult<String> {
-    Ok(serde_json::to_string(v)?)
-}
-
-fn from_json<T: serde::de::DeserializeOwned>(text: &str) -> StoreResult<T> {
-    Ok(serde_json::from_str(text)?)
-}
-
-fn opt_json(text: Option<String>) -> StoreResult<Option<Value>> {
-    text.map(|t| from_json(&t)).transpose()
-}
-
-fn robot_id(text: String) -> StoreResult<RobotId> {
-    RobotId::parse(&text).map_err(|e| StoreError::Backend(format!("stored robot id: {e}")))
 }
 
 /// Whether an error is a uniqueness (primary key) violation.
@@ -526,39 +511,6 @@ fn finish_job(conn: &Connection, id: &str, outcome: &JobOutcome) -> StoreResult<
         )));
     }
     Ok(job)
-}
-
-/// The filter's robot, kind, status and limit as SQL parameters.
-fn filter_params(filter: &ListFilter) -> (Option<&str>, Option<&str>, Option<&str>, i64) {
-    (
-        filter.robot_id.as_ref().map(RobotId::as_str),
-        filter.kind.as_deref(),
-        filter.status.map(JobStatus::as_str),
-        i64::from(filter.effective_limit()),
-    )
-}
-
-/// The tables of stored planning documents (plans and cycles share one layout).
-#[derive(Clone, Copy)]
-enum Documents {
-    Plans,
-    Cycles,
-}
-
-impl Documents {
-    fn table(self) -> &'static str {
-        match self {
-            Self::Plans => "plans",
-            Self::Cycles => "cycles",
-        }
-    }
-
-    fn id_prefix(self) -> &'static str {
-        match self {
-            Self::Plans => "plan",
-            Self::Cycles => "cycle",
-        }
-    }
 }
 
 impl SqliteStore {

@@ -1,6 +1,17 @@
+//! The store's test-suite. Every test in [`on_both_backends!`] runs twice, as
+//! `store::tests::sqlite::NAME` and `store::tests::postgres::NAME`: each is a function of the
+//! [`Backend`] it opens its stores on. A PostgreSQL test works in a scratch database of its own
+//! (created on the server of `JOULEPLAN_TEST_POSTGRES`, default the local one, dropped at the
+//! end, also when the test fails) and fails loudly when no server answers;
+//! `JOULEPLAN_TEST_POSTGRES=skip` leaves them out explicitly. Tests of one back end's own
+//! features (SQLite's WAL and size limit; PostgreSQL's concurrent migrations, claims across
+//! replicas and pool bound) follow the shared ones.
+
+use std::sync::Arc;
+
 use serde_json::json;
 
-use super::sqlite::SCHEMA_VERSION;
+use super::scratch::{self, ScratchDatabase};
 use super::*;
 
 const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
@@ -13,12 +24,210 @@ fn id(text: &str) -> RobotId {
     RobotId::parse(text).unwrap()
 }
 
-fn store_with_robot() -> (SqliteStore, RobotId) {
-    let store = SqliteStore::in_memory().unwrap();
-    let rid = id("arm");
-    store.create_robot(&rid, &spec()).unwrap();
-    (store, rid)
+/// Which implementation a test runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Backend {
+    Sqlite,
+    Postgres,
 }
+
+/// A store under test, with what keeps it alive (a scratch database, a temporary directory).
+struct TestStore {
+    store: Arc<dyn Store>,
+    kind: Kind,
+    /// The directory of a file database (removed after the store has closed).
+    _dir: Option<tempfile::TempDir>,
+}
+
+enum Kind {
+    Sqlite(Arc<SqliteStore>),
+    /// The store is dropped before the database (field order), which is then dropped too.
+    Postgres(Arc<PostgresStore>, ScratchDatabase),
+}
+
+impl std::ops::Deref for TestStore {
+    type Target = dyn Store;
+
+    fn deref(&self) -> &Self::Target {
+        self.store.as_ref()
+    }
+}
+
+/// The tests' PostgreSQL server; panics (the test fails) when it is required and absent.
+fn pg_server() -> String {
+    scratch::test_server().expect("JOULEPLAN_TEST_POSTGRES=skip")
+}
+
+fn scratch_db() -> ScratchDatabase {
+    ScratchDatabase::create(&pg_server()).unwrap_or_else(|e| panic!("{e}"))
+}
+
+impl Backend {
+    /// A fresh, empty store (SQLite in memory).
+    fn open(self) -> TestStore {
+        match self {
+            Self::Sqlite => TestStore::sqlite(SqliteStore::in_memory().unwrap(), None),
+            Self::Postgres => {
+                let db = scratch_db();
+                let store = PostgresStore::open(db.url(), &PostgresOptions::default())
+                    .unwrap_or_else(|e| panic!("cannot open {}: {e}", db.name()));
+                TestStore::postgres(store, db)
+            }
+        }
+    }
+
+    /// A fresh store as the service keeps it: SQLite on a file (WAL, read connections).
+    fn open_durable(self) -> TestStore {
+        match self {
+            Self::Sqlite => {
+                let dir = tempfile::tempdir().unwrap();
+                let store = SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap();
+                TestStore::sqlite(store, Some(dir))
+            }
+            Self::Postgres => self.open(),
+        }
+    }
+
+    /// A fresh store holding the robot `arm`.
+    fn with_robot(self) -> (TestStore, RobotId) {
+        let store = self.open();
+        let rid = id("arm");
+        store.create_robot(&rid, &spec()).unwrap();
+        (store, rid)
+    }
+}
+
+impl TestStore {
+    fn sqlite(store: SqliteStore, dir: Option<tempfile::TempDir>) -> Self {
+        let store = Arc::new(store);
+        Self {
+            store: store.clone(),
+            kind: Kind::Sqlite(store),
+            _dir: dir,
+        }
+    }
+
+    fn postgres(store: PostgresStore, db: ScratchDatabase) -> Self {
+        let store = Arc::new(store);
+        Self {
+            store: store.clone(),
+            kind: Kind::Postgres(store, db),
+            _dir: None,
+        }
+    }
+
+    /// Runs `sql` in a write transaction on a connection of its own (SQLite: the writing one),
+    /// calls `while_open`, then rolls the transaction back.
+    fn hold_write(&self, sql: &str, while_open: impl FnOnce()) {
+        match &self.kind {
+            Kind::Sqlite(s) => {
+                let conn = s.conn();
+                conn.execute_batch(&format!("BEGIN IMMEDIATE; {sql};"))
+                    .unwrap();
+                while_open();
+                conn.execute_batch("ROLLBACK").unwrap();
+            }
+            Kind::Postgres(_, db) => {
+                let mut client = ::postgres::Client::connect(db.url(), ::postgres::NoTls).unwrap();
+                client.batch_execute(&format!("BEGIN; {sql};")).unwrap();
+                while_open();
+                client.batch_execute("ROLLBACK").unwrap();
+            }
+        }
+    }
+
+    fn shared(&self) -> Arc<dyn Store> {
+        self.store.clone()
+    }
+
+    /// The schema version of the database and the one this build writes.
+    fn schema_versions(&self) -> (i64, i64) {
+        match &self.kind {
+            Kind::Sqlite(s) => (s.schema_version().unwrap(), super::sqlite::SCHEMA_VERSION),
+            Kind::Postgres(s, _) => (s.schema_version().unwrap(), super::postgres::SCHEMA_VERSION),
+        }
+    }
+
+    /// From now on every write ending a job `succeeded` fails, as a full disk would in the
+    /// middle of the transaction (a trigger).
+    fn fail_succeeded(&self) {
+        match &self.kind {
+            Kind::Sqlite(s) => s
+                .execute_batch(
+                    "CREATE TEMP TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
+                     WHEN NEW.status = 'succeeded' \
+                     BEGIN SELECT RAISE(ABORT, 'injected failure'); END;",
+                )
+                .unwrap(),
+            Kind::Postgres(s, _) => s
+                .execute_batch(
+                    "CREATE OR REPLACE FUNCTION fail_succeeded() RETURNS trigger \
+                     LANGUAGE plpgsql AS $$ BEGIN RAISE EXCEPTION 'injected failure'; END $$; \
+                     CREATE TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
+                     FOR EACH ROW WHEN (NEW.status = 'succeeded') \
+                     EXECUTE FUNCTION fail_succeeded();",
+                )
+                .unwrap(),
+        }
+    }
+
+    /// Undoes [`fail_succeeded`](Self::fail_succeeded).
+    fn allow_succeeded(&self) {
+        match &self.kind {
+            Kind::Sqlite(s) => s.execute_batch("DROP TRIGGER fail_succeeded").unwrap(),
+            Kind::Postgres(s, _) => s
+                .execute_batch("DROP TRIGGER fail_succeeded ON jobs")
+                .unwrap(),
+        }
+    }
+}
+
+/// Generates `mod sqlite` and `mod postgres`, each with one `#[test]` per named test function
+/// (`fn NAME(backend: Backend)`), run on that back end.
+macro_rules! on_both_backends {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[test]
+                fn $name() {
+                    super::$name(super::Backend::Sqlite);
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[test]
+                fn $name() {
+                    if super::scratch::test_server().is_none() {
+                        eprintln!("skipped: JOULEPLAN_TEST_POSTGRES=skip");
+                        return;
+                    }
+                    super::$name(super::Backend::Postgres);
+                }
+            )*
+        }
+    };
+}
+
+on_both_backends!(
+    migrates_to_the_current_version,
+    meta_round_trips,
+    robot_crud,
+    model_versions_count_per_robot_and_one_is_active,
+    plans_insert_get_list_delete,
+    cycles_are_kept_apart_from_plans,
+    datasets_keep_content_apart_from_listing,
+    jobs_move_through_their_statuses,
+    deleting_a_robot_deletes_what_refers_to_it,
+    store_is_usable_as_a_shared_trait_object,
+    a_running_job_can_be_put_back_in_the_queue,
+    a_trained_model_and_its_job_end_are_stored_together,
+    a_failure_ending_the_job_leaves_no_model,
+    a_model_is_not_stored_for_a_job_that_has_ended,
+    a_job_is_succeeded_iff_its_model_exists,
+    reads_do_not_wait_for_a_write_in_progress,
+    documents_come_back_as_stored,
+);
 
 fn model(robot: &RobotId, activate: bool) -> NewModel {
     NewModel {
@@ -30,15 +239,18 @@ fn model(robot: &RobotId, activate: bool) -> NewModel {
     }
 }
 
-#[test]
-fn migrates_to_the_current_version() {
-    let store = SqliteStore::in_memory().unwrap();
-    assert_eq!(store.schema_version().unwrap(), SCHEMA_VERSION);
+fn migrates_to_the_current_version(backend: Backend) {
+    let store = backend.open();
+    let (version, current) = store.schema_versions();
+    assert_eq!(version, current);
+    assert!(current >= 1);
     store.ping().unwrap();
+    store.probe_write().unwrap();
 }
 
 #[test]
 fn file_store_uses_wal_and_reopens_without_migrating_again() {
+    use super::sqlite::SCHEMA_VERSION;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("nested").join("db.sqlite3");
     {
@@ -57,6 +269,7 @@ fn file_store_uses_wal_and_reopens_without_migrating_again() {
 
 #[test]
 fn refuses_a_newer_schema() {
+    use super::sqlite::SCHEMA_VERSION;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("db.sqlite3");
     {
@@ -70,18 +283,16 @@ fn refuses_a_newer_schema() {
     assert!(err.to_string().contains("newer"), "{err}");
 }
 
-#[test]
-fn meta_round_trips() {
-    let store = SqliteStore::in_memory().unwrap();
+fn meta_round_trips(backend: Backend) {
+    let store = backend.open();
     assert_eq!(store.get_meta("k").unwrap(), None);
     store.set_meta("k", "1").unwrap();
     store.set_meta("k", "2").unwrap();
     assert_eq!(store.get_meta("k").unwrap().as_deref(), Some("2"));
 }
 
-#[test]
-fn robot_crud() {
-    let store = SqliteStore::in_memory().unwrap();
+fn robot_crud(backend: Backend) {
+    let store = backend.open();
     let rid = id("arm");
     let created = store.create_robot(&rid, &spec()).unwrap();
     assert_eq!(created.spec, spec());
@@ -113,9 +324,8 @@ fn robot_crud() {
     assert_eq!(store.get_robot(&rid).unwrap(), None);
 }
 
-#[test]
-fn model_versions_count_per_robot_and_one_is_active() {
-    let (store, rid) = store_with_robot();
+fn model_versions_count_per_robot_and_one_is_active(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     let other = id("other");
     store.create_robot(&other, &spec()).unwrap();
     let m1 = store.insert_model(&model(&rid, false)).unwrap();
@@ -161,9 +371,8 @@ fn model_versions_count_per_robot_and_one_is_active() {
     ));
 }
 
-#[test]
-fn plans_insert_get_list_delete() {
-    let (store, rid) = store_with_robot();
+fn plans_insert_get_list_delete(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     let other = id("other");
     store.create_robot(&other, &spec()).unwrap();
     let new = |r: &RobotId, n: i64| NewPlan {
@@ -208,9 +417,8 @@ fn plans_insert_get_list_delete() {
     ));
 }
 
-#[test]
-fn datasets_keep_content_apart_from_listing() {
-    let (store, rid) = store_with_robot();
+fn datasets_keep_content_apart_from_listing(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     let content = b"t,q1\n0,0.5\n".to_vec();
     let info = store
         .insert_dataset(&NewDataset {
@@ -238,9 +446,8 @@ fn datasets_keep_content_apart_from_listing() {
     assert_eq!(store.get_dataset(&info.id).unwrap(), None);
 }
 
-#[test]
-fn jobs_move_through_their_statuses() {
-    let (store, rid) = store_with_robot();
+fn jobs_move_through_their_statuses(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     let new = |kind: &str| NewJob {
         robot_id: rid.clone(),
         kind: kind.into(),
@@ -317,9 +524,8 @@ fn jobs_move_through_their_statuses() {
     ));
 }
 
-#[test]
-fn deleting_a_robot_deletes_what_refers_to_it() {
-    let (store, rid) = store_with_robot();
+fn deleting_a_robot_deletes_what_refers_to_it(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     store.insert_model(&model(&rid, true)).unwrap();
     let plan = store
         .insert_plan(&NewPlan {
@@ -350,9 +556,9 @@ fn deleting_a_robot_deletes_what_refers_to_it() {
     assert!(store.get_job(&job.id).unwrap().is_none());
 }
 
-#[test]
-fn store_is_usable_as_a_shared_trait_object() {
-    let store: std::sync::Arc<dyn Store> = std::sync::Arc::new(SqliteStore::in_memory().unwrap());
+fn store_is_usable_as_a_shared_trait_object(backend: Backend) {
+    let backing = backend.open();
+    let store = backing.shared();
     let handles: Vec<_> = (0..4)
         .map(|i| {
             let store = store.clone();
@@ -369,9 +575,8 @@ fn store_is_usable_as_a_shared_trait_object() {
     assert_eq!(store.list_robots().unwrap().len(), 4);
 }
 
-#[test]
-fn a_running_job_can_be_put_back_in_the_queue() {
-    let (store, rid) = store_with_robot();
+fn a_running_job_can_be_put_back_in_the_queue(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     let new = |n: i64| NewJob {
         robot_id: rid.clone(),
         kind: "train".into(),
@@ -402,12 +607,7 @@ fn a_running_job_can_be_put_back_in_the_queue() {
     ));
 }
 
-/// A `TEMP` trigger that makes every write ending a job `succeeded` fail, as a full disk would
-/// in the middle of the transaction.
-const FAIL_SUCCEEDED: &str = "CREATE TEMP TRIGGER fail_succeeded BEFORE UPDATE OF status ON jobs \
-     WHEN NEW.status = 'succeeded' BEGIN SELECT RAISE(ABORT, 'injected failure'); END;";
-
-fn running_job(store: &SqliteStore, robot: &RobotId) -> JobRecord {
+fn running_job(store: &dyn Store, robot: &RobotId) -> JobRecord {
     let job = store
         .insert_job(&NewJob {
             robot_id: robot.clone(),
@@ -424,10 +624,9 @@ fn result_of(info: &ModelInfo) -> Value {
     json!({"model_version": info.version})
 }
 
-#[test]
-fn a_trained_model_and_its_job_end_are_stored_together() {
-    let (store, rid) = store_with_robot();
-    let job = running_job(&store, &rid);
+fn a_trained_model_and_its_job_end_are_stored_together(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let job = running_job(&*store, &rid);
     let (info, ended) = store
         .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
         .unwrap();
@@ -439,12 +638,11 @@ fn a_trained_model_and_its_job_end_are_stored_together() {
     assert_eq!(store.active_model(&rid).unwrap().unwrap().version, 1);
 }
 
-#[test]
-fn a_failure_ending_the_job_leaves_no_model() {
-    let (store, rid) = store_with_robot();
+fn a_failure_ending_the_job_leaves_no_model(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     store.insert_model(&model(&rid, true)).unwrap();
-    let job = running_job(&store, &rid);
-    store.execute_batch(FAIL_SUCCEEDED).unwrap();
+    let job = running_job(&*store, &rid);
+    store.fail_succeeded();
     let err = store
         .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
         .unwrap_err();
@@ -459,17 +657,16 @@ fn a_failure_ending_the_job_leaves_no_model() {
         JobStatus::Running
     );
     // The version number was not used up either.
-    store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+    store.allow_succeeded();
     let (info, _) = store
         .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
         .unwrap();
     assert_eq!(info.version, 2);
 }
 
-#[test]
-fn a_model_is_not_stored_for_a_job_that_has_ended() {
-    let (store, rid) = store_with_robot();
-    let job = running_job(&store, &rid);
+fn a_model_is_not_stored_for_a_job_that_has_ended(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let job = running_job(&*store, &rid);
     store.finish_job(&job.id, &JobOutcome::Canceled).unwrap();
     let err = store
         .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
@@ -484,17 +681,16 @@ fn a_model_is_not_stored_for_a_job_that_has_ended() {
 }
 
 /// Whatever the job's state, a job is succeeded exactly when its model is stored.
-#[test]
-fn a_job_is_succeeded_iff_its_model_exists() {
-    let (store, rid) = store_with_robot();
+fn a_job_is_succeeded_iff_its_model_exists(backend: Backend) {
+    let (store, rid) = backend.with_robot();
     for inject in [false, true, false] {
-        let job = running_job(&store, &rid);
+        let job = running_job(&*store, &rid);
         if inject {
-            store.execute_batch(FAIL_SUCCEEDED).unwrap();
+            store.fail_succeeded();
         }
         let stored = store.finish_job_with_model(&job.id, &model(&rid, false), &result_of);
         if inject {
-            store.execute_batch("DROP TRIGGER fail_succeeded").unwrap();
+            store.allow_succeeded();
         }
         let status = store.get_job(&job.id).unwrap().unwrap().status;
         assert_eq!(stored.is_ok(), !inject);
@@ -523,13 +719,11 @@ fn a_job_is_succeeded_iff_its_model_exists() {
 
 /// Reads go to the read connections of a file database: they answer, with the last committed
 /// state, while a write transaction holds the writing connection.
-#[test]
-fn reads_do_not_wait_for_a_write_in_progress() {
-    use std::sync::{Arc, mpsc};
+fn reads_do_not_wait_for_a_write_in_progress(backend: Backend) {
+    use std::sync::mpsc;
     use std::time::Duration;
 
-    let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap());
+    let store = Arc::new(backend.open_durable());
     let rid = id("arm");
     store.create_robot(&rid, &spec()).unwrap();
     // A write made just before is visible to the reads at once.
@@ -540,12 +734,10 @@ fn reads_do_not_wait_for_a_write_in_progress() {
     let writer = {
         let store = store.clone();
         std::thread::spawn(move || {
-            let conn = store.conn();
-            conn.execute_batch("BEGIN IMMEDIATE; DELETE FROM robots;")
-                .unwrap();
-            held_tx.send(()).unwrap();
-            let _ = release_rx.recv_timeout(Duration::from_secs(30));
-            conn.execute_batch("ROLLBACK").unwrap();
+            store.hold_write("DELETE FROM robots", || {
+                held_tx.send(()).unwrap();
+                let _ = release_rx.recv_timeout(Duration::from_secs(30));
+            });
         })
     };
     held_rx.recv().unwrap();
@@ -579,7 +771,9 @@ fn reads_do_not_wait_for_a_write_in_progress() {
 
 #[test]
 fn a_store_at_its_size_limit_fails_writes_as_unavailable_and_still_reads() {
-    let (store, rid) = store_with_robot();
+    let store = SqliteStore::in_memory().unwrap();
+    let rid = id("arm");
+    store.create_robot(&rid, &spec()).unwrap();
     store.limit_size(0).unwrap();
     // A document of many pages cannot fit in the pages the database already has.
     let big = NewPlan {
@@ -601,4 +795,357 @@ fn a_store_at_its_size_limit_fails_writes_as_unavailable_and_still_reads() {
     store.limit_size(1 << 30).unwrap();
     store.insert_plan(&big).unwrap();
     store.probe_write().unwrap();
+}
+
+fn cycles_are_kept_apart_from_plans(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let cycle = store
+        .insert_cycle(&NewPlan {
+            robot_id: rid.clone(),
+            request: json!({"waypoints": 3}),
+            plan: json!({"cycle_time_s": 2.5, "samples": [[0.0, 1.0]]}),
+        })
+        .unwrap();
+    assert!(cycle.id.starts_with("cycle_"));
+    assert_eq!(store.get_cycle(&cycle.id).unwrap().unwrap(), cycle);
+    assert_eq!(store.get_plan(&cycle.id).unwrap(), None);
+    assert!(
+        store
+            .list_plans(&ListFilter::robot(&rid))
+            .unwrap()
+            .is_empty()
+    );
+    let listed = store
+        .list_cycle_summaries(&ListFilter::robot(&rid))
+        .unwrap();
+    assert_eq!(listed.len(), 1);
+    assert_eq!(listed[0].plan, json!({"cycle_time_s": 2.5}));
+    assert!(!store.delete_plan(&cycle.id).unwrap());
+    assert!(store.delete_cycle(&cycle.id).unwrap());
+    assert_eq!(store.get_cycle(&cycle.id).unwrap(), None);
+    assert!(matches!(
+        store.insert_cycle(&NewPlan {
+            robot_id: id("ghost"),
+            request: json!({}),
+            plan: json!({}),
+        }),
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+/// Documents, numbers and bytes come back exactly as they were stored, on either back end.
+fn documents_come_back_as_stored(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    // A model document keeps its bytes: spacing, key order, escapes, non-ASCII text.
+    let document = "{ \"z\": 1,\n  \"a\": [0.1, 1e-300, 12345678901234567890],\t\"name\": \"Gr\u{fc}\u{df}e \\u00e9 \\\"q\\\"\" }";
+    let info = store
+        .insert_model(&NewModel {
+            document: document.to_owned(),
+            ..model(&rid, true)
+        })
+        .unwrap();
+    assert_eq!(info.size, document.len() as i64);
+    assert_eq!(
+        store
+            .get_model(&rid, info.version)
+            .unwrap()
+            .unwrap()
+            .document,
+        document
+    );
+    // Values round-trip, also through a plan listing without samples.
+    let plan = json!({
+        "energy_j": 0.1 + 0.2,
+        "tiny": 5e-324,
+        "big": u64::MAX,
+        "negative": -7,
+        "text": "\u{1f916} \u{0} tab\t",
+        "nested": {"samples": [1, 2]},
+        "samples": [{"t": 0.0, "q": [1.0, -2.5]}],
+    });
+    let stored = store
+        .insert_plan(&NewPlan {
+            robot_id: rid.clone(),
+            request: json!({"empty": {}, "list": []}),
+            plan: plan.clone(),
+        })
+        .unwrap();
+    let got = store.get_plan(&stored.id).unwrap().unwrap();
+    assert_eq!(got.plan, plan);
+    assert_eq!(got.request, json!({"empty": {}, "list": []}));
+    let summary = &store.list_plan_summaries(&ListFilter::robot(&rid)).unwrap()[0];
+    let mut expected = plan.clone();
+    expected.as_object_mut().unwrap().remove("samples");
+    assert_eq!(summary.plan, expected);
+    // Dataset content is bytes, all 256 values.
+    let content: Vec<u8> = (0..=255u8).chain([0, 0, 255]).collect();
+    let ds = store
+        .insert_dataset(&NewDataset {
+            robot_id: rid.clone(),
+            summary: json!({"samples": 0}),
+            format: DatasetFormat::CsvGzip,
+            content: content.clone(),
+        })
+        .unwrap();
+    let got = store.get_dataset(&ds.id).unwrap().unwrap();
+    assert_eq!(got.content, content);
+    assert_eq!(got.info.format, DatasetFormat::CsvGzip);
+    assert_eq!(got.info.size, content.len() as i64);
+}
+
+/// Tests of the PostgreSQL store's own features: several stores (replicas) on one database.
+mod postgres_only {
+    use std::sync::{Arc, Barrier};
+    use std::time::{Duration, Instant};
+
+    use super::super::postgres::{MIGRATIONS, SCHEMA_VERSION};
+    use super::*;
+
+    /// The server, or `None` (the test returns) when `JOULEPLAN_TEST_POSTGRES=skip`.
+    fn server() -> Option<String> {
+        let server = scratch::test_server();
+        if server.is_none() {
+            eprintln!("skipped: JOULEPLAN_TEST_POSTGRES=skip");
+        }
+        server
+    }
+
+    fn open(url: &str) -> PostgresStore {
+        PostgresStore::open(url, &PostgresOptions::default()).unwrap()
+    }
+
+    fn client(url: &str) -> ::postgres::Client {
+        ::postgres::Client::connect(url, ::postgres::NoTls).unwrap()
+    }
+
+    #[test]
+    fn replicas_starting_at_once_migrate_once() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        let start = Arc::new(Barrier::new(4));
+        let starting: Vec<_> = (0..4)
+            .map(|_| {
+                let url = db.url().to_owned();
+                let start = start.clone();
+                std::thread::spawn(move || {
+                    start.wait();
+                    PostgresStore::open(&url, &PostgresOptions::default())
+                })
+            })
+            .collect();
+        let opened: Vec<_> = starting.into_iter().map(|h| h.join().unwrap()).collect();
+        for store in &opened {
+            let store = store.as_ref().unwrap();
+            assert_eq!(store.schema_version().unwrap(), SCHEMA_VERSION);
+        }
+        drop(opened);
+        let rows = client(db.url())
+            .query(
+                "SELECT version FROM schema_migrations ORDER BY version",
+                &[],
+            )
+            .unwrap();
+        let versions: Vec<i64> = rows.iter().map(|r| r.get(0)).collect();
+        let expected: Vec<i64> = MIGRATIONS.iter().map(|(v, _, _)| *v).collect();
+        assert_eq!(versions, expected);
+        // Reopening finds nothing to do and keeps the data.
+        let store = open(db.url());
+        store.create_robot(&id("arm"), &spec()).unwrap();
+        drop(store);
+        assert!(open(db.url()).robot_exists(&id("arm")).unwrap());
+    }
+
+    #[test]
+    fn refuses_a_newer_schema() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        drop(open(db.url()));
+        client(db.url())
+            .execute(
+                "INSERT INTO schema_migrations (version, description, applied_at) \
+                 VALUES ($1, 'from the future', 0)",
+                &[&(SCHEMA_VERSION + 1)],
+            )
+            .unwrap();
+        let Err(err) = PostgresStore::open(db.url(), &PostgresOptions::default()) else {
+            panic!("opened a newer database");
+        };
+        assert!(matches!(err, StoreError::Backend(_)), "{err:?}");
+        assert!(err.to_string().contains("newer"), "{err}");
+    }
+
+    /// Two replicas claiming from one queue at once: every job is taken exactly once.
+    #[test]
+    fn replicas_never_claim_the_same_job() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        let a: Arc<dyn Store> = Arc::new(open(db.url()));
+        let b: Arc<dyn Store> = Arc::new(open(db.url()));
+        let rid = id("arm");
+        a.create_robot(&rid, &spec()).unwrap();
+        let mut queued: Vec<String> = (0..40)
+            .map(|n| {
+                a.insert_job(&NewJob {
+                    robot_id: rid.clone(),
+                    kind: "train".into(),
+                    settings: json!({"n": n}),
+                })
+                .unwrap()
+                .id
+            })
+            .collect();
+        let start = Arc::new(Barrier::new(4));
+        let workers: Vec<_> = [&a, &a, &b, &b]
+            .into_iter()
+            .map(|store| {
+                let store = store.clone();
+                let start = start.clone();
+                std::thread::spawn(move || {
+                    start.wait();
+                    let mut mine = Vec::new();
+                    while let Some(job) = store.claim_next_job(&["train"]).unwrap() {
+                        assert_eq!(job.status, JobStatus::Running);
+                        mine.push(job.id);
+                    }
+                    mine
+                })
+            })
+            .collect();
+        let mut claimed: Vec<String> = workers
+            .into_iter()
+            .flat_map(|h| h.join().unwrap())
+            .collect();
+        claimed.sort();
+        queued.sort();
+        assert_eq!(claimed, queued);
+        assert!(b.claim_next_job(&[]).unwrap().is_none());
+    }
+
+    /// A call that waits for a row lock longer than the lock timeout fails as unavailable, and
+    /// a call that finds every pooled connection busy past the acquire timeout too; both pass
+    /// once the lock is released.
+    #[test]
+    fn lock_and_pool_waits_fail_as_unavailable() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        let url = format!("{}?options=-c%20lock_timeout%3D300", db.url());
+        let options = PostgresOptions {
+            pool_size: 1,
+            acquire_timeout: Duration::from_millis(300),
+            ..PostgresOptions::default()
+        };
+        let store = Arc::new(PostgresStore::open(&url, &options).unwrap());
+        let rid = id("arm");
+        store.create_robot(&rid, &spec()).unwrap();
+
+        let mut locker = client(db.url());
+        locker
+            .batch_execute("BEGIN; SELECT * FROM robots WHERE id = 'arm' FOR UPDATE")
+            .unwrap();
+        // The next model version needs the robot's row: the lock timeout ends the wait.
+        let started = Instant::now();
+        let err = store.insert_model(&model(&rid, true)).unwrap_err();
+        assert!(matches!(err, StoreError::Unavailable(_)), "{err:?}");
+        assert!(started.elapsed() < Duration::from_secs(4));
+
+        // While the only connection waits for the lock, another call gets no connection.
+        let waiting = {
+            let store = store.clone();
+            let rid = rid.clone();
+            std::thread::spawn(move || {
+                let deadline = Instant::now() + Duration::from_secs(10);
+                loop {
+                    match store.insert_model(&model(&rid, true)) {
+                        Err(StoreError::Unavailable(_)) if Instant::now() < deadline => {}
+                        other => return other,
+                    }
+                }
+            })
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let busy = loop {
+            match store.get_robot(&rid) {
+                Err(e @ StoreError::Unavailable(_)) => break e,
+                Ok(_) if Instant::now() < deadline => {}
+                other => panic!("expected no free connection: {other:?}"),
+            }
+        };
+        assert!(
+            busy.to_string().contains("no PostgreSQL connection"),
+            "{busy}"
+        );
+        locker.batch_execute("ROLLBACK").unwrap();
+        let info = waiting.join().unwrap().unwrap();
+        assert_eq!(info.version, 1);
+        assert_eq!(
+            store.get_robot(&rid).unwrap().unwrap().active_model_version,
+            Some(1)
+        );
+    }
+
+    #[test]
+    fn a_server_that_does_not_answer_is_unavailable() {
+        let options = PostgresOptions {
+            acquire_timeout: Duration::from_millis(500),
+            connect_timeout: Duration::from_millis(500),
+            ..PostgresOptions::default()
+        };
+        // Port 1: nothing listens there.
+        let Err(err) = PostgresStore::open("postgres://postgres@127.0.0.1:1/none", &options) else {
+            panic!("connected to nothing");
+        };
+        assert!(matches!(err, StoreError::Unavailable(_)), "{err:?}");
+        let Err(err) = PostgresStore::open("mysql://nope", &options) else {
+            panic!("took a URL of another database");
+        };
+        assert!(matches!(err, StoreError::Backend(_)), "{err:?}");
+    }
+
+    /// Connections the server closed (a restart, an administrator) are replaced unnoticed.
+    #[test]
+    fn closed_connections_are_replaced() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        let store = open(db.url());
+        store.create_robot(&id("arm"), &spec()).unwrap();
+        let terminated = client(db.url())
+            .query(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity \
+                 WHERE datname = $1 AND pid <> pg_backend_pid()",
+                &[&db.name()],
+            )
+            .unwrap();
+        assert!(!terminated.is_empty());
+        assert!(store.robot_exists(&id("arm")).unwrap());
+        store.ping().unwrap();
+    }
+
+    /// The scratch database is gone once its guard is dropped, also after a failed test.
+    #[test]
+    fn scratch_databases_are_dropped() {
+        let Some(server) = server() else {
+            return;
+        };
+        let db = scratch_db();
+        let name = db.name().to_owned();
+        let panicked = std::panic::catch_unwind(move || {
+            let _db = db;
+            panic!("a failing test");
+        });
+        assert!(panicked.is_err());
+        let exists = client(&server)
+            .query_opt("SELECT 1 FROM pg_database WHERE datname = $1", &[&name])
+            .unwrap();
+        assert!(exists.is_none(), "{name} is still there");
+    }
 }
