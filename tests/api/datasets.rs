@@ -77,7 +77,7 @@ async fn an_uploaded_csv_is_trained_on_and_its_model_becomes_active() {
         before["active_model_version"]
     );
     // The models table has it, trained on this dataset.
-    let model = app.store.active_model(&reference()).unwrap().unwrap();
+    let model = app.with_store(|s| s.active_model(&reference()).unwrap().unwrap());
     assert_eq!(model.version, version);
     assert_eq!(model.method, "iwoa-rbf");
     let document: Value = serde_json::from_str(&model.document).unwrap();
@@ -124,7 +124,7 @@ async fn an_uploaded_json_dataset_is_accepted() {
     assert_eq!(job["result"]["method"], "physical");
     assert_eq!(job["result"]["activated"], false);
     let version = job["result"]["model_version"].as_i64().unwrap();
-    let model = app.store.get_model(&reference(), version).unwrap().unwrap();
+    let model = app.with_store(|s| s.get_model(&reference(), version).unwrap().unwrap());
     assert!(!model.active);
     // The same samples as the CSV: the same fingerprint.
     let csv = app.upload_csv("train=false", CSV).await.json();
@@ -268,12 +268,7 @@ async fn training_on_a_stored_dataset() {
     let robot = app.get("/v1/robots/food-robot-6dof").await.json();
     assert_eq!(robot["active_model_version"], before);
     let version = done["result"]["model_version"].as_i64().unwrap();
-    assert!(
-        app.store
-            .get_model(&reference(), version)
-            .unwrap()
-            .is_some()
-    );
+    assert!(app.with_store(|s| s.get_model(&reference(), version).unwrap().is_some()));
 
     // The body is checked like any other.
     let problem = app

@@ -1,4 +1,10 @@
-//! [`TestApp`]: the service's router over an in-memory store, and small request helpers.
+//! [`TestApp`]: the service's router over a fresh store, and small request helpers.
+//!
+//! The store is SQLite in memory, or, with `JOULEPLAN_TEST_API_STORE=postgres`, a scratch
+//! PostgreSQL database of the test's own on the server of `JOULEPLAN_TEST_POSTGRES` (default
+//! the local one), dropped with the app: the same tests, run on either back end
+//! ([`fresh_store`]). The PostgreSQL client blocks, so whatever touches the store outside a
+//! request runs off the async runtime ([`off_runtime`], [`TestApp::with_store`]).
 
 use std::sync::Arc;
 
@@ -7,7 +13,8 @@ use axum::body::Body;
 use axum::http::{HeaderMap, Method, Request, StatusCode};
 use http_body_util::BodyExt;
 use jouleplan::service::{self, AppConfig, AppState, PROBLEM_JSON, Problem};
-use jouleplan::store::{SqliteStore, Store};
+use jouleplan::store::scratch::{self, ScratchDatabase};
+use jouleplan::store::{PostgresOptions, PostgresStore, SqliteStore, Store};
 use serde_json::Value;
 use tower::ServiceExt;
 
@@ -60,9 +67,46 @@ pub fn small_robot(name: &str) -> Value {
     serde_json::json!({"name": name, "joints": [joint("j1"), joint("j2")]})
 }
 
+/// The variable choosing the API tests' store: `sqlite` (the default) or `postgres`.
+pub const STORE_VAR: &str = "JOULEPLAN_TEST_API_STORE";
+
+/// A fresh, empty store of the back end [`STORE_VAR`] names, with the scratch database that
+/// holds a PostgreSQL one.
+pub fn fresh_store() -> (Arc<dyn Store>, Option<Arc<ScratchDatabase>>) {
+    match std::env::var(STORE_VAR).as_deref() {
+        Err(_) | Ok("" | "sqlite") => (Arc::new(SqliteStore::in_memory().unwrap()), None),
+        Ok("postgres") => off_runtime(|| {
+            let server = scratch::test_server()
+                .expect("JOULEPLAN_TEST_API_STORE=postgres needs a server, not skip");
+            let db = ScratchDatabase::create(&server).unwrap_or_else(|e| panic!("{e}"));
+            let options = PostgresOptions {
+                pool_size: 4,
+                ..PostgresOptions::default()
+            };
+            let store = PostgresStore::open(db.url(), &options)
+                .unwrap_or_else(|e| panic!("cannot open {}: {e}", db.name()));
+            let store: Arc<dyn Store> = Arc::new(store);
+            (store, Some(Arc::new(db)))
+        }),
+        Ok(other) => panic!("{STORE_VAR}={other}: use sqlite or postgres"),
+    }
+}
+
+/// Runs `f` on a plain thread, off the async runtime, and returns what it returns.
+pub fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    std::thread::scope(|scope| {
+        scope
+            .spawn(f)
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    })
+}
+
 pub struct TestApp {
     pub router: Router,
     pub store: Arc<dyn Store>,
+    /// The scratch database of a PostgreSQL run (dropped after the store).
+    pub _db: Option<Arc<ScratchDatabase>>,
 }
 
 impl TestApp {
@@ -72,15 +116,31 @@ impl TestApp {
     }
 
     pub fn with_config(config: AppConfig) -> Self {
-        Self::over(Arc::new(SqliteStore::in_memory().unwrap()), config)
+        let (store, db) = fresh_store();
+        Self::on(store, config, db)
     }
 
-    /// Over a store the test keeps a handle on (to limit its size, say), seeded.
+    /// Over an SQLite store the test keeps a handle on (to limit its size, say), seeded.
     pub fn over(store: Arc<SqliteStore>, config: AppConfig) -> Self {
-        let store: Arc<dyn Store> = store;
-        service::seed_defaults(store.as_ref()).unwrap();
-        let router = service::app(AppState::new(store.clone(), config));
-        Self { router, store }
+        Self::on(store, config, None)
+    }
+
+    /// Over `store`, seeded like a first start.
+    pub fn on(store: Arc<dyn Store>, config: AppConfig, db: Option<Arc<ScratchDatabase>>) -> Self {
+        let router = off_runtime(|| {
+            service::seed_defaults(store.as_ref()).unwrap();
+            service::app(AppState::new(store.clone(), config))
+        });
+        Self {
+            router,
+            store,
+            _db: db,
+        }
+    }
+
+    /// Runs `f` on the store, off the async runtime.
+    pub fn with_store<T: Send>(&self, f: impl FnOnce(&dyn Store) -> T + Send) -> T {
+        off_runtime(|| f(self.store.as_ref()))
     }
 
     pub async fn send(&self, request: Request<Body>) -> TestResponse {

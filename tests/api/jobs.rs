@@ -17,7 +17,9 @@ use jouleplan::store::{SqliteStore, Store};
 use serde_json::{Value, json};
 use tower::ServiceExt;
 
-use crate::helpers::{TestApp, TestResponse, small_robot};
+use jouleplan::store::scratch::ScratchDatabase;
+
+use crate::helpers::{TestApp, TestResponse, fresh_store, off_runtime, small_robot};
 
 /// The 200-sample reference dataset.
 pub const CSV: &str = include_str!("../../fixtures/datasets/food-robot-6dof-200.csv");
@@ -50,17 +52,28 @@ pub fn manual() -> AppConfig {
 }
 
 impl JobsApp {
+    /// On a fresh store ([`fresh_store`]: SQLite, or PostgreSQL by choice).
     pub fn new(config: AppConfig) -> Self {
-        let store: Arc<dyn Store> = Arc::new(SqliteStore::in_memory().unwrap());
-        Self::on(store, config)
+        let (store, db) = fresh_store();
+        Self::on_db(store, config, db)
     }
 
     pub fn on(store: Arc<dyn Store>, config: AppConfig) -> Self {
-        service::seed_defaults(store.as_ref()).unwrap();
-        let state = AppState::new(store.clone(), config);
+        Self::on_db(store, config, None)
+    }
+
+    fn on_db(store: Arc<dyn Store>, config: AppConfig, db: Option<Arc<ScratchDatabase>>) -> Self {
+        let state = off_runtime(|| {
+            service::seed_defaults(store.as_ref()).unwrap();
+            AppState::new(store.clone(), config)
+        });
         let router = service::app(state.clone());
         Self {
-            app: TestApp { router, store },
+            app: TestApp {
+                router,
+                store,
+                _db: db,
+            },
             state,
         }
     }
@@ -461,7 +474,7 @@ async fn a_restart_resumes_queued_and_interrupted_jobs() {
         }
         // The first two are taken by a worker when the process stops.
         for _ in 0..2 {
-            app.store.claim_next_job(&["train"]).unwrap().unwrap();
+            app.with_store(|s| s.claim_next_job(&["train"]).unwrap().unwrap());
         }
         let running = app.get("/v1/jobs?status=running").await.json();
         assert_eq!(running["jobs"].as_array().unwrap().len(), 2);

@@ -1,6 +1,7 @@
 //! The HTTP API as a client sees it: one test binary, a module per area, every test through
-//! [`helpers::TestApp`] (the real router on an in-memory store, no socket) except the ones in
-//! `server` that bind a real port or reopen a database file. `jobs` and `datasets` drive the
+//! [`helpers::TestApp`] (the real router on a fresh store, no socket) except the ones in
+//! `server` that bind a real port or reopen a database file. The store is SQLite in memory;
+//! `JOULEPLAN_TEST_API_STORE=postgres` runs the same tests on PostgreSQL (see `helpers`). `jobs` and `datasets` drive the
 //! training-job runner through `jobs::JobsApp`.
 
 mod cycles;

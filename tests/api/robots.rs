@@ -85,15 +85,16 @@ async fn list_shows_summaries_by_id_with_the_active_model() {
     )
     .await;
     let rid = RobotId::parse("a-arm").unwrap();
-    app.store
-        .insert_model(&NewModel {
+    app.with_store(|s| {
+        s.insert_model(&NewModel {
             robot_id: rid,
             method: "rbf-iwoa".into(),
             document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })
-        .unwrap();
+        .unwrap()
+    });
     let list = app.get("/v1/robots").await.json();
     let robots = list["robots"].as_array().unwrap();
     assert_eq!(robots.len(), 2);
@@ -175,19 +176,20 @@ async fn delete_removes_the_robot_and_what_belongs_to_it() {
     )
     .await;
     let rid = RobotId::parse("arm").unwrap();
-    app.store
-        .insert_model(&NewModel {
+    app.with_store(|s| {
+        s.insert_model(&NewModel {
             robot_id: rid.clone(),
             method: "m".into(),
             document: "{}".into(),
             metrics: json!({}),
             activate: true,
         })
-        .unwrap();
+        .unwrap()
+    });
     let deleted = app.delete("/v1/robots/arm").await;
     assert_eq!(deleted.status, 204);
     assert!(deleted.body.is_empty());
-    assert!(app.store.list_models(&rid).unwrap().is_empty());
+    assert!(app.with_store(|s| s.list_models(&rid).unwrap().is_empty()));
     app.get("/v1/robots/arm").await.problem(404);
     app.delete("/v1/robots/arm").await.problem(404);
 }

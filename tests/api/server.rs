@@ -89,6 +89,7 @@ async fn a_restart_on_the_same_file_finds_everything() {
         crate::helpers::TestApp {
             router: service::app(AppState::new(store.clone(), AppConfig::default())),
             store,
+            _db: None,
         }
     };
     let (created, models, plan) = {
