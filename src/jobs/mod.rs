@@ -10,7 +10,9 @@
 //! `queued -> running -> succeeded | failed | canceled` (meilisearch's task statuses). A queued
 //! job can be canceled at once; a running one gets its cancel flag raised, which
 //! [`pipeline::train`] checks after every optimiser iteration, so it ends `canceled` within
-//! one iteration. A succeeded job's model is inserted as the robot's next model version and,
+//! one iteration. A cancel recorded in the store by another process (a replica on the same
+//! PostgreSQL database) is seen at the job's next progress write, which returns the stored
+//! row: it ends within one iteration more than `persist_interval`. A succeeded job's model is inserted as the robot's next model version and,
 //! unless its settings say `activate: false`, made the active one, in the same transaction
 //! that marks the job succeeded ([`Store::finish_job_with_model`]): a crash or a failed write
 //! never leaves a stored model behind a job that is queued again and trains a duplicate;
@@ -1065,14 +1067,28 @@ impl Inner {
         };
         if let Some(record) = record {
             *last_persist = Some(Instant::now());
-            self.persist_progress(id, &record);
+            // The write returns the stored row: a cancel recorded there by another replica (or
+            // another process on the database) reaches the job here, within one interval.
+            let stored = self.persist_progress(id, &record);
+            if stored.is_some_and(|job| job.cancel_requested) {
+                let mut shared = self.lock();
+                if let Some(live) = shared.live.get_mut(id) {
+                    live.user_cancel = true;
+                    live.cancel.store(true, Ordering::SeqCst);
+                }
+            }
         }
     }
 
-    fn persist_progress(&self, id: &str, record: &ProgressRecord) {
+    /// Writes the progress to the store; the job's row as stored then, unless the write failed.
+    fn persist_progress(&self, id: &str, record: &ProgressRecord) -> Option<JobRecord> {
         let value = serde_json::to_value(record).unwrap_or(Value::Null);
-        if let Err(e) = self.store.update_job_progress(id, &value) {
-            tracing::warn!(job = id, error = %e, "cannot record the job's progress");
+        match self.store.update_job_progress(id, &value) {
+            Ok(job) => Some(job),
+            Err(e) => {
+                tracing::warn!(job = id, error = %e, "cannot record the job's progress");
+                None
+            }
         }
     }
 
@@ -1087,7 +1103,7 @@ impl Inner {
                 // Nothing is left (the refinement's estimate is an upper bound).
                 p.eta_s = Some(0.0);
             }
-            self.persist_progress(
+            let _ = self.persist_progress(
                 id,
                 &ProgressRecord {
                     latest,

@@ -158,6 +158,32 @@ fn a_cancelled_running_job_ends_canceled() {
     ));
 }
 
+/// A cancel recorded in the store past this runner (by another replica on the database)
+/// reaches the running job at its next progress write.
+#[test]
+fn a_cancel_recorded_by_another_process_stops_the_running_job() {
+    let store = store();
+    let runner = JobRunner::with_trainer(
+        store.clone(),
+        RunnerConfig {
+            workers: 1,
+            persist_interval: Duration::from_millis(20),
+            ..RunnerConfig::default()
+        },
+        Arc::new(Scripted { until_cancel: true }),
+    );
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    wait_for(&runner, &job.id, JobStatus::Running);
+    let asked = store.request_job_cancel(&job.id).unwrap();
+    assert_eq!(asked.status, JobStatus::Running);
+    assert!(asked.cancel_requested);
+    wait_for(&runner, &job.id, JobStatus::Canceled);
+    let ended = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(ended.status, JobStatus::Canceled);
+    // Only the seeded model: nothing was stored for the canceled job.
+    assert_eq!(store.list_models(&robot()).unwrap().len(), 1);
+}
+
 #[test]
 fn a_queued_job_is_canceled_at_once() {
     let runner = JobRunner::start(store(), config(0));

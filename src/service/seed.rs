@@ -36,8 +36,14 @@ pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError>
         if store.list_robots()?.is_empty() {
             let id = RobotId::parse(REFERENCE_ROBOT_ID)
                 .map_err(|e| StoreError::Backend(e.to_string()))?;
-            store.create_robot(&id, &reference_robot()?)?;
-            tracing::info!(robot = REFERENCE_ROBOT_ID, "registered the reference robot");
+            match store.create_robot(&id, &reference_robot()?) {
+                Ok(_) => {
+                    tracing::info!(robot = REFERENCE_ROBOT_ID, "registered the reference robot");
+                }
+                // Another replica on the same database registered it first.
+                Err(StoreError::Conflict(_)) => {}
+                Err(e) => return Err(e),
+            }
         }
         store.set_meta(STEP_REFERENCE_ROBOT, "done")?;
         ran.push(STEP_REFERENCE_ROBOT);
