@@ -45,9 +45,9 @@ pub struct ServeArgs {
     /// server's own limits.)
     #[arg(long, env = "JOULEPLAN_DB_MAX_SIZE", value_parser = parse_size)]
     pub db_max_size: Option<usize>,
-    /// PostgreSQL only: the most database connections this process opens; a call that finds
-    /// all busy waits up to 5 s, then fails as unavailable (503).
-    #[arg(long, env = "JOULEPLAN_DB_POOL_SIZE", default_value_t = DEFAULT_POOL_SIZE, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    /// PostgreSQL only: the most database connections this process opens (at least 2); a call
+    /// that finds all busy waits up to 5 s, then fails as unavailable (503).
+    #[arg(long, env = "JOULEPLAN_DB_POOL_SIZE", default_value_t = DEFAULT_POOL_SIZE, value_parser = clap::value_parser!(u32).range(2..=1000))]
     pub db_pool_size: u32,
     /// Planning jobs run at once [default: number of cores].
     #[arg(long, env = "JOULEPLAN_PLAN_WORKERS", value_parser = clap::value_parser!(u16).range(1..))]

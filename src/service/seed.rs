@@ -30,7 +30,19 @@ const STEP_REFERENCE_MODEL: &str = "seed.model.food-robot-6dof";
 ///    (also on a store seeded by an older build, which had no model step). If this build
 ///    cannot read the embedded document, the step is logged and left undone (the service
 ///    still starts; a later build retries it).
+///
+/// Replicas on one database that start at once seed it once: the steps run under
+/// [`Store::with_startup_lock`].
 pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError> {
+    let mut ran = Vec::new();
+    store.with_startup_lock(&mut || {
+        ran = seed_steps(store)?;
+        Ok(())
+    })?;
+    Ok(ran)
+}
+
+fn seed_steps(store: &dyn Store) -> Result<Vec<&'static str>, StoreError> {
     let mut ran = Vec::new();
     if store.get_meta(STEP_REFERENCE_ROBOT)?.is_none() {
         if store.list_robots()?.is_empty() {

@@ -489,6 +489,13 @@ pub trait Store: Send + Sync {
     /// Marks jobs left `running` by a previous process as failed; returns how many. Call at start.
     fn fail_interrupted_jobs(&self, reason: &str) -> StoreResult<usize>;
     fn delete_job(&self, id: &str) -> StoreResult<bool>;
+    /// Runs `f` while no other process on the same database runs its own `f` here: start-up
+    /// steps such as seeding, which two replicas starting at once must not both do. PostgreSQL
+    /// holds an advisory lock meanwhile (on a connection of its own, so `f` may use the store);
+    /// SQLite, one process per file, runs `f` at once.
+    fn with_startup_lock(&self, f: &mut dyn FnMut() -> StoreResult<()>) -> StoreResult<()> {
+        f()
+    }
     /// Puts a running job back in the queue (status `queued`, start time and progress cleared,
     /// enqueue time kept so it is taken first again); `Conflict` unless it is running. For jobs
     /// left running by a previous process.

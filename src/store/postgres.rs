@@ -152,13 +152,18 @@ pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
 /// first eight bytes), shared by every replica on the database.
 pub const MIGRATION_LOCK: i64 = 0x6a6f_756c_6570_6c61;
 
+/// The advisory lock of [`Store::with_startup_lock`] (seeding), another key than
+/// [`MIGRATION_LOCK`].
+pub const STARTUP_LOCK: i64 = MIGRATION_LOCK + 1;
+
 /// The default of [`PostgresOptions::pool_size`] (`--db-pool-size`).
 pub const DEFAULT_POOL_SIZE: u32 = 8;
 
 /// How the PostgreSQL store connects.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PostgresOptions {
-    /// The most connections open at once (at least 1).
+    /// The most connections open at once (at least 2: [`Store::with_startup_lock`] holds one
+    /// while its work uses another).
     pub pool_size: u32,
     /// Longest a call waits for a free connection (or for a new one to connect) before it fails
     /// as unavailable.
@@ -269,7 +274,7 @@ impl PostgresStore {
         }
         let manager = PostgresConnectionManager::new(config, NoTls);
         let pool = Pool::builder()
-            .max_size(options.pool_size.max(1))
+            .max_size(options.pool_size.max(2))
             .min_idle(Some(1))
             .connection_timeout(options.acquire_timeout)
             .error_handler(Box::new(LogErrors))
@@ -316,18 +321,7 @@ impl PostgresStore {
 
     fn migrate(&self) -> StoreResult<()> {
         let mut conn = self.conn()?;
-        // Session-level: held across the migrations' own transactions, released by the unlock
-        // below or, if this process dies, with its connection.
-        // Wait for another replica's migrations however long they take (no lock timeout).
-        conn.batch_execute("SET lock_timeout = 0")?;
-        conn.execute("SELECT pg_advisory_lock($1)", &[&MIGRATION_LOCK])?;
-        let migrated = migrate_locked(&mut conn);
-        let unlocked = conn.execute("SELECT pg_advisory_unlock($1)", &[&MIGRATION_LOCK]);
-        let reset = conn.batch_execute("RESET lock_timeout");
-        migrated?;
-        unlocked?;
-        reset?;
-        Ok(())
+        with_advisory_lock(&mut conn, MIGRATION_LOCK, migrate_locked)
     }
 
     fn insert_document(&self, kind: Documents, doc: &NewPlan) -> StoreResult<PlanRecord> {
@@ -436,6 +430,25 @@ fn unavailable_pool(pool: &Pool<Manager>, e: &r2d2::Error) -> StoreError {
         "no PostgreSQL connection ({} open, {} idle): {e}",
         state.connections, state.idle_connections
     ))
+}
+
+/// Runs `f` on `conn` while holding the session-level advisory lock `key` (held across `f`'s
+/// own transactions, released after it or, if this process dies, with its connection),
+/// waiting for it however long another process holds it (no lock timeout).
+fn with_advisory_lock<T>(
+    conn: &mut Conn,
+    key: i64,
+    f: impl FnOnce(&mut Conn) -> StoreResult<T>,
+) -> StoreResult<T> {
+    conn.batch_execute("SET lock_timeout = 0")?;
+    conn.execute("SELECT pg_advisory_lock($1)", &[&key])?;
+    let done = f(conn);
+    let unlocked = conn.execute("SELECT pg_advisory_unlock($1)", &[&key]);
+    let reset = conn.batch_execute("RESET lock_timeout");
+    let done = done?;
+    unlocked?;
+    reset?;
+    Ok(done)
 }
 
 fn migrate_locked(conn: &mut Conn) -> StoreResult<()> {
@@ -749,6 +762,11 @@ fn running_or_conflict(
 }
 
 impl Store for PostgresStore {
+    fn with_startup_lock(&self, f: &mut dyn FnMut() -> StoreResult<()>) -> StoreResult<()> {
+        let mut conn = self.conn()?;
+        with_advisory_lock(&mut conn, STARTUP_LOCK, |_| f())
+    }
+
     fn ping(&self) -> StoreResult<()> {
         let pool = self.pool()?;
         let mut conn = pool

@@ -957,6 +957,39 @@ mod postgres_only {
         assert!(open(db.url()).robot_exists(&id("arm")).unwrap());
     }
 
+    /// Replicas starting at once on an empty database seed it once: one reference robot with
+    /// one model.
+    #[test]
+    fn replicas_starting_at_once_seed_once() {
+        if server().is_none() {
+            return;
+        }
+        let db = scratch_db();
+        let stores: Vec<Arc<dyn Store>> = (0..2)
+            .map(|_| Arc::new(open(db.url())) as Arc<dyn Store>)
+            .collect();
+        let start = Arc::new(Barrier::new(4));
+        let seeding: Vec<_> = (0..4)
+            .map(|i| {
+                let store = stores[i % 2].clone();
+                let start = start.clone();
+                std::thread::spawn(move || {
+                    start.wait();
+                    crate::service::seed_defaults(store.as_ref()).unwrap()
+                })
+            })
+            .collect();
+        let ran: Vec<Vec<&str>> = seeding.into_iter().map(|h| h.join().unwrap()).collect();
+        // One of them ran both steps, the others none.
+        assert_eq!(ran.iter().filter(|r| r.len() == 2).count(), 1, "{ran:?}");
+        assert_eq!(ran.iter().filter(|r| r.is_empty()).count(), 3, "{ran:?}");
+        let robots = stores[1].list_robots().unwrap();
+        assert_eq!(robots.len(), 1);
+        let models = stores[0].list_models(&robots[0].id).unwrap();
+        assert_eq!(models.len(), 1, "{models:?}");
+        assert_eq!(robots[0].active_model_version, Some(1));
+    }
+
     #[test]
     fn refuses_a_newer_schema() {
         if server().is_none() {
@@ -1038,8 +1071,9 @@ mod postgres_only {
         let db = scratch_db();
         let url = format!("{}?options=-c%20lock_timeout%3D300", db.url());
         let options = PostgresOptions {
-            pool_size: 1,
-            acquire_timeout: Duration::from_millis(300),
+            pool_size: 2,
+            // Shorter than the lock timeout: a call finds both connections held.
+            acquire_timeout: Duration::from_millis(100),
             ..PostgresOptions::default()
         };
         let store = Arc::new(PostgresStore::open(&url, &options).unwrap());
@@ -1056,20 +1090,22 @@ mod postgres_only {
         assert!(matches!(err, StoreError::Unavailable(_)), "{err:?}");
         assert!(started.elapsed() < Duration::from_secs(4));
 
-        // While the only connection waits for the lock, another call gets no connection.
-        let waiting = {
-            let store = store.clone();
-            let rid = rid.clone();
-            std::thread::spawn(move || {
-                let deadline = Instant::now() + Duration::from_secs(10);
-                loop {
-                    match store.insert_model(&model(&rid, true)) {
-                        Err(StoreError::Unavailable(_)) if Instant::now() < deadline => {}
-                        other => return other,
+        // While both connections wait for the lock, another call gets no connection.
+        let waiting: Vec<_> = (0..2)
+            .map(|_| {
+                let store = store.clone();
+                let rid = rid.clone();
+                std::thread::spawn(move || {
+                    let deadline = Instant::now() + Duration::from_secs(10);
+                    loop {
+                        match store.insert_model(&model(&rid, true)) {
+                            Err(StoreError::Unavailable(_)) if Instant::now() < deadline => {}
+                            other => return other,
+                        }
                     }
-                }
+                })
             })
-        };
+            .collect();
         let deadline = Instant::now() + Duration::from_secs(10);
         let busy = loop {
             match store.get_robot(&rid) {
@@ -1083,11 +1119,19 @@ mod postgres_only {
             "{busy}"
         );
         locker.batch_execute("ROLLBACK").unwrap();
-        let info = waiting.join().unwrap().unwrap();
-        assert_eq!(info.version, 1);
-        assert_eq!(
-            store.get_robot(&rid).unwrap().unwrap().active_model_version,
-            Some(1)
+        let mut versions: Vec<i64> = waiting
+            .into_iter()
+            .map(|h| h.join().unwrap().unwrap().version)
+            .collect();
+        versions.sort();
+        assert_eq!(versions, [1, 2]);
+        assert!(
+            store
+                .get_robot(&rid)
+                .unwrap()
+                .unwrap()
+                .active_model_version
+                .is_some()
         );
     }
 
