@@ -30,14 +30,32 @@ const STEP_REFERENCE_MODEL: &str = "seed.model.food-robot-6dof";
 ///    (also on a store seeded by an older build, which had no model step). If this build
 ///    cannot read the embedded document, the step is logged and left undone (the service
 ///    still starts; a later build retries it).
+///
+/// Replicas on one database that start at once seed it once: the steps run under
+/// [`Store::with_startup_lock`].
 pub fn seed_defaults(store: &dyn Store) -> Result<Vec<&'static str>, StoreError> {
+    let mut ran = Vec::new();
+    store.with_startup_lock(&mut || {
+        ran = seed_steps(store)?;
+        Ok(())
+    })?;
+    Ok(ran)
+}
+
+fn seed_steps(store: &dyn Store) -> Result<Vec<&'static str>, StoreError> {
     let mut ran = Vec::new();
     if store.get_meta(STEP_REFERENCE_ROBOT)?.is_none() {
         if store.list_robots()?.is_empty() {
             let id = RobotId::parse(REFERENCE_ROBOT_ID)
                 .map_err(|e| StoreError::Backend(e.to_string()))?;
-            store.create_robot(&id, &reference_robot()?)?;
-            tracing::info!(robot = REFERENCE_ROBOT_ID, "registered the reference robot");
+            match store.create_robot(&id, &reference_robot()?) {
+                Ok(_) => {
+                    tracing::info!(robot = REFERENCE_ROBOT_ID, "registered the reference robot");
+                }
+                // Another replica on the same database registered it first.
+                Err(StoreError::Conflict(_)) => {}
+                Err(e) => return Err(e),
+            }
         }
         store.set_meta(STEP_REFERENCE_ROBOT, "done")?;
         ran.push(STEP_REFERENCE_ROBOT);
