@@ -783,35 +783,77 @@ pub fn plan(
 ) -> Result<Plan, PlanError> {
     check_request(robot, dynamics, req)?;
     let started = Instant::now();
+    fenced(
+        robot,
+        dynamics,
+        req.outside_model_domain,
+        |own, ranges| own.within(ranges, &req.start, &req.goal),
+        |limits| plan_within(robot, dynamics, req, limits, started, cancel),
+    )
+}
+
+/// The limits of one planning pass: the robot's own ratings, the fence of a model's coverage
+/// when there is one, and the domain policy applied.
+pub(crate) struct Limits<'a> {
+    pub(crate) own: &'a JointRatings,
+    pub(crate) covered: Option<&'a JointRatings>,
+    pub(crate) policy: DomainPolicy,
+}
+
+impl Limits<'_> {
+    /// What the search keeps to: the fence if there is one, else the robot's ratings.
+    pub(crate) fn ratings(&self) -> &JointRatings {
+        self.covered.unwrap_or(self.own)
+    }
+}
+
+/// Runs one planning `pass` (a plan or a cycle) under the domain policy `requested`: when it
+/// applies as `avoid` to `dynamics` and the model knows its data's ranges, within the fence
+/// `narrow` draws from the robot's ratings and those ranges, and again within the robot's own
+/// ratings if that is infeasible; otherwise within the robot's ratings only.
+pub(crate) fn fenced<T>(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    requested: DomainPolicy,
+    narrow: impl Fn(&JointRatings, &DomainRanges<'_>) -> JointRatings,
+    pass: impl Fn(Limits<'_>) -> Result<T, PlanError>,
+) -> Result<T, PlanError> {
     let own = JointRatings::of(robot);
+    let policy = requested.applied_to(dynamics);
     let ranges = dynamics.domain().and_then(|d| d.ranges());
-    let policy = req.outside_model_domain.applied_to(dynamics);
     if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
-        let covered = own.within(&ranges, &req.start, &req.goal);
-        match plan_within(robot, dynamics, req, &own, Some(&covered), started, cancel) {
+        let covered = narrow(&own, &ranges);
+        let limits = Limits {
+            own: &own,
+            covered: Some(&covered),
+            policy,
+        };
+        match pass(limits) {
             // The move needs more than the data covered: plan within the robot's own ratings.
             Err(PlanError::Infeasible { .. }) => {}
             other => return other,
         }
     }
-    plan_within(robot, dynamics, req, &own, None, started, cancel)
+    pass(Limits {
+        own: &own,
+        covered: None,
+        policy,
+    })
 }
 
-/// [`plan`] within the robot's own ratings `own`, or within `covered` (narrowed to a model's
-/// coverage) if given; the baselines keep `own` (a controller's profiles know nothing of the
-/// model).
+/// [`plan`] within `limits`; the baselines keep the robot's own ratings (a controller's
+/// profiles know nothing of the model).
 fn plan_within(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     req: &PlanRequest,
-    own: &JointRatings,
-    covered: Option<&JointRatings>,
+    limits: Limits<'_>,
     started: Instant,
     cancel: Option<&AtomicBool>,
 ) -> Result<Plan, PlanError> {
     let power = PowerModel::new(robot, req.energy_model)?;
-    let ratings = covered.unwrap_or(own);
-    let within_ranges = covered.is_some();
+    let (own, ratings) = (limits.own, limits.ratings());
+    let within_ranges = limits.covered.is_some();
     let Searched {
         trajectory: best,
         assessment,
@@ -877,10 +919,9 @@ fn plan_within(
         .sample_period_s
         .or(req.control_period_s)
         .map(|p| sample(&best, dynamics, &power, p));
-    let model_domain = dynamics.domain().map(|d| {
-        let policy = req.outside_model_domain.applied_to(dynamics);
-        domain_report(&[&best], d, policy, within_ranges)
-    });
+    let model_domain = dynamics
+        .domain()
+        .map(|d| domain_report(&[&best], d, limits.policy, within_ranges));
     Ok(Plan {
         duration_s: tf,
         polynomial_degree: req.family.degree(),

@@ -55,8 +55,9 @@ use utoipa::ToSchema;
 use super::objective::{Integrand, Smoothing, with_scratch};
 use super::refine::SMOOTHING;
 use super::{
-    Assessment, DomainPolicy, DomainReport, DurationSpec, JointRatings, LIMIT_TOL, OptimizerSpec,
-    PlanError, PlanRequest, PlanSample, assess, domain_report, sample_times, search,
+    Assessment, DomainPolicy, DomainReport, DurationSpec, JointRatings, LIMIT_TOL, Limits,
+    OptimizerSpec, PlanError, PlanRequest, PlanSample, assess, domain_report, fenced, sample_times,
+    search,
 };
 use crate::dynamics::{InverseDynamics, Payload, WithPayload};
 use crate::energy::{self, EnergyModel, PowerModel, Quadrature};
@@ -573,34 +574,27 @@ pub fn plan_cycle(
 ) -> Result<Cycle, PlanError> {
     check_cycle(robot, dynamics, req)?;
     let started = Instant::now();
-    let own = JointRatings::of(robot);
-    let ranges = dynamics.domain().and_then(|d| d.ranges());
-    let policy = req.outside_model_domain.applied_to(dynamics);
-    if let (Some(ranges), DomainPolicy::Avoid) = (ranges, policy) {
-        let points: Vec<&[f64]> = req.waypoints.iter().map(|w| w.q.as_slice()).collect();
-        let covered = own.within_points(&ranges, &points);
-        match plan_cycle_within(robot, dynamics, req, &own, Some(&covered), started, cancel) {
-            // The cycle needs more than the data covered: plan it within the robot's ratings.
-            Err(PlanError::Infeasible { .. }) => {}
-            other => return other,
-        }
-    }
-    plan_cycle_within(robot, dynamics, req, &own, None, started, cancel)
+    let points: Vec<&[f64]> = req.waypoints.iter().map(|w| w.q.as_slice()).collect();
+    fenced(
+        robot,
+        dynamics,
+        req.outside_model_domain,
+        |own, ranges| own.within_points(ranges, &points),
+        |limits| plan_cycle_within(robot, dynamics, req, limits, started, cancel),
+    )
 }
 
-/// [`plan_cycle`] within the robot's own ratings `own`, or within `covered` (narrowed to a
-/// model's coverage) if given; the trapezoid baseline keeps `own`.
+/// [`plan_cycle`] within `limits`; the trapezoid baseline keeps the robot's own ratings.
 fn plan_cycle_within(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     req: &CycleRequest,
-    own: &JointRatings,
-    covered: Option<&JointRatings>,
+    limits: Limits<'_>,
     started: Instant,
     cancel: Option<&AtomicBool>,
 ) -> Result<Cycle, PlanError> {
     let power = PowerModel::new(robot, req.energy_model)?;
-    let ratings = covered.unwrap_or(own);
+    let (own, ratings) = (limits.own, limits.ratings());
     let m = req.waypoints.len() - 1;
     let seg_req = |k: usize| req.segments.get(k).cloned().unwrap_or_default();
     let models = segment_models(robot, dynamics, req);
@@ -954,9 +948,9 @@ fn plan_cycle_within(
         model_domain: None,
     };
     if let Some(d) = dynamics.domain() {
-        let policy = req.outside_model_domain.applied_to(dynamics);
         let segments: Vec<&Trajectory> = trajectories.iter().collect();
-        cycle.model_domain = Some(domain_report(&segments, d, policy, covered.is_some()));
+        let within_ranges = limits.covered.is_some();
+        cycle.model_domain = Some(domain_report(&segments, d, limits.policy, within_ranges));
     }
     if let Some(p) = req.sample_period_s.or(req.control_period_s) {
         let times = sample_times(cycle.cycle_time_s, p);
