@@ -5,9 +5,10 @@
 # 1. openapi-python-client generates a client from `openapi/openapi.json`; any warning fails.
 # 2. `tools/contract_workflow.py` drives every operation through that client (a CSV upload and
 #    the SVG figure included) against a fresh service and checks the answers.
-# 3. schemathesis (all checks, with the key, bounded examples and time) against a second fresh
-#    service's served document: every generated case must pass, and at least MIN_CASES must
-#    have run (a check that ran out of time before testing enough fails too).
+# 3. schemathesis (all checks, with the key) against a second fresh service's served document:
+#    its fixed phases (examples, coverage) to the end, then fuzzing and stateful testing within
+#    a time bound; every generated case must pass, and at least MIN_CASES must have run (a check
+#    that ran out of time before testing enough fails too).
 #
 # Each service is the debug binary (`target/debug/jouleplan`, brought up to date with
 # `cargo build` unless BIN is given) on a free loopback port with an API key and its own
@@ -107,30 +108,51 @@ start_service workflow
 PYTHONPATH="$WORK/client" "$WORK/venv/bin/python" "$ROOT/tools/contract_workflow.py" \
     --url "$base" --key "$KEY"
 
-step "schemathesis ($EXAMPLES examples per operation, at most $ST_SECONDS s, a fresh service)"
+# Two runs on the same fresh service. The examples and coverage phases are a fixed set of cases
+# (every operation, its boundaries and its invalid values): they run to the end, without a time
+# bound, so what they find never depends on the machine's speed. Fuzzing and stateful testing
+# then repeat until ST_SECONDS is spent.
 start_service schemathesis
 rm -rf "$WORK/schemathesis"
-status=0
-"$WORK/venv/bin/st" --no-color --config-file "$ROOT/scripts/schemathesis.toml" \
-    run "$base/openapi.json" \
-    --url "$base" \
-    --checks all \
-    --header "Authorization: Bearer $KEY" \
-    --max-examples "$EXAMPLES" \
-    --max-time "$ST_SECONDS" \
-    --workers "$ST_WORKERS" \
-    --seed 1 \
-    --report junit --report-dir "$WORK/schemathesis" \
-    >"$WORK/schemathesis.log" 2>&1 || status=$?
+total=0
+schemathesis() {
+    local name=$1
+    shift
+    local log="$WORK/schemathesis-$name.log"
+    local status=0
+    "$WORK/venv/bin/st" --no-color --config-file "$ROOT/scripts/schemathesis.toml" \
+        run "$base/openapi.json" \
+        --url "$base" \
+        --checks all \
+        --header "Authorization: Bearer $KEY" \
+        --max-examples "$EXAMPLES" \
+        --workers "$ST_WORKERS" \
+        --seed 1 \
+        --report junit --report-dir "$WORK/schemathesis" \
+        "$@" >"$log" 2>&1 || status=$?
+    if [ "$status" != 0 ]; then
+        # The failures (each with its curl reproduction), then the summary.
+        sed -n '/^=* FAILURES =*$/,/^=* WARNINGS =*$/p' "$log"
+        tail -n 40 "$log"
+        echo "schemathesis ($name) failed (status $status): $log"
+        stop_service
+        exit 1
+    fi
+    tail -n 12 "$log"
+    # The summary line: "Test cases:" then "N generated, N passed" (schemathesis 4).
+    local cases
+    cases=$(grep -Eo '[0-9,]+ generated' "$log" | tail -n 1 | tr -d ', generated' || true)
+    total=$((total + ${cases:-0}))
+}
+step "schemathesis: the examples and coverage phases, to the end (a fresh service)"
+schemathesis fixed --phases examples,coverage
+step "schemathesis: fuzzing and stateful, $EXAMPLES examples per operation, at most $ST_SECONDS s"
+schemathesis timed --phases fuzzing,stateful --max-time "$ST_SECONDS"
 stop_service
-tail -n 40 "$WORK/schemathesis.log"
-[ "$status" = 0 ] || { echo "schemathesis failed (status $status): $WORK/schemathesis.log"; exit 1; }
-# The summary line: "Test cases:" then "N generated, N passed" (schemathesis 4).
-cases=$(grep -Eo '[0-9,]+ generated' "$WORK/schemathesis.log" | tail -n 1 | tr -d ', generated' || true)
-if [ -z "$cases" ] || [ "$cases" -lt "$MIN_CASES" ]; then
-    echo "schemathesis ran ${cases:-an unknown number of} cases, fewer than $MIN_CASES:" \
-        "raise ST_SECONDS or EXAMPLES"
+if [ "$total" -lt "$MIN_CASES" ]; then
+    echo "schemathesis ran $total cases, fewer than $MIN_CASES: raise ST_SECONDS or EXAMPLES"
     exit 1
 fi
+cases=$total
 
 step "contract check passed ($cases schemathesis cases)"

@@ -405,7 +405,13 @@ impl SimulationConfig {
                 "must be finite and positive",
             ));
         }
-        if self.derivative_window > 0 && 2 * self.derivative_window + 1 > self.samples {
+        if self.derivative_window > 0
+            && self
+                .derivative_window
+                .checked_mul(2)
+                .and_then(|w| w.checked_add(1))
+                .is_none_or(|w| w > self.samples)
+        {
             return Err(invalid_config(
                 "derivative_window",
                 self.derivative_window,
@@ -418,6 +424,13 @@ impl SimulationConfig {
                     "cycle_points",
                     c.points,
                     "at least two taught points are needed",
+                ));
+            }
+            if c.points > self.samples {
+                return Err(invalid_config(
+                    "cycle_points",
+                    c.points,
+                    "more taught points than samples: most would never be visited",
                 ));
             }
             if !(c.move_min.is_finite() && c.move_min > 0.0) {
@@ -462,7 +475,7 @@ impl SimulationConfig {
     /// The number of base periods in the record (explicit or default).
     pub fn cycles(&self) -> usize {
         self.cycles
-            .unwrap_or_else(|| (self.samples / (8 * self.harmonics.max(1))).max(1))
+            .unwrap_or_else(|| (self.samples / 8usize.saturating_mul(self.harmonics.max(1))).max(1))
     }
 
     /// Base angular frequency `ω_f = 2π · cycles / (samples · period)` (rad/s) of joint 1.
@@ -1506,6 +1519,28 @@ mod tests {
             },
             SimulationConfig {
                 margin: -0.1,
+                ..config()
+            },
+            // Found by the API contract check: the default cycle count multiplied these out of
+            // range (a panic in a debug build, a wrapped product in a release build).
+            SimulationConfig {
+                harmonics: usize::MAX - 1,
+                ..config()
+            },
+            SimulationConfig {
+                harmonics: usize::MAX,
+                cycles: Some(usize::MAX),
+                ..config()
+            },
+            SimulationConfig {
+                derivative_window: usize::MAX - 1,
+                ..config()
+            },
+            SimulationConfig {
+                cycle: Some(CycleConfig {
+                    points: usize::MAX,
+                    ..CycleConfig::default()
+                }),
                 ..config()
             },
         ];

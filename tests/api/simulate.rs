@@ -82,6 +82,11 @@ async fn invalid_settings_are_422_naming_the_field() {
         (json!({"samples": 20_001}), "/samples"),
         (json!({"noise_tau": -0.1}), "/noise_tau"),
         (json!({"harmonics": 0}), "/harmonics"),
+        // Found by schemathesis: the default cycle count overflowed (a 500).
+        (
+            json!({"harmonics": 18_446_744_073_709_551_614_u64}),
+            "/harmonics",
+        ),
         (json!({"format": "xml"}), "/format"),
         (json!({"samples": "many"}), "/samples"),
     ] {
