@@ -22,9 +22,10 @@
 //!
 //! Around the core, and not used by it:
 //!
-//! * [`store`]: persistence (SQLite) of robots, models, plans, datasets and jobs;
-//! * [`jobs`]: the background runner of training jobs (bounded worker pool, restart recovery);
-//! * [`service`]: the HTTP API (axum) over the core and the store;
+//! * [`store`]: persistence (SQLite, or PostgreSQL for several replicas) of robots, models,
+//!   plans, datasets and jobs;
+//! * [`service`]: the HTTP API (axum) over the core and the store, with its background runner
+//!   of training jobs ([`service::runner`]: bounded worker pool, leases, restart recovery);
 //! * [`cli`]: the `jouleplan` command line, including `jouleplan serve`.
 
 #![allow(clippy::needless_range_loop)] // index loops read like the equations they implement
@@ -36,7 +37,6 @@ pub mod energy;
 pub mod experiment;
 pub mod field;
 pub mod identify;
-pub mod jobs;
 pub mod kinematics;
 pub mod optim;
 pub mod planner;

@@ -13,7 +13,7 @@ use clap::{Args, FromArgMatches, ValueEnum};
 use tracing_subscriber::EnvFilter;
 
 use super::CliError;
-use crate::service::{self, AppConfig, AppState, ServerConfig};
+use crate::service::{self, AppConfig, AppState, ServerConfig, runner};
 use crate::store::{
     DEFAULT_POOL_SIZE, PostgresOptions, PostgresStore, SqliteStore, Store, is_postgres_url,
     redact_url,
@@ -58,6 +58,11 @@ pub struct ServeArgs {
     /// Queued training jobs beyond which new ones are refused (429 with Retry-After).
     #[arg(long, env = "JOULEPLAN_MAX_QUEUED_JOBS", default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
     pub max_queued_jobs: u16,
+    /// How long a running training job stays this replica's without a renewal: a heartbeat
+    /// renews it every third; once it runs out (the replica was killed) another replica takes
+    /// the job over. At least 1 s; seconds, or with a unit (ms, s, min).
+    #[arg(long, env = "JOULEPLAN_JOB_LEASE", default_value = "30s", value_parser = parse_duration)]
+    pub job_lease: Duration,
     /// Largest request body: bytes, or with a unit (KiB, MiB, GiB, kB, MB, GB).
     #[arg(long, env = "JOULEPLAN_BODY_LIMIT", default_value = "16MiB", value_parser = parse_size)]
     pub body_limit: usize,
@@ -142,6 +147,12 @@ impl ServeArgs {
         if self.request_timeout.is_zero() {
             return Err(CliError::input("--request-timeout must be positive"));
         }
+        if self.job_lease < runner::MIN_LEASE {
+            return Err(CliError::input(format!(
+                "--job-lease must be at least {} s (the heartbeat renews it every third)",
+                runner::MIN_LEASE.as_secs()
+            )));
+        }
         let defaults = AppConfig::default();
         Ok(AppConfig {
             api_keys,
@@ -150,6 +161,7 @@ impl ServeArgs {
             plan_workers: self.plan_workers.map_or(defaults.plan_workers, usize::from),
             train_workers: usize::from(self.train_workers),
             max_queued_jobs: usize::from(self.max_queued_jobs),
+            job_lease: self.job_lease,
         })
     }
 }
@@ -169,6 +181,7 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         plan_workers = config.plan_workers,
         train_workers = config.train_workers,
         max_queued_jobs = config.max_queued_jobs,
+        job_lease_s = config.job_lease.as_secs_f64(),
         header_read_timeout_s = server.header_read_timeout.as_secs_f64(),
         idle_timeout_s = server.idle_timeout.as_secs_f64(),
         max_connections = server.max_connections,

@@ -41,7 +41,7 @@ use crate::identify::SplitKind;
 use crate::identify::model::Method;
 use crate::identify::pipeline::{Preset, TrainingRequest};
 use crate::identify::{IdentifyError, quality};
-use crate::jobs::{self, DatasetSource, EnqueueError, JobSnapshot, OnRestart};
+use crate::service::runner::{self, DatasetSource, EnqueueError, JobSnapshot, OnRestart};
 use crate::store::time::rfc3339;
 use crate::store::{DatasetFormat, DatasetInfo, ListFilter, NewDataset, RobotId, StoreError};
 
@@ -579,7 +579,7 @@ pub async fn upload_dataset(
     let train = params.train.unwrap_or(true);
     let training = params.training();
     if train {
-        jobs::validate_request(&training).map_err(|e| setting_error(e, false))?;
+        runner::validate_request(&training).map_err(|e| setting_error(e, false))?;
     }
     let body = read_body(request).await?;
     let format = format.unwrap_or_else(|| sniff_format(&body));
@@ -820,7 +820,7 @@ async fn content_response(
         record.content
     } else {
         tokio::task::spawn_blocking(move || {
-            let dataset = jobs::parse_stored(&record, None).map_err(|e| {
+            let dataset = runner::parse_stored(&record, None).map_err(|e| {
                 ApiError::Internal(format!(
                     "stored dataset {} is unreadable: {e}",
                     record.info.id
@@ -910,7 +910,7 @@ pub fn train_body(
     let rest = serde_json::to_vec(&Value::Object(body))
         .map_err(|e| ApiError::Internal(format!("train body: {e}")))?;
     let training: TrainingRequest = parse_json(&rest)?;
-    jobs::validate_request(&training).map_err(|e| setting_error(e, true))?;
+    runner::validate_request(&training).map_err(|e| setting_error(e, true))?;
     Ok((training, activate, on_restart))
 }
 

@@ -3,7 +3,7 @@
 //! Jobs are created by uploading a dataset (`POST /v1/robots/{id}/datasets`) or by asking to
 //! train on a stored one (`POST /v1/robots/{id}/datasets/{dataset_id}/train`); both answer
 //! `202 Accepted` with the [`JobView`] and `Location: /v1/jobs/{id}`. The
-//! [`JobRunner`](crate::jobs::JobRunner) executes them off the async runtime; this module only
+//! [`JobRunner`](crate::service::runner::JobRunner) executes them off the async runtime; this module only
 //! shows them. `GET /v1/jobs/{id}/events` streams server-sent events: `status` (the job view,
 //! first and when a worker takes the job), `progress` (one per optimiser iteration) and `end`
 //! (the final job view), after which the stream closes.
@@ -29,7 +29,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::error::{ApiError, Problem, responses};
 use super::extract::ApiPath;
-use crate::jobs::{EnqueueError, JobEvent, JobProgress, JobSnapshot, TrainResult};
+use crate::service::runner::{EnqueueError, JobEvent, JobProgress, JobSnapshot, TrainResult};
 use crate::store::time::rfc3339;
 use crate::store::{JobStatus, ListFilter, MAX_LIST, RobotId, StoreError};
 

@@ -24,7 +24,7 @@
 //! permit.
 //!
 //! Training runs in the background: [`AppState`] owns the [`JobRunner`], whose workers train
-//! on their own threads ([`crate::jobs`]); the handlers of [`datasets`] and [`jobs`] only queue,
+//! on their own threads ([`runner`]); the handlers of [`datasets`] and [`jobs`] only queue,
 //! show and cancel jobs.
 
 pub mod auth;
@@ -41,6 +41,7 @@ pub mod plans;
 pub mod predict;
 pub mod resolve;
 pub mod robots;
+pub mod runner;
 mod seed;
 pub mod server;
 pub mod simulate;
@@ -76,7 +77,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::{Config as SwaggerConfig, SwaggerUi};
 
 use crate::identify::model::ModelDocument;
-use crate::jobs::{JobRunner, RunnerConfig};
+use crate::service::runner::{JobRunner, RunnerConfig};
 use crate::store::{RobotId, Store, StoreError};
 use cache::ModelCache;
 pub use error::{ApiError, PROBLEM_JSON, Problem};
@@ -100,6 +101,8 @@ pub struct AppConfig {
     pub train_workers: usize,
     /// Queued training jobs beyond which new ones are refused (429 with `Retry-After`).
     pub max_queued_jobs: usize,
+    /// The lease of a running training job (see [`runner::RunnerConfig::lease`]).
+    pub job_lease: Duration,
 }
 
 /// The default body limit: 16 MiB, room for dataset uploads.
@@ -115,7 +118,8 @@ impl Default for AppConfig {
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             plan_workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
             train_workers: 1,
-            max_queued_jobs: crate::jobs::DEFAULT_MAX_QUEUED,
+            max_queued_jobs: crate::service::runner::DEFAULT_MAX_QUEUED,
+            job_lease: crate::service::runner::DEFAULT_LEASE,
         }
     }
 }
@@ -170,7 +174,7 @@ impl Drop for CancelOnDrop {
 
 impl AppState {
     /// The state over `store`; starts the job runner, which first recovers the jobs a previous
-    /// process left running (see [`crate::jobs`]).
+    /// process left running (see [`runner`]).
     pub fn new(store: Arc<dyn Store>, config: AppConfig) -> Self {
         let workers = config.plan_workers.max(1);
         let metrics = metrics::handle();
@@ -179,6 +183,7 @@ impl AppState {
             RunnerConfig {
                 workers: config.train_workers,
                 max_queued: config.max_queued_jobs,
+                lease: config.job_lease,
                 ..RunnerConfig::default()
             },
         ));

@@ -357,10 +357,62 @@ pub struct JobRecord {
     pub error: Option<String>,
     /// A client asked to cancel a running job; the runner checks this and stops.
     pub cancel_requested: bool,
+    /// How many times a runner has claimed the job. The current claim's number is its fencing
+    /// token: writes made under an older claim (a runner that lost its lease) are refused.
+    pub attempt: i64,
+    /// The runner that claimed the job last (see [`Lease`]).
+    pub lease_owner: Option<String>,
+    /// Until when a running job's lease holds (Unix ms); past it, another runner may take the
+    /// job over. `None` once the job is not running.
+    pub lease_expires_at: Option<i64>,
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
     pub updated_at: i64,
+}
+
+impl JobRecord {
+    /// Whether a running job's lease has run out at `now` (Unix ms): its runner stopped
+    /// renewing it. A running job without a lease (written before leases existed) counts as
+    /// expired.
+    pub fn lease_expired(&self, now: i64) -> bool {
+        self.status == JobStatus::Running && self.lease_expires_at.is_none_or(|t| t <= now)
+    }
+}
+
+/// A runner's hold on the job it claims or renews: who it is, and for how long the job is
+/// its own without another renewal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Lease<'a> {
+    /// The runner's name (host, process and a random part), shown in the job's row.
+    pub owner: &'a str,
+    /// Milliseconds from now.
+    pub duration_ms: i64,
+}
+
+impl Lease<'_> {
+    /// When the lease ends if taken or renewed at `now`.
+    pub(crate) fn until(&self, now: i64) -> i64 {
+        now.saturating_add(self.duration_ms.max(0))
+    }
+}
+
+/// Why a write under claim `attempt` (or, without one, a write to a running job) found the job
+/// elsewhere: ended, taken over by another claim, or not running.
+pub(crate) fn not_held(job: &JobRecord, attempt: Option<i64>) -> StoreError {
+    let id = &job.id;
+    let status = job.status.as_str();
+    StoreError::Conflict(if job.status.is_terminal() {
+        format!("job {id} has already ended ({status})")
+    } else if let Some(a) = attempt.filter(|a| *a != job.attempt) {
+        format!(
+            "job {id} is no longer held by claim {a}: it is {status} as claim {} (another \
+             runner took it over)",
+            job.attempt
+        )
+    } else {
+        format!("job {id} is {status}, not running")
+    })
 }
 
 /// How a job ended.
@@ -465,24 +517,59 @@ pub trait Store: Send + Sync {
     fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord>;
     fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>>;
     fn list_jobs(&self, filter: &ListFilter) -> StoreResult<Vec<JobRecord>>;
-    /// Atomically takes the oldest queued job of one of `kinds` (any kind when empty) and marks
-    /// it running.
-    fn claim_next_job(&self, kinds: &[&str]) -> StoreResult<Option<JobRecord>>;
-    /// Records a running job's progress; `Conflict` unless it is running.
-    fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord>;
-    /// Ends a queued or running job; `Conflict` if it has already ended.
-    fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord>;
+    /// Atomically takes the oldest queued job of one of `kinds` (any kind when empty), marks
+    /// it running, counts the claim in its `attempt` and gives it `lease`.
+    fn claim_next_job(&self, kinds: &[&str], lease: &Lease<'_>) -> StoreResult<Option<JobRecord>>;
+    /// Extends the lease of a job running under claim `attempt` (the runner's heartbeat) and
+    /// returns its row (a cancel recorded meanwhile shows in it); `Conflict` if the job is no
+    /// longer running under that claim (see [`not_held`]), `NotFound` if it is gone.
+    fn renew_job_lease(&self, id: &str, attempt: i64, lease: &Lease<'_>) -> StoreResult<JobRecord>;
+    /// Records the progress of a job running under claim `attempt`; `Conflict` otherwise.
+    fn update_job_progress(
+        &self,
+        id: &str,
+        attempt: i64,
+        progress: &Value,
+    ) -> StoreResult<JobRecord>;
+    /// Ends a queued or running job, or with `attempt`, a job running under that claim only;
+    /// `Conflict` if it has already ended or another claim holds it.
+    fn finish_job(
+        &self,
+        id: &str,
+        attempt: Option<i64>,
+        outcome: &JobOutcome,
+    ) -> StoreResult<JobRecord>;
     /// Stores a trained model as its robot's next version (active if `model.activate`) and ends
     /// the job that trained it `succeeded` with `result(&stored)` as its result, in one
     /// transaction: both happen or neither, so a crash or a failed write can never leave a
-    /// stored model behind a job that would run again. `Conflict` (nothing stored) if the job
-    /// has already ended or belongs to another robot; `NotFound` if the job or robot is gone.
+    /// stored model behind a job that would run again. With `attempt`, only while the job runs
+    /// under that claim: a runner that lost its lease stores nothing. `Conflict` (nothing
+    /// stored) if the job has already ended, another claim holds it or it belongs to another
+    /// robot; `NotFound` if the job or robot is gone.
     fn finish_job_with_model(
         &self,
         job_id: &str,
+        attempt: Option<i64>,
         model: &NewModel,
         result: &dyn Fn(&ModelInfo) -> Value,
     ) -> StoreResult<(ModelInfo, JobRecord)>;
+    /// Takes over a job whose runner is gone: if it is still running under claim `attempt` and
+    /// its lease has expired by this store's clock, puts it back in the queue (`outcome`
+    /// `None`, as [`requeue_job`](Self::requeue_job)) or ends it with `outcome`, in one
+    /// conditional write. `None` if it is not so any more (the lease was renewed, another
+    /// runner took it over first, it ended or is gone).
+    fn take_over_job(
+        &self,
+        id: &str,
+        attempt: i64,
+        outcome: Option<&JobOutcome>,
+    ) -> StoreResult<Option<JobRecord>>;
+    /// Whether this process is the database's only user (SQLite: one process per file), so
+    /// that jobs found running at start were left by a dead process whatever their lease
+    /// says. PostgreSQL, shared by replicas, answers false: only expired leases are taken over.
+    fn exclusive(&self) -> bool {
+        true
+    }
     /// Cancels a queued job at once, or flags a running one for its runner to stop; an ended
     /// job is returned unchanged.
     fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord>;
@@ -496,8 +583,9 @@ pub trait Store: Send + Sync {
     fn with_startup_lock(&self, f: &mut dyn FnMut() -> StoreResult<()>) -> StoreResult<()> {
         f()
     }
-    /// Puts a running job back in the queue (status `queued`, start time and progress cleared,
-    /// enqueue time kept so it is taken first again); `Conflict` unless it is running. For jobs
-    /// left running by a previous process.
-    fn requeue_job(&self, id: &str) -> StoreResult<JobRecord>;
+    /// Puts a running job back in the queue (status `queued`, start time, progress and lease
+    /// cleared, enqueue time kept so it is taken first again); `Conflict` unless it is running
+    /// (under claim `attempt`, if given). For jobs stopped by a shutdown or left running by a
+    /// previous process.
+    fn requeue_job(&self, id: &str, attempt: Option<i64>) -> StoreResult<JobRecord>;
 }

@@ -58,19 +58,20 @@ use serde_json::Value;
 
 use super::time::now_ms;
 use super::{
-    DatasetFormat, DatasetInfo, DatasetRecord, Documents, JobOutcome, JobRecord, JobStatus,
+    DatasetFormat, DatasetInfo, DatasetRecord, Documents, JobOutcome, JobRecord, JobStatus, Lease,
     ListFilter, ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId,
-    RobotRecord, Store, StoreError, StoreResult, filter_params, from_json, new_id, opt_json,
-    robot_id, to_json,
+    RobotRecord, Store, StoreError, StoreResult, filter_params, from_json, new_id, not_held,
+    opt_json, robot_id, to_json,
 };
 use crate::robot::RobotSpec;
 
 /// Schema migrations, in order: `(version, description, SQL)`, versions counting from 1.
 /// Never edit a released entry: append a new one.
-pub const MIGRATIONS: &[(i64, &str, &str)] = &[(
-    1,
-    "robots, models, plans, cycles, datasets, jobs",
-    r#"
+pub const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (
+        1,
+        "robots, models, plans, cycles, datasets, jobs",
+        r#"
     CREATE TABLE meta (
         key   TEXT PRIMARY KEY,
         value TEXT NOT NULL
@@ -143,7 +144,17 @@ pub const MIGRATIONS: &[(i64, &str, &str)] = &[(
     CREATE INDEX jobs_status ON jobs(status, created_at, seq);
     CREATE INDEX jobs_robot ON jobs(robot_id, created_at, seq);
     "#,
-)];
+    ),
+    (
+        2,
+        "job leases: the claim count (fencing token), who holds a running job and until when",
+        r#"
+    ALTER TABLE jobs ADD COLUMN attempt BIGINT NOT NULL DEFAULT 0;
+    ALTER TABLE jobs ADD COLUMN lease_owner TEXT;
+    ALTER TABLE jobs ADD COLUMN lease_expires_at BIGINT;
+    "#,
+    ),
+];
 
 /// The schema version this build writes.
 pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
@@ -641,7 +652,8 @@ fn dataset_info(r: &Row) -> StoreResult<DatasetInfo> {
 }
 
 const JOB_COLUMNS: &str = "id, robot_id, kind, status, settings, progress, result, error, \
-     cancel_requested, created_at, started_at, finished_at, updated_at";
+     cancel_requested, created_at, started_at, finished_at, updated_at, attempt, lease_owner, \
+     lease_expires_at";
 
 fn job_record(r: &Row) -> StoreResult<JobRecord> {
     let status: String = r.try_get(3)?;
@@ -660,6 +672,9 @@ fn job_record(r: &Row) -> StoreResult<JobRecord> {
         started_at: r.try_get(10)?,
         finished_at: r.try_get(11)?,
         updated_at: r.try_get(12)?,
+        attempt: r.try_get(13)?,
+        lease_owner: r.try_get(14)?,
+        lease_expires_at: r.try_get(15)?,
     })
 }
 
@@ -711,12 +726,25 @@ fn insert_model(tx: &mut impl GenericClient, model: &NewModel) -> StoreResult<Mo
         .ok_or_else(|| StoreError::not_found("model", version))
 }
 
-/// Ends a queued or running job; `Conflict` if it has already ended.
-fn finish_job(
+/// The condition of a write under claim `$N` (`NULL`: any running or queued job may be
+/// written), and of a takeover at time `$M` (`NULL`: whatever the lease says).
+fn held(n: usize, m: usize) -> String {
+    format!(
+        "(${n}::bigint IS NULL OR (status = 'running' AND attempt = ${n})) \
+         AND (${m}::bigint IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ${m})"
+    )
+}
+
+/// Ends a queued or running job (under claim `attempt`, if given), releasing its lease;
+/// `Conflict` if it has already ended or another claim holds it. With `expired`, only if the
+/// job's lease has run out by then (a takeover); `Ok(None)` when nothing matched then.
+fn end_job(
     conn: &mut impl GenericClient,
     id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
     outcome: &JobOutcome,
-) -> StoreResult<JobRecord> {
+) -> StoreResult<Option<JobRecord>> {
     let (status, result, error) = match outcome {
         JobOutcome::Succeeded(v) => (JobStatus::Succeeded, Some(to_json(v)?), None),
         JobOutcome::Failed(e) => (JobStatus::Failed, None, Some(e.as_str())),
@@ -725,39 +753,67 @@ fn finish_job(
     let ended = conn.query_opt(
         &format!(
             "UPDATE jobs SET status = $2, result = $3, error = $4, finished_at = $5, \
-             updated_at = $5 WHERE id = $1 AND status IN ('queued', 'running') \
-             RETURNING {JOB_COLUMNS}"
+             updated_at = $5, lease_expires_at = NULL \
+             WHERE id = $1 AND status IN ('queued', 'running') AND {} \
+             RETURNING {JOB_COLUMNS}",
+            held(6, 7)
         ),
-        &[&id, &status.as_str(), &result, &error, &now_ms()],
+        &[
+            &id,
+            &status.as_str(),
+            &result,
+            &error,
+            &now_ms(),
+            &attempt,
+            &expired,
+        ],
     )?;
-    match ended {
-        Some(row) => job_record(&row),
-        None => {
-            let job = require_job(conn, id)?;
-            Err(StoreError::Conflict(format!(
-                "job {id} has already ended ({})",
-                job.status.as_str()
-            )))
-        }
-    }
+    held_or_conflict(conn, id, attempt, expired, ended)
 }
 
-/// The job a conditional update returned, or why it matched nothing: `NotFound`, or
-/// `Conflict` saying the job is not running.
-fn running_or_conflict(
+/// [`end_job`] without a takeover condition.
+fn finish_job(
     conn: &mut impl GenericClient,
     id: &str,
-    updated: Option<Row>,
+    attempt: Option<i64>,
+    outcome: &JobOutcome,
 ) -> StoreResult<JobRecord> {
+    end_job(conn, id, attempt, None, outcome)?.ok_or_else(|| StoreError::not_found("job", id))
+}
+
+/// Puts a running job (under claim `attempt`, if given) back in the queue; with `expired`, only
+/// if its lease has run out by then (`Ok(None)` otherwise).
+fn requeue_job(
+    conn: &mut impl GenericClient,
+    id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
+) -> StoreResult<Option<JobRecord>> {
+    let updated = conn.query_opt(
+        &format!(
+            "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
+             lease_expires_at = NULL, updated_at = $2 WHERE id = $1 AND status = 'running' \
+             AND {} RETURNING {JOB_COLUMNS}",
+            held(3, 4)
+        ),
+        &[&id, &now_ms(), &attempt, &expired],
+    )?;
+    held_or_conflict(conn, id, attempt, expired, updated)
+}
+
+/// The job a conditional update returned; when it matched nothing, `None` for a takeover
+/// (`expired` given), else why: `NotFound`, or `Conflict` (see [`not_held`]).
+fn held_or_conflict(
+    conn: &mut impl GenericClient,
+    id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
+    updated: Option<Row>,
+) -> StoreResult<Option<JobRecord>> {
     match updated {
-        Some(row) => job_record(&row),
-        None => {
-            let job = require_job(conn, id)?;
-            Err(StoreError::Conflict(format!(
-                "job {id} is {}, not running",
-                job.status.as_str()
-            )))
-        }
+        Some(row) => job_record(&row).map(Some),
+        None if expired.is_some() => Ok(None),
+        None => Err(not_held(&require_job(conn, id)?, attempt)),
     }
 }
 
@@ -1071,43 +1127,88 @@ impl Store for PostgresStore {
         rows.iter().map(job_record).collect()
     }
 
-    fn claim_next_job(&self, kinds: &[&str]) -> StoreResult<Option<JobRecord>> {
+    fn claim_next_job(&self, kinds: &[&str], lease: &Lease<'_>) -> StoreResult<Option<JobRecord>> {
         // `SKIP LOCKED`: a job another replica is claiming right now is passed over, not waited
         // for; the re-check of `status` under the row lock makes the claim exclusive.
+        let now = now_ms();
         self.conn()?
             .query_opt(
                 &format!(
-                    "UPDATE jobs SET status = 'running', started_at = $2, updated_at = $2 \
+                    "UPDATE jobs SET status = 'running', started_at = $2, updated_at = $2, \
+                     attempt = attempt + 1, lease_owner = $3, lease_expires_at = $4 \
                      WHERE id = (SELECT id FROM jobs WHERE status = 'queued' \
                        AND (cardinality($1::text[]) = 0 OR kind = ANY($1::text[])) \
                        ORDER BY created_at, seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
                      RETURNING {JOB_COLUMNS}"
                 ),
-                &[&kinds, &now_ms()],
+                &[&kinds, &now, &lease.owner, &lease.until(now)],
             )?
             .map(|r| job_record(&r))
             .transpose()
     }
 
-    fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord> {
+    fn renew_job_lease(&self, id: &str, attempt: i64, lease: &Lease<'_>) -> StoreResult<JobRecord> {
+        let mut conn = self.conn()?;
+        let updated = conn.query_opt(
+            &format!(
+                "UPDATE jobs SET lease_owner = $3, lease_expires_at = $4 \
+                 WHERE id = $1 AND status = 'running' AND attempt = $2 RETURNING {JOB_COLUMNS}"
+            ),
+            &[&id, &attempt, &lease.owner, &lease.until(now_ms())],
+        )?;
+        held_or_conflict(&mut *conn, id, Some(attempt), None, updated)?
+            .ok_or_else(|| StoreError::not_found("job", id))
+    }
+
+    fn update_job_progress(
+        &self,
+        id: &str,
+        attempt: i64,
+        progress: &Value,
+    ) -> StoreResult<JobRecord> {
         let mut conn = self.conn()?;
         let updated = conn.query_opt(
             &format!(
                 "UPDATE jobs SET progress = $2, updated_at = $3 \
-                 WHERE id = $1 AND status = 'running' RETURNING {JOB_COLUMNS}"
+                 WHERE id = $1 AND status = 'running' AND attempt = $4 RETURNING {JOB_COLUMNS}"
             ),
-            &[&id, &to_json(progress)?, &now_ms()],
+            &[&id, &to_json(progress)?, &now_ms(), &attempt],
         )?;
-        running_or_conflict(&mut *conn, id, updated)
+        held_or_conflict(&mut *conn, id, Some(attempt), None, updated)?
+            .ok_or_else(|| StoreError::not_found("job", id))
     }
 
-    fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
-        finish_job(&mut *self.conn()?, id, outcome)
+    fn finish_job(
+        &self,
+        id: &str,
+        attempt: Option<i64>,
+        outcome: &JobOutcome,
+    ) -> StoreResult<JobRecord> {
+        finish_job(&mut *self.conn()?, id, attempt, outcome)
+    }
+
+    fn take_over_job(
+        &self,
+        id: &str,
+        attempt: i64,
+        outcome: Option<&JobOutcome>,
+    ) -> StoreResult<Option<JobRecord>> {
+        let mut conn = self.conn()?;
+        let now = Some(now_ms());
+        match outcome {
+            None => requeue_job(&mut *conn, id, Some(attempt), now),
+            Some(outcome) => end_job(&mut *conn, id, Some(attempt), now, outcome),
+        }
+    }
+
+    fn exclusive(&self) -> bool {
+        false
     }
 
     fn finish_job_with_model(
         &self,
         job_id: &str,
+        attempt: Option<i64>,
         model: &NewModel,
         result: &dyn Fn(&ModelInfo) -> Value,
     ) -> StoreResult<(ModelInfo, JobRecord)> {
@@ -1121,11 +1222,9 @@ impl Store for PostgresStore {
             .map(|r| job_record(&r))
             .transpose()?
             .ok_or_else(|| StoreError::not_found("job", job_id))?;
-        if job.status.is_terminal() {
-            return Err(StoreError::Conflict(format!(
-                "job {job_id} has already ended ({})",
-                job.status.as_str()
-            )));
+        let taken = attempt.is_some_and(|a| job.status != JobStatus::Running || job.attempt != a);
+        if job.status.is_terminal() || taken {
+            return Err(not_held(&job, attempt));
         }
         if job.robot_id != model.robot_id {
             return Err(StoreError::Conflict(format!(
@@ -1134,7 +1233,12 @@ impl Store for PostgresStore {
             )));
         }
         let info = insert_model(&mut tx, model)?;
-        let job = finish_job(&mut tx, job_id, &JobOutcome::Succeeded(result(&info)))?;
+        let job = finish_job(
+            &mut tx,
+            job_id,
+            attempt,
+            &JobOutcome::Succeeded(result(&info)),
+        )?;
         // Dropping `tx` on an error above rolls the model back with the job's end.
         tx.commit()?;
         Ok((info, job))
@@ -1175,15 +1279,8 @@ impl Store for PostgresStore {
             > 0)
     }
 
-    fn requeue_job(&self, id: &str) -> StoreResult<JobRecord> {
-        let mut conn = self.conn()?;
-        let updated = conn.query_opt(
-            &format!(
-                "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
-                 updated_at = $2 WHERE id = $1 AND status = 'running' RETURNING {JOB_COLUMNS}"
-            ),
-            &[&id, &now_ms()],
-        )?;
-        running_or_conflict(&mut *conn, id, updated)
+    fn requeue_job(&self, id: &str, attempt: Option<i64>) -> StoreResult<JobRecord> {
+        requeue_job(&mut *self.conn()?, id, attempt, None)?
+            .ok_or_else(|| StoreError::not_found("job", id))
     }
 }

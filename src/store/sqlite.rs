@@ -19,10 +19,10 @@ use serde_json::Value;
 
 use super::time::now_ms;
 use super::{
-    DatasetFormat, DatasetInfo, DatasetRecord, Documents, JobOutcome, JobRecord, JobStatus,
+    DatasetFormat, DatasetInfo, DatasetRecord, Documents, JobOutcome, JobRecord, JobStatus, Lease,
     ListFilter, ModelInfo, ModelRecord, NewDataset, NewJob, NewModel, NewPlan, PlanRecord, RobotId,
-    RobotRecord, Store, StoreError, StoreResult, filter_params, from_json, new_id, opt_json,
-    robot_id, to_json,
+    RobotRecord, Store, StoreError, StoreResult, filter_params, from_json, new_id, not_held,
+    opt_json, robot_id, to_json,
 };
 use crate::robot::RobotSpec;
 
@@ -99,6 +99,12 @@ const MIGRATIONS: &[&str] = &[
         created_at INTEGER NOT NULL
     );
     CREATE INDEX cycles_robot ON cycles(robot_id, created_at);
+    "#,
+    // 3: job leases: the claim count (fencing token), who holds a running job and until when.
+    r#"
+    ALTER TABLE jobs ADD COLUMN attempt INTEGER NOT NULL DEFAULT 0;
+    ALTER TABLE jobs ADD COLUMN lease_owner TEXT;
+    ALTER TABLE jobs ADD COLUMN lease_expires_at INTEGER;
     "#,
 ];
 
@@ -390,7 +396,8 @@ fn dataset_info(
 }
 
 const JOB_SELECT: &str = "SELECT id, robot_id, kind, status, settings, progress, result, error, \
-     cancel_requested, created_at, started_at, finished_at, updated_at FROM jobs";
+     cancel_requested, created_at, started_at, finished_at, updated_at, attempt, lease_owner, \
+     lease_expires_at FROM jobs";
 
 struct JobRow {
     id: String,
@@ -406,6 +413,9 @@ struct JobRow {
     started_at: Option<i64>,
     finished_at: Option<i64>,
     updated_at: i64,
+    attempt: i64,
+    lease_owner: Option<String>,
+    lease_expires_at: Option<i64>,
 }
 
 fn job_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<JobRow> {
@@ -423,6 +433,9 @@ fn job_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<JobRow> {
         started_at: r.get(10)?,
         finished_at: r.get(11)?,
         updated_at: r.get(12)?,
+        attempt: r.get(13)?,
+        lease_owner: r.get(14)?,
+        lease_expires_at: r.get(15)?,
     })
 }
 
@@ -442,6 +455,9 @@ fn job_record(row: JobRow) -> StoreResult<JobRecord> {
         started_at: row.started_at,
         finished_at: row.finished_at,
         updated_at: row.updated_at,
+        attempt: row.attempt,
+        lease_owner: row.lease_owner,
+        lease_expires_at: row.lease_expires_at,
     })
 }
 
@@ -491,26 +507,92 @@ fn insert_model(tx: &Connection, model: &NewModel) -> StoreResult<ModelInfo> {
         .ok_or_else(|| StoreError::not_found("model", version))
 }
 
-/// Ends a queued or running job; `Conflict` if it has already ended.
-fn finish_job(conn: &Connection, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
+/// The condition of a write under claim `?N` (`NULL`: any running or queued job may be
+/// written) on a job's row.
+const HELD: &str = "(?{n} IS NULL OR (status = 'running' AND attempt = ?{n}))";
+
+fn held(n: usize) -> String {
+    HELD.replace("{n}", &n.to_string())
+}
+
+/// Ends a queued or running job (under claim `attempt`, if given), releasing its lease;
+/// `Conflict` if it has already ended or another claim holds it. With `expired`, only if the
+/// job's lease has run out by then (a takeover); `Ok(None)` when nothing matched then.
+fn end_job(
+    conn: &Connection,
+    id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
+    outcome: &JobOutcome,
+) -> StoreResult<Option<JobRecord>> {
     let (status, result, error) = match outcome {
         JobOutcome::Succeeded(v) => (JobStatus::Succeeded, Some(to_json(v)?), None),
         JobOutcome::Failed(e) => (JobStatus::Failed, None, Some(e.as_str())),
         JobOutcome::Canceled => (JobStatus::Canceled, None, None),
     };
     let changed = conn.execute(
-        "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
-         updated_at = ?5 WHERE id = ?1 AND status IN ('queued', 'running')",
-        params![id, status.as_str(), result, error, now_ms()],
+        &format!(
+            "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
+             updated_at = ?5, lease_expires_at = NULL \
+             WHERE id = ?1 AND status IN ('queued', 'running') AND {} \
+             AND (?7 IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ?7)",
+            held(6)
+        ),
+        params![
+            id,
+            status.as_str(),
+            result,
+            error,
+            now_ms(),
+            attempt,
+            expired
+        ],
     )?;
+    if changed == 0 && expired.is_some() {
+        return Ok(None);
+    }
     let job = require_job(conn, id)?;
     if changed == 0 {
-        return Err(StoreError::Conflict(format!(
-            "job {id} has already ended ({})",
-            job.status.as_str()
-        )));
+        return Err(not_held(&job, attempt));
     }
-    Ok(job)
+    Ok(Some(job))
+}
+
+/// [`end_job`] without a takeover condition.
+fn finish_job(
+    conn: &Connection,
+    id: &str,
+    attempt: Option<i64>,
+    outcome: &JobOutcome,
+) -> StoreResult<JobRecord> {
+    end_job(conn, id, attempt, None, outcome)?.ok_or_else(|| StoreError::not_found("job", id))
+}
+
+/// Puts a running job (under claim `attempt`, if given) back in the queue; with `expired`, only
+/// if its lease has run out by then (`Ok(None)` otherwise).
+fn requeue_job(
+    conn: &Connection,
+    id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
+) -> StoreResult<Option<JobRecord>> {
+    let changed = conn.execute(
+        &format!(
+            "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
+             lease_expires_at = NULL, updated_at = ?2 WHERE id = ?1 AND status = 'running' \
+             AND {} AND (?4 IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ?4)",
+            held(3)
+        ),
+        params![id, now_ms(), attempt, expired],
+    )?;
+    if changed == 0 && expired.is_some() {
+        return Ok(None);
+    }
+    let job = require_job(conn, id)?;
+    if changed == 0 {
+        return Err(not_held(&job, attempt));
+    }
+    Ok(Some(job))
 }
 
 impl SqliteStore {
@@ -694,17 +776,16 @@ impl Store for SqliteStore {
     fn finish_job_with_model(
         &self,
         job_id: &str,
+        attempt: Option<i64>,
         model: &NewModel,
         result: &dyn Fn(&ModelInfo) -> Value,
     ) -> StoreResult<(ModelInfo, JobRecord)> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         let job = require_job(&tx, job_id)?;
-        if job.status.is_terminal() {
-            return Err(StoreError::Conflict(format!(
-                "job {job_id} has already ended ({})",
-                job.status.as_str()
-            )));
+        let taken = attempt.is_some_and(|a| job.status != JobStatus::Running || job.attempt != a);
+        if job.status.is_terminal() || taken {
+            return Err(not_held(&job, attempt));
         }
         if job.robot_id != model.robot_id {
             return Err(StoreError::Conflict(format!(
@@ -713,7 +794,7 @@ impl Store for SqliteStore {
             )));
         }
         let info = insert_model(&tx, model)?;
-        let job = finish_job(&tx, job_id, &JobOutcome::Succeeded(result(&info)))?;
+        let job = finish_job(&tx, job_id, attempt, &JobOutcome::Succeeded(result(&info)))?;
         // Dropping `tx` on an error above rolls the model back with the job's end.
         tx.commit()?;
         Ok((info, job))
@@ -926,7 +1007,7 @@ impl Store for SqliteStore {
         rows.into_iter().map(job_record).collect()
     }
 
-    fn claim_next_job(&self, kinds: &[&str]) -> StoreResult<Option<JobRecord>> {
+    fn claim_next_job(&self, kinds: &[&str], lease: &Lease<'_>) -> StoreResult<Option<JobRecord>> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         let kinds_json = to_json(&kinds)?;
@@ -944,32 +1025,70 @@ impl Store for SqliteStore {
         };
         let now = now_ms();
         tx.execute(
-            "UPDATE jobs SET status = 'running', started_at = ?2, updated_at = ?2 WHERE id = ?1",
-            params![id, now],
+            "UPDATE jobs SET status = 'running', started_at = ?2, updated_at = ?2, \
+             attempt = attempt + 1, lease_owner = ?3, lease_expires_at = ?4 WHERE id = ?1",
+            params![id, now, lease.owner, lease.until(now)],
         )?;
         let job = require_job(&tx, &id)?;
         tx.commit()?;
         Ok(Some(job))
     }
 
-    fn update_job_progress(&self, id: &str, progress: &Value) -> StoreResult<JobRecord> {
+    fn renew_job_lease(&self, id: &str, attempt: i64, lease: &Lease<'_>) -> StoreResult<JobRecord> {
         let conn = self.conn();
+        let now = now_ms();
         let changed = conn.execute(
-            "UPDATE jobs SET progress = ?2, updated_at = ?3 WHERE id = ?1 AND status = 'running'",
-            params![id, to_json(progress)?, now_ms()],
+            "UPDATE jobs SET lease_owner = ?3, lease_expires_at = ?4 \
+             WHERE id = ?1 AND status = 'running' AND attempt = ?2",
+            params![id, attempt, lease.owner, lease.until(now)],
         )?;
         let job = require_job(&conn, id)?;
         if changed == 0 {
-            return Err(StoreError::Conflict(format!(
-                "job {id} is {}, not running",
-                job.status.as_str()
-            )));
+            return Err(not_held(&job, Some(attempt)));
         }
         Ok(job)
     }
 
-    fn finish_job(&self, id: &str, outcome: &JobOutcome) -> StoreResult<JobRecord> {
-        finish_job(&self.conn(), id, outcome)
+    fn update_job_progress(
+        &self,
+        id: &str,
+        attempt: i64,
+        progress: &Value,
+    ) -> StoreResult<JobRecord> {
+        let conn = self.conn();
+        let changed = conn.execute(
+            "UPDATE jobs SET progress = ?2, updated_at = ?3 \
+             WHERE id = ?1 AND status = 'running' AND attempt = ?4",
+            params![id, to_json(progress)?, now_ms(), attempt],
+        )?;
+        let job = require_job(&conn, id)?;
+        if changed == 0 {
+            return Err(not_held(&job, Some(attempt)));
+        }
+        Ok(job)
+    }
+
+    fn finish_job(
+        &self,
+        id: &str,
+        attempt: Option<i64>,
+        outcome: &JobOutcome,
+    ) -> StoreResult<JobRecord> {
+        finish_job(&self.conn(), id, attempt, outcome)
+    }
+
+    fn take_over_job(
+        &self,
+        id: &str,
+        attempt: i64,
+        outcome: Option<&JobOutcome>,
+    ) -> StoreResult<Option<JobRecord>> {
+        let conn = self.conn();
+        let now = Some(now_ms());
+        match outcome {
+            None => requeue_job(&conn, id, Some(attempt), now),
+            Some(outcome) => end_job(&conn, id, Some(attempt), now, outcome),
+        }
     }
 
     fn request_job_cancel(&self, id: &str) -> StoreResult<JobRecord> {
@@ -1013,20 +1132,8 @@ impl Store for SqliteStore {
             > 0)
     }
 
-    fn requeue_job(&self, id: &str) -> StoreResult<JobRecord> {
-        let conn = self.conn();
-        let changed = conn.execute(
-            "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
-             updated_at = ?2 WHERE id = ?1 AND status = 'running'",
-            params![id, now_ms()],
-        )?;
-        let job = require_job(&conn, id)?;
-        if changed == 0 {
-            return Err(StoreError::Conflict(format!(
-                "job {id} is {}, not running",
-                job.status.as_str()
-            )));
-        }
-        Ok(job)
+    fn requeue_job(&self, id: &str, attempt: Option<i64>) -> StoreResult<JobRecord> {
+        requeue_job(&self.conn(), id, attempt, None)?
+            .ok_or_else(|| StoreError::not_found("job", id))
     }
 }

@@ -12,7 +12,14 @@ use std::sync::Arc;
 use serde_json::json;
 
 use super::scratch::{self, ScratchDatabase};
+use super::time::now_ms;
 use super::*;
+
+/// A long lease: these tests take jobs over only where they say so.
+const TEST_LEASE: Lease<'static> = Lease {
+    owner: "test",
+    duration_ms: 60_000,
+};
 
 const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
 
@@ -225,6 +232,9 @@ on_both_backends!(
     a_failure_ending_the_job_leaves_no_model,
     a_model_is_not_stored_for_a_job_that_has_ended,
     a_job_is_succeeded_iff_its_model_exists,
+    a_claim_holds_a_lease_that_its_runner_renews,
+    writes_under_a_lost_claim_are_refused_and_store_nothing,
+    only_an_expired_lease_is_taken_over_and_only_once,
     reads_do_not_wait_for_a_write_in_progress,
     documents_come_back_as_stored,
 );
@@ -460,33 +470,44 @@ fn jobs_move_through_their_statuses(backend: Backend) {
     assert!(a.started_at.is_none());
 
     // Oldest queued job of the asked kinds first.
-    let claimed = store.claim_next_job(&["plan"]).unwrap().unwrap();
+    let claimed = store
+        .claim_next_job(&["plan"], &TEST_LEASE)
+        .unwrap()
+        .unwrap();
     assert_eq!(claimed.id, b.id);
     assert_eq!(claimed.status, JobStatus::Running);
     assert!(claimed.started_at.is_some());
-    let claimed = store.claim_next_job(&[]).unwrap().unwrap();
+    let claimed = store.claim_next_job(&[], &TEST_LEASE).unwrap().unwrap();
     assert_eq!(claimed.id, a.id);
 
     let progressed = store
-        .update_job_progress(&a.id, &json!({"step": "train", "fraction": 0.5}))
+        .update_job_progress(
+            &a.id,
+            claimed.attempt,
+            &json!({"step": "train", "fraction": 0.5}),
+        )
         .unwrap();
     assert_eq!(
         progressed.progress,
         Some(json!({"step": "train", "fraction": 0.5}))
     );
     assert!(matches!(
-        store.update_job_progress(&c.id, &json!({})),
+        store.update_job_progress(&c.id, 0, &json!({})),
         Err(StoreError::Conflict(_))
     ));
 
     let done = store
-        .finish_job(&a.id, &JobOutcome::Succeeded(json!({"model_version": 1})))
+        .finish_job(
+            &a.id,
+            None,
+            &JobOutcome::Succeeded(json!({"model_version": 1})),
+        )
         .unwrap();
     assert_eq!(done.status, JobStatus::Succeeded);
     assert_eq!(done.result, Some(json!({"model_version": 1})));
     assert!(done.finished_at.is_some());
     assert!(matches!(
-        store.finish_job(&a.id, &JobOutcome::Canceled),
+        store.finish_job(&a.id, None, &JobOutcome::Canceled),
         Err(StoreError::Conflict(_))
     ));
 
@@ -497,7 +518,7 @@ fn jobs_move_through_their_statuses(backend: Backend) {
     assert_eq!(flagged.status, JobStatus::Running);
     assert!(flagged.cancel_requested);
     assert_eq!(store.request_job_cancel(&a.id).unwrap(), done);
-    assert!(store.claim_next_job(&[]).unwrap().is_none());
+    assert!(store.claim_next_job(&[], &TEST_LEASE).unwrap().is_none());
 
     let filter = ListFilter {
         robot_id: Some(rid.clone()),
@@ -584,25 +605,31 @@ fn a_running_job_can_be_put_back_in_the_queue(backend: Backend) {
     };
     let first = store.insert_job(&new(1)).unwrap();
     let second = store.insert_job(&new(2)).unwrap();
-    let claimed = store.claim_next_job(&["train"]).unwrap().unwrap();
+    let claimed = store
+        .claim_next_job(&["train"], &TEST_LEASE)
+        .unwrap()
+        .unwrap();
     assert_eq!(claimed.id, first.id);
     store
-        .update_job_progress(&first.id, &json!({"iteration": 3}))
+        .update_job_progress(&first.id, claimed.attempt, &json!({"iteration": 3}))
         .unwrap();
-    let requeued = store.requeue_job(&first.id).unwrap();
+    let requeued = store.requeue_job(&first.id, None).unwrap();
     assert_eq!(requeued.status, JobStatus::Queued);
     assert_eq!(requeued.started_at, None);
     assert_eq!(requeued.progress, None);
     assert_eq!(requeued.created_at, first.created_at);
     // It keeps its place at the head of the queue.
-    let again = store.claim_next_job(&["train"]).unwrap().unwrap();
+    let again = store
+        .claim_next_job(&["train"], &TEST_LEASE)
+        .unwrap()
+        .unwrap();
     assert_eq!(again.id, first.id);
     assert!(matches!(
-        store.requeue_job(&second.id),
+        store.requeue_job(&second.id, None),
         Err(StoreError::Conflict(_))
     ));
     assert!(matches!(
-        store.requeue_job("job_missing"),
+        store.requeue_job("job_missing", None),
         Err(StoreError::NotFound { .. })
     ));
 }
@@ -615,9 +642,218 @@ fn running_job(store: &dyn Store, robot: &RobotId) -> JobRecord {
             settings: json!({}),
         })
         .unwrap();
-    let claimed = store.claim_next_job(&[]).unwrap().unwrap();
+    let claimed = store.claim_next_job(&[], &TEST_LEASE).unwrap().unwrap();
     assert_eq!(claimed.id, job.id);
     claimed
+}
+
+fn job_of(store: &dyn Store, robot: &RobotId, settings: Value) -> JobRecord {
+    store
+        .insert_job(&NewJob {
+            robot_id: robot.clone(),
+            kind: "train".into(),
+            settings,
+        })
+        .unwrap()
+}
+
+fn lease(owner: &str, duration_ms: i64) -> Lease<'_> {
+    Lease { owner, duration_ms }
+}
+
+fn a_claim_holds_a_lease_that_its_runner_renews(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let job = job_of(&*store, &rid, json!({}));
+    assert_eq!(job.attempt, 0);
+    assert_eq!(job.lease_owner, None);
+    assert_eq!(job.lease_expires_at, None);
+    let before = now_ms();
+    let claimed = store
+        .claim_next_job(&[], &lease("replica-a", 60_000))
+        .unwrap()
+        .unwrap();
+    assert_eq!(claimed.attempt, 1);
+    assert_eq!(claimed.lease_owner.as_deref(), Some("replica-a"));
+    let until = claimed.lease_expires_at.unwrap();
+    assert!(
+        until >= before + 60_000 && until <= now_ms() + 60_000,
+        "{until}"
+    );
+    assert!(!claimed.lease_expired(now_ms()));
+    assert!(claimed.lease_expired(until));
+
+    // The heartbeat moves the end forward and answers with the row: a cancel shows in it.
+    store.request_job_cancel(&job.id).unwrap();
+    let renewed = store
+        .renew_job_lease(&job.id, 1, &lease("replica-a", 120_000))
+        .unwrap();
+    assert!(renewed.lease_expires_at.unwrap() >= until + 59_000);
+    assert!(renewed.cancel_requested);
+    assert_eq!(renewed.status, JobStatus::Running);
+
+    // The end releases the lease and keeps the owner (who ran it) and the attempt.
+    let ended = store
+        .finish_job(&job.id, Some(1), &JobOutcome::Canceled)
+        .unwrap();
+    assert_eq!(ended.status, JobStatus::Canceled);
+    assert_eq!(ended.lease_expires_at, None);
+    assert_eq!(ended.lease_owner.as_deref(), Some("replica-a"));
+    assert_eq!(ended.attempt, 1);
+    let err = store
+        .renew_job_lease(&job.id, 1, &lease("replica-a", 1_000))
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Conflict(_)), "{err:?}");
+    assert!(err.to_string().contains("already ended"), "{err}");
+    assert!(matches!(
+        store.renew_job_lease("job_missing", 1, &lease("replica-a", 1_000)),
+        Err(StoreError::NotFound { .. })
+    ));
+
+    // A requeued job counts its next claim.
+    let job = job_of(&*store, &rid, json!({}));
+    store.claim_next_job(&[], &lease("replica-a", 1)).unwrap();
+    let requeued = store.requeue_job(&job.id, Some(1)).unwrap();
+    assert_eq!(requeued.lease_expires_at, None);
+    let again = store
+        .claim_next_job(&[], &lease("replica-b", 60_000))
+        .unwrap()
+        .unwrap();
+    assert_eq!((again.id.as_str(), again.attempt), (job.id.as_str(), 2));
+    assert_eq!(again.lease_owner.as_deref(), Some("replica-b"));
+}
+
+/// A runner whose job was taken over (its lease ran out, another runner claimed the job
+/// again) can no longer write anything for it: not its progress, not its end, not a model.
+fn writes_under_a_lost_claim_are_refused_and_store_nothing(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let job = job_of(&*store, &rid, json!({}));
+    let first = store
+        .claim_next_job(&[], &lease("replica-a", 0))
+        .unwrap()
+        .unwrap();
+    let taken = store.take_over_job(&job.id, first.attempt, None).unwrap();
+    assert_eq!(taken.unwrap().status, JobStatus::Queued);
+    let second = store
+        .claim_next_job(&[], &lease("replica-b", 60_000))
+        .unwrap()
+        .unwrap();
+    assert_eq!(second.attempt, first.attempt + 1);
+
+    let lost = |e: StoreError| {
+        assert!(matches!(e, StoreError::Conflict(_)), "{e:?}");
+        assert!(e.to_string().contains("another runner took it over"), "{e}");
+    };
+    lost(
+        store
+            .update_job_progress(&job.id, first.attempt, &json!({"iteration": 9}))
+            .unwrap_err(),
+    );
+    lost(
+        store
+            .renew_job_lease(&job.id, first.attempt, &lease("replica-a", 60_000))
+            .unwrap_err(),
+    );
+    lost(
+        store
+            .finish_job(&job.id, Some(first.attempt), &JobOutcome::Canceled)
+            .unwrap_err(),
+    );
+    lost(store.requeue_job(&job.id, Some(first.attempt)).unwrap_err());
+    lost(
+        store
+            .finish_job_with_model(&job.id, Some(first.attempt), &model(&rid, true), &result_of)
+            .unwrap_err(),
+    );
+    assert!(store.list_models(&rid).unwrap().is_empty());
+    // The new claim's writes go through, and its model is the one stored.
+    let stored = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(stored.status, JobStatus::Running);
+    assert_eq!(stored.lease_owner.as_deref(), Some("replica-b"));
+    store
+        .update_job_progress(&job.id, second.attempt, &json!({"iteration": 1}))
+        .unwrap();
+    let (info, ended) = store
+        .finish_job_with_model(
+            &job.id,
+            Some(second.attempt),
+            &model(&rid, true),
+            &result_of,
+        )
+        .unwrap();
+    assert_eq!(info.version, 1);
+    assert_eq!(ended.status, JobStatus::Succeeded);
+    assert_eq!(store.list_models(&rid).unwrap().len(), 1);
+}
+
+fn only_an_expired_lease_is_taken_over_and_only_once(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    // A live lease is not taken over.
+    let live = job_of(&*store, &rid, json!({}));
+    let held = store
+        .claim_next_job(&[], &lease("replica-a", 60_000))
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        store.take_over_job(&live.id, held.attempt, None).unwrap(),
+        None
+    );
+    assert_eq!(
+        store
+            .take_over_job(&live.id, held.attempt, Some(&JobOutcome::Canceled))
+            .unwrap(),
+        None
+    );
+    assert_eq!(
+        store.get_job(&live.id).unwrap().unwrap().status,
+        JobStatus::Running
+    );
+    // An expired one is, once: the second taker (same stale view) finds nothing to take.
+    let dead = job_of(&*store, &rid, json!({}));
+    let claim = store
+        .claim_next_job(&[], &lease("replica-a", 0))
+        .unwrap()
+        .unwrap();
+    assert_eq!(claim.id, dead.id);
+    let failed = JobOutcome::Failed("interrupted".into());
+    let first = store
+        .take_over_job(&dead.id, claim.attempt, Some(&failed))
+        .unwrap();
+    let first = first.unwrap();
+    assert_eq!(first.status, JobStatus::Failed);
+    assert_eq!(first.error.as_deref(), Some("interrupted"));
+    assert_eq!(first.lease_expires_at, None);
+    assert_eq!(
+        store.take_over_job(&dead.id, claim.attempt, None).unwrap(),
+        None
+    );
+    assert_eq!(
+        store.get_job(&dead.id).unwrap().unwrap().status,
+        JobStatus::Failed
+    );
+    // A lease renewed after the taker looked keeps its job: the taker's view is stale.
+    let renewed = job_of(&*store, &rid, json!({}));
+    let claim = store
+        .claim_next_job(&[], &lease("replica-a", 0))
+        .unwrap()
+        .unwrap();
+    assert_eq!(claim.id, renewed.id);
+    assert!(
+        store
+            .get_job(&renewed.id)
+            .unwrap()
+            .unwrap()
+            .lease_expired(now_ms())
+    );
+    store
+        .renew_job_lease(&renewed.id, claim.attempt, &lease("replica-a", 60_000))
+        .unwrap();
+    assert_eq!(
+        store
+            .take_over_job(&renewed.id, claim.attempt, None)
+            .unwrap(),
+        None
+    );
+    assert_eq!(store.take_over_job("job_missing", 1, None).unwrap(), None);
 }
 
 fn result_of(info: &ModelInfo) -> Value {
@@ -628,7 +864,7 @@ fn a_trained_model_and_its_job_end_are_stored_together(backend: Backend) {
     let (store, rid) = backend.with_robot();
     let job = running_job(&*store, &rid);
     let (info, ended) = store
-        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .finish_job_with_model(&job.id, None, &model(&rid, true), &result_of)
         .unwrap();
     assert_eq!(info.version, 1);
     assert!(info.active);
@@ -644,7 +880,7 @@ fn a_failure_ending_the_job_leaves_no_model(backend: Backend) {
     let job = running_job(&*store, &rid);
     store.fail_succeeded();
     let err = store
-        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .finish_job_with_model(&job.id, None, &model(&rid, true), &result_of)
         .unwrap_err();
     assert!(matches!(err, StoreError::Backend(_)), "{err:?}");
     assert!(err.to_string().contains("injected failure"), "{err}");
@@ -659,7 +895,7 @@ fn a_failure_ending_the_job_leaves_no_model(backend: Backend) {
     // The version number was not used up either.
     store.allow_succeeded();
     let (info, _) = store
-        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .finish_job_with_model(&job.id, None, &model(&rid, true), &result_of)
         .unwrap();
     assert_eq!(info.version, 2);
 }
@@ -667,14 +903,16 @@ fn a_failure_ending_the_job_leaves_no_model(backend: Backend) {
 fn a_model_is_not_stored_for_a_job_that_has_ended(backend: Backend) {
     let (store, rid) = backend.with_robot();
     let job = running_job(&*store, &rid);
-    store.finish_job(&job.id, &JobOutcome::Canceled).unwrap();
+    store
+        .finish_job(&job.id, None, &JobOutcome::Canceled)
+        .unwrap();
     let err = store
-        .finish_job_with_model(&job.id, &model(&rid, true), &result_of)
+        .finish_job_with_model(&job.id, None, &model(&rid, true), &result_of)
         .unwrap_err();
     assert!(matches!(err, StoreError::Conflict(_)), "{err:?}");
     assert!(store.list_models(&rid).unwrap().is_empty());
     let gone = store
-        .finish_job_with_model("job_missing", &model(&rid, true), &result_of)
+        .finish_job_with_model("job_missing", None, &model(&rid, true), &result_of)
         .unwrap_err();
     assert!(matches!(gone, StoreError::NotFound { .. }), "{gone:?}");
     assert!(store.list_models(&rid).unwrap().is_empty());
@@ -688,7 +926,7 @@ fn a_job_is_succeeded_iff_its_model_exists(backend: Backend) {
         if inject {
             store.fail_succeeded();
         }
-        let stored = store.finish_job_with_model(&job.id, &model(&rid, false), &result_of);
+        let stored = store.finish_job_with_model(&job.id, None, &model(&rid, false), &result_of);
         if inject {
             store.allow_succeeded();
         }
@@ -702,7 +940,7 @@ fn a_job_is_succeeded_iff_its_model_exists(backend: Backend) {
         // Clean up a job left running so the next iteration claims its own.
         if status == JobStatus::Running {
             store
-                .finish_job(&job.id, &JobOutcome::Failed("x".into()))
+                .finish_job(&job.id, None, &JobOutcome::Failed("x".into()))
                 .unwrap();
         }
     }
@@ -1042,7 +1280,7 @@ mod postgres_only {
                 std::thread::spawn(move || {
                     start.wait();
                     let mut mine = Vec::new();
-                    while let Some(job) = store.claim_next_job(&["train"]).unwrap() {
+                    while let Some(job) = store.claim_next_job(&["train"], &TEST_LEASE).unwrap() {
                         assert_eq!(job.status, JobStatus::Running);
                         mine.push(job.id);
                     }
@@ -1057,7 +1295,7 @@ mod postgres_only {
         claimed.sort();
         queued.sort();
         assert_eq!(claimed, queued);
-        assert!(b.claim_next_job(&[]).unwrap().is_none());
+        assert!(b.claim_next_job(&[], &TEST_LEASE).unwrap().is_none());
     }
 
     /// A call that waits for a row lock longer than the lock timeout fails as unavailable, and

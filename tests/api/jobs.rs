@@ -13,13 +13,21 @@ use axum::body::Body;
 use axum::http::{Method, Request};
 use http_body_util::BodyExt;
 use jouleplan::service::{self, AppConfig, AppState};
-use jouleplan::store::{SqliteStore, Store};
+use jouleplan::store::{Lease, SqliteStore, Store};
 use serde_json::{Value, json};
 use tower::ServiceExt;
 
 use jouleplan::store::scratch::ScratchDatabase;
 
 use crate::helpers::{TestApp, TestResponse, fresh_store, off_runtime, small_robot};
+
+/// The lease of jobs the tests claim by hand, as a worker of a process that then dies: none
+/// left, so a restart takes them over at once on PostgreSQL too (SQLite, one process per
+/// file, takes over whatever their lease says).
+const TEST_LEASE: Lease<'static> = Lease {
+    owner: "a-dead-process",
+    duration_ms: 0,
+};
 
 /// The 200-sample reference dataset.
 pub const CSV: &str = include_str!("../../fixtures/datasets/food-robot-6dof-200.csv");
@@ -474,7 +482,7 @@ async fn a_restart_resumes_queued_and_interrupted_jobs() {
         }
         // The first two are taken by a worker when the process stops.
         for _ in 0..2 {
-            app.with_store(|s| s.claim_next_job(&["train"]).unwrap().unwrap());
+            app.with_store(|s| s.claim_next_job(&["train"], &TEST_LEASE).unwrap().unwrap());
         }
         let running = app.get("/v1/jobs?status=running").await.json();
         assert_eq!(running["jobs"].as_array().unwrap().len(), 2);

@@ -7,9 +7,16 @@ use std::sync::{Arc, Mutex};
 use super::*;
 use crate::identify::model::Method;
 use crate::service::{REFERENCE_ROBOT_ID, seed_defaults};
-use crate::store::SqliteStore;
+use crate::store::scratch::{self, ScratchDatabase};
+use crate::store::{PostgresOptions, PostgresStore, SqliteStore};
 
-const FIXTURE: &str = include_str!("../../fixtures/datasets/food-robot-6dof-200.csv");
+const FIXTURE: &str = include_str!("../../../fixtures/datasets/food-robot-6dof-200.csv");
+
+/// A long lease, for jobs these tests claim by hand.
+const TEST_LEASE: Lease<'static> = Lease {
+    owner: "test",
+    duration_ms: 60_000,
+};
 
 const LONG: Duration = Duration::from_secs(30);
 
@@ -308,7 +315,10 @@ fn a_restart_requeues_fails_or_cancels_the_jobs_left_running() {
         ];
         // As if a worker had taken the first three when the process died.
         for _ in 0..3 {
-            store.claim_next_job(&[TRAIN]).unwrap().unwrap();
+            store
+                .claim_next_job(&[TRAIN], &TEST_LEASE)
+                .unwrap()
+                .unwrap();
         }
         store.request_job_cancel(&jobs[2].id).unwrap();
         let [a, b, c, d] = jobs;
@@ -532,4 +542,202 @@ fn a_failure_recording_success_stores_no_model() {
     assert!(error.contains("could not be stored"), "{error}");
     assert!(error.contains("injected failure"), "{error}");
     assert_eq!(store.list_models(&robot()).unwrap(), before);
+}
+
+/// Reports `steps` progress events 10 ms apart (without end, until cancelled, when `None`),
+/// then trains the physical model; says so on `stopped` when it returns.
+struct Paced {
+    steps: Option<usize>,
+    stopped: Mutex<mpsc::Sender<()>>,
+}
+
+impl Paced {
+    fn new(steps: Option<usize>) -> (Arc<Self>, mpsc::Receiver<()>) {
+        let (tx, rx) = mpsc::channel();
+        let trainer = Arc::new(Self {
+            steps,
+            stopped: Mutex::new(tx),
+        });
+        (trainer, rx)
+    }
+}
+
+impl Trainer for Paced {
+    fn train(
+        &self,
+        robot: &Robot,
+        dataset: &Dataset,
+        request: &TrainingRequest,
+        observer: &mut dyn FnMut(&TrainingProgress),
+        cancel: &AtomicBool,
+    ) -> Result<ModelDocument, IdentifyError> {
+        let mut i = 0;
+        let trained = loop {
+            if cancel.load(Ordering::Relaxed) {
+                break Err(IdentifyError::Cancelled);
+            }
+            if self.steps.is_some_and(|n| i >= n) {
+                break PipelineTrainer.train(robot, dataset, request, observer, cancel);
+            }
+            observer(&progress(i));
+            i += 1;
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        let _ = self.stopped.lock().unwrap().send(());
+        trained
+    }
+}
+
+fn leased(workers: usize, lease: Duration) -> RunnerConfig {
+    RunnerConfig {
+        workers,
+        persist_interval: Duration::from_millis(20),
+        lease,
+        ..RunnerConfig::default()
+    }
+}
+
+/// A claim shows which runner holds the job; when another runner takes the job over (this
+/// one's lease ran out), this one stops at its next write and stores nothing, not even the
+/// job's end.
+#[test]
+fn a_runner_whose_job_was_taken_over_stops_and_writes_nothing() {
+    let store = store();
+    let models_before = store.list_models(&robot()).unwrap().len();
+    let (trainer, stopped) = Paced::new(None);
+    let runner = JobRunner::with_trainer(store.clone(), leased(1, Duration::from_secs(1)), trainer);
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    wait_for(&runner, &job.id, JobStatus::Running);
+    let held = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(held.attempt, 1);
+    assert_eq!(held.lease_owner.as_deref(), Some(runner.owner()));
+    // Another runner takes it over and claims it again.
+    store.requeue_job(&job.id, Some(1)).unwrap();
+    let again = store
+        .claim_next_job(&[TRAIN], &TEST_LEASE)
+        .unwrap()
+        .unwrap();
+    assert_eq!(again.attempt, 2);
+    stopped
+        .recv_timeout(LONG)
+        .expect("the runner that lost the job did not stop it");
+    std::thread::sleep(Duration::from_millis(100));
+    let now = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(now.status, JobStatus::Running);
+    assert_eq!(now.attempt, 2);
+    assert_eq!(now.lease_owner.as_deref(), Some("test"));
+    assert_eq!(now.progress, None, "the old runner wrote progress: {now:?}");
+    assert_eq!(store.list_models(&robot()).unwrap().len(), models_before);
+}
+
+/// A cancel recorded in the store by another replica reaches a job whose progress writes are
+/// far apart by the heartbeat, within a third of the lease.
+#[test]
+fn the_heartbeat_brings_a_cancel_from_another_replica() {
+    let store = store();
+    let (trainer, stopped) = Paced::new(None);
+    let runner = JobRunner::with_trainer(
+        store.clone(),
+        RunnerConfig {
+            persist_interval: Duration::from_secs(3600),
+            ..leased(1, Duration::from_secs(1))
+        },
+        trainer,
+    );
+    let job = enqueue(&runner, 2, OnRestart::Requeue);
+    wait_for(&runner, &job.id, JobStatus::Running);
+    let asked = Instant::now();
+    store.request_job_cancel(&job.id).unwrap();
+    wait_for(&runner, &job.id, JobStatus::Canceled);
+    stopped.recv_timeout(LONG).unwrap();
+    // One heartbeat (333 ms) and one iteration (10 ms), with room for a busy machine.
+    assert!(
+        asked.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        asked.elapsed()
+    );
+}
+
+/// Subscribers on one replica follow a job another replica runs: its start, its progress as
+/// stored, and its end.
+#[test]
+fn a_job_running_on_another_runner_can_be_followed() {
+    let store = store();
+    let follower = JobRunner::start(store.clone(), leased(0, Duration::from_secs(5)));
+    let job = enqueue(&follower, 2, OnRestart::Requeue);
+    let mut events = follower
+        .subscribe(&job.id)
+        .unwrap()
+        .unwrap()
+        .events
+        .unwrap();
+    let (trainer, _stopped) = Paced::new(Some(30));
+    let _worker =
+        JobRunner::with_trainer(store.clone(), leased(1, Duration::from_secs(5)), trainer);
+    let mut seen = Vec::new();
+    while let Ok(event) = events.blocking_recv() {
+        seen.push(event);
+    }
+    assert!(
+        matches!(seen.first(), Some(JobEvent::Started(_))),
+        "{seen:?}"
+    );
+    let progress = seen
+        .iter()
+        .filter(|e| matches!(e, JobEvent::Progress(_)))
+        .count();
+    assert!(progress >= 1, "{seen:?}");
+    let Some(JobEvent::Finished(end)) = seen.last() else {
+        panic!("no end event: {seen:?}");
+    };
+    assert_eq!(end.status, JobStatus::Succeeded, "{:?}", end.error);
+}
+
+/// On PostgreSQL (shared by replicas), a job whose runner died is left alone while its lease
+/// holds, then taken over by another runner, run again and stored once.
+#[test]
+fn a_job_whose_runner_died_is_taken_over_once_its_lease_expires() {
+    let Some(server) = scratch::test_server() else {
+        eprintln!("skipped: JOULEPLAN_TEST_POSTGRES=skip");
+        return;
+    };
+    let db = ScratchDatabase::create(&server).unwrap();
+    let store: Arc<dyn Store> =
+        Arc::new(PostgresStore::open(db.url(), &PostgresOptions::default()).unwrap());
+    seed_defaults(store.as_ref()).unwrap();
+    let models_before = store.list_models(&robot()).unwrap().len();
+    let job = {
+        let queuer = JobRunner::start(store.clone(), config(0));
+        let job = enqueue(&queuer, 2, OnRestart::Requeue);
+        assert!(queuer.shutdown(LONG));
+        job
+    };
+    // A replica claims it with a 3 s lease and dies at once.
+    let dead = Lease {
+        owner: "dead-replica",
+        duration_ms: 3000,
+    };
+    let claimed = store.claim_next_job(&[TRAIN], &dead).unwrap().unwrap();
+    let died = Instant::now();
+    assert_eq!(claimed.id, job.id);
+    let survivor = JobRunner::start(store.clone(), leased(1, Duration::from_secs(1)));
+    // Its lease still holds: the job is left alone.
+    std::thread::sleep(Duration::from_millis(500));
+    if died.elapsed() < Duration::from_millis(2500) {
+        let held = store.get_job(&job.id).unwrap().unwrap();
+        assert_eq!((held.status, held.attempt), (JobStatus::Running, 1));
+    }
+    wait_for(&survivor, &job.id, JobStatus::Succeeded);
+    let took = died.elapsed();
+    let ended = store.get_job(&job.id).unwrap().unwrap();
+    assert_eq!(ended.attempt, 2);
+    assert_eq!(ended.lease_owner.as_deref(), Some(survivor.owner()));
+    assert_eq!(
+        store.list_models(&robot()).unwrap().len(),
+        models_before + 1
+    );
+    // The lease (3 s), one takeover scan (1 s) and the training, with room for a busy machine.
+    assert!(took >= Duration::from_secs(3), "taken over early: {took:?}");
+    assert!(took < Duration::from_secs(20), "{took:?}");
+    assert!(survivor.shutdown(LONG));
 }

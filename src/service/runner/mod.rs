@@ -11,8 +11,9 @@
 //! job can be canceled at once; a running one gets its cancel flag raised, which
 //! [`pipeline::train`] checks after every optimiser iteration, so it ends `canceled` within
 //! one iteration. A cancel recorded in the store by another process (a replica on the same
-//! PostgreSQL database) is seen at the job's next progress write, which returns the stored
-//! row: it ends within one iteration more than `persist_interval`. A succeeded job's model is inserted as the robot's next model version and,
+//! PostgreSQL database) is seen at the job's next progress write or lease renewal, both of
+//! which return the stored row: it ends within one iteration plus the shorter of
+//! `persist_interval` and one heartbeat. A succeeded job's model is inserted as the robot's next model version and,
 //! unless its settings say `activate: false`, made the active one, in the same transaction
 //! that marks the job succeeded ([`Store::finish_job_with_model`]): a crash or a failed write
 //! never leaves a stored model behind a job that is queued again and trains a duplicate;
@@ -43,15 +44,36 @@
 //! once more at the end, so a fast optimiser does not turn into a stream of database writes;
 //! readers ([`JobRunner::get`]) see the fresher in-memory state while the job runs here.
 //!
-//! # Restarts
+//! # Restarts, replicas and leases
 //!
 //! The store is the queue: queued jobs survive a restart and are taken in their original
-//! order. At start, jobs left `running` by a previous process are put back in the queue, or
-//! marked failed when their settings say `"on_restart": "fail"`, or canceled when a cancel had
-//! been requested. On shutdown ([`JobRunner::shutdown`], or dropping the runner) running jobs
-//! are stopped within one iteration and handled the same way. One service process per
-//! database: a second process on the same file would take the first one's running jobs for
-//! interrupted ones.
+//! order, by whichever runner on the database has a free worker (PostgreSQL: `FOR UPDATE
+//! SKIP LOCKED`). A claim counts in the job's `attempt`, which is the claim's fencing token,
+//! and gives the runner a lease of [`RunnerConfig::lease`] (30 s by default) that a heartbeat
+//! thread renews every third of it. Every write a runner makes for a job it runs (progress,
+//! the end, the model with the end) carries the token and is refused once the job runs under
+//! another claim, so a runner that lost its job stores nothing, not even a model.
+//!
+//! The restart rule: a job found running without its runner is put back in the queue (to
+//! train again from the start, with the same seed), or marked failed when its settings say
+//! `"on_restart": "fail"`, or canceled when a cancel had been requested. It applies
+//! - at start on an exclusive store (SQLite, one process per file): to every running job;
+//! - on a shared store (PostgreSQL), at start and then every second: to running jobs whose
+//!   lease has expired (their replica was killed, or could not reach the database for a whole
+//!   lease), each in one conditional write, so two replicas never both take a job over, and a
+//!   lease renewed at the last moment keeps its job. A job is taken over within its lease plus
+//!   about a second. The runner that lost it learns so at its next renewal or progress write
+//!   and stops within one iteration.
+//!
+//! On shutdown ([`JobRunner::shutdown`], or dropping the runner) running jobs are stopped
+//! within one iteration and handled by the same rule at once.
+//!
+//! # Following a job from any replica
+//!
+//! Subscribers of a job this runner executes get every iteration's progress. Those of a job
+//! queued here, or running on another replica, are followed from the store by the same
+//! background thread: `Started` when a runner takes it, `Progress` when its stored progress
+//! changes (every `persist_interval` at most) and `Finished` at the end.
 //!
 //! All transitions of a job (claim, cancel, finish, enqueue) happen under one lock together
 //! with the store call that records them, so a cancel can never be lost between a claim and
@@ -61,7 +83,9 @@
 //!
 //! `jouleplan_jobs_queued` and `jouleplan_jobs_running` (gauges: queue depth and jobs in
 //! progress), `jouleplan_jobs_total{kind,outcome}` (counter; outcome `succeeded`, `failed`,
-//! `canceled`, `interrupted`), `jouleplan_jobs_rejected_total{kind,reason}` (counter: enqueue
+//! `canceled`, `interrupted`, `lost`: taken over by another runner),
+//! `jouleplan_jobs_taken_over_total{kind}` (counter: jobs this runner took over from a runner
+//! whose lease expired), `jouleplan_jobs_rejected_total{kind,reason}` (counter: enqueue
 //! refused, reason `queue_full`) and `jouleplan_job_duration_seconds{kind,outcome}` (histogram:
 //! run time from claim to end).
 
@@ -86,9 +110,11 @@ use crate::identify::model::ModelDocument;
 use crate::identify::pipeline::{self, TrainingRequest};
 use crate::identify::train::TrainingProgress;
 use crate::robot::Robot;
+use crate::store::time::now_ms;
 use crate::store::{
-    DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, ListFilter,
+    DatasetFormat, DatasetInfo, DatasetRecord, JobOutcome, JobRecord, JobStatus, Lease, ListFilter,
     MAX_LIST, ModelInfo, NewDataset, NewJob, NewModel, RobotId, Store, StoreError, StoreResult,
+    new_id,
 };
 
 /// The job kind of identifier training.
@@ -99,6 +125,16 @@ pub const DEFAULT_MAX_QUEUED: usize = 16;
 
 /// The default of [`RunnerConfig::persist_interval`].
 pub const DEFAULT_PERSIST_INTERVAL: Duration = Duration::from_millis(500);
+
+/// The default of [`RunnerConfig::lease`].
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(30);
+
+/// The shortest lease a runner takes: its heartbeat renews it every third.
+pub const MIN_LEASE: Duration = Duration::from_secs(1);
+
+/// How often the runner looks for running jobs whose lease expired (their runner is gone), at
+/// most: so a job is taken over within its lease plus this (plus one poll).
+const TAKEOVER_SCAN: Duration = Duration::from_secs(1);
 
 /// The error of a job that was running when its process stopped, with `on_restart: fail`.
 pub const INTERRUPTED: &str =
@@ -119,8 +155,14 @@ pub struct RunnerConfig {
     pub workers: usize,
     /// Queued jobs beyond which [`JobRunner::enqueue_train`] refuses new ones (at least 1).
     pub max_queued: usize,
-    /// Shortest time between two progress writes of one job to the store.
+    /// Shortest time between two progress writes of one job to the store; also how often
+    /// event streams of jobs running elsewhere (another replica) are brought up to date.
     pub persist_interval: Duration,
+    /// How long a claimed job is this runner's without a renewal (at least [`MIN_LEASE`]).
+    /// A heartbeat renews the leases of the running jobs every third of it; a job whose lease
+    /// ran out (its runner was killed, or lost the database for that long) is taken over by
+    /// whichever runner sees it first, by the restart rule (see the module documentation).
+    pub lease: Duration,
 }
 
 impl Default for RunnerConfig {
@@ -129,7 +171,15 @@ impl Default for RunnerConfig {
             workers: 1,
             max_queued: DEFAULT_MAX_QUEUED,
             persist_interval: DEFAULT_PERSIST_INTERVAL,
+            lease: DEFAULT_LEASE,
         }
+    }
+}
+
+impl RunnerConfig {
+    /// How often the heartbeat renews the leases: a third of the lease.
+    pub fn heartbeat(&self) -> Duration {
+        self.lease / 3
     }
 }
 
@@ -373,14 +423,21 @@ pub struct Recovery {
     pub canceled: usize,
 }
 
-/// A job queued or running in this process.
+/// A job this process knows while it is queued or running: one it queued, executes, or has
+/// subscribers for (which may run on another replica).
 struct Live {
     status: JobStatus,
+    /// The claim this runner executes the job under; `None` if it runs elsewhere or waits.
+    attempt: Option<i64>,
     cancel: Arc<AtomicBool>,
     /// A client asked to cancel (as opposed to a shutdown stopping the job).
     user_cancel: bool,
+    /// Another runner took the job over (this one's lease ran out): stop, and write nothing.
+    lost: bool,
     progress: Option<JobProgress>,
     history: Vec<Option<f64>>,
+    /// For a job running elsewhere: the stored progress last forwarded to subscribers.
+    forwarded: Option<Value>,
     events: broadcast::Sender<JobEvent>,
 }
 
@@ -388,12 +445,21 @@ impl Live {
     fn new(status: JobStatus) -> Self {
         Self {
             status,
+            attempt: None,
             cancel: Arc::new(AtomicBool::new(false)),
             user_cancel: false,
+            lost: false,
             progress: None,
             history: Vec::new(),
+            forwarded: None,
             events: broadcast::channel(EVENT_BUFFER).0,
         }
+    }
+
+    /// Stops the job: another runner holds it now.
+    fn lose(&mut self) {
+        self.lost = true;
+        self.cancel.store(true, Ordering::SeqCst);
     }
 }
 
@@ -407,6 +473,10 @@ struct Shared {
 struct Inner {
     store: Arc<dyn Store>,
     config: RunnerConfig,
+    /// This runner's name in the leases it takes (host, process id and a random part).
+    owner: String,
+    /// Signalled when the runner stops (wakes the watcher).
+    tick: Condvar,
     trainer: Arc<dyn Trainer>,
     shared: Mutex<Shared>,
     /// Signalled when a job is queued or the runner stops.
@@ -421,6 +491,13 @@ struct Inner {
 struct Claimed {
     record: JobRecord,
     cancel: Arc<AtomicBool>,
+}
+
+impl Claimed {
+    /// The claim's fencing token.
+    fn attempt(&self) -> i64 {
+        self.record.attempt
+    }
 }
 
 /// A trained model ready to be stored, with what the job's result says about it.
@@ -451,6 +528,8 @@ enum Outcome {
     Canceled,
     /// Stopped by a shutdown.
     Interrupted(OnRestart),
+    /// Another runner took the job over after this one's lease ran out; nothing is written.
+    Lost,
 }
 
 /// The training-job runner; see the module documentation.
@@ -485,8 +564,11 @@ impl JobRunner {
             store,
             config: RunnerConfig {
                 max_queued: config.max_queued.max(1),
+                lease: config.lease.max(MIN_LEASE),
                 ..config
             },
+            owner: runner_name(),
+            tick: Condvar::new(),
             trainer,
             shared: Mutex::new(Shared::default()),
             work: Condvar::new(),
@@ -506,6 +588,14 @@ impl JobRunner {
         }
         inner.refresh_gauges();
         let mut threads = Vec::new();
+        let watcher = inner.clone();
+        match std::thread::Builder::new()
+            .name("jouleplan-job-watch".to_owned())
+            .spawn(move || watcher.watch_loop())
+        {
+            Ok(handle) => threads.push(handle),
+            Err(e) => tracing::error!(error = %e, "cannot start the job watcher"),
+        }
         for i in 0..inner.config.workers {
             let worker = inner.clone();
             match std::thread::Builder::new()
@@ -524,6 +614,17 @@ impl JobRunner {
 
     pub fn config(&self) -> &RunnerConfig {
         &self.inner.config
+    }
+
+    /// This runner's name, as the leases of the jobs it runs show it.
+    pub fn owner(&self) -> &str {
+        &self.inner.owner
+    }
+
+    /// Takes over the running jobs whose lease has expired (their runner is gone), by the
+    /// restart rule; the watcher does this every second. Returns what became of them.
+    pub fn take_over_expired(&self) -> StoreResult<Recovery> {
+        self.inner.take_over_expired()
     }
 
     /// Queues a training job on `dataset` (storing it first if it is new), unless the queue is
@@ -655,7 +756,9 @@ impl JobRunner {
         let mut shared = self.inner.lock();
         loop {
             if shared.busy == 0 {
-                self.inner.prune(&mut shared);
+                drop(shared);
+                self.inner.follow_elsewhere();
+                shared = self.inner.lock();
             }
             if shared.busy == 0 && shared.live.is_empty() {
                 drop(shared);
@@ -826,35 +929,183 @@ impl Inner {
         metrics::gauge!("jouleplan_jobs_running").set(busy as f64);
     }
 
-    fn recover(&self) -> StoreResult<Recovery> {
-        let mut recovery = Recovery::default();
-        let running = self.store.list_jobs(&ListFilter {
+    fn running_jobs(&self) -> StoreResult<Vec<JobRecord>> {
+        self.store.list_jobs(&ListFilter {
             kind: Some(TRAIN.to_owned()),
             status: Some(JobStatus::Running),
             limit: Some(MAX_LIST),
             ..ListFilter::default()
-        })?;
-        for job in running {
-            let on_restart = serde_json::from_value::<TrainSettings>(job.settings.clone())
-                .map(|s| s.on_restart)
-                .unwrap_or_default();
-            if job.cancel_requested {
-                self.store.finish_job(&job.id, &JobOutcome::Canceled)?;
-                recovery.canceled += 1;
-            } else if on_restart == OnRestart::Fail {
-                self.store
-                    .finish_job(&job.id, &JobOutcome::Failed(INTERRUPTED.to_owned()))?;
-                recovery.failed += 1;
-            } else {
-                self.store.requeue_job(&job.id)?;
-                recovery.requeued += 1;
+        })
+    }
+
+    /// At start: the jobs a previous process left running. On an exclusive store (SQLite) that
+    /// is every running job, whatever its lease says; on a shared one only those whose lease
+    /// has expired (the others run on live replicas; the watcher takes over the rest later).
+    fn recover(&self) -> StoreResult<Recovery> {
+        if !self.store.exclusive() {
+            return self.take_over_expired();
+        }
+        let mut recovery = Recovery::default();
+        for job in self.running_jobs()? {
+            let attempt = Some(job.attempt);
+            let done = match restart_rule(&job) {
+                None => self.store.requeue_job(&job.id, attempt),
+                Some(outcome) => self.store.finish_job(&job.id, attempt, &outcome),
+            };
+            match done {
+                Ok(_) => recovery.count(&job),
+                // Taken meanwhile (another runner on the same store, in tests).
+                Err(StoreError::Conflict(_) | StoreError::NotFound { .. }) => {}
+                Err(e) => return Err(e),
             }
         }
         Ok(recovery)
     }
 
+    /// Takes over the running jobs of other runners whose lease has expired, by the restart
+    /// rule: each in one conditional write, so two runners never both take the same job, and
+    /// a runner whose lease was renewed meanwhile keeps its job.
+    fn take_over_expired(&self) -> StoreResult<Recovery> {
+        let mut recovery = Recovery::default();
+        let now = now_ms();
+        let expired: Vec<JobRecord> = {
+            let running = self.running_jobs()?;
+            let shared = self.lock();
+            running
+                .into_iter()
+                .filter(|job| job.lease_expired(now))
+                .filter(|job| {
+                    // Not a job executing here under its current claim (its heartbeat is late).
+                    shared
+                        .live
+                        .get(&job.id)
+                        .is_none_or(|l| l.attempt != Some(job.attempt))
+                })
+                .collect()
+        };
+        for job in expired {
+            let outcome = restart_rule(&job);
+            if let Some(taken) = self
+                .store
+                .take_over_job(&job.id, job.attempt, outcome.as_ref())?
+            {
+                tracing::warn!(
+                    job = %job.id,
+                    from = job.lease_owner.as_deref().unwrap_or("(unknown)"),
+                    status = taken.status.as_str(),
+                    "took over a job whose runner stopped renewing its lease"
+                );
+                metrics::counter!("jouleplan_jobs_taken_over_total", "kind" => TRAIN).increment(1);
+                recovery.count(&job);
+                if taken.status.is_terminal() {
+                    let mut shared = self.lock();
+                    if let Some(live) = shared.live.remove(&job.id) {
+                        let _ = live.events.send(JobEvent::Finished(taken));
+                    }
+                }
+            }
+        }
+        if recovery.requeued > 0 {
+            self.work.notify_all();
+        }
+        Ok(recovery)
+    }
+
+    /// The background thread of the runner: every `persist_interval` (or more often) it brings the event
+    /// streams of jobs running elsewhere up to date; every heartbeat it renews the leases of
+    /// the jobs running here; every [`TAKEOVER_SCAN`] it takes over expired ones.
+    fn watch_loop(&self) {
+        let heartbeat = self.config.heartbeat();
+        let tick = self
+            .config
+            .persist_interval
+            .min(heartbeat)
+            .min(TAKEOVER_SCAN)
+            .max(Duration::from_millis(10));
+        let mut last_beat = Instant::now();
+        let mut last_scan = Instant::now();
+        let mut shared = self.lock();
+        while !self.shutdown.load(Ordering::SeqCst) {
+            shared = self
+                .tick
+                .wait_timeout(shared, tick)
+                .map(|(guard, _)| guard)
+                .unwrap_or_else(|e| e.into_inner().0);
+            if self.shutdown.load(Ordering::SeqCst) {
+                break;
+            }
+            drop(shared);
+            if last_beat.elapsed() >= heartbeat {
+                last_beat = Instant::now();
+                self.renew_leases();
+            }
+            self.follow_elsewhere();
+            if last_scan.elapsed() >= TAKEOVER_SCAN {
+                last_scan = Instant::now();
+                match self.take_over_expired() {
+                    Ok(_) => self.refresh_gauges(),
+                    Err(e) => tracing::warn!(error = %e, "cannot look for jobs to take over"),
+                }
+            }
+            shared = self.lock();
+        }
+    }
+
+    /// The heartbeat: renews the lease of every job running here. A renewal answers with the
+    /// job's row, so a cancel recorded by another replica reaches the job here within one
+    /// heartbeat; a renewal refused because another runner took the job over stops it.
+    fn renew_leases(&self) {
+        let held: Vec<(String, i64)> = {
+            let shared = self.lock();
+            shared
+                .live
+                .iter()
+                .filter_map(|(id, l)| Some((id.clone(), l.attempt?)))
+                .collect()
+        };
+        for (id, attempt) in held {
+            let renewed = self.store.renew_job_lease(&id, attempt, &self.lease());
+            self.heard(&id, attempt, renewed);
+        }
+    }
+
+    /// What a write under claim `attempt` of job `id` answered: a cancel recorded in the row
+    /// stops the job (as a client's cancel); a refusal because the claim is gone stops it as
+    /// lost. A failed write (the database is unreachable) changes nothing: the next heartbeat
+    /// tries again, and if the lease runs out meanwhile another runner takes the job over.
+    fn heard(&self, id: &str, attempt: i64, answer: StoreResult<JobRecord>) {
+        let mut shared = self.lock();
+        let Some(live) = shared
+            .live
+            .get_mut(id)
+            .filter(|l| l.attempt == Some(attempt))
+        else {
+            return;
+        };
+        match answer {
+            Ok(job) if job.cancel_requested => {
+                live.user_cancel = true;
+                live.cancel.store(true, Ordering::SeqCst);
+            }
+            Ok(_) => {}
+            Err(e @ (StoreError::Conflict(_) | StoreError::NotFound { .. })) => {
+                tracing::warn!(job = id, reason = %e, "lost the job: stopping it");
+                live.lose();
+            }
+            Err(e) => tracing::warn!(job = id, error = %e, "cannot renew the job's lease"),
+        }
+    }
+
+    fn lease(&self) -> Lease<'_> {
+        Lease {
+            owner: &self.owner,
+            duration_ms: i64::try_from(self.config.lease.as_millis()).unwrap_or(i64::MAX),
+        }
+    }
+
     fn begin_shutdown(&self) {
         self.shutdown.store(true, Ordering::SeqCst);
+        self.tick.notify_all();
         let mut shared = self.lock();
         for live in shared.live.values() {
             if live.status == JobStatus::Running {
@@ -884,7 +1135,7 @@ impl Inner {
                     shared = self.lock();
                     continue;
                 }
-                Ok(None) => self.prune(&mut shared),
+                Ok(None) => {}
                 Err(e) => tracing::error!(error = %e, "cannot take a job from the store"),
             }
             shared = self
@@ -895,34 +1146,65 @@ impl Inner {
         }
     }
 
-    /// Forgets queued jobs that are no longer queued in the store (their robot was deleted,
-    /// which deletes its jobs), closing their subscribers' streams; call with the lock held.
-    fn prune(&self, shared: &mut Shared) {
-        let queued: Vec<String> = shared
-            .live
-            .iter()
-            .filter(|(_, l)| l.status == JobStatus::Queued)
-            .map(|(id, _)| id.clone())
-            .collect();
-        for id in queued {
-            match self.store.get_job(&id) {
-                Ok(Some(record)) if record.status == JobStatus::Queued => {}
-                Ok(record) => {
+    /// Brings the jobs known here but not executed here up to date from the store: queued
+    /// ones, and ones another replica runs. Their subscribers get `Started` when a runner
+    /// takes the job, `Progress` when its stored progress changes (at most every
+    /// `persist_interval`, as the runner writes it) and `Finished` at the end; jobs deleted
+    /// (with their robot) are forgotten, closing their streams.
+    fn follow_elsewhere(&self) {
+        let ids: Vec<String> = {
+            let shared = self.lock();
+            shared
+                .live
+                .iter()
+                .filter(|(_, l)| l.attempt.is_none())
+                .map(|(id, _)| id.clone())
+                .collect()
+        };
+        for id in ids {
+            let stored = match self.store.get_job(&id) {
+                Ok(stored) => stored,
+                Err(e) => {
+                    tracing::warn!(job = %id, error = %e, "cannot look up a job");
+                    continue;
+                }
+            };
+            let mut shared = self.lock();
+            let Some(live) = shared.live.get_mut(&id).filter(|l| l.attempt.is_none()) else {
+                continue;
+            };
+            match stored {
+                Some(record) if !record.status.is_terminal() => {
+                    if record.status == JobStatus::Running && live.status != JobStatus::Running {
+                        live.status = JobStatus::Running;
+                        let _ = live.events.send(JobEvent::Started(record.clone()));
+                    }
+                    if record.progress.is_some() && record.progress != live.forwarded {
+                        live.forwarded = record.progress.clone();
+                        let stored: ProgressRecord = record
+                            .progress
+                            .and_then(|v| serde_json::from_value(v).ok())
+                            .unwrap_or_default();
+                        if let Some(latest) = stored.latest {
+                            let _ = live.events.send(JobEvent::Progress(latest));
+                        }
+                    }
+                }
+                ended => {
                     if let Some(live) = shared.live.remove(&id)
-                        && let Some(record) = record.filter(|r| r.status.is_terminal())
+                        && let Some(record) = ended
                     {
                         let _ = live.events.send(JobEvent::Finished(record));
                     }
                     self.idle.notify_all();
                 }
-                Err(e) => tracing::warn!(job = %id, error = %e, "cannot look up a queued job"),
             }
         }
     }
 
     /// Takes the oldest queued job; call with the lock held.
     fn claim(&self, shared: &mut Shared) -> StoreResult<Option<Claimed>> {
-        let Some(record) = self.store.claim_next_job(&[TRAIN])? else {
+        let Some(record) = self.store.claim_next_job(&[TRAIN], &self.lease())? else {
             return Ok(None);
         };
         let live = shared
@@ -930,6 +1212,9 @@ impl Inner {
             .entry(record.id.clone())
             .or_insert_with(|| Live::new(JobStatus::Running));
         live.status = JobStatus::Running;
+        live.attempt = Some(record.attempt);
+        live.lost = false;
+        live.forwarded = None;
         if record.cancel_requested {
             live.user_cancel = true;
             live.cancel.store(true, Ordering::SeqCst);
@@ -999,8 +1284,9 @@ impl Inner {
         };
         let budget = settings.training.time_budget_s;
         let mut last_persist = None;
-        let mut observer =
-            |p: &TrainingProgress| self.observe(&record.id, p, budget, &mut last_persist);
+        let mut observer = |p: &TrainingProgress| {
+            self.observe(&record.id, claimed.attempt(), p, budget, &mut last_persist)
+        };
         let trained = pool.install(|| {
             self.trainer.train(
                 &robot,
@@ -1010,12 +1296,13 @@ impl Inner {
                 &claimed.cancel,
             )
         });
-        let user_cancel = self
+        let (user_cancel, lost) = self
             .lock()
             .live
             .get(&record.id)
-            .is_some_and(|l| l.user_cancel);
+            .map_or((false, false), |l| (l.user_cancel, l.lost));
         match trained {
+            _ if lost => Outcome::Lost,
             Ok(_) if user_cancel => Outcome::Canceled,
             Ok(document) => match prepare_model(&record.robot_id, &document, settings.activate) {
                 Ok(trained) => Outcome::Succeeded(Box::new(trained)),
@@ -1040,6 +1327,7 @@ impl Inner {
     fn observe(
         &self,
         id: &str,
+        attempt: i64,
         p: &TrainingProgress,
         time_budget_s: Option<f64>,
         last_persist: &mut Option<Instant>,
@@ -1069,35 +1357,34 @@ impl Inner {
             *last_persist = Some(Instant::now());
             // The write returns the stored row: a cancel recorded there by another replica (or
             // another process on the database) reaches the job here, within one interval.
-            let stored = self.persist_progress(id, &record);
-            if stored.is_some_and(|job| job.cancel_requested) {
-                let mut shared = self.lock();
-                if let Some(live) = shared.live.get_mut(id) {
-                    live.user_cancel = true;
-                    live.cancel.store(true, Ordering::SeqCst);
-                }
-            }
+            let stored = self.persist_progress(id, attempt, &record);
+            self.heard(id, attempt, stored);
         }
     }
 
-    /// Writes the progress to the store; the job's row as stored then, unless the write failed.
-    fn persist_progress(&self, id: &str, record: &ProgressRecord) -> Option<JobRecord> {
+    /// Writes the progress to the store under claim `attempt`; the job's row as stored then.
+    fn persist_progress(
+        &self,
+        id: &str,
+        attempt: i64,
+        record: &ProgressRecord,
+    ) -> StoreResult<JobRecord> {
         let value = serde_json::to_value(record).unwrap_or(Value::Null);
-        match self.store.update_job_progress(id, &value) {
-            Ok(job) => Some(job),
-            Err(e) => {
-                tracing::warn!(job = id, error = %e, "cannot record the job's progress");
-                None
-            }
+        let stored = self.store.update_job_progress(id, attempt, &value);
+        if let Err(e) = &stored {
+            tracing::warn!(job = id, error = %e, "cannot record the job's progress");
         }
+        stored
     }
 
     fn finish(&self, claimed: &Claimed, outcome: Outcome, elapsed: Duration) {
         let id = &claimed.record.id;
+        let attempt = Some(claimed.attempt());
         let mut shared = self.lock();
         let live = shared.live.remove(id);
         shared.busy = shared.busy.saturating_sub(1);
-        if let Some(live) = live.as_ref().filter(|l| l.progress.is_some()) {
+        let lost = matches!(outcome, Outcome::Lost);
+        if let Some(live) = live.as_ref().filter(|l| l.progress.is_some() && !lost) {
             let mut latest = live.progress.clone();
             if let (Outcome::Succeeded(_), Some(p)) = (&outcome, latest.as_mut()) {
                 // Nothing is left (the refinement's estimate is an upper bound).
@@ -1105,6 +1392,7 @@ impl Inner {
             }
             let _ = self.persist_progress(
                 id,
+                claimed.attempt(),
                 &ProgressRecord {
                     latest,
                     history: live.history.clone(),
@@ -1115,11 +1403,11 @@ impl Inner {
             Outcome::Succeeded(trained) => {
                 // One transaction: a crash or a failed write never leaves the model stored and
                 // the job running (to be queued again and train a duplicate version).
-                let stored = self
-                    .store
-                    .finish_job_with_model(id, &trained.model, &|info| {
-                        serde_json::to_value(trained.result(info)).unwrap_or(Value::Null)
-                    });
+                let stored =
+                    self.store
+                        .finish_job_with_model(id, attempt, &trained.model, &|info| {
+                            serde_json::to_value(trained.result(info)).unwrap_or(Value::Null)
+                        });
                 match stored {
                     Ok((_, record)) => ("succeeded", Ok(record)),
                     Err(e @ (StoreError::Backend(_) | StoreError::Unavailable(_))) => {
@@ -1127,7 +1415,8 @@ impl Inner {
                         tracing::warn!(%reason, "job failed");
                         (
                             "failed",
-                            self.store.finish_job(id, &JobOutcome::Failed(reason)),
+                            self.store
+                                .finish_job(id, attempt, &JobOutcome::Failed(reason)),
                         )
                     }
                     Err(e) => ("failed", Err(e)),
@@ -1137,15 +1426,27 @@ impl Inner {
                 tracing::warn!(%reason, "job failed");
                 (
                     "failed",
-                    self.store.finish_job(id, &JobOutcome::Failed(reason)),
+                    self.store
+                        .finish_job(id, attempt, &JobOutcome::Failed(reason)),
                 )
             }
-            Outcome::Canceled => ("canceled", self.store.finish_job(id, &JobOutcome::Canceled)),
-            Outcome::Interrupted(OnRestart::Requeue) => ("interrupted", self.store.requeue_job(id)),
+            Outcome::Canceled => (
+                "canceled",
+                self.store.finish_job(id, attempt, &JobOutcome::Canceled),
+            ),
+            Outcome::Interrupted(OnRestart::Requeue) => {
+                ("interrupted", self.store.requeue_job(id, attempt))
+            }
             Outcome::Interrupted(OnRestart::Fail) => (
                 "interrupted",
                 self.store
-                    .finish_job(id, &JobOutcome::Failed(INTERRUPTED.to_owned())),
+                    .finish_job(id, attempt, &JobOutcome::Failed(INTERRUPTED.to_owned())),
+            ),
+            Outcome::Lost => (
+                "lost",
+                Err(StoreError::Conflict(format!(
+                    "job {id} was taken over by another runner; its outcome is theirs"
+                ))),
             ),
         };
         match ended {
@@ -1164,9 +1465,23 @@ impl Inner {
                 elapsed_s = elapsed.as_secs_f64(),
                 "job interrupted by the shutdown; it runs again at the next start"
             ),
-            // The robot (and with it the job) was deleted meanwhile.
+            // The robot (and with it the job) was deleted meanwhile, or another runner took
+            // the job over (this one's lease had run out): the job is theirs now.
             Err(e) => tracing::warn!(error = %e, "cannot record the end of the job"),
         }
+        // The subscribers of a lost job follow it on the runner that took it over.
+        let live = match live {
+            Some(mut live) if lost => {
+                live.attempt = None;
+                live.lost = false;
+                live.progress = None;
+                live.history.clear();
+                live.forwarded = None;
+                shared.live.insert(id.clone(), live);
+                None
+            }
+            live => live,
+        };
         drop(shared);
         // Dropping the sender closes the subscribers' streams after the last event.
         drop(live);
@@ -1287,6 +1602,51 @@ impl Inner {
     }
 }
 
+/// What becomes of a job found running without its runner (a restart, or a takeover after
+/// its lease ran out): canceled if a cancel was requested, failed ([`INTERRUPTED`]) if its
+/// settings say `on_restart: fail`, else back in the queue (`None`).
+fn restart_rule(job: &JobRecord) -> Option<JobOutcome> {
+    let on_restart = serde_json::from_value::<TrainSettings>(job.settings.clone())
+        .map(|s| s.on_restart)
+        .unwrap_or_default();
+    if job.cancel_requested {
+        Some(JobOutcome::Canceled)
+    } else if on_restart == OnRestart::Fail {
+        Some(JobOutcome::Failed(INTERRUPTED.to_owned()))
+    } else {
+        None
+    }
+}
+
+impl Recovery {
+    /// Counts `job` by what [`restart_rule`] made of it.
+    fn count(&mut self, job: &JobRecord) {
+        match restart_rule(job) {
+            None => self.requeued += 1,
+            Some(JobOutcome::Canceled) => self.canceled += 1,
+            Some(_) => self.failed += 1,
+        }
+    }
+}
+
+/// A runner's name in the leases: the host (`HOSTNAME`, as containers set it, else
+/// `/etc/hostname`), the process id and a random part, so two runners never share one.
+fn runner_name() -> String {
+    let host = std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_owned())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "localhost".to_owned());
+    let random = new_id("runner");
+    let tail = random.rsplit('_').next().unwrap_or(&random);
+    format!(
+        "{host}:{}:{}",
+        std::process::id(),
+        &tail[..tail.len().min(8)]
+    )
+}
+
 /// When a queue slot is likely to free up: the soonest ETA of a running job, 1 s to 10 min;
 /// 10 s when no running job has an estimate yet.
 fn retry_after(shared: &Shared) -> Duration {
@@ -1311,6 +1671,10 @@ fn describe_metrics() {
     );
     metrics::describe_gauge!("jouleplan_jobs_running", "Training jobs being executed");
     metrics::describe_counter!("jouleplan_jobs_total", "Ended jobs by kind and outcome");
+    metrics::describe_counter!(
+        "jouleplan_jobs_taken_over_total",
+        "Running jobs taken over from a runner whose lease expired"
+    );
     metrics::describe_counter!(
         "jouleplan_jobs_rejected_total",
         "Jobs refused at submission by kind and reason"
