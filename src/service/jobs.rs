@@ -62,6 +62,18 @@ pub struct JobView {
     pub finished_at: Option<String>,
     /// A cancel was asked for (a running job stops within one optimiser iteration).
     pub cancel_requested: bool,
+    /// How many times a worker has taken the job: 1 once it starts, more if it was run again
+    /// (after a restart, or taken over from a replica that stopped renewing its lease).
+    #[schema(example = 1)]
+    pub attempt: i64,
+    /// The worker that runs the job, or ran it last: `host:process id:random part` of its
+    /// replica (`null` before a worker takes it).
+    #[schema(example = "jouleplan-1:7:3f9a0c12")]
+    pub runner: Option<String>,
+    /// Until when the running job's lease holds (RFC 3339 UTC): its replica renews it every
+    /// third of `--job-lease`; past it, another replica takes the job over. `null` unless
+    /// running.
+    pub lease_expires_at: Option<String>,
     /// `{"dataset_id", "training": {method, preset, seed, overrides...}, "activate",
     /// "on_restart"}`.
     #[schema(value_type = Object)]
@@ -93,6 +105,9 @@ impl From<JobSnapshot> for JobView {
             started_at: r.started_at.map(rfc3339),
             finished_at: r.finished_at.map(rfc3339),
             cancel_requested: r.cancel_requested,
+            attempt: r.attempt,
+            runner: r.lease_owner,
+            lease_expires_at: r.lease_expires_at.map(rfc3339),
             settings: r.settings,
             progress: s.progress,
             history: s.history,
