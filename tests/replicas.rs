@@ -1,5 +1,6 @@
 //! Two `jouleplan serve` processes on one PostgreSQL database (issue 19): what one replica
-//! stores the other serves, and a training job whose replica is killed with SIGKILL is taken
+//! stores the other serves, a model activated through one is what the other plans with, and a
+//! training job whose replica is killed with SIGKILL is taken
 //! over by the other once its lease expires, finished there and stored once.
 //!
 //! Needs the PostgreSQL server of the tests (`JOULEPLAN_TEST_POSTGRES`, by default the local
@@ -181,6 +182,38 @@ fn two_replicas_share_everything_and_a_killed_replicas_job_is_finished_by_the_ot
     let (status, read) = a.call("GET", &format!("/v1/robots/line-2/plans/{plan_id}"), None);
     assert_eq!(status, 200, "{read}");
     assert_eq!(read["energy_j"], planned["energy_j"]);
+
+    // A model trained through A, then activated through A, is used by B's next plan.
+    let (status, accepted) = a.call(
+        "POST",
+        "/v1/robots/food-robot-6dof/datasets?method=physical&seed=1",
+        Some(("text/csv", CSV)),
+    );
+    assert_eq!(status, 202, "{accepted}");
+    let physical = format!("/v1/jobs/{}", accepted["id"].as_str().unwrap());
+    let trained = wait_until(Duration::from_secs(60), "the physical model", || {
+        let (_, job) = b.call("GET", &physical, None);
+        (job["status"] == "succeeded").then_some(job)
+    });
+    let version = trained["result"]["model_version"].as_i64().unwrap();
+    assert!(version > 1, "{trained}");
+    let with_model = json!({
+        "start": [0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+        "goal": [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+        "duration_s": 3.0,
+        "optimizer": {"population": 8, "iterations": 5},
+    });
+    let (status, planned) = b.json("POST", "/v1/robots/food-robot-6dof/plans", &with_model);
+    assert_eq!(status, 200, "{planned}");
+    assert_eq!(planned["model_version"], version);
+    let (status, active) = a.call("POST", "/v1/robots/food-robot-6dof/models/1/activate", None);
+    assert_eq!(status, 200, "{active}");
+    let (status, planned) = b.json("POST", "/v1/robots/food-robot-6dof/plans", &with_model);
+    assert_eq!(status, 200, "{planned}");
+    assert_eq!(
+        planned["model_version"], 1,
+        "B planned with a stale active model"
+    );
 
     // A training job uploaded through A: long enough to be killed while it runs (its time
     // budget ends it, succeeded, a few seconds after it starts on the survivor).
