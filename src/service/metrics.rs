@@ -12,7 +12,7 @@
 //! outcome `ok`, `invalid`, `infeasible`, `no_model`, `no_known_dynamics`, `cancelled`,
 //! `error`) and `jouleplan_plan_seconds{dynamics,outcome}` (histogram: the planner's own run
 //! time on a worker, without queueing; outcome `ok`, `invalid`, `infeasible`, `cancelled`); the
-//! job metrics are listed in [`runner`].
+//! job metrics are listed in [`super::runner`].
 
 use std::sync::OnceLock;
 use std::time::Instant;

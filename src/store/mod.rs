@@ -522,7 +522,7 @@ pub trait Store: Send + Sync {
     fn claim_next_job(&self, kinds: &[&str], lease: &Lease<'_>) -> StoreResult<Option<JobRecord>>;
     /// Extends the lease of a job running under claim `attempt` (the runner's heartbeat) and
     /// returns its row (a cancel recorded meanwhile shows in it); `Conflict` if the job is no
-    /// longer running under that claim (see [`not_held`]), `NotFound` if it is gone.
+    /// longer running under that claim (ended, or held by another claim), `NotFound` if it is gone.
     fn renew_job_lease(&self, id: &str, attempt: i64, lease: &Lease<'_>) -> StoreResult<JobRecord>;
     /// Records the progress of a job running under claim `attempt`; `Conflict` otherwise.
     fn update_job_progress(
