@@ -372,6 +372,15 @@ pub struct JobRecord {
 }
 
 impl JobRecord {
+    /// Whether a write under claim `attempt` may still end the job: it has not ended and, with
+    /// a claim, runs under that claim (the SQL of both back ends states the same condition).
+    pub(crate) fn writable_under(&self, attempt: Option<i64>) -> bool {
+        match attempt {
+            None => !self.status.is_terminal(),
+            Some(a) => self.status == JobStatus::Running && self.attempt == a,
+        }
+    }
+
     /// Whether a running job's lease has run out at `now` (Unix ms): its runner stopped
     /// renewing it. A running job without a lease (written before leases existed) counts as
     /// expired.

@@ -1222,8 +1222,7 @@ impl Store for PostgresStore {
             .map(|r| job_record(&r))
             .transpose()?
             .ok_or_else(|| StoreError::not_found("job", job_id))?;
-        let taken = attempt.is_some_and(|a| job.status != JobStatus::Running || job.attempt != a);
-        if job.status.is_terminal() || taken {
+        if !job.writable_under(attempt) {
             return Err(not_held(&job, attempt));
         }
         if job.robot_id != model.robot_id {

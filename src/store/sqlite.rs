@@ -508,11 +508,32 @@ fn insert_model(tx: &Connection, model: &NewModel) -> StoreResult<ModelInfo> {
 }
 
 /// The condition of a write under claim `?N` (`NULL`: any running or queued job may be
-/// written) on a job's row.
-const HELD: &str = "(?{n} IS NULL OR (status = 'running' AND attempt = ?{n}))";
+/// written), and of a takeover at time `?M` (`NULL`: whatever the lease says).
+fn held(n: usize, m: usize) -> String {
+    format!(
+        "(?{n} IS NULL OR (status = 'running' AND attempt = ?{n})) \
+         AND (?{m} IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ?{m})"
+    )
+}
 
-fn held(n: usize) -> String {
-    HELD.replace("{n}", &n.to_string())
+/// The job after a conditional write that changed `changed` rows; when it matched nothing,
+/// `None` for a takeover (`expired` given), else why: `NotFound`, or `Conflict` (see
+/// [`not_held`]).
+fn held_or_conflict(
+    conn: &Connection,
+    id: &str,
+    attempt: Option<i64>,
+    expired: Option<i64>,
+    changed: usize,
+) -> StoreResult<Option<JobRecord>> {
+    if changed == 0 && expired.is_some() {
+        return Ok(None);
+    }
+    let job = require_job(conn, id)?;
+    if changed == 0 {
+        return Err(not_held(&job, attempt));
+    }
+    Ok(Some(job))
 }
 
 /// Ends a queued or running job (under claim `attempt`, if given), releasing its lease;
@@ -534,9 +555,8 @@ fn end_job(
         &format!(
             "UPDATE jobs SET status = ?2, result = ?3, error = ?4, finished_at = ?5, \
              updated_at = ?5, lease_expires_at = NULL \
-             WHERE id = ?1 AND status IN ('queued', 'running') AND {} \
-             AND (?7 IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ?7)",
-            held(6)
+             WHERE id = ?1 AND status IN ('queued', 'running') AND {}",
+            held(6, 7)
         ),
         params![
             id,
@@ -548,14 +568,7 @@ fn end_job(
             expired
         ],
     )?;
-    if changed == 0 && expired.is_some() {
-        return Ok(None);
-    }
-    let job = require_job(conn, id)?;
-    if changed == 0 {
-        return Err(not_held(&job, attempt));
-    }
-    Ok(Some(job))
+    held_or_conflict(conn, id, attempt, expired, changed)
 }
 
 /// [`end_job`] without a takeover condition.
@@ -580,19 +593,12 @@ fn requeue_job(
         &format!(
             "UPDATE jobs SET status = 'queued', started_at = NULL, progress = NULL, \
              lease_expires_at = NULL, updated_at = ?2 WHERE id = ?1 AND status = 'running' \
-             AND {} AND (?4 IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ?4)",
-            held(3)
+             AND {}",
+            held(3, 4)
         ),
         params![id, now_ms(), attempt, expired],
     )?;
-    if changed == 0 && expired.is_some() {
-        return Ok(None);
-    }
-    let job = require_job(conn, id)?;
-    if changed == 0 {
-        return Err(not_held(&job, attempt));
-    }
-    Ok(Some(job))
+    held_or_conflict(conn, id, attempt, expired, changed)
 }
 
 impl SqliteStore {
@@ -783,8 +789,7 @@ impl Store for SqliteStore {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         let job = require_job(&tx, job_id)?;
-        let taken = attempt.is_some_and(|a| job.status != JobStatus::Running || job.attempt != a);
-        if job.status.is_terminal() || taken {
+        if !job.writable_under(attempt) {
             return Err(not_held(&job, attempt));
         }
         if job.robot_id != model.robot_id {
@@ -1042,11 +1047,8 @@ impl Store for SqliteStore {
              WHERE id = ?1 AND status = 'running' AND attempt = ?2",
             params![id, attempt, lease.owner, lease.until(now)],
         )?;
-        let job = require_job(&conn, id)?;
-        if changed == 0 {
-            return Err(not_held(&job, Some(attempt)));
-        }
-        Ok(job)
+        held_or_conflict(&conn, id, Some(attempt), None, changed)?
+            .ok_or_else(|| StoreError::not_found("job", id))
     }
 
     fn update_job_progress(
@@ -1061,11 +1063,8 @@ impl Store for SqliteStore {
              WHERE id = ?1 AND status = 'running' AND attempt = ?4",
             params![id, to_json(progress)?, now_ms(), attempt],
         )?;
-        let job = require_job(&conn, id)?;
-        if changed == 0 {
-            return Err(not_held(&job, Some(attempt)));
-        }
-        Ok(job)
+        held_or_conflict(&conn, id, Some(attempt), None, changed)?
+            .ok_or_else(|| StoreError::not_found("job", id))
     }
 
     fn finish_job(
