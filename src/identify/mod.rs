@@ -43,6 +43,17 @@ pub use coverage::{Coverage, CoverageCheck};
 /// The longest training time budget accepted, s (a week): longer budgets are a mistake, and
 /// no `Duration` conversion may overflow on what a request sends.
 pub const MAX_TIME_BUDGET_S: f64 = 7.0 * 24.0 * 3600.0;
+
+/// The training time budget a validated `time_budget_s` (finite, in `[0, MAX_TIME_BUDGET_S]`)
+/// stands for: none for 0, otherwise that many seconds, at least one nanosecond. A positive
+/// budget too small for a `Duration` (below 1 ns) is the shortest budget, not "no budget" and
+/// not an error: the trainer stops at its first check.
+pub fn time_budget(seconds: f64) -> Option<std::time::Duration> {
+    (seconds > 0.0).then(|| {
+        std::time::Duration::from_secs_f64(seconds.min(MAX_TIME_BUDGET_S))
+            .max(std::time::Duration::from_nanos(1))
+    })
+}
 /// The smallest and the largest swarm of the RBF trainers (IWOA's neighbourhood needs four).
 pub const MIN_TRAIN_POPULATION: usize = 4;
 pub const MAX_TRAIN_POPULATION: usize = 10_000;

@@ -6,7 +6,7 @@
 
 use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -119,8 +119,7 @@ impl TrainingRequest {
             patience: self.patience.or(base.patience),
             time_budget: self
                 .time_budget_s
-                .filter(|t| t.is_finite() && *t > 0.0)
-                .map(Duration::from_secs_f64)
+                .and_then(super::time_budget)
                 .or(base.time_budget),
             seed: self.seed,
             ..base

@@ -407,3 +407,29 @@ mod held_out {
         assert!(ridge_floor(0.0, 1000, 1.0).is_none());
     }
 }
+
+/// A positive budget below a nanosecond is the shortest budget for every method, not a
+/// rejected zero (a fuzzer sent 3.4e-165 s and BP refused it as "must be positive").
+#[test]
+fn tiny_time_budgets_are_the_shortest_budget() {
+    use super::model::Method;
+    use super::pipeline::TrainingRequest;
+    use std::time::Duration;
+    assert_eq!(time_budget(0.0), None);
+    assert_eq!(time_budget(3.4e-165), Some(Duration::from_nanos(1)));
+    assert_eq!(time_budget(1.5), Some(Duration::from_millis(1500)));
+    for method in [Method::Bp, Method::IwoaRbf, Method::GreyBox] {
+        let request = TrainingRequest {
+            method: Some(method),
+            time_budget_s: Some(3.4e-165),
+            ..TrainingRequest::default()
+        };
+        match method {
+            Method::Bp => assert_eq!(
+                request.mlp_settings().unwrap().time_budget,
+                Some(Duration::from_nanos(1))
+            ),
+            _ => assert_eq!(request.rbf_settings().unwrap().time_budget_s, 3.4e-165),
+        }
+    }
+}

@@ -326,6 +326,29 @@ async fn training_on_a_stored_dataset() {
         problem.detail.len() < 200,
         "the value is not echoed in full"
     );
+    // A positive budget too small for a duration is the shortest budget, not a refused zero
+    // (schemathesis sent 3.4e-165 s and BP answered 400 "must be positive").
+    let mut tiny: Vec<String> = Vec::new();
+    for method in ["bp", "iwoa-rbf"] {
+        let accepted = app
+            .upload_csv(
+                &format!("method={method}&iterations=1&time_budget_s=3.4e-165"),
+                CSV,
+            )
+            .await;
+        assert_eq!(accepted.status, 202, "{method}: {}", accepted.text());
+        let job = accepted.json();
+        assert_eq!(
+            job["settings"]["training"]["time_budget_s"], 3.4e-165,
+            "{job:#}"
+        );
+        tiny.push(job["id"].as_str().unwrap().to_owned());
+    }
+    app.run_pending().await;
+    for id in tiny {
+        let done = app.get(&format!("/v1/jobs/{id}")).await.json();
+        assert_eq!(done["status"], "succeeded", "{done:#}");
+    }
     app.post_raw(&url, "{").await.problem(400);
     app.call(Method::POST, &url, Some("text/plain"), "{}")
         .await

@@ -70,7 +70,7 @@
 //! the time budget, or when cancelled.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -421,15 +421,10 @@ pub fn train_rbf(
             reason: e.to_string(),
         })?
         .with_seed(settings.seed);
-    if settings.time_budget_s > 0.0 {
+    if let Some(budget) = crate::identify::time_budget(settings.time_budget_s) {
         opt_settings =
             opt_settings
-                .with_time_budget(Duration::try_from_secs_f64(settings.time_budget_s).map_err(
-                    |e| IdentifyError::InvalidSetting {
-                        name: "time_budget_s".into(),
-                        reason: e.to_string(),
-                    },
-                )?)
+                .with_time_budget(budget)
                 .map_err(|e| IdentifyError::InvalidSetting {
                     name: "time_budget_s".into(),
                     reason: e.to_string(),
