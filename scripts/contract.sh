@@ -21,7 +21,8 @@
 # default 40), ST_SECONDS (schemathesis wall-time bound, default 240), MIN_CASES (default
 # 2000), ST_WORKERS (default 1: with more, schemathesis's coverage phase can hit CPython
 # 3.11's "AST constructor recursion depth mismatch" in its threads, a runtime error of the
-# tool, not of the service), BIN (the service binary), WORK (the working directory).
+# tool, not of the service), ST_SEED (schemathesis's seed, default 1; another seed explores
+# other cases), BIN (the service binary), WORK (the working directory).
 #
 # Loopback only: nothing leaves the machine but pip's downloads.
 set -euo pipefail
@@ -32,6 +33,7 @@ WORK=${WORK:-$ROOT/target/contract}
 EXAMPLES=${EXAMPLES:-40}
 ST_SECONDS=${ST_SECONDS:-240}
 ST_WORKERS=${ST_WORKERS:-1}
+ST_SEED=${ST_SEED:-1}
 MIN_CASES=${MIN_CASES:-2000}
 KEY=contract-check-key
 SCHEMATHESIS=${SCHEMATHESIS:-schemathesis==4.32.5}
@@ -127,7 +129,7 @@ schemathesis() {
         --header "Authorization: Bearer $KEY" \
         --max-examples "$EXAMPLES" \
         --workers "$ST_WORKERS" \
-        --seed 1 \
+        --seed "$ST_SEED" \
         --report junit --report-dir "$WORK/schemathesis" \
         "$@" >"$log" 2>&1 || status=$?
     if [ "$status" != 0 ]; then

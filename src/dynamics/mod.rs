@@ -121,6 +121,66 @@ pub trait InverseDynamics: Send + Sync {
             }
         }
     }
+
+    /// The torques of a batch as [`inverse_dynamics_batch`](Self::inverse_dynamics_batch),
+    /// for ranking candidates in a gradient-free search: an implementation may trade the last
+    /// digits and smoothness in the state for speed, so callers never difference it, and they
+    /// evaluate their final choice with `inverse_dynamics_batch`. The RBF identifier evaluates
+    /// its Gaussians in single precision here (about 2e-5 of `1 + |tau|`, a hundredth of its
+    /// test error); the default is `inverse_dynamics_batch`.
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+    }
+}
+
+/// A batch of states in the joint-major layout of
+/// [`InverseDynamics::inverse_dynamics_batch`], for the helpers of its implementations.
+#[derive(Clone, Copy)]
+pub(crate) struct StateSlices<'a> {
+    pub len: usize,
+    pub q: &'a [f64],
+    pub qd: &'a [f64],
+    pub qdd: &'a [f64],
+}
+
+/// A model whose batches are its ranking evaluations
+/// ([`InverseDynamics::inverse_dynamics_batch_ranking`]): for the objective of a
+/// gradient-free search, never for one that is differenced or for a final result.
+pub struct Ranking<'a>(pub &'a dyn InverseDynamics);
+
+impl InverseDynamics for Ranking<'_> {
+    fn dof(&self) -> usize {
+        self.0.dof()
+    }
+    fn domain(&self) -> Option<&dyn Domain> {
+        self.0.domain()
+    }
+    fn physical_away_from_data(&self) -> bool {
+        self.0.physical_away_from_data()
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.0.inverse_dynamics(q, qd, qdd, tau);
+    }
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.0
+            .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+    }
 }
 
 #[cfg(test)]

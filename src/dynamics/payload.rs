@@ -165,8 +165,39 @@ impl InverseDynamics for WithPayload<'_> {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.inner
-            .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        self.batch(false, super::StateSlices { len, q, qd, qdd }, tau, scratch);
+    }
+
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.batch(true, super::StateSlices { len, q, qd, qdd }, tau, scratch);
+    }
+}
+
+impl WithPayload<'_> {
+    /// The batch: the inner model's (its ranking evaluation if `ranking`) plus the payload's.
+    fn batch(
+        &self,
+        ranking: bool,
+        states: super::StateSlices<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let super::StateSlices { len, q, qd, qdd } = states;
+        if ranking {
+            self.inner
+                .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+        } else {
+            self.inner
+                .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        }
         let n = self.dh.len();
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {

@@ -20,7 +20,7 @@ use super::coverage::Coverage;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, SampleSet, Samples};
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateSlices};
 use crate::robot::MAX_JOINTS;
 
 /// Fading of the residual networks away from the data.
@@ -125,6 +125,33 @@ impl InverseDynamics for GreyBoxModel {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
+        self.batch(false, StateSlices { len, q, qd, qdd }, tau, scratch);
+    }
+
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.batch(true, StateSlices { len, q, qd, qdd }, tau, scratch);
+    }
+}
+
+impl GreyBoxModel {
+    /// The batch: the residual network's (its ranking evaluation if `ranking`), gated, plus
+    /// the physical model's.
+    fn batch(
+        &self,
+        ranking: bool,
+        states: StateSlices<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let StateSlices { len, q, qd, qdd } = states;
         let n = self.dof();
         assert!(
             n <= MAX_JOINTS
@@ -134,8 +161,13 @@ impl InverseDynamics for GreyBoxModel {
                 && tau.len() >= n * len,
             "inverse_dynamics_batch: slices shorter than dof * len"
         );
-        self.residual
-            .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        if ranking {
+            self.residual
+                .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+        } else {
+            self.residual
+                .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        }
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {
             for i in 0..n {

@@ -223,4 +223,18 @@ impl InverseDynamics for ModelDocument {
             .as_dynamics()
             .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
     }
+
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.model
+            .as_dynamics()
+            .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+    }
 }

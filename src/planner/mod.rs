@@ -1011,7 +1011,20 @@ pub(super) fn search(
             (t_lo, t_hi),
         )
     };
-    let objective = objective_with(SWARM_PANELS, SWARM_POINTS);
+    // The swarm, the pair grid and the coarse sweep rank candidates without differencing, on
+    // the model's ranking evaluation (single-precision kernels for the RBF identifier); the
+    // fine sweep, the refinement and every reported figure use the full evaluation.
+    let ranking = crate::dynamics::Ranking(dynamics);
+    let objective = PlanObjective::new(
+        Integrand {
+            dynamics: &ranking,
+            ..integrand(Quadrature::composite(SWARM_PANELS, SWARM_POINTS), None)
+        },
+        &req.start,
+        &req.goal,
+        limits,
+        (t_lo, t_hi),
+    );
     let bounds = Bounds::new(vec![0.0; objective.dim()], vec![1.0; objective.dim()])
         .map_err(|e| PlanError::invalid(FieldPath::key("start"), e.to_string()))?;
     let o = &req.optimizer;

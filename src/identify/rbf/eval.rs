@@ -30,7 +30,7 @@ use std::cell::RefCell;
 
 use super::activation::{Affine, Ctx, LayerPrep, transpose};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
-use super::model::{Coriolis, Gravity, MAX_DOF, RbfModel, RbfParams, tri_len};
+use super::model::{Accuracy, Coriolis, Gravity, MAX_DOF, RbfModel, RbfParams, tri_len};
 use crate::dynamics::sign;
 
 /// States per block: large enough for efficient products, small enough that a block's
@@ -603,6 +603,7 @@ struct Torques<'a> {
     states: &'a StateBatch<'a>,
     tau: &'a mut [f64],
     scratch: &'a mut Vec<f64>,
+    accuracy: Accuracy,
 }
 
 impl Vectorised for Torques<'_> {
@@ -624,7 +625,7 @@ impl Vectorised for Torques<'_> {
                 ctx: Ctx {
                     isa,
                     ld: b.ld,
-                    accuracy: self.model.accuracy,
+                    accuracy: self.accuracy,
                 },
                 model: self.model,
             };
@@ -677,7 +678,8 @@ impl Vectorised for MassTriangle<'_> {
 }
 
 impl RbfModel {
-    /// Torques of `states` into `tau` (joint-major like the states) on `kernels`.
+    /// Torques of `states` into `tau` (joint-major like the states) on `kernels`, with the
+    /// model's own [`Accuracy`].
     ///
     /// # Panics
     ///
@@ -689,6 +691,18 @@ impl RbfModel {
         scratch: &mut Vec<f64>,
         kernels: Kernels,
     ) {
+        self.predict_with(states, tau, scratch, kernels, self.accuracy);
+    }
+
+    /// [`predict`](Self::predict) with the kernels evaluated at `accuracy`.
+    pub(super) fn predict_with(
+        &self,
+        states: &StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+        kernels: Kernels,
+        accuracy: Accuracy,
+    ) {
         let n = self.p.dof;
         assert!(
             states.dof() == n && tau.len() >= n * states.len(),
@@ -699,6 +713,7 @@ impl RbfModel {
             states,
             tau,
             scratch,
+            accuracy,
         };
         dispatch(job, kernels);
     }

@@ -526,6 +526,20 @@ impl InverseDynamics for RbfModel {
         self.predict(&states, tau, scratch, Kernels::Best);
     }
 
+    /// Gaussians in single precision ([`Accuracy::Single`]), whatever the model's accuracy.
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let states = StateBatch::new(self.p.dof, len, q, qd, qdd);
+        self.predict_with(&states, tau, scratch, Kernels::Best, Accuracy::Single);
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         let states = StateBatch::new(self.p.dof, 1, q, qd, qdd);
         super::eval::with_scratch(|scratch| self.predict(&states, tau, scratch, Kernels::Best));

@@ -299,7 +299,9 @@ fn single_precision_kernels_stay_within_their_bound() {
     for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
         let mut p: RbfParams = fixture().into();
         p.coriolis = coriolis;
-        let single = RbfModel::try_from(p).expect("valid model");
+        let single = RbfModel::try_from(p)
+            .expect("valid model")
+            .with_accuracy(Accuracy::Single);
         let full = single.clone().with_accuracy(Accuracy::Full);
         let n = single.dof();
         let len = CHUNK + 13;
@@ -327,4 +329,41 @@ fn single_precision_kernels_stay_within_their_bound() {
         );
         assert!(rel(&best, &portable) <= 5e-5, "{:e}", rel(&best, &portable));
     }
+}
+
+/// The ranking evaluation is the single-precision one whatever the model's accuracy, through
+/// every wrapper that forwards it (document, payload), and the full evaluation stays full.
+#[test]
+fn the_ranking_evaluation_is_single_precision() {
+    use crate::dynamics::{Payload, Ranking, WithPayload};
+    let full = fixture();
+    assert_eq!(full.accuracy(), Accuracy::Full);
+    let single = fixture().with_accuracy(Accuracy::Single);
+    let n = full.dof();
+    let len = CHUNK + 5;
+    let [q, qd, qdd] = states(n, len, 31);
+    let batch = |m: &dyn InverseDynamics| {
+        let mut tau = vec![f64::NAN; n * len];
+        m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
+        tau
+    };
+    let exact = batch(&full);
+    let ranked = batch(&Ranking(&full));
+    assert_eq!(
+        ranked,
+        batch(&single),
+        "the ranking batch is the single-precision batch"
+    );
+    assert_ne!(ranked, exact, "single precision differs somewhere");
+    // A payload adds the same rigid-body torque to either evaluation.
+    let robot = crate::robot::Robot::from_json(crate::identify::tests::FIXTURE).unwrap();
+    let payload = Payload {
+        mass_kg: 2.0,
+        com_m: [0.03, -0.02, 0.12],
+        inertia_kg_m2: [0.012, 0.010, 0.006, 0.001, -0.0005, 0.0008],
+    };
+    let carried = WithPayload::new(&full, &robot, &payload);
+    let carried_single = WithPayload::new(&single, &robot, &payload);
+    assert_eq!(batch(&Ranking(&carried)), batch(&carried_single));
+    assert_ne!(batch(&Ranking(&carried)), batch(&carried));
 }
