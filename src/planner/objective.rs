@@ -24,7 +24,9 @@ use crate::energy::{PowerModel, Quadrature};
 use crate::identify::rbf::BATCH_CHUNK;
 use crate::optim::Objective;
 use crate::robot::MAX_JOINTS;
-use crate::trajectory::{self, JointLimits1D, PolyFamily, QuarticBasis, ShapeBasis, Trajectory};
+use crate::trajectory::{
+    self, JointLimits1D, MAX_FREE, PolyFamily, QuarticBasis, ShapeBasis, Trajectory,
+};
 
 /// Added to the value of a candidate that breaks a torque rating, so that every such candidate
 /// ranks below every feasible one (energies of real moves are far below this many joules),
@@ -364,6 +366,9 @@ impl Objective for PlanObjective<'_> {
     }
 }
 
+/// One joint's shape coefficients (the first `free()` entries).
+type ShapeCoeffs = [f64; MAX_FREE];
+
 /// Phases at which the shape search's kinematic penalty looks at the limits.
 const CHECK_PHASES: usize = 96;
 
@@ -418,31 +423,63 @@ impl<'a> ShapeObjective<'a> {
         self.q0.len()
     }
 
-    /// The squared relative excess over the position limits and ratings at the check phases.
-    fn kinematic_excess(&self, shape: &[f64]) -> f64 {
-        let m = self.family.free();
+    /// Joint `i`'s sum of squared relative excesses over its position limits and ratings at
+    /// the check phases, for its shape coefficients `c`. The kinematic penalty is the sum over
+    /// the joints divided by the phase count: separable, so a candidate that differs from the
+    /// previous one in one joint's coefficients (a forward-difference batch) recomputes that
+    /// joint only.
+    fn joint_excess(&self, i: usize, c: &[f64]) -> f64 {
         let tf = self.tf;
+        let (l, delta) = (&self.limits[i], self.delta[i]);
+        let span = (l.q_max - l.q_min).max(f64::MIN_POSITIVE);
         let mut total = 0.0;
-        for i in 0..self.n() {
-            let (c, l, delta) = (&shape[i * m..(i + 1) * m], &self.limits[i], self.delta[i]);
-            let span = (l.q_max - l.q_min).max(f64::MIN_POSITIVE);
-            for b in &self.checks {
-                let q = self.q0[i] + b.eval(0, delta, c);
-                let e = ((q - l.q_max).max(l.q_min - q)).max(0.0) / span;
+        for b in &self.checks {
+            let q = self.q0[i] + b.eval(0, delta, c);
+            let e = ((q - l.q_max).max(l.q_min - q)).max(0.0) / span;
+            total += e * e;
+            if let Some(v) = l.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
+                let e = (b.eval(1, delta, c).abs() / tf - v).max(0.0) / v;
                 total += e * e;
-                if let Some(v) = l.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
-                    let e = (b.eval(1, delta, c).abs() / tf - v).max(0.0) / v;
-                    total += e * e;
-                }
-                if let Some(a) = l.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
-                    let e = (b.eval(2, delta, c).abs() / (tf * tf) - a).max(0.0) / a;
-                    total += e * e;
-                }
-                if let Some(j) = l.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
-                    let e = (b.eval(3, delta, c).abs() / (tf * tf * tf) - j).max(0.0) / j;
-                    total += e * e;
-                }
             }
+            if let Some(a) = l.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
+                let e = (b.eval(2, delta, c).abs() / (tf * tf) - a).max(0.0) / a;
+                total += e * e;
+            }
+            if let Some(j) = l.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
+                let e = (b.eval(3, delta, c).abs() / (tf * tf * tf) - j).max(0.0) / j;
+                total += e * e;
+            }
+        }
+        total
+    }
+
+    /// The kinematic excess of `shape` (every joint's coefficients): the mean over the check
+    /// phases of the squared relative excesses. `memo` holds each joint's last coefficients
+    /// and excess within one batch; a joint whose coefficients are bit for bit the memo's is
+    /// not recomputed.
+    fn kinematic_excess(&self, shape: &[f64], memo: &mut [Option<(ShapeCoeffs, f64)>]) -> f64 {
+        let m = self.family.free();
+        let mut total = 0.0;
+        for (i, slot) in memo.iter_mut().enumerate().take(self.n()) {
+            let c = &shape[i * m..(i + 1) * m];
+            let excess = match slot {
+                Some((last, e))
+                    if last[..m]
+                        .iter()
+                        .zip(c)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()) =>
+                {
+                    *e
+                }
+                _ => {
+                    let e = self.joint_excess(i, c);
+                    let mut last = [0.0; MAX_FREE];
+                    last[..m].copy_from_slice(c);
+                    *slot = Some((last, e));
+                    e
+                }
+            };
+            total += excess;
         }
         total / self.checks.len() as f64
     }
@@ -459,6 +496,7 @@ impl<'a> ShapeObjective<'a> {
         let len = self.integrand.prepare(sc, out.len());
         let tf = self.tf;
         let mut shape = std::mem::take(&mut sc.shape);
+        let mut memo = [None; MAX_JOINTS];
         for (c, x) in xs.chunks_exact(dim).enumerate() {
             shape.clear();
             shape.extend_from_slice(x);
@@ -468,7 +506,7 @@ impl<'a> ShapeObjective<'a> {
             }
             sc.tf.push(tf);
             sc.penalty
-                .push(self.penalty * self.kinematic_excess(&shape));
+                .push(self.penalty * self.kinematic_excess(&shape, &mut memo));
             for (j, b) in self.nodes.iter().enumerate() {
                 let s = c * nodes + j;
                 for i in 0..n {

@@ -985,3 +985,57 @@ fn a_document_with_more_output_samples_than_max_samples_is_invalid_before_planni
         serde_json::json!({"sample_period_s": 0.5, "control_period_s": fine})
     ));
 }
+
+/// The shape objective's kinematic penalty is memoised per joint within a batch: a
+/// forward-difference batch (the base, then each coordinate moved in turn) gets exactly the
+/// values of its candidates evaluated one by one, with the limits binding.
+#[test]
+fn a_shape_batch_equals_its_candidates_one_by_one() {
+    use super::objective::{Integrand, ShapeObjective, Smoothing};
+    use crate::energy::Quadrature;
+    use crate::optim::Objective;
+    let (robot, model) = setup();
+    let power = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
+    let ratings = JointRatings::of(&robot);
+    let tau_max: Vec<Option<f64>> = robot.joints().iter().map(|j| j.limits.tau_max).collect();
+    let req = request(DurationSpec::Fixed(2.5));
+    let family = family(8, RestToRest::Velocity);
+    let make = |penalty: f64| {
+        ShapeObjective::new(
+            Integrand {
+                dynamics: &model,
+                power: &power,
+                tau_max: &tau_max,
+                time_weight: 0.0,
+                quad: Quadrature::composite(6, 2),
+                smooth: Some(Smoothing {
+                    power_eps: vec![1.0; 6],
+                    penalty: 1e4,
+                }),
+            },
+            family,
+            &req.start,
+            &req.goal,
+            &ratings.limits,
+            2.5,
+            penalty,
+        )
+    };
+    let objective = make(1e4);
+    let dim = objective.dim();
+    // Large shapes: the position, speed and acceleration limits bind at many phases.
+    let base: Vec<f64> = (0..dim).map(|k| 30.0 * ((k as f64) * 0.7).sin()).collect();
+    let mut batch = base.clone();
+    for k in 0..dim {
+        let mut x = base.clone();
+        x[k] += 1e-3 * (1.0 + x[k].abs());
+        batch.extend(x);
+    }
+    let mut values = vec![0.0; dim + 1];
+    objective.values(&batch, &mut values);
+    let one_by_one: Vec<f64> = batch.chunks(dim).map(|x| objective.value(x)).collect();
+    assert_eq!(values, one_by_one);
+    // The kinematic penalty is part of these values: the base leaves the limits.
+    let unpenalised = make(0.0).value(&base);
+    assert!(values[0] > unpenalised + 1.0, "{} {unpenalised}", values[0]);
+}
