@@ -1382,6 +1382,11 @@ impl Layout {
     }
 }
 
+/// The inputs of one joint's kinematic excess on a segment: duration, start position, the
+/// five end weights and the shape coefficients (zero-padded).
+const EXCESS_KEY: usize = 7 + trajectory::MAX_FREE;
+type ExcessKey = [f64; EXCESS_KEY];
+
 /// The fly-by objective: the sum of every segment's smoothed energy and penalties.
 struct CycleObjective<'a> {
     layout: &'a Layout,
@@ -1397,39 +1402,77 @@ struct CycleObjective<'a> {
 }
 
 impl CycleObjective<'_> {
-    /// Squared relative excess over the limits of segment `k` at the check phases.
-    fn kinematic_excess(&self, x: &[f64], k: usize, tf: f64) -> f64 {
+    /// Joint `i`'s squared relative excesses over its limits on segment `k` at the check
+    /// phases, summed, for the segment's start position `q0`, end weights `e` and shape `c`.
+    fn joint_excess(&self, k: usize, i: usize, q0: f64, e: &[f64; 5], c: &[f64], tf: f64) -> f64 {
+        let lim = &self.limits[i];
+        let span = (lim.q_max - lim.q_min).max(f64::MIN_POSITIVE);
+        let (q_lo, q_hi) = (
+            lim.q_min + 0.1 * MARGIN * span,
+            lim.q_max - 0.1 * MARGIN * span,
+        );
+        let inside = 1.0 - MARGIN;
+        let mut total = 0.0;
+        for basis in &self.checks[k] {
+            let q = q0 + basis.eval(0, e, c);
+            let ex = ((q - q_hi).max(q_lo - q)).max(0.0) / span;
+            total += ex * ex;
+            if let Some(v) = lim.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
+                let ex = (basis.eval(1, e, c).abs() / tf - inside * v).max(0.0) / v;
+                total += ex * ex;
+            }
+            if let Some(acc) = lim.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
+                let ex = (basis.eval(2, e, c).abs() / (tf * tf) - inside * acc).max(0.0) / acc;
+                total += ex * ex;
+            }
+            if let Some(j) = lim.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
+                let ex = (basis.eval(3, e, c).abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
+                total += ex * ex;
+            }
+        }
+        total
+    }
+
+    /// Squared relative excess over the limits of segment `k` at the check phases: the sum
+    /// of every joint's part over the phase count. A joint's part depends on its own ends,
+    /// shape and the duration only, so `memo` keeps each joint's last inputs and part within
+    /// one batch, and a forward-difference candidate that moves one joint's coordinates
+    /// recomputes that joint only (inputs compared bit for bit).
+    fn kinematic_excess(
+        &self,
+        x: &[f64],
+        k: usize,
+        tf: f64,
+        memo: &mut [Option<(ExcessKey, f64)>],
+    ) -> f64 {
         let l = self.layout;
         let mut total = 0.0;
-        for i in 0..l.n {
+        for (i, slot) in memo.iter_mut().enumerate().take(l.n) {
             let (a, b) = l.ends(x, k, i);
             let e = trajectory::end_weights(a, b, tf);
             let c = l.shape(x, k, i);
-            let lim = &self.limits[i];
-            let span = (lim.q_max - lim.q_min).max(f64::MIN_POSITIVE);
-            let (q_lo, q_hi) = (
-                lim.q_min + 0.1 * MARGIN * span,
-                lim.q_max - 0.1 * MARGIN * span,
-            );
-            let inside = 1.0 - MARGIN;
-            for basis in &self.checks[k] {
-                let q = a.q + basis.eval(0, &e, c);
-                let ex = ((q - q_hi).max(q_lo - q)).max(0.0) / span;
-                total += ex * ex;
-                if let Some(v) = lim.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
-                    let ex = (basis.eval(1, &e, c).abs() / tf - inside * v).max(0.0) / v;
-                    total += ex * ex;
-                }
-                if let Some(acc) = lim.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
-                    let ex = (basis.eval(2, &e, c).abs() / (tf * tf) - inside * acc).max(0.0) / acc;
-                    total += ex * ex;
-                }
-                if let Some(j) = lim.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
-                    let ex =
-                        (basis.eval(3, &e, c).abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
-                    total += ex * ex;
-                }
+            if c.len() > trajectory::MAX_FREE {
+                total += self.joint_excess(k, i, a.q, &e, c, tf);
+                continue;
             }
+            let mut key = [0.0; EXCESS_KEY];
+            key[0] = tf;
+            key[1] = a.q;
+            key[2..7].copy_from_slice(&e);
+            key[7..7 + c.len()].copy_from_slice(c);
+            let same = |last: &ExcessKey| {
+                last.iter()
+                    .zip(&key)
+                    .all(|(u, v)| u.to_bits() == v.to_bits())
+            };
+            total += match slot {
+                Some((last, part)) if same(last) => *part,
+                _ => {
+                    let part = self.joint_excess(k, i, a.q, &e, c, tf);
+                    *slot = Some((key, part));
+                    part
+                }
+            };
         }
         total / self.checks[k].len() as f64
     }
@@ -1443,6 +1486,7 @@ impl CycleObjective<'_> {
         with_scratch(|sc| {
             let len = integrand.prepare(sc, out.len());
             let nodes = self.nodes[k].len();
+            let mut memo = [None; MAX_JOINTS];
             for (c, x) in xs.chunks_exact(l.dim).enumerate() {
                 l.durations(x, &mut d);
                 let tf = d[k];
@@ -1456,7 +1500,7 @@ impl CycleObjective<'_> {
                 for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
                     pen += bound * bound;
                 }
-                pen += self.kinematic_excess(x, k, tf);
+                pen += self.kinematic_excess(x, k, tf, &mut memo);
                 sc.tf.push(tf);
                 sc.penalty
                     .push(self.penalty * pen + self.jump_penalty * l.jump_squared(x, k));

@@ -565,6 +565,19 @@ fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
                 "tied {tied}, coordinate {j}: {s} by segment, {d} whole"
             );
         }
+        // A batch is its candidates one by one, bit for bit, where the limits bind (the
+        // kinematic excess is remembered per joint within a batch).
+        let far: Vec<f64> = x.iter().map(|v| 40.0 * v).collect();
+        let mut batch = far.clone();
+        for j in 0..dim {
+            let mut y = far.clone();
+            y[j] += 1e-3 * (1.0 + y[j].abs());
+            batch.extend(y);
+        }
+        let mut values = vec![0.0; dim + 1];
+        objective.values(&batch, &mut values);
+        let one_by_one: Vec<f64> = batch.chunks(dim).map(|y| objective.value(y)).collect();
+        assert_eq!(values, one_by_one, "tied {tied}");
         // The duration of the first segment moves the second (the takt is kept), and the
         // acceleration jumps count only while they are free.
         assert!(dense[0].abs() > 0.0);
