@@ -28,14 +28,36 @@ pub struct BenchCycleArgs {
     /// Plans per dynamics (the solve time is their median).
     #[arg(long, default_value_t = 5)]
     repeats: usize,
+    /// Overrides the cycle's `outside_model_domain`: auto (default: avoid for a black-box
+    /// model, allow for a physical or grey-box one), avoid or allow.
+    #[arg(long, value_name = "POLICY")]
+    outside_model_domain: Option<String>,
+    /// Overrides the cycle's `energy_model`: paper, mechanical or electrical.
+    #[arg(long)]
+    energy_model: Option<String>,
+    /// Plans every waypoint as a stop (the fly-by points too): the baseline the fly-by
+    /// saving is measured against, as a plan of its own.
+    #[arg(long)]
+    all_stops: bool,
 }
 
 pub fn run(args: &BenchCycleArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
     let truth = RigidBodyModel::new(&robot).map_err(CliError::input)?;
     let text = io::read_text(&args.cycle)?;
-    let spec: CycleSpec = serde_json::from_str(&text)
+    let mut spec: CycleSpec = serde_json::from_str(&text)
         .map_err(|e| CliError::input(format!("{}: {e}", args.cycle.display())))?;
+    if let Some(policy) = &args.outside_model_domain {
+        spec.outside_model_domain = Some(policy.clone());
+    }
+    if let Some(model) = &args.energy_model {
+        spec.energy_model = model.clone();
+    }
+    if args.all_stops {
+        for w in &mut spec.waypoints {
+            w.stop = true;
+        }
+    }
     let task = spec.to_task().map_err(CliError::input)?;
     if args.repeats == 0 {
         return Err(CliError::input("--repeats: must be at least 1"));
