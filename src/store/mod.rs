@@ -382,12 +382,23 @@ impl JobRecord {
     }
 
     /// Whether a running job's lease has run out at `now` (Unix ms): its runner stopped
-    /// renewing it. A running job without a lease (written before leases existed) counts as
-    /// expired.
+    /// renewing it. A running job without a lease was claimed by a build from before leases
+    /// (a rolling upgrade, or a crash of that build): it counts as expired
+    /// [`LEGACY_LEASE_MS`] after its last write, since such a runner writes progress as it
+    /// goes and nothing else says whether it is alive (both back ends' SQL states the same).
     pub fn lease_expired(&self, now: i64) -> bool {
-        self.status == JobStatus::Running && self.lease_expires_at.is_none_or(|t| t <= now)
+        self.status == JobStatus::Running
+            && self.lease_expires_at.map_or(
+                self.updated_at.saturating_add(LEGACY_LEASE_MS) <= now,
+                |t| t <= now,
+            )
     }
 }
+
+/// How long after its last write a running job without a lease (claimed by a build from
+/// before leases) counts as abandoned, ms: the default lease, so a replica of this build does
+/// not take over a training that an older replica is still running during a rolling upgrade.
+pub const LEGACY_LEASE_MS: i64 = 30_000;
 
 /// A runner's hold on the job it claims or renews: who it is, and for how long the job is
 /// its own without another renewal.

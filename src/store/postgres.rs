@@ -727,11 +727,15 @@ fn insert_model(tx: &mut impl GenericClient, model: &NewModel) -> StoreResult<Mo
 }
 
 /// The condition of a write under claim `$N` (`NULL`: any running or queued job may be
-/// written), and of a takeover at time `$M` (`NULL`: whatever the lease says).
+/// written), and of a takeover at time `$M` (`NULL`: whatever the lease says; a job without
+/// a lease expires [`LEGACY_LEASE_MS`](super::LEGACY_LEASE_MS) after its last write, as
+/// [`JobRecord::lease_expired`] says).
 fn held(n: usize, m: usize) -> String {
     format!(
         "(${n}::bigint IS NULL OR (status = 'running' AND attempt = ${n})) \
-         AND (${m}::bigint IS NULL OR lease_expires_at IS NULL OR lease_expires_at <= ${m})"
+         AND (${m}::bigint IS NULL OR lease_expires_at <= ${m} \
+              OR (lease_expires_at IS NULL AND updated_at <= ${m}::bigint - {legacy}))",
+        legacy = super::LEGACY_LEASE_MS
     )
 }
 

@@ -155,6 +155,14 @@ impl TestStore {
         }
     }
 
+    /// Runs `sql` on the store's own connection (SQLite: the writer).
+    fn execute(&self, sql: &str) {
+        match &self.kind {
+            Kind::Sqlite(s) => s.execute_batch(sql).unwrap(),
+            Kind::Postgres(s, _) => s.execute_batch(sql).unwrap(),
+        }
+    }
+
     /// From now on every write ending a job `succeeded` fails, as a full disk would in the
     /// middle of the transaction (a trigger).
     fn fail_succeeded(&self) {
@@ -235,6 +243,7 @@ on_both_backends!(
     a_claim_holds_a_lease_that_its_runner_renews,
     writes_under_a_lost_claim_are_refused_and_store_nothing,
     only_an_expired_lease_is_taken_over_and_only_once,
+    a_job_claimed_before_leases_expires_after_its_last_write,
     reads_do_not_wait_for_a_write_in_progress,
     documents_come_back_as_stored,
 );
@@ -783,6 +792,48 @@ fn writes_under_a_lost_claim_are_refused_and_store_nothing(backend: Backend) {
     assert_eq!(info.version, 1);
     assert_eq!(ended.status, JobStatus::Succeeded);
     assert_eq!(store.list_models(&rid).unwrap().len(), 1);
+}
+
+/// A running job without a lease (a row a build from before leases claimed, as a rolling
+/// upgrade leaves it) is not taken over while its runner keeps writing, and is once it has
+/// been silent for `LEGACY_LEASE_MS`.
+fn a_job_claimed_before_leases_expires_after_its_last_write(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let job = job_of(&*store, &rid, json!({}));
+    let claim = store
+        .claim_next_job(&[], &lease("replica-a", 0))
+        .unwrap()
+        .unwrap();
+    let legacy = |silent_ms: i64| {
+        store.execute(&format!(
+            "UPDATE jobs SET lease_owner = NULL, lease_expires_at = NULL, updated_at = {} \
+             WHERE id = '{}'",
+            now_ms() - silent_ms,
+            job.id
+        ));
+        store.get_job(&job.id).unwrap().unwrap()
+    };
+    // Written a second ago: alive, for the predicate and for the store's conditional write.
+    let fresh = legacy(1_000);
+    assert_eq!(fresh.lease_expires_at, None);
+    assert!(!fresh.lease_expired(now_ms()));
+    assert_eq!(
+        store.take_over_job(&job.id, claim.attempt, None).unwrap(),
+        None
+    );
+    assert_eq!(
+        store.get_job(&job.id).unwrap().unwrap().status,
+        JobStatus::Running
+    );
+    // Silent for longer than the legacy lease: expired, and taken over once.
+    let silent = legacy(LEGACY_LEASE_MS + 1_000);
+    assert!(silent.lease_expired(now_ms()));
+    let taken = store.take_over_job(&job.id, claim.attempt, None).unwrap();
+    assert_eq!(taken.map(|j| j.status), Some(JobStatus::Queued));
+    assert_eq!(
+        store.take_over_job(&job.id, claim.attempt, None).unwrap(),
+        None
+    );
 }
 
 fn only_an_expired_lease_is_taken_over_and_only_once(backend: Backend) {

@@ -128,6 +128,8 @@ pub const DEFAULT_PERSIST_INTERVAL: Duration = Duration::from_millis(500);
 
 /// The default of [`RunnerConfig::lease`].
 pub const DEFAULT_LEASE: Duration = Duration::from_secs(30);
+// A job claimed by a build from before leases expires after the default lease (store docs).
+const _: () = assert!(DEFAULT_LEASE.as_millis() == crate::store::LEGACY_LEASE_MS as u128);
 
 /// The shortest lease a runner takes: its heartbeat renews it every third.
 pub const MIN_LEASE: Duration = Duration::from_secs(1);
