@@ -151,6 +151,44 @@ pub(crate) struct StateSlices<'a> {
     pub qdd: &'a [f64],
 }
 
+/// A borrowed model is a model (a segment without payload boxes its cycle's model so).
+impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
+    fn dof(&self) -> usize {
+        (**self).dof()
+    }
+    fn domain(&self) -> Option<&dyn Domain> {
+        (**self).domain()
+    }
+    fn physical_away_from_data(&self) -> bool {
+        (**self).physical_away_from_data()
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        (**self).inverse_dynamics(q, qd, qdd, tau);
+    }
+    fn inverse_dynamics_batch(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        (**self).inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+    }
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        len: usize,
+        q: &[f64],
+        qd: &[f64],
+        qdd: &[f64],
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        (**self).inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+    }
+}
+
 /// A model whose batches are its ranking evaluations
 /// ([`InverseDynamics::inverse_dynamics_batch_ranking`]): for the objective of a
 /// gradient-free search, never for one that is differenced or for a final result.

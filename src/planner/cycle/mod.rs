@@ -555,7 +555,7 @@ pub(super) fn segment_models<'a>(
                 Some(p) => {
                     Box::new(WithPayload::new(dynamics, robot, p)) as Box<dyn InverseDynamics>
                 }
-                None => Box::new(Borrowed(dynamics)) as Box<dyn InverseDynamics>,
+                None => Box::new(dynamics) as Box<dyn InverseDynamics>,
             }
         })
         .collect()
@@ -960,47 +960,6 @@ fn plan_cycle_within(
     Ok(cycle)
 }
 
-/// A borrowed model as a boxed one.
-struct Borrowed<'a>(&'a dyn InverseDynamics);
-
-impl InverseDynamics for Borrowed<'_> {
-    fn dof(&self) -> usize {
-        self.0.dof()
-    }
-    fn domain(&self) -> Option<&dyn crate::dynamics::Domain> {
-        self.0.domain()
-    }
-    fn physical_away_from_data(&self) -> bool {
-        self.0.physical_away_from_data()
-    }
-    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
-        self.0.inverse_dynamics(q, qd, qdd, tau);
-    }
-    fn inverse_dynamics_batch(
-        &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.0.inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
-    }
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.0
-            .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
-    }
-}
-
 fn at_segment(e: PlanError, k: usize) -> PlanError {
     match e {
         PlanError::Infeasible {
@@ -1205,7 +1164,7 @@ pub fn cycle_samples(
                     .map_err(|e| invalid(e.field().clone(), reason_of(&e.to_string())))?;
                 Box::new(WithPayload::new(dynamics, robot, p))
             }
-            None => Box::new(Borrowed(dynamics)),
+            None => Box::new(dynamics),
         });
     }
     let n = robot.dof();
