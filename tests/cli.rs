@@ -316,3 +316,49 @@ fn bench_ik_reports_recall_and_time() {
     assert!(runs[1]["median_ms"].as_f64().unwrap() > 0.0);
     assert!(runs[1]["worst_position_error_m"].as_f64().unwrap() <= 1e-9);
 }
+
+/// `bench-cycle`'s overrides: every waypoint a stop gives the stop plan (no fly-by search),
+/// and a bad policy or energy model is a one-line error naming the field.
+#[test]
+fn bench_cycle_overrides_the_cycle_file() {
+    let cycle = "fixtures/cycles/pick-and-place.json";
+    let args = [
+        "bench-cycle",
+        "--robot",
+        ROBOT,
+        "--cycle",
+        cycle,
+        "--repeats",
+        "1",
+    ];
+    let stops = jouleplan(&[&args[..], &["--all-stops"]].concat(), None);
+    assert!(stops.status.success(), "{}", stderr(&stops));
+    let text = String::from_utf8(stops.stdout).unwrap();
+    let row: Vec<&str> = text
+        .lines()
+        .find(|l| l.starts_with("known"))
+        .expect("a row for the known dynamics")
+        .split_whitespace()
+        .collect();
+    // Columns: model, solve_ms, energy_J, true_J, vs_equal, vs_stop, vs_trap, fly_by.
+    assert_eq!(row.len(), 8, "{text}");
+    assert_eq!(
+        row[5], "0.00",
+        "a stop plan saves nothing against itself: {text}"
+    );
+    assert_eq!(row[7], "-", "no fly-by point, no fly-by search: {text}");
+    assert_eq!(
+        row[2], row[3],
+        "known dynamics: planned energy is the true energy"
+    );
+    for (flag, value, field) in [
+        ("--outside-model-domain", "bogus", "outside_model_domain"),
+        ("--energy-model", "nope", "energy_model"),
+    ] {
+        let out = jouleplan(&[&args[..], &[flag, value]].concat(), None);
+        assert!(!out.status.success());
+        let message = stderr(&out);
+        assert_eq!(message.trim().lines().count(), 1, "{message}");
+        assert!(message.contains(field), "{message}");
+    }
+}
