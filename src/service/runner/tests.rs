@@ -87,11 +87,8 @@ fn progress(iteration: usize) -> TrainingProgress {
     }
 }
 
-/// Trains the physical model; panics when the seed is 1; with `until_cancel`, first reports
-/// progress every few milliseconds until cancelled.
-struct Scripted {
-    until_cancel: bool,
-}
+/// Trains the physical model; panics when the seed is 1.
+struct Scripted;
 
 impl Trainer for Scripted {
     fn train(
@@ -105,29 +102,19 @@ impl Trainer for Scripted {
         if request.seed == 1 {
             panic!("scripted failure");
         }
-        if self.until_cancel {
-            let mut i = 0;
-            while !cancel.load(Ordering::Relaxed) {
-                observer(&progress(i));
-                i += 1;
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            return Err(IdentifyError::Cancelled);
-        }
         PipelineTrainer.train(robot, dataset, request, observer, cancel)
     }
+}
+
+/// A trainer that reports progress until cancelled ([`Paced`] without an end).
+fn until_cancel() -> Arc<Paced> {
+    Paced::new(None).0
 }
 
 #[test]
 fn a_panic_fails_the_job_and_the_worker_carries_on() {
     let store = store();
-    let runner = JobRunner::with_trainer(
-        store.clone(),
-        config(1),
-        Arc::new(Scripted {
-            until_cancel: false,
-        }),
-    );
+    let runner = JobRunner::with_trainer(store.clone(), config(1), Arc::new(Scripted));
     let bad = enqueue(&runner, 1, OnRestart::Requeue);
     let good = enqueue(&runner, 2, OnRestart::Requeue);
     assert!(runner.wait_idle(LONG));
@@ -148,11 +135,7 @@ fn a_panic_fails_the_job_and_the_worker_carries_on() {
 
 #[test]
 fn a_cancelled_running_job_ends_canceled() {
-    let runner = JobRunner::with_trainer(
-        store(),
-        config(1),
-        Arc::new(Scripted { until_cancel: true }),
-    );
+    let runner = JobRunner::with_trainer(store(), config(1), until_cancel());
     let job = enqueue(&runner, 2, OnRestart::Requeue);
     wait_for(&runner, &job.id, JobStatus::Running);
     let asked = runner.cancel(&job.id).unwrap();
@@ -177,7 +160,7 @@ fn a_cancel_recorded_by_another_process_stops_the_running_job() {
             persist_interval: Duration::from_millis(20),
             ..RunnerConfig::default()
         },
-        Arc::new(Scripted { until_cancel: true }),
+        until_cancel(),
     );
     let job = enqueue(&runner, 2, OnRestart::Requeue);
     wait_for(&runner, &job.id, JobStatus::Running);
@@ -347,11 +330,7 @@ fn a_restart_requeues_fails_or_cancels_the_jobs_left_running() {
 #[test]
 fn shutdown_puts_the_running_job_back_in_the_queue() {
     let store = store();
-    let runner = JobRunner::with_trainer(
-        store.clone(),
-        config(1),
-        Arc::new(Scripted { until_cancel: true }),
-    );
+    let runner = JobRunner::with_trainer(store.clone(), config(1), until_cancel());
     let job = enqueue(&runner, 2, OnRestart::Requeue);
     wait_for(&runner, &job.id, JobStatus::Running);
     let waiting = enqueue(&runner, 3, OnRestart::Requeue);
