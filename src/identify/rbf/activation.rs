@@ -32,7 +32,8 @@ impl<const WIDE: bool, const FMA: bool> Ctx<WIDE, FMA> {
     }
 
     /// `col = e^(-s/2)` for `s = max(col + n + cn, 0) inv`, in single precision
-    /// ([`fastmath::single`]): on 16 lanes with AVX-512, else as the compiler vectorises it.
+    /// ([`fastmath::single`]): on 16 lanes with AVX-512, 8 with AVX2, else as the compiler
+    /// vectorises it.
     #[inline(always)]
     fn gaussians(self, col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
         #[cfg(target_arch = "x86_64")]
@@ -40,6 +41,13 @@ impl<const WIDE: bool, const FMA: bool> Ctx<WIDE, FMA> {
             // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; columns are `ld` long, a
             // multiple of 8, and so is `n`.
             unsafe { fastmath::single::gaussians_avx512(col, &n[..col.len()], cn, inv) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if FMA {
+            // SAFETY: `Isa<_, true>` proves AVX2 and FMA; columns are `ld` long, a multiple
+            // of 8, and so is `n`.
+            unsafe { fastmath::single::gaussians_avx2(col, &n[..col.len()], cn, inv) };
             return;
         }
         for (o, n) in col.iter_mut().zip(n) {

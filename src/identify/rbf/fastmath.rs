@@ -51,7 +51,7 @@ pub fn exp(x: f64) -> f64 {
     let r = (x - k * LN2_HI) - k * LN2_LO;
     let mut p = TAYLOR[0];
     for c in &TAYLOR[1..] {
-        p = p * r + c;
+        p = p.mul_add(r, *c);
     }
     // 2^k: the low 12 bits of (bits(t) + 1023) are k + 1023 (in 1..=2046 for the clamped x).
     let scale = f64::from_bits(t.to_bits().wrapping_add(1023) << 52);
@@ -181,6 +181,61 @@ pub mod single {
             if i < len {
                 let (lo, _) = halves(exp(_mm512_castps256_ps512(s(i))));
                 _mm512_storeu_pd(o.add(i), lo);
+            }
+        }
+    }
+
+    /// [`gaussians_avx512`] on AVX2: eight single-precision lanes, two vectors of four
+    /// doubles each way.
+    ///
+    /// # Safety
+    ///
+    /// The CPU supports AVX2 and FMA; `col.len()` is a multiple of 8 and `n` at least as long.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn gaussians_avx2(col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
+        use std::arch::x86_64::*;
+        let len = col.len();
+        debug_assert!(len.is_multiple_of(8) && n.len() >= len);
+        let (o, n) = (col.as_mut_ptr(), n.as_ptr());
+        // SAFETY (whole body): offsets stay below `len`, a multiple of 8 (the caller's).
+        unsafe {
+            let (vcn, vinv, zero) = (_mm256_set1_pd(cn), _mm256_set1_pd(inv), _mm256_setzero_pd());
+            let s = |i: usize| {
+                let d = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_loadu_pd(o.add(i)), _mm256_loadu_pd(n.add(i))),
+                    vcn,
+                );
+                _mm256_cvtpd_ps(_mm256_mul_pd(_mm256_max_pd(d, zero), vinv))
+            };
+            let exp = |s: __m256| {
+                let x = _mm256_mul_ps(s, _mm256_set1_ps(-0.5));
+                let x = _mm256_min_ps(
+                    _mm256_max_ps(x, _mm256_set1_ps(-87.0)),
+                    _mm256_set1_ps(88.0),
+                );
+                let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2_E), _mm256_set1_ps(ROUNDER));
+                let k = _mm256_sub_ps(t, _mm256_set1_ps(ROUNDER));
+                let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(C1), x);
+                let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(C2), r);
+                let mut p = _mm256_set1_ps(P[0]);
+                for c in &P[1..] {
+                    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(*c));
+                }
+                let e = _mm256_add_ps(
+                    _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r),
+                    _mm256_set1_ps(1.0),
+                );
+                let bits = _mm256_add_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(127));
+                _mm256_mul_ps(e, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)))
+            };
+            let mut i = 0;
+            while i < len {
+                let both = _mm256_set_m128(s(i + 4), s(i));
+                let e = exp(both);
+                _mm256_storeu_pd(o.add(i), _mm256_cvtps_pd(_mm256_castps256_ps128(e)));
+                _mm256_storeu_pd(o.add(i + 4), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(e)));
+                i += 8;
             }
         }
     }
