@@ -5,7 +5,7 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use jouleplan::dynamics::{InverseDynamics, RigidBodyModel};
+use jouleplan::dynamics::{InverseDynamics, RigidBodyModel, StateBatch};
 use jouleplan::energy::EnergyModel;
 use jouleplan::identify::model::ModelDocument;
 use jouleplan::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanRequest};
@@ -92,7 +92,8 @@ fn model_evaluation(c: &mut Criterion) {
         let mut scratch = Vec::new();
         group.bench_function(format!("batch_{len}_states"), |b| {
             b.iter(|| {
-                model.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+                let states = StateBatch::new(n, len, &q, &qd, &qdd);
+                model.inverse_dynamics_batch(states, &mut tau, &mut scratch);
                 black_box(tau[0])
             })
         });

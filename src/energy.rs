@@ -20,7 +20,7 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::robot::Robot;
 use crate::trajectory::Motion;
 
@@ -302,14 +302,8 @@ impl States {
             }
         }
         if dynamics.dof() == n {
-            dynamics.inverse_dynamics_batch(
-                len,
-                &st.q,
-                &st.qd,
-                &st.qdd,
-                &mut st.tau,
-                &mut Vec::new(),
-            );
+            let states = StateBatch::new(n, len, &st.q, &st.qd, &st.qdd);
+            dynamics.inverse_dynamics_batch(states, &mut st.tau, &mut Vec::new());
         }
         for (s, ok) in st.valid.iter().enumerate() {
             if !ok {

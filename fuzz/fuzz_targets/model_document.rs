@@ -5,7 +5,7 @@
 //! evaluate without panicking.
 #![no_main]
 
-use jouleplan::dynamics::InverseDynamics;
+use jouleplan::dynamics::{InverseDynamics, StateBatch};
 use jouleplan::identify::model::ModelDocument;
 use jouleplan::robot::MAX_JOINTS;
 use jouleplan::service::models::parse_document;
@@ -24,7 +24,11 @@ fn exercise(doc: &ModelDocument) {
     let (q, qd, qdd) = (vec![0.1; n * len], vec![-0.2; n * len], vec![0.3; n * len]);
     let mut tau = vec![0.0; n * len];
     let mut scratch = Vec::new();
-    doc.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+    doc.inverse_dynamics_batch(
+        StateBatch::new(n, len, &q, &qd, &qdd),
+        &mut tau,
+        &mut scratch,
+    );
     if let Some(domain) = doc.domain() {
         let _ = domain.ranges();
         let _ = domain.distance(&q[..n], &qd[..n]);

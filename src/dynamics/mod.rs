@@ -79,42 +79,33 @@ pub trait InverseDynamics: Send + Sync {
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);
 
-    /// Joint torques for a batch of `len` states in joint-major layout: entry `(joint i, state
-    /// s)` of `q`, `qd`, `qdd` and `tau` is at `i * len + s` (every slice holds `dof() * len`
-    /// values). `scratch` is working memory the implementation may grow; passing the same
+    /// Joint torques for a batch of states ([`StateBatch`]: joint-major, entry `(joint i,
+    /// state s)` at `i * len + s`), written into `tau` in the same layout (at least `dof() *
+    /// len` values). `scratch` is working memory the implementation may grow; passing the same
     /// buffer again makes repeated calls allocation-free.
     ///
     /// The default evaluates the states one by one. Models whose evaluation is a sequence of
     /// dense products (the RBF identifier) override it to evaluate the whole batch as matrix
     /// products. Results must not depend on `len` or on a state's position in the batch beyond
     /// floating-point reassociation inside one state's sums.
+    ///
+    /// # Panics
+    ///
+    /// If the states are not of this model's joints or `tau` is shorter than theirs (a
+    /// caller's bug, as for slices).
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
         let _ = scratch;
-        let n = self.dof();
-        assert!(
-            n <= crate::robot::MAX_JOINTS
-                && q.len() >= n * len
-                && qd.len() >= n * len
-                && qdd.len() >= n * len
-                && tau.len() >= n * len,
-            "inverse_dynamics_batch: slices shorter than dof * len"
-        );
+        let (n, len) = (self.dof(), states.len());
+        states.check(n, tau);
         let mut state = [[0.0; crate::robot::MAX_JOINTS]; 4];
         for s in 0..len {
-            for i in 0..n {
-                state[0][i] = q[i * len + s];
-                state[1][i] = qd[i * len + s];
-                state[2][i] = qdd[i * len + s];
-            }
             let [a, b, c, t] = &mut state;
+            states.state(s, &mut a[..n], &mut b[..n], &mut c[..n]);
             self.inverse_dynamics(&a[..n], &b[..n], &c[..n], &mut t[..n]);
             for i in 0..n {
                 tau[i * len + s] = t[i];
@@ -130,25 +121,106 @@ pub trait InverseDynamics: Send + Sync {
     /// test error); the default is `inverse_dynamics_batch`.
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        self.inverse_dynamics_batch(states, tau, scratch);
     }
 }
 
-/// A batch of states in the joint-major layout of
-/// [`InverseDynamics::inverse_dynamics_batch`], for the helpers of its implementations.
-#[derive(Clone, Copy)]
-pub(crate) struct StateSlices<'a> {
-    pub len: usize,
-    pub q: &'a [f64],
-    pub qd: &'a [f64],
-    pub qdd: &'a [f64],
+/// `len` joint states of `dof` joints in joint-major layout: entry `(joint i, state s)` of
+/// `q`, `qd` and `qdd` is at `i * len + s` (rad, rad/s, rad/s^2). The input of
+/// [`InverseDynamics::inverse_dynamics_batch`]; one state's vectors are the batch of one.
+#[derive(Debug, Clone, Copy)]
+pub struct StateBatch<'a> {
+    dof: usize,
+    len: usize,
+    q: &'a [f64],
+    qd: &'a [f64],
+    qdd: &'a [f64],
+}
+
+impl<'a> StateBatch<'a> {
+    /// # Panics
+    ///
+    /// If a slice holds fewer than `dof * len` values (a caller's bug, as for slices).
+    pub fn new(dof: usize, len: usize, q: &'a [f64], qd: &'a [f64], qdd: &'a [f64]) -> Self {
+        let need = dof * len;
+        assert!(
+            q.len() >= need && qd.len() >= need && qdd.len() >= need,
+            "inverse_dynamics_batch: slices shorter than dof * len"
+        );
+        Self {
+            dof,
+            len,
+            q,
+            qd,
+            qdd,
+        }
+    }
+
+    /// One state: its vectors are the batch of one.
+    ///
+    /// # Panics
+    ///
+    /// If the three vectors differ in length.
+    pub fn one(q: &'a [f64], qd: &'a [f64], qdd: &'a [f64]) -> Self {
+        assert!(
+            qd.len() == q.len() && qdd.len() == q.len(),
+            "inverse_dynamics: q, qd and qdd differ in length"
+        );
+        Self::new(q.len(), 1, q, qd, qdd)
+    }
+
+    /// Number of states.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Number of joints.
+    pub fn dof(&self) -> usize {
+        self.dof
+    }
+
+    /// The joint-major positions, velocities and accelerations (`dof * len` values each).
+    pub fn slices(&self) -> [&'a [f64]; 3] {
+        let need = self.dof * self.len;
+        [&self.q[..need], &self.qd[..need], &self.qdd[..need]]
+    }
+
+    /// Joint `i`'s positions, velocities and accelerations of states `s0 .. s0 + s`.
+    pub(crate) fn joint(&self, i: usize, s0: usize, s: usize) -> [&'a [f64]; 3] {
+        let r = i * self.len + s0..i * self.len + s0 + s;
+        [&self.q[r.clone()], &self.qd[r.clone()], &self.qdd[r]]
+    }
+
+    /// State `s`'s vectors into `q`, `qd` and `qdd` (`dof` values each).
+    pub fn state(&self, s: usize, q: &mut [f64], qd: &mut [f64], qdd: &mut [f64]) {
+        for i in 0..self.dof {
+            let at = i * self.len + s;
+            (q[i], qd[i], qdd[i]) = (self.q[at], self.qd[at], self.qdd[at]);
+        }
+    }
+
+    /// Checks that these are states of a model of `dof` joints and that `tau` holds their
+    /// torques.
+    ///
+    /// # Panics
+    ///
+    /// Otherwise (a caller's bug).
+    pub fn check(&self, dof: usize, tau: &[f64]) {
+        assert!(
+            self.dof == dof && dof <= crate::robot::MAX_JOINTS && tau.len() >= dof * self.len,
+            "inverse_dynamics_batch: states of {} joints, tau of {} values, for a model of {dof} joints",
+            self.dof,
+            tau.len()
+        );
+    }
 }
 
 /// A borrowed model is a model (a segment without payload boxes its cycle's model so).
@@ -167,25 +239,19 @@ impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
     }
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        (**self).inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+        (**self).inverse_dynamics_batch(states, tau, scratch);
     }
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        (**self).inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+        (**self).inverse_dynamics_batch_ranking(states, tau, scratch);
     }
 }
 
@@ -209,15 +275,11 @@ impl InverseDynamics for Ranking<'_> {
     }
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.0
-            .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+        self.0.inverse_dynamics_batch_ranking(states, tau, scratch);
     }
 }
 

@@ -18,9 +18,9 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::InverseDynamics;
 use super::kinematics::DhConst;
 use super::rnea::{LinkParams, rnea};
+use super::{InverseDynamics, StateBatch};
 use crate::field::FieldPath;
 use crate::robot::{self, MAX_JOINTS, Robot, RobotError};
 
@@ -158,26 +158,20 @@ impl InverseDynamics for WithPayload<'_> {
 
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(false, super::StateSlices { len, q, qd, qdd }, tau, scratch);
+        self.batch(false, states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(true, super::StateSlices { len, q, qd, qdd }, tau, scratch);
+        self.batch(true, states, tau, scratch);
     }
 }
 
@@ -186,27 +180,21 @@ impl WithPayload<'_> {
     fn batch(
         &self,
         ranking: bool,
-        states: super::StateSlices<'_>,
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let super::StateSlices { len, q, qd, qdd } = states;
         if ranking {
             self.inner
-                .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+                .inverse_dynamics_batch_ranking(states, tau, scratch);
         } else {
-            self.inner
-                .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+            self.inner.inverse_dynamics_batch(states, tau, scratch);
         }
-        let n = self.dh.len();
+        let (n, len) = (self.dh.len(), states.len());
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {
-            for i in 0..n {
-                state[0][i] = q[i * len + s];
-                state[1][i] = qd[i * len + s];
-                state[2][i] = qdd[i * len + s];
-            }
             let [a, b, c, t] = &mut state;
+            states.state(s, &mut a[..n], &mut b[..n], &mut c[..n]);
             self.payload_torque(&a[..n], &b[..n], &c[..n], &mut t[..n]);
             for i in 0..n {
                 tau[i * len + s] += t[i];
@@ -299,7 +287,8 @@ mod tests {
         let states: Vec<f64> = (0..6 * len).map(|k| (0.37 * k as f64).sin()).collect();
         let mut batch = vec![0.0; 6 * len];
         let mut scratch = Vec::new();
-        carrying.inverse_dynamics_batch(len, &states, &states, &states, &mut batch, &mut scratch);
+        let batch_of = StateBatch::new(6, len, &states, &states, &states);
+        carrying.inverse_dynamics_batch(batch_of, &mut batch, &mut scratch);
         for s in 0..len {
             let x: Vec<f64> = (0..6).map(|i| states[i * len + s]).collect();
             let mut one = [0.0; 6];

@@ -335,3 +335,51 @@ fn robot_without_dynamics_has_no_simulator() {
         Err(DynamicsError::NoKnownDynamics { .. })
     ));
 }
+
+/// The default batch reads its states joint-major and equals the states one by one, bit for
+/// bit; a batch of another joint count is refused.
+#[test]
+fn the_default_batch_is_the_states_one_by_one() {
+    let (robot, model) = reference();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (n, len) = (robot.dof(), 5);
+    let states: Vec<_> = (0..len).map(|_| random_state(&robot, &mut rng)).collect();
+    let joint_major = |f: &dyn Fn(&(Vec<f64>, Vec<f64>, Vec<f64>)) -> &Vec<f64>| -> Vec<f64> {
+        (0..n)
+            .flat_map(|i| states.iter().map(move |s| f(s)[i]))
+            .collect()
+    };
+    let (q, qd, qdd) = (
+        joint_major(&|s| &s.0),
+        joint_major(&|s| &s.1),
+        joint_major(&|s| &s.2),
+    );
+    let batch = StateBatch::new(n, len, &q, &qd, &qdd);
+    assert_eq!((batch.len(), batch.dof()), (len, n));
+    let mut tau = vec![f64::NAN; n * len];
+    model.inverse_dynamics_batch(batch, &mut tau, &mut Vec::new());
+    let (mut a, mut b, mut c, mut one) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    for (s, (sq, sqd, sqdd)) in states.iter().enumerate() {
+        batch.state(s, &mut a, &mut b, &mut c);
+        assert_eq!((&a, &b, &c), (sq, sqd, sqdd), "state {s} read back");
+        model.inverse_dynamics(sq, sqd, sqdd, &mut one);
+        for i in 0..n {
+            assert_eq!(
+                tau[i * len + s].to_bits(),
+                one[i].to_bits(),
+                "state {s}, joint {i}"
+            );
+        }
+    }
+    let single = StateBatch::one(&states[0].0, &states[0].1, &states[0].2);
+    assert_eq!((single.len(), single.dof()), (1, n));
+    let fewer = StateBatch::new(n - 1, len, &q, &qd, &qdd);
+    let refused = std::panic::catch_unwind(|| {
+        model.inverse_dynamics_batch(fewer, &mut vec![0.0; n * len], &mut Vec::new());
+    });
+    assert!(
+        refused.is_err(),
+        "a batch of {} joints for a model of {n}",
+        n - 1
+    );
+}

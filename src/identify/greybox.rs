@@ -20,7 +20,7 @@ use super::coverage::Coverage;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, SampleSet, Samples};
-use crate::dynamics::{InverseDynamics, StateSlices};
+use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::robot::MAX_JOINTS;
 
 /// Fading of the residual networks away from the data.
@@ -118,26 +118,20 @@ impl InverseDynamics for GreyBoxModel {
 
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(false, StateSlices { len, q, qd, qdd }, tau, scratch);
+        self.batch(false, states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(true, StateSlices { len, q, qd, qdd }, tau, scratch);
+        self.batch(true, states, tau, scratch);
     }
 }
 
@@ -147,35 +141,22 @@ impl GreyBoxModel {
     fn batch(
         &self,
         ranking: bool,
-        states: StateSlices<'_>,
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let StateSlices { len, q, qd, qdd } = states;
-        let n = self.dof();
-        assert!(
-            n <= MAX_JOINTS
-                && q.len() >= n * len
-                && qd.len() >= n * len
-                && qdd.len() >= n * len
-                && tau.len() >= n * len,
-            "inverse_dynamics_batch: slices shorter than dof * len"
-        );
+        let (n, len) = (self.dof(), states.len());
+        states.check(n, tau);
         if ranking {
             self.residual
-                .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+                .inverse_dynamics_batch_ranking(states, tau, scratch);
         } else {
-            self.residual
-                .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+            self.residual.inverse_dynamics_batch(states, tau, scratch);
         }
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {
-            for i in 0..n {
-                state[0][i] = q[i * len + s];
-                state[1][i] = qd[i * len + s];
-                state[2][i] = qdd[i * len + s];
-            }
             let [sq, sqd, sqdd, st] = &mut state;
+            states.state(s, &mut sq[..n], &mut sqd[..n], &mut sqdd[..n]);
             self.physical
                 .inverse_dynamics(&sq[..n], &sqd[..n], &sqdd[..n], &mut st[..n]);
             let w = self

@@ -36,7 +36,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 
 pub use coverage::{Coverage, CoverageCheck};
 
@@ -166,7 +166,8 @@ impl<'a> Samples<'a> {
                     qdd[i * m + s] = c[i];
                 }
             }
-            model.inverse_dynamics_batch(m, q, qd, qdd, &mut tau[..n * m], &mut scratch);
+            let states = StateBatch::new(n, m, q, qd, qdd);
+            model.inverse_dynamics_batch(states, &mut tau[..n * m], &mut scratch);
             for s in 0..m {
                 for i in 0..n {
                     out[(s0 + s) * n + i] = tau[i * m + s];

@@ -19,7 +19,7 @@ use super::mlp::MlpModel;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, Metrics};
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 
 /// The value of the document's `format` field.
 pub const FORMAT: &str = "jouleplan-model";
@@ -212,29 +212,23 @@ impl InverseDynamics for ModelDocument {
 
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
         self.model
             .as_dynamics()
-            .inverse_dynamics_batch(len, q, qd, qdd, tau, scratch);
+            .inverse_dynamics_batch(states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
         self.model
             .as_dynamics()
-            .inverse_dynamics_batch_ranking(len, q, qd, qdd, tau, scratch);
+            .inverse_dynamics_batch_ranking(states, tau, scratch);
     }
 }

@@ -311,14 +311,8 @@ mod held_out {
             }
         }
         let mut batch = vec![0.0; 6 * len];
-        doc.inverse_dynamics_batch(
-            len,
-            &cols[0],
-            &cols[1],
-            &cols[2],
-            &mut batch,
-            &mut Vec::new(),
-        );
+        let states = StateBatch::new(6, len, &cols[0], &cols[1], &cols[2]);
+        doc.inverse_dynamics_batch(states, &mut batch, &mut Vec::new());
         for s in 0..len {
             let (q, qd, qdd, _) = far.view().row(s);
             doc.inverse_dynamics(q, qd, qdd, &mut a);

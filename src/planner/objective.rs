@@ -19,7 +19,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::energy::{PowerModel, Quadrature};
 use crate::identify::rbf::BATCH_CHUNK;
 use crate::optim::Objective;
@@ -126,14 +126,9 @@ impl Integrand<'_> {
         let n = self.n();
         let nodes = self.quad.nodes.len();
         let len = out.len() * nodes;
-        self.dynamics.inverse_dynamics_batch(
-            len,
-            &sc.q[..n * len],
-            &sc.qd[..n * len],
-            &sc.qdd[..n * len],
-            &mut sc.tau[..n * len],
-            &mut sc.model,
-        );
+        let states = StateBatch::new(n, len, &sc.q, &sc.qd, &sc.qdd);
+        self.dynamics
+            .inverse_dynamics_batch(states, &mut sc.tau[..n * len], &mut sc.model);
         for (c, o) in out.iter_mut().enumerate() {
             let tf = sc.tf[c];
             if tf.is_nan() {

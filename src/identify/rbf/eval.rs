@@ -31,62 +31,11 @@ use std::cell::RefCell;
 use super::activation::{Affine, Ctx, LayerPrep, transpose};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
 use super::model::{Accuracy, Coriolis, Gravity, MAX_DOF, RbfModel, RbfParams, tri_len};
-use crate::dynamics::sign;
+use crate::dynamics::{StateBatch, sign};
 
 /// States per block: large enough for efficient products, small enough that a block's
 /// working set (about 4 KiB per state for the reference model) stays in the L2 cache.
 pub const CHUNK: usize = 128;
-
-/// `len` states in joint-major layout: entry `(joint i, state s)` of `q`, `qd` and `qdd` is at
-/// `i * len + s` (the layout of
-/// [`InverseDynamics::inverse_dynamics_batch`](crate::dynamics::InverseDynamics)). One state's
-/// vectors are the batch of one.
-#[derive(Debug, Clone, Copy)]
-pub struct StateBatch<'a> {
-    dof: usize,
-    len: usize,
-    q: &'a [f64],
-    qd: &'a [f64],
-    qdd: &'a [f64],
-}
-
-impl<'a> StateBatch<'a> {
-    /// # Panics
-    ///
-    /// If a slice holds fewer than `dof * len` values (a caller's bug, as for slices).
-    pub fn new(dof: usize, len: usize, q: &'a [f64], qd: &'a [f64], qdd: &'a [f64]) -> Self {
-        let need = dof * len;
-        assert!(
-            q.len() >= need && qd.len() >= need && qdd.len() >= need,
-            "inverse_dynamics_batch: slices shorter than dof * len"
-        );
-        Self {
-            dof,
-            len,
-            q,
-            qd,
-            qdd,
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    pub fn dof(&self) -> usize {
-        self.dof
-    }
-
-    /// Joint `i`'s positions, velocities and accelerations of states `s0 .. s0 + s`.
-    fn joint(&self, i: usize, s0: usize, s: usize) -> [&'a [f64]; 3] {
-        let r = i * self.len + s0..i * self.len + s0 + s;
-        [&self.q[r.clone()], &self.qd[r.clone()], &self.qdd[r]]
-    }
-}
 
 thread_local! {
     /// Working memory of the scalar entry points (one state, one block).

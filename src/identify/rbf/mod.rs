@@ -68,7 +68,7 @@
 
 //!
 //! **Files.** [`model`]: the model and its document (kernels, layers, forms, normalisation,
-//! validation); [`eval`]: the one evaluation of (8), batched, for every caller ([`StateBatch`]);
+//! validation); [`eval`]: the one evaluation of (8), batched, for every caller ([`StateBatch`](crate::dynamics::StateBatch));
 //! `activation`: the hidden layers on blocks of states, shared by the evaluation and the
 //! design matrix; [`fit`]: the design matrix and the least-squares output weights; `linalg`
 //! and `gemm`: the fit's dense linear algebra and the evaluation's small products;
@@ -83,7 +83,7 @@ mod linalg;
 pub mod model;
 pub mod train;
 
-pub use eval::{CHUNK as BATCH_CHUNK, StateBatch};
+pub use eval::CHUNK as BATCH_CHUNK;
 pub use fit::fit_output_weights;
 pub use linalg::{cholesky_lower, tr_mul_fast};
 pub use model::{

@@ -4,10 +4,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::eval::{Prepared, StateBatch};
+use super::eval::Prepared;
 use super::fastmath;
 use super::gemm::Kernels;
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::identify::IdentifyError;
 
 /// Most neurons one network may have (prediction uses fixed stack buffers of this size).
@@ -515,28 +515,20 @@ impl InverseDynamics for RbfModel {
 
     fn inverse_dynamics_batch(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let states = StateBatch::new(self.p.dof, len, q, qd, qdd);
         self.predict(&states, tau, scratch, Kernels::Best);
     }
 
     /// Gaussians in single precision ([`Accuracy::Single`]), whatever the model's accuracy.
     fn inverse_dynamics_batch_ranking(
         &self,
-        len: usize,
-        q: &[f64],
-        qd: &[f64],
-        qdd: &[f64],
+        states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let states = StateBatch::new(self.p.dof, len, q, qd, qdd);
         self.predict_with(&states, tau, scratch, Kernels::Best, Accuracy::Single);
     }
 

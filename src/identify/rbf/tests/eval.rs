@@ -7,11 +7,11 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{fixture, reference};
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::identify::rbf::eval::CHUNK;
 use crate::identify::rbf::gemm::Kernels;
 use crate::identify::rbf::{
-    Accuracy, Coriolis, Gravity, HiddenLayer, RbfModel, RbfParams, StateBatch, tri_len,
+    Accuracy, Coriolis, Gravity, HiddenLayer, RbfModel, RbfParams, tri_len,
 };
 
 /// Random states in joint-major layout, some velocities exactly zero (friction's sign).
@@ -37,7 +37,11 @@ fn check(model: &RbfModel, len: usize) {
     let [q, qd, qdd] = states(n, len, len as u64);
     let mut tau = vec![f64::NAN; n * len];
     let mut scratch = Vec::new();
-    model.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut scratch);
+    model.inverse_dynamics_batch(
+        StateBatch::new(n, len, &q, &qd, &qdd),
+        &mut tau,
+        &mut scratch,
+    );
     let mut portable = vec![f64::NAN; n * len];
     let batch = StateBatch::new(n, len, &q, &qd, &qdd);
     model.predict(&batch, &mut portable, &mut scratch, Kernels::Portable);
@@ -221,7 +225,11 @@ fn the_shipped_model_predicts_what_it_predicted_before() {
     // The largest change relative to `1 + |tau|` over the batch and the single-state path.
     let worst = |m: &RbfModel| {
         let mut tau = vec![0.0; n * len];
-        m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
+        m.inverse_dynamics_batch(
+            StateBatch::new(n, len, &q, &qd, &qdd),
+            &mut tau,
+            &mut Vec::new(),
+        );
         let mut one = vec![0.0; n];
         let mut worst: f64 = 0.0;
         for (s, l) in lines.iter().enumerate() {
@@ -256,7 +264,11 @@ fn a_state_does_not_depend_on_its_neighbours_in_the_batch() {
     let [q, qd, qdd] = states(n, len, 3);
     let mut all = vec![0.0; n * len];
     let mut scratch = Vec::new();
-    m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut all, &mut scratch);
+    m.inverse_dynamics_batch(
+        StateBatch::new(n, len, &q, &qd, &qdd),
+        &mut all,
+        &mut scratch,
+    );
     // The last 50 states on their own.
     let tail = |v: &[f64]| -> Vec<f64> {
         (0..n)
@@ -264,14 +276,9 @@ fn a_state_does_not_depend_on_its_neighbours_in_the_batch() {
             .collect()
     };
     let mut part = vec![0.0; n * 50];
-    m.inverse_dynamics_batch(
-        50,
-        &tail(&q),
-        &tail(&qd),
-        &tail(&qdd),
-        &mut part,
-        &mut scratch,
-    );
+    let (tq, tqd, tqdd) = (tail(&q), tail(&qd), tail(&qdd));
+    let states = StateBatch::new(n, 50, &tq, &tqd, &tqdd);
+    m.inverse_dynamics_batch(states, &mut part, &mut scratch);
     assert_eq!(part, tail(&all));
 }
 
@@ -344,7 +351,11 @@ fn the_ranking_evaluation_is_single_precision() {
     let [q, qd, qdd] = states(n, len, 31);
     let batch = |m: &dyn InverseDynamics| {
         let mut tau = vec![f64::NAN; n * len];
-        m.inverse_dynamics_batch(len, &q, &qd, &qdd, &mut tau, &mut Vec::new());
+        m.inverse_dynamics_batch(
+            StateBatch::new(n, len, &q, &qd, &qdd),
+            &mut tau,
+            &mut Vec::new(),
+        );
         tau
     };
     let exact = batch(&full);
