@@ -344,16 +344,13 @@ fn the_default_batch_is_the_states_one_by_one() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let (n, len) = (robot.dof(), 5);
     let states: Vec<_> = (0..len).map(|_| random_state(&robot, &mut rng)).collect();
-    let joint_major = |f: &dyn Fn(&(Vec<f64>, Vec<f64>, Vec<f64>)) -> &Vec<f64>| -> Vec<f64> {
+    // Part `k` (0: q, 1: qd, 2: qdd) of every state, joint-major.
+    let joint_major = |k: usize| -> Vec<f64> {
         (0..n)
-            .flat_map(|i| states.iter().map(move |s| f(s)[i]))
+            .flat_map(|i| states.iter().map(move |s| [&s.0, &s.1, &s.2][k][i]))
             .collect()
     };
-    let (q, qd, qdd) = (
-        joint_major(&|s| &s.0),
-        joint_major(&|s| &s.1),
-        joint_major(&|s| &s.2),
-    );
+    let (q, qd, qdd) = (joint_major(0), joint_major(1), joint_major(2));
     let batch = StateBatch::new(n, len, &q, &qd, &qdd);
     assert_eq!((batch.len(), batch.dof()), (len, n));
     let mut tau = vec![f64::NAN; n * len];
