@@ -96,7 +96,8 @@ unsafe fn run_avx2<J: Vectorised>(job: J) -> J::Output {
 /// `c = a b`: `a` is `ld x k` and `c` is `ld x m`, both column-major with leading dimension
 /// `ld` (a multiple of [`PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of 16
 /// states by 8 columns in 16 of its 32 vector registers), otherwise `FMA` uses AVX2 (8 states
-/// by 4 columns); with neither, portable code.
+/// by 6 columns: 12 accumulators, two loads and a broadcast fill 15 of its 16 registers, and
+/// the common `m` of 6 is one tile); with neither, portable code.
 #[inline(always)]
 pub fn gemm<const WIDE: bool, const FMA: bool>(
     _isa: Isa<WIDE, FMA>,
@@ -254,7 +255,7 @@ mod x86 {
         "avx2,fma",
         __m256d,
         4,
-        4,
+        6,
         _mm256_setzero_pd,
         _mm256_loadu_pd,
         _mm256_set1_pd,
