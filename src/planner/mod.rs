@@ -137,7 +137,7 @@ pub struct OptimizerSpec {
     /// searches.
     pub polish: bool,
     /// Gradient iterations of the refinement in a richer family (`polynomial_degree > 4`);
-    /// 0 keeps the quartic optimum.
+    /// 0 keeps the quartic optimum. A work cycle's fly-by search gets 4 times as many.
     pub refine_iterations: usize,
 }
 
@@ -151,7 +151,7 @@ impl Default for OptimizerSpec {
             seed: 0,
             mu: 1.03,
             polish: true,
-            refine_iterations: 32,
+            refine_iterations: 64,
         }
     }
 }

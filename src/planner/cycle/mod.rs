@@ -99,9 +99,9 @@ const MARGIN: f64 = 1e-2;
 /// Fractions of the spline velocity through the neighbouring waypoints tried as the fly-by
 /// search's start.
 const START_FRACTIONS: [f64; 3] = [0.0, 0.5, 1.0];
-/// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations:
-/// it moves more coordinates than a single move's refinement.
-const FLY_BY_ITERATIONS_FACTOR: usize = 8;
+/// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations
+/// (256 at the default): it moves more coordinates than a single move's refinement.
+const FLY_BY_ITERATIONS_FACTOR: usize = 4;
 /// The fly-by search's continuation, per stage: the weight of the squared relative limit
 /// excess and of the squared acceleration jumps at the fly-by points (in units of the stop
 /// plan's energy; `None`: the jumps are tied at zero, as every result must have them), and the

@@ -13,7 +13,7 @@ fn small() -> OptimizerSpec {
     OptimizerSpec {
         population: 8,
         iterations: 8,
-        refine_iterations: 12,
+        refine_iterations: 24,
         ..OptimizerSpec::default()
     }
 }
@@ -163,7 +163,7 @@ fn fly_by_points_are_continuous_and_the_takt_is_kept() {
     let (robot, model) = setup();
     let mut req = through_the_middle(EnergyModel::Mechanical);
     // The fly-by search converges slowly from the stop plan (see the module docs).
-    req.optimizer.refine_iterations = 200;
+    req.optimizer.refine_iterations = 400;
     let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
     let report = cycle.solver.fly_by.as_ref().unwrap();
     assert!(report.accepted, "{report:?}");
