@@ -12,7 +12,9 @@
 #
 # Settings (environment): DURATION (default 10s), PORT (default 18089), PLAN_CONNECTIONS
 # (default 4: the plan endpoints are CPU-bound, more connections only queue), HEALTH_CONNECTIONS
-# (default 64), THREADS (wrk threads, default 2). Needs wrk (`apt-get install -y wrk`).
+# (default 64), THREADS (wrk threads, default 2), BIN (a jouleplan binary to test instead of
+# building this checkout's release binary, e.g. an older build to compare with). Needs wrk
+# (`apt-get install -y wrk`).
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -22,15 +24,18 @@ PLAN_CONNECTIONS=${PLAN_CONNECTIONS:-4}
 HEALTH_CONNECTIONS=${HEALTH_CONNECTIONS:-64}
 THREADS=${THREADS:-2}
 ADDR="127.0.0.1:${PORT}"
-BIN=./target/release/jouleplan
+BIN=${BIN:-}
 
 if ! command -v wrk >/dev/null 2>&1; then
   echo "wrk is not installed: apt-get install -y wrk" >&2
   exit 1
 fi
 
-echo "building the release binary..." >&2
-cargo build --release --quiet
+if [ -z "$BIN" ]; then
+  echo "building the release binary..." >&2
+  cargo build --release --quiet
+  BIN=./target/release/jouleplan
+fi
 
 work=$(mktemp -d)
 server=""
