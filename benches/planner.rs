@@ -97,6 +97,14 @@ fn model_evaluation(c: &mut Criterion) {
                 black_box(tau[0])
             })
         });
+        // The search's ranking evaluation (single-precision Gaussians).
+        group.bench_function(format!("batch_{len}_states_ranking"), |b| {
+            b.iter(|| {
+                let states = StateBatch::new(n, len, &q, &qd, &qdd);
+                model.inverse_dynamics_batch_ranking(states, &mut tau, &mut scratch);
+                black_box(tau[0])
+            })
+        });
     }
     group.finish();
 }
