@@ -10,7 +10,10 @@
 //! Waite range reduction `x = k ln 2 + r`, `|r| <= ln 2 / 2`, a degree-12 Taylor polynomial for
 //! `e^r`, and the scale `2^k` built from the exponent bits) in branch-free IEEE arithmetic
 //! only, so every lane of a vector computes exactly what the scalar code computes: the scalar
-//! and batch predictions of a model agree bit for bit on their activations, on any CPU.
+//! and batch predictions of a model agree bit for bit on their activations, on any CPU. The
+//! polynomial's Horner steps are fused multiply-adds (`f64::mul_add`, one rounding each, so the
+//! same result on every path): vector instructions inside the FMA kernels, a library call in
+//! the portable ones (slower, equal).
 //!
 //! Accuracy: within 2 ulp of the correctly rounded value on the kernels' range (tested against
 //! `f64::exp` below). Arguments below -708 return `e^-708` (about 3e-308) instead of a
@@ -74,7 +77,8 @@ pub fn inv_sqrt(x: f64) -> f64 {
     y
 }
 
-/// Single-precision kernels: the Gaussian's `exp` in `f32` arithmetic on 16 lanes.
+/// Single-precision kernels: the Gaussian's `exp` in `f32` arithmetic, on 16 lanes with AVX-512
+/// and 8 with AVX2.
 ///
 /// A model's own error (about 1 % of the torque) is some 1e5 times the `f32` round-off of an
 /// activation (about 1e-7 relative); the output weights are applied in `f64`, so the

@@ -299,8 +299,8 @@ fn single_states_are_repeatable_on_a_shared_scratch() {
     assert_eq!(a, b);
 }
 
-/// Single-precision Gaussians: the vector lanes (AVX-512 or AVX2) and the portable code against each other and
-/// against full precision, on the shipped model and the forms' variants.
+/// Single-precision Gaussians: the vector lanes (AVX-512 or AVX2) and the portable code against
+/// each other and against full precision, on the shipped model and the forms' variants.
 #[test]
 fn single_precision_kernels_stay_within_their_bound() {
     for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
