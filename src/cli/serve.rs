@@ -55,6 +55,11 @@ pub struct ServeArgs {
     /// Identification (training) jobs run at once.
     #[arg(long, env = "JOULEPLAN_TRAIN_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
     pub train_workers: u16,
+    /// Further training threads at the lowest scheduling priority (Linux: nice 19): they train
+    /// on cores nothing else wants and give way to requests at once [default: number of cores
+    /// minus --train-workers; 0 keeps training to --train-workers cores].
+    #[arg(long, env = "JOULEPLAN_TRAIN_IDLE_THREADS", value_parser = clap::value_parser!(u16).range(0..=1024))]
+    pub train_idle_threads: Option<u16>,
     /// Queued training jobs beyond which new ones are refused (429 with Retry-After).
     #[arg(long, env = "JOULEPLAN_MAX_QUEUED_JOBS", default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
     pub max_queued_jobs: u16,
@@ -160,6 +165,10 @@ impl ServeArgs {
             request_timeout: self.request_timeout,
             plan_workers: self.plan_workers.map_or(defaults.plan_workers, usize::from),
             train_workers: usize::from(self.train_workers),
+            train_idle_threads: self.train_idle_threads.map_or_else(
+                || service::default_idle_threads(usize::from(self.train_workers)),
+                usize::from,
+            ),
             max_queued_jobs: usize::from(self.max_queued_jobs),
             job_lease: self.job_lease,
         })
@@ -180,6 +189,7 @@ pub fn run(args: ServeArgs) -> Result<(), CliError> {
         request_timeout_s = config.request_timeout.as_secs_f64(),
         plan_workers = config.plan_workers,
         train_workers = config.train_workers,
+        train_idle_threads = config.train_idle_threads,
         max_queued_jobs = config.max_queued_jobs,
         job_lease_s = config.job_lease.as_secs_f64(),
         header_read_timeout_s = server.header_read_timeout.as_secs_f64(),
@@ -369,6 +379,12 @@ mod tests {
         assert_eq!(config.request_timeout, Duration::from_secs(30));
         assert!(config.api_keys.is_empty());
         assert_eq!(config.train_workers, 1);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(
+            config.train_idle_threads,
+            cores - 1,
+            "the cores beside the one worker"
+        );
         assert_eq!(config.max_queued_jobs, 16);
         assert_eq!(args.server_config().unwrap(), ServerConfig::default());
         assert_eq!(

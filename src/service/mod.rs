@@ -99,10 +99,21 @@ pub struct AppConfig {
     /// Identification (training) jobs run at once, each on a rayon pool of this many threads;
     /// 0 runs none by itself (tests drive the runner with `JobRunner::run_pending`).
     pub train_workers: usize,
+    /// Further training threads at the lowest scheduling priority, which train only on cores
+    /// nothing else wants (see [`runner::RunnerConfig::idle_threads`]).
+    pub train_idle_threads: usize,
     /// Queued training jobs beyond which new ones are refused (429 with `Retry-After`).
     pub max_queued_jobs: usize,
     /// The lease of a running training job (see [`runner::RunnerConfig::lease`]).
     pub job_lease: Duration,
+}
+
+/// The default number of idle-priority training threads: the cores left beside
+/// `train_workers`.
+pub fn default_idle_threads(train_workers: usize) -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .saturating_sub(train_workers)
 }
 
 /// The default body limit: 16 MiB, room for dataset uploads.
@@ -118,6 +129,7 @@ impl Default for AppConfig {
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             plan_workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
             train_workers: 1,
+            train_idle_threads: default_idle_threads(1),
             max_queued_jobs: crate::service::runner::DEFAULT_MAX_QUEUED,
             job_lease: crate::service::runner::DEFAULT_LEASE,
         }
@@ -182,6 +194,7 @@ impl AppState {
             store.clone(),
             RunnerConfig {
                 workers: config.train_workers,
+                idle_threads: config.train_idle_threads,
                 max_queued: config.max_queued_jobs,
                 lease: config.job_lease,
                 ..RunnerConfig::default()

@@ -23,10 +23,14 @@
 //! # Where the work runs
 //!
 //! `workers` plain `std::thread`s take jobs from the store (oldest first) and run each inside
-//! [`rayon::ThreadPool::install`] on a dedicated rayon pool of `workers` threads: the
-//! optimisers evaluate their population with rayon, and without their own pool they would take
-//! every core of the process's global pool from the requests. So at most `workers` cores train,
-//! whatever else is running, and nothing CPU-heavy ever runs on a tokio worker thread. With
+//! [`rayon::ThreadPool::install`] on a dedicated rayon pool of `workers + idle_threads`
+//! threads: the optimisers evaluate their population with rayon, and without their own pool
+//! they would take every core of the process's global pool from the requests. The
+//! `idle_threads` run at the lowest scheduling priority (Linux: nice 19), so they train on
+//! cores nothing else wants and give way to requests the moment one runs, at about 1.5 % of a
+//! contended core; `workers` cores train at normal priority whatever else is running (with
+//! `idle_threads = 0`, exactly that many and no more), and nothing CPU-heavy ever runs on a
+//! tokio worker thread. With
 //! `workers = 0` no thread is started and jobs run only when [`JobRunner::run_pending`] is
 //! called (deterministic tests, one-shot tools).
 //!
@@ -155,6 +159,10 @@ pub struct RunnerConfig {
     /// Jobs trained at once, and the threads of the training rayon pool; 0 starts no thread
     /// (jobs run in [`JobRunner::run_pending`] only).
     pub workers: usize,
+    /// Further threads of the training pool at the lowest scheduling priority: they help the
+    /// running jobs while the machine is otherwise idle and give way to everything else (see
+    /// the module documentation). 0: none.
+    pub idle_threads: usize,
     /// Queued jobs beyond which [`JobRunner::enqueue_train`] refuses new ones (at least 1).
     pub max_queued: usize,
     /// Shortest time between two progress writes of one job to the store; also how often
@@ -171,6 +179,7 @@ impl Default for RunnerConfig {
     fn default() -> Self {
         Self {
             workers: 1,
+            idle_threads: 0,
             max_queued: DEFAULT_MAX_QUEUED,
             persist_interval: DEFAULT_PERSIST_INTERVAL,
             lease: DEFAULT_LEASE,
@@ -1318,9 +1327,24 @@ impl Inner {
 
     fn pool(&self) -> &Result<rayon::ThreadPool, String> {
         self.pool.get_or_init(|| {
+            let normal = self.config.workers.max(1);
             rayon::ThreadPoolBuilder::new()
-                .num_threads(self.config.workers.max(1))
-                .thread_name(|i| format!("jouleplan-train-{i}"))
+                .num_threads(normal + self.config.idle_threads)
+                .thread_name(move |i| {
+                    if i < normal {
+                        format!("jouleplan-train-{i}")
+                    } else {
+                        format!("jouleplan-train-idle-{i}")
+                    }
+                })
+                .start_handler(move |i| {
+                    if i >= normal && !lowest_priority() {
+                        tracing::warn!(
+                            thread = i,
+                            "cannot lower a training thread's priority: it trains at normal priority"
+                        );
+                    }
+                })
                 .build()
                 .map_err(|e| format!("cannot start the training threads: {e}"))
         })
@@ -1686,4 +1710,24 @@ fn describe_metrics() {
         metrics::Unit::Seconds,
         "Job run time (claim to end) by kind and outcome"
     );
+}
+
+/// Gives the calling thread the lowest scheduling priority there is (nice 19: the scheduler
+/// gives it about 1.5 % of a core any normal thread wants). Whether that worked: Linux only,
+/// and only for a thread of this process.
+#[cfg(target_os = "linux")]
+fn lowest_priority() -> bool {
+    // SAFETY: `gettid` takes nothing and returns the caller's thread id; `setpriority` takes
+    // plain integers, and on Linux `PRIO_PROCESS` with a thread id sets that thread's nice
+    // value. Neither touches memory of ours.
+    unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19) == 0
+    }
+}
+
+/// See the Linux version: elsewhere the idle threads train at normal priority.
+#[cfg(not(target_os = "linux"))]
+fn lowest_priority() -> bool {
+    false
 }

@@ -720,3 +720,49 @@ fn a_job_whose_runner_died_is_taken_over_once_its_lease_expires() {
     assert!(took < Duration::from_secs(20), "{took:?}");
     assert!(survivor.shutdown(LONG));
 }
+
+/// The training pool: `workers` threads at the process's priority and `idle_threads` more at
+/// the lowest (nice 19 on Linux), so they give way to requests.
+#[cfg(target_os = "linux")]
+#[test]
+fn idle_training_threads_run_at_the_lowest_priority() {
+    let runner = JobRunner::start(
+        store(),
+        RunnerConfig {
+            workers: 0,
+            idle_threads: 2,
+            ..RunnerConfig::default()
+        },
+    );
+    let pool = runner.inner.pool().as_ref().expect("the training pool");
+    assert_eq!(
+        pool.current_num_threads(),
+        3,
+        "one normal thread (workers 0 still trains) and two idle ones"
+    );
+    let nice = || {
+        // SAFETY: plain integer arguments; `PRIO_PROCESS` with a thread id reads that thread's
+        // nice value on Linux.
+        unsafe {
+            *libc::__errno_location() = 0;
+            libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t)
+        }
+    };
+    let process = nice();
+    let mut seen = pool.broadcast(|ctx| {
+        (
+            ctx.index(),
+            std::thread::current().name().map(String::from),
+            nice(),
+        )
+    });
+    seen.sort();
+    assert_eq!(seen[0], (0, Some("jouleplan-train-0".into()), process));
+    for (i, name, n) in &seen[1..] {
+        assert_eq!(
+            name.as_deref(),
+            Some(format!("jouleplan-train-idle-{i}").as_str())
+        );
+        assert_eq!(*n, 19, "idle thread {i}");
+    }
+}
