@@ -55,7 +55,7 @@ pub struct ServeArgs {
     /// Identification (training) jobs run at once.
     #[arg(long, env = "JOULEPLAN_TRAIN_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
     pub train_workers: u16,
-    /// Further training threads at the lowest scheduling priority (Linux: nice 19): they train
+    /// Further training threads at the lowest scheduling priority (Linux: `SCHED_IDLE`): they train
     /// on cores nothing else wants and give way to requests at once [default: number of cores
     /// minus --train-workers; 0 keeps training to --train-workers cores].
     #[arg(long, env = "JOULEPLAN_TRAIN_IDLE_THREADS", value_parser = clap::value_parser!(u16).range(0..=1024))]

@@ -26,9 +26,9 @@
 //! [`rayon::ThreadPool::install`] on a dedicated rayon pool of `workers + idle_threads`
 //! threads: the optimisers evaluate their population with rayon, and without their own pool
 //! they would take every core of the process's global pool from the requests. The
-//! `idle_threads` run at the lowest scheduling priority (Linux: nice 19), so they train on
-//! cores nothing else wants and give way to requests the moment one runs, at about 1.5 % of a
-//! contended core; `workers` cores train at normal priority whatever else is running (with
+//! `idle_threads` run at the lowest scheduling priority (Linux: `SCHED_IDLE`), so they train
+//! on cores nothing else wants and give way to requests the moment one runs (a contended
+//! core gives them next to nothing); `workers` cores train at normal priority whatever else is running (with
 //! `idle_threads = 0`, exactly that many and no more), and nothing CPU-heavy ever runs on a
 //! tokio worker thread. With
 //! `workers = 0` no thread is started and jobs run only when [`JobRunner::run_pending`] is
@@ -1712,18 +1712,16 @@ fn describe_metrics() {
     );
 }
 
-/// Gives the calling thread the lowest scheduling priority there is (nice 19: the scheduler
-/// gives it about 1.5 % of a core any normal thread wants). Whether that worked: Linux only,
-/// and only for a thread of this process.
+/// Gives the calling thread the lowest scheduling priority there is: Linux's `SCHED_IDLE`
+/// policy, under which it runs only on a core no other thread wants and any other thread that
+/// wakes up preempts it at once. Whether that worked: Linux only, and only for a thread of
+/// this process.
 #[cfg(target_os = "linux")]
 fn lowest_priority() -> bool {
-    // SAFETY: `gettid` takes nothing and returns the caller's thread id; `setpriority` takes
-    // plain integers, and on Linux `PRIO_PROCESS` with a thread id sets that thread's nice
-    // value. Neither touches memory of ours.
-    unsafe {
-        let tid = libc::gettid();
-        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19) == 0
-    }
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `sched_setscheduler` with pid 0 changes the calling thread only; `param` is a
+    // valid `sched_param` that outlives the call (SCHED_IDLE takes priority 0).
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
 }
 
 /// See the Linux version: elsewhere the idle threads train at normal priority.

@@ -721,8 +721,8 @@ fn a_job_whose_runner_died_is_taken_over_once_its_lease_expires() {
     assert!(survivor.shutdown(LONG));
 }
 
-/// The training pool: `workers` threads at the process's priority and `idle_threads` more at
-/// the lowest (nice 19 on Linux), so they give way to requests.
+/// The training pool: `workers` threads at the process's scheduling policy and `idle_threads`
+/// more under `SCHED_IDLE` (Linux), so they give way to requests.
 #[cfg(target_os = "linux")]
 #[test]
 fn idle_training_threads_run_at_the_lowest_priority() {
@@ -740,29 +740,25 @@ fn idle_training_threads_run_at_the_lowest_priority() {
         3,
         "one normal thread (workers 0 still trains) and two idle ones"
     );
-    let nice = || {
-        // SAFETY: plain integer arguments; `PRIO_PROCESS` with a thread id reads that thread's
-        // nice value on Linux.
-        unsafe {
-            *libc::__errno_location() = 0;
-            libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t)
-        }
-    };
-    let process = nice();
+    // SAFETY: pid 0 reads the calling thread's own policy.
+    let policy = || unsafe { libc::sched_getscheduler(0) };
+    let process = policy();
+    assert_ne!(
+        process,
+        libc::SCHED_IDLE,
+        "the test thread itself is not idle-priority"
+    );
     let mut seen = pool.broadcast(|ctx| {
-        (
-            ctx.index(),
-            std::thread::current().name().map(String::from),
-            nice(),
-        )
+        let name = std::thread::current().name().map(String::from);
+        (ctx.index(), name, policy())
     });
     seen.sort();
     assert_eq!(seen[0], (0, Some("jouleplan-train-0".into()), process));
-    for (i, name, n) in &seen[1..] {
+    for (i, name, p) in &seen[1..] {
         assert_eq!(
             name.as_deref(),
             Some(format!("jouleplan-train-idle-{i}").as_str())
         );
-        assert_eq!(*n, 19, "idle thread {i}");
+        assert_eq!(*p, libc::SCHED_IDLE, "idle thread {i}");
     }
 }
