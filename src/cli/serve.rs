@@ -55,9 +55,9 @@ pub struct ServeArgs {
     /// Identification (training) jobs run at once.
     #[arg(long, env = "JOULEPLAN_TRAIN_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
     pub train_workers: u16,
-    /// Further training threads at the lowest scheduling priority (Linux: `SCHED_IDLE`): they train
-    /// on cores nothing else wants and give way to requests at once [default: number of cores
-    /// minus --train-workers; 0 keeps training to --train-workers cores].
+    /// Further training threads at the lowest scheduling priority (Linux: `SCHED_IDLE`): they
+    /// train on cores nothing else wants and give way to requests at once [default: number of
+    /// cores minus --train-workers; 0 keeps training to --train-workers cores].
     #[arg(long, env = "JOULEPLAN_TRAIN_IDLE_THREADS", value_parser = clap::value_parser!(u16).range(0..=1024))]
     pub train_idle_threads: Option<u16>,
     /// Queued training jobs beyond which new ones are refused (429 with Retry-After).
@@ -379,7 +379,7 @@ mod tests {
         assert_eq!(config.request_timeout, Duration::from_secs(30));
         assert!(config.api_keys.is_empty());
         assert_eq!(config.train_workers, 1);
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let cores = service::cores();
         assert_eq!(
             config.train_idle_threads,
             cores - 1,

@@ -187,12 +187,6 @@ impl<'a> StateBatch<'a> {
         self.dof
     }
 
-    /// The joint-major positions, velocities and accelerations (`dof * len` values each).
-    pub fn slices(&self) -> [&'a [f64]; 3] {
-        let need = self.dof * self.len;
-        [&self.q[..need], &self.qd[..need], &self.qdd[..need]]
-    }
-
     /// Joint `i`'s positions, velocities and accelerations of states `s0 .. s0 + s`.
     pub(crate) fn joint(&self, i: usize, s0: usize, s: usize) -> [&'a [f64]; 3] {
         let r = i * self.len + s0..i * self.len + s0 + s;

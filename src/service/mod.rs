@@ -108,12 +108,15 @@ pub struct AppConfig {
     pub job_lease: Duration,
 }
 
+/// The cores this process may use (1 if unknown): the default of `plan_workers`.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// The default number of idle-priority training threads: the cores left beside
 /// `train_workers`.
 pub fn default_idle_threads(train_workers: usize) -> usize {
-    std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .saturating_sub(train_workers)
+    cores().saturating_sub(train_workers)
 }
 
 /// The default body limit: 16 MiB, room for dataset uploads.
@@ -127,7 +130,7 @@ impl Default for AppConfig {
             api_keys: Vec::new(),
             body_limit: DEFAULT_BODY_LIMIT,
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
-            plan_workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            plan_workers: cores(),
             train_workers: 1,
             train_idle_threads: default_idle_threads(1),
             max_queued_jobs: crate::service::runner::DEFAULT_MAX_QUEUED,

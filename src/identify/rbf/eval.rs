@@ -653,10 +653,7 @@ impl RbfModel {
         accuracy: Accuracy,
     ) {
         let n = self.p.dof;
-        assert!(
-            states.dof() == n && tau.len() >= n * states.len(),
-            "inverse_dynamics_batch: slices shorter than dof * len"
-        );
+        states.check(n, tau);
         let job = Torques {
             model: self,
             states,

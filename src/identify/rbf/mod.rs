@@ -68,11 +68,12 @@
 
 //!
 //! **Files.** [`model`]: the model and its document (kernels, layers, forms, normalisation,
-//! validation); [`eval`]: the one evaluation of (8), batched, for every caller ([`StateBatch`](crate::dynamics::StateBatch));
-//! `activation`: the hidden layers on blocks of states, shared by the evaluation and the
-//! design matrix; [`fit`]: the design matrix and the least-squares output weights; `linalg`
-//! and `gemm`: the fit's dense linear algebra and the evaluation's small products;
-//! [`fastmath`]: vectorisable `exp` and `1 / sqrt`; [`train`]: the IWOA/WOA training.
+//! validation); [`eval`]: the one evaluation of (8), batched, for every caller
+//! ([`StateBatch`](crate::dynamics::StateBatch)); `activation`: the hidden layers on blocks
+//! of states, shared by the evaluation and the design matrix; [`fit`]: the design matrix and
+//! the least-squares output weights; `linalg` and `gemm`: the fit's dense linear algebra and
+//! the evaluation's small products; [`fastmath`]: vectorisable `exp` and `1 / sqrt`;
+//! [`train`]: the IWOA/WOA training.
 
 mod activation;
 pub mod eval;

@@ -533,7 +533,7 @@ impl InverseDynamics for RbfModel {
     }
 
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
-        let states = StateBatch::new(self.p.dof, 1, q, qd, qdd);
+        let states = StateBatch::one(q, qd, qdd);
         super::eval::with_scratch(|scratch| self.predict(&states, tau, scratch, Kernels::Best));
     }
 }

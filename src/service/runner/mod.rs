@@ -28,11 +28,11 @@
 //! they would take every core of the process's global pool from the requests. The
 //! `idle_threads` run at the lowest scheduling priority (Linux: `SCHED_IDLE`), so they train
 //! on cores nothing else wants and give way to requests the moment one runs (a contended
-//! core gives them next to nothing); `workers` cores train at normal priority whatever else is running (with
-//! `idle_threads = 0`, exactly that many and no more), and nothing CPU-heavy ever runs on a
-//! tokio worker thread. With
-//! `workers = 0` no thread is started and jobs run only when [`JobRunner::run_pending`] is
-//! called (deterministic tests, one-shot tools).
+//! core gives them next to nothing); `workers` cores train at normal priority whatever else
+//! is running (with `idle_threads = 0`, exactly that many and no more), and nothing
+//! CPU-heavy ever runs on a tokio worker thread. With `workers = 0` no thread is started and
+//! jobs run only when [`JobRunner::run_pending`] is called (deterministic tests, one-shot
+//! tools).
 //!
 //! # Bounded queue
 //!
