@@ -278,9 +278,57 @@ pub struct States {
     pub valid: Vec<bool>,
 }
 
+/// States per part below which [`States::along`] evaluates on one thread: a part of the
+/// reporting rule's 800 costs about 0.4 ms with the shipped RBF model, far above the cost of
+/// handing it to another thread.
+const STATES_PER_PART: usize = 200;
+
 impl States {
     /// Evaluates `trajectory` at `times` and the torques `dynamics` predicts there.
+    ///
+    /// Long runs of times (the reporting rule's 800) are split into consecutive parts evaluated
+    /// in parallel. Every state's torque depends on that state alone, so the result is the same
+    /// to the bit as one batch.
     pub fn along(trajectory: &dyn Motion, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
+        use rayon::prelude::*;
+        let len = times.len();
+        let parts = (len / STATES_PER_PART).min(rayon::current_num_threads());
+        if parts <= 1 {
+            return Self::along_one_batch(trajectory, dynamics, times);
+        }
+        let pieces: Vec<States> = times
+            .par_chunks(len.div_ceil(parts))
+            .map(|t| Self::along_one_batch(trajectory, dynamics, t))
+            .collect();
+        let n = trajectory.dof();
+        let mut st = Self {
+            q: Vec::with_capacity(n * len),
+            qd: Vec::with_capacity(n * len),
+            qdd: Vec::with_capacity(n * len),
+            tau: Vec::with_capacity(n * len),
+            valid: pieces
+                .iter()
+                .flat_map(|p| p.valid.iter().copied())
+                .collect(),
+        };
+        for i in 0..n {
+            for p in &pieces {
+                let m = p.valid.len();
+                st.q.extend_from_slice(&p.q[i * m..(i + 1) * m]);
+                st.qd.extend_from_slice(&p.qd[i * m..(i + 1) * m]);
+                st.qdd.extend_from_slice(&p.qdd[i * m..(i + 1) * m]);
+                st.tau.extend_from_slice(&p.tau[i * m..(i + 1) * m]);
+            }
+        }
+        st
+    }
+
+    /// [`States::along`] in one batched call of the dynamics.
+    fn along_one_batch(
+        trajectory: &dyn Motion,
+        dynamics: &dyn InverseDynamics,
+        times: &[f64],
+    ) -> Self {
         let n = trajectory.dof();
         let len = times.len();
         let mut st = Self {
@@ -405,6 +453,48 @@ mod tests {
             };
         }
         total
+    }
+
+    #[test]
+    fn states_in_parallel_parts_are_the_one_batch_to_the_bit() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let rigid = RigidBodyModel::new(&robot).unwrap();
+        let rbf = crate::identify::model::ModelDocument::from_json(include_str!(
+            "../fixtures/models/food-robot-6dof.json"
+        ))
+        .unwrap();
+        let traj = Trajectory::cubic(
+            &[0.0, 0.2, -0.8, -0.5, 0.3, -1.0],
+            &[1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+            3.0,
+        )
+        .unwrap();
+        // The reporting rule's nodes, and times past the end (invalid states).
+        let mut times: Vec<f64> = Quadrature::reporting()
+            .nodes
+            .iter()
+            .map(|x| 3.0 * x)
+            .collect();
+        times.extend([3.5, 4.0]);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap();
+        for dynamics in [&rigid as &dyn InverseDynamics, rbf.model.as_dynamics()] {
+            let parts = pool.install(|| States::along(&traj, dynamics, &times));
+            let whole = States::along_one_batch(&traj, dynamics, &times);
+            assert!(pool.install(|| times.len() / STATES_PER_PART >= 2));
+            assert_eq!(parts.valid, whole.valid);
+            for (a, b) in [
+                (&parts.q, &whole.q),
+                (&parts.qd, &whole.qd),
+                (&parts.qdd, &whole.qdd),
+                (&parts.tau, &whole.tau),
+            ] {
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(a), bits(b));
+            }
+        }
     }
 
     #[test]

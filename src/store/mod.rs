@@ -535,6 +535,11 @@ pub trait Store: Send + Sync {
     // Jobs.
     /// Enqueues a job (status `queued`); `NotFound` if the robot does not exist.
     fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord>;
+    /// Enqueues a job unless `limit` jobs of its kind are already queued (`Ok(None)`: the queue
+    /// is full, nothing was written). The count and the insert are one atomic step for every
+    /// process on the database, so replicas sharing a queue never push it past `limit`
+    /// together; `NotFound` if the robot does not exist.
+    fn insert_job_within(&self, job: &NewJob, limit: usize) -> StoreResult<Option<JobRecord>>;
     fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>>;
     fn list_jobs(&self, filter: &ListFilter) -> StoreResult<Vec<JobRecord>>;
     /// Atomically takes the oldest queued job of one of `kinds` (any kind when empty), marks

@@ -162,6 +162,9 @@ pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
 /// The advisory lock held while migrating (any 64-bit key; this one spells `jouleplan`'s
 /// first eight bytes), shared by every replica on the database.
 pub const MIGRATION_LOCK: i64 = 0x6a6f_756c_6570_6c61;
+/// Transaction-level advisory lock key of [`Store::insert_job_within`]: one bounded enqueue at
+/// a time across replicas.
+const ENQUEUE_LOCK: i64 = 0x6a6f_756c_6571_7565;
 
 /// The advisory lock of [`Store::with_startup_lock`] (seeding), another key than
 /// [`MIGRATION_LOCK`].
@@ -574,6 +577,30 @@ fn get_robot(conn: &mut impl GenericClient, id: &RobotId) -> StoreResult<Option<
     conn.query_opt(&format!("{ROBOT_SELECT} WHERE r.id = $1"), &[&id.as_str()])?
         .map(|r| robot_record(&r))
         .transpose()
+}
+
+/// Enqueues `job` (status `queued`) on `conn`, inside the caller's transaction if any.
+fn insert_job(conn: &mut impl GenericClient, job: &NewJob) -> StoreResult<JobRecord> {
+    if !robot_exists(conn, &job.robot_id)? {
+        return Err(StoreError::not_found("robot", &job.robot_id));
+    }
+    let row = conn
+        .query_one(
+            &format!(
+                "INSERT INTO jobs (id, robot_id, kind, status, settings, created_at, \
+                 updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $5) \
+                 RETURNING {JOB_COLUMNS}"
+            ),
+            &[
+                &new_id("job"),
+                &job.robot_id.as_str(),
+                &job.kind,
+                &to_json(&job.settings)?,
+                &now_ms(),
+            ],
+        )
+        .map_err(|e| robot_gone(e, &job.robot_id))?;
+    job_record(&row)
 }
 
 fn robot_exists(conn: &mut impl GenericClient, id: &RobotId) -> StoreResult<bool> {
@@ -1091,27 +1118,28 @@ impl Store for PostgresStore {
     }
 
     fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord> {
+        insert_job(&mut *self.conn()?, job)
+    }
+
+    fn insert_job_within(&self, job: &NewJob, limit: usize) -> StoreResult<Option<JobRecord>> {
         let mut conn = self.conn()?;
-        if !robot_exists(&mut *conn, &job.robot_id)? {
-            return Err(StoreError::not_found("robot", &job.robot_id));
-        }
-        let row = conn
+        let mut tx = conn.transaction()?;
+        // Every replica's bounded enqueue takes this lock until its transaction ends, so the
+        // count below sees every job another replica enqueued before it (read committed: each
+        // statement reads what was committed when it started).
+        tx.execute("SELECT pg_advisory_xact_lock($1)", &[&ENQUEUE_LOCK])?;
+        let queued: i64 = tx
             .query_one(
-                &format!(
-                    "INSERT INTO jobs (id, robot_id, kind, status, settings, created_at, \
-                     updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $5) \
-                     RETURNING {JOB_COLUMNS}"
-                ),
-                &[
-                    &new_id("job"),
-                    &job.robot_id.as_str(),
-                    &job.kind,
-                    &to_json(&job.settings)?,
-                    &now_ms(),
-                ],
-            )
-            .map_err(|e| robot_gone(e, &job.robot_id))?;
-        job_record(&row)
+                "SELECT count(*) FROM jobs WHERE status = 'queued' AND kind = $1",
+                &[&job.kind],
+            )?
+            .try_get(0)?;
+        if usize::try_from(queued).map_or(true, |q| q >= limit) {
+            return Ok(None);
+        }
+        let record = insert_job(&mut tx, job)?;
+        tx.commit()?;
+        Ok(Some(record))
     }
 
     fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>> {

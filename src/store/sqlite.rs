@@ -291,6 +291,27 @@ fn get_robot(conn: &Connection, id: &RobotId) -> StoreResult<Option<RobotRecord>
     .transpose()
 }
 
+/// Enqueues `job` (status `queued`) on `conn`, inside the caller's transaction if any.
+fn insert_job(conn: &Connection, job: &NewJob) -> StoreResult<JobRecord> {
+    if !robot_exists(conn, &job.robot_id)? {
+        return Err(StoreError::not_found("robot", &job.robot_id));
+    }
+    let id = new_id("job");
+    let now = now_ms();
+    conn.execute(
+        "INSERT INTO jobs (id, robot_id, kind, status, settings, created_at, updated_at) \
+         VALUES (?1, ?2, ?3, 'queued', ?4, ?5, ?5)",
+        params![
+            id,
+            job.robot_id.as_str(),
+            job.kind,
+            to_json(&job.settings)?,
+            now
+        ],
+    )?;
+    require_job(conn, &id)
+}
+
 fn robot_exists(conn: &Connection, id: &RobotId) -> StoreResult<bool> {
     Ok(conn
         .query_row("SELECT 1 FROM robots WHERE id = ?1", [id.as_str()], |_| {
@@ -980,23 +1001,25 @@ impl Store for SqliteStore {
 
     fn insert_job(&self, job: &NewJob) -> StoreResult<JobRecord> {
         let conn = self.conn();
-        if !robot_exists(&conn, &job.robot_id)? {
-            return Err(StoreError::not_found("robot", &job.robot_id));
-        }
-        let id = new_id("job");
-        let now = now_ms();
-        conn.execute(
-            "INSERT INTO jobs (id, robot_id, kind, status, settings, created_at, updated_at) \
-             VALUES (?1, ?2, ?3, 'queued', ?4, ?5, ?5)",
-            params![
-                id,
-                job.robot_id.as_str(),
-                job.kind,
-                to_json(&job.settings)?,
-                now
-            ],
+        insert_job(&conn, job)
+    }
+
+    fn insert_job_within(&self, job: &NewJob, limit: usize) -> StoreResult<Option<JobRecord>> {
+        let mut conn = self.conn();
+        // IMMEDIATE: the write lock before the count, so that another process on the file
+        // cannot enqueue between the two.
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let queued: i64 = tx.query_row(
+            "SELECT count(*) FROM jobs WHERE status = 'queued' AND kind = ?1",
+            [&job.kind],
+            |r| r.get(0),
         )?;
-        require_job(&conn, &id)
+        if usize::try_from(queued).map_or(true, |q| q >= limit) {
+            return Ok(None);
+        }
+        let record = insert_job(&tx, job)?;
+        tx.commit()?;
+        Ok(Some(record))
     }
 
     fn get_job(&self, id: &str) -> StoreResult<Option<JobRecord>> {

@@ -147,6 +147,20 @@ impl TestStore {
         self.store.clone()
     }
 
+    /// Another store on the same database, as a second process or replica opens it (SQLite:
+    /// only for [`Backend::open_durable`]'s file).
+    fn second_handle(&self) -> Arc<dyn Store> {
+        match &self.kind {
+            Kind::Sqlite(_) => {
+                let dir = self._dir.as_ref().expect("a file database");
+                Arc::new(SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap())
+            }
+            Kind::Postgres(_, db) => {
+                Arc::new(PostgresStore::open(db.url(), &PostgresOptions::default()).unwrap())
+            }
+        }
+    }
+
     /// The schema version of the database and the one this build writes.
     fn schema_versions(&self) -> (i64, i64) {
         match &self.kind {
@@ -233,6 +247,8 @@ on_both_backends!(
     cycles_are_kept_apart_from_plans,
     datasets_keep_content_apart_from_listing,
     jobs_move_through_their_statuses,
+    a_bounded_enqueue_counts_the_queued_jobs_of_its_kind,
+    replicas_enqueueing_at_once_never_pass_the_limit,
     deleting_a_robot_deletes_what_refers_to_it,
     store_is_usable_as_a_shared_trait_object,
     a_running_job_can_be_put_back_in_the_queue,
@@ -463,6 +479,85 @@ fn datasets_keep_content_apart_from_listing(backend: Backend) {
     );
     assert!(store.delete_dataset(&info.id).unwrap());
     assert_eq!(store.get_dataset(&info.id).unwrap(), None);
+}
+
+fn queued_count(store: &dyn Store, kind: &str) -> usize {
+    store
+        .list_jobs(&ListFilter {
+            kind: Some(kind.into()),
+            status: Some(JobStatus::Queued),
+            ..ListFilter::default()
+        })
+        .unwrap()
+        .len()
+}
+
+fn a_bounded_enqueue_counts_the_queued_jobs_of_its_kind(backend: Backend) {
+    let (store, rid) = backend.with_robot();
+    let new = |kind: &str| NewJob {
+        robot_id: rid.clone(),
+        kind: kind.into(),
+        settings: json!({}),
+    };
+    let first = store.insert_job_within(&new("train"), 2).unwrap().unwrap();
+    assert_eq!(first.status, JobStatus::Queued);
+    assert!(store.insert_job_within(&new("train"), 2).unwrap().is_some());
+    // Jobs of another kind do not count, and a refusal writes nothing.
+    store.insert_job(&new("plan")).unwrap();
+    assert_eq!(store.insert_job_within(&new("train"), 2).unwrap(), None);
+    assert_eq!(queued_count(&*store, "train"), 2);
+    let plan = store.insert_job_within(&new("plan"), 2).unwrap().unwrap();
+    assert_eq!(plan.kind, "plan");
+    // A running job is no longer queued.
+    store
+        .claim_next_job(&["train"], &TEST_LEASE)
+        .unwrap()
+        .unwrap();
+    assert!(store.insert_job_within(&new("train"), 2).unwrap().is_some());
+    assert_eq!(store.insert_job_within(&new("train"), 2).unwrap(), None);
+    assert_eq!(store.insert_job_within(&new("plan"), 0).unwrap(), None);
+    let ghost = NewJob {
+        robot_id: id("ghost"),
+        ..new("train")
+    };
+    assert!(matches!(
+        store.insert_job_within(&ghost, 10),
+        Err(StoreError::NotFound { what: "robot", .. })
+    ));
+}
+
+/// Eight threads on two handles of one database (two processes of one SQLite file, two
+/// replicas of one PostgreSQL database) enqueue at once under one limit: exactly the limit
+/// gets in.
+fn replicas_enqueueing_at_once_never_pass_the_limit(backend: Backend) {
+    const LIMIT: usize = 6;
+    let first = backend.open_durable();
+    let rid = id("arm");
+    first.create_robot(&rid, &spec()).unwrap();
+    let stores = [first.shared(), first.second_handle()];
+    let start = Arc::new(std::sync::Barrier::new(8));
+    let threads: Vec<_> = (0..8)
+        .map(|t| {
+            let store = stores[t % 2].clone();
+            let (start, rid) = (start.clone(), rid.clone());
+            std::thread::spawn(move || {
+                start.wait();
+                (0..4)
+                    .filter(|n| {
+                        let job = NewJob {
+                            robot_id: rid.clone(),
+                            kind: "train".into(),
+                            settings: json!({"thread": t, "n": n}),
+                        };
+                        store.insert_job_within(&job, LIMIT).unwrap().is_some()
+                    })
+                    .count()
+            })
+        })
+        .collect();
+    let accepted: usize = threads.into_iter().map(|h| h.join().unwrap()).sum();
+    assert_eq!(accepted, LIMIT);
+    assert_eq!(queued_count(&*first, "train"), LIMIT);
 }
 
 fn jobs_move_through_their_statuses(backend: Backend) {

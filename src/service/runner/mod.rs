@@ -38,7 +38,10 @@
 //!
 //! [`JobRunner::enqueue_train`] refuses a job while `max_queued` jobs are already queued
 //! ([`EnqueueError::QueueFull`], with a retry delay estimated from the running jobs' ETA), so
-//! the backlog never grows without bound.
+//! the backlog never grows without bound. The limit is the database's, not one runner's: the
+//! store counts the queued jobs and inserts the new one in one atomic step
+//! ([`Store::insert_job_within`](crate::store::Store::insert_job_within)), so replicas
+//! enqueueing at once cannot push the shared queue past `max_queued` together.
 //!
 //! # Progress
 //!
@@ -1561,12 +1564,29 @@ impl Inner {
             activate,
             on_restart,
         };
-        let inserted = self.store.insert_job(&NewJob {
-            robot_id: robot_id.clone(),
-            kind: TRAIN.to_owned(),
-            settings: settings.to_json(),
-        });
-        let job = match inserted {
+        // The count above spares a full queue the dataset's upload; this insert counts again,
+        // atomically, since another replica may have enqueued meanwhile.
+        let inserted = self.store.insert_job_within(
+            &NewJob {
+                robot_id: robot_id.clone(),
+                kind: TRAIN.to_owned(),
+                settings: settings.to_json(),
+            },
+            limit,
+        );
+        let refused = match inserted {
+            Ok(Some(job)) => Ok(job),
+            Ok(None) => {
+                metrics::counter!("jouleplan_jobs_rejected_total", "kind" => TRAIN, "reason" => "queue_full")
+                    .increment(1);
+                Err(EnqueueError::QueueFull {
+                    limit,
+                    retry_after: retry_after(&shared),
+                })
+            }
+            Err(e) => Err(e.into()),
+        };
+        let job = match refused {
             Ok(job) => job,
             Err(e) => {
                 // Nothing is stored for a refused job.
@@ -1575,7 +1595,7 @@ impl Inner {
                 {
                     tracing::error!(dataset = %info.id, error = %undo, "cannot remove the dataset of a failed enqueue");
                 }
-                return Err(e.into());
+                return Err(e);
             }
         };
         shared
