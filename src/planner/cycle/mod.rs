@@ -49,6 +49,7 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -598,10 +599,11 @@ fn plan_cycle_within(
     let m = req.waypoints.len() - 1;
     let seg_req = |k: usize| req.segments.get(k).cloned().unwrap_or_default();
     let models = segment_models(robot, dynamics, req);
-    let mut searches = 0usize;
-    let mut evaluations = 0u64;
-    let mut run =
-        |k: usize, duration: DurationSpec, family: PolyFamily| -> Result<Stop, PlanError> {
+    // Every segment search is deterministic and independent of the others, so they run in
+    // parallel (each also evaluates its own population in parallel) and the results are the
+    // same as one after another; the first failure in segment order is the one reported.
+    let run =
+        |k: usize, duration: DurationSpec, family: PolyFamily| -> Result<(Stop, u64), PlanError> {
             let mut r = segment_request(req, k, duration);
             r.family = family;
             if family.is_quartic() && !req.family.is_quartic() {
@@ -611,13 +613,30 @@ fn plan_cycle_within(
             }
             let s = search(robot, models[k].as_ref(), &power, &r, ratings, cancel)
                 .map_err(|e| at_segment(e, k))?;
-            searches += 1;
-            evaluations += s.solver.evaluations;
-            Ok(Stop {
+            let stop = Stop {
                 trajectory: s.trajectory,
                 assessment: s.assessment,
-            })
+            };
+            Ok((stop, s.solver.evaluations))
         };
+    let mut searches = 0usize;
+    let mut evaluations = 0u64;
+    let mut count = |done: &[Result<(Stop, u64), PlanError>]| {
+        for (_, e) in done.iter().flatten() {
+            searches += 1;
+            evaluations += e;
+        }
+    };
+    let run_all = |jobs: &[(usize, DurationSpec)], family: PolyFamily| {
+        jobs.par_iter()
+            .map(|&(k, d)| run(k, d, family))
+            .collect::<Vec<_>>()
+    };
+    let first_failure = |done: Vec<Result<(Stop, u64), PlanError>>| {
+        done.into_iter()
+            .map(|r| r.map(|(s, _)| s))
+            .collect::<Result<Vec<Stop>, PlanError>>()
+    };
 
     // Duration bounds per segment: its own, and never below the shortest feasible duration.
     let shortest: Vec<f64> = (0..m)
@@ -708,33 +727,33 @@ fn plan_cycle_within(
                 }
                 // Each free segment's energy on a grid of durations (the quartic ranks them).
                 let others_lo: f64 = free.iter().map(|&k| spans[k].lo).sum();
-                let mut grids = Vec::with_capacity(free.len());
+                let mut jobs = Vec::with_capacity(free.len() * SPLIT_GRID);
                 for &k in &free {
                     let lo = spans[k].lo;
                     let hi = spans[k].hi.min(left - (others_lo - lo)).max(lo);
-                    let mut samples = Vec::with_capacity(SPLIT_GRID);
-                    for g in 0..SPLIT_GRID {
-                        let d = if hi > lo {
-                            lo + (hi - lo) * g as f64 / (SPLIT_GRID - 1) as f64
-                        } else {
-                            lo
-                        };
-                        let e = run(k, DurationSpec::Fixed(d), PolyFamily::paper()).map_or(
-                            f64::INFINITY,
-                            |s| {
-                                if s.assessment.within_limits {
-                                    s.assessment.energy_j
-                                } else {
-                                    f64::INFINITY
-                                }
-                            },
-                        );
-                        samples.push((d, e));
-                        if hi <= lo {
-                            break;
-                        }
+                    if hi > lo {
+                        jobs.extend((0..SPLIT_GRID).map(|g| {
+                            let d = lo + (hi - lo) * g as f64 / (SPLIT_GRID - 1) as f64;
+                            (k, DurationSpec::Fixed(d))
+                        }));
+                    } else {
+                        jobs.push((k, DurationSpec::Fixed(lo)));
                     }
-                    grids.push(samples);
+                }
+                let done = run_all(&jobs, PolyFamily::paper());
+                count(&done);
+                let mut grids: Vec<Vec<(f64, f64)>> = free.iter().map(|_| Vec::new()).collect();
+                for (&(k, d), r) in jobs.iter().zip(&done) {
+                    let DurationSpec::Fixed(d) = d else {
+                        continue;
+                    };
+                    let e = match r {
+                        Ok((s, _)) if s.assessment.within_limits => s.assessment.energy_j,
+                        _ => f64::INFINITY,
+                    };
+                    if let Some(slot) = free.iter().position(|&f| f == k) {
+                        grids[slot].push((d, e));
+                    }
                 }
                 let split = split_budget(&grids, left).ok_or_else(|| PlanError::Infeasible {
                     reason: format!(
@@ -750,26 +769,36 @@ fn plan_cycle_within(
             }
         }
     }
-    let mut stops = Vec::with_capacity(m);
-    for k in 0..m {
-        let spec = match durations[k] {
-            Some(d) => DurationSpec::Fixed(d),
-            None => match seg_req(k).duration {
-                Some(d) => d,
-                None => DurationSpec::Fixed(spans[k].lo),
-            },
-        };
-        stops.push(run(k, spec, req.family)?);
-    }
+    let stop_jobs: Vec<(usize, DurationSpec)> = (0..m)
+        .map(|k| {
+            let spec = match durations[k] {
+                Some(d) => DurationSpec::Fixed(d),
+                None => match seg_req(k).duration {
+                    Some(d) => d,
+                    None => DurationSpec::Fixed(spans[k].lo),
+                },
+            };
+            (k, spec)
+        })
+        .collect();
+    let equal_jobs: Vec<(usize, DurationSpec)> = equal
+        .iter()
+        .flat_map(|e| {
+            e.iter()
+                .enumerate()
+                .map(|(k, &d)| (k, DurationSpec::Fixed(d)))
+        })
+        .collect();
+    let (stops, equal_stops) = rayon::join(
+        || run_all(&stop_jobs, req.family),
+        || run_all(&equal_jobs, req.family),
+    );
+    count(&stops);
+    count(&equal_stops);
+    let stops = first_failure(stops)?;
     let stop_baseline = baseline_of(&stops);
     let equal_baseline = match &equal {
-        Some(e) => {
-            let mut v = Vec::with_capacity(m);
-            for (k, &d) in e.iter().enumerate() {
-                v.push(run(k, DurationSpec::Fixed(d), req.family)?);
-            }
-            Some(baseline_of(&v))
-        }
+        Some(_) => Some(baseline_of(&first_failure(equal_stops)?)),
         None => None,
     };
 
