@@ -40,8 +40,8 @@
 //! ([`EnqueueError::QueueFull`], with a retry delay estimated from the running jobs' ETA), so
 //! the backlog never grows without bound. The limit is the database's, not one runner's: the
 //! store counts the queued jobs and inserts the new one in one atomic step
-//! ([`Store::insert_job_within`](crate::store::Store::insert_job_within)), so replicas
-//! enqueueing at once cannot push the shared queue past `max_queued` together.
+//! ([`Store::insert_job_within`]), so replicas enqueueing at once cannot push the shared queue
+//! past `max_queued` together.
 //!
 //! # Progress
 //!
