@@ -727,33 +727,33 @@ fn plan_cycle_within(
                 }
                 // Each free segment's energy on a grid of durations (the quartic ranks them).
                 let others_lo: f64 = free.iter().map(|&k| spans[k].lo).sum();
-                let mut jobs = Vec::with_capacity(free.len() * SPLIT_GRID);
-                for &k in &free {
+                let mut samples: Vec<(usize, f64)> = Vec::with_capacity(free.len() * SPLIT_GRID);
+                for (slot, &k) in free.iter().enumerate() {
                     let lo = spans[k].lo;
                     let hi = spans[k].hi.min(left - (others_lo - lo)).max(lo);
                     if hi > lo {
-                        jobs.extend((0..SPLIT_GRID).map(|g| {
-                            let d = lo + (hi - lo) * g as f64 / (SPLIT_GRID - 1) as f64;
-                            (k, DurationSpec::Fixed(d))
-                        }));
+                        samples.extend(
+                            (0..SPLIT_GRID).map(|g| {
+                                (slot, lo + (hi - lo) * g as f64 / (SPLIT_GRID - 1) as f64)
+                            }),
+                        );
                     } else {
-                        jobs.push((k, DurationSpec::Fixed(lo)));
+                        samples.push((slot, lo));
                     }
                 }
+                let jobs: Vec<(usize, DurationSpec)> = samples
+                    .iter()
+                    .map(|&(slot, d)| (free[slot], DurationSpec::Fixed(d)))
+                    .collect();
                 let done = run_all(&jobs, PolyFamily::paper());
                 count(&done);
-                let mut grids: Vec<Vec<(f64, f64)>> = free.iter().map(|_| Vec::new()).collect();
-                for (&(k, d), r) in jobs.iter().zip(&done) {
-                    let DurationSpec::Fixed(d) = d else {
-                        continue;
-                    };
+                let mut grids: Vec<Vec<(f64, f64)>> = vec![Vec::new(); free.len()];
+                for (&(slot, d), r) in samples.iter().zip(&done) {
                     let e = match r {
                         Ok((s, _)) if s.assessment.within_limits => s.assessment.energy_j,
                         _ => f64::INFINITY,
                     };
-                    if let Some(slot) = free.iter().position(|&f| f == k) {
-                        grids[slot].push((d, e));
-                    }
+                    grids[slot].push((d, e));
                 }
                 let split = split_budget(&grids, left).ok_or_else(|| PlanError::Infeasible {
                     reason: format!(
