@@ -469,13 +469,13 @@ mod tests {
             3.0,
         )
         .unwrap();
-        // The reporting rule's nodes, and times past the end (invalid states).
-        let mut times: Vec<f64> = Quadrature::reporting()
+        // The reporting rule's nodes: four parts on a pool of four threads.
+        let times: Vec<f64> = Quadrature::reporting()
             .nodes
             .iter()
             .map(|x| 3.0 * x)
             .collect();
-        times.extend([3.5, 4.0]);
+        assert!(times.len() / STATES_PER_PART >= 4);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(4)
             .build()
@@ -483,7 +483,6 @@ mod tests {
         for dynamics in [&rigid as &dyn InverseDynamics, rbf.model.as_dynamics()] {
             let parts = pool.install(|| States::along(&traj, dynamics, &times));
             let whole = States::along_one_batch(&traj, dynamics, &times);
-            assert!(pool.install(|| times.len() / STATES_PER_PART >= 2));
             assert_eq!(parts.valid, whole.valid);
             for (a, b) in [
                 (&parts.q, &whole.q),

@@ -1534,17 +1534,20 @@ impl Inner {
             return Err(EnqueueError::ShuttingDown);
         }
         let limit = self.config.max_queued;
+        let queue_full = |shared: &Shared| {
+            metrics::counter!("jouleplan_jobs_rejected_total", "kind" => TRAIN, "reason" => "queue_full")
+                .increment(1);
+            EnqueueError::QueueFull {
+                limit,
+                retry_after: retry_after(shared),
+            }
+        };
         let queued = self
             .store
             .list_jobs(&Self::queued_filter(u32::try_from(limit).ok()))?
             .len();
         if queued >= limit {
-            metrics::counter!("jouleplan_jobs_rejected_total", "kind" => TRAIN, "reason" => "queue_full")
-                .increment(1);
-            return Err(EnqueueError::QueueFull {
-                limit,
-                retry_after: retry_after(&shared),
-            });
+            return Err(queue_full(&shared));
         }
         let (dataset_id, dataset) = match source {
             DatasetSource::Stored(id) => {
@@ -1574,19 +1577,12 @@ impl Inner {
             },
             limit,
         );
-        let refused = match inserted {
+        let job = match inserted {
             Ok(Some(job)) => Ok(job),
-            Ok(None) => {
-                metrics::counter!("jouleplan_jobs_rejected_total", "kind" => TRAIN, "reason" => "queue_full")
-                    .increment(1);
-                Err(EnqueueError::QueueFull {
-                    limit,
-                    retry_after: retry_after(&shared),
-                })
-            }
+            Ok(None) => Err(queue_full(&shared)),
             Err(e) => Err(e.into()),
         };
-        let job = match refused {
+        let job = match job {
             Ok(job) => job,
             Err(e) => {
                 // Nothing is stored for a refused job.
