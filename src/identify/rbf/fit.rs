@@ -2,11 +2,15 @@
 //! the evaluation's activations (the `activation` module), and its exact ridge least-squares
 //! solution ([`fit_output_weights`]).
 
+use std::sync::Arc;
+
 use nalgebra::{DMatrix, DVector};
 
 use super::activation::{Ctx, LayerPrep};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
-use super::linalg::{cholesky_lower, cholesky_solve, gemm_strided, gram_lower, tr_mul_fast, view};
+use super::linalg::{
+    View, cholesky_lower, cholesky_solve, gemm_strided, gram_lower, tr_mul_fast, view,
+};
 use super::model::{
     Accuracy, Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams,
     Structure, chain_allows, tri_index, tri_len, tri_pairs,
@@ -310,6 +314,114 @@ fn shared_features(
     xt
 }
 
+/// Products of one fit that a later fit on the same samples can reuse when it changes only
+/// what they do not depend on ([`fit_output_weights_reusing`]; the dense path only, see
+/// [`fit_output_weights`]):
+///
+/// * the shared weights' features `X_i` and the lower half of their Gram matrix
+///   `sum_i X_i^T X_i` (the most expensive product of a fit), with `X_i^T y_i`: these depend on
+///   the M layer (and the potential's G layer), not on the C and G networks, friction or the
+///   ridge;
+/// * the products of the per-joint features `V`: `V^T V`, `V^T y` and the couplings `X_i^T V`: these also
+///   depend on the C and G networks and friction, but not on the ridge.
+///
+/// A refinement that varies one coordinate at a time (a G spread, the ridge) so refits from
+/// the best model's parts; the result is the same to the bit as a fit from scratch, since
+/// every reused product is the one that fit would compute. The parts hold the features of
+/// every equation (`p x nS` values, about 94 MB for the default preset's final networks on
+/// 1600 samples), so keep only those worth reusing.
+#[derive(Clone, Default)]
+pub struct FitParts {
+    coupled: Option<Arc<Coupled>>,
+}
+
+impl FitParts {
+    /// Parts that reuse nothing (every fit from scratch).
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// Whether these parts hold the same shared-weight products as `other` (the same
+    /// allocation, not equal values), and the same per-joint products.
+    #[cfg(test)]
+    pub(crate) fn same_as(&self, other: &Self) -> (bool, bool) {
+        match (&self.coupled, &other.coupled) {
+            (Some(a), Some(b)) => (Arc::ptr_eq(&a.shared, &b.shared), Arc::ptr_eq(a, b)),
+            _ => (false, false),
+        }
+    }
+}
+
+impl std::fmt::Debug for FitParts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FitParts")
+            .field("coupled", &self.coupled.is_some())
+            .finish()
+    }
+}
+
+/// What the shared weights' products depend on.
+#[derive(Debug, Clone, PartialEq)]
+struct SharedKey {
+    /// [`fingerprint`] of the samples.
+    data: u64,
+    norm: Normalisation,
+    m: HiddenLayer,
+    /// The G layer when it is a potential (its weights are shared weights).
+    potential: Option<HiddenLayer>,
+    coriolis: Coriolis,
+    m_chain: bool,
+}
+
+/// What the per-joint products depend on besides the shared ones.
+#[derive(Debug, Clone, PartialEq)]
+struct CoupledKey {
+    c: HiddenLayer,
+    /// The G layer when it is a per-joint network.
+    g: Option<HiddenLayer>,
+    friction: bool,
+}
+
+/// The shared weights' features and products ([`FitParts`]).
+struct Shared {
+    key: SharedKey,
+    /// `p x nS` features ([`shared_features`]).
+    xt: Vec<f64>,
+    /// Lower half of `sum_i X_i^T X_i`.
+    gram: DMatrix<f64>,
+    /// `X_i^T y_i` per joint.
+    xty: Vec<DVector<f64>>,
+}
+
+/// The per-joint features and their products ([`FitParts`]).
+struct Coupled {
+    shared: Arc<Shared>,
+    key: CoupledKey,
+    /// `V^T V` (without the ridge) and `V^T y`.
+    vtv: DMatrix<f64>,
+    vty: DMatrix<f64>,
+    /// `X_i^T V` per joint (`p x b`).
+    xtv: Vec<DMatrix<f64>>,
+}
+
+/// A hash of every value of `samples` (FNV-1a over the bits), so that parts are only reused
+/// on the samples they were computed from.
+fn fingerprint(samples: &Samples<'_>) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |v: f64| {
+        h ^= v.to_bits();
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    };
+    eat(samples.len() as f64);
+    for s in 0..samples.len() {
+        let (q, qd, qdd, tau) = samples.row(s);
+        for v in q.iter().chain(qd).chain(qdd).chain(tau) {
+            eat(*v);
+        }
+    }
+    h
+}
+
 /// Solves the output weights of `structure` by ridge least squares on `samples`:
 /// minimises `sum_s sum_i (tau^_i - tau_i)^2 + lambda S ||theta||^2` over all weights exactly.
 ///
@@ -320,17 +432,32 @@ fn shared_features(
 /// joint i's equation the normal equations are eliminated per joint
 /// (`beta_i = (V^T V + l)^-1 (V^T y_i - V^T X_i theta)`), leaving
 /// `(sum_i X_i^T X_i - X_i^T V (V^T V + l)^-1 V^T X_i + l) theta = sum_i X_i^T r_i`.
-/// In the network forms of both `C^` and `G^`, `X_i = U P_i` (`U` the shared features
-/// `a^M_j qdd_k`, `P_i` the map from raw columns `(j, k)` to the symmetric weights
-/// `(j, p(i, k))`), so the Schur complement is formed once on `U`; otherwise `X_i` is dense and
-/// the Gram matrix of all `n S` equations is formed by blocked matrix products (lower half
-/// only).
+/// In the network forms of both `C^` and `G^` with a shared M layer, `X_i = U P_i` (`U` the
+/// shared features `a^M_j qdd_k`, `P_i` the map from raw columns `(j, k)` to the symmetric
+/// weights `(j, p(i, k))`), so the Schur complement is formed once on `U` (the factored path);
+/// otherwise `X_i` is dense and the Gram matrix of all `n S` equations is formed by blocked
+/// matrix products (lower half only: the dense path).
 pub fn fit_output_weights(
     structure: &Structure,
     norm: &Normalisation,
     samples: &Samples<'_>,
     lambda: f64,
 ) -> Result<RbfModel, IdentifyError> {
+    fit_output_weights_reusing(structure, norm, samples, lambda, &FitParts::none())
+        .map(|(model, _)| model)
+}
+
+/// [`fit_output_weights`], reusing what `reuse` holds of the same products (nothing unless it
+/// comes from a fit on the same samples and normalisation whose M layer, and for the per-joint
+/// products C and G layers and friction, equal `structure`'s), and returning this fit's parts
+/// ([`FitParts`]; none in the factored path).
+pub fn fit_output_weights_reusing(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    lambda: f64,
+    reuse: &FitParts,
+) -> Result<(RbfModel, FitParts), IdentifyError> {
     let n = samples.dof();
     if n == 0 || n > MAX_DOF {
         return Err(IdentifyError::Invalid(format!(
@@ -345,7 +472,6 @@ pub fn fit_output_weights(
     }
     let s_count = samples.len();
     let inputs = Inputs::new(norm, samples);
-    let v = per_joint_features(structure, norm, samples, &inputs);
     let mut y = DMatrix::zeros(s_count, n);
     for s in 0..s_count {
         let (_, _, _, tau) = samples.row(s);
@@ -354,31 +480,39 @@ pub fn fit_output_weights(
         }
     }
     let reg = lambda * s_count as f64 + 1e-12;
-    let b = v.ncols();
-    let mut vv = tr_mul_fast(&v, &v);
+    let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
+    let factored = structure.coriolis == Coriolis::Network
+        && structure.gravity == Gravity::Network
+        && !structure.m_chain;
+    let path = if factored {
+        Path::Factored(per_joint_features(structure, norm, samples, &inputs))
+    } else {
+        Path::Dense(dense_parts(structure, norm, samples, &inputs, &y, reuse))
+    };
+    let (vtv, vy) = match &path {
+        Path::Factored(v) => (tr_mul_fast(v, v), tr_mul_fast(v, &y)),
+        Path::Dense(parts) => (parts.vtv.clone(), parts.vty.clone()),
+    };
+    let b = vtv.ncols();
+    let mut vv = vtv;
     for d in 0..b {
         vv[(d, d)] += reg;
     }
     let vv = vv
         .cholesky()
         .ok_or_else(|| IdentifyError::Numerical("V^T V is not positive-definite".into()))?;
-    let vy = tr_mul_fast(&v, &y); // b x n
     let zy = vv.solve(&vy); // b x n
 
     let nm = structure.m.neurons() + 1;
     let t = tri_len(n);
     let tri = tri_index(n);
     let dim_m = nm * t;
-    let not_pd = || IdentifyError::Numerical("reduced M system is not positive-definite".into());
-    let factored = structure.coriolis == Coriolis::Network
-        && structure.gravity == Gravity::Network
-        && !structure.m_chain;
     // theta and, per joint, beta_i = zy_i - z_i theta with z_i = (V^T V + l)^-1 V^T X_i.
-    let (theta, beta) = match factored {
-        true => {
+    let (theta, beta) = match &path {
+        Path::Factored(v) => {
             let u = network_m_features(&structure.m, norm, samples, &inputs);
             let mu = u.ncols();
-            let uv = tr_mul_fast(&u, &v); // mu x b
+            let uv = tr_mul_fast(&u, v); // mu x b
             let uu = tr_mul_fast(&u, &u); // mu x mu
             let uy = tr_mul_fast(&u, &y); // mu x n
             let z = vv.solve(&uv.transpose()); // b x mu
@@ -416,11 +550,10 @@ pub fn fit_output_weights(
             }
             (theta, beta)
         }
-        false => {
-            let xt = shared_features(structure, norm, samples, &inputs);
-            let (p_m, p_g) = shared_dims(structure, n);
-            let p = p_m + p_g;
-            let mut a = gram_lower(&xt, p, n * s_count);
+        Path::Dense(parts) => {
+            let shared = &parts.shared;
+            let p = shared.gram.nrows();
+            let mut a = shared.gram.clone();
             // With V^T V + l = L L^T: X_i^T V (V^T V + l)^-1 V^T X_i = Q_i Q_i^T for
             // Q_i = X_i^T V L^-T, formed by matrix products with the explicit inverse of L.
             let l_inv = vv
@@ -431,24 +564,9 @@ pub fn fit_output_weights(
             let wy = &l_inv * &vy; // b x n: L^-1 V^T y
             let mut rhs = DVector::zeros(p);
             let mut qs = Vec::with_capacity(n);
-            for i in 0..n {
-                let xti = view(
-                    &xt[i * s_count * p..(i + 1) * s_count * p],
-                    p,
-                    s_count,
-                    1,
-                    p,
-                );
-                let mut xtv = DMatrix::zeros(p, b);
-                gemm_strided(
-                    &mut xtv,
-                    1.0,
-                    &xti,
-                    &view(v.as_slice(), s_count, b, 1, s_count),
-                    0.0,
-                );
-                let q = &xtv * &l_inv_t; // p x b
-                rhs += xti * y.column(i) - &q * wy.column(i);
+            for (i, (xtv, xty)) in parts.xtv.iter().zip(&shared.xty).enumerate() {
+                let q = xtv * &l_inv_t; // p x b
+                rhs += xty - &q * wy.column(i);
                 a.gemm(-1.0, &q, &q.transpose(), 1.0);
                 qs.push(q);
             }
@@ -505,7 +623,7 @@ pub fn fit_output_weights(
             }
         }
     }
-    RbfModel::try_from(RbfParams {
+    let model = RbfModel::try_from(RbfParams {
         dof: n,
         normalisation: norm.clone(),
         m_layer: structure.m.clone(),
@@ -517,5 +635,106 @@ pub fn fit_output_weights(
         friction,
         coriolis: structure.coriolis,
         gravity: structure.gravity,
+    })?;
+    let parts = FitParts {
+        coupled: match path {
+            Path::Dense(parts) => Some(parts),
+            Path::Factored(_) => None,
+        },
+    };
+    Ok((model, parts))
+}
+
+/// How [`fit_output_weights_reusing`] eliminates the per-joint weights.
+enum Path {
+    /// `X_i = U P_i`: the per-joint features `V`, the Schur complement formed on `U`.
+    Factored(DMatrix<f64>),
+    /// Dense `X_i`: the reusable products.
+    Dense(Arc<Coupled>),
+}
+
+/// The dense path's products for `structure`: reused from `reuse` where their keys match,
+/// computed otherwise.
+fn dense_parts(
+    structure: &Structure,
+    norm: &Normalisation,
+    samples: &Samples<'_>,
+    inputs: &Inputs,
+    y: &DMatrix<f64>,
+    reuse: &FitParts,
+) -> Arc<Coupled> {
+    let shared_key = SharedKey {
+        data: fingerprint(samples),
+        norm: norm.clone(),
+        m: structure.m.clone(),
+        potential: (structure.gravity == Gravity::Potential).then(|| structure.g.clone()),
+        coriolis: structure.coriolis,
+        m_chain: structure.m_chain,
+    };
+    let key = CoupledKey {
+        c: structure.c.clone(),
+        g: (structure.gravity == Gravity::Network).then(|| structure.g.clone()),
+        friction: structure.friction,
+    };
+    let reusable = reuse
+        .coupled
+        .as_ref()
+        .filter(|c| c.shared.key == shared_key);
+    if let Some(c) = reusable.filter(|c| c.key == key) {
+        return Arc::clone(c);
+    }
+    let (n, s_count) = (samples.dof(), samples.len());
+    let shared = match reusable {
+        Some(c) => Arc::clone(&c.shared),
+        None => {
+            let xt = shared_features(structure, norm, samples, inputs);
+            let (p_m, p_g) = shared_dims(structure, n);
+            let p = p_m + p_g;
+            let gram = gram_lower(&xt, p, n * s_count);
+            let xty = (0..n)
+                .map(|i| equations_of(&xt, p, s_count, i) * y.column(i))
+                .collect();
+            Arc::new(Shared {
+                key: shared_key,
+                xt,
+                gram,
+                xty,
+            })
+        }
+    };
+    let v = per_joint_features(structure, norm, samples, inputs);
+    let (vtv, vty) = (tr_mul_fast(&v, &v), tr_mul_fast(&v, y));
+    let p = shared.gram.nrows();
+    let b = v.ncols();
+    let xtv = (0..n)
+        .map(|i| {
+            let mut xtv = DMatrix::zeros(p, b);
+            gemm_strided(
+                &mut xtv,
+                1.0,
+                &equations_of(&shared.xt, p, s_count, i),
+                &view(v.as_slice(), s_count, b, 1, s_count),
+                0.0,
+            );
+            xtv
+        })
+        .collect();
+    Arc::new(Coupled {
+        shared,
+        key,
+        vtv,
+        vty,
+        xtv,
     })
+}
+
+/// Joint `i`'s equations in the `p x nS` features `xt`: the `p x S` block `X_i^T`.
+fn equations_of(xt: &[f64], p: usize, s_count: usize, i: usize) -> View<'_> {
+    view(
+        &xt[i * s_count * p..(i + 1) * s_count * p],
+        p,
+        s_count,
+        1,
+        p,
+    )
 }

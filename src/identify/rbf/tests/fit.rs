@@ -2,6 +2,7 @@
 //! hold on predictions), the chain form's zeros, small fits, documents.
 
 use crate::dynamics::InverseDynamics;
+use crate::identify::rbf::fit::{FitParts, fit_output_weights_reusing};
 use crate::identify::rbf::*;
 use crate::identify::tests::{FIXTURE, synthetic};
 use crate::identify::{SampleSet, Samples};
@@ -126,6 +127,43 @@ fn chain_entries_ignore_the_joints_before_them() {
         changed > 20,
         "only {changed} entries depend on later joints"
     );
+}
+
+#[test]
+fn a_fit_from_reused_products_is_the_fit_from_scratch_to_the_bit() {
+    // The refinement refits from the best model's products when a trial changes only the C or
+    // G network or the ridge; each such fit must be the one computed from scratch, and products
+    // are reused only where their inputs are the same.
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let data = synthetic(&robot, 240, 5);
+    let (base, norm) = structure_for(&robot, &data, (5, 3, 10), Coriolis::Christoffel);
+    let base = chained(base);
+    let samples = data.view();
+    let (_, parts) =
+        fit_output_weights_reusing(&base, &norm, &samples, 1e-8, &FitParts::none()).unwrap();
+    let check = |structure: &Structure, samples: &Samples<'_>, lambda: f64| {
+        let scratch = fit_output_weights(structure, &norm, samples, lambda).unwrap();
+        let (reused, new_parts) =
+            fit_output_weights_reusing(structure, &norm, samples, lambda, &parts).unwrap();
+        assert_eq!(reused.params(), scratch.params());
+        parts.same_as(&new_parts)
+    };
+    // Another G network: the M side is reused, the per-joint products are not.
+    let mut other_g = base.clone();
+    other_g.g.spreads.iter_mut().for_each(|s| *s *= 1.3);
+    assert_eq!(check(&other_g, &samples, 1e-8), (true, false));
+    // Another C network likewise.
+    let mut other_c = base.clone();
+    other_c.c.spreads.iter_mut().for_each(|s| *s *= 0.8);
+    assert_eq!(check(&other_c, &samples, 1e-8), (true, false));
+    // Another ridge: everything is reused.
+    assert_eq!(check(&base, &samples, 1e-5), (true, true));
+    // Another M layer, or other samples: nothing is.
+    let mut other_m = base.clone();
+    other_m.m.spreads.iter_mut().for_each(|s| *s *= 1.1);
+    assert_eq!(check(&other_m, &samples, 1e-8), (false, false));
+    let fewer = SampleSet::gather(&samples, &(0..200).collect::<Vec<_>>());
+    assert_eq!(check(&base, &fewer.view(), 1e-8), (false, false));
 }
 
 #[test]

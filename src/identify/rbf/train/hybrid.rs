@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use super::centres::{Prepared, Relevance, chain_layer, input_relevance, layer_from_order};
 use super::{LOG10_RIDGE_RANGE, RbfSettings, rmse};
-use crate::identify::rbf::fit::fit_output_weights;
+use crate::identify::rbf::fit::{FitParts, fit_output_weights, fit_output_weights_reusing};
 use crate::identify::rbf::{Coriolis, Gravity, Mass, Normalisation, RbfModel, Structure};
 use crate::identify::{IdentifyError, SampleSet, Samples};
 use crate::optim::{Bounds, Objective};
@@ -187,7 +187,10 @@ impl HybridObjective<'_> {
     /// the current one are fitted (in parallel), and a step that lowers the validation RMSE is
     /// kept and followed further the same way. The sweep repeats while a pass gains more than
     /// 1 %, within [`REFINE_MAX_FITS`] fits. Every choice is made on the validation set; the
-    /// test set is never seen.
+    /// test set is never seen. A trial refits from the best model's products
+    /// ([`FitParts`]): one that changes only the C or G network or the ridge skips the M side's
+    /// features and Gram matrix, most of a fit, and one that changes only the ridge every
+    /// product; the models are those of fits from scratch, to the bit.
     ///
     /// `progress` is called after every round of fits with the number of fits so far and the
     /// best validation RMSE; returning `false` stops the refinement.
@@ -196,7 +199,7 @@ impl HybridObjective<'_> {
         x: &[f64],
         progress: &mut dyn FnMut(usize, f64) -> bool,
     ) -> Result<RbfModel, IdentifyError> {
-        let Some((best_e, best_model)) = self.fit_on_train(x) else {
+        let Some((best_e, best_model, parts)) = self.fit_on_train(x, &FitParts::none()) else {
             return self.fit(x);
         };
         let Ok(bounds) = self.bounds() else {
@@ -208,6 +211,7 @@ impl HybridObjective<'_> {
             best_x: x.to_vec(),
             best_e,
             best_model,
+            parts,
             tried: vec![x.to_vec()],
             stopped: !progress(1, best_e),
         };
@@ -250,13 +254,20 @@ impl HybridObjective<'_> {
         ]
     }
 
-    /// The whale `x` at the final M and G sizes fitted on the whole training set, with its
-    /// validation RMSE; `None` if the fit fails.
-    fn fit_on_train(&self, x: &[f64]) -> Option<(f64, RbfModel)> {
+    /// The whale `x` at the final M and G sizes fitted on the whole training set (reusing
+    /// what `reuse` holds of its products), with its validation RMSE and its fit's products;
+    /// `None` if the fit fails.
+    fn fit_on_train(&self, x: &[f64], reuse: &FitParts) -> Option<(f64, RbfModel, FitParts)> {
         let (structure, lambda) = self.decode_with(x, true);
-        let model =
-            fit_output_weights(&structure, &self.prep.norm, &self.prep.train, lambda).ok()?;
-        Some((rmse(&model, &self.prep.validation), model))
+        let (model, parts) = fit_output_weights_reusing(
+            &structure,
+            &self.prep.norm,
+            &self.prep.train,
+            lambda,
+            reuse,
+        )
+        .ok()?;
+        Some((rmse(&model, &self.prep.validation), model, parts))
     }
 }
 
@@ -267,6 +278,9 @@ struct Refinement<'o, 'a> {
     best_x: Vec<f64>,
     best_e: f64,
     best_model: RbfModel,
+    /// The best model's fit products: a trial that changes only the C or G network or the
+    /// ridge reuses its M side (and one that changes only the ridge all of it).
+    parts: FitParts,
     /// Whales fitted so far (clamping and later passes can repeat one).
     tried: Vec<Vec<f64>>,
     stopped: bool,
@@ -296,17 +310,20 @@ impl Refinement<'_, '_> {
         }
         self.tried.extend(trials.iter().cloned());
         let count = trials.len();
-        let fitted: Vec<(Vec<f64>, f64, RbfModel)> = trials
+        let (objective, reuse, start_e) = (self.objective, &self.parts, self.best_e);
+        // A trial's products are kept only if it may become the best.
+        let fitted: Vec<(Vec<f64>, f64, RbfModel, Option<FitParts>)> = trials
             .into_par_iter()
             .filter_map(|t| {
-                let (e, model) = self.objective.fit_on_train(&t)?;
-                Some((t, e, model))
+                let (e, model, parts) = objective.fit_on_train(&t, reuse)?;
+                Some((t, e, model, (e < start_e).then_some(parts)))
             })
             .collect();
         // In trial order, so ties (and the result) do not depend on thread timing.
-        for (t, e, model) in fitted {
-            if e < self.best_e {
+        for (t, e, model, parts) in fitted {
+            if let Some(parts) = parts.filter(|_| e < self.best_e) {
                 (self.best_x, self.best_e, self.best_model) = (t, e, model);
+                self.parts = parts;
             }
         }
         self.stopped = !progress(self.tried.len(), self.best_e);
@@ -375,8 +392,9 @@ const REFINE_MOVES: &[(usize, Move)] = &[
     (9, Move::Offsets(&[-1.0, 1.0])),
 ];
 
-/// Most fits of the final refinement (each costs about one second for the default preset's
-/// final networks on the reference dataset).
+/// Most fits of the final refinement (a fit from scratch costs about one core-second for the
+/// default preset's final networks on the reference dataset; one that reuses the M side's
+/// products a small part of that).
 pub const REFINE_MAX_FITS: usize = 40;
 
 /// Most passes of the final refinement's sweep.
