@@ -9,7 +9,7 @@ use nalgebra::{DMatrix, DVector};
 use super::activation::{Ctx, LayerPrep};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
 use super::linalg::{
-    View, cholesky_lower, cholesky_solve, gemm_strided, gram_lower, tr_mul_fast, view,
+    View, cholesky_lower, cholesky_solve, gemm_strided, gram_lower, syrk_lower, tr_mul_fast, view,
 };
 use super::model::{
     Accuracy, Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams,
@@ -567,7 +567,7 @@ pub fn fit_output_weights_reusing(
             for (i, (xtv, xty)) in parts.xtv.iter().zip(&shared.xty).enumerate() {
                 let q = xtv * &l_inv_t; // p x b
                 rhs += xty - &q * wy.column(i);
-                a.gemm(-1.0, &q, &q.transpose(), 1.0);
+                syrk_lower(&mut a, -1.0, q.as_slice(), (p, b), (1, p), 1.0);
                 qs.push(q);
             }
             for d in 0..p {

@@ -67,25 +67,44 @@ pub fn tr_mul_fast(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
 }
 
 /// Lower triangle (and diagonal) of `X^T X` for `X = xt^T`, where `xt` is a column-major
-/// `p x m` buffer (one column per equation): blocked so that only the lower half is computed.
+/// `p x m` buffer (one column per equation), by [`syrk_lower`] (the upper triangle is
+/// meaningless).
 pub(super) fn gram_lower(xt: &[f64], p: usize, m: usize) -> DMatrix<f64> {
-    const NB: usize = 256;
     let mut a = DMatrix::zeros(p, p);
-    let mut i0 = 0;
-    while i0 < p {
-        let bi = NB.min(p - i0);
-        let xi = view(&xt[i0..], bi, m, 1, p);
-        let mut j0 = 0;
-        while j0 <= i0 {
-            let bj = NB.min(p - j0);
-            let xj = view(&xt[j0..], m, bj, p, 1);
-            gemm_strided(&mut a.view_mut((i0, j0), (bi, bj)), 1.0, &xi, &xj, 0.0);
-            j0 += NB;
-        }
-        i0 += NB;
-    }
+    syrk_lower(&mut a, 1.0, xt, (p, m), (1, p), 0.0);
     a
 }
+
+/// `a = alpha x x^T + beta a` on the lower triangle and diagonal of `a` (`p x p`) for the
+/// `p x k` matrix `x` stored in `data` with row and column strides `strides`. In strips of
+/// [`SYRK_STRIP`] rows, each one product with the columns up to the end of its diagonal block,
+/// so about half the work of `x x^T`; the upper triangle is left as it is beyond the strips'
+/// diagonal blocks and is meaningless within them.
+pub(super) fn syrk_lower<SA>(
+    a: &mut nalgebra::Matrix<f64, Dyn, Dyn, SA>,
+    alpha: f64,
+    data: &[f64],
+    (p, k): (usize, usize),
+    (rs, cs): (usize, usize),
+    beta: f64,
+) where
+    SA: nalgebra::StorageMut<f64, Dyn, Dyn>,
+{
+    assert_eq!((a.nrows(), a.ncols()), (p, p), "syrk_lower: shapes");
+    let mut i0 = 0;
+    while i0 < p {
+        let bi = SYRK_STRIP.min(p - i0);
+        let end = i0 + bi;
+        let xi = view(&data[i0 * rs..], bi, k, rs, cs);
+        let xj_t = view(data, k, end, cs, rs);
+        gemm_strided(&mut a.view_mut((i0, 0), (bi, end)), alpha, &xi, &xj_t, beta);
+        i0 = end;
+    }
+}
+
+/// Rows per strip of [`syrk_lower`]: narrow enough that little of the upper triangle is
+/// computed, wide enough for efficient products.
+const SYRK_STRIP: usize = 96;
 
 /// Blocked Cholesky factorisation `A = L L^T` in place; reads and writes only the lower
 /// triangle. `None` if `A` is not (numerically) positive-definite.
@@ -152,4 +171,44 @@ pub fn cholesky_lower(mut a: DMatrix<f64>) -> Option<DMatrix<f64>> {
 pub(super) fn cholesky_solve(l: &DMatrix<f64>, b: &mut DVector<f64>) {
     l.solve_lower_triangular_mut(b);
     l.tr_solve_lower_triangular_mut(b);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn syrk_lower_is_the_lower_half_of_the_full_product() {
+        // Several strips and a partial one; the matrix stored column-major and row-major.
+        let (p, k) = (2 * SYRK_STRIP + 17, 37);
+        let x = DMatrix::from_fn(p, k, |i, j| ((i * 31 + j * 17) % 23) as f64 / 7.0 - 1.5);
+        let a0 = DMatrix::from_fn(p, p, |i, j| ((i * 13 + j * 5) % 11) as f64 - 5.0);
+        let expected = &x * x.transpose() * -0.75 + &a0 * 0.5;
+        let row_major: Vec<f64> = x.transpose().as_slice().to_vec();
+        for (data, strides) in [(x.as_slice(), (1, p)), (&row_major[..], (k, 1))] {
+            let mut a = a0.clone();
+            syrk_lower(&mut a, -0.75, data, (p, k), strides, 0.5);
+            for i in 0..p {
+                for j in 0..p {
+                    if j <= i {
+                        let e = expected[(i, j)];
+                        assert!(
+                            (a[(i, j)] - e).abs() < 1e-12 * (1.0 + e.abs()),
+                            "({i}, {j})"
+                        );
+                    } else if j >= (i / SYRK_STRIP + 1) * SYRK_STRIP {
+                        // Beyond the strip's own diagonal block.
+                        assert_eq!(a[(i, j)].to_bits(), a0[(i, j)].to_bits(), "({i}, {j})");
+                    }
+                }
+            }
+        }
+        let gram = gram_lower(x.transpose().as_slice(), k, p);
+        let full = x.transpose() * &x;
+        for i in 0..k {
+            for j in 0..=i {
+                assert!((gram[(i, j)] - full[(i, j)]).abs() < 1e-12 * (1.0 + full[(i, j)].abs()));
+            }
+        }
+    }
 }

@@ -61,8 +61,8 @@
 //! exactly by ridge least squares for given hidden layers; the M-weights are shared by all
 //! joints' equations and are kept after a Schur-complement elimination of the per-joint
 //! weights. The dense products go through nalgebra's blocked gemm (matrixmultiply) on strided
-//! views (`tr_mul` is a dot product per entry and several times slower), the Gram matrix only
-//! for its lower half, and the reduced system is factored by a blocked Cholesky
+//! views (`tr_mul` is a dot product per entry and several times slower), the Gram matrix and
+//! the Schur complement's products only for their lower half, and the reduced system is factored by a blocked Cholesky
 //! ([`cholesky_lower`]). Everything is single-threaded and deterministic; the optimiser
 //! evaluates whales in parallel.
 
