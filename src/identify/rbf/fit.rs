@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
 
 use super::activation::{Ctx, LayerPrep};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
@@ -563,12 +564,10 @@ pub fn fit_output_weights_reusing(
             let l_inv_t = l_inv.transpose();
             let wy = &l_inv * &vy; // b x n: L^-1 V^T y
             let mut rhs = DVector::zeros(p);
-            let mut qs = Vec::with_capacity(n);
-            for (i, (xtv, xty)) in parts.xtv.iter().zip(&shared.xty).enumerate() {
-                let q = xtv * &l_inv_t; // p x b
-                rhs += xty - &q * wy.column(i);
+            let qs: Vec<DMatrix<f64>> = parts.xtv.par_iter().map(|xtv| xtv * &l_inv_t).collect(); // p x b each
+            for (i, (q, xty)) in qs.iter().zip(&shared.xty).enumerate() {
+                rhs += xty - q * wy.column(i);
                 syrk_lower(&mut a, -1.0, q.as_slice(), (p, b), (1, p), 1.0);
-                qs.push(q);
             }
             for d in 0..p {
                 a[(d, d)] += reg;
@@ -707,6 +706,7 @@ fn dense_parts(
     let p = shared.gram.nrows();
     let b = v.ncols();
     let xtv = (0..n)
+        .into_par_iter()
         .map(|i| {
             let mut xtv = DMatrix::zeros(p, b);
             gemm_strided(

@@ -3,6 +3,7 @@
 //! blocked Cholesky factorisation. The evaluation's small products are [`super::gemm`]'s.
 
 use nalgebra::{DMatrix, DVector, Dyn, MatrixView};
+use rayon::prelude::*;
 
 /// A strided read-only view (any row and column strides).
 pub(super) type View<'a> = MatrixView<'a, f64, Dyn, Dyn, Dyn, Dyn>;
@@ -77,28 +78,41 @@ pub(super) fn gram_lower(xt: &[f64], p: usize, m: usize) -> DMatrix<f64> {
 
 /// `a = alpha x x^T + beta a` on the lower triangle and diagonal of `a` (`p x p`) for the
 /// `p x k` matrix `x` stored in `data` with row and column strides `strides`. In strips of
-/// [`SYRK_STRIP`] rows, each one product with the columns up to the end of its diagonal block,
-/// so about half the work of `x x^T`; the upper triangle is left as it is beyond the strips'
-/// diagonal blocks and is meaningless within them.
-pub(super) fn syrk_lower<SA>(
-    a: &mut nalgebra::Matrix<f64, Dyn, Dyn, SA>,
+/// [`SYRK_STRIP`] rows, each one product with the columns up to the end of its diagonal block
+/// (so about half the work of `x x^T`), the strips in parallel (each is the product it would
+/// be alone); the upper triangle is left as it is beyond the strips' diagonal blocks and is
+/// meaningless within them.
+pub(super) fn syrk_lower(
+    a: &mut DMatrix<f64>,
     alpha: f64,
     data: &[f64],
     (p, k): (usize, usize),
     (rs, cs): (usize, usize),
     beta: f64,
-) where
-    SA: nalgebra::StorageMut<f64, Dyn, Dyn>,
-{
+) {
     assert_eq!((a.nrows(), a.ncols()), (p, p), "syrk_lower: shapes");
-    let mut i0 = 0;
-    while i0 < p {
-        let bi = SYRK_STRIP.min(p - i0);
-        let end = i0 + bi;
-        let xi = view(&data[i0 * rs..], bi, k, rs, cs);
-        let xj_t = view(data, k, end, cs, rs);
-        gemm_strided(&mut a.view_mut((i0, 0), (bi, end)), alpha, &xi, &xj_t, beta);
-        i0 = end;
+    let strips: Vec<(usize, usize)> = (0..p)
+        .step_by(SYRK_STRIP)
+        .map(|i0| (i0, SYRK_STRIP.min(p - i0)))
+        .collect();
+    let current = &*a;
+    let products: Vec<DMatrix<f64>> = strips
+        .par_iter()
+        .map(|&(i0, bi)| {
+            let end = i0 + bi;
+            let mut c = if beta == 0.0 {
+                DMatrix::zeros(bi, end)
+            } else {
+                current.view((i0, 0), (bi, end)).into_owned()
+            };
+            let xi = view(&data[i0 * rs..], bi, k, rs, cs);
+            let xj_t = view(data, k, end, cs, rs);
+            gemm_strided(&mut c, alpha, &xi, &xj_t, beta);
+            c
+        })
+        .collect();
+    for (&(i0, bi), c) in strips.iter().zip(&products) {
+        a.view_mut((i0, 0), (bi, i0 + bi)).copy_from(c);
     }
 }
 
