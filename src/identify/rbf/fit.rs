@@ -247,12 +247,33 @@ fn shared_features(
     let ag = (p_g > 0).then(|| Activations::of(&g_layer, &inputs.xq, ld, true));
     let pairs = tri_pairs(n);
     let columns = m_columns(structure, n);
-    // One equation's features of every M-weight, before the free ones are gathered.
-    let mut full = vec![0.0; nm * t];
+    // Per free M-weight (j, p(a, b)): its neuron's gradient row `j n`, its pair `p(a, b)`, and
+    // per equation i the entry of `z` it adds (`z_jb` if i = a, `z_ja` if i = b, else the zero
+    // slot `nm n`).
+    let zero = nm * n;
+    let col_j: Vec<usize> = columns.iter().map(|&c| (c / t) * n).collect();
+    let col_pair: Vec<usize> = columns.iter().map(|&c| c % t).collect();
+    let col_z: Vec<usize> = (0..n)
+        .flat_map(|i| {
+            let pairs = &pairs;
+            columns.iter().map(move |&c| {
+                let (j, (a, b)) = (c / t, pairs[c % t]);
+                if a == i {
+                    j * n + b
+                } else if b == i {
+                    j * n + a
+                } else {
+                    zero
+                }
+            })
+        })
+        .collect();
     let mut xt = vec![0.0; p * n * s_count];
     let mut grad = vec![0.0; nm * n];
+    // `-1/2 d a_j / d q_i` (zero in the network form).
+    let mut half_grad = vec![0.0; nm * n];
     let mut grad_g = vec![0.0; p_g * n];
-    let mut z = vec![0.0; nm * n];
+    let mut z = vec![0.0; nm * n + 1];
     let mut rho = vec![0.0; t];
     for s in 0..s_count {
         let (_, qd, qdd, _) = samples.row(s);
@@ -273,6 +294,9 @@ fn shared_features(
                     z[j * n + k] = aj * qdd[k] + adot * qd[k];
                 }
             }
+            for (h, g) in half_grad.iter_mut().zip(&grad) {
+                *h = -0.5 * g;
+            }
         } else {
             for j in 0..nm {
                 for k in 0..n {
@@ -287,25 +311,11 @@ fn shared_features(
         }
         for i in 0..n {
             let col = &mut xt[(i * s_count + s) * p..(i * s_count + s + 1) * p];
-            for j in 0..nm {
-                let gji = if christoffel {
-                    -0.5 * grad[j * n + i]
-                } else {
-                    0.0
-                };
-                let zj = &z[j * n..(j + 1) * n];
-                for ((x, r), &(a, b)) in full[j * t..(j + 1) * t].iter_mut().zip(&rho).zip(&pairs) {
-                    let mut v = gji * r;
-                    if a == i {
-                        v += zj[b];
-                    } else if b == i {
-                        v += zj[a];
-                    }
-                    *x = v;
-                }
-            }
-            for (x, &c) in col[..p_m].iter_mut().zip(&columns) {
-                *x = full[c];
+            let adds = &col_z[i * p_m..(i + 1) * p_m];
+            for (((x, &jn), &pair), &k) in
+                col[..p_m].iter_mut().zip(&col_j).zip(&col_pair).zip(adds)
+            {
+                *x = half_grad[jn + i] * rho[pair] + z[k];
             }
             for (x, g) in col[p_m..].iter_mut().zip(grad_g.chunks_exact(n)) {
                 *x = g[i];
