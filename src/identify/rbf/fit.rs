@@ -333,8 +333,8 @@ fn shared_features(
 ///   `sum_i X_i^T X_i` (the most expensive product of a fit), with `X_i^T y_i`: these depend on
 ///   the M layer (and the potential's G layer), not on the C and G networks, friction or the
 ///   ridge;
-/// * the products of the per-joint features `V`: `V^T V`, `V^T y` and the couplings `X_i^T V`: these also
-///   depend on the C and G networks and friction, but not on the ridge.
+/// * the products of the per-joint features `V`: `V^T V`, `V^T y` and the couplings
+///   `X_i^T V`: these also depend on the C and G networks and friction, but not on the ridge.
 ///
 /// A refinement that varies one coordinate at a time (a G spread, the ridge) so refits from
 /// the best model's parts; the result is the same to the bit as a fit from scratch, since
@@ -574,7 +574,8 @@ pub fn fit_output_weights_reusing(
             let l_inv_t = l_inv.transpose();
             let wy = &l_inv * &vy; // b x n: L^-1 V^T y
             let mut rhs = DVector::zeros(p);
-            let qs: Vec<DMatrix<f64>> = parts.xtv.par_iter().map(|xtv| xtv * &l_inv_t).collect(); // p x b each
+            // Q_i, p x b each.
+            let qs: Vec<DMatrix<f64>> = parts.xtv.par_iter().map(|xtv| xtv * &l_inv_t).collect();
             for (i, (q, xty)) in qs.iter().zip(&shared.xty).enumerate() {
                 rhs += xty - q * wy.column(i);
                 syrk_lower(&mut a, -1.0, q.as_slice(), (p, b), (1, p), 1.0);

@@ -321,9 +321,10 @@ impl Refinement<'_, '_> {
             .collect();
         // In trial order, so ties (and the result) do not depend on thread timing.
         for (t, e, model, parts) in fitted {
-            if let Some(parts) = parts.filter(|_| e < self.best_e) {
+            if e < self.best_e {
                 (self.best_x, self.best_e, self.best_model) = (t, e, model);
-                self.parts = parts;
+                // e < best_e <= start_e, so the trial kept its products.
+                self.parts = parts.unwrap_or_default();
             }
         }
         self.stopped = !progress(self.tried.len(), self.best_e);

@@ -44,8 +44,8 @@
 //!   ([`HybridObjective::fit_final`]): kernel mixes, spread scales, neuron counts, ridge and
 //!   input-weight sharpness in turn, a step kept when it lowers the validation RMSE, within
 //!   [`REFINE_MAX_FITS`] fits (a trial that leaves the M layer as it is reuses the best fit's
-//!   M-side products, [`rbf::fit::FitParts`]). The search's small networks are a cheap but biased proxy: on
-//!   the reference dataset they prefer inverse multiquadrics, narrow spreads and a heavy ridge,
+//!   M-side products, [`rbf::fit::FitParts`]). The search's small networks are a cheap but
+//!   biased proxy: on the reference dataset they prefer inverse multiquadrics, narrow spreads and a heavy ridge,
 //!   while the final networks do best with mostly Gaussian neurons about three to four centre
 //!   spacings wide and a ridge near round-off (smooth functions are approximated best near the
 //!   flat limit of the Gaussian). The refinement cut the default preset's noise-free test
