@@ -331,6 +331,25 @@ impl States {
     ) -> Self {
         let n = trajectory.dof();
         let len = times.len();
+        let mut st = Self::kinematics(trajectory, times);
+        if dynamics.dof() == n {
+            let states = StateBatch::new(n, len, &st.q, &st.qd, &st.qdd);
+            dynamics.inverse_dynamics_batch(states, &mut st.tau, &mut Vec::new());
+        }
+        for (s, ok) in st.valid.iter().enumerate() {
+            if !ok {
+                for i in 0..n {
+                    st.tau[i * len + s] = 0.0;
+                }
+            }
+        }
+        st
+    }
+
+    /// The states of `trajectory` at `times`, without torques (`tau` is zero).
+    pub fn kinematics(trajectory: &dyn Motion, times: &[f64]) -> Self {
+        let n = trajectory.dof();
+        let len = times.len();
         let mut st = Self {
             q: vec![0.0; n * len],
             qd: vec![0.0; n * len],
@@ -346,17 +365,6 @@ impl States {
                     st.q[i * len + s] = q[i];
                     st.qd[i * len + s] = qd[i];
                     st.qdd[i * len + s] = qdd[i];
-                }
-            }
-        }
-        if dynamics.dof() == n {
-            let states = StateBatch::new(n, len, &st.q, &st.qd, &st.qdd);
-            dynamics.inverse_dynamics_batch(states, &mut st.tau, &mut Vec::new());
-        }
-        for (s, ok) in st.valid.iter().enumerate() {
-            if !ok {
-                for i in 0..n {
-                    st.tau[i * len + s] = 0.0;
                 }
             }
         }

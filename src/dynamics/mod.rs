@@ -39,6 +39,19 @@ pub trait Domain: Send + Sync {
     /// Dimensionless distance of `(q, qd)` beyond the covered region; 0 inside.
     fn distance(&self, q: &[f64], qd: &[f64]) -> f64;
 
+    /// [`distance`](Self::distance) of every state of `states` into `out` (one per state; the
+    /// accelerations are not read). The default asks state by state; a domain with a faster
+    /// batch overrides it with the same values.
+    fn distances(&self, states: &StateBatch<'_>, out: &mut [f64]) {
+        let n = states.dof();
+        let mut state = [[0.0; crate::robot::MAX_JOINTS]; 3];
+        for (s, o) in out[..states.len()].iter_mut().enumerate() {
+            let [q, qd, qdd] = &mut state;
+            states.state(s, &mut q[..n], &mut qd[..n], &mut qdd[..n]);
+            *o = self.distance(&q[..n], &qd[..n]);
+        }
+    }
+
     /// Per joint the `[min, max]` of `q`, `qd` and `qdd` the model has seen, if it knows them.
     fn ranges(&self) -> Option<DomainRanges<'_>> {
         None

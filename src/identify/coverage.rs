@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize};
 
 use super::rbf::farthest_point_order;
 use super::{IdentifyError, Samples};
-use crate::robot::Robot;
+use crate::dynamics::StateBatch;
+use crate::robot::{MAX_JOINTS, Robot};
 
 /// Most centres of the distance measure.
 pub const CENTRES: usize = 128;
@@ -200,7 +201,52 @@ impl Coverage {
             }
             best = best.min(d2);
         }
-        let d = best.sqrt() - self.radius;
+        self.beyond(best)
+    }
+
+    /// [`distance`](Self::distance) of every state of `states` into `out` (one per state), to
+    /// the bit: each state's scaled inputs are those `distance` computes, and its squared
+    /// distance to each centre is summed in the same order, only many states at once (the
+    /// states of a block in the vector lanes), so that a batch costs a fraction of the states
+    /// one by one. States of another joint count get infinity, as in `distance`.
+    ///
+    /// # Panics
+    ///
+    /// If `out` holds fewer values than `states` (a caller's bug).
+    pub fn distances(&self, states: &StateBatch<'_>, out: &mut [f64]) {
+        let (n, len) = (self.dof(), states.len());
+        let out = &mut out[..len];
+        if states.dof() != n || n > MAX_JOINTS {
+            out.fill(f64::INFINITY);
+            return;
+        }
+        let mut x = [0.0; 2 * MAX_JOINTS * BLOCK];
+        let mut s0 = 0;
+        while s0 < len {
+            let s = BLOCK.min(len - s0);
+            for j in 0..n {
+                let [q, qd, _] = states.joint(j, s0, s);
+                let (xq, xv) = (j * BLOCK, (n + j) * BLOCK);
+                for (k, (q, qd)) in q.iter().zip(qd).enumerate() {
+                    x[xq + k] = q / self.scale[j];
+                    x[xv + k] = qd / self.scale[n + j];
+                }
+                // Padding lanes: finite and never read back.
+                x[xq + s..xq + BLOCK].fill(0.0);
+                x[xv + s..xv + BLOCK].fill(0.0);
+            }
+            let mut best = [f64::INFINITY; BLOCK];
+            nearest(&self.centres, n, &x, &mut best);
+            for (o, b) in out[s0..s0 + s].iter_mut().zip(&best) {
+                *o = self.beyond(*b);
+            }
+            s0 += s;
+        }
+    }
+
+    /// `max(0, sqrt(d2) - radius)` of the least squared distance `d2`, infinity if NaN.
+    fn beyond(&self, d2: f64) -> f64 {
+        let d = d2.sqrt() - self.radius;
         if d.is_nan() {
             f64::INFINITY
         } else {
@@ -265,9 +311,59 @@ impl Coverage {
     }
 }
 
+/// States per block of [`Coverage::distances`].
+const BLOCK: usize = 32;
+
+/// The least squared distance of each of a block's [`BLOCK`] states (scaled inputs `x`,
+/// `2 n x BLOCK`, input-major) to the `centres` (`k x 2n` row-major) into `best`, each state's
+/// sum in the order of [`Coverage::distance`]. With AVX when the CPU has it (the same
+/// operations, four lanes; nothing is fused).
+fn nearest(centres: &[f64], n: usize, x: &[f64; 2 * MAX_JOINTS * BLOCK], best: &mut [f64; BLOCK]) {
+    #[inline(always)]
+    fn body(centres: &[f64], n: usize, x: &[f64; 2 * MAX_JOINTS * BLOCK], best: &mut [f64; BLOCK]) {
+        for c in centres.chunks_exact(2 * n) {
+            let mut d2 = [0.0; BLOCK];
+            for j in 0..n {
+                let (cq, cv) = (c[j], c[n + j]);
+                let xq = &x[j * BLOCK..(j + 1) * BLOCK];
+                let xv = &x[(n + j) * BLOCK..(n + j + 1) * BLOCK];
+                for ((d, q), v) in d2.iter_mut().zip(xq).zip(xv) {
+                    let (a, b) = (q - cq, v - cv);
+                    *d += a * a + b * b;
+                }
+            }
+            for (b, d) in best.iter_mut().zip(&d2) {
+                *b = b.min(*d);
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn avx(
+            centres: &[f64],
+            n: usize,
+            x: &[f64; 2 * MAX_JOINTS * BLOCK],
+            best: &mut [f64; BLOCK],
+        ) {
+            body(centres, n, x, best);
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX, checked just above.
+            unsafe { avx(centres, n, x, best) };
+            return;
+        }
+    }
+    body(centres, n, x, best);
+}
+
 impl crate::dynamics::Domain for Coverage {
     fn distance(&self, q: &[f64], qd: &[f64]) -> f64 {
         Coverage::distance(self, q, qd)
+    }
+
+    fn distances(&self, states: &StateBatch<'_>, out: &mut [f64]) {
+        Coverage::distances(self, states, out);
     }
 
     fn ranges(&self) -> Option<crate::dynamics::DomainRanges<'_>> {
@@ -329,6 +425,51 @@ mod tests {
                 .outside
         );
         assert!(cov.check(&[0.5], &[0.5], &[0.0]).outside);
+    }
+
+    #[test]
+    fn a_batch_of_distances_is_each_distance_to_the_bit() {
+        let set = line(300);
+        let cov = Coverage::new(&set.view(), vec![1.0; 6]).unwrap();
+        // 77 states (two full blocks and a part): on the data, near it, far from it, one NaN.
+        let len = 77;
+        let (mut q, mut qd) = (vec![0.0; 2 * len], vec![0.0; 2 * len]);
+        for s in 0..len {
+            let x = (s % 40) as f64 / 39.0;
+            q[s] = x;
+            q[len + s] = if s % 3 == 0 { 0.0 } else { 0.4 * x * x };
+            qd[s] = if s % 2 == 0 { 0.5 } else { 0.5 - x };
+            qd[len + s] = if s % 5 == 0 { 0.0 } else { -0.1 * x };
+        }
+        q[len + 11] = f64::NAN;
+        let qdd = vec![0.0; 2 * len];
+        let states = StateBatch::new(2, len, &q, &qd, &qdd);
+        let mut out = vec![-1.0; len];
+        cov.distances(&states, &mut out);
+        let (mut inside, mut outside) = (0, 0);
+        for s in 0..len {
+            let one = cov.distance(&[q[s], q[len + s]], &[qd[s], qd[len + s]]);
+            assert_eq!(
+                out[s].to_bits(),
+                one.to_bits(),
+                "state {s}: {} vs {one}",
+                out[s]
+            );
+            if one == 0.0 {
+                inside += 1;
+            } else if one.is_finite() {
+                outside += 1;
+            }
+        }
+        assert!(
+            inside > 5 && outside > 5,
+            "{inside} inside, {outside} outside"
+        );
+        assert_eq!(out[11], f64::INFINITY);
+        // States of another joint count are never inside, as one by one.
+        let states = StateBatch::new(1, len, &q, &qd, &qdd);
+        cov.distances(&states, &mut out);
+        assert!(out.iter().all(|d| *d == f64::INFINITY));
     }
 
     #[test]

@@ -36,7 +36,18 @@ pub struct Gate {
 impl Gate {
     /// The residual's weight at `(q, qd)`, in `[0, 1]`.
     pub fn weight(&self, q: &[f64], qd: &[f64]) -> f64 {
-        let d = self.coverage.distance(q, qd);
+        self.of_distance(self.coverage.distance(q, qd))
+    }
+
+    /// [`weight`](Self::weight) of every state of `states` into `out` (one per state).
+    pub fn weights(&self, states: &StateBatch<'_>, out: &mut [f64]) {
+        self.coverage.distances(states, out);
+        for w in &mut out[..states.len()] {
+            *w = self.of_distance(*w);
+        }
+    }
+
+    fn of_distance(&self, d: f64) -> f64 {
         if d <= 0.0 {
             1.0
         } else if d.is_finite() {
@@ -153,16 +164,21 @@ impl GreyBoxModel {
         } else {
             self.residual.inverse_dynamics_batch(states, tau, scratch);
         }
+        // The residual is done with the scratch: it now holds the gate's weights.
+        if scratch.len() < len {
+            scratch.resize(len, 0.0);
+        }
+        let weights = &mut scratch[..len];
+        match &self.gate {
+            Some(g) => g.weights(&states, weights),
+            None => weights.fill(1.0),
+        }
         let mut state = [[0.0; MAX_JOINTS]; 4];
-        for s in 0..len {
+        for (s, &w) in weights.iter().enumerate() {
             let [sq, sqd, sqdd, st] = &mut state;
             states.state(s, &mut sq[..n], &mut sqd[..n], &mut sqdd[..n]);
             self.physical
                 .inverse_dynamics(&sq[..n], &sqd[..n], &sqdd[..n], &mut st[..n]);
-            let w = self
-                .gate
-                .as_ref()
-                .map_or(1.0, |g| g.weight(&sq[..n], &sqd[..n]));
             for i in 0..n {
                 tau[i * len + s] = st[i] + w * tau[i * len + s];
             }

@@ -300,10 +300,20 @@ mod held_out {
         // The document round-trips with its coverage and gate; the batch agrees.
         let back = crate::identify::model::ModelDocument::from_json(&doc.to_json()).unwrap();
         assert_eq!(back, doc);
-        let len = 7;
+        // States far from the data and the log's own (near it, some partly faded), across
+        // several blocks of the batched distances.
+        let len = 77;
+        let state = |s: usize| {
+            if s.is_multiple_of(2) {
+                let (q, qd, qdd, _) = far.view().row(s);
+                (q, qd, qdd)
+            } else {
+                (data.q(7 * s), data.qd(7 * s), data.qdd(7 * s))
+            }
+        };
         let mut cols = [vec![0.0; 6 * len], vec![0.0; 6 * len], vec![0.0; 6 * len]];
         for s in 0..len {
-            let (q, qd, qdd, _) = far.view().row(s);
+            let (q, qd, qdd) = state(s);
             for j in 0..6 {
                 cols[0][j * len + s] = q[j];
                 cols[1][j * len + s] = qd[j];
@@ -313,8 +323,18 @@ mod held_out {
         let mut batch = vec![0.0; 6 * len];
         let states = StateBatch::new(6, len, &cols[0], &cols[1], &cols[2]);
         doc.inverse_dynamics_batch(states, &mut batch, &mut Vec::new());
+        let gate = grey.gate.as_ref().expect("a gate");
+        let mut weights = vec![f64::NAN; len];
+        gate.weights(&states, &mut weights);
+        let faded = weights.iter().filter(|w| **w > 0.0 && **w < 1.0).count();
+        assert!(faded > 0, "no state partly faded: {weights:?}");
         for s in 0..len {
-            let (q, qd, qdd, _) = far.view().row(s);
+            let (q, qd, qdd) = state(s);
+            assert_eq!(
+                weights[s].to_bits(),
+                gate.weight(q, qd).to_bits(),
+                "state {s}"
+            );
             doc.inverse_dynamics(q, qd, qdd, &mut a);
             for j in 0..6 {
                 assert!((batch[j * len + s] - a[j]).abs() <= 1e-9 * (1.0 + a[j].abs()));

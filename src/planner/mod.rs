@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use utoipa::ToSchema;
 
-use crate::dynamics::{DomainRanges, InverseDynamics};
+use crate::dynamics::{DomainRanges, InverseDynamics, StateBatch};
 use crate::energy::{self, EnergyError, EnergyModel, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::{self, Algorithm, Bounds, Cuckoo, Iwoa, Objective, Settings, Woa};
@@ -463,17 +463,16 @@ pub(crate) fn domain_report(
 ) -> DomainReport {
     let quad = Quadrature::reporting();
     let (mut max_distance, mut outside_time, mut total_time) = (0.0f64, 0.0, 0.0);
+    let mut distance = vec![0.0; quad.len()];
     for traj in segments {
-        let n = traj.dof();
-        let (mut q, mut qd, mut qdd) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        for (x, w) in quad.nodes.iter().zip(&quad.weights) {
-            if traj
-                .eval(x * traj.duration, &mut q, &mut qd, &mut qdd)
-                .is_ok()
-            {
-                let d = domain.distance(&q, &qd);
-                max_distance = max_distance.max(d);
-                if d > 0.0 {
+        let times: Vec<f64> = quad.nodes.iter().map(|x| x * traj.duration).collect();
+        let states = crate::energy::States::kinematics(*traj, &times);
+        let batch = StateBatch::new(traj.dof(), times.len(), &states.q, &states.qd, &states.qdd);
+        domain.distances(&batch, &mut distance);
+        for ((d, w), valid) in distance.iter().zip(&quad.weights).zip(&states.valid) {
+            if *valid {
+                max_distance = max_distance.max(*d);
+                if *d > 0.0 {
                     outside_time += w * traj.duration;
                 }
             }
