@@ -810,12 +810,27 @@ impl Limits<'_> {
 /// applies as `avoid` to `dynamics` and the model knows its data's ranges, within the fence
 /// `narrow` draws from the robot's ratings and those ranges, and again within the robot's own
 /// ratings if that is infeasible; otherwise within the robot's ratings only.
-pub(crate) fn fenced<T>(
+///
+/// The passes run on a thread of the current rayon pool (the global one unless the caller
+/// installed its own), so that the search's parallel parts are joins between that pool's
+/// threads rather than hand-overs from a thread outside it, and its serial parts (the line
+/// searches) can share a batch with the pool's other thread.
+pub(crate) fn fenced<T: Send>(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     requested: DomainPolicy,
-    narrow: impl Fn(&JointRatings, &DomainRanges<'_>) -> JointRatings,
-    pass: impl Fn(Limits<'_>) -> Result<T, PlanError>,
+    narrow: impl Fn(&JointRatings, &DomainRanges<'_>) -> JointRatings + Sync,
+    pass: impl Fn(Limits<'_>) -> Result<T, PlanError> + Sync,
+) -> Result<T, PlanError> {
+    rayon::scope(|_| fenced_here(robot, dynamics, requested, &narrow, &pass))
+}
+
+fn fenced_here<T>(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    requested: DomainPolicy,
+    narrow: &dyn Fn(&JointRatings, &DomainRanges<'_>) -> JointRatings,
+    pass: &dyn Fn(Limits<'_>) -> Result<T, PlanError>,
 ) -> Result<T, PlanError> {
     let own = JointRatings::of(robot);
     let policy = requested.applied_to(dynamics);

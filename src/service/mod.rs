@@ -18,7 +18,8 @@
 //!
 //! `compute` runs the work with `spawn_blocking` behind a semaphore of `--plan-workers`
 //! permits: at most that many CPU-heavy calls run at once, later ones wait in FIFO order (the
-//! semaphore is fair) while the async threads keep answering cheap requests. A request that is
+//! semaphore is fair) while the async threads keep answering cheap requests. Each call runs
+//! inside a rayon pool of its own permit (`ComputePools`), where its parallel parts run. A request that is
 //! dropped while its work runs (client gone, request timeout) raises the work's cancel flag,
 //! which the planner checks every iteration, so abandoned plans stop early and free their
 //! permit.
@@ -148,8 +149,57 @@ pub struct AppState {
     metrics: PrometheusHandle,
     models: Arc<ModelCache>,
     compute: Arc<tokio::sync::Semaphore>,
+    pools: Arc<ComputePools>,
     jobs: Arc<JobRunner>,
     store_health: Arc<StoreHealth>,
+}
+
+/// The thread pools of the compute permits, one per permit in use (built on first need, kept
+/// for the next call).
+///
+/// A call runs inside a pool of its own, so its parallel parts (rayon) share threads with no
+/// other call's: on one shared pool a thread waiting for a part of its own plan takes up any
+/// queued work, another request's whole plan included, and answers only when that is done too
+/// (measured: the p99 of plans with 4 connections grew by about 60 % on one pool). A call alone
+/// still has every core, and its joins are a pool thread's (cheap), not a hand-over from the
+/// blocking thread.
+struct ComputePools {
+    idle: std::sync::Mutex<Vec<rayon::ThreadPool>>,
+    /// Threads per pool: the global pool's (the cores, or `RAYON_NUM_THREADS`).
+    threads: usize,
+}
+
+impl ComputePools {
+    fn new() -> Self {
+        Self {
+            idle: std::sync::Mutex::new(Vec::new()),
+            threads: rayon::current_num_threads(),
+        }
+    }
+
+    /// Runs `f` inside an idle pool (a new one if none is idle; on the global pool if no
+    /// thread can be started). The caller holds a compute permit, so there are never more
+    /// pools than permits.
+    fn run<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+        let idle = self.idle.lock().unwrap_or_else(|e| e.into_inner()).pop();
+        let pool = idle.or_else(|| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(self.threads)
+                .thread_name(|i| format!("jouleplan-compute-{i}"))
+                .build()
+                .map_err(|e| tracing::warn!("no compute pool ({e}): running on the global one"))
+                .ok()
+        });
+        let Some(pool) = pool else {
+            return f();
+        };
+        let out = pool.install(f);
+        self.idle
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(pool);
+        out
+    }
 }
 
 /// How long after a store call failed as unavailable (disk full, read-only, failing) `/readyz`
@@ -209,6 +259,7 @@ impl AppState {
             metrics,
             models: Arc::new(ModelCache::default()),
             compute: Arc::new(tokio::sync::Semaphore::new(workers)),
+            pools: Arc::new(ComputePools::new()),
             jobs,
             store_health: Arc::new(StoreHealth::default()),
         }
@@ -230,7 +281,7 @@ impl AppState {
     }
 
     /// Runs CPU-heavy work on the blocking pool once one of the `plan_workers` permits is free,
-    /// inside the request's tracing span. `f` gets a cancel flag that is raised if the request
+    /// inside the request's tracing span and a compute pool of its own ([`ComputePools`]). `f` gets a cancel flag that is raised if the request
     /// is dropped before the work ends. A panic in `f` is a 500.
     pub async fn compute<T, F>(&self, what: &'static str, f: F) -> Result<T, ApiError>
     where
@@ -246,10 +297,11 @@ impl AppState {
         let cancel = Arc::new(AtomicBool::new(false));
         let _guard = CancelOnDrop(cancel.clone());
         let span = tracing::Span::current();
+        let pools = self.pools.clone();
         let joined = tokio::task::spawn_blocking(move || {
             // The permit is held until the work ends, even if the request is gone.
             let _permit = permit;
-            span.in_scope(|| f(&cancel))
+            span.in_scope(|| pools.run(|| f(&cancel)))
         })
         .await;
         joined.map_err(|e| ApiError::Internal(format!("{what} did not finish: {e}")))

@@ -23,8 +23,10 @@
 //!
 //! The layers' work is in `activation`, the products in `gemm` (register tiles
 //! over weights transposed once when the model is built, AVX-512 or AVX2 when present). A
-//! state's torque depends on that state alone, not on its block. No allocation once `scratch`
-//! has grown to one block's size.
+//! state's torque depends on that state alone, not on its block, so a batch of one block that
+//! would run on one core (a line search's single candidate) is split in two parts for two
+//! threads ([`split_point`]), each with its own part of `scratch`. No allocation once
+//! `scratch` has grown to one block's size.
 
 use std::cell::RefCell;
 
@@ -561,7 +563,6 @@ impl Vectorised for Torques<'_> {
     #[inline(always)]
     fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
         let (p, len) = (&self.model.p, self.states.len());
-        let n = p.dof;
         let need = Block::scratch_len(p, CHUNK.min(len));
         if self.scratch.len() < need {
             self.scratch.resize(need, 0.0);
@@ -569,23 +570,93 @@ impl Vectorised for Torques<'_> {
         let mut s0 = 0;
         while s0 < len {
             let s = CHUNK.min(len - s0);
-            let mut b = Block::carve(self.scratch, p, s);
-            let eval = Eval {
-                ctx: Ctx {
-                    isa,
-                    ld: b.ld,
-                    accuracy: self.accuracy,
+            let part = (s0, s);
+            let tau = &mut *self.tau;
+            block(
+                isa,
+                self.model,
+                self.accuracy,
+                self.states,
+                part,
+                self.scratch,
+                |i, col| {
+                    tau[i * len + s0..i * len + s0 + s].copy_from_slice(col);
                 },
-                model: self.model,
-            };
-            eval.load(&mut b, self.states, s0);
-            eval.torques(&mut b);
-            for i in 0..n {
-                self.tau[i * len + s0..i * len + s0 + s].copy_from_slice(b.col(b.out, i));
-            }
+            );
             s0 += s;
         }
     }
+}
+
+/// The torques of states `s0 .. s0 + s` (at most one block), joint `i`'s handed to
+/// `write(i, column)`.
+#[inline(always)]
+fn block<const WIDE: bool, const FMA: bool>(
+    isa: Isa<WIDE, FMA>,
+    model: &RbfModel,
+    accuracy: Accuracy,
+    states: &StateBatch<'_>,
+    (s0, s): (usize, usize),
+    scratch: &mut [f64],
+    mut write: impl FnMut(usize, &[f64]),
+) {
+    let mut b = Block::carve(scratch, &model.p, s);
+    let eval = Eval {
+        ctx: Ctx {
+            isa,
+            ld: b.ld,
+            accuracy,
+        },
+        model,
+    };
+    eval.load(&mut b, states, s0);
+    eval.torques(&mut b);
+    for i in 0..model.p.dof {
+        write(i, b.col(b.out, i));
+    }
+}
+
+/// One part of a batch split in two ([`RbfModel::predict_with`]): states `s0 .. s0 + s`, joint
+/// `i`'s torques into `tau[i]`.
+struct Part<'a, 't> {
+    model: &'a RbfModel,
+    states: &'a StateBatch<'a>,
+    part: (usize, usize),
+    tau: &'a mut [&'t mut [f64]],
+    scratch: &'a mut [f64],
+    accuracy: Accuracy,
+}
+
+impl Vectorised for Part<'_, '_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
+        let tau = self.tau;
+        block(
+            isa,
+            self.model,
+            self.accuracy,
+            self.states,
+            self.part,
+            self.scratch,
+            |i, col| {
+                tau[i].copy_from_slice(col);
+            },
+        );
+    }
+}
+
+/// States per part below which a batch is not split between threads: a part of 16 states
+/// takes about 20 us with the shipped model, several times the cost of handing it over.
+const SPLIT_MIN: usize = 16;
+
+/// Where a batch of `len` states is split in two for two threads, if it is: a batch of one
+/// block that would otherwise run on one core (a line search's single candidate, 36 states),
+/// at a multiple of [`PAD`] so that the parts' padded rows are the whole's.
+pub(super) fn split_point(len: usize) -> Option<usize> {
+    let first = len / 2 / PAD * PAD;
+    (len <= CHUNK && first >= SPLIT_MIN && rayon::current_num_threads() > 1).then_some(first)
 }
 
 /// Steps 1 and 3 on one state: the triangle of `M^`.
@@ -654,6 +725,41 @@ impl RbfModel {
     ) {
         let n = self.p.dof;
         states.check(n, tau);
+        let len = states.len();
+        if let Some(first) = split_point(len) {
+            // Two parts on two threads, each into its own rows of `tau` and its own scratch.
+            let (na, nb) = (
+                Block::scratch_len(&self.p, first),
+                Block::scratch_len(&self.p, len - first),
+            );
+            if scratch.len() < na + nb {
+                scratch.resize(na + nb, 0.0);
+            }
+            let (sa, sb) = scratch.split_at_mut(na);
+            let mut a: [&mut [f64]; MAX_DOF] = Default::default();
+            let mut b: [&mut [f64]; MAX_DOF] = Default::default();
+            for ((row, a), b) in tau[..n * len].chunks_exact_mut(len).zip(&mut a).zip(&mut b) {
+                (*a, *b) = row.split_at_mut(first);
+            }
+            let part = |part, tau, scratch| Part {
+                model: self,
+                states,
+                part,
+                tau,
+                scratch,
+                accuracy,
+            };
+            rayon::join(
+                || dispatch(part((0, first), &mut a[..n], sa), kernels),
+                || {
+                    dispatch(
+                        part((first, len - first), &mut b[..n], &mut sb[..nb]),
+                        kernels,
+                    )
+                },
+            );
+            return;
+        }
         let job = Torques {
             model: self,
             states,

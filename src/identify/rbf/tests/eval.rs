@@ -282,6 +282,47 @@ fn a_state_does_not_depend_on_its_neighbours_in_the_batch() {
     assert_eq!(part, tail(&all));
 }
 
+/// A batch of one block is split between two threads (a line search's single candidate): each
+/// part's torques are the states' own, to the bit, in both precisions.
+#[test]
+fn a_batch_split_between_threads_is_its_states_one_by_one() {
+    use crate::identify::rbf::eval::split_point;
+    let m = fixture();
+    let n = m.dof();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        assert_eq!(split_point(36), Some(16));
+        assert_eq!(split_point(CHUNK + 1), None);
+        assert_eq!(split_point(31), None);
+        for len in [32, 36, 77, CHUNK] {
+            let [q, qd, qdd] = states(n, len, 11 + len as u64);
+            let batch = StateBatch::new(n, len, &q, &qd, &qdd);
+            let (mut full, mut ranking) = (vec![f64::NAN; n * len], vec![f64::NAN; n * len]);
+            let mut scratch = Vec::new();
+            m.inverse_dynamics_batch(batch, &mut full, &mut scratch);
+            m.inverse_dynamics_batch_ranking(batch, &mut ranking, &mut scratch);
+            let (mut a, mut b, mut c) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+            let (mut one, mut one_ranking) = (vec![0.0; n], vec![0.0; n]);
+            for s in 0..len {
+                for i in 0..n {
+                    (a[i], b[i], c[i]) = (q[i * len + s], qd[i * len + s], qdd[i * len + s]);
+                }
+                let single = StateBatch::one(&a, &b, &c);
+                m.inverse_dynamics_batch(single, &mut one, &mut scratch);
+                m.inverse_dynamics_batch_ranking(single, &mut one_ranking, &mut scratch);
+                for i in 0..n {
+                    let at = i * len + s;
+                    assert_eq!(full[at].to_bits(), one[i].to_bits(), "len {len}, state {s}");
+                    assert_eq!(ranking[at].to_bits(), one_ranking[i].to_bits());
+                }
+            }
+        }
+    });
+}
+
 /// The single-state path reuses its thread's scratch: it gives the same bits every time, also
 /// after a larger model used the buffer.
 #[test]
