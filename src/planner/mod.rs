@@ -1016,29 +1016,23 @@ pub(super) fn search(
         quad,
         smooth,
     };
-    let objective_with = |panels, points| {
+    // The swarm, the pair grid and both sweeps rank candidates without differencing, on the
+    // model's ranking evaluation (single-precision kernels for the RBF identifier); the
+    // refinement and every reported figure use the full evaluation.
+    let ranking = crate::dynamics::Ranking(dynamics);
+    let ranked = |panels, points| {
         PlanObjective::new(
-            integrand(Quadrature::composite(panels, points), None),
+            Integrand {
+                dynamics: &ranking,
+                ..integrand(Quadrature::composite(panels, points), None)
+            },
             &req.start,
             &req.goal,
             limits,
             (t_lo, t_hi),
         )
     };
-    // The swarm, the pair grid and the coarse sweep rank candidates without differencing, on
-    // the model's ranking evaluation (single-precision kernels for the RBF identifier); the
-    // fine sweep, the refinement and every reported figure use the full evaluation.
-    let ranking = crate::dynamics::Ranking(dynamics);
-    let objective = PlanObjective::new(
-        Integrand {
-            dynamics: &ranking,
-            ..integrand(Quadrature::composite(SWARM_PANELS, SWARM_POINTS), None)
-        },
-        &req.start,
-        &req.goal,
-        limits,
-        (t_lo, t_hi),
-    );
+    let objective = ranked(SWARM_PANELS, SWARM_POINTS);
     let bounds = Bounds::new(vec![0.0; objective.dim()], vec![1.0; objective.dim()])
         .map_err(|e| PlanError::invalid(FieldPath::key("start"), e.to_string()))?;
     let o = &req.optimizer;
@@ -1065,7 +1059,7 @@ pub(super) fn search(
         let (x, v, pair_evals) = pair_grid(&objective, &result.best_x, result.best_value);
         let (x, _, coarse_evals) = polish(&objective, &x, Some(v), 1, true);
         let coarse_evals = coarse_evals + pair_evals;
-        let fine = objective_with(POLISH_PANELS, POLISH_POINTS);
+        let fine = ranked(POLISH_PANELS, POLISH_POINTS);
         let (x, _, evals) = polish(&fine, &x, None, 1, false);
         let evals = evals + coarse_evals;
         (x, evals)
