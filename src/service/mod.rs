@@ -19,10 +19,10 @@
 //! `compute` runs the work with `spawn_blocking` behind a semaphore of `--plan-workers`
 //! permits: at most that many CPU-heavy calls run at once, later ones wait in FIFO order (the
 //! semaphore is fair) while the async threads keep answering cheap requests. Each call runs
-//! inside a rayon pool of its own permit (`ComputePools`), where its parallel parts run. A request that is
-//! dropped while its work runs (client gone, request timeout) raises the work's cancel flag,
-//! which the planner checks every iteration, so abandoned plans stop early and free their
-//! permit.
+//! inside a rayon pool of its own permit (`ComputePools`), where its parallel parts run. A
+//! request that is dropped while its work runs (client gone, request timeout) raises the
+//! work's cancel flag, which the planner checks every iteration, so abandoned plans stop early
+//! and free their permit.
 //!
 //! Training runs in the background: [`AppState`] owns the [`JobRunner`], whose workers train
 //! on their own threads ([`runner`]); the handlers of [`datasets`] and [`jobs`] only queue,
@@ -281,8 +281,9 @@ impl AppState {
     }
 
     /// Runs CPU-heavy work on the blocking pool once one of the `plan_workers` permits is free,
-    /// inside the request's tracing span and a compute pool of its own ([`ComputePools`]). `f` gets a cancel flag that is raised if the request
-    /// is dropped before the work ends. A panic in `f` is a 500.
+    /// inside the request's tracing span and a compute pool of its own (`ComputePools`). `f`
+    /// gets a cancel flag that is raised if the request is dropped before the work ends. A
+    /// panic in `f` is a 500.
     pub async fn compute<T, F>(&self, what: &'static str, f: F) -> Result<T, ApiError>
     where
         T: Send + 'static,

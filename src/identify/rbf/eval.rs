@@ -25,7 +25,7 @@
 //! over weights transposed once when the model is built, AVX-512 or AVX2 when present). A
 //! state's torque depends on that state alone, not on its block, so a batch of one block that
 //! would run on one core (a line search's single candidate) is split in two parts for two
-//! threads ([`split_point`]), each with its own part of `scratch`. No allocation once
+//! threads (`split_point`), each with its own part of `scratch`. No allocation once
 //! `scratch` has grown to one block's size.
 
 use std::cell::RefCell;

@@ -1,5 +1,9 @@
+use super::super::objective::{Integrand, Smoothing};
+use super::fly_by::*;
 use super::*;
 use crate::dynamics::RigidBodyModel;
+use crate::optim::Objective;
+use crate::trajectory::SegmentFamily;
 
 const FIXTURE: &str = include_str!("../../../fixtures/robots/food-robot-6dof.json");
 
