@@ -570,14 +570,13 @@ impl Vectorised for Torques<'_> {
         let mut s0 = 0;
         while s0 < len {
             let s = CHUNK.min(len - s0);
-            let part = (s0, s);
             let tau = &mut *self.tau;
             block(
                 isa,
                 self.model,
                 self.accuracy,
                 self.states,
-                part,
+                (s0, s),
                 self.scratch,
                 |i, col| {
                     tau[i * len + s0..i * len + s0 + s].copy_from_slice(col);

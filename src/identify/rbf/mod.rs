@@ -63,9 +63,9 @@
 //! weights. The dense products go through nalgebra's blocked gemm (matrixmultiply) on strided
 //! views (`tr_mul` is a dot product per entry and several times slower), the Gram matrix and
 //! the Schur complement's products only for their lower half, and the reduced system is
-//! factored by a blocked Cholesky ([`cholesky_lower`]). The fit's per-joint products and strips run in parallel (rayon,
-//! each the product it would be alone) and the optimiser evaluates whales in parallel;
-//! everything is deterministic.
+//! factored by a blocked Cholesky ([`cholesky_lower`]). The fit's per-joint products and
+//! strips run in parallel (rayon, each the product it would be alone) and the optimiser
+//! evaluates whales in parallel; everything is deterministic.
 
 //!
 //! **Files.** [`model`]: the model and its document (kernels, layers, forms, normalisation,

@@ -45,12 +45,12 @@
 //!   input-weight sharpness in turn, a step kept when it lowers the validation RMSE, within
 //!   [`REFINE_MAX_FITS`] fits (a trial that leaves the M layer as it is reuses the best fit's
 //!   M-side products, [`rbf::fit::FitParts`]). The search's small networks are a cheap but
-//!   biased proxy: on the reference dataset they prefer inverse multiquadrics, narrow spreads and a heavy ridge,
-//!   while the final networks do best with mostly Gaussian neurons about three to four centre
-//!   spacings wide and a ridge near round-off (smooth functions are approximated best near the
-//!   flat limit of the Gaussian). The refinement cut the default preset's noise-free test
-//!   error from 1.83 % to 1.12 % of the torque's standard deviation (seed 7). Both stages
-//!   report progress and can be cancelled.
+//!   biased proxy: on the reference dataset they prefer inverse multiquadrics, narrow spreads
+//!   and a heavy ridge, while the final networks do best with mostly Gaussian neurons about
+//!   three to four centre spacings wide and a ridge near round-off (smooth functions are
+//!   approximated best near the flat limit of the Gaussian). The refinement cut the default
+//!   preset's noise-free test error from 1.83 % to 1.12 % of the torque's standard deviation
+//!   (seed 7). Both stages report progress and can be cancelled.
 //!
 //!   **Potential gravity (opt-in).** With [`Gravity::Potential`] the search still judges whales
 //!   with a per-joint G network (at the search's size a potential is a poor proxy: 120
