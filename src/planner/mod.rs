@@ -868,57 +868,27 @@ fn plan_within(
     let power = PowerModel::new(robot, req.energy_model)?;
     let (own, ratings) = (limits.own, limits.ratings());
     let within_ranges = limits.covered.is_some();
-    let Searched {
-        trajectory: best,
-        assessment,
-        mut solver,
-    } = search(robot, dynamics, &power, req, ratings, cancel)?;
-    let quad = Quadrature::reporting();
+    // The baselines depend on the move and its duration only, so with a fixed duration they
+    // are computed beside the search's line searches ([`search_beside`]) and kept if the
+    // plan's duration is that one, as it always is.
+    let fixed = match req.duration {
+        DurationSpec::Fixed(t) => Some(req.control_period_s.map_or(t, |p| round_to_ticks(t, p))),
+        DurationSpec::Range(..) => None,
+    };
+    let (
+        Searched {
+            trajectory: best,
+            assessment,
+            mut solver,
+        },
+        early,
+    ) = search_beside(robot, dynamics, &power, req, ratings, cancel, || {
+        fixed.map(|tf| (tf, baselines(robot, dynamics, &power, req, own, tf)))
+    })?;
     let tf = best.duration;
-    let cubic = Trajectory::cubic(&req.start, &req.goal, tf)
-        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
-    let quintic = Trajectory::quintic(&req.start, &req.goal, tf)
-        .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
-    let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
-        Ok(Baseline {
-            polynomials: coefficients(t),
-            pieces: Vec::new(),
-            assessment: assess(robot, dynamics, &power, t, &quad)?,
-        })
-    };
-    let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
-        let Some(p) = p else {
-            return Ok(None);
-        };
-        Ok(Some(Baseline {
-            polynomials: Vec::new(),
-            pieces: p
-                .pieces
-                .iter()
-                .zip(&p.starts)
-                .map(|(piece, &start_s)| BaselinePiece {
-                    start_s,
-                    duration_s: piece.duration,
-                    polynomials: coefficients(piece),
-                })
-                .collect(),
-            assessment: assess(robot, dynamics, &power, &p, &quad)?,
-        }))
-    };
-    let goal_err =
-        |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
-    let trapezoid =
-        trajectory::trapezoid(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
-    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
-    let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
-        || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
-        || rayon::join(|| profile(trapezoid), || profile(s_curve)),
-    );
-    let baselines = Baselines {
-        cubic: cubic?,
-        quintic: quintic?,
-        trapezoid: trapezoid?,
-        s_curve: s_curve?,
+    let baselines = match early {
+        Some((t, b)) if t.to_bits() == tf.to_bits() => b?,
+        _ => baselines(robot, dynamics, &power, req, own, tf)?,
     };
     let saving = |b: &Baseline| {
         100.0 * (b.assessment.energy_j - assessment.energy_j) / b.assessment.energy_j
@@ -959,6 +929,63 @@ fn plan_within(
     })
 }
 
+/// The baselines of a plan at duration `tf`: the cubic and quintic through the same end
+/// points, and the synchronised trapezoid and S-curve within the robot's own ratings `own`,
+/// each with its assessment on the reporting rule.
+fn baselines(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    req: &PlanRequest,
+    own: &JointRatings,
+    tf: f64,
+) -> Result<Baselines, PlanError> {
+    let quad = Quadrature::reporting();
+    let goal_err =
+        |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
+    let cubic = Trajectory::cubic(&req.start, &req.goal, tf).map_err(goal_err)?;
+    let quintic = Trajectory::quintic(&req.start, &req.goal, tf).map_err(goal_err)?;
+    let baseline = |t: &Trajectory| -> Result<Baseline, PlanError> {
+        Ok(Baseline {
+            polynomials: coefficients(t),
+            pieces: Vec::new(),
+            assessment: assess(robot, dynamics, power, t, &quad)?,
+        })
+    };
+    let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
+        let Some(p) = p else {
+            return Ok(None);
+        };
+        Ok(Some(Baseline {
+            polynomials: Vec::new(),
+            pieces: p
+                .pieces
+                .iter()
+                .zip(&p.starts)
+                .map(|(piece, &start_s)| BaselinePiece {
+                    start_s,
+                    duration_s: piece.duration,
+                    polynomials: coefficients(piece),
+                })
+                .collect(),
+            assessment: assess(robot, dynamics, power, &p, &quad)?,
+        }))
+    };
+    let trapezoid =
+        trajectory::trapezoid(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
+    let s_curve = trajectory::s_curve(&req.start, &req.goal, tf, &own.limits).map_err(goal_err)?;
+    let ((cubic, quintic), (trapezoid, s_curve)) = rayon::join(
+        || rayon::join(|| baseline(&cubic), || baseline(&quintic)),
+        || rayon::join(|| profile(trapezoid), || profile(s_curve)),
+    );
+    Ok(Baselines {
+        cubic: cubic?,
+        quintic: quintic?,
+        trapezoid: trapezoid?,
+        s_curve: s_curve?,
+    })
+}
+
 /// The best trajectory found for one move, its assessment and how the search went (the
 /// solve time is the caller's to fill in).
 pub(super) struct Searched {
@@ -978,6 +1005,23 @@ pub(super) fn search(
     ratings: &JointRatings,
     cancel: Option<&AtomicBool>,
 ) -> Result<Searched, PlanError> {
+    search_beside(robot, dynamics, power, req, ratings, cancel, || ()).map(|(s, ())| s)
+}
+
+/// [`search`], running `beside` on the pool's other thread from the end of the pair grid:
+/// the sweeps that follow are line searches whose candidates are too small to keep two
+/// threads busy, so work that does not depend on the result fills the gaps there instead of
+/// competing with the swarm's parallel batches. `beside` runs only if the search gets that
+/// far.
+pub(super) fn search_beside<R: Send>(
+    robot: &Robot,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    req: &PlanRequest,
+    ratings: &JointRatings,
+    cancel: Option<&AtomicBool>,
+    beside: impl FnOnce() -> R + Send,
+) -> Result<(Searched, R), PlanError> {
     let limits = &ratings.limits;
     let shortest = trajectory::shortest_feasible_duration_joints(&req.start, &req.goal, limits)
         .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?;
@@ -1052,134 +1096,140 @@ pub(super) fn search(
     if result.termination == optim::Termination::Cancelled {
         return Err(PlanError::Cancelled);
     }
-    let (best_x, polish_evaluations) = if o.polish {
-        // Pairs of coordinates on a grid, then one sweep on the swarm's coarse rule, then one
-        // on the fine rule around that point (the coarse rule ranks basins within 0.01 %, so
-        // the fine sweep skips the grid).
-        let (x, v, pair_evals) = pair_grid(&objective, &result.best_x, result.best_value);
-        let (x, _, coarse_evals) = polish(&objective, &x, Some(v), 1, true);
-        let coarse_evals = coarse_evals + pair_evals;
-        let fine = ranked(POLISH_PANELS, POLISH_POINTS);
-        let (x, _, evals) = polish(&fine, &x, None, 1, false);
-        let evals = evals + coarse_evals;
-        (x, evals)
-    } else {
-        (result.best_x.clone(), 0)
-    };
-    let mut quartic = objective
-        .trajectory(&best_x)
-        .ok_or_else(|| PlanError::Infeasible {
-            reason: "the search found no trajectory".into(),
-            shortest_duration_s: Some(shortest),
-        })?;
-    // A free duration on the controller's clock: round the search's duration up to a tick
-    // (down if that leaves the range) and polish the shape at that duration.
-    if let (Some(p), true) = (req.control_period_s, t_lo < t_hi) {
-        let up = round_to_ticks(quartic.duration, p);
-        let tf = if up <= t_hi { up } else { up - p };
-        if tf < t_lo || tf < shortest {
-            return Err(PlanError::invalid(
-                FieldPath::key("control_period_s"),
-                format!(
-                    "no whole number of {p} s ticks lies in the duration range [{t_lo}, {t_hi}] s"
+    // Pairs of coordinates on a grid, then one sweep on the swarm's coarse rule, then one on
+    // the fine rule around that point (the coarse rule ranks basins within 0.01 %, so the
+    // fine sweep skips the grid).
+    let pairs = o
+        .polish
+        .then(|| pair_grid(&objective, &result.best_x, result.best_value));
+    let rest = || -> Result<Searched, PlanError> {
+        let (best_x, polish_evaluations) = if let Some((x, v, pair_evals)) = pairs {
+            let (x, _, coarse_evals) = polish(&objective, &x, Some(v), 1, true);
+            let coarse_evals = coarse_evals + pair_evals;
+            let fine = ranked(POLISH_PANELS, POLISH_POINTS);
+            let (x, _, evals) = polish(&fine, &x, None, 1, false);
+            let evals = evals + coarse_evals;
+            (x, evals)
+        } else {
+            (result.best_x.clone(), 0)
+        };
+        let mut quartic = objective
+            .trajectory(&best_x)
+            .ok_or_else(|| PlanError::Infeasible {
+                reason: "the search found no trajectory".into(),
+                shortest_duration_s: Some(shortest),
+            })?;
+        // A free duration on the controller's clock: round the search's duration up to a tick
+        // (down if that leaves the range) and polish the shape at that duration.
+        if let (Some(p), true) = (req.control_period_s, t_lo < t_hi) {
+            let up = round_to_ticks(quartic.duration, p);
+            let tf = if up <= t_hi { up } else { up - p };
+            if tf < t_lo || tf < shortest {
+                return Err(PlanError::invalid(
+                    FieldPath::key("control_period_s"),
+                    format!(
+                        "no whole number of {p} s ticks lies in the duration range [{t_lo}, {t_hi}] s"
+                    ),
+                ));
+            }
+            let fixed = PlanObjective::new(
+                integrand(Quadrature::composite(POLISH_PANELS, POLISH_POINTS), None),
+                &req.start,
+                &req.goal,
+                limits,
+                (tf, tf),
+            );
+            let (x, _, _) = polish(&fixed, &best_x[..req.start.len()], None, 1, true);
+            quartic = fixed.trajectory(&x).ok_or_else(|| PlanError::Infeasible {
+                reason: format!("no move within the ratings at {tf} s, a whole number of ticks"),
+                shortest_duration_s: Some(shortest),
+            })?;
+        }
+        let quad = Quadrature::reporting();
+        // The start of a richer family's refinement: the quartic optimum, or with acceleration
+        // rest the quintic at the quartic optimum's duration (within the range, above the
+        // quintic's shortest duration).
+        let start = match req.family.rest() {
+            RestToRest::Velocity => quartic,
+            RestToRest::Acceleration => {
+                let tf = quartic.duration.clamp(t_lo, t_hi).max(shortest);
+                Trajectory::quintic(&req.start, &req.goal, tf)
+                    .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?
+            }
+        };
+        let start_assessment = assess(robot, dynamics, power, &start, &quad)?;
+        let (best, assessment, refinement) = if req.family.is_quartic() {
+            (start, start_assessment, None)
+        } else {
+            let refined = refine::refine(
+                integrand,
+                req.family,
+                &start,
+                ratings,
+                o.refine_iterations,
+                cancel,
+            )?
+            .map(|r| {
+                let a = assess(robot, dynamics, power, &r.trajectory, &quad);
+                (r, a)
+            });
+            let start_energy_j = start_assessment.energy_j;
+            match refined {
+                Some((r, Ok(a))) if a.within_limits && a.energy_j < start_energy_j => {
+                    let report = RefinementReport {
+                        iterations: r.iterations,
+                        evaluations: r.evaluations,
+                        start_energy_j,
+                        improvement_percent: 100.0 * (start_energy_j - a.energy_j) / start_energy_j,
+                        accepted: true,
+                        kept_fraction: r.kept,
+                    };
+                    (r.trajectory, a, Some(report))
+                }
+                Some((_, Err(e))) => return Err(e),
+                other => {
+                    let (iterations, evaluations, kept_fraction) =
+                        other.map_or((0, 0, 0.0), |(r, _)| (r.iterations, r.evaluations, r.kept));
+                    let report = RefinementReport {
+                        iterations,
+                        evaluations,
+                        start_energy_j,
+                        improvement_percent: 0.0,
+                        accepted: false,
+                        kept_fraction,
+                    };
+                    (start, start_assessment, Some(report))
+                }
+            }
+        };
+        if !assessment.within_limits {
+            return Err(PlanError::Infeasible {
+                reason: format!(
+                    "no plan within the ratings was found: {}",
+                    assessment.violations.join("; ")
                 ),
-            ));
+                shortest_duration_s: Some(shortest),
+            });
         }
-        let fixed = PlanObjective::new(
-            integrand(Quadrature::composite(POLISH_PANELS, POLISH_POINTS), None),
-            &req.start,
-            &req.goal,
-            limits,
-            (tf, tf),
-        );
-        let (x, _, _) = polish(&fixed, &best_x[..req.start.len()], None, 1, true);
-        quartic = fixed.trajectory(&x).ok_or_else(|| PlanError::Infeasible {
-            reason: format!("no move within the ratings at {tf} s, a whole number of ticks"),
-            shortest_duration_s: Some(shortest),
-        })?;
-    }
-    let quad = Quadrature::reporting();
-    // The start of a richer family's refinement: the quartic optimum, or with acceleration
-    // rest the quintic at the quartic optimum's duration (within the range, above the
-    // quintic's shortest duration).
-    let start = match req.family.rest() {
-        RestToRest::Velocity => quartic,
-        RestToRest::Acceleration => {
-            let tf = quartic.duration.clamp(t_lo, t_hi).max(shortest);
-            Trajectory::quintic(&req.start, &req.goal, tf)
-                .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?
-        }
+        let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
+        Ok(Searched {
+            trajectory: best,
+            assessment,
+            solver: SolverReport {
+                algorithm: o.algorithm,
+                population: o.population,
+                iterations: result.iterations,
+                seed: o.seed,
+                evaluations: result.evaluations + polish_evaluations + refinement_evaluations,
+                termination: result.termination,
+                solve_time_s: 0.0,
+                history: result.history,
+                refinement,
+            },
+        })
     };
-    let start_assessment = assess(robot, dynamics, power, &start, &quad)?;
-    let (best, assessment, refinement) = if req.family.is_quartic() {
-        (start, start_assessment, None)
-    } else {
-        let refined = refine::refine(
-            integrand,
-            req.family,
-            &start,
-            ratings,
-            o.refine_iterations,
-            cancel,
-        )?
-        .map(|r| {
-            let a = assess(robot, dynamics, power, &r.trajectory, &quad);
-            (r, a)
-        });
-        let start_energy_j = start_assessment.energy_j;
-        match refined {
-            Some((r, Ok(a))) if a.within_limits && a.energy_j < start_energy_j => {
-                let report = RefinementReport {
-                    iterations: r.iterations,
-                    evaluations: r.evaluations,
-                    start_energy_j,
-                    improvement_percent: 100.0 * (start_energy_j - a.energy_j) / start_energy_j,
-                    accepted: true,
-                    kept_fraction: r.kept,
-                };
-                (r.trajectory, a, Some(report))
-            }
-            Some((_, Err(e))) => return Err(e),
-            other => {
-                let (iterations, evaluations, kept_fraction) =
-                    other.map_or((0, 0, 0.0), |(r, _)| (r.iterations, r.evaluations, r.kept));
-                let report = RefinementReport {
-                    iterations,
-                    evaluations,
-                    start_energy_j,
-                    improvement_percent: 0.0,
-                    accepted: false,
-                    kept_fraction,
-                };
-                (start, start_assessment, Some(report))
-            }
-        }
-    };
-    if !assessment.within_limits {
-        return Err(PlanError::Infeasible {
-            reason: format!(
-                "no plan within the ratings was found: {}",
-                assessment.violations.join("; ")
-            ),
-            shortest_duration_s: Some(shortest),
-        });
-    }
-    let refinement_evaluations = refinement.as_ref().map_or(0, |r| r.evaluations);
-    Ok(Searched {
-        trajectory: best,
-        assessment,
-        solver: SolverReport {
-            algorithm: o.algorithm,
-            population: o.population,
-            iterations: result.iterations,
-            seed: o.seed,
-            evaluations: result.evaluations + polish_evaluations + refinement_evaluations,
-            termination: result.termination,
-            solve_time_s: 0.0,
-            history: result.history,
-            refinement,
-        },
-    })
+    let (searched, side) = rayon::join(rest, beside);
+    Ok((searched?, side))
 }
 
 /// The shortest duration at which the quintic minimum-jerk move respects the velocity,

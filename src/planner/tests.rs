@@ -463,6 +463,33 @@ fn bad_family_settings_name_the_field() {
     assert!(spec(None, None).to_request().unwrap().family.is_quartic());
 }
 
+/// A fixed-duration plan's baselines are computed beside its search, at the duration the
+/// request implies: they must be those of the plan's own duration, whatever the family, the
+/// clock rounding or the search's end, and a free duration gets them after the search.
+#[test]
+fn the_baselines_are_those_at_the_plans_duration() {
+    let (robot, model) = setup();
+    let own = JointRatings::of(&robot);
+    let power = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
+    let mut ticked = request(DurationSpec::Fixed(3.0011));
+    ticked.control_period_s = Some(0.004);
+    let mut rich = request(DurationSpec::Fixed(2.5));
+    rich.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
+    for req in [
+        request(DurationSpec::Fixed(3.0)),
+        ticked,
+        rich,
+        request(DurationSpec::Range(2.0, 4.0)),
+    ] {
+        let p = plan(&robot, &model, &req, None).unwrap();
+        let at = baselines(&robot, &model, &power, &req, &own, p.duration_s).unwrap();
+        assert_eq!(p.baselines, at, "{:?}", req.duration);
+        let saving =
+            100.0 * (at.cubic.assessment.energy_j - p.energy_j) / at.cubic.assessment.energy_j;
+        assert_eq!(p.saving_percent.vs_cubic, saving);
+    }
+}
+
 /// The controller's clock: the duration is a whole number of ticks, the samples fall on them,
 /// the last exactly at the goal at rest.
 #[test]
