@@ -872,7 +872,7 @@ fn plan_within(
     // are computed beside the search's line searches ([`search_beside`]) and kept if the
     // plan's duration is that one, as it always is.
     let fixed = match req.duration {
-        DurationSpec::Fixed(t) => Some(req.control_period_s.map_or(t, |p| round_to_ticks(t, p))),
+        DurationSpec::Fixed(t) => Some(req.on_ticks(t)),
         DurationSpec::Range(..) => None,
     };
     let (
@@ -927,6 +927,14 @@ fn plan_within(
         model_domain,
         branches: None,
     })
+}
+
+impl PlanRequest {
+    /// A fixed duration `t` as planned: rounded up to a whole number of the controller's
+    /// ticks if there is a control period.
+    fn on_ticks(&self, t: f64) -> f64 {
+        self.control_period_s.map_or(t, |p| round_to_ticks(t, p))
+    }
 }
 
 /// The baselines of a plan at duration `tf`: the cubic and quintic through the same end
@@ -1032,7 +1040,7 @@ pub(super) fn search_beside<R: Send>(
     };
     let (t_lo, t_hi) = match req.duration {
         DurationSpec::Fixed(t) => {
-            let t = req.control_period_s.map_or(t, |p| round_to_ticks(t, p));
+            let t = req.on_ticks(t);
             (t, t)
         }
         // Just above the shortest duration, where every joint's interval is non-empty.

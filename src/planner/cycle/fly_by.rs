@@ -442,24 +442,10 @@ pub(super) fn fly_by_search(
         shape_var.push(dim);
         dim += n * f.free();
     }
-    let vscale: Vec<f64> = ratings
-        .limits
-        .iter()
-        .map(|l| {
-            l.qd_max
-                .filter(|v| v.is_finite() && *v > 0.0)
-                .unwrap_or(1.0)
-        })
-        .collect();
-    let ascale: Vec<f64> = ratings
-        .limits
-        .iter()
-        .map(|l| {
-            l.qdd_max
-                .filter(|v| v.is_finite() && *v > 0.0)
-                .unwrap_or(1.0)
-        })
-        .collect();
+    // Velocities and accelerations in units of each joint's rating (1 where it has none).
+    let scale = |rating: Option<f64>| rating.filter(|r| r.is_finite() && *r > 0.0).unwrap_or(1.0);
+    let vscale: Vec<f64> = ratings.limits.iter().map(|l| scale(l.qd_max)).collect();
+    let ascale: Vec<f64> = ratings.limits.iter().map(|l| scale(l.qdd_max)).collect();
     let mut layout = Layout {
         n,
         dur_var,
