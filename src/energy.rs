@@ -181,71 +181,111 @@ pub struct Quadrature {
     pub weights: Vec<f64>,
 }
 
+/// The `points`-point Gauss-Legendre rule on `[-1, 1]` (1 to 5 points; others are clamped):
+/// nodes and weights.
+fn gauss_legendre(points: usize) -> (&'static [f64], &'static [f64]) {
+    match points.clamp(1, 5) {
+        1 => (&[0.0], &[2.0]),
+        2 => (
+            &[-0.577_350_269_189_625_8, 0.577_350_269_189_625_8],
+            &[1.0, 1.0],
+        ),
+        3 => (
+            &[-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4],
+            &[
+                0.555_555_555_555_556,
+                0.888_888_888_888_889,
+                0.555_555_555_555_556,
+            ],
+        ),
+        4 => (
+            &[
+                -0.861_136_311_594_052_6,
+                -0.339_981_043_584_856_3,
+                0.339_981_043_584_856_3,
+                0.861_136_311_594_052_6,
+            ],
+            &[
+                0.347_854_845_137_453_9,
+                0.652_145_154_862_546_1,
+                0.652_145_154_862_546_1,
+                0.347_854_845_137_453_9,
+            ],
+        ),
+        _ => (
+            &[
+                -0.906_179_845_938_664,
+                -0.538_469_310_105_683_1,
+                0.0,
+                0.538_469_310_105_683_1,
+                0.906_179_845_938_664,
+            ],
+            &[
+                0.236_926_885_056_189_1,
+                0.478_628_670_499_366_5,
+                0.568_888_888_888_888_9,
+                0.478_628_670_499_366_5,
+                0.236_926_885_056_189_1,
+            ],
+        ),
+    }
+}
+
+/// Panels per motion duration of the reporting rule ([`Quadrature::reporting`]).
+pub const REPORTING_PANELS: usize = 100;
+
 impl Quadrature {
     /// `panels` equal panels of a `points`-point Gauss-Legendre rule (1 to 5 points).
     pub fn composite(panels: usize, points: usize) -> Self {
-        let (x, w): (&[f64], &[f64]) = match points.clamp(1, 5) {
-            1 => (&[0.0], &[2.0]),
-            2 => (
-                &[-0.577_350_269_189_625_8, 0.577_350_269_189_625_8],
-                &[1.0, 1.0],
-            ),
-            3 => (
-                &[-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4],
-                &[
-                    0.555_555_555_555_556,
-                    0.888_888_888_888_889,
-                    0.555_555_555_555_556,
-                ],
-            ),
-            4 => (
-                &[
-                    -0.861_136_311_594_052_6,
-                    -0.339_981_043_584_856_3,
-                    0.339_981_043_584_856_3,
-                    0.861_136_311_594_052_6,
-                ],
-                &[
-                    0.347_854_845_137_453_9,
-                    0.652_145_154_862_546_1,
-                    0.652_145_154_862_546_1,
-                    0.347_854_845_137_453_9,
-                ],
-            ),
-            _ => (
-                &[
-                    -0.906_179_845_938_664,
-                    -0.538_469_310_105_683_1,
-                    0.0,
-                    0.538_469_310_105_683_1,
-                    0.906_179_845_938_664,
-                ],
-                &[
-                    0.236_926_885_056_189_1,
-                    0.478_628_670_499_366_5,
-                    0.568_888_888_888_888_9,
-                    0.478_628_670_499_366_5,
-                    0.236_926_885_056_189_1,
-                ],
-            ),
-        };
-        let panels = panels.max(1);
-        let h = 1.0 / panels as f64;
-        let mut nodes = Vec::with_capacity(panels * x.len());
-        let mut weights = Vec::with_capacity(panels * x.len());
-        for p in 0..panels {
-            let a = p as f64 * h;
-            for (xi, wi) in x.iter().zip(w) {
-                nodes.push(a + 0.5 * h * (xi + 1.0));
-                weights.push(0.5 * h * wi);
+        Self::split(&[], panels, points)
+    }
+
+    /// `[0, 1]` cut at `breaks` (inside `(0, 1)`, increasing) into pieces, each piece of length
+    /// `l` in `ceil(l * panels)` equal panels (at least one) of a `points`-point Gauss-Legendre
+    /// rule. Exact for integrands that are a polynomial of degree below `2 points` on each
+    /// panel, so for piecewise-smooth integrands the error does not depend on where the pieces
+    /// meet. Breaks outside `(0, 1)` or out of order are skipped.
+    pub fn split(breaks: &[f64], panels: usize, points: usize) -> Self {
+        let (x, w) = gauss_legendre(points);
+        let panels = panels.max(1) as f64;
+        let mut ends: Vec<f64> = Vec::with_capacity(breaks.len() + 2);
+        ends.push(0.0);
+        for &b in breaks {
+            if b > *ends.last().unwrap_or(&0.0) && b < 1.0 {
+                ends.push(b);
+            }
+        }
+        ends.push(1.0);
+        let mut nodes = Vec::new();
+        let mut weights = Vec::new();
+        for piece in ends.windows(2) {
+            let (a, b) = (piece[0], piece[1]);
+            let count = ((b - a) * panels * (1.0 - 1e-12)).ceil().max(1.0) as usize;
+            let h = (b - a) / count as f64;
+            for p in 0..count {
+                let left = a + p as f64 * h;
+                for (xi, wi) in x.iter().zip(w) {
+                    nodes.push(left + 0.5 * h * (xi + 1.0));
+                    weights.push(0.5 * h * wi);
+                }
             }
         }
         Self { nodes, weights }
     }
 
-    /// The rule used for reported energies: 200 panels of 4 points (800 evaluations).
-    pub fn reporting() -> Self {
-        Self::composite(200, 4)
+    /// The rule for `motion`'s reported energy: split at its [breaks](Motion::breaks) (where
+    /// a torque may jump), each piece in panels of at most `1 / REPORTING_PANELS` of the
+    /// duration, 4 points each (400 nodes for a motion without breaks, 4 more per break).
+    /// Nodes are no more than `Tf / 290` apart.
+    pub fn reporting(motion: &dyn Motion) -> Self {
+        Self::split_at(motion, &motion.breaks())
+    }
+
+    /// [`Quadrature::reporting`] with `motion`'s breaks (times in s) already found.
+    pub(crate) fn split_at(motion: &dyn Motion, breaks: &[f64]) -> Self {
+        let tf = motion.duration();
+        let unit: Vec<f64> = breaks.iter().map(|t| t / tf).collect();
+        Self::split(&unit, REPORTING_PANELS, 4)
     }
 
     pub fn len(&self) -> usize {
@@ -278,17 +318,16 @@ pub struct States {
     pub valid: Vec<bool>,
 }
 
-/// States per part below which [`States::along`] evaluates on one thread: a part of the
-/// reporting rule's 800 costs about 0.4 ms with the shipped RBF model, far above the cost of
-/// handing it to another thread.
+/// States per part below which [`States::along`] evaluates on one thread: a part of 200 costs
+/// about 0.4 ms with the shipped RBF model, far above the cost of handing it to another thread.
 const STATES_PER_PART: usize = 200;
 
 impl States {
     /// Evaluates `trajectory` at `times` and the torques `dynamics` predicts there.
     ///
-    /// Long runs of times (the reporting rule's 800) are split into consecutive parts evaluated
-    /// in parallel. Every state's torque depends on that state alone, so the result is the same
-    /// to the bit as one batch.
+    /// Long runs of times (the reporting rule's 400 or so) are split into consecutive parts
+    /// evaluated in parallel. Every state's torque depends on that state alone, so the result is
+    /// the same to the bit as one batch.
     pub fn along(trajectory: &dyn Motion, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
         use rayon::prelude::*;
         let len = times.len();
@@ -477,8 +516,8 @@ mod tests {
             3.0,
         )
         .unwrap();
-        // The reporting rule's nodes: four parts on a pool of four threads.
-        let times: Vec<f64> = Quadrature::reporting()
+        // 800 nodes: four parts on a pool of four threads.
+        let times: Vec<f64> = Quadrature::composite(200, 4)
             .nodes
             .iter()
             .map(|x| 3.0 * x)
@@ -520,13 +559,82 @@ mod tests {
         let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
         for model_kind in [EnergyModel::Paper, EnergyModel::Mechanical] {
             let power = PowerModel::new(&robot, model_kind).unwrap();
-            let e = energy(&traj, &model, &power, &Quadrature::reporting()).unwrap();
+            let e = energy(&traj, &model, &power, &Quadrature::reporting(&traj)).unwrap();
             let d = dense(&traj, &model, &power);
             assert!(
                 ((e.total_j - d) / d).abs() < 1e-3,
                 "{model_kind:?}: {} vs dense {d}",
                 e.total_j
             );
+        }
+    }
+
+    #[test]
+    fn the_split_rule_is_exact_on_piecewise_polynomials_that_jump() {
+        // Degree 7 and below on each piece, with jumps at 0.3 and 0.71.
+        let f = |x: f64| {
+            if x < 0.3 {
+                x.powi(7)
+            } else if x < 0.71 {
+                2.0 - x.powi(5)
+            } else {
+                7.0 * x
+            }
+        };
+        let exact = 0.3f64.powi(8) / 8.0
+            + 2.0 * 0.41
+            + (0.3f64.powi(6) - 0.71f64.powi(6)) / 6.0
+            + 3.5 * (1.0 - 0.71 * 0.71);
+        let integrate = |q: &Quadrature| -> f64 {
+            q.nodes.iter().zip(&q.weights).map(|(x, w)| w * f(*x)).sum()
+        };
+        let split = Quadrature::split(&[0.3, 0.71], 4, 4);
+        assert!((split.weights.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        assert!(split.nodes.windows(2).all(|w| w[0] < w[1]));
+        // Pieces of 0.3, 0.41 and 0.29: 2 + 2 + 2 panels of 4 points.
+        assert_eq!(split.len(), 24);
+        assert!((integrate(&split) - exact).abs() < 1e-14);
+        // The same number of nodes, not split, straddles both jumps.
+        let plain = Quadrature::composite(6, 4);
+        assert!((integrate(&plain) - exact).abs() > 1e-3);
+        // Without breaks the split rule is the composite one.
+        assert_eq!(Quadrature::split(&[], 7, 3), Quadrature::composite(7, 3));
+    }
+
+    #[test]
+    fn the_reporting_rule_integrates_the_profiles_jumps() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let model = RigidBodyModel::new(&robot).unwrap();
+        let limits = crate::planner::JointRatings::of(&robot).limits;
+        let q0 = [0.0, 0.2, -0.3, -0.5, 0.3, -1.0];
+        let q1 = [1.2, 1.0, 0.2, 0.8, 1.2, 2.0];
+        let tf = 3.0;
+        let trapezoid = crate::trajectory::trapezoid(&q0, &q1, tf, &limits)
+            .unwrap()
+            .unwrap();
+        let s_curve = crate::trajectory::s_curve(&q0, &q1, tf, &limits)
+            .unwrap()
+            .unwrap();
+        for model_kind in [EnergyModel::Paper, EnergyModel::Mechanical] {
+            let power = PowerModel::new(&robot, model_kind).unwrap();
+            for profile in [&trapezoid, &s_curve] {
+                let breaks: Vec<f64> = profile.breaks().iter().map(|t| t / tf).collect();
+                assert!(breaks.len() >= profile.pieces.len() - 1);
+                let rule = Quadrature::reporting(profile);
+                assert!(rule.len() <= 4 * (REPORTING_PANELS + breaks.len()));
+                let e = |q: &Quadrature| energy(profile, &model, &power, q).unwrap().total_j;
+                let reference = e(&Quadrature::split(&breaks, 3200, 4));
+                let reported = e(&rule);
+                // The plain rule of twice the nodes, for comparison.
+                let plain = e(&Quadrature::composite(2 * REPORTING_PANELS, 4));
+                let rel = |x: f64| ((x - reference) / reference).abs();
+                assert!(rel(reported) < 5e-5, "{model_kind:?}: {}", rel(reported));
+                // The trapezoid's acceleration jumps at its piece starts, where the plain rule's
+                // panels straddle them (the S-curve's jerk jumps: its torque only has kinks).
+                if profile.pieces.len() == 3 {
+                    assert!(rel(plain) > 10.0 * rel(reported), "{model_kind:?}");
+                }
+            }
         }
     }
 

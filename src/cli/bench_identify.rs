@@ -22,7 +22,7 @@ use serde::Serialize;
 use super::{CliError, io};
 use crate::dataset;
 use crate::dynamics::{InverseDynamics, RigidBodyModel};
-use crate::energy::{PowerModel, Quadrature};
+use crate::energy::PowerModel;
 use crate::identify::model::Method;
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
 use crate::identify::{Errors, SampleSet, Samples, SplitKind};
@@ -270,8 +270,7 @@ pub fn run(args: &BenchIdentifyArgs) -> Result<(), CliError> {
                     let power =
                         PowerModel::new(&robot, plan.energy_model).map_err(CliError::other)?;
                     let a =
-                        planner::assess(&robot, &truth, &power, &traj, &Quadrature::reporting())
-                            .map_err(CliError::other)?;
+                        planner::assess(&robot, &truth, &power, &traj).map_err(CliError::other)?;
                     Ok(a.energy_j)
                 };
                 let e_model = true_energy(&doc)?;

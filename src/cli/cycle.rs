@@ -6,7 +6,7 @@ use clap::Args;
 
 use super::{CliError, io};
 use crate::dynamics::{InverseDynamics, RigidBodyModel, WithPayload};
-use crate::energy::{EnergyModel, PowerModel, Quadrature};
+use crate::energy::{EnergyModel, PowerModel};
 use crate::identify::model::ModelDocument;
 use crate::planner::cycle::{self, Cycle, CycleSpec};
 use crate::robot::Robot;
@@ -89,7 +89,6 @@ pub(super) fn evaluate(
     let model = energy_model.unwrap_or(planned.energy_model);
     let power = PowerModel::new(robot, model).map_err(CliError::input)?;
     let trajectories = planned.trajectories().map_err(CliError::input)?;
-    let quad = Quadrature::reporting();
     let mut segments = Vec::with_capacity(trajectories.len());
     let mut total = 0.0;
     for (k, (t, s)) in trajectories.iter().zip(&planned.segments).enumerate() {
@@ -107,8 +106,7 @@ pub(super) fn evaluate(
             }
             None => truth,
         };
-        let a =
-            crate::planner::assess(robot, dynamics, &power, t, &quad).map_err(CliError::input)?;
+        let a = crate::planner::assess(robot, dynamics, &power, t).map_err(CliError::input)?;
         total += a.energy_j;
         segments.push(serde_json::json!({
             "duration_s": t.duration,

@@ -6,7 +6,7 @@ use clap::Args;
 
 use super::{CliError, io};
 use crate::dynamics::RigidBodyModel;
-use crate::energy::{EnergyModel, PowerModel, Quadrature};
+use crate::energy::{EnergyModel, PowerModel};
 use crate::kinematics::PoseSpec;
 use crate::planner::{self, AlgorithmName, Cycle, OptimizerSpec, Plan, PlanSpec, Target};
 
@@ -226,8 +226,7 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<(), CliError> {
         .trajectory()
         .map_err(|e| CliError::input(format!("{}: {e}", args.plan.display())))?;
     let power = PowerModel::new(&robot, model).map_err(CliError::input)?;
-    let assessment = planner::assess(&robot, &truth, &power, &traj, &Quadrature::reporting())
-        .map_err(CliError::input)?;
+    let assessment = planner::assess(&robot, &truth, &power, &traj).map_err(CliError::input)?;
     let out = serde_json::json!({
         "energy_model": model,
         "duration_s": traj.duration,

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::dynamics::InverseDynamics;
-use crate::energy::{EnergyModel, PowerModel, Quadrature};
+use crate::energy::{EnergyModel, PowerModel};
 use crate::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::robot::Robot;
 use crate::trajectory::{PolyFamily, RestToRest};
@@ -135,7 +135,6 @@ pub fn compare(
         outside_model_domain,
     } = settings;
     let power = PowerModel::new(robot, energy_model)?;
-    let quad = Quadrature::reporting();
     let mut all_degrees = vec![4];
     all_degrees.extend(degrees.iter().copied().filter(|&d| d != 4));
     let limits = planner::JointRatings::of(robot).limits;
@@ -167,7 +166,7 @@ pub fn compare(
                 reason: e.to_string(),
                 shortest_duration_s: None,
             })?;
-            let truth_of = |t| planner::assess(robot, truth, &power, t, &quad);
+            let truth_of = |t| planner::assess(robot, truth, &power, t);
             let real = truth_of(&traj)?;
             let cubic = crate::trajectory::Trajectory::cubic(&m.start, &m.goal, traj.duration)
                 .map_err(|e| PlanError::Infeasible {

@@ -21,7 +21,7 @@ use thiserror::Error;
 
 use crate::dataset::{self, DatasetSummary, SimulationConfig};
 use crate::dynamics::{InverseDynamics, RigidBodyModel};
-use crate::energy::{EnergyModel, PowerModel, Quadrature};
+use crate::energy::{EnergyModel, PowerModel};
 use crate::identify::model::Method;
 use crate::identify::pipeline::{self, Preset, TrainingRequest};
 use crate::identify::{Errors, IdentifyError};
@@ -276,13 +276,12 @@ pub fn run(
 
     let power = PowerModel::new(robot, EnergyModel::Paper)
         .map_err(|e| ExperimentError::Other(e.to_string()))?;
-    let quad = Quadrature::reporting();
     let score = |traj: &Trajectory,
                  model: &dyn InverseDynamics|
      -> Result<(f64, f64, bool), ExperimentError> {
-        let predicted = planner::assess(robot, model, &power, traj, &quad)
+        let predicted = planner::assess(robot, model, &power, traj)
             .map_err(|e| ExperimentError::Other(e.to_string()))?;
-        let actual = planner::assess(robot, &truth, &power, traj, &quad)
+        let actual = planner::assess(robot, &truth, &power, traj)
             .map_err(|e| ExperimentError::Other(e.to_string()))?;
         Ok((predicted.energy_j, actual.energy_j, actual.within_limits))
     };

@@ -12,15 +12,16 @@
 //! kinematically feasible and the boundary (where the optimum often lies) is reached exactly.
 //! With a free duration the lower end of the range is raised to the shortest duration the
 //! ratings allow ([`trajectory::shortest_feasible_duration_joints`]). Torque ratings depend on
-//! the dynamics, so they are a penalty during the search and a hard check of the result at 800
-//! nodes and both end points: a plan that breaks a torque rating is never returned as feasible.
+//! the dynamics, so they are a penalty during the search and a hard check of the result at the
+//! reporting rule's nodes (about 400), both end points and the motion's breaks: a plan that
+//! breaks a torque rating is never returned as feasible.
 //!
 //! After the swarm, the refinement (`polish`, on by default) tries a grid over every pair of
 //! coordinates ([`pair_grid`]) and then coordinate line searches ([`polish`]). The swarm
 //! integrates energy with a coarse composite Gauss-Legendre rule (12 nodes), the pair grid and
 //! the first polish sweep too, the second sweep with a finer one (36 nodes); the reported
-//! energy uses [`Quadrature::reporting`] (800 nodes), which agrees with a 10 000-point dense
-//! integration to well within 0.1 %.
+//! energy uses [`Quadrature::reporting`] (about 400 nodes, the motion's pieces split where a
+//! torque may jump), which agrees with a 10 000-point dense integration to well within 0.1 %.
 
 pub mod cycle;
 pub use cycle::{
@@ -461,10 +462,11 @@ pub(crate) fn domain_report(
     policy: DomainPolicy,
     within_ranges: bool,
 ) -> DomainReport {
-    let quad = Quadrature::reporting();
     let (mut max_distance, mut outside_time, mut total_time) = (0.0f64, 0.0, 0.0);
-    let mut distance = vec![0.0; quad.len()];
+    let mut distance = Vec::new();
     for traj in segments {
+        let quad = Quadrature::reporting(*traj);
+        distance.resize(quad.len(), 0.0);
         let times: Vec<f64> = quad.nodes.iter().map(|x| x * traj.duration).collect();
         let states = crate::energy::States::kinematics(*traj, &times);
         let batch = StateBatch::new(traj.dof(), times.len(), &states.q, &states.qd, &states.qdd);
@@ -948,7 +950,6 @@ fn baselines(
     own: &JointRatings,
     tf: f64,
 ) -> Result<Baselines, PlanError> {
-    let quad = Quadrature::reporting();
     let goal_err =
         |e: trajectory::TrajectoryError| PlanError::invalid(FieldPath::key("goal"), e.to_string());
     let cubic = Trajectory::cubic(&req.start, &req.goal, tf).map_err(goal_err)?;
@@ -957,7 +958,7 @@ fn baselines(
         Ok(Baseline {
             polynomials: coefficients(t),
             pieces: Vec::new(),
-            assessment: assess(robot, dynamics, power, t, &quad)?,
+            assessment: assess(robot, dynamics, power, t)?,
         })
     };
     let profile = |p: Option<Piecewise>| -> Result<Option<Baseline>, PlanError> {
@@ -976,7 +977,7 @@ fn baselines(
                     polynomials: coefficients(piece),
                 })
                 .collect(),
-            assessment: assess(robot, dynamics, power, &p, &quad)?,
+            assessment: assess(robot, dynamics, power, &p)?,
         }))
     };
     let trapezoid =
@@ -1153,7 +1154,6 @@ pub(super) fn search_beside<R: Send>(
                 shortest_duration_s: Some(shortest),
             })?;
         }
-        let quad = Quadrature::reporting();
         // The start of a richer family's refinement: the quartic optimum, or with acceleration
         // rest the quintic at the quartic optimum's duration (within the range, above the
         // quintic's shortest duration).
@@ -1165,7 +1165,7 @@ pub(super) fn search_beside<R: Send>(
                     .map_err(|e| PlanError::invalid(FieldPath::key("goal"), e.to_string()))?
             }
         };
-        let start_assessment = assess(robot, dynamics, power, &start, &quad)?;
+        let start_assessment = assess(robot, dynamics, power, &start)?;
         let (best, assessment, refinement) = if req.family.is_quartic() {
             (start, start_assessment, None)
         } else {
@@ -1178,7 +1178,7 @@ pub(super) fn search_beside<R: Send>(
                 cancel,
             )?
             .map(|r| {
-                let a = assess(robot, dynamics, power, &r.trajectory, &quad);
+                let a = assess(robot, dynamics, power, &r.trajectory);
                 (r, a)
             });
             let start_energy_j = start_assessment.energy_j;
@@ -1414,14 +1414,14 @@ fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {
     t.joints.iter().map(|j| j.coefficients().to_vec()).collect()
 }
 
-/// Energy, exact kinematic peaks, torque peaks (at the quadrature nodes and both end points)
-/// and limit margins of a trajectory.
+/// Energy on the reporting rule ([`Quadrature::reporting`]), exact kinematic peaks, torque
+/// peaks (at the rule's nodes, both end points and the motion's breaks) and limit margins of a
+/// trajectory.
 pub fn assess(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
     power: &PowerModel,
     traj: &dyn Motion,
-    quadrature: &Quadrature,
 ) -> Result<Assessment, PlanError> {
     let n = robot.dof();
     if traj.dof() != n {
@@ -1430,12 +1430,13 @@ pub fn assess(
             format!("{} joints, the robot has {n}", traj.dof()),
         ));
     }
-    let e = energy::energy(traj, dynamics, power, quadrature)?;
+    let breaks = traj.breaks();
+    let e = energy::energy(traj, dynamics, power, &Quadrature::split_at(traj, &breaks))?;
     let extrema = traj.extrema();
-    // Torque peaks: the quadrature's nodes (800 of them for reported figures, no two more than
-    // Tf / 200 apart) and both end points, where a move often needs its largest torque.
+    // Torque peaks: the rule's nodes (no two more than Tf / 290 apart), both end points, where
+    // a move often needs its largest torque, and the breaks, where a torque may jump.
     let mut peak_tau = e.peak_tau.clone();
-    let times = [0.0, traj.duration()];
+    let times: Vec<f64> = [0.0, traj.duration()].into_iter().chain(breaks).collect();
     let states = energy::States::along(traj, dynamics, &times);
     for (i, peak) in peak_tau.iter_mut().enumerate() {
         for tau in &states.tau[i * times.len()..(i + 1) * times.len()] {

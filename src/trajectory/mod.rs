@@ -78,6 +78,22 @@ pub trait Motion: Sync {
     ) -> Result<(), TrajectoryError>;
     /// Exact extrema of every joint's position, velocity, acceleration and jerk.
     fn extrema(&self) -> Vec<MotionExtrema>;
+    /// The times inside `(0, duration)` where a torque along the motion may jump, increasing
+    /// and at least `1e-9 duration` apart: where one polynomial piece meets the next (the
+    /// acceleration may jump there) and where a joint's velocity changes sign (friction flips).
+    /// Between two breaks every joint's state is one polynomial, so quadrature rules split
+    /// there ([`crate::energy::Quadrature::reporting`]).
+    fn breaks(&self) -> Vec<f64>;
+}
+
+/// Sorts `times` and drops every one within `1e-9 duration` of the one before it or of either
+/// end of `[0, duration]`.
+pub(crate) fn tidy_breaks(mut times: Vec<f64>, duration: f64) -> Vec<f64> {
+    let margin = 1e-9 * duration;
+    times.retain(|&t| t > margin && t < duration - margin);
+    times.sort_by(f64::total_cmp);
+    times.dedup_by(|later, earlier| *later - *earlier < margin);
+    times
 }
 
 impl Motion for Trajectory {
@@ -98,6 +114,14 @@ impl Motion for Trajectory {
     }
     fn extrema(&self) -> Vec<MotionExtrema> {
         Trajectory::extrema(self)
+    }
+    fn breaks(&self) -> Vec<f64> {
+        let times = self
+            .joints
+            .iter()
+            .flat_map(|j| j.reversals(self.duration))
+            .collect();
+        tidy_breaks(times, self.duration)
     }
 }
 
@@ -410,5 +434,42 @@ mod tests {
         assert_eq!(quartic["joints"][0].as_array().unwrap().len(), 5);
         assert!(serde_json::from_str::<Trajectory>(r#"{"duration": -1, "joints": []}"#).is_err());
         assert!(serde_json::from_str::<Trajectory>(r#"{"duration": 1, "joints": [[]]}"#).is_err());
+    }
+
+    #[test]
+    fn breaks_are_where_a_velocity_changes_sign() {
+        let q0 = [0.0, 0.2, -0.3, 0.4];
+        let q1 = [1.2, 1.0, 0.2, 0.4];
+        let tf = 3.0;
+        // Large k overshoots (qd changes sign once inside); the last joint does not move.
+        let k = [8.0 * 1.2 / 9.0, 0.0, -4.0 * 0.5 / 9.0, 0.0];
+        let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+        let breaks = Motion::breaks(&traj);
+        assert!(breaks.windows(2).all(|w| w[0] < w[1]));
+        // Count the sign changes of each joint's velocity on a dense grid.
+        let mut changes = 0;
+        let (mut q, mut qd, mut qdd) = (vec![0.0; 4], vec![0.0; 4], vec![0.0; 4]);
+        let mut last = [0.0f64; 4];
+        for s in 1..10_000 {
+            traj.eval(tf * s as f64 / 10_000.0, &mut q, &mut qd, &mut qdd)
+                .unwrap();
+            for i in 0..4 {
+                if qd[i] * last[i] < 0.0 {
+                    changes += 1;
+                }
+                if qd[i] != 0.0 {
+                    last[i] = qd[i];
+                }
+            }
+        }
+        assert!(changes >= 2, "the test move reverses {changes} times");
+        assert_eq!(breaks.len(), changes);
+        for &t in &breaks {
+            assert!(t > 0.0 && t < tf);
+            traj.eval(t, &mut q, &mut qd, &mut qdd).unwrap();
+            assert!(qd.iter().any(|v| v.abs() < 1e-12), "{t}: {qd:?}");
+        }
+        // A cubic is monotone: no breaks.
+        assert!(Motion::breaks(&Trajectory::cubic(&q0, &q1, tf).unwrap()).is_empty());
     }
 }

@@ -389,6 +389,24 @@ impl JointPolynomial {
         roots::bounds_with(|t| self.position(t), &d[..n], t0, t1)
     }
 
+    /// The times strictly inside `(0, tf)` where the velocity changes sign, increasing (the
+    /// roots of `qd` at least `1e-9 tf` from both ends; roots of even multiplicity, where the
+    /// sign does not change, may be missed).
+    #[must_use]
+    pub fn reversals(&self, tf: f64) -> Vec<f64> {
+        let (d, n) = roots::derivative(self.coefficients());
+        let margin = 1e-9 * tf;
+        roots::real_roots_in(&d[..n], margin, tf - margin)
+            .map(|r| {
+                r.as_slice()
+                    .iter()
+                    .copied()
+                    .filter(|&t| t > margin && t < tf - margin)
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
     /// Exact minimum and maximum of the velocity over `[t0, t1]` (roots of `qdd`).
     #[must_use]
     pub fn velocity_bounds(&self, t0: f64, t1: f64) -> Bounds {

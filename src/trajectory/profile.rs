@@ -25,7 +25,7 @@ use super::error::TrajectoryError;
 use super::feasible::JointLimits1D;
 use super::poly::{JointPolynomial, MotionExtrema};
 use super::roots::{Bounds, Extremum};
-use super::{Motion, Trajectory};
+use super::{Motion, Trajectory, tidy_breaks};
 
 /// A motion made of consecutive polynomial pieces, each in its own local time from 0.
 #[derive(Clone, Debug, PartialEq)]
@@ -116,6 +116,15 @@ impl Motion for Piecewise {
             }
         }
         out
+    }
+
+    fn breaks(&self) -> Vec<f64> {
+        let mut times = Vec::new();
+        for (p, &start) in self.pieces.iter().zip(&self.starts) {
+            times.push(start);
+            times.extend(p.breaks().into_iter().map(|t| start + t));
+        }
+        tidy_breaks(times, self.duration())
     }
 }
 
@@ -323,6 +332,18 @@ pub fn s_curve(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_profiles_breaks_are_its_piece_starts() {
+        let (q0, q1) = ([0.0, 0.5], [1.0, -0.5]);
+        for tf in [2.0, 4.0] {
+            let p = trapezoid(&q0, &q1, tf, &limits()).unwrap().unwrap();
+            let s = s_curve(&q0, &q1, 2.0 * tf, &limits()).unwrap().unwrap();
+            assert!(p.pieces.len() >= 2 && s.pieces.len() >= 4);
+            assert_eq!(p.breaks(), p.starts[1..].to_vec());
+            assert_eq!(s.breaks(), s.starts[1..].to_vec());
+        }
+    }
 
     fn limits() -> Vec<JointLimits1D> {
         vec![

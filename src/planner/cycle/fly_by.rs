@@ -501,7 +501,6 @@ pub(super) fn fly_by_search(
     };
     // The exact check of a candidate: durations within bounds, kinematics by real-root
     // extrema, torques at the reporting nodes.
-    let quad = Quadrature::reporting();
     let check_in = |layout: &Layout, x: &[f64]| -> Result<Option<Checked>, PlanError> {
         let Some(trajs) = layout.trajectories(x) else {
             return Ok(None);
@@ -518,7 +517,7 @@ pub(super) fn fly_by_search(
         }
         let mut out = Vec::with_capacity(trajs.len());
         for (k, t) in trajs.iter().enumerate() {
-            let a = assess(robot, models[k].as_ref(), power, t, &quad)?;
+            let a = assess(robot, models[k].as_ref(), power, t)?;
             if !a.within_limits {
                 return Ok(None);
             }
@@ -691,7 +690,8 @@ pub(super) fn fly_by_search(
         Some(trajs) => {
             let mut total = 0.0;
             for (k, t) in trajs.iter().enumerate() {
-                total += energy::energy(t, models[k].as_ref(), power, &quad)?.total_j;
+                total += energy::energy(t, models[k].as_ref(), power, &Quadrature::reporting(t))?
+                    .total_j;
             }
             total
         }

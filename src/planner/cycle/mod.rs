@@ -34,7 +34,7 @@
 //!    the jump between them is a coordinate whose square is penalised more at every stage
 //!    (`FLY_BY_STAGES`), and the last stage ties it at zero. Only C2 candidates (jumps tied)
 //!    count as results: each stage's end, tied, is checked exactly (real-root extrema per
-//!    segment, torques at 800 nodes), the least-energy one is kept, and if none passes, the
+//!    segment, torques at the reporting rule's nodes), the least-energy one is kept, and if none passes, the
 //!    last is pulled back towards a feasible C2 start along the segment between them. Each
 //!    segment's part of the objective depends only on its own coordinates, so the gradient's
 //!    forward differences evaluate each segment at its own perturbations only
@@ -777,7 +777,6 @@ fn plan_cycle_within(
     };
 
     // 2. Fly-by points: everything together, from the stop plan.
-    let quad = Quadrature::reporting();
     let fly_by = req.waypoints.iter().any(|w| !w.stop);
     let stop_ends: Vec<Vec<EndState>> = req
         .waypoints
@@ -870,7 +869,7 @@ fn plan_cycle_within(
         })
         .collect();
     let dwell_total: f64 = dwell_energy.iter().sum();
-    let trapezoid = trapezoid_baseline(robot, &models, &power, req, own, &trajectories, &quad)?;
+    let trapezoid = trapezoid_baseline(robot, &models, &power, req, own, &trajectories)?;
     let total = |b: &CycleBaseline| b.energy_j + dwell_total;
     let mut stop_baseline = stop_baseline;
     stop_baseline.energy_j = total(&stop_baseline);
@@ -1108,7 +1107,6 @@ fn trapezoid_baseline(
     req: &CycleRequest,
     ratings: &JointRatings,
     plan: &[Trajectory],
-    quad: &Quadrature,
 ) -> Result<Option<CycleBaseline>, PlanError> {
     let mut energies = Vec::with_capacity(plan.len());
     let mut within = true;
@@ -1123,7 +1121,7 @@ fn trapezoid_baseline(
         else {
             return Ok(None);
         };
-        let assessment = assess(robot, models[k].as_ref(), power, &p as &Piecewise, quad)?;
+        let assessment = assess(robot, models[k].as_ref(), power, &p as &Piecewise)?;
         within &= assessment.within_limits;
         energies.push(assessment.energy_j);
     }
@@ -1202,7 +1200,7 @@ pub fn segment_energy(
     dynamics: &dyn InverseDynamics,
     power: &PowerModel,
 ) -> Result<f64, PlanError> {
-    Ok(energy::energy(motion, dynamics, power, &Quadrature::reporting())?.total_j)
+    Ok(energy::energy(motion, dynamics, power, &Quadrature::reporting(motion))?.total_j)
 }
 
 #[cfg(test)]
