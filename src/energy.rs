@@ -304,6 +304,23 @@ pub struct EnergyReport {
     pub per_joint_j: Vec<f64>,
     /// Largest |tau| per joint seen at the quadrature nodes, N*m.
     pub peak_tau: Vec<f64>,
+    /// Per joint, where the largest |tau| is likely to lie between nodes, s: the top of the
+    /// parabola through the largest node and its two neighbours (within them), if it bends
+    /// down; a place to evaluate the torque once more for a sharper peak.
+    pub peak_between_s: Vec<Option<f64>>,
+}
+
+/// The top of the parabola through `(t[k-1], y[k-1])`, `(t[k], y[k])` and `(t[k+1], y[k+1])`,
+/// within `[t[k-1], t[k+1]]`, if it bends down.
+fn parabola_top(t: [f64; 3], y: [f64; 3]) -> Option<f64> {
+    let (u0, u2) = (t[0] - t[1], t[2] - t[1]);
+    if !(u0 < 0.0 && u2 > 0.0) {
+        return None;
+    }
+    let (s0, s2) = ((y[0] - y[1]) / u0, (y[2] - y[1]) / u2);
+    let a = (s2 - s0) / (u2 - u0);
+    let b = s0 - a * u0;
+    (a < 0.0).then(|| t[1] + (-b / (2.0 * a)).clamp(u0, u2))
 }
 
 /// A trajectory's states and torques at given times, joint-major (entry `(joint i, time s)` at
@@ -431,6 +448,7 @@ pub fn energy(
     let len = times.len();
     let mut per_joint = vec![0.0; n];
     let mut peak = vec![0.0f64; n];
+    let mut peak_at = vec![None; n];
     for (s, w) in quadrature.weights.iter().enumerate() {
         // Nodes are inside (0, Tf), where evaluation cannot fail for a valid trajectory.
         if !states.valid[s] {
@@ -439,13 +457,32 @@ pub fn energy(
         for i in 0..n {
             let (tau, qd) = (states.tau[i * len + s], states.qd[i * len + s]);
             per_joint[i] += w * tf * power.power(i, tau, qd);
-            peak[i] = peak[i].max(tau.abs());
+            if tau.abs() > peak[i] {
+                peak[i] = tau.abs();
+                peak_at[i] = Some(s);
+            }
         }
     }
+    let peak_between_s = peak_at
+        .iter()
+        .enumerate()
+        .map(|(i, at)| {
+            let s = (*at)?;
+            if s == 0 || s + 1 >= len || !states.valid[s - 1] || !states.valid[s + 1] {
+                return None;
+            }
+            let y = |k: usize| states.tau[i * len + k].abs();
+            parabola_top(
+                [times[s - 1], times[s], times[s + 1]],
+                [y(s - 1), y(s), y(s + 1)],
+            )
+        })
+        .collect();
     Ok(EnergyReport {
         total_j: per_joint.iter().sum(),
         per_joint_j: per_joint,
         peak_tau: peak,
+        peak_between_s,
     })
 }
 

@@ -1415,8 +1415,8 @@ fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {
 }
 
 /// Energy on the reporting rule ([`Quadrature::reporting`]), exact kinematic peaks, torque
-/// peaks (at the rule's nodes, both end points and the motion's breaks) and limit margins of a
-/// trajectory.
+/// peaks (at the rule's nodes, both end points, both sides of the motion's breaks and each
+/// joint's peak between nodes) and limit margins of a trajectory.
 pub fn assess(
     robot: &Robot,
     dynamics: &dyn InverseDynamics,
@@ -1433,10 +1433,19 @@ pub fn assess(
     let breaks = traj.breaks();
     let e = energy::energy(traj, dynamics, power, &Quadrature::split_at(traj, &breaks))?;
     let extrema = traj.extrema();
-    // Torque peaks: the rule's nodes (no two more than Tf / 290 apart), both end points, where
-    // a move often needs its largest torque, and the breaks, where a torque may jump.
+    // Torque peaks: the rule's nodes (no two more than Tf / 290 apart); both end points, where
+    // a move often needs its largest torque, and just inside them, where friction has set in
+    // (at rest it is zero); both sides of every break, where a torque may jump; and each
+    // joint's peak between nodes, as a parabola through the largest node and its neighbours
+    // places it.
     let mut peak_tau = e.peak_tau.clone();
-    let times: Vec<f64> = [0.0, traj.duration()].into_iter().chain(breaks).collect();
+    let tf = traj.duration();
+    let side = 1e-9 * tf;
+    let times: Vec<f64> = [0.0, side, tf - side, tf]
+        .into_iter()
+        .chain(breaks.iter().flat_map(|b| [b - side, b + side]))
+        .chain(e.peak_between_s.iter().flatten().copied())
+        .collect();
     let states = energy::States::along(traj, dynamics, &times);
     for (i, peak) in peak_tau.iter_mut().enumerate() {
         for tau in &states.tau[i * times.len()..(i + 1) * times.len()] {

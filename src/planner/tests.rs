@@ -1066,3 +1066,44 @@ fn a_shape_batch_equals_its_candidates_one_by_one() {
     let unpenalised = make(0.0).value(&base);
     assert!(values[0] > unpenalised + 1.0, "{} {unpenalised}", values[0]);
 }
+
+#[test]
+fn torque_peaks_are_found_between_the_nodes() {
+    let (robot, model) = setup();
+    let power = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
+    let q0 = [0.0, 0.2, -0.8, -0.5, 0.3, -1.0];
+    let q1 = [1.2, 1.0, 0.0, 0.6, 1.2, 1.5];
+    let tf = 2.0;
+    // A quartic that leans on its acceleration: most torque peaks lie inside the motion; one
+    // joint's is just after the start, where friction sets in.
+    let k: Vec<f64> = q0
+        .iter()
+        .zip(&q1)
+        .map(|(a, b)| 4.5 * (b - a) / (tf * tf))
+        .collect();
+    let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+    let assessed = assess(&robot, &model, &power, &traj).unwrap().peaks.tau;
+    // The check before: the reporting nodes and both end points.
+    let nodes = energy::energy(&traj, &model, &power, &Quadrature::reporting(&traj))
+        .unwrap()
+        .peak_tau;
+    let ends = energy::States::along(&traj, &model, &[0.0, tf]);
+    // The reference: 40 001 evenly spaced times and the limits just inside both ends.
+    let m = 40_003;
+    let mut times: Vec<f64> = (0..m - 2).map(|s| tf * s as f64 / (m - 3) as f64).collect();
+    times.extend([1e-12 * tf, tf * (1.0 - 1e-12)]);
+    let dense = energy::States::along(&traj, &model, &times);
+    let (mut worst_assessed, mut worst_before) = (0.0f64, 0.0f64);
+    for i in 0..6 {
+        let top = |tau: &[f64]| tau.iter().fold(0.0f64, |a, t| a.max(t.abs()));
+        let reference = top(&dense.tau[i * m..(i + 1) * m]);
+        let before = nodes[i].max(top(&ends.tau[i * 2..(i + 1) * 2]));
+        worst_assessed = worst_assessed.max((assessed[i] - reference).abs() / reference);
+        worst_before = worst_before.max((reference - before) / reference);
+    }
+    assert!(worst_assessed < 1e-8, "{worst_assessed}");
+    assert!(
+        worst_before > 1e3 * worst_assessed,
+        "{worst_before} {worst_assessed}"
+    );
+}
