@@ -262,7 +262,8 @@ pub struct Peaks {
     pub qd: Vec<f64>,
     /// max |qdd|, rad/s^2 (exact).
     pub qdd: Vec<f64>,
-    /// max |tau|, N*m (dense grid).
+    /// max |tau|, N*m: at the reporting rule's nodes, at and just inside both ends, on both
+    /// sides of every break and at each joint's peak between nodes.
     pub tau: Vec<f64>,
     /// max |jerk|, rad/s^3 (exact).
     #[serde(default)]
