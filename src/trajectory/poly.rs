@@ -396,7 +396,7 @@ impl JointPolynomial {
     pub fn reversals(&self, tf: f64) -> Vec<f64> {
         let (d, n) = roots::derivative(self.coefficients());
         let margin = 1e-9 * tf;
-        roots::real_roots_in(&d[..n], margin, tf - margin)
+        roots::real_roots_in(&d[..n], 0.0, tf)
             .map(|r| {
                 r.as_slice()
                     .iter()

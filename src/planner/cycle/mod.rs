@@ -34,11 +34,11 @@
 //!    the jump between them is a coordinate whose square is penalised more at every stage
 //!    (`FLY_BY_STAGES`), and the last stage ties it at zero. Only C2 candidates (jumps tied)
 //!    count as results: each stage's end, tied, is checked exactly (real-root extrema per
-//!    segment, torques at the reporting rule's nodes), the least-energy one is kept, and if none passes, the
-//!    last is pulled back towards a feasible C2 start along the segment between them. Each
-//!    segment's part of the objective depends only on its own coordinates, so the gradient's
-//!    forward differences evaluate each segment at its own perturbations only
-//!    ([`crate::optim::Objective::forward_gradient`]).
+//!    segment, torques as [`crate::planner::assess`] finds them), the least-energy one is
+//!    kept, and if none passes, the last is pulled back towards a feasible C2 start along the
+//!    segment between them. Each segment's part of the objective depends only on its own
+//!    coordinates, so the gradient's forward differences evaluate each segment at its own
+//!    perturbations only ([`crate::optim::Objective::forward_gradient`]).
 //! 3. **Payloads** on segments ([`crate::dynamics::Payload`], `tau = model + tau_payload`): each
 //!    segment is evaluated with its own dynamics.
 //!
