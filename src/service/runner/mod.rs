@@ -482,6 +482,9 @@ struct Shared {
     live: HashMap<String, Live>,
     /// Jobs being executed.
     busy: usize,
+    /// Jobs claimed so far, so [`JobRunner::wait_idle`] can tell that none was taken while
+    /// it counted the queue without the lock.
+    claims: u64,
 }
 
 struct Inner {
@@ -775,13 +778,18 @@ impl JobRunner {
                 shared = self.inner.lock();
             }
             if shared.busy == 0 && shared.live.is_empty() {
+                let claims = shared.claims;
                 drop(shared);
-                match self.inner.queued_count() {
-                    Ok(0) => return true,
+                let queued = self.inner.queued_count();
+                shared = self.inner.lock();
+                // Idle only if no worker took a job while the queue was counted: it may have
+                // taken the last queued one, and even finished another, meanwhile.
+                let untouched = shared.claims == claims && shared.busy == 0;
+                match queued {
+                    Ok(0) if untouched && shared.live.is_empty() => return true,
                     Ok(_) => {}
                     Err(e) => tracing::warn!(error = %e, "cannot count the queued jobs"),
                 }
-                shared = self.inner.lock();
             }
             let now = Instant::now();
             if now >= deadline {
@@ -1236,6 +1244,7 @@ impl Inner {
         let _ = live.events.send(JobEvent::Started(record.clone()));
         let cancel = live.cancel.clone();
         shared.busy += 1;
+        shared.claims += 1;
         Ok(Some(Claimed { record, cancel }))
     }
 
