@@ -16,6 +16,8 @@
 //! The search never returns a point worse than its start, is deterministic (no randomness),
 //! and stops on the iteration budget, on a relative decrease below `tolerance` over three
 //! iterations in a row, when no step length decreases the value, or on cancellation.
+//! [`continuation`] runs it over stages of rising penalty stiffness, each from the last one's
+//! result: the richer families' refinement and the work cycle's fly-by search both do.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -215,6 +217,47 @@ pub fn minimize(
     result(x, value, iterations, evaluations, false)
 }
 
+/// A penalty continuation: [`minimize`] on each stage's objective in turn, each from the
+/// previous stage's result with fresh curvature memory (a soft penalty finds the basin in a
+/// well-conditioned problem, stiffer ones settle on the binding limits). A stage gets its
+/// `share` of `settings.max_iterations` (at least one iteration); `after_stage` sees each
+/// stage's result as it ends, and its error ends the continuation.
+///
+/// Returns the last stage's result with the iterations and evaluations of all of them; on
+/// cancellation the stages left are skipped and `after_stage` is not called again.
+pub fn continuation<O: Objective, E>(
+    stages: impl IntoIterator<Item = (O, f64)>,
+    x0: &[f64],
+    settings: &LbfgsSettings,
+    cancel: Option<&AtomicBool>,
+    mut after_stage: impl FnMut(&LbfgsResult) -> Result<(), E>,
+) -> Result<LbfgsResult, E> {
+    let mut total = LbfgsResult {
+        x: x0.to_vec(),
+        value: f64::NAN,
+        iterations: 0,
+        evaluations: 0,
+        cancelled: false,
+    };
+    for (objective, share) in stages {
+        let stage = LbfgsSettings {
+            max_iterations: ((settings.max_iterations as f64 * share).round() as usize).max(1),
+            ..*settings
+        };
+        let result = minimize(&objective, &total.x, None, &stage, cancel);
+        total.iterations += result.iterations;
+        total.evaluations += result.evaluations;
+        total.value = result.value;
+        total.cancelled = result.cancelled;
+        total.x.clone_from(&result.x);
+        if result.cancelled {
+            break;
+        }
+        after_stage(&result)?;
+    }
+    Ok(total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -293,5 +336,70 @@ mod tests {
         );
         assert!(r.cancelled);
         assert_eq!(r.x, vec![0.5; 6]);
+    }
+
+    /// [`Quadratic`] plus `weight` times the squared excess of x_5 over 4.5 (its minimum has
+    /// x_5 = 5).
+    struct Penalised(f64);
+    impl Objective for Penalised {
+        fn dim(&self) -> usize {
+            6
+        }
+        fn value(&self, x: &[f64]) -> f64 {
+            Quadratic.value(x) + self.0 * (x[5] - 4.5).max(0.0).powi(2)
+        }
+    }
+
+    #[test]
+    fn a_continuation_runs_its_stages_from_each_others_results() {
+        let s = LbfgsSettings {
+            max_iterations: 80,
+            first_step: 1.0,
+            ..LbfgsSettings::default()
+        };
+        let mut seen = Vec::new();
+        let stages = [(Penalised(1.0), 0.5), (Penalised(1e6), 0.5)];
+        let r = continuation(stages, &[0.0; 6], &s, None, |stage| {
+            seen.push(stage.clone());
+            Ok::<(), ()>(())
+        })
+        .unwrap();
+        assert_eq!(seen.len(), 2);
+        // The second stage started where the first ended: run alone from there, the same.
+        let alone = minimize(
+            &Penalised(1e6),
+            &seen[0].x,
+            None,
+            &LbfgsSettings {
+                max_iterations: 40,
+                ..s
+            },
+            None,
+        );
+        assert_eq!(alone, seen[1]);
+        assert_eq!((r.x.clone(), r.value), (alone.x, alone.value));
+        assert_eq!(r.iterations, seen[0].iterations + seen[1].iterations);
+        assert_eq!(r.evaluations, seen[0].evaluations + seen[1].evaluations);
+        // The soft stage let x_5 lean past its limit, the stiff one holds it there.
+        assert!(
+            seen[0].x[5] > 4.5 + 1e-2 && (r.x[5] - 4.5).abs() < 1e-3,
+            "{seen:?}"
+        );
+        // An error from `after_stage` ends it; a cancellation skips the rest.
+        let stages = [(Penalised(1.0), 0.5), (Penalised(1e6), 0.5)];
+        let mut calls = 0;
+        let err = continuation(stages, &[0.0; 6], &s, None, |_| {
+            calls += 1;
+            Err("stop")
+        });
+        assert_eq!((err, calls), (Err("stop"), 1));
+        let cancel = AtomicBool::new(true);
+        let stages = [(Penalised(1.0), 0.5), (Penalised(1e6), 0.5)];
+        let r = continuation(stages, &[0.0; 6], &s, Some(&cancel), |_| {
+            unreachable!("no stage ends when cancelled")
+        })
+        .unwrap_or_else(|()| unreachable!());
+        assert!(r.cancelled);
+        assert_eq!(r.x, vec![0.0; 6]);
     }
 }

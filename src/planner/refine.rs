@@ -98,9 +98,7 @@ pub(super) fn refine<'a>(
         .collect();
     // Penalty continuation: a soft penalty first (a well-conditioned problem that finds the
     // basin), then stiffer ones from the previous result, each with fresh curvature memory.
-    let mut x = c0.clone();
-    let (mut iterations, mut evaluations) = (0, 0);
-    for &(weight, share) in &STAGES {
+    let stages = STAGES.iter().map(|&(weight, share)| {
         let penalty = weight * e0.total_j.max(1e-9);
         let objective = ShapeObjective::new(
             integrand(
@@ -117,19 +115,19 @@ pub(super) fn refine<'a>(
             tf,
             penalty,
         );
-        let settings = LbfgsSettings {
-            first_step: 0.02 * (1.0 + q0.iter().zip(&q1).map(|(a, b)| (b - a).abs()).sum::<f64>()),
-            max_iterations: ((budget as f64 * share).round() as usize).max(1),
-            ..LbfgsSettings::default()
-        };
-        let result = lbfgs::minimize(&objective, &x, None, &settings, cancel);
-        if result.cancelled {
-            return Err(PlanError::Cancelled);
-        }
-        iterations += result.iterations;
-        evaluations += result.evaluations;
-        x = result.x;
+        (objective, share)
+    });
+    let settings = LbfgsSettings {
+        first_step: 0.02 * (1.0 + q0.iter().zip(&q1).map(|(a, b)| (b - a).abs()).sum::<f64>()),
+        max_iterations: budget,
+        ..LbfgsSettings::default()
+    };
+    let searched = lbfgs::continuation(stages, &c0, &settings, cancel, |_| Ok::<_, PlanError>(()))?;
+    if searched.cancelled {
+        return Err(PlanError::Cancelled);
     }
+    let (iterations, evaluations) = (searched.iterations, searched.evaluations);
+    let x = searched.x;
     let c1 = x;
     // The pull-back goes towards the zero shape (the cubic; the quintic with acceleration
     // rest), which lies strictly inside the limits whenever the move is feasible at all: the

@@ -628,10 +628,8 @@ pub(super) fn fly_by_search(
         })
         .collect();
     let budget_iterations = (req.optimizer.refine_iterations * FLY_BY_ITERATIONS_FACTOR).max(1);
-    let mut x = x0.clone();
-    let (mut iterations, mut evaluations) = (0usize, 0u64);
     let mut best: Option<(Vec<f64>, Checked, f64)> = None;
-    for &(weight, jump, share) in &FLY_BY_STAGES {
+    let stages = FLY_BY_STAGES.iter().map(|&(weight, jump, share)| {
         let penalty = weight * e0;
         let stage_layout = if jump.is_some() { &layout } else { &tied };
         let integrands = (0..m)
@@ -657,27 +655,28 @@ pub(super) fn fly_by_search(
             penalty,
             jump_penalty: jump.unwrap_or(0.0) * e0,
         };
-        let settings = LbfgsSettings {
-            first_step: 0.02,
-            max_iterations: ((budget_iterations as f64 * share).round() as usize).max(1),
-            ..LbfgsSettings::default()
-        };
-        let result = lbfgs::minimize(&objective, &x, None, &settings, cancel);
-        if result.cancelled {
-            return Err(PlanError::Cancelled);
-        }
-        iterations += result.iterations;
-        evaluations += result.evaluations;
-        x = result.x;
-        // The least-energy feasible point of any stage is the answer (a stiffer stage can
-        // only trade energy for feasibility).
-        if let Some(r) = check(&x)? {
+        (objective, share)
+    });
+    let settings = LbfgsSettings {
+        first_step: 0.02,
+        max_iterations: budget_iterations,
+        ..LbfgsSettings::default()
+    };
+    // The least-energy feasible point of any stage is the answer (a stiffer stage can only
+    // trade energy for feasibility).
+    let searched = lbfgs::continuation(stages, &x0, &settings, cancel, |stage| {
+        if let Some(r) = check(&stage.x)? {
             let e: f64 = r.1.iter().map(|a| a.energy_j).sum();
             if best.as_ref().is_none_or(|(_, _, be)| e < *be) {
-                best = Some((x.clone(), r, e));
+                best = Some((stage.x.clone(), r, e));
             }
         }
+        Ok::<_, PlanError>(())
+    })?;
+    if searched.cancelled {
+        return Err(PlanError::Cancelled);
     }
+    let (iterations, evaluations, x) = (searched.iterations, searched.evaluations, searched.x);
     let (kept, xf, (trajectories, assessments)) = match (best, fallback) {
         (Some((x, r, _)), _) => (1.0, x, r),
         (None, Some(from)) => pull_back(&from, &x)?.ok_or_else(no_fly_by)?,
