@@ -151,6 +151,21 @@ impl PowerModel {
 }
 
 impl PowerModel {
+    /// A function of the state whose sign changes where joint `i`'s [`power`](Self::power)
+    /// has a kink: the torque (`|tau|`) or the power itself (its positive part, or the
+    /// regeneration factor applied below zero).
+    #[inline]
+    pub fn kink(&self, i: usize, tau: f64, qd: f64) -> f64 {
+        match self.model {
+            EnergyModel::Paper => tau,
+            EnergyModel::Mechanical => tau * qd,
+            EnergyModel::Electrical { .. } => {
+                let current = self.current_per_torque[i] * tau;
+                tau * qd + self.resistance[i] * current * current
+            }
+        }
+    }
+
     /// [`power`](Self::power) with its kinks rounded off below `eps` watts, for gradient
     /// searches: `|x|` becomes `sqrt(x^2 + e^2) - e` and `max(p, 0)` becomes
     /// `(p + sqrt(p^2 + eps^2) - eps) / 2`. Never above the exact power, and within `eps` of it.
@@ -232,7 +247,31 @@ fn gauss_legendre(points: usize) -> (&'static [f64], &'static [f64]) {
 }
 
 /// Panels per motion duration of the reporting rule ([`Quadrature::reporting`]).
-pub const REPORTING_PANELS: usize = 100;
+pub const REPORTING_PANELS: usize = 50;
+/// Gauss-Legendre points per panel of the reporting rule.
+const REPORTING_POINTS: usize = 4;
+
+/// The panels of [`Quadrature::split`], `(left end, width)`, in order: `[0, 1]` cut at
+/// `breaks` into pieces, each piece of length `l` in `ceil(l * panels)` equal panels.
+fn panel_grid(breaks: &[f64], panels: usize) -> Vec<(f64, f64)> {
+    let panels = panels.max(1) as f64;
+    let mut ends: Vec<f64> = Vec::with_capacity(breaks.len() + 2);
+    ends.push(0.0);
+    for &b in breaks {
+        if b > *ends.last().unwrap_or(&0.0) && b < 1.0 {
+            ends.push(b);
+        }
+    }
+    ends.push(1.0);
+    let mut out = Vec::new();
+    for piece in ends.windows(2) {
+        let (a, b) = (piece[0], piece[1]);
+        let count = ((b - a) * panels * (1.0 - 1e-12)).ceil().max(1.0) as usize;
+        let h = (b - a) / count as f64;
+        out.extend((0..count).map(|p| (a + p as f64 * h, h)));
+    }
+    out
+}
 
 impl Quadrature {
     /// `panels` equal panels of a `points`-point Gauss-Legendre rule (1 to 5 points).
@@ -246,28 +285,18 @@ impl Quadrature {
     /// panel, so for piecewise-smooth integrands the error does not depend on where the pieces
     /// meet. Breaks outside `(0, 1)` or out of order are skipped.
     pub fn split(breaks: &[f64], panels: usize, points: usize) -> Self {
+        Self::on_panels(&panel_grid(breaks, panels), points)
+    }
+
+    /// A `points`-point Gauss-Legendre rule on each of `panels` (`(left end, width)`).
+    fn on_panels(panels: &[(f64, f64)], points: usize) -> Self {
         let (x, w) = gauss_legendre(points);
-        let panels = panels.max(1) as f64;
-        let mut ends: Vec<f64> = Vec::with_capacity(breaks.len() + 2);
-        ends.push(0.0);
-        for &b in breaks {
-            if b > *ends.last().unwrap_or(&0.0) && b < 1.0 {
-                ends.push(b);
-            }
-        }
-        ends.push(1.0);
-        let mut nodes = Vec::new();
-        let mut weights = Vec::new();
-        for piece in ends.windows(2) {
-            let (a, b) = (piece[0], piece[1]);
-            let count = ((b - a) * panels * (1.0 - 1e-12)).ceil().max(1.0) as usize;
-            let h = (b - a) / count as f64;
-            for p in 0..count {
-                let left = a + p as f64 * h;
-                for (xi, wi) in x.iter().zip(w) {
-                    nodes.push(left + 0.5 * h * (xi + 1.0));
-                    weights.push(0.5 * h * wi);
-                }
+        let mut nodes = Vec::with_capacity(panels.len() * x.len());
+        let mut weights = Vec::with_capacity(panels.len() * x.len());
+        for &(left, h) in panels {
+            for (xi, wi) in x.iter().zip(w) {
+                nodes.push(left + 0.5 * h * (xi + 1.0));
+                weights.push(0.5 * h * wi);
             }
         }
         Self { nodes, weights }
@@ -275,8 +304,9 @@ impl Quadrature {
 
     /// The rule for `motion`'s reported energy: split at its [breaks](Motion::breaks) (where
     /// a torque may jump), each piece in panels of at most `1 / REPORTING_PANELS` of the
-    /// duration, 4 points each (400 nodes for a motion without breaks, 4 more per break).
-    /// Nodes are no more than `Tf / 290` apart.
+    /// duration, 4 points each (200 nodes for a motion without breaks, 4 more per break).
+    /// Nodes are no more than `Tf / 145` apart. [`reported`] cuts its panels again where a
+    /// power has a kink.
     pub fn reporting(motion: &dyn Motion) -> Self {
         Self::split_at(motion, &motion.breaks())
     }
@@ -285,7 +315,7 @@ impl Quadrature {
     pub(crate) fn split_at(motion: &dyn Motion, breaks: &[f64]) -> Self {
         let tf = motion.duration();
         let unit: Vec<f64> = breaks.iter().map(|t| t / tf).collect();
-        Self::split(&unit, REPORTING_PANELS, 4)
+        Self::split(&unit, REPORTING_PANELS, REPORTING_POINTS)
     }
 
     pub fn len(&self) -> usize {
@@ -335,14 +365,14 @@ pub struct States {
     pub valid: Vec<bool>,
 }
 
-/// States per part below which [`States::along`] evaluates on one thread: a part of 200 costs
-/// about 0.4 ms with the shipped RBF model, far above the cost of handing it to another thread.
-const STATES_PER_PART: usize = 200;
+/// States per part below which [`States::along`] evaluates on one thread: a part of 100 costs
+/// about 0.2 ms with the shipped RBF model, far above the cost of handing it to another thread.
+const STATES_PER_PART: usize = 100;
 
 impl States {
     /// Evaluates `trajectory` at `times` and the torques `dynamics` predicts there.
     ///
-    /// Long runs of times (the reporting rule's 400 or so) are split into consecutive parts
+    /// Long runs of times (the reporting rule's 200 or so) are split into consecutive parts
     /// evaluated in parallel. Every state's torque depends on that state alone, so the result is
     /// the same to the bit as one batch.
     pub fn along(trajectory: &dyn Motion, dynamics: &dyn InverseDynamics, times: &[f64]) -> Self {
@@ -435,55 +465,203 @@ pub fn energy(
     power: &PowerModel,
     quadrature: &Quadrature,
 ) -> Result<EnergyReport, EnergyError> {
-    let n = trajectory.dof();
+    check_joints(trajectory, dynamics, power)?;
+    let tf = trajectory.duration();
+    let times: Vec<f64> = quadrature.nodes.iter().map(|x| x * tf).collect();
+    let states = States::along(trajectory, dynamics, &times);
+    let mut tally = Tally::new(trajectory.dof());
+    tally.add(power, &states, &quadrature.weights, tf, |_| true);
+    Ok(tally.report(&states, &times))
+}
+
+/// The reported energy of `motion`: the reporting rule ([`Quadrature::reporting`], split at
+/// the motion's [breaks](Motion::breaks)), with every panel inside which a joint's power has a
+/// kink integrated again in pieces cut there.
+///
+/// A kink inside a panel (where a torque or a power changes sign, [`PowerModel::kink`]) holds
+/// a Gauss rule to second order; cut there, each piece is smooth again. The kink is placed
+/// where the straight line through the two nodes around the sign change crosses zero; the
+/// energy's error from its misplacement goes with the square of that distance.
+pub fn reported(
+    motion: &dyn Motion,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+) -> Result<EnergyReport, EnergyError> {
+    reported_at(motion, dynamics, power, &motion.breaks())
+}
+
+/// [`reported`] with `motion`'s breaks (times in s) already found.
+pub(crate) fn reported_at(
+    motion: &dyn Motion,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    breaks: &[f64],
+) -> Result<EnergyReport, EnergyError> {
+    reported_with(motion, dynamics, power, breaks, REPORTING_PANELS)
+}
+
+/// [`reported_at`] with `panels` panels per duration.
+fn reported_with(
+    motion: &dyn Motion,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+    breaks: &[f64],
+    panels: usize,
+) -> Result<EnergyReport, EnergyError> {
+    check_joints(motion, dynamics, power)?;
+    let (n, tf) = (motion.dof(), motion.duration());
+    let unit: Vec<f64> = breaks.iter().map(|t| t / tf).collect();
+    let panels = panel_grid(&unit, panels);
+    let rule = Quadrature::on_panels(&panels, REPORTING_POINTS);
+    let times: Vec<f64> = rule.nodes.iter().map(|x| x * tf).collect();
+    let states = States::along(motion, dynamics, &times);
+    let len = times.len();
+    // Each sign change of a joint's kink function between two nodes, by panel.
+    let mut cuts: Vec<Vec<f64>> = vec![Vec::new(); panels.len()];
+    for i in 0..n {
+        let g = |s: usize| power.kink(i, states.tau[i * len + s], states.qd[i * len + s]);
+        for s in 0..len.saturating_sub(1) {
+            if !(states.valid[s] && states.valid[s + 1]) {
+                continue;
+            }
+            let (g0, g1) = (g(s), g(s + 1));
+            if g0 * g1 < 0.0 {
+                let (x0, x1) = (rule.nodes[s], rule.nodes[s + 1]);
+                let root = x0 + (x1 - x0) * (g0 / (g0 - g1));
+                let p = panels
+                    .partition_point(|&(left, _)| left <= root)
+                    .saturating_sub(1);
+                cuts[p].push(root);
+            }
+        }
+    }
+    // The cut panels' pieces.
+    let mut recut = vec![false; panels.len()];
+    let mut pieces = Vec::new();
+    for (p, c) in cuts.iter_mut().enumerate() {
+        let (left, h) = panels[p];
+        let right = left + h;
+        c.sort_by(f64::total_cmp);
+        let mut at = left;
+        for &x in c.iter() {
+            if x > at + 1e-9 * h && x < right - 1e-9 * h {
+                pieces.push((at, x - at));
+                at = x;
+            }
+        }
+        if at > left {
+            pieces.push((at, right - at));
+            recut[p] = true;
+        }
+    }
+    let mut tally = Tally::new(n);
+    tally.add(power, &states, &rule.weights, tf, |s| {
+        !recut[s / REPORTING_POINTS]
+    });
+    let mut report = tally.report(&states, &times);
+    if !pieces.is_empty() {
+        let extra = Quadrature::on_panels(&pieces, REPORTING_POINTS);
+        let extra_times: Vec<f64> = extra.nodes.iter().map(|x| x * tf).collect();
+        let extra_states = States::along(motion, dynamics, &extra_times);
+        let mut more = Tally::new(n);
+        more.add(power, &extra_states, &extra.weights, tf, |_| true);
+        for i in 0..n {
+            report.per_joint_j[i] += more.per_joint[i];
+            report.peak_tau[i] = report.peak_tau[i].max(more.peak[i]);
+        }
+        report.total_j = report.per_joint_j.iter().sum();
+    }
+    Ok(report)
+}
+
+fn check_joints(
+    motion: &dyn Motion,
+    dynamics: &dyn InverseDynamics,
+    power: &PowerModel,
+) -> Result<(), EnergyError> {
+    let n = motion.dof();
     if dynamics.dof() != n || power.dof() != n {
         return Err(EnergyError::JointCount {
             got: n,
             expected: dynamics.dof(),
         });
     }
-    let tf = trajectory.duration();
-    let times: Vec<f64> = quadrature.nodes.iter().map(|x| x * tf).collect();
-    let states = States::along(trajectory, dynamics, &times);
-    let len = times.len();
-    let mut per_joint = vec![0.0; n];
-    let mut peak = vec![0.0f64; n];
-    let mut peak_at = vec![None; n];
-    for (s, w) in quadrature.weights.iter().enumerate() {
-        // Nodes are inside (0, Tf), where evaluation cannot fail for a valid trajectory.
-        if !states.valid[s] {
-            continue;
+    Ok(())
+}
+
+/// Energy per joint and peak torques over a rule's nodes.
+struct Tally {
+    per_joint: Vec<f64>,
+    peak: Vec<f64>,
+    /// The node of each joint's peak.
+    peak_at: Vec<Option<usize>>,
+}
+
+impl Tally {
+    fn new(n: usize) -> Self {
+        Self {
+            per_joint: vec![0.0; n],
+            peak: vec![0.0; n],
+            peak_at: vec![None; n],
         }
-        for i in 0..n {
-            let (tau, qd) = (states.tau[i * len + s], states.qd[i * len + s]);
-            per_joint[i] += w * tf * power.power(i, tau, qd);
-            if tau.abs() > peak[i] {
-                peak[i] = tau.abs();
-                peak_at[i] = Some(s);
+    }
+
+    /// Adds the energy of the nodes `s` for which `counted(s)` holds (`weights` on the unit
+    /// interval, scaled by `tf`), and every valid node to the peaks.
+    fn add(
+        &mut self,
+        power: &PowerModel,
+        states: &States,
+        weights: &[f64],
+        tf: f64,
+        counted: impl Fn(usize) -> bool,
+    ) {
+        let len = weights.len();
+        for (s, w) in weights.iter().enumerate() {
+            // Nodes are inside (0, Tf), where evaluation cannot fail for a valid trajectory.
+            if !states.valid[s] {
+                continue;
+            }
+            let counted = counted(s);
+            for i in 0..self.per_joint.len() {
+                let (tau, qd) = (states.tau[i * len + s], states.qd[i * len + s]);
+                if counted {
+                    self.per_joint[i] += w * tf * power.power(i, tau, qd);
+                }
+                if tau.abs() > self.peak[i] {
+                    self.peak[i] = tau.abs();
+                    self.peak_at[i] = Some(s);
+                }
             }
         }
     }
-    let peak_between_s = peak_at
-        .iter()
-        .enumerate()
-        .map(|(i, at)| {
-            let s = (*at)?;
-            if s == 0 || s + 1 >= len || !states.valid[s - 1] || !states.valid[s + 1] {
-                return None;
-            }
-            let y = |k: usize| states.tau[i * len + k].abs();
-            parabola_top(
-                [times[s - 1], times[s], times[s + 1]],
-                [y(s - 1), y(s), y(s + 1)],
-            )
-        })
-        .collect();
-    Ok(EnergyReport {
-        total_j: per_joint.iter().sum(),
-        per_joint_j: per_joint,
-        peak_tau: peak,
-        peak_between_s,
-    })
+
+    /// The report, with each joint's likely peak between `times` (those of `states`).
+    fn report(self, states: &States, times: &[f64]) -> EnergyReport {
+        let len = times.len();
+        let peak_between_s = self
+            .peak_at
+            .iter()
+            .enumerate()
+            .map(|(i, at)| {
+                let s = (*at)?;
+                if s == 0 || s + 1 >= len || !states.valid[s - 1] || !states.valid[s + 1] {
+                    return None;
+                }
+                let y = |k: usize| states.tau[i * len + k].abs();
+                parabola_top(
+                    [times[s - 1], times[s], times[s + 1]],
+                    [y(s - 1), y(s), y(s + 1)],
+                )
+            })
+            .collect();
+        EnergyReport {
+            total_j: self.per_joint.iter().sum(),
+            per_joint_j: self.per_joint,
+            peak_tau: self.peak,
+            peak_between_s,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -710,5 +888,55 @@ mod tests {
         // The paper's model: (U D / K) |tau|.
         let paper = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
         assert!((paper.power(0, -10.0, 1.0) - 4.0 * 10.0).abs() < 1e-12);
+    }
+
+    /// Torques that change sign inside a panel put kinks into `|tau|` (and into the positive
+    /// part of the mechanical power); cut there, the reporting rule is as exact on them as on
+    /// smooth pieces.
+    #[test]
+    fn the_reported_energy_cuts_its_panels_at_the_kinks() {
+        let robot = Robot::from_json(FIXTURE).unwrap();
+        let model = RigidBodyModel::new(&robot).unwrap();
+        let limits = crate::planner::JointRatings::of(&robot).limits;
+        let q0 = [0.0, 0.2, -0.3, -0.5, 0.3, -1.0];
+        let q1 = [1.2, 1.0, 0.2, 0.8, 1.2, 2.0];
+        let tf = 3.7;
+        let k: Vec<f64> = q0
+            .iter()
+            .zip(&q1)
+            .map(|(a, b)| 4.2 * (b - a) / (tf * tf))
+            .collect();
+        let quartic = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+        let trapezoid = crate::trajectory::trapezoid(&q0, &q1, tf, &limits)
+            .unwrap()
+            .unwrap();
+        let motions: [&dyn Motion; 3] = [
+            &quartic,
+            &Trajectory::cubic(&q0, &q1, tf).unwrap(),
+            &trapezoid,
+        ];
+        for model_kind in [EnergyModel::Paper, EnergyModel::Mechanical] {
+            let power = PowerModel::new(&robot, model_kind).unwrap();
+            for motion in motions {
+                let breaks = motion.breaks();
+                let reference = reported_with(motion, &model, &power, &breaks, 3200)
+                    .unwrap()
+                    .total_j;
+                let rel = |x: f64| ((x - reference) / reference).abs();
+                let cut = reported(motion, &model, &power).unwrap();
+                let plain = energy(motion, &model, &power, &Quadrature::reporting(motion)).unwrap();
+                // Measured: the plain rule 6e-9 to 4e-7 off, the cut one 4e-13 to 1.3e-10.
+                let (cut_error, plain_error) = (rel(cut.total_j), rel(plain.total_j));
+                assert!(cut_error < 1e-9, "{model_kind:?}: {cut_error}");
+                assert!(
+                    100.0 * cut_error < plain_error,
+                    "{model_kind:?}: {plain_error}"
+                );
+                // The extra nodes can only raise the peaks.
+                for (c, p) in cut.peak_tau.iter().zip(&plain.peak_tau) {
+                    assert!(c >= p);
+                }
+            }
+        }
     }
 }

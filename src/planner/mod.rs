@@ -13,15 +13,16 @@
 //! With a free duration the lower end of the range is raised to the shortest duration the
 //! ratings allow ([`trajectory::shortest_feasible_duration_joints`]). Torque ratings depend on
 //! the dynamics, so they are a penalty during the search and a hard check of the result at the
-//! reporting rule's nodes (about 400), both end points and the motion's breaks: a plan that
+//! reporting rule's nodes (about 200), both end points and the motion's breaks: a plan that
 //! breaks a torque rating is never returned as feasible.
 //!
 //! After the swarm, the refinement (`polish`, on by default) tries a grid over every pair of
 //! coordinates ([`pair_grid`]) and then coordinate line searches ([`polish`]). The swarm
 //! integrates energy with a coarse composite Gauss-Legendre rule (12 nodes), the pair grid and
 //! the first polish sweep too, the second sweep with a finer one (36 nodes); the reported
-//! energy uses [`Quadrature::reporting`] (about 400 nodes, the motion's pieces split where a
-//! torque may jump), which agrees with a 10 000-point dense integration to well within 0.1 %.
+//! energy is [`energy::reported`]: the rule [`Quadrature::reporting`] (about 200 nodes, the
+//! motion's pieces split where a torque may jump) with its panels cut again where a torque
+//! changes sign, within about 1e-9 of the same rule on 64 times the panels.
 
 pub mod cycle;
 pub use cycle::{
@@ -1415,7 +1416,7 @@ fn coefficients(t: &Trajectory) -> Vec<Vec<f64>> {
     t.joints.iter().map(|j| j.coefficients().to_vec()).collect()
 }
 
-/// Energy on the reporting rule ([`Quadrature::reporting`]), exact kinematic peaks, torque
+/// Energy on the reporting rule ([`energy::reported`]), exact kinematic peaks, torque
 /// peaks (at the rule's nodes, both end points, both sides of the motion's breaks and each
 /// joint's peak between nodes) and limit margins of a trajectory.
 pub fn assess(
@@ -1432,9 +1433,9 @@ pub fn assess(
         ));
     }
     let breaks = traj.breaks();
-    let e = energy::energy(traj, dynamics, power, &Quadrature::split_at(traj, &breaks))?;
+    let e = energy::reported_at(traj, dynamics, power, &breaks)?;
     let extrema = traj.extrema();
-    // Torque peaks: the rule's nodes (no two more than Tf / 290 apart); both end points, where
+    // Torque peaks: the rule's nodes (no two more than Tf / 145 apart); both end points, where
     // a move often needs its largest torque, and just inside them, where friction has set in
     // (at rest it is zero); both sides of every break, where a torque may jump; and each
     // joint's peak between nodes, as a parabola through the largest node and its neighbours

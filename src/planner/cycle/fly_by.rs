@@ -689,8 +689,7 @@ pub(super) fn fly_by_search(
         Some(trajs) => {
             let mut total = 0.0;
             for (k, t) in trajs.iter().enumerate() {
-                total += energy::energy(t, models[k].as_ref(), power, &Quadrature::reporting(t))?
-                    .total_j;
+                total += energy::reported(t, models[k].as_ref(), power)?.total_j;
             }
             total
         }

@@ -59,7 +59,7 @@ use super::{
     PlanError, PlanRequest, PlanSample, assess, domain_report, fenced, sample_times, search,
 };
 use crate::dynamics::{InverseDynamics, Payload, WithPayload};
-use crate::energy::{self, EnergyModel, PowerModel, Quadrature};
+use crate::energy::{self, EnergyModel, PowerModel};
 use crate::field::FieldPath;
 use crate::robot::{MAX_JOINTS, Robot};
 use crate::trajectory::{
@@ -1200,7 +1200,7 @@ pub fn segment_energy(
     dynamics: &dyn InverseDynamics,
     power: &PowerModel,
 ) -> Result<f64, PlanError> {
-    Ok(energy::energy(motion, dynamics, power, &Quadrature::reporting(motion))?.total_j)
+    Ok(energy::reported(motion, dynamics, power)?.total_j)
 }
 
 #[cfg(test)]

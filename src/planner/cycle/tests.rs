@@ -2,6 +2,7 @@ use super::super::objective::{Integrand, Smoothing};
 use super::fly_by::*;
 use super::*;
 use crate::dynamics::RigidBodyModel;
+use crate::energy::Quadrature;
 use crate::optim::Objective;
 use crate::trajectory::SegmentFamily;
 
