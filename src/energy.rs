@@ -308,13 +308,8 @@ impl Quadrature {
     /// Nodes are no more than `Tf / 145` apart. [`reported`] cuts its panels again where a
     /// power has a kink.
     pub fn reporting(motion: &dyn Motion) -> Self {
-        Self::split_at(motion, &motion.breaks())
-    }
-
-    /// [`Quadrature::reporting`] with `motion`'s breaks (times in s) already found.
-    pub(crate) fn split_at(motion: &dyn Motion, breaks: &[f64]) -> Self {
         let tf = motion.duration();
-        let unit: Vec<f64> = breaks.iter().map(|t| t / tf).collect();
+        let unit: Vec<f64> = motion.breaks().iter().map(|t| t / tf).collect();
         Self::split(&unit, REPORTING_PANELS, REPORTING_POINTS)
     }
 

@@ -127,8 +127,7 @@ pub(super) fn refine<'a>(
         return Err(PlanError::Cancelled);
     }
     let (iterations, evaluations) = (searched.iterations, searched.evaluations);
-    let x = searched.x;
-    let c1 = x;
+    let c1 = searched.x;
     // The pull-back goes towards the zero shape (the cubic; the quintic with acceleration
     // rest), which lies strictly inside the limits whenever the move is feasible at all: the
     // quartic optimum itself often sits on a limit, and a segment from a point on a limit to a

@@ -784,9 +784,10 @@ impl JobRunner {
                 shared = self.inner.lock();
                 // Idle only if no worker took a job while the queue was counted: it may have
                 // taken the last queued one, and even finished another, meanwhile.
-                let untouched = shared.claims == claims && shared.busy == 0;
+                let untouched =
+                    shared.claims == claims && shared.busy == 0 && shared.live.is_empty();
                 match queued {
-                    Ok(0) if untouched && shared.live.is_empty() => return true,
+                    Ok(0) if untouched => return true,
                     Ok(_) => {}
                     Err(e) => tracing::warn!(error = %e, "cannot count the queued jobs"),
                 }
