@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use super::driver::{Settings, Solver, State, StepContext, evaluate};
 use super::random::uniform_open;
-use super::woa::{check_spiral, coefficients, sweep};
+use super::woa::{SweepCoefficients, Targets, check_spiral, coefficients, sweep};
 use super::{Bounds, Objective, OptimError};
 
 /// The range of the Singer map's parameter `mu` in which the map stays chaotic and in (0, 1).
@@ -447,14 +447,16 @@ impl Solver for Iwoa {
             }
         }
         let (a, a2) = coefficients(state.iteration, ctx.max_iterations);
+        let coefficients = SweepCoefficients {
+            a,
+            a2,
+            b: self.spiral,
+        };
         sweep(
             &mut state.population,
             d,
-            a,
-            a2,
-            self.spiral,
-            &ws.targets,
-            d,
+            coefficients,
+            Targets::PerWhale(&ws.targets),
             ctx.rng,
         );
         ctx.bounds.clip_rows(&mut state.population);

@@ -108,21 +108,37 @@ pub(crate) fn uniform_population(bounds: &Bounds, rng: &mut ChaCha8Rng, populati
     }
 }
 
-/// One WOA sweep over all whales, in place, without clipping.
-///
-/// The learning target of whale `i` is `targets[i * stride .. i * stride + d]`: stride 0 gives
-/// every whale the same leader (WOA), stride `d` one target per whale (IWOA).
-#[allow(clippy::too_many_arguments)]
+/// The coefficients of one sweep: `a` (2 falling to 0 over the run), `a2` (-1 falling to -2)
+/// from [`coefficients`], and the spiral constant `b`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SweepCoefficients {
+    pub a: f64,
+    pub a2: f64,
+    pub b: f64,
+}
+
+/// The positions the whales learn from.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Targets<'a> {
+    /// Every whale the same leader (WOA): one position of `d` coordinates.
+    Leader(&'a [f64]),
+    /// One target per whale (IWOA): whale `i`'s is `[i * d .. (i + 1) * d]`.
+    PerWhale(&'a [f64]),
+}
+
+/// One WOA sweep over all whales (`d` coordinates each), in place, without clipping.
 pub(crate) fn sweep(
     pop: &mut [f64],
     d: usize,
-    a: f64,
-    a2: f64,
-    b: f64,
-    targets: &[f64],
-    stride: usize,
+    coefficients: SweepCoefficients,
+    targets: Targets<'_>,
     rng: &mut ChaCha8Rng,
 ) {
+    let SweepCoefficients { a, a2, b } = coefficients;
+    let (targets, stride) = match targets {
+        Targets::Leader(x) => (x, 0),
+        Targets::PerWhale(x) => (x, d),
+    };
     let q = pop.len() / d;
     for i in 0..q {
         let r1 = uniform(rng);
@@ -170,14 +186,16 @@ impl Solver for Woa {
         state: &mut State,
     ) {
         let (a, a2) = coefficients(state.iteration, ctx.max_iterations);
+        let coefficients = SweepCoefficients {
+            a,
+            a2,
+            b: self.spiral,
+        };
         sweep(
             &mut state.population,
             state.dim,
-            a,
-            a2,
-            self.spiral,
-            &state.best_x,
-            0,
+            coefficients,
+            Targets::Leader(&state.best_x),
             ctx.rng,
         );
         ctx.bounds.clip_rows(&mut state.population);

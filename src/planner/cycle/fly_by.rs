@@ -384,18 +384,37 @@ impl Objective for CycleObjective<'_> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// What the fly-by search plans for: the cycle, its dynamics and power model, and the bounds
+/// of its durations.
+#[derive(Clone, Copy)]
+pub(super) struct FlyByProblem<'a> {
+    pub(super) robot: &'a Robot,
+    /// Per segment: its dynamics (with the segment's payload).
+    pub(super) models: &'a [Box<dyn InverseDynamics + 'a>],
+    pub(super) power: &'a PowerModel,
+    pub(super) req: &'a CycleRequest,
+    pub(super) ratings: &'a JointRatings,
+    /// Per segment: the bounds of its duration.
+    pub(super) spans: &'a [Span],
+    /// The takt less the dwells (the time the segments share), if there is a takt.
+    pub(super) budget: Option<f64>,
+}
+
+/// The fly-by search of `problem` from its stop plan `stops` (one per segment).
 pub(super) fn fly_by_search(
-    robot: &Robot,
-    models: &[Box<dyn InverseDynamics + '_>],
-    power: &PowerModel,
-    req: &CycleRequest,
-    ratings: &JointRatings,
-    spans: &[Span],
-    budget: Option<f64>,
+    problem: &FlyByProblem<'_>,
     stops: &[Stop],
     cancel: Option<&AtomicBool>,
 ) -> Result<FlyBy, PlanError> {
+    let FlyByProblem {
+        robot,
+        models,
+        power,
+        req,
+        ratings,
+        spans,
+        budget,
+    } = *problem;
     let m = stops.len();
     let n = robot.dof();
     let acc_rest = req.family.rest() == RestToRest::Acceleration;

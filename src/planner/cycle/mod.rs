@@ -73,7 +73,7 @@ pub use branches::{
     BranchCandidate, CycleBranchReport, CycleTask, MAX_BRANCHES_PER_WAYPOINT, NOMINAL_MARGIN,
     WaypointBranches, plan_cycle_task,
 };
-use fly_by::fly_by_search;
+use fly_by::{FlyByProblem, fly_by_search};
 pub use spec::{CycleSpec, PayloadRef, SegmentSpec, WaypointSpec};
 
 /// Waypoints of a cycle, at least and at most.
@@ -802,9 +802,16 @@ fn plan_cycle_within(
     };
     let (trajectories, assessments, ends, fly_report) = if fly_by {
         let stop_energy: f64 = stops.iter().map(|s| s.assessment.energy_j).sum();
-        match fly_by_search(
-            robot, &models, &power, req, ratings, &spans, budget, &stops, cancel,
-        ) {
+        let problem = FlyByProblem {
+            robot,
+            models: &models,
+            power: &power,
+            req,
+            ratings,
+            spans: &spans,
+            budget,
+        };
+        match fly_by_search(&problem, &stops, cancel) {
             Ok(mut outcome) => {
                 evaluations += outcome.report.evaluations;
                 let energy: f64 = outcome.assessments.iter().map(|a| a.energy_j).sum();

@@ -502,6 +502,10 @@ struct Inner {
     idle: Condvar,
     shutdown: AtomicBool,
     pool: OnceLock<Result<rayon::ThreadPool, String>>,
+    /// Runs in [`JobRunner::wait_idle`] just before it counts the queue without the lock, so
+    /// a test can let a worker claim a job in that window.
+    #[cfg(test)]
+    before_idle_count: Mutex<Option<Box<dyn FnMut() + Send>>>,
 }
 
 /// A claimed job on its way through a worker.
@@ -592,6 +596,8 @@ impl JobRunner {
             idle: Condvar::new(),
             shutdown: AtomicBool::new(false),
             pool: OnceLock::new(),
+            #[cfg(test)]
+            before_idle_count: Mutex::new(None),
         });
         match inner.recover() {
             Ok(r) if r != Recovery::default() => tracing::warn!(
@@ -780,6 +786,16 @@ impl JobRunner {
             if shared.busy == 0 && shared.live.is_empty() {
                 let claims = shared.claims;
                 drop(shared);
+                #[cfg(test)]
+                if let Some(hook) = self
+                    .inner
+                    .before_idle_count
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .as_mut()
+                {
+                    hook();
+                }
                 let queued = self.inner.queued_count();
                 shared = self.inner.lock();
                 // Idle only if no worker took a job while the queue was counted: it may have

@@ -762,3 +762,56 @@ fn idle_training_threads_run_at_the_lowest_priority() {
         assert_eq!(*p, libc::SCHED_IDLE, "idle thread {i}");
     }
 }
+
+/// `wait_idle` counts the store's queue without the lock (for jobs this runner does not know,
+/// such as those another process queued). A job claimed in that window leaves the queue empty
+/// while it runs, and must not make `wait_idle` report idle: the race behind an earlier CI
+/// failure, forced here through the runner's test hook.
+#[test]
+fn wait_idle_is_not_fooled_by_a_claim_while_it_counts_the_queue() {
+    let store = store();
+    // Queued by another process, which is gone.
+    let job = enqueue(
+        &JobRunner::start(store.clone(), config(0)),
+        2,
+        OnRestart::Requeue,
+    );
+    let (trainer, stopped) = Paced::new(None);
+    let runner = JobRunner::with_trainer(store.clone(), config(0), trainer);
+    let (go, go_rx) = mpsc::channel::<()>();
+    let (id, hook_store) = (job.id.clone(), store.clone());
+    let mut fired = false;
+    *runner.inner.before_idle_count.lock().unwrap() = Some(Box::new(move || {
+        if std::mem::replace(&mut fired, true) {
+            return;
+        }
+        // Let the worker claim the job, and count only once it runs.
+        go.send(()).unwrap();
+        let deadline = Instant::now() + LONG;
+        while hook_store.get_job(&id).unwrap().unwrap().status != JobStatus::Running {
+            assert!(Instant::now() < deadline, "the job was never claimed");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }));
+    let (idle, during, after) = std::thread::scope(|s| {
+        let runner = &runner;
+        s.spawn(move || {
+            if go_rx.recv().is_ok() {
+                runner.run_pending();
+            }
+        });
+        // The queue reads empty now, but the job it lost runs: not idle.
+        let idle = runner.wait_idle(Duration::from_millis(300));
+        let during = status(runner, &job.id);
+        // Whatever happened, end the job and the worker before asserting.
+        let _ = runner.cancel(&job.id);
+        let after = runner.wait_idle(LONG);
+        runner.inner.before_idle_count.lock().unwrap().take();
+        (idle, during, after)
+    });
+    assert!(!idle, "idle while the job claimed during the count ran");
+    assert_eq!(during, JobStatus::Running);
+    assert!(after);
+    assert_eq!(status(&runner, &job.id), JobStatus::Canceled);
+    stopped.recv_timeout(LONG).unwrap();
+}
