@@ -427,21 +427,24 @@ impl<'a> ShapeObjective<'a> {
         let tf = self.tf;
         let (l, delta) = (&self.limits[i], self.delta[i]);
         let span = (l.q_max - l.q_min).max(f64::MIN_POSITIVE);
+        let rating = |r: Option<f64>| r.filter(|r| r.is_finite() && *r > 0.0);
+        let (qd_max, qdd_max, jerk_max) = (rating(l.qd_max), rating(l.qdd_max), rating(l.jerk_max));
         let mut total = 0.0;
         for b in &self.checks {
-            let q = self.q0[i] + b.eval(0, delta, c);
+            let [dq, ds, dss, dsss] = b.eval_all(delta, c);
+            let q = self.q0[i] + dq;
             let e = ((q - l.q_max).max(l.q_min - q)).max(0.0) / span;
             total += e * e;
-            if let Some(v) = l.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
-                let e = (b.eval(1, delta, c).abs() / tf - v).max(0.0) / v;
+            if let Some(v) = qd_max {
+                let e = (ds.abs() / tf - v).max(0.0) / v;
                 total += e * e;
             }
-            if let Some(a) = l.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
-                let e = (b.eval(2, delta, c).abs() / (tf * tf) - a).max(0.0) / a;
+            if let Some(a) = qdd_max {
+                let e = (dss.abs() / (tf * tf) - a).max(0.0) / a;
                 total += e * e;
             }
-            if let Some(j) = l.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
-                let e = (b.eval(3, delta, c).abs() / (tf * tf * tf) - j).max(0.0) / j;
+            if let Some(j) = jerk_max {
+                let e = (dsss.abs() / (tf * tf * tf) - j).max(0.0) / j;
                 total += e * e;
             }
         }
@@ -506,9 +509,10 @@ impl<'a> ShapeObjective<'a> {
                 let s = c * nodes + j;
                 for i in 0..n {
                     let (cs, delta, at) = (&shape[i * m..(i + 1) * m], self.delta[i], i * len + s);
-                    sc.q[at] = self.q0[i] + b.eval(0, delta, cs);
-                    sc.qd[at] = b.eval(1, delta, cs) / tf;
-                    sc.qdd[at] = b.eval(2, delta, cs) / (tf * tf);
+                    let [dq, ds, dss, _] = b.eval_all(delta, cs);
+                    sc.q[at] = self.q0[i] + dq;
+                    sc.qd[at] = ds / tf;
+                    sc.qdd[at] = dss / (tf * tf);
                 }
             }
         }

@@ -131,6 +131,26 @@ impl SegmentBasis {
         }
         v
     }
+
+    /// Derivatives 0 to 3 with respect to `s` of `q - q0` at once: `[eval(0, ..), ..,
+    /// eval(3, ..)]`, the same sums in the same order (so equal to the bit), as one pass over
+    /// the basis in four lanes.
+    #[inline]
+    #[must_use]
+    pub fn eval_all(&self, e: &[f64; 5], c: &[f64]) -> [f64; 4] {
+        let mut v = [0.0; 4];
+        for (h, &w) in self.ends.iter().zip(e) {
+            for (v, h) in v.iter_mut().zip(h) {
+                *v += w * h;
+            }
+        }
+        for (h, &cj) in self.shape[..self.len].iter().zip(c) {
+            for (v, h) in v.iter_mut().zip(h) {
+                *v += cj * h;
+            }
+        }
+        v
+    }
 }
 
 impl SegmentFamily {
@@ -338,6 +358,11 @@ mod tests {
                     assert!(close(basis.eval(1, &e, &c) / tf, p.velocity(t)));
                     assert!(close(basis.eval(2, &e, &c) / (tf * tf), p.acceleration(t)));
                     assert!(close(basis.eval(3, &e, &c) / tf.powi(3), p.jerk(t)));
+                    // All four orders at once are the same sums, to the bit.
+                    let all = basis.eval_all(&e, &c);
+                    for (order, v) in all.iter().enumerate() {
+                        assert_eq!(v.to_bits(), basis.eval(order, &e, &c).to_bits());
+                    }
                 }
             }
         }

@@ -135,6 +135,20 @@ impl ShapeBasis {
         }
         v
     }
+
+    /// Derivatives 0 to 3 at once: `[eval(0, ..), .., eval(3, ..)]`, the same sums in the
+    /// same order (so equal to the bit), as one pass over the basis in four lanes.
+    #[inline]
+    #[must_use]
+    pub fn eval_all(&self, delta: f64, c: &[f64]) -> [f64; 4] {
+        let mut v = self.base.map(|b| delta * b);
+        for (w, &cj) in self.shape[..self.len].iter().zip(c) {
+            for (v, w) in v.iter_mut().zip(w) {
+                *v += cj * w;
+            }
+        }
+        v
+    }
 }
 
 pub(super) fn binomial(n: usize, k: usize) -> f64 {
@@ -503,6 +517,12 @@ mod tests {
                     let j = roots::horner_derivative(coeffs, t, 3);
                     let err = (p.jerk(t) - j).abs() * tf.powi(3) / scale;
                     assert!(err <= 1e-8, "{f:?} jerk relative error {err:e}");
+                    // The basis' four orders at once are its single sums, to the bit.
+                    let basis = f.basis_at(f64::from(i) / 10.0);
+                    let all = basis.eval_all(q1 - q0, &c);
+                    for (order, v) in all.iter().enumerate() {
+                        assert_eq!(v.to_bits(), basis.eval(order, q1 - q0, &c).to_bits());
+                    }
                 }
             }
         }

@@ -221,21 +221,28 @@ impl CycleObjective<'_> {
             lim.q_max - 0.1 * MARGIN * span,
         );
         let inside = 1.0 - MARGIN;
+        let rating = |r: Option<f64>| r.filter(|r| r.is_finite() && *r > 0.0);
+        let (qd_max, qdd_max, jerk_max) = (
+            rating(lim.qd_max),
+            rating(lim.qdd_max),
+            rating(lim.jerk_max),
+        );
         let mut total = 0.0;
         for basis in &self.checks[k] {
-            let q = q0 + basis.eval(0, e, c);
+            let [dq, ds, dss, dsss] = basis.eval_all(e, c);
+            let q = q0 + dq;
             let ex = ((q - q_hi).max(q_lo - q)).max(0.0) / span;
             total += ex * ex;
-            if let Some(v) = lim.qd_max.filter(|v| v.is_finite() && *v > 0.0) {
-                let ex = (basis.eval(1, e, c).abs() / tf - inside * v).max(0.0) / v;
+            if let Some(v) = qd_max {
+                let ex = (ds.abs() / tf - inside * v).max(0.0) / v;
                 total += ex * ex;
             }
-            if let Some(acc) = lim.qdd_max.filter(|a| a.is_finite() && *a > 0.0) {
-                let ex = (basis.eval(2, e, c).abs() / (tf * tf) - inside * acc).max(0.0) / acc;
+            if let Some(acc) = qdd_max {
+                let ex = (dss.abs() / (tf * tf) - inside * acc).max(0.0) / acc;
                 total += ex * ex;
             }
-            if let Some(j) = lim.jerk_max.filter(|j| j.is_finite() && *j > 0.0) {
-                let ex = (basis.eval(3, e, c).abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
+            if let Some(j) = jerk_max {
+                let ex = (dsss.abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
                 total += ex * ex;
             }
         }
@@ -319,9 +326,10 @@ impl CycleObjective<'_> {
                     let cs = l.shape(x, k, i);
                     for (j, basis) in self.nodes[k].iter().enumerate() {
                         let at = i * len + c * nodes + j;
-                        sc.q[at] = a.q + basis.eval(0, &e, cs);
-                        sc.qd[at] = basis.eval(1, &e, cs) / tf;
-                        sc.qdd[at] = basis.eval(2, &e, cs) / (tf * tf);
+                        let [dq, ds, dss, _] = basis.eval_all(&e, cs);
+                        sc.q[at] = a.q + dq;
+                        sc.qd[at] = ds / tf;
+                        sc.qdd[at] = dss / (tf * tf);
                     }
                 }
             }
