@@ -51,6 +51,13 @@ impl LinkParams {
         }
     }
 
+    /// Whether every parameter is zero (a link that adds no wrench).
+    pub fn is_zero(&self) -> bool {
+        self.mass == 0.0
+            && self.first_moment.iter().all(|v| *v == 0.0)
+            && self.inertia_origin.iter().all(|v| *v == 0.0)
+    }
+
     /// `[Ixx, Ixy, Ixz, Iyy, Iyz, Izz, hx, hy, hz, m]` (about the frame origin).
     pub fn to_vec10(&self) -> [f64; 10] {
         let i = &self.inertia_origin;
@@ -155,6 +162,12 @@ pub(crate) fn rnea(
         wd = rot_t(c, st, ct, &wd_parent);
         acc = rot_t(c, st, ct, &acc) + wd.cross(&c.p_star) + w.cross(&w.cross(&c.p_star));
         let l = &links[i];
+        if l.is_zero() {
+            // No wrench (a payload's massless links, a regressor's other columns).
+            force[i] = zero;
+            moment[i] = zero;
+            continue;
+        }
         let h = &l.first_moment;
         force[i] = acc * l.mass + wd.cross(h) + w.cross(&w.cross(h));
         let iw = l.inertia_origin * w;
