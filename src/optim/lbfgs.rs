@@ -220,8 +220,9 @@ pub fn minimize(
 /// A penalty continuation: [`minimize`] on each stage's objective in turn, each from the
 /// previous stage's result with fresh curvature memory (a soft penalty finds the basin in a
 /// well-conditioned problem, stiffer ones settle on the binding limits). A stage gets its
-/// `share` of `settings.max_iterations` (at least one iteration); `after_stage` sees each
-/// stage's result as it ends, and its error ends the continuation.
+/// `share` of `settings.max_iterations` and whatever the stages before it left of theirs (at
+/// least one iteration), so the budget is spent unless the last stage stops early;
+/// `after_stage` sees each stage's result as it ends, and its error ends the continuation.
 ///
 /// Returns the last stage's result with the iterations and evaluations of all of them; on
 /// cancellation the stages left are skipped and `after_stage` is not called again.
@@ -239,9 +240,13 @@ pub fn continuation<O: Objective, E>(
         evaluations: 0,
         cancelled: false,
     };
+    // Iterations the stages so far were given: a stage that stops early (stalled or converged)
+    // leaves the rest of its share to the next one.
+    let mut planned = 0usize;
     for (objective, share) in stages {
+        planned += (settings.max_iterations as f64 * share).round() as usize;
         let stage = LbfgsSettings {
-            max_iterations: ((settings.max_iterations as f64 * share).round() as usize).max(1),
+            max_iterations: planned.saturating_sub(total.iterations).max(1),
             ..*settings
         };
         let result = minimize(&objective, &total.x, None, &stage, cancel);
@@ -365,13 +370,16 @@ mod tests {
         })
         .unwrap();
         assert_eq!(seen.len(), 2);
-        // The second stage started where the first ended: run alone from there, the same.
+        // The second stage started where the first ended, with its own 40 iterations and
+        // what the first, which stopped early, left of its 40: run alone from there with
+        // that budget, the same.
+        assert!(seen[0].iterations < 40, "{}", seen[0].iterations);
         let alone = minimize(
             &Penalised(1e6),
             &seen[0].x,
             None,
             &LbfgsSettings {
-                max_iterations: 40,
+                max_iterations: 80 - seen[0].iterations,
                 ..s
             },
             None,
