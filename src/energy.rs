@@ -673,6 +673,7 @@ mod tests {
     }
     use crate::dynamics::RigidBodyModel;
     use crate::trajectory::Trajectory;
+    use crate::trajectory::test_util::leaning_quartic;
 
     const FIXTURE: &str = include_str!("../fixtures/robots/food-robot-6dof.json");
 
@@ -761,12 +762,7 @@ mod tests {
         let q1 = [1.2, 1.0, 0.2, 0.8, 1.2, 2.0];
         let tf = 3.0;
         // A quartic that overshoots (velocity changes sign: friction steps mid-motion).
-        let k: Vec<f64> = q0
-            .iter()
-            .zip(&q1)
-            .map(|(a, b)| 5.0 * (b - a) / (tf * tf))
-            .collect();
-        let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+        let traj = leaning_quartic(&q0, &q1, tf, 5.0);
         for model_kind in [EnergyModel::Paper, EnergyModel::Mechanical] {
             let power = PowerModel::new(&robot, model_kind).unwrap();
             let e = energy(&traj, &model, &power, &Quadrature::reporting(&traj)).unwrap();
@@ -896,12 +892,7 @@ mod tests {
         let q0 = [0.0, 0.2, -0.3, -0.5, 0.3, -1.0];
         let q1 = [1.2, 1.0, 0.2, 0.8, 1.2, 2.0];
         let tf = 3.7;
-        let k: Vec<f64> = q0
-            .iter()
-            .zip(&q1)
-            .map(|(a, b)| 4.2 * (b - a) / (tf * tf))
-            .collect();
-        let quartic = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+        let quartic = leaning_quartic(&q0, &q1, tf, 4.2);
         let trapezoid = crate::trajectory::trapezoid(&q0, &q1, tf, &limits)
             .unwrap()
             .unwrap();

@@ -336,6 +336,55 @@ impl<'a> PlanObjective<'a> {
     }
 }
 
+/// What a kinematic penalty compares one joint with at a check phase: position bounds, the
+/// span the position excess is relative to, and the speed, acceleration and jerk ratings
+/// ([`JointLimits1D::relative_ratings`]) scaled by `inside`.
+pub(super) struct PhaseBounds {
+    lo: f64,
+    hi: f64,
+    span: f64,
+    inside: f64,
+    ratings: [Option<f64>; 3],
+}
+
+impl PhaseBounds {
+    pub(super) fn new(limits: &JointLimits1D, lo: f64, hi: f64, inside: f64) -> Self {
+        Self {
+            lo,
+            hi,
+            span: (limits.q_max - limits.q_min).max(f64::MIN_POSITIVE),
+            inside,
+            ratings: limits.relative_ratings(),
+        }
+    }
+
+    /// `total` plus the squared relative excesses of the joint at `q0` plus the phase
+    /// derivatives `d` (`[q - q0, dq/ds, d^2q/ds^2, d^3q/ds^3]`, `s = t / tf`), added one
+    /// after another (a penalty folds its phases through this in order).
+    #[inline]
+    pub(super) fn add_excess(&self, mut total: f64, q0: f64, d: [f64; 4], tf: f64) -> f64 {
+        let [dq, ds, dss, dsss] = d;
+        let q = q0 + dq;
+        let e = ((q - self.hi).max(self.lo - q)).max(0.0) / self.span;
+        total += e * e;
+        let [qd_max, qdd_max, jerk_max] = self.ratings;
+        let inside = self.inside;
+        if let Some(v) = qd_max {
+            let e = (ds.abs() / tf - inside * v).max(0.0) / v;
+            total += e * e;
+        }
+        if let Some(a) = qdd_max {
+            let e = (dss.abs() / (tf * tf) - inside * a).max(0.0) / a;
+            total += e * e;
+        }
+        if let Some(j) = jerk_max {
+            let e = (dsss.abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
+            total += e * e;
+        }
+        total
+    }
+}
+
 fn intervals(q0: &[f64], q1: &[f64], tf: f64, limits: &[JointLimits1D]) -> Option<Vec<(f64, f64)>> {
     q0.iter()
         .zip(q1)
@@ -424,31 +473,11 @@ impl<'a> ShapeObjective<'a> {
     /// previous one in one joint's coefficients (a forward-difference batch) recomputes that
     /// joint only.
     fn joint_excess(&self, i: usize, c: &[f64]) -> f64 {
-        let tf = self.tf;
         let (l, delta) = (&self.limits[i], self.delta[i]);
-        let span = (l.q_max - l.q_min).max(f64::MIN_POSITIVE);
-        let rating = |r: Option<f64>| r.filter(|r| r.is_finite() && *r > 0.0);
-        let (qd_max, qdd_max, jerk_max) = (rating(l.qd_max), rating(l.qdd_max), rating(l.jerk_max));
-        let mut total = 0.0;
-        for b in &self.checks {
-            let [dq, ds, dss, dsss] = b.eval_all(delta, c);
-            let q = self.q0[i] + dq;
-            let e = ((q - l.q_max).max(l.q_min - q)).max(0.0) / span;
-            total += e * e;
-            if let Some(v) = qd_max {
-                let e = (ds.abs() / tf - v).max(0.0) / v;
-                total += e * e;
-            }
-            if let Some(a) = qdd_max {
-                let e = (dss.abs() / (tf * tf) - a).max(0.0) / a;
-                total += e * e;
-            }
-            if let Some(j) = jerk_max {
-                let e = (dsss.abs() / (tf * tf * tf) - j).max(0.0) / j;
-                total += e * e;
-            }
-        }
-        total
+        let bounds = PhaseBounds::new(l, l.q_min, l.q_max, 1.0);
+        self.checks.iter().fold(0.0, |total, b| {
+            bounds.add_excess(total, self.q0[i], b.eval_all(delta, c), self.tf)
+        })
     }
 
     /// The kinematic excess of `shape` (every joint's coefficients): the mean over the check

@@ -1,5 +1,6 @@
 use super::*;
 use crate::dynamics::RigidBodyModel;
+use crate::trajectory::test_util::leaning_quartic;
 
 const FIXTURE: &str = include_str!("../../fixtures/robots/food-robot-6dof.json");
 
@@ -1076,12 +1077,7 @@ fn torque_peaks_are_found_between_the_nodes() {
     let tf = 2.0;
     // A quartic that leans on its acceleration: most torque peaks lie inside the motion; one
     // joint's is just after the start, where friction sets in.
-    let k: Vec<f64> = q0
-        .iter()
-        .zip(&q1)
-        .map(|(a, b)| 4.5 * (b - a) / (tf * tf))
-        .collect();
-    let traj = Trajectory::quartic(&q0, &q1, &k, tf).unwrap();
+    let traj = leaning_quartic(&q0, &q1, tf, 4.5);
     let assessed = assess(&robot, &model, &power, &traj).unwrap().peaks.tau;
     // The check before: the reporting nodes and both end points.
     let nodes = energy::energy(&traj, &model, &power, &Quadrature::reporting(&traj))

@@ -151,6 +151,12 @@ impl JointLimits1D {
     fn jerk(&self) -> Option<f64> {
         self.jerk_max.filter(|j| j.is_finite())
     }
+
+    /// The speed, acceleration and jerk limits a penalty can be relative to (finite and
+    /// positive), in that order.
+    pub fn relative_ratings(&self) -> [Option<f64>; 3] {
+        [self.qd_max, self.qdd_max, self.jerk_max].map(|r| r.filter(|r| r.is_finite() && *r > 0.0))
+    }
 }
 
 /// Relative inward safety margin applied to each half-width (a few ulps), so that round-off

@@ -41,7 +41,7 @@ mod roots;
 mod segment;
 mod shape;
 #[cfg(test)]
-mod test_util;
+pub(crate) mod test_util;
 
 pub use basis::QuarticBasis;
 pub use error::TrajectoryError;

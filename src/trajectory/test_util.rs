@@ -1,4 +1,18 @@
-//! Deterministic pseudo-random numbers for the tests (SplitMix64; no external API).
+//! Helpers of the tests: deterministic pseudo-random numbers (SplitMix64; no external API)
+//! and a quartic of chosen shape.
+
+use super::Trajectory;
+
+/// The quartic from `q0` to `q1` in `tf` s whose parameter is `lean (q1 - q0) / tf^2` for
+/// every joint: above about 4 it overshoots, the more the larger `lean`.
+pub(crate) fn leaning_quartic(q0: &[f64], q1: &[f64], tf: f64, lean: f64) -> Trajectory {
+    let k: Vec<f64> = q0
+        .iter()
+        .zip(q1)
+        .map(|(a, b)| lean * (b - a) / (tf * tf))
+        .collect();
+    Trajectory::quartic(q0, q1, &k, tf).expect("a valid quartic")
+}
 
 pub(crate) struct Rng(u64);
 

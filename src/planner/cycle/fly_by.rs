@@ -4,7 +4,7 @@
 
 use std::sync::atomic::AtomicBool;
 
-use super::super::objective::{Integrand, Smoothing, with_scratch};
+use super::super::objective::{Integrand, PhaseBounds, Smoothing, with_scratch};
 use super::super::refine::SMOOTHING;
 use super::super::{Assessment, JointRatings, LIMIT_TOL, PlanError, assess};
 use super::{CycleRequest, FlyByReport, Span, Stop, invalid};
@@ -216,37 +216,15 @@ impl CycleObjective<'_> {
     fn joint_excess(&self, k: usize, i: usize, q0: f64, e: &[f64; 5], c: &[f64], tf: f64) -> f64 {
         let lim = &self.limits[i];
         let span = (lim.q_max - lim.q_min).max(f64::MIN_POSITIVE);
-        let (q_lo, q_hi) = (
+        let bounds = PhaseBounds::new(
+            lim,
             lim.q_min + 0.1 * MARGIN * span,
             lim.q_max - 0.1 * MARGIN * span,
+            1.0 - MARGIN,
         );
-        let inside = 1.0 - MARGIN;
-        let rating = |r: Option<f64>| r.filter(|r| r.is_finite() && *r > 0.0);
-        let (qd_max, qdd_max, jerk_max) = (
-            rating(lim.qd_max),
-            rating(lim.qdd_max),
-            rating(lim.jerk_max),
-        );
-        let mut total = 0.0;
-        for basis in &self.checks[k] {
-            let [dq, ds, dss, dsss] = basis.eval_all(e, c);
-            let q = q0 + dq;
-            let ex = ((q - q_hi).max(q_lo - q)).max(0.0) / span;
-            total += ex * ex;
-            if let Some(v) = qd_max {
-                let ex = (ds.abs() / tf - inside * v).max(0.0) / v;
-                total += ex * ex;
-            }
-            if let Some(acc) = qdd_max {
-                let ex = (dss.abs() / (tf * tf) - inside * acc).max(0.0) / acc;
-                total += ex * ex;
-            }
-            if let Some(j) = jerk_max {
-                let ex = (dsss.abs() / (tf * tf * tf) - inside * j).max(0.0) / j;
-                total += ex * ex;
-            }
-        }
-        total
+        self.checks[k].iter().fold(0.0, |total, basis| {
+            bounds.add_excess(total, q0, basis.eval_all(e, c), tf)
+        })
     }
 
     /// Squared relative excess over the limits of segment `k` at the check phases: the sum
