@@ -185,6 +185,35 @@ impl PowerModel {
             }
         }
     }
+
+    /// The derivative of [`smooth_power`](Self::smooth_power) with respect to the torque, W
+    /// per N*m (for a gradient search's chain rule through the dynamics).
+    #[inline]
+    pub fn smooth_power_slope(&self, i: usize, tau: f64, qd: f64, eps: f64) -> f64 {
+        let positive_slope = |p: f64| {
+            let r = (p * p + eps * eps).sqrt();
+            if r > 0.0 { 0.5 * (1.0 + p / r) } else { 0.5 }
+        };
+        match self.model {
+            EnergyModel::Paper => {
+                let e = eps / self.factor[i];
+                let r = (tau * tau + e * e).sqrt();
+                if r > 0.0 {
+                    self.factor[i] * tau / r
+                } else {
+                    0.0
+                }
+            }
+            EnergyModel::Mechanical => positive_slope(tau * qd) * qd,
+            EnergyModel::Electrical { regeneration } => {
+                let k = self.current_per_torque[i];
+                let current = k * tau;
+                let p = tau * qd + self.resistance[i] * current * current;
+                let dp = qd + 2.0 * self.resistance[i] * k * current;
+                (regeneration + (1.0 - regeneration) * positive_slope(p)) * dp
+            }
+        }
+    }
 }
 
 /// Composite Gauss-Legendre nodes and weights on `[0, 1]`.
@@ -879,6 +908,33 @@ mod tests {
         // The paper's model: (U D / K) |tau|.
         let paper = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
         assert!((paper.power(0, -10.0, 1.0) - 4.0 * 10.0).abs() < 1e-12);
+        // The smoothed power's slope in the torque is its derivative, for every model, on both
+        // sides of every kink and at it.
+        for model in [
+            EnergyModel::Paper,
+            EnergyModel::Mechanical,
+            EnergyModel::Electrical { regeneration: 0.3 },
+        ] {
+            let power = PowerModel::new(&robot, model).unwrap();
+            for (tau, qd) in [
+                (-10.0, 2.0),
+                (0.0, 1.5),
+                (0.03, -0.4),
+                (7.0, -1.0),
+                (2.0, 0.0),
+            ] {
+                let eps = 0.2;
+                let h = 1e-6;
+                let central = (power.smooth_power(1, tau + h, qd, eps)
+                    - power.smooth_power(1, tau - h, qd, eps))
+                    / (2.0 * h);
+                let slope = power.smooth_power_slope(1, tau, qd, eps);
+                assert!(
+                    (slope - central).abs() <= 1e-6 * (1.0 + central.abs()),
+                    "{model:?} at tau {tau}, qd {qd}: slope {slope}, difference {central}"
+                );
+            }
+        }
     }
 
     /// Torques that change sign inside a panel put kinks into `|tau|` (and into the positive

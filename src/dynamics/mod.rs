@@ -88,6 +88,17 @@ pub trait InverseDynamics: Send + Sync {
         true
     }
 
+    /// Whether the torque's derivative with respect to the accelerations, `d tau / d qdd`, is a
+    /// symmetric matrix at every state: the mass matrix `M(q)` of a rigid-body model (any
+    /// inertial parameters, so the linear-in-parameters identifier's too) or the RBF
+    /// identifier's `M^`, which is built from its upper triangle. A gradient search then gets
+    /// every acceleration derivative at a state from one difference along a direction
+    /// (`M^T u = M u`) instead of one per joint. `false` (the default) for models with no such
+    /// structure (an MLP's is a general matrix).
+    fn symmetric_inertia(&self) -> bool {
+        false
+    }
+
     /// Joint torques for the state `(q, qd, qdd)`, written into `tau` (all slices of length
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);
@@ -241,6 +252,9 @@ impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
     fn physical_away_from_data(&self) -> bool {
         (**self).physical_away_from_data()
     }
+    fn symmetric_inertia(&self) -> bool {
+        (**self).symmetric_inertia()
+    }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         (**self).inverse_dynamics(q, qd, qdd, tau);
     }
@@ -276,6 +290,9 @@ impl InverseDynamics for Ranking<'_> {
     }
     fn physical_away_from_data(&self) -> bool {
         self.0.physical_away_from_data()
+    }
+    fn symmetric_inertia(&self) -> bool {
+        self.0.symmetric_inertia()
     }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.0.inverse_dynamics(q, qd, qdd, tau);

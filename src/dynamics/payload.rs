@@ -146,6 +146,11 @@ impl InverseDynamics for WithPayload<'_> {
         self.inner.physical_away_from_data()
     }
 
+    /// The model's plus the payload's rigid-body inertia.
+    fn symmetric_inertia(&self) -> bool {
+        self.inner.symmetric_inertia()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.inner.inverse_dynamics(q, qd, qdd, tau);
         let n = self.dh.len();

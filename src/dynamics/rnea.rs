@@ -351,6 +351,11 @@ impl InverseDynamics for RigidBodyModel {
         self.dh.len()
     }
 
+    /// `M(q)`, with the armature on its diagonal.
+    fn symmetric_inertia(&self) -> bool {
+        true
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.torque(q, qd, qdd, tau);
     }

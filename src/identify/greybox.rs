@@ -116,6 +116,11 @@ impl InverseDynamics for GreyBoxModel {
         self.physical.dof()
     }
 
+    /// The physical model's plus the residual's, weighted by a gate of `(q, qd)` only.
+    fn symmetric_inertia(&self) -> bool {
+        self.physical.symmetric_inertia() && self.residual.symmetric_inertia()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         let n = self.dof();
         let mut r = [0.0; MAX_JOINTS];

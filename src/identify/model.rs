@@ -206,6 +206,10 @@ impl InverseDynamics for ModelDocument {
         self.model.as_dynamics().physical_away_from_data()
     }
 
+    fn symmetric_inertia(&self) -> bool {
+        self.model.as_dynamics().symmetric_inertia()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }

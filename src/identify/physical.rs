@@ -280,6 +280,12 @@ impl InverseDynamics for PhysicalModel {
         self.dh.len()
     }
 
+    /// Newton-Euler over spatial inertias (symmetric for any parameter values) plus a
+    /// diagonal armature.
+    fn symmetric_inertia(&self) -> bool {
+        true
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         rnea(&self.dh, &self.links, &self.gravity, q, qd, qdd, tau);
         for (i, t) in self.params.joint_terms.iter().enumerate() {

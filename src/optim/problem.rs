@@ -158,24 +158,38 @@ pub trait Objective: Sync {
     /// Returns what it cost, in evaluations of the whole objective.
     ///
     /// The default evaluates the `dim` perturbed points in one batch of
-    /// [`values`](Self::values). An objective that is a sum of parts, each depending on a few
-    /// coordinates only (a work cycle's segments), overrides it to evaluate each part only at
-    /// the perturbations of its own coordinates; the result must be the same difference
-    /// quotients up to floating-point reassociation.
+    /// [`values`](Self::values) ([`forward_differences`]). The planner's objectives override
+    /// it where they know more: a work cycle evaluates each segment only at the perturbations
+    /// of its own coordinates, and a coordinate that moves the motion linearly at a fixed
+    /// duration is differentiated by the chain rule through the states at the quadrature
+    /// nodes (differences in state space). The result must be forward-difference quotients up
+    /// to their truncation error (steps of the same relative size).
     fn forward_gradient(&self, x: &[f64], fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
-        let dim = x.len();
-        let mut rows = vec![0.0; dim * dim];
-        for (i, row) in rows.chunks_exact_mut(dim).enumerate() {
-            row.copy_from_slice(x);
-            row[i] += h[i];
-        }
-        let mut vals = vec![0.0; dim];
-        self.values(&rows, &mut vals);
-        for ((gi, v), hi) in g.iter_mut().zip(&vals).zip(h) {
-            *gi = (v - fx) / hi;
-        }
-        dim as u64
+        forward_differences(self, x, fx, h, g)
     }
+}
+
+/// [`Objective::forward_gradient`]'s default: the `dim` perturbed points in one batch of
+/// [`Objective::values`]. For overrides that fall back to it.
+pub fn forward_differences<O: Objective + ?Sized>(
+    objective: &O,
+    x: &[f64],
+    fx: f64,
+    h: &[f64],
+    g: &mut [f64],
+) -> u64 {
+    let dim = x.len();
+    let mut rows = vec![0.0; dim * dim];
+    for (i, row) in rows.chunks_exact_mut(dim).enumerate() {
+        row.copy_from_slice(x);
+        row[i] += h[i];
+    }
+    let mut vals = vec![0.0; dim];
+    objective.values(&rows, &mut vals);
+    for ((gi, v), hi) in g.iter_mut().zip(&vals).zip(h) {
+        *gi = (v - fx) / hi;
+    }
+    dim as u64
 }
 
 impl<T: Objective + ?Sized> Objective for &T {

@@ -23,6 +23,7 @@ use crate::dynamics::{InverseDynamics, StateBatch};
 use crate::energy::{PowerModel, Quadrature};
 use crate::identify::rbf::BATCH_CHUNK;
 use crate::optim::Objective;
+use crate::optim::problem::forward_differences;
 use crate::robot::MAX_JOINTS;
 use crate::trajectory::{
     self, JointLimits1D, MAX_FREE, PolyFamily, QuarticBasis, ShapeBasis, Trajectory,
@@ -34,6 +35,12 @@ use crate::trajectory::{
 const INFEASIBLE_OFFSET: f64 = 1e9;
 /// Joules per (N*m * s) of torque-rating excess.
 const EXCESS_WEIGHT: f64 = 1e3;
+/// Forward-difference step of [`Integrand::state_gradient`], relative to `1 + |state|`.
+/// Measured against central differences on the reference robot: the error is truncation
+/// (proportional to the step: the smoothed `|tau|` curves sharply near zero torque) above
+/// about `3e-8` and rounding below; at `1e-6` (the L-BFGS coordinate step) the gradient was
+/// 40 times further off than here.
+const STATE_STEP: f64 = 3e-8;
 
 /// The energy of candidates whose states at the quadrature nodes are known: the dynamics, the
 /// power model, the rule, the torque ratings. Shared by every coordinate system.
@@ -70,6 +77,10 @@ pub(super) struct Scratch {
     pub(super) penalty: Vec<f64>,
     /// Per joint shape coefficients of one candidate.
     shape: Vec<f64>,
+    /// The steps of [`Integrand::state_gradient`]'s differences.
+    steps: Vec<f64>,
+    /// [`Integrand::state_gradient`]'s states along a direction and their torques.
+    along: Vec<f64>,
 }
 
 thread_local! {
@@ -157,6 +168,155 @@ impl Integrand<'_> {
                 None => value,
             };
         }
+    }
+
+    /// Rows of [`state_gradient`](Self::state_gradient)'s batch: the candidate, one per
+    /// joint's position and velocity, and one per joint's acceleration unless the model's
+    /// inertia is symmetric ([`InverseDynamics::symmetric_inertia`]).
+    pub(super) fn state_rows(&self) -> usize {
+        let n = self.n();
+        1 + 2 * n
+            + if self.dynamics.symmetric_inertia() {
+                0
+            } else {
+                n
+            }
+    }
+
+    /// The derivatives of a smoothed candidate's value with respect to the states at its
+    /// quadrature nodes, for the chain rule of a gradient search: call it after
+    /// `prepare(sc, state_rows())` and candidate 0's states filled (duration `tf`). The value
+    /// is a sum of one part per node (the node's weighted power and torque excess), so row
+    /// `1 + o n + i` perturbs joint `i`'s state of order `o` (position, velocity,
+    /// acceleration) at every node at once, and the change of each node's part is that node's
+    /// forward difference (step `STATE_STEP * (1 + |state|)`). With a symmetric inertia the
+    /// accelerations take one more evaluation of the nodes instead of `n` rows: a node's part
+    /// depends on them through the torques only, so its gradient in them is `J^T u` for the
+    /// part's gradient `u` in the torques (exact) and `J = d tau / d qdd`, and `J^T u = J u`
+    /// is one difference along `u`.
+    ///
+    /// Writes `grad[(o n + i) nodes + m]` (the derivative of node `m`'s part, J per unit of the
+    /// state) and returns `true`; returns `false` and writes nothing when the integrand is not
+    /// smoothed. The candidate's own penalty (`sc.penalty`) is not a function of the states and
+    /// is not included.
+    pub(super) fn state_gradient(&self, sc: &mut Scratch, tf: f64, grad: &mut [f64]) -> bool {
+        let Some(sm) = &self.smooth else {
+            return false;
+        };
+        let n = self.n();
+        let nodes = self.quad.nodes.len();
+        let rows = self.state_rows();
+        let orders = (rows - 1) / n;
+        let len = rows * nodes;
+        sc.steps.clear();
+        for o in 0..orders {
+            for i in 0..n {
+                let r = 1 + o * n + i;
+                for j in 0..n {
+                    let (base, row) = (j * len, j * len + r * nodes);
+                    sc.q.copy_within(base..base + nodes, row);
+                    sc.qd.copy_within(base..base + nodes, row);
+                    sc.qdd.copy_within(base..base + nodes, row);
+                }
+                let state = match o {
+                    0 => &mut sc.q,
+                    1 => &mut sc.qd,
+                    _ => &mut sc.qdd,
+                };
+                let row = i * len + r * nodes;
+                for v in &mut state[row..row + nodes] {
+                    let h = STATE_STEP * (1.0 + v.abs());
+                    // The step as represented, so that the quotient divides by what was added.
+                    let moved = *v + h;
+                    sc.steps.push(moved - *v);
+                    *v = moved;
+                }
+            }
+        }
+        let states = StateBatch::new(n, len, &sc.q, &sc.qd, &sc.qdd);
+        self.dynamics
+            .inverse_dynamics_batch(states, &mut sc.tau[..n * len], &mut sc.model);
+        let excess = |i: usize, tau: f64, w: f64| {
+            self.tau_max[i].map_or(0.0, |l| {
+                let e = (tau.abs() - l).max(0.0) / l;
+                w * e * e
+            })
+        };
+        let part = |tau: &[f64], qd: &[f64], stride: usize, s: usize, m: usize| -> f64 {
+            let w = self.quad.weights[m];
+            let dt = w * tf;
+            let mut total = 0.0;
+            for i in 0..n {
+                let (tau, qd) = (tau[i * stride + s], qd[i * stride + s]);
+                total += dt * self.power.smooth_power(i, tau, qd, sm.power_eps[i])
+                    + sm.penalty * excess(i, tau, w);
+            }
+            total
+        };
+        for m in 0..nodes {
+            let base = part(&sc.tau, &sc.qd, len, m, m);
+            for d in 0..orders * n {
+                let at = d * nodes + m;
+                grad[at] =
+                    (part(&sc.tau, &sc.qd, len, (1 + d) * nodes + m, m) - base) / sc.steps[at];
+            }
+        }
+        if orders == 3 {
+            return true;
+        }
+        // The accelerations: every node once more, along its part's gradient in the torques.
+        let block = n * nodes;
+        if sc.along.len() < 4 * block {
+            sc.along.resize(4 * block, 0.0);
+        }
+        let (q, rest) = sc.along.split_at_mut(block);
+        let (qd, rest) = rest.split_at_mut(block);
+        let (qdd, rest) = rest.split_at_mut(block);
+        let tau_along = &mut rest[..block];
+        sc.steps.clear();
+        for m in 0..nodes {
+            let w = self.quad.weights[m];
+            let dt = w * tf;
+            let mut u = [0.0; MAX_JOINTS];
+            let (mut u_max, mut a_max) = (0.0f64, 0.0f64);
+            for (i, ui) in u.iter_mut().enumerate().take(n) {
+                let (tau, v) = (sc.tau[i * len + m], sc.qd[i * len + m]);
+                let slope = self.power.smooth_power_slope(i, tau, v, sm.power_eps[i]);
+                let torque_excess = self.tau_max[i].map_or(0.0, |l| {
+                    let e = (tau.abs() - l).max(0.0) / l;
+                    2.0 * w * e * tau.signum() / l
+                });
+                *ui = dt * slope + sm.penalty * torque_excess;
+                u_max = u_max.max(ui.abs());
+                a_max = a_max.max(sc.qdd[i * len + m].abs());
+            }
+            let step = if u_max > 0.0 {
+                STATE_STEP * (1.0 + a_max) / u_max
+            } else {
+                0.0
+            };
+            sc.steps.push(step);
+            for i in 0..n {
+                let (at, from) = (i * nodes + m, i * len + m);
+                q[at] = sc.q[from];
+                qd[at] = sc.qd[from];
+                qdd[at] = sc.qdd[from] + step * u[i];
+            }
+        }
+        let states = StateBatch::new(n, nodes, q, qd, qdd);
+        self.dynamics
+            .inverse_dynamics_batch(states, tau_along, &mut sc.model);
+        for m in 0..nodes {
+            let step = sc.steps[m];
+            for i in 0..n {
+                grad[(2 * n + i) * nodes + m] = if step > 0.0 {
+                    (tau_along[i * nodes + m] - sc.tau[i * len + m]) / step
+                } else {
+                    0.0
+                };
+            }
+        }
+        true
     }
 
     /// Sums `term(joint, tau, qd, dt, weight)` (energy, torque excess) over candidate `c`'s
@@ -383,6 +543,37 @@ impl PhaseBounds {
         }
         total
     }
+
+    /// The derivatives of [`add_excess`](Self::add_excess)'s increment with respect to the
+    /// four phase derivatives `d` at the duration `tf`: zero inside every limit, so a gradient
+    /// visits only the phases where one binds.
+    #[inline]
+    pub(super) fn excess_slopes(&self, q0: f64, d: [f64; 4], tf: f64) -> [f64; 4] {
+        let [dq, ds, dss, dsss] = d;
+        let q = q0 + dq;
+        let mut out = [0.0; 4];
+        let (above, below) = (q - self.hi, self.lo - q);
+        let span2 = self.span * self.span;
+        if above > 0.0 && above >= below {
+            out[0] = 2.0 * above / span2;
+        } else if below > 0.0 {
+            out[0] = -2.0 * below / span2;
+        }
+        let inside = self.inside;
+        let mut rate = |k: usize, x: f64, per: f64, rating: Option<f64>| {
+            if let Some(r) = rating {
+                let e = (x.abs() / per - inside * r).max(0.0) / r;
+                if e > 0.0 {
+                    out[k] = 2.0 * e * x.signum() / (per * r);
+                }
+            }
+        };
+        let [qd_max, qdd_max, jerk_max] = self.ratings;
+        rate(1, ds, tf, qd_max);
+        rate(2, dss, tf * tf, qdd_max);
+        rate(3, dsss, tf * tf * tf, jerk_max);
+        out
+    }
 }
 
 fn intervals(q0: &[f64], q1: &[f64], tf: f64, limits: &[JointLimits1D]) -> Option<Vec<(f64, f64)>> {
@@ -564,5 +755,75 @@ impl Objective for ShapeObjective<'_> {
     fn values(&self, xs: &[f64], out: &mut [f64]) {
         self.integrand
             .values(self.dim(), xs, out, &|x, o| self.evaluate(x, o));
+    }
+
+    /// Every coordinate moves one joint's motion linearly at the fixed duration, so the
+    /// gradient is the chain rule through the states at the quadrature nodes: the basis exact
+    /// ([`ShapeBasis::eval_all`] of a unit coefficient), the dynamics by differences in state
+    /// space ([`Integrand::state_gradient`]), plus the kinematic penalty's exact gradient (from
+    /// the check phases where a limit binds, [`PhaseBounds::excess_slopes`]). That costs `state_rows` evaluations of the nodes however many
+    /// coordinates there are; with fewer coordinates than that (or a candidate that decodes to
+    /// nothing), the whole differences.
+    fn forward_gradient(&self, x: &[f64], fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
+        let integrand = &self.integrand;
+        let rows = integrand.state_rows() + usize::from(integrand.dynamics.symmetric_inertia());
+        if self.dim() < rows || integrand.smooth.is_none() || x.iter().any(|v| !v.is_finite()) {
+            return forward_differences(self, x, fx, h, g);
+        }
+        let (n, m, tf) = (self.n(), self.family.free(), self.tf);
+        let nodes = self.nodes.len();
+        let mut grad = vec![0.0; 3 * n * nodes];
+        let mut smoothed = false;
+        with_scratch(|sc| {
+            let len = integrand.prepare(sc, integrand.state_rows());
+            for (j, b) in self.nodes.iter().enumerate() {
+                for i in 0..n {
+                    let at = i * len + j;
+                    let [dq, ds, dss, _] = b.eval_all(self.delta[i], &x[i * m..(i + 1) * m]);
+                    sc.q[at] = self.q0[i] + dq;
+                    sc.qd[at] = ds / tf;
+                    sc.qdd[at] = dss / (tf * tf);
+                }
+            }
+            smoothed = integrand.state_gradient(sc, tf, &mut grad);
+        });
+        if !smoothed {
+            return forward_differences(self, x, fx, h, g);
+        }
+        let weight = self.penalty / self.checks.len() as f64;
+        let mut unit = [0.0; MAX_FREE];
+        for i in 0..n {
+            let c = &x[i * m..(i + 1) * m];
+            let (l, delta) = (&self.limits[i], self.delta[i]);
+            let bounds = PhaseBounds::new(l, l.q_min, l.q_max, 1.0);
+            let binding: Vec<(&ShapeBasis, [f64; 4])> = self
+                .checks
+                .iter()
+                .map(|b| {
+                    (
+                        b,
+                        bounds.excess_slopes(self.q0[i], b.eval_all(delta, c), tf),
+                    )
+                })
+                .filter(|(_, slopes)| slopes.iter().any(|v| *v != 0.0))
+                .collect();
+            for l in 0..m {
+                unit[l] = 1.0;
+                let mut chain = 0.0;
+                for (k, b) in self.nodes.iter().enumerate() {
+                    let [dq, ds, dss, _] = b.eval_all(0.0, &unit[..m]);
+                    chain += grad[i * nodes + k] * dq
+                        + grad[(n + i) * nodes + k] * ds / tf
+                        + grad[(2 * n + i) * nodes + k] * dss / (tf * tf);
+                }
+                for (b, slopes) in &binding {
+                    let d = b.eval_all(0.0, &unit[..m]);
+                    chain += weight * slopes.iter().zip(d).map(|(s, d)| s * d).sum::<f64>();
+                }
+                unit[l] = 0.0;
+                g[i * m + l] = chain;
+            }
+        }
+        rows as u64
     }
 }

@@ -615,6 +615,9 @@ impl<D: crate::dynamics::Domain> InverseDynamics for WithDomain<D> {
     fn physical_away_from_data(&self) -> bool {
         self.physical
     }
+    fn symmetric_inertia(&self) -> bool {
+        self.inner.symmetric_inertia()
+    }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.inner.inverse_dynamics(q, qd, qdd, tau);
     }
@@ -1066,6 +1069,106 @@ fn a_shape_batch_equals_its_candidates_one_by_one() {
     // The kinematic penalty is part of these values: the base leaves the limits.
     let unpenalised = make(0.0).value(&base);
     assert!(values[0] > unpenalised + 1.0, "{} {unpenalised}", values[0]);
+}
+
+/// A model's torques with no structure declared: `d tau / d qdd` not known to be symmetric.
+struct General<'a>(&'a dyn InverseDynamics);
+
+impl InverseDynamics for General<'_> {
+    fn dof(&self) -> usize {
+        self.0.dof()
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.0.inverse_dynamics(q, qd, qdd, tau);
+    }
+}
+
+/// The shape search's gradient by the chain rule through the states at the nodes (both ways
+/// of getting the acceleration derivatives: one difference along the torque gradient for a
+/// symmetric inertia, one per joint otherwise) is as close to the central-difference gradient
+/// as the whole forward differences are, with the torque ratings binding (set low), the
+/// kinematic limits free (small shapes) and binding at many phases (large ones). Measured: 1e-8
+/// to 6e-8 of the gradient's largest entry off (the whole differences 4e-8 to 1.6e-6; the
+/// chain rule 2e-6 with the state step at 1e-6).
+#[test]
+fn the_shape_gradient_by_the_chain_rule_matches_central_differences() {
+    use super::objective::{Integrand, ShapeObjective, Smoothing};
+    use crate::energy::Quadrature;
+    use crate::optim::Objective;
+    use crate::optim::problem::forward_differences;
+    let (robot, model) = setup();
+    let general = General(&model);
+    assert!(model.symmetric_inertia() && !general.symmetric_inertia());
+    let ratings = JointRatings::of(&robot);
+    // Low torque ratings: the excess penalty is part of the gradient.
+    let tau_max: Vec<Option<f64>> = robot
+        .joints()
+        .iter()
+        .map(|j| j.limits.tau_max.map(|t| 0.3 * t))
+        .collect();
+    let req = request(DurationSpec::Fixed(2.5));
+    let family = family(8, RestToRest::Velocity);
+    for energy_model in [EnergyModel::Paper, EnergyModel::Mechanical] {
+        let power = PowerModel::new(&robot, energy_model).unwrap();
+        for dynamics in [&model as &dyn InverseDynamics, &general] {
+            let objective = ShapeObjective::new(
+                Integrand {
+                    dynamics,
+                    power: &power,
+                    tau_max: &tau_max,
+                    time_weight: 0.0,
+                    quad: Quadrature::composite(6, 2),
+                    smooth: Some(Smoothing {
+                        power_eps: vec![1.0; 6],
+                        penalty: 1e3,
+                    }),
+                },
+                family,
+                &req.start,
+                &req.goal,
+                &ratings.limits,
+                2.5,
+                1e4,
+            );
+            let dim = objective.dim();
+            for size in [0.05, 3.0, 30.0] {
+                let x: Vec<f64> = (0..dim).map(|k| size * ((k as f64) * 0.7).sin()).collect();
+                let fx = objective.value(&x);
+                let h: Vec<f64> = x.iter().map(|v| 1e-6 * (1.0 + v.abs())).collect();
+                let (mut chain, mut whole) = (vec![0.0; dim], vec![0.0; dim]);
+                let cost = objective.forward_gradient(&x, fx, &h, &mut chain);
+                assert!(
+                    cost < dim as u64,
+                    "{cost} evaluations for {dim} coordinates"
+                );
+                forward_differences(&objective, &x, fx, &h, &mut whole);
+                let central: Vec<f64> = (0..dim)
+                    .map(|j| {
+                        let step = 1e-4 * (1.0 + x[j].abs());
+                        let (mut a, mut b) = (x.clone(), x.clone());
+                        a[j] += step;
+                        b[j] -= step;
+                        (objective.value(&a) - objective.value(&b)) / (2.0 * step)
+                    })
+                    .collect();
+                let scale = central.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+                let error = |g: &[f64]| {
+                    g.iter()
+                        .zip(&central)
+                        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+                        / scale
+                };
+                let (e_chain, e_whole) = (error(&chain), error(&whole));
+                assert!(scale > 1.0, "a gradient to compare: {scale}");
+                assert!(
+                    e_chain < 2e-7 && e_chain < 3.0 * e_whole.max(1e-8),
+                    "{energy_model:?}, symmetric {}, size {size}: chain rule {e_chain:e}, \
+                     whole differences {e_whole:e} off the central differences",
+                    dynamics.symmetric_inertia()
+                );
+            }
+        }
+    }
 }
 
 #[test]

@@ -513,6 +513,11 @@ impl InverseDynamics for RbfModel {
         false
     }
 
+    /// `M^` is built from its upper triangle.
+    fn symmetric_inertia(&self) -> bool {
+        true
+    }
+
     fn inverse_dynamics_batch(
         &self,
         states: StateBatch<'_>,

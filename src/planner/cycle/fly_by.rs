@@ -4,6 +4,8 @@
 
 use std::sync::atomic::AtomicBool;
 
+use rayon::prelude::*;
+
 use super::super::objective::{Integrand, PhaseBounds, Smoothing, with_scratch};
 use super::super::refine::SMOOTHING;
 use super::super::{Assessment, JointRatings, LIMIT_TOL, PlanError, assess};
@@ -166,6 +168,38 @@ impl Layout {
         out
     }
 
+    /// How coordinate `j` moves segment `k` at duration `tf`, if it is not a duration: the
+    /// joint it moves, the derivative of that joint's end weights ([`trajectory::end_weights`])
+    /// with respect to it, and the index of its shape coefficient if it is one. The segment's
+    /// motion is linear in these coordinates at a fixed duration.
+    fn direction(&self, k: usize, j: usize, tf: f64) -> Option<(usize, [f64; 5], Option<usize>)> {
+        let n = self.n;
+        let (at, m) = (self.shape_var[k], self.families[k].free());
+        if (at..at + n * m).contains(&j) {
+            return Some(((j - at) / m, [0.0; 5], Some((j - at) % m)));
+        }
+        let width = if self.tied { 2 * n } else { 3 * n };
+        for (w, side) in [(k, Side::Leave), (k + 1, Side::Arrive)] {
+            let Some(v) = self.fly_var[w].filter(|v| (*v..*v + width).contains(&j)) else {
+                continue;
+            };
+            let (group, i) = ((j - v) / n, (j - v) % n);
+            // End weights 1 and 3 are the start's velocity and acceleration, 2 and 4 the end's.
+            let (vel, acc, jump) = match side {
+                Side::Leave => (1, 3, -1.0),
+                Side::Arrive => (2, 4, 1.0),
+            };
+            let mut de = [0.0; 5];
+            match group {
+                0 => de[vel] = tf * self.vscale[i],
+                1 => de[acc] = tf * tf * self.ascale[i],
+                _ => de[acc] = jump * tf * tf * self.ascale[i],
+            }
+            return Some((i, de, None));
+        }
+        None
+    }
+
     fn shape<'x>(&self, x: &'x [f64], k: usize, i: usize) -> &'x [f64] {
         let m = self.families[k].free();
         let at = self.shape_var[k] + i * m;
@@ -211,17 +245,22 @@ pub(super) struct CycleObjective<'a> {
 }
 
 impl CycleObjective<'_> {
-    /// Joint `i`'s squared relative excesses over its limits on segment `k` at the check
-    /// phases, summed, for the segment's start position `q0`, end weights `e` and shape `c`.
-    fn joint_excess(&self, k: usize, i: usize, q0: f64, e: &[f64; 5], c: &[f64], tf: f64) -> f64 {
+    /// What joint `i`'s kinematic penalty compares it with: its limits, [`MARGIN`] inside.
+    fn bounds(&self, i: usize) -> PhaseBounds {
         let lim = &self.limits[i];
         let span = (lim.q_max - lim.q_min).max(f64::MIN_POSITIVE);
-        let bounds = PhaseBounds::new(
+        PhaseBounds::new(
             lim,
             lim.q_min + 0.1 * MARGIN * span,
             lim.q_max - 0.1 * MARGIN * span,
             1.0 - MARGIN,
-        );
+        )
+    }
+
+    /// Joint `i`'s squared relative excesses over its limits on segment `k` at the check
+    /// phases, summed, for the segment's start position `q0`, end weights `e` and shape `c`.
+    fn joint_excess(&self, k: usize, i: usize, q0: f64, e: &[f64; 5], c: &[f64], tf: f64) -> f64 {
+        let bounds = self.bounds(i);
         self.checks[k].iter().fold(0.0, |total, basis| {
             bounds.add_excess(total, q0, basis.eval_all(e, c), tf)
         })
@@ -336,37 +375,205 @@ impl Objective for CycleObjective<'_> {
         self.evaluate(x, &mut out);
         out[0]
     }
+    /// Rows in parallel groups; fewer rows than threads (a line search's first step), the
+    /// segments in parallel instead, summed in the same order as [`CycleObjective::evaluate`]
+    /// (so the values are the same to the bit either way).
     fn values(&self, xs: &[f64], out: &mut [f64]) {
-        self.integrands[0].values(self.layout.dim, xs, out, &|x, o| self.evaluate(x, o));
+        if out.len() >= rayon::current_num_threads() {
+            self.integrands[0].values(self.layout.dim, xs, out, &|x, o| self.evaluate(x, o));
+            return;
+        }
+        let parts: Vec<Vec<f64>> = (0..self.integrands.len())
+            .into_par_iter()
+            .map(|k| {
+                let mut part = vec![0.0; out.len()];
+                self.evaluate_segment(k, xs, &mut part);
+                part
+            })
+            .collect();
+        out.iter_mut().for_each(|o| *o = 0.0);
+        for part in parts {
+            for (o, p) in out.iter_mut().zip(&part) {
+                *o += p;
+            }
+        }
     }
     /// Each segment's part depends only on its own shape, its duration (every searched
     /// duration for the segment that takes what the takt leaves) and its ends' fly-by data, so
-    /// each part is evaluated at its own perturbations only: about `m` times fewer segment
-    /// evaluations than perturbing the whole cycle.
+    /// each part is differentiated with respect to its own coordinates only, the segments in
+    /// parallel (summed in order, so the result does not depend on the thread count); see
+    /// [`CycleObjective::segment_gradient`] for one part.
     fn forward_gradient(&self, x: &[f64], _fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
-        let dim = self.layout.dim;
         let segments = self.integrands.len();
+        let parts: Vec<(Vec<(usize, f64)>, usize)> = (0..segments)
+            .into_par_iter()
+            .map(|k| self.segment_gradient(k, x, h))
+            .collect();
         g.iter_mut().for_each(|v| *v = 0.0);
         let mut rows_evaluated = 0usize;
-        for (k, integrand) in self.integrands.iter().enumerate() {
-            let coordinates = self.layout.coordinates_of(k);
-            let mut rows = Vec::with_capacity((coordinates.len() + 1) * dim);
-            rows.extend_from_slice(x);
-            for &j in &coordinates {
-                rows.extend_from_slice(x);
-                let at = rows.len() - dim + j;
-                rows[at] += h[j];
+        for (part, rows) in parts {
+            for (j, v) in part {
+                g[j] += v;
             }
-            let mut vals = vec![0.0; coordinates.len() + 1];
-            integrand.values(dim, &rows, &mut vals, &|xs, o| {
-                self.evaluate_segment(k, xs, o)
-            });
-            for (c, &j) in coordinates.iter().enumerate() {
-                g[j] += (vals[c + 1] - vals[0]) / h[j];
-            }
-            rows_evaluated += vals.len();
+            rows_evaluated += rows;
         }
         rows_evaluated.div_ceil(segments.max(1)) as u64
+    }
+}
+
+impl CycleObjective<'_> {
+    /// Segment `k`'s forward differences at `x` for the coordinates in `coordinates` (steps
+    /// `h`), each a whole evaluation of the segment: `(coordinate, derivative)` pairs and the
+    /// rows evaluated.
+    fn segment_differences(
+        &self,
+        k: usize,
+        x: &[f64],
+        h: &[f64],
+        coordinates: &[usize],
+    ) -> (Vec<(usize, f64)>, usize) {
+        let dim = self.layout.dim;
+        let mut rows = Vec::with_capacity((coordinates.len() + 1) * dim);
+        rows.extend_from_slice(x);
+        for &j in coordinates {
+            rows.extend_from_slice(x);
+            let at = rows.len() - dim + j;
+            rows[at] += h[j];
+        }
+        let mut vals = vec![0.0; coordinates.len() + 1];
+        self.integrands[k].values(dim, &rows, &mut vals, &|xs, o| {
+            self.evaluate_segment(k, xs, o)
+        });
+        let part = coordinates
+            .iter()
+            .enumerate()
+            .map(|(c, &j)| (j, (vals[c + 1] - vals[0]) / h[j]))
+            .collect();
+        (part, vals.len())
+    }
+
+    /// The gradient of segment `k`'s part at `x`: `(coordinate, derivative)` pairs and the
+    /// segment evaluations it cost (in rows of the segment's quadrature nodes).
+    ///
+    /// A duration moves every joint's motion and the rule's node times, so it is a forward
+    /// difference of the whole segment. Every other coordinate (fly-by velocities and
+    /// accelerations, shape coefficients) moves one joint's motion linearly at the fixed
+    /// duration: its derivative is the chain rule through the states at the quadrature nodes,
+    /// the basis exact ([`SegmentBasis::eval_all`] of the coordinate's direction) and the
+    /// dynamics by differences in state space ([`Integrand::state_gradient`]: about `2 n`
+    /// rows for every such coordinate together, instead of one row each), plus the exact
+    /// gradients of the kinematic penalty (from the check phases where a limit binds) and of
+    /// the jump penalty. A segment with fewer such coordinates than those rows (between two
+    /// stops), a candidate that decodes to no motion, or an unsmoothed integrand takes whole
+    /// differences throughout.
+    fn segment_gradient(&self, k: usize, x: &[f64], h: &[f64]) -> (Vec<(usize, f64)>, usize) {
+        let l = self.layout;
+        let coordinates = l.coordinates_of(k);
+        let mut d = vec![0.0; l.families.len()];
+        l.durations(x, &mut d);
+        let tf = d[k];
+        if !(tf.is_finite() && tf > 1e-6)
+            || x.iter().any(|v| !v.is_finite())
+            || self.integrands[k].smooth.is_none()
+        {
+            return self.segment_differences(k, x, h, &coordinates);
+        }
+        let (moves, timing): (Vec<_>, Vec<_>) = coordinates
+            .iter()
+            .map(|&j| (j, l.direction(k, j, tf)))
+            .partition(|(_, dir)| dir.is_some());
+        let timing: Vec<usize> = timing.into_iter().map(|(j, _)| j).collect();
+        let integrand = &self.integrands[k];
+        let state_rows =
+            integrand.state_rows() + usize::from(integrand.dynamics.symmetric_inertia());
+        let timing_rows = if timing.is_empty() {
+            0
+        } else {
+            timing.len() + 1
+        };
+        if coordinates.len() < state_rows + timing_rows {
+            // Few coordinates (a segment between two stops): whole differences cost less.
+            return self.segment_differences(k, x, h, &coordinates);
+        }
+        let (mut part, mut rows) = if timing.is_empty() {
+            (Vec::new(), 0)
+        } else {
+            self.segment_differences(k, x, h, &timing)
+        };
+        let n = l.n;
+        let nodes = &self.nodes[k];
+        let mut grad = vec![0.0; 3 * n * nodes.len()];
+        let mut smoothed = false;
+        with_scratch(|sc| {
+            let len = integrand.prepare(sc, integrand.state_rows());
+            for i in 0..n {
+                let (a, b) = l.ends(x, k, i);
+                let e = trajectory::end_weights(a, b, tf);
+                let cs = l.shape(x, k, i);
+                for (j, basis) in nodes.iter().enumerate() {
+                    let at = i * len + j;
+                    let [dq, ds, dss, _] = basis.eval_all(&e, cs);
+                    sc.q[at] = a.q + dq;
+                    sc.qd[at] = ds / tf;
+                    sc.qdd[at] = dss / (tf * tf);
+                }
+            }
+            smoothed = integrand.state_gradient(sc, tf, &mut grad);
+        });
+        if !smoothed {
+            return self.segment_differences(k, x, h, &coordinates);
+        }
+        rows += state_rows;
+        // The kinematic penalty's gradient comes from the check phases where a limit binds
+        // (per joint: the basis there and the slopes in the phase derivatives).
+        let checks = &self.checks[k];
+        let weight = self.penalty / checks.len() as f64;
+        let binding: Vec<Vec<(&SegmentBasis, [f64; 4])>> = (0..n)
+            .map(|i| {
+                let (a, b) = l.ends(x, k, i);
+                let e = trajectory::end_weights(a, b, tf);
+                let (bounds, cs) = (self.bounds(i), l.shape(x, k, i));
+                checks
+                    .iter()
+                    .map(|basis| (basis, bounds.excess_slopes(a.q, basis.eval_all(&e, cs), tf)))
+                    .filter(|(_, slopes)| slopes.iter().any(|v| *v != 0.0))
+                    .collect()
+            })
+            .collect();
+        // The jumps at the fly-by point the segment arrives at, while they are coordinates.
+        let jumps = match l.fly_var[k + 1] {
+            Some(v) if !l.tied => v + 2 * n..v + 3 * n,
+            _ => 0..0,
+        };
+        let mut unit = vec![0.0; l.families[k].free()];
+        let per = nodes.len();
+        for (j, dir) in moves {
+            let Some((i, de, shape)) = dir else {
+                continue;
+            };
+            if let Some(s) = shape {
+                unit[s] = 1.0;
+            }
+            let mut chain = 0.0;
+            for (m, basis) in nodes.iter().enumerate() {
+                let [dq, ds, dss, _] = basis.eval_all(&de, &unit);
+                chain += grad[i * per + m] * dq
+                    + grad[(n + i) * per + m] * ds / tf
+                    + grad[(2 * n + i) * per + m] * dss / (tf * tf);
+            }
+            for (basis, slopes) in &binding[i] {
+                let d = basis.eval_all(&de, &unit);
+                chain += weight * slopes.iter().zip(d).map(|(s, d)| s * d).sum::<f64>();
+            }
+            if jumps.contains(&j) {
+                chain += self.jump_penalty * 2.0 * x[j];
+            }
+            if let Some(s) = shape {
+                unit[s] = 0.0;
+            }
+            part.push((j, chain));
+        }
+        (part, rows)
     }
 }
 

@@ -550,26 +550,35 @@ fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
             jump_penalty: 50.0,
         };
         let dim = layout.dim;
-        let fx = objective.value(&x);
-        let h: Vec<f64> = x.iter().map(|v| 1e-6 * (1.0 + v.abs())).collect();
-        let mut sparse = vec![0.0; dim];
-        let cost = objective.forward_gradient(&x, fx, &h, &mut sparse);
-        assert!(cost > 0 && cost < dim as u64, "cost {cost} of {dim}");
-        let dense: Vec<f64> = (0..dim)
-            .map(|j| {
-                let mut y = x.clone();
-                y[j] += h[j];
-                (objective.value(&y) - fx) / h[j]
-            })
-            .collect();
-        let scale = dense.iter().fold(0.0f64, |m, g| m.max(g.abs()));
-        assert!(scale > 1.0, "a gradient to compare: {scale}");
-        for (j, (s, d)) in sparse.iter().zip(&dense).enumerate() {
-            assert!(
-                (s - d).abs() <= 1e-6 * scale,
-                "tied {tied}, coordinate {j}: {s} by segment, {d} whole"
-            );
+        // Where no limit binds, and far out, where the kinematic penalty does.
+        let mut near = None;
+        for (point, size) in [
+            (x.clone(), 1.0),
+            (x.iter().map(|v| 40.0 * v).collect(), 40.0),
+        ] {
+            let fx = objective.value(&point);
+            let h: Vec<f64> = point.iter().map(|v| 1e-6 * (1.0 + v.abs())).collect();
+            let mut sparse = vec![0.0; dim];
+            let cost = objective.forward_gradient(&point, fx, &h, &mut sparse);
+            assert!(cost > 0 && cost < dim as u64, "cost {cost} of {dim}");
+            let dense: Vec<f64> = (0..dim)
+                .map(|j| {
+                    let mut y = point.clone();
+                    y[j] += h[j];
+                    (objective.value(&y) - fx) / h[j]
+                })
+                .collect();
+            let scale = dense.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            assert!(scale > 1.0, "a gradient to compare: {scale}");
+            for (j, (s, d)) in sparse.iter().zip(&dense).enumerate() {
+                assert!(
+                    (s - d).abs() <= 1e-5 * scale,
+                    "tied {tied}, size {size}, coordinate {j}: {s} by segment, {d} whole"
+                );
+            }
+            near.get_or_insert((sparse, dense));
         }
+        let (sparse, dense) = near.unwrap();
         // A batch is its candidates one by one, bit for bit, where the limits bind (the
         // kinematic excess is remembered per joint within a batch).
         let far: Vec<f64> = x.iter().map(|v| 40.0 * v).collect();
