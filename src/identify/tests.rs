@@ -447,3 +447,67 @@ fn tiny_time_budgets_are_the_shortest_budget() {
         }
     }
 }
+
+/// Every model that declares a symmetric inertia ([`InverseDynamics::symmetric_inertia`], which
+/// lets a gradient search take every acceleration derivative from one difference) has one:
+/// `d tau / d qdd` by central differences equals its transpose at random states, for the known
+/// dynamics, the linear-in-parameters fit, the shipped RBF model and that model carrying a
+/// payload.
+#[test]
+fn models_that_declare_a_symmetric_inertia_have_one() {
+    use crate::dynamics::payload::{Payload, WithPayload};
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let known = RigidBodyModel::new(&robot).unwrap();
+    let data = synthetic(&robot, 400, 2);
+    let physical = PhysicalModel::fit(&robot, &data.view()).unwrap();
+    let shipped =
+        model::ModelDocument::from_json(include_str!("../../fixtures/models/food-robot-6dof.json"))
+            .unwrap();
+    let payload = Payload {
+        mass_kg: 2.0,
+        com_m: [0.01, 0.0, 0.08],
+        inertia_kg_m2: [0.004, 0.004, 0.002, 0.0, 0.0, 0.0],
+    };
+    let carrying = WithPayload::new(&shipped, &robot, &payload);
+    let models: [(&str, &dyn InverseDynamics); 4] = [
+        ("known", &known),
+        ("physical", &physical),
+        ("rbf", &shipped),
+        ("rbf with payload", &carrying),
+    ];
+    let states = synthetic(&robot, 5, 11);
+    let n = robot.dof();
+    for (name, model) in models {
+        assert!(model.symmetric_inertia(), "{name}");
+        for s in 0..5 {
+            let at = s * n..(s + 1) * n;
+            let (q, qd) = (&states.q[at.clone()], &states.qd[at.clone()]);
+            let mut jacobian = vec![0.0; n * n];
+            for k in 0..n {
+                let h = 1e-4;
+                let (mut up, mut down) = (
+                    states.qdd[at.clone()].to_vec(),
+                    states.qdd[at.clone()].to_vec(),
+                );
+                up[k] += h;
+                down[k] -= h;
+                let (mut tu, mut td) = (vec![0.0; n], vec![0.0; n]);
+                model.inverse_dynamics(q, qd, &up, &mut tu);
+                model.inverse_dynamics(q, qd, &down, &mut td);
+                for i in 0..n {
+                    jacobian[i * n + k] = (tu[i] - td[i]) / (2.0 * h);
+                }
+            }
+            let scale = jacobian.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for i in 0..n {
+                for k in 0..i {
+                    let (a, b) = (jacobian[i * n + k], jacobian[k * n + i]);
+                    assert!(
+                        (a - b).abs() <= 1e-7 * scale,
+                        "{name}, state {s}: d tau_{i} / d qdd_{k} = {a}, transposed {b}"
+                    );
+                }
+            }
+        }
+    }
+}

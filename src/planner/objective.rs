@@ -196,13 +196,18 @@ impl Integrand<'_> {
     /// is one difference along `u`.
     ///
     /// Writes `grad[(o n + i) nodes + m]` (the derivative of node `m`'s part, J per unit of the
-    /// state) and returns `true`; returns `false` and writes nothing when the integrand is not
-    /// smoothed. The candidate's own penalty (`sc.penalty`) is not a function of the states and
-    /// is not included.
-    pub(super) fn state_gradient(&self, sc: &mut Scratch, tf: f64, grad: &mut [f64]) -> bool {
-        let Some(sm) = &self.smooth else {
-            return false;
-        };
+    /// state) and returns the candidate's smoothed power integrated over the phase, `sum_m w_m
+    /// sum_i p_i` (W: the value's derivative in the duration at fixed states, less the time
+    /// weight); returns `None` and writes nothing when the integrand is not smoothed. The
+    /// candidate's own penalty (`sc.penalty`) is not a function of the states and is not
+    /// included.
+    pub(super) fn state_gradient(
+        &self,
+        sc: &mut Scratch,
+        tf: f64,
+        grad: &mut [f64],
+    ) -> Option<f64> {
+        let sm = self.smooth.as_ref()?;
         let n = self.n();
         let nodes = self.quad.nodes.len();
         let rows = self.state_rows();
@@ -253,6 +258,15 @@ impl Integrand<'_> {
             }
             total
         };
+        let mut rate = 0.0;
+        for (m, &w) in self.quad.weights.iter().enumerate() {
+            for i in 0..n {
+                let at = i * len + m;
+                rate += w * self
+                    .power
+                    .smooth_power(i, sc.tau[at], sc.qd[at], sm.power_eps[i]);
+            }
+        }
         for m in 0..nodes {
             let base = part(&sc.tau, &sc.qd, len, m, m);
             for d in 0..orders * n {
@@ -262,7 +276,7 @@ impl Integrand<'_> {
             }
         }
         if orders == 3 {
-            return true;
+            return Some(rate);
         }
         // The accelerations: every node once more, along its part's gradient in the torques.
         let block = n * nodes;
@@ -316,7 +330,7 @@ impl Integrand<'_> {
                 };
             }
         }
-        true
+        Some(rate)
     }
 
     /// Sums `term(joint, tau, qd, dt, weight)` (energy, torque excess) over candidate `c`'s
@@ -785,7 +799,7 @@ impl Objective for ShapeObjective<'_> {
                     sc.qdd[at] = dss / (tf * tf);
                 }
             }
-            smoothed = integrand.state_gradient(sc, tf, &mut grad);
+            smoothed = integrand.state_gradient(sc, tf, &mut grad).is_some();
         });
         if !smoothed {
             return forward_differences(self, x, fx, h, g);

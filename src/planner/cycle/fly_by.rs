@@ -168,6 +168,23 @@ impl Layout {
         out
     }
 
+    /// The derivative of segment `k`'s duration with respect to coordinate `j`: its own
+    /// duration's scale, minus another searched segment's for the segment that takes what the
+    /// takt leaves, else zero.
+    fn duration_slope(&self, k: usize, j: usize) -> f64 {
+        if self.dur_var[k] == Some(j) {
+            return self.d0[k];
+        }
+        match self.eliminated {
+            Some((e, _)) if e == k => self
+                .dur_var
+                .iter()
+                .position(|v| *v == Some(j))
+                .map_or(0.0, |other| -self.d0[other]),
+            _ => 0.0,
+        }
+    }
+
     /// How coordinate `j` moves segment `k` at duration `tf`, if it is not a duration: the
     /// joint it moves, the derivative of that joint's end weights ([`trajectory::end_weights`])
     /// with respect to it, and the index of its shape coefficient if it is one. The segment's
@@ -310,6 +327,26 @@ impl CycleObjective<'_> {
         total / self.checks[k].len() as f64
     }
 
+    /// Segment `k`'s penalties at `x` with duration `tf`: its duration's bounds and its
+    /// kinematic excess (weighted by `penalty`), and the jumps at the fly-by point it arrives
+    /// at (by `jump_penalty`).
+    fn segment_penalty(
+        &self,
+        x: &[f64],
+        k: usize,
+        tf: f64,
+        memo: &mut [Option<(ExcessKey, f64)>],
+    ) -> f64 {
+        let s = &self.spans[k];
+        let mut pen = 0.0;
+        let lo = s.lo * (1.0 + MARGIN);
+        for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
+            pen += bound * bound;
+        }
+        pen += self.kinematic_excess(x, k, tf, memo);
+        self.penalty * pen + self.jump_penalty * self.layout.jump_squared(x, k)
+    }
+
     /// Segment `k`'s part of the objective (its smoothed energy and penalties) at every row of
     /// `xs`.
     fn evaluate_segment(&self, k: usize, xs: &[f64], out: &mut [f64]) {
@@ -327,16 +364,8 @@ impl CycleObjective<'_> {
                     integrand.reject(sc, c, len, &l.q[k]);
                     continue;
                 }
-                let s = &self.spans[k];
-                let mut pen = 0.0;
-                let lo = s.lo * (1.0 + MARGIN);
-                for bound in [(lo - tf).max(0.0) / s.lo, (tf - s.hi).max(0.0) / s.lo] {
-                    pen += bound * bound;
-                }
-                pen += self.kinematic_excess(x, k, tf, &mut memo);
                 sc.tf.push(tf);
-                sc.penalty
-                    .push(self.penalty * pen + self.jump_penalty * l.jump_squared(x, k));
+                sc.penalty.push(self.segment_penalty(x, k, tf, &mut memo));
                 for i in 0..l.n {
                     let (a, b) = l.ends(x, k, i);
                     let e = trajectory::end_weights(a, b, tf);
@@ -455,55 +484,43 @@ impl CycleObjective<'_> {
     /// The gradient of segment `k`'s part at `x`: `(coordinate, derivative)` pairs and the
     /// segment evaluations it cost (in rows of the segment's quadrature nodes).
     ///
-    /// A duration moves every joint's motion and the rule's node times, so it is a forward
-    /// difference of the whole segment. Every other coordinate (fly-by velocities and
-    /// accelerations, shape coefficients) moves one joint's motion linearly at the fixed
-    /// duration: its derivative is the chain rule through the states at the quadrature nodes,
-    /// the basis exact ([`SegmentBasis::eval_all`] of the coordinate's direction) and the
-    /// dynamics by differences in state space ([`Integrand::state_gradient`]: about `2 n`
-    /// rows for every such coordinate together, instead of one row each), plus the exact
-    /// gradients of the kinematic penalty (from the check phases where a limit binds) and of
-    /// the jump penalty. A segment with fewer such coordinates than those rows (between two
-    /// stops), a candidate that decodes to no motion, or an unsmoothed integrand takes whole
-    /// differences throughout.
+    /// The segment's value is a sum over its quadrature nodes of parts that depend on the
+    /// states there (and on the duration through the nodes' time weights), plus penalties.
+    /// The dynamics are differentiated in state space ([`Integrand::state_gradient`]: about `2
+    /// n` rows for all coordinates together, instead of one row each) and everything else
+    /// exactly:
+    /// - a fly-by velocity or acceleration or a shape coefficient moves one joint's motion
+    ///   linearly at the fixed duration: the basis of its direction
+    ///   ([`SegmentBasis::eval_all`]), the kinematic penalty from the check phases where a
+    ///   limit binds ([`PhaseBounds::excess_slopes`]), the jump penalty (quadratic);
+    /// - a duration moves the segment's duration `tf` (its own, or every searched one for the
+    ///   segment that takes what the takt leaves): the states at the fixed phases through the
+    ///   end weights' and the time scalings' derivatives in `tf`, the nodes' time weights
+    ///   (the integrated power, which `state_gradient` returns), and the penalties (no
+    ///   dynamics) by a central difference in `tf`.
+    ///
+    /// A segment with fewer coordinates than those rows (between two stops), a candidate that
+    /// decodes to no motion, or an unsmoothed integrand takes whole differences throughout.
     fn segment_gradient(&self, k: usize, x: &[f64], h: &[f64]) -> (Vec<(usize, f64)>, usize) {
         let l = self.layout;
         let coordinates = l.coordinates_of(k);
         let mut d = vec![0.0; l.families.len()];
         l.durations(x, &mut d);
         let tf = d[k];
-        if !(tf.is_finite() && tf > 1e-6)
-            || x.iter().any(|v| !v.is_finite())
-            || self.integrands[k].smooth.is_none()
-        {
-            return self.segment_differences(k, x, h, &coordinates);
-        }
-        let (moves, timing): (Vec<_>, Vec<_>) = coordinates
-            .iter()
-            .map(|&j| (j, l.direction(k, j, tf)))
-            .partition(|(_, dir)| dir.is_some());
-        let timing: Vec<usize> = timing.into_iter().map(|(j, _)| j).collect();
         let integrand = &self.integrands[k];
         let state_rows =
             integrand.state_rows() + usize::from(integrand.dynamics.symmetric_inertia());
-        let timing_rows = if timing.is_empty() {
-            0
-        } else {
-            timing.len() + 1
-        };
-        if coordinates.len() < state_rows + timing_rows {
-            // Few coordinates (a segment between two stops): whole differences cost less.
+        if !(tf.is_finite() && tf > 1e-6)
+            || x.iter().any(|v| !v.is_finite())
+            || integrand.smooth.is_none()
+            || coordinates.len() + 1 < state_rows
+        {
             return self.segment_differences(k, x, h, &coordinates);
         }
-        let (mut part, mut rows) = if timing.is_empty() {
-            (Vec::new(), 0)
-        } else {
-            self.segment_differences(k, x, h, &timing)
-        };
         let n = l.n;
         let nodes = &self.nodes[k];
         let mut grad = vec![0.0; 3 * n * nodes.len()];
-        let mut smoothed = false;
+        let mut rate = None;
         with_scratch(|sc| {
             let len = integrand.prepare(sc, integrand.state_rows());
             for i in 0..n {
@@ -518,11 +535,47 @@ impl CycleObjective<'_> {
                     sc.qdd[at] = dss / (tf * tf);
                 }
             }
-            smoothed = integrand.state_gradient(sc, tf, &mut grad);
+            rate = integrand.state_gradient(sc, tf, &mut grad);
         });
-        if !smoothed {
+        let Some(rate) = rate else {
             return self.segment_differences(k, x, h, &coordinates);
+        };
+        let per = nodes.len();
+        // The derivative in the duration: the states at the fixed phases, the time weights,
+        // the penalties.
+        let mut by_duration = rate + integrand.time_weight;
+        let none = vec![0.0; l.families[k].free()];
+        for i in 0..n {
+            let (a, b) = l.ends(x, k, i);
+            let e = trajectory::end_weights(a, b, tf);
+            let cs = l.shape(x, k, i);
+            // d/dtf of the end weights `[dq, tf va, tf vb, tf^2 aa, tf^2 ab]`.
+            let de = [0.0, a.v, b.v, 2.0 * tf * a.a, 2.0 * tf * b.a];
+            for (m, basis) in nodes.iter().enumerate() {
+                let [_, ds, dss, _] = basis.eval_all(&e, cs);
+                let [dq_t, ds_t, dss_t, _] = basis.eval_all(&de, &none);
+                let qd_t = (ds_t - ds / tf) / tf;
+                let qdd_t = (dss_t - 2.0 * dss / tf) / (tf * tf);
+                by_duration += grad[i * per + m] * dq_t
+                    + grad[(n + i) * per + m] * qd_t
+                    + grad[(2 * n + i) * per + m] * qdd_t;
+            }
         }
+        // The penalties by a central difference (they cost no dynamics).
+        let mut memo = [None; MAX_JOINTS];
+        let step = 1e-6 * (1.0 + tf);
+        let up = self.segment_penalty(x, k, tf + step, &mut memo);
+        let down = self.segment_penalty(x, k, tf - step, &mut memo);
+        by_duration += (up - down) / ((tf + step) - (tf - step));
+        let mut part = Vec::with_capacity(coordinates.len());
+        let mut moves = Vec::with_capacity(coordinates.len());
+        for &j in &coordinates {
+            match l.direction(k, j, tf) {
+                Some(dir) => moves.push((j, dir)),
+                None => part.push((j, by_duration * l.duration_slope(k, j))),
+            }
+        }
+        let mut rows = 0;
         rows += state_rows;
         // The kinematic penalty's gradient comes from the check phases where a limit binds
         // (per joint: the basis there and the slopes in the phase derivatives).
@@ -546,11 +599,7 @@ impl CycleObjective<'_> {
             _ => 0..0,
         };
         let mut unit = vec![0.0; l.families[k].free()];
-        let per = nodes.len();
-        for (j, dir) in moves {
-            let Some((i, de, shape)) = dir else {
-                continue;
-            };
+        for (j, (i, de, shape)) in moves {
             if let Some(s) = shape {
                 unit[s] = 1.0;
             }

@@ -498,8 +498,13 @@ fn fly_by_objective_parts(tied: bool) -> (Layout, Vec<f64>) {
     (layout, x)
 }
 
+/// The fly-by search's gradient (each segment at its own coordinates, by the chain rule through
+/// the states at its nodes, durations included) against central differences of the whole
+/// cycle, where no limit binds and far out where the kinematic penalty does, with the jumps
+/// free and tied. Measured: 8e-9 to 3e-8 of the largest entry off, the whole cycle's forward
+/// differences 7e-7 to 1.1e-5.
 #[test]
-fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
+fn the_fly_by_gradient_is_closer_to_central_differences_than_whole_differences() {
     let (robot, model) = setup();
     let power = PowerModel::new(&robot, EnergyModel::Paper).unwrap();
     let ratings = JointRatings::of(&robot);
@@ -568,14 +573,30 @@ fn the_fly_by_gradient_by_segment_equals_the_whole_cycle_difference_quotient() {
                     (objective.value(&y) - fx) / h[j]
                 })
                 .collect();
-            let scale = dense.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            // The reference: central differences.
+            let central: Vec<f64> = (0..dim)
+                .map(|j| {
+                    let step = 1e-5 * (1.0 + point[j].abs());
+                    let (mut a, mut b) = (point.clone(), point.clone());
+                    a[j] += step;
+                    b[j] -= step;
+                    (objective.value(&a) - objective.value(&b)) / (2.0 * step)
+                })
+                .collect();
+            let scale = central.iter().fold(0.0f64, |m, g| m.max(g.abs()));
             assert!(scale > 1.0, "a gradient to compare: {scale}");
-            for (j, (s, d)) in sparse.iter().zip(&dense).enumerate() {
-                assert!(
-                    (s - d).abs() <= 1e-5 * scale,
-                    "tied {tied}, size {size}, coordinate {j}: {s} by segment, {d} whole"
-                );
-            }
+            let error = |g: &[f64]| {
+                g.iter()
+                    .zip(&central)
+                    .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+                    / scale
+            };
+            let (e_sparse, e_dense) = (error(&sparse), error(&dense));
+            assert!(
+                e_sparse < 1e-7 && e_sparse < e_dense,
+                "tied {tied}, size {size}: by segment {e_sparse:e}, whole {e_dense:e} off the \
+                 central differences"
+            );
             near.get_or_insert((sparse, dense));
         }
         let (sparse, dense) = near.unwrap();
