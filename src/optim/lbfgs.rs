@@ -6,10 +6,10 @@
 //! curved valleys that coupled joints and neighbouring Bernstein coefficients make, a swarm
 //! needs too many evaluations in 30 dimensions, and a quasi-Newton method needs about as many
 //! evaluations per step as there are coordinates. The objective has no analytic gradient (the
-//! identified model is a black box to the planner), so the gradient is a forward difference,
-//! computed by [`Objective::forward_gradient`]: by default the `dim` perturbed points in one
-//! batch of [`Objective::values`] (which the planner evaluates in parallel through the batched
-//! dynamics); a work cycle evaluates each segment only at the perturbations it depends on.
+//! identified model is a black box to the planner), so the gradient comes from forward
+//! differences, computed by [`Objective::forward_gradient`]: by default the `dim` perturbed
+//! points in one batch of [`Objective::values`]; the planner's objectives differentiate the
+//! dynamics in state space and the rest by the chain rule (see `planner::objective`).
 //! The line search tries a few step lengths in one batch too and takes the longest that
 //! satisfies Armijo's condition.
 //!

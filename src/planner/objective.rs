@@ -14,6 +14,15 @@
 //! candidate's quadrature nodes of a group going through the dynamics as one batch
 //! ([`InverseDynamics::inverse_dynamics_batch`]: dense products for the RBF model), the groups
 //! in parallel (rayon); per-thread buffers are reused, so nothing is allocated per evaluation.
+//!
+//! Gradients (the refinement's, and the work cycle's fly-by search's): a candidate's value is
+//! a sum over its quadrature nodes of parts that depend only on the states there, and a shape
+//! coefficient (or a fly-by velocity or acceleration) moves the states linearly at a fixed
+//! duration. So the gradient is the chain rule through the states: the basis exactly, the
+//! dynamics by forward differences in state space ([`Integrand::state_gradient`]: `2 n + 2`
+//! evaluations of the nodes with a symmetric inertia, whatever the number of coefficients;
+//! the whole differences took one per coefficient, 30 at degree 8), the kinematic penalty
+//! exactly from the phases where a limit binds ([`PhaseBounds::excess_slopes`]).
 
 use std::cell::RefCell;
 

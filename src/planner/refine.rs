@@ -3,8 +3,9 @@
 //!
 //! 1. Start: every joint's shape coefficients of the start trajectory (the quartic with
 //!    parameter `k` is the member with all coefficients `k tf^2 - 3Δ`; the quintic is all zeros).
-//! 2. Search: L-BFGS with forward-difference gradients ([`crate::optim::lbfgs`]) over all
-//!    `n x free` coefficients at once, on [`ShapeObjective`]: `|tau|` smoothed below 1 % of each
+//! 2. Search: L-BFGS ([`crate::optim::lbfgs`]) over all `n x free` coefficients at once, on
+//!    [`ShapeObjective`] (its gradient the chain rule through the states at the quadrature
+//!    nodes, the dynamics differenced in state space): `|tau|` smoothed below 1 % of each
 //!    joint's mean power, kinematic limits and torque ratings as quadratic penalties, in three
 //!    stages of rising stiffness (a soft penalty finds the basin in a well-conditioned
 //!    problem, the stiff ones settle on the binding limits). Measured on the T1 move over 5 s
