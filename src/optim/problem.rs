@@ -207,6 +207,38 @@ impl<T: Objective + ?Sized> Objective for &T {
     }
 }
 
+/// Central differences of `objective` at `x` (step `rel * (1 + |x_j|)`), the reference the
+/// planner's gradient tests compare with, and `gradient`'s largest deviation from them
+/// relative to their largest entry (returned second).
+#[cfg(test)]
+pub(crate) fn central_differences<O: Objective + ?Sized>(
+    objective: &O,
+    x: &[f64],
+    rel: f64,
+) -> (Vec<f64>, f64) {
+    let central: Vec<f64> = (0..x.len())
+        .map(|j| {
+            let step = rel * (1.0 + x[j].abs());
+            let (mut a, mut b) = (x.to_vec(), x.to_vec());
+            a[j] += step;
+            b[j] -= step;
+            (objective.value(&a) - objective.value(&b)) / (2.0 * step)
+        })
+        .collect();
+    let scale = central.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+    (central, scale)
+}
+
+/// `gradient`'s largest deviation from `reference`, relative to `scale`.
+#[cfg(test)]
+pub(crate) fn gradient_error(gradient: &[f64], reference: &[f64], scale: f64) -> f64 {
+    gradient
+        .iter()
+        .zip(reference)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+        / scale
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1095,7 +1095,7 @@ fn the_shape_gradient_by_the_chain_rule_matches_central_differences() {
     use super::objective::{Integrand, ShapeObjective, Smoothing};
     use crate::energy::Quadrature;
     use crate::optim::Objective;
-    use crate::optim::problem::forward_differences;
+    use crate::optim::problem::{central_differences, forward_differences, gradient_error};
     let (robot, model) = setup();
     let general = General(&model);
     assert!(model.symmetric_inertia() && !general.symmetric_inertia());
@@ -1142,23 +1142,11 @@ fn the_shape_gradient_by_the_chain_rule_matches_central_differences() {
                     "{cost} evaluations for {dim} coordinates"
                 );
                 forward_differences(&objective, &x, fx, &h, &mut whole);
-                let central: Vec<f64> = (0..dim)
-                    .map(|j| {
-                        let step = 1e-4 * (1.0 + x[j].abs());
-                        let (mut a, mut b) = (x.clone(), x.clone());
-                        a[j] += step;
-                        b[j] -= step;
-                        (objective.value(&a) - objective.value(&b)) / (2.0 * step)
-                    })
-                    .collect();
-                let scale = central.iter().fold(0.0f64, |m, g| m.max(g.abs()));
-                let error = |g: &[f64]| {
-                    g.iter()
-                        .zip(&central)
-                        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
-                        / scale
-                };
-                let (e_chain, e_whole) = (error(&chain), error(&whole));
+                let (central, scale) = central_differences(&objective, &x, 1e-4);
+                let (e_chain, e_whole) = (
+                    gradient_error(&chain, &central, scale),
+                    gradient_error(&whole, &central, scale),
+                );
                 assert!(scale > 1.0, "a gradient to compare: {scale}");
                 assert!(
                     e_chain < 2e-7 && e_chain < 3.0 * e_whole.max(1e-8),

@@ -4,6 +4,7 @@ use super::*;
 use crate::dynamics::RigidBodyModel;
 use crate::energy::Quadrature;
 use crate::optim::Objective;
+use crate::optim::problem::{central_differences, gradient_error};
 use crate::trajectory::SegmentFamily;
 
 const FIXTURE: &str = include_str!("../../../fixtures/robots/food-robot-6dof.json");
@@ -574,24 +575,12 @@ fn the_fly_by_gradient_is_closer_to_central_differences_than_whole_differences()
                 })
                 .collect();
             // The reference: central differences.
-            let central: Vec<f64> = (0..dim)
-                .map(|j| {
-                    let step = 1e-5 * (1.0 + point[j].abs());
-                    let (mut a, mut b) = (point.clone(), point.clone());
-                    a[j] += step;
-                    b[j] -= step;
-                    (objective.value(&a) - objective.value(&b)) / (2.0 * step)
-                })
-                .collect();
-            let scale = central.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            let (central, scale) = central_differences(&objective, &point, 1e-5);
             assert!(scale > 1.0, "a gradient to compare: {scale}");
-            let error = |g: &[f64]| {
-                g.iter()
-                    .zip(&central)
-                    .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
-                    / scale
-            };
-            let (e_sparse, e_dense) = (error(&sparse), error(&dense));
+            let (e_sparse, e_dense) = (
+                gradient_error(&sparse, &central, scale),
+                gradient_error(&dense, &central, scale),
+            );
             assert!(
                 e_sparse < 1e-7 && e_sparse < e_dense,
                 "tied {tied}, size {size}: by segment {e_sparse:e}, whole {e_dense:e} off the \
