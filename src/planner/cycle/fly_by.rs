@@ -575,8 +575,6 @@ impl CycleObjective<'_> {
                 None => part.push((j, by_duration * l.duration_slope(k, j))),
             }
         }
-        let mut rows = 0;
-        rows += state_rows;
         // The kinematic penalty's gradient comes from the check phases where a limit binds
         // (per joint: the basis there and the slopes in the phase derivatives).
         let checks = &self.checks[k];
@@ -622,7 +620,7 @@ impl CycleObjective<'_> {
             }
             part.push((j, chain));
         }
-        (part, rows)
+        (part, state_rows)
     }
 }
 
