@@ -162,10 +162,8 @@ impl Integrand<'_> {
                     (dt * self.power.power(i, tau, qd), excess)
                 }),
                 Some(sm) => self.integrate(sc, c, tf, len, |i, tau, qd, dt, w| {
-                    let excess = self.tau_max[i].map_or(0.0, |l| {
-                        let e = (tau.abs() - l).max(0.0) / l;
-                        w * e * e
-                    });
+                    let e = self.relative_excess(i, tau);
+                    let excess = w * e * e;
                     let p = self.power.smooth_power(i, tau, qd, sm.power_eps[i]);
                     (dt * p, excess)
                 }),
@@ -177,6 +175,19 @@ impl Integrand<'_> {
                 None => value,
             };
         }
+    }
+
+    /// Joint `i`'s torque above its rating relative to the rating (0 within it or without one):
+    /// the smoothed objective charges `w e^2` per node of weight `w`.
+    #[inline]
+    fn relative_excess(&self, i: usize, tau: f64) -> f64 {
+        self.tau_max[i].map_or(0.0, |l| (tau.abs() - l).max(0.0) / l)
+    }
+
+    /// Evaluations of the nodes [`state_gradient`](Self::state_gradient) costs: its rows, and
+    /// the one along the torque gradient with a symmetric inertia.
+    pub(super) fn state_cost(&self) -> usize {
+        self.state_rows() + usize::from(self.dynamics.symmetric_inertia())
     }
 
     /// Rows of [`state_gradient`](Self::state_gradient)'s batch: the candidate, one per
@@ -251,10 +262,8 @@ impl Integrand<'_> {
         self.dynamics
             .inverse_dynamics_batch(states, &mut sc.tau[..n * len], &mut sc.model);
         let excess = |i: usize, tau: f64, w: f64| {
-            self.tau_max[i].map_or(0.0, |l| {
-                let e = (tau.abs() - l).max(0.0) / l;
-                w * e * e
-            })
+            let e = self.relative_excess(i, tau);
+            w * e * e
         };
         let part = |tau: &[f64], qd: &[f64], stride: usize, s: usize, m: usize| -> f64 {
             let w = self.quad.weights[m];
@@ -268,15 +277,14 @@ impl Integrand<'_> {
             total
         };
         let mut rate = 0.0;
-        for (m, &w) in self.quad.weights.iter().enumerate() {
+        for m in 0..nodes {
+            let w = self.quad.weights[m];
             for i in 0..n {
                 let at = i * len + m;
                 rate += w * self
                     .power
                     .smooth_power(i, sc.tau[at], sc.qd[at], sm.power_eps[i]);
             }
-        }
-        for m in 0..nodes {
             let base = part(&sc.tau, &sc.qd, len, m, m);
             for d in 0..orders * n {
                 let at = d * nodes + m;
@@ -306,8 +314,7 @@ impl Integrand<'_> {
                 let (tau, v) = (sc.tau[i * len + m], sc.qd[i * len + m]);
                 let slope = self.power.smooth_power_slope(i, tau, v, sm.power_eps[i]);
                 let torque_excess = self.tau_max[i].map_or(0.0, |l| {
-                    let e = (tau.abs() - l).max(0.0) / l;
-                    2.0 * w * e * tau.signum() / l
+                    2.0 * w * self.relative_excess(i, tau) * tau.signum() / l
                 });
                 *ui = dt * slope + sm.penalty * torque_excess;
                 u_max = u_max.max(ui.abs());
@@ -599,6 +606,30 @@ impl PhaseBounds {
     }
 }
 
+/// Node `m`'s share of the chain rule along a direction that moves joint `i`'s phase
+/// derivatives there by `d` (`[dq, dq/ds, d^2q/ds^2]`) at duration `tf`, from `grad` as
+/// [`Integrand::state_gradient`] writes it (`nodes` per state).
+#[inline]
+pub(super) fn through_states(
+    grad: &[f64],
+    (n, nodes): (usize, usize),
+    i: usize,
+    m: usize,
+    [dq, ds, dss]: [f64; 3],
+    tf: f64,
+) -> f64 {
+    grad[i * nodes + m] * dq
+        + grad[(n + i) * nodes + m] * ds / tf
+        + grad[(2 * n + i) * nodes + m] * dss / (tf * tf)
+}
+
+/// A binding phase's share of the kinematic penalty's gradient: its slopes
+/// ([`PhaseBounds::excess_slopes`]) along the direction's phase derivatives `d`.
+#[inline]
+pub(super) fn along_slopes(slopes: &[f64; 4], d: [f64; 4]) -> f64 {
+    slopes.iter().zip(d).map(|(s, d)| s * d).sum::<f64>()
+}
+
 fn intervals(q0: &[f64], q1: &[f64], tf: f64, limits: &[JointLimits1D]) -> Option<Vec<(f64, f64)>> {
     q0.iter()
         .zip(q1)
@@ -784,12 +815,13 @@ impl Objective for ShapeObjective<'_> {
     /// gradient is the chain rule through the states at the quadrature nodes: the basis exact
     /// ([`ShapeBasis::eval_all`] of a unit coefficient), the dynamics by differences in state
     /// space ([`Integrand::state_gradient`]), plus the kinematic penalty's exact gradient (from
-    /// the check phases where a limit binds, [`PhaseBounds::excess_slopes`]). That costs `state_rows` evaluations of the nodes however many
-    /// coordinates there are; with fewer coordinates than that (or a candidate that decodes to
-    /// nothing), the whole differences.
+    /// the check phases where a limit binds, [`PhaseBounds::excess_slopes`]). That costs
+    /// [`Integrand::state_cost`] evaluations of the nodes however many coordinates there are;
+    /// with fewer coordinates than that (or a candidate that decodes to nothing), the whole
+    /// differences.
     fn forward_gradient(&self, x: &[f64], fx: f64, h: &[f64], g: &mut [f64]) -> u64 {
         let integrand = &self.integrand;
-        let rows = integrand.state_rows() + usize::from(integrand.dynamics.symmetric_inertia());
+        let rows = integrand.state_cost();
         if self.dim() < rows || integrand.smooth.is_none() || x.iter().any(|v| !v.is_finite()) {
             return forward_differences(self, x, fx, h, g);
         }
@@ -835,13 +867,10 @@ impl Objective for ShapeObjective<'_> {
                 let mut chain = 0.0;
                 for (k, b) in self.nodes.iter().enumerate() {
                     let [dq, ds, dss, _] = b.eval_all(0.0, &unit[..m]);
-                    chain += grad[i * nodes + k] * dq
-                        + grad[(n + i) * nodes + k] * ds / tf
-                        + grad[(2 * n + i) * nodes + k] * dss / (tf * tf);
+                    chain += through_states(&grad, (n, nodes), i, k, [dq, ds, dss], tf);
                 }
                 for (b, slopes) in &binding {
-                    let d = b.eval_all(0.0, &unit[..m]);
-                    chain += weight * slopes.iter().zip(d).map(|(s, d)| s * d).sum::<f64>();
+                    chain += weight * along_slopes(slopes, b.eval_all(0.0, &unit[..m]));
                 }
                 unit[l] = 0.0;
                 g[i * m + l] = chain;

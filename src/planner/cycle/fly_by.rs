@@ -6,7 +6,9 @@ use std::sync::atomic::AtomicBool;
 
 use rayon::prelude::*;
 
-use super::super::objective::{Integrand, PhaseBounds, Smoothing, with_scratch};
+use super::super::objective::{
+    Integrand, PhaseBounds, Smoothing, along_slopes, through_states, with_scratch,
+};
 use super::super::refine::SMOOTHING;
 use super::super::{Assessment, JointRatings, LIMIT_TOL, PlanError, assess};
 use super::{CycleRequest, FlyByReport, Span, Stop, invalid};
@@ -508,25 +510,28 @@ impl CycleObjective<'_> {
         l.durations(x, &mut d);
         let tf = d[k];
         let integrand = &self.integrands[k];
-        let state_rows =
-            integrand.state_rows() + usize::from(integrand.dynamics.symmetric_inertia());
+        let cost = integrand.state_cost();
         if !(tf.is_finite() && tf > 1e-6)
             || x.iter().any(|v| !v.is_finite())
             || integrand.smooth.is_none()
-            || coordinates.len() + 1 < state_rows
+            || coordinates.len() + 1 < cost
         {
             return self.segment_differences(k, x, h, &coordinates);
         }
         let n = l.n;
         let nodes = &self.nodes[k];
+        // Per joint: its ends, end weights and shape.
+        let joints: Vec<(EndState, EndState, [f64; 5], &[f64])> = (0..n)
+            .map(|i| {
+                let (a, b) = l.ends(x, k, i);
+                (a, b, trajectory::end_weights(a, b, tf), l.shape(x, k, i))
+            })
+            .collect();
         let mut grad = vec![0.0; 3 * n * nodes.len()];
         let mut rate = None;
         with_scratch(|sc| {
             let len = integrand.prepare(sc, integrand.state_rows());
-            for i in 0..n {
-                let (a, b) = l.ends(x, k, i);
-                let e = trajectory::end_weights(a, b, tf);
-                let cs = l.shape(x, k, i);
+            for (i, &(a, _, e, cs)) in joints.iter().enumerate() {
                 for (j, basis) in nodes.iter().enumerate() {
                     let at = i * len + j;
                     let [dq, ds, dss, _] = basis.eval_all(&e, cs);
@@ -545,10 +550,7 @@ impl CycleObjective<'_> {
         // the penalties.
         let mut by_duration = rate + integrand.time_weight;
         let none = vec![0.0; l.families[k].free()];
-        for i in 0..n {
-            let (a, b) = l.ends(x, k, i);
-            let e = trajectory::end_weights(a, b, tf);
-            let cs = l.shape(x, k, i);
+        for (i, &(a, b, e, cs)) in joints.iter().enumerate() {
             // d/dtf of the end weights `[dq, tf va, tf vb, tf^2 aa, tf^2 ab]`.
             let de = [0.0, a.v, b.v, 2.0 * tf * a.a, 2.0 * tf * b.a];
             for (m, basis) in nodes.iter().enumerate() {
@@ -579,11 +581,11 @@ impl CycleObjective<'_> {
         // (per joint: the basis there and the slopes in the phase derivatives).
         let checks = &self.checks[k];
         let weight = self.penalty / checks.len() as f64;
-        let binding: Vec<Vec<(&SegmentBasis, [f64; 4])>> = (0..n)
-            .map(|i| {
-                let (a, b) = l.ends(x, k, i);
-                let e = trajectory::end_weights(a, b, tf);
-                let (bounds, cs) = (self.bounds(i), l.shape(x, k, i));
+        let binding: Vec<Vec<(&SegmentBasis, [f64; 4])>> = joints
+            .iter()
+            .enumerate()
+            .map(|(i, &(a, _, e, cs))| {
+                let bounds = self.bounds(i);
                 checks
                     .iter()
                     .map(|basis| (basis, bounds.excess_slopes(a.q, basis.eval_all(&e, cs), tf)))
@@ -604,13 +606,10 @@ impl CycleObjective<'_> {
             let mut chain = 0.0;
             for (m, basis) in nodes.iter().enumerate() {
                 let [dq, ds, dss, _] = basis.eval_all(&de, &unit);
-                chain += grad[i * per + m] * dq
-                    + grad[(n + i) * per + m] * ds / tf
-                    + grad[(2 * n + i) * per + m] * dss / (tf * tf);
+                chain += through_states(&grad, (n, per), i, m, [dq, ds, dss], tf);
             }
             for (basis, slopes) in &binding[i] {
-                let d = basis.eval_all(&de, &unit);
-                chain += weight * slopes.iter().zip(d).map(|(s, d)| s * d).sum::<f64>();
+                chain += weight * along_slopes(slopes, basis.eval_all(&de, &unit));
             }
             if jumps.contains(&j) {
                 chain += self.jump_penalty * 2.0 * x[j];
@@ -620,7 +619,7 @@ impl CycleObjective<'_> {
             }
             part.push((j, chain));
         }
-        (part, state_rows)
+        (part, cost)
     }
 }
 
