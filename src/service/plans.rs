@@ -922,6 +922,19 @@ pub async fn plan_samples(
     let traj = plan
         .trajectory()
         .map_err(|e| ApiError::Internal(format!("stored plan {}: {e}", record.id)))?;
+    // The coefficients' round-off moves the last tick off the goal by about 1e-15 rad: the
+    // goal the plan was made for (the chosen branch's, for a pose) puts it exactly there.
+    let goal = match &plan.branches {
+        Some(b) => b.compared.get(b.chosen).map(|p| p.goal.clone()),
+        None => record
+            .request
+            .get("goal")
+            .and_then(|g| serde_json::from_value::<Vec<f64>>(g.clone()).ok()),
+    };
+    let traj = match goal {
+        Some(goal) => traj.with_goal(&goal),
+        None => traj,
+    };
     let n = traj.dof();
     let times = Arc::new(planner::sample_times(traj.duration, period));
     let work = Arc::new((traj, resolved.dynamics, power));

@@ -184,6 +184,23 @@ impl Trajectory {
         Ok(Self { duration, joints })
     }
 
+    /// The same motion ending exactly at `goal` (one position per joint), for a trajectory
+    /// read back from its coefficients: see [`JointPolynomial::with_end`]. A goal of another
+    /// length leaves it unchanged.
+    #[must_use]
+    pub fn with_goal(self, goal: &[f64]) -> Self {
+        if goal.len() != self.joints.len() {
+            return self;
+        }
+        let joints = self
+            .joints
+            .into_iter()
+            .zip(goal)
+            .map(|(j, &g)| j.with_end(g))
+            .collect();
+        Self { joints, ..self }
+    }
+
     fn build(
         q0: &[f64],
         q1: &[f64],

@@ -188,7 +188,8 @@ impl JointPolynomial {
     /// `qd(tf) = 0` within `1e-9` relative; as the minimum-jerk quintic if its coefficients
     /// match `Δ (6, -15, 10, 0, 0)/tf^(5,4,3,..)` within `1e-9` relative. `q1` becomes the
     /// Horner value `q(tf)`. A polynomial of higher degree with `d = 0` and `qd(tf) = 0` within
-    /// `1e-9` relative becomes [`Family::Anchored`]. Anything else stays [`Family::General`].
+    /// `1e-9` relative becomes [`Family::Anchored`], and so does a quintic with those ends that
+    /// is not the minimum-jerk one. Anything else stays [`Family::General`].
     #[must_use]
     pub fn recognise(self, tf: f64) -> Self {
         if self.family != Family::General || !(tf.is_finite() && tf > 0.0) {
@@ -248,7 +249,38 @@ impl JointPolynomial {
                 };
             }
         }
+        // A degree-5 member of the richer family that is neither of those.
+        if c5 != 0.0
+            && let Some(a) = Anchored::recognise(self.coefficients(), tf)
+        {
+            return Self {
+                family: Family::Anchored(a),
+                ..self
+            };
+        }
         self
+    }
+
+    /// The same motion ending exactly at `goal`: a recognised member's end position
+    /// ([`recognise`](Self::recognise) takes it from the coefficients, so it carries their
+    /// round-off, about 1e-15 rad) replaced by the goal it was planned for, if the two agree
+    /// within `1e-9 (1 + |goal|)`. A general polynomial, or a goal that is not this motion's,
+    /// leaves it unchanged.
+    #[must_use]
+    pub fn with_end(self, goal: f64) -> Self {
+        let close = |q1: f64| (goal - q1).abs() <= 1e-9 * (1.0 + goal.abs());
+        let family = match self.family {
+            Family::Quartic { q0, q1, k, tf } if close(q1) => Family::Quartic {
+                q0,
+                q1: goal,
+                k,
+                tf,
+            },
+            Family::Quintic { q0, q1, tf } if close(q1) => Family::Quintic { q0, q1: goal, tf },
+            Family::Anchored(a) if close(a.q1) => Family::Anchored(Anchored { q1: goal, ..a }),
+            other => other,
+        };
+        Self { family, ..self }
     }
 
     /// The coefficients, highest power first (`[a, b, k, d, e]` for the quartic).
@@ -645,6 +677,39 @@ mod tests {
         assert!(
             serde_json::from_str::<JointPolynomial>("[1,2,3,4,5,6,7,8,9,10,11,12,13,14]").is_err()
         );
+    }
+
+    /// A member read back from its coefficients ends exactly at the goal it is given, at rest,
+    /// and moves nowhere else by more than round-off; a goal that is not its own, or a general
+    /// polynomial, changes nothing.
+    #[test]
+    fn with_end_puts_a_read_back_member_exactly_on_its_goal() {
+        let mut rng = Rng::new(11);
+        let mut moved = 0;
+        for (p, tf) in random_members(&mut rng, 300) {
+            let goal = p.position(tf);
+            let back = JointPolynomial::from_coefficients(p.coefficients())
+                .unwrap()
+                .recognise(tf);
+            moved += usize::from(back.position(tf) != goal);
+            let pinned = back.with_end(goal);
+            assert_eq!(pinned.position(tf), goal);
+            assert_eq!(pinned.velocity(tf), 0.0);
+            assert_eq!(pinned.position(0.0), back.position(0.0));
+            for s in [0.1, 0.5, 0.93] {
+                let t = s * tf;
+                assert!((pinned.position(t) - back.position(t)).abs() <= 1e-12);
+                assert!((pinned.velocity(t) - back.velocity(t)).abs() <= 1e-11);
+            }
+            let far = back.with_end(goal + 1e-3);
+            assert_eq!(far.position(tf), back.position(tf));
+        }
+        // The case the pinning is for: some members' coefficients miss their goal.
+        assert!(moved > 0, "no member's coefficients missed its goal");
+        let g = JointPolynomial::from_coefficients(&[1.0, 0.0, 0.0, 0.0, 0.0])
+            .unwrap()
+            .recognise(1.0);
+        assert_eq!(g.with_end(1.0 + 1e-12).position(1.0), 1.0);
     }
 
     /// Dense sampling never beats the exact extrema, and comes within 1e-9 of them.

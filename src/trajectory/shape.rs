@@ -623,6 +623,12 @@ mod tests {
             // of the monomial coefficients.
             assert!((back.position(tf) + 0.9).abs() < 1e-10, "{f:?}");
             assert!((back.position(0.37 * tf) - p.position(0.37 * tf)).abs() < 1e-10);
+            // Given the goal it was planned for, it ends exactly there, at rest.
+            let pinned = back.with_end(-0.9);
+            assert_eq!(pinned.position(tf), -0.9, "{f:?}");
+            assert_eq!(pinned.velocity(tf), 0.0, "{f:?}");
+            assert_eq!(pinned.position(0.0), 0.2, "{f:?}");
+            assert!((pinned.position(0.37 * tf) - back.position(0.37 * tf)).abs() < 1e-12);
         }
         // Non-zero end velocity: stays general.
         let g = JointPolynomial::from_coefficients(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])

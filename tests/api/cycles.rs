@@ -112,6 +112,11 @@ async fn a_cycle_is_planned_stored_listed_streamed_and_deleted() {
     assert_eq!(lines.len(), 1 + 23);
     assert!(lines[0].starts_with("t,q1,"));
     assert!(lines[23].starts_with("11,"));
+    // The cycle ends exactly at its last waypoint, at rest.
+    let last: Vec<f64> = lines[23].split(',').map(|v| v.parse().unwrap()).collect();
+    let end: Vec<f64> = serde_json::from_value(cycle["waypoints"][5]["q"].clone()).unwrap();
+    assert_eq!(last[1..7], end[..]);
+    assert!(last[7..13].iter().all(|v| *v == 0.0), "at rest: {last:?}");
 
     let svg = app.get(&format!("{}/{id}/plot.svg", cycles_uri(REF))).await;
     assert_eq!(svg.status, 200);

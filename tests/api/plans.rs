@@ -836,6 +836,11 @@ async fn samples_stream_on_the_controller_clock() {
     }
     let last: Vec<f64> = lines[752].split(',').map(|v| v.parse().unwrap()).collect();
     assert_eq!(last[0], 3.004);
+    assert_eq!(
+        last[1..7],
+        [1.2, 1.0, 0.0, 0.6, 1.2, 1.5],
+        "exactly at the goal"
+    );
     assert!(last[7..13].iter().all(|v| *v == 0.0), "at rest: {last:?}");
     // NDJSON, another period: ticks plus the end point.
     let nd = app
@@ -849,6 +854,7 @@ async fn samples_stream_on_the_controller_clock() {
         .collect();
     assert_eq!(rows.len(), 8);
     assert_eq!(rows[7]["t"], 3.004);
+    assert_eq!(rows[7]["q"], json!([1.2, 1.0, 0.0, 0.6, 1.2, 1.5]));
     assert_eq!(rows[1]["t"], 0.5);
     assert_eq!(rows[0]["q"], json!([0.0, 0.2, -0.8, -0.5, 0.3, -1.0]));
     // Bad queries name the parameter.

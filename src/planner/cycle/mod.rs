@@ -260,20 +260,27 @@ pub struct Cycle {
 }
 
 impl Cycle {
-    /// Every segment's trajectory, in order.
+    /// Every segment's trajectory, in order, read back from its coefficients (a segment
+    /// that arrives at rest ends exactly at its waypoint).
     ///
     /// # Errors
     /// A segment's coefficients are not a valid polynomial.
     pub fn trajectories(&self) -> Result<Vec<Trajectory>, trajectory::TrajectoryError> {
         self.segments
             .iter()
-            .map(|s| {
+            .enumerate()
+            .map(|(k, s)| {
                 let joints = s
                     .polynomials
                     .iter()
                     .map(|c| JointPolynomial::from_coefficients(c))
                     .collect::<Result<Vec<_>, _>>()?;
-                Trajectory::new(s.duration_s, joints)
+                let t = Trajectory::new(s.duration_s, joints)?;
+                // A segment that arrives at rest ends exactly at its waypoint.
+                Ok(match self.waypoints.get(k + 1) {
+                    Some(w) => t.with_goal(&w.q),
+                    None => t,
+                })
             })
             .collect()
     }
