@@ -25,6 +25,11 @@ pub struct FamiliesArgs {
     /// Plan with this identified model instead of the known dynamics (scores stay true).
     #[arg(long, value_name = "FILE")]
     model: Option<PathBuf>,
+    /// Plan with the known dynamics, but inside this identified model's training data as a
+    /// plan from it would be (`--outside-model-domain` applies as for that model): the best the
+    /// model's fence allows, to compare that model's plans with.
+    #[arg(long, value_name = "FILE", conflicts_with = "model")]
+    fenced_like: Option<PathBuf>,
     /// Number of random moves.
     #[arg(long, default_value_t = 8)]
     moves: usize,
@@ -43,7 +48,7 @@ pub struct FamiliesArgs {
     /// Refinement iterations (default: the planner's).
     #[arg(long)]
     refine_iterations: Option<usize>,
-    /// With --model: whether plans may leave the model's coverage: auto (default: avoid for a
+    /// With --model or --fenced-like: whether plans may leave the model's coverage: auto (default: avoid for a
     /// black-box model, allow for a physical or grey-box one), avoid or allow.
     #[arg(long, value_name = "POLICY")]
     outside_model_domain: Option<String>,
@@ -55,16 +60,23 @@ pub struct FamiliesArgs {
 pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
     let truth = RigidBodyModel::new(&robot).map_err(CliError::input)?;
-    let model = match &args.model {
-        Some(path) => Some(
-            ModelDocument::from_json(&io::read_text(path)?)
-                .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?,
-        ),
-        None => None,
+    let load = |path: &PathBuf| -> Result<ModelDocument, CliError> {
+        ModelDocument::from_json(&io::read_text(path)?)
+            .map_err(|e| CliError::input(format!("{}: {e}", path.display())))
     };
-    let planning: &dyn InverseDynamics = match &model {
-        Some(m) => m,
-        None => &truth,
+    let model = args.model.as_ref().map(load).transpose()?;
+    let fence = args.fenced_like.as_ref().map(load).transpose()?;
+    let fenced;
+    let planning: &dyn InverseDynamics = match (&model, &fence) {
+        (Some(m), _) => m,
+        (None, Some(f)) => {
+            fenced = families::FencedLike {
+                dynamics: &truth,
+                fence: f,
+            };
+            &fenced
+        }
+        (None, None) => &truth,
     };
     let energy_model = EnergyModel::parse(&args.energy_model).ok_or_else(|| {
         CliError::input(format!(

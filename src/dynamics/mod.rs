@@ -9,12 +9,14 @@
 //! plan can be made from the ground truth or from an identified model alike.
 
 pub mod payload;
+pub mod ramp;
 pub mod rnea;
 
 /// The D-H chain's forward kinematics, which live in [`crate::kinematics`].
 pub use crate::kinematics::chain as kinematics;
 pub use kinematics::{Kinematics, Transform};
 pub use payload::{Payload, WithPayload};
+pub use ramp::ReversalRamp;
 pub use rnea::{LinkParams, RigidBodyModel, sign};
 
 use thiserror::Error;
@@ -99,6 +101,14 @@ pub trait InverseDynamics: Send + Sync {
         false
     }
 
+    /// The Coulomb friction the torques contain, if the dynamics knows it: `tau_i` holds
+    /// `sum_k F_ik sign(qd_k)` ([`CoulombFriction`]). The gradient searches ramp it across a
+    /// band around zero velocity ([`ReversalRamp`]), where it jumps. `None` (the default): no
+    /// such term is known.
+    fn coulomb_friction(&self) -> Option<CoulombFriction<'_>> {
+        None
+    }
+
     /// Joint torques for the state `(q, qd, qdd)`, written into `tau` (all slices of length
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);
@@ -150,6 +160,28 @@ pub trait InverseDynamics: Send + Sync {
         scratch: &mut Vec<f64>,
     ) {
         self.inverse_dynamics_batch(states, tau, scratch);
+    }
+}
+
+/// The Coulomb friction of a dynamics ([`InverseDynamics::coulomb_friction`]), N*m: joint
+/// `i`'s torque holds `sum_k F_ik sign(qd_k)`.
+#[derive(Debug, Clone, Copy)]
+pub enum CoulombFriction<'a> {
+    /// `F_ii`, one per joint (a rigid-body model's joint friction).
+    Diagonal(&'a [f64]),
+    /// `F` row-major, `n x n` (the RBF identifier's friction extension).
+    Matrix(&'a [f64]),
+}
+
+impl CoulombFriction<'_> {
+    /// `F_ik` of a dynamics of `n` joints.
+    #[inline]
+    pub fn coefficient(&self, n: usize, i: usize, k: usize) -> f64 {
+        match self {
+            Self::Diagonal(d) if i == k => d[i],
+            Self::Diagonal(_) => 0.0,
+            Self::Matrix(m) => m[i * n + k],
+        }
     }
 }
 
@@ -255,6 +287,9 @@ impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
     fn symmetric_inertia(&self) -> bool {
         (**self).symmetric_inertia()
     }
+    fn coulomb_friction(&self) -> Option<CoulombFriction<'_>> {
+        (**self).coulomb_friction()
+    }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         (**self).inverse_dynamics(q, qd, qdd, tau);
     }
@@ -293,6 +328,9 @@ impl InverseDynamics for Ranking<'_> {
     }
     fn symmetric_inertia(&self) -> bool {
         self.0.symmetric_inertia()
+    }
+    fn coulomb_friction(&self) -> Option<CoulombFriction<'_>> {
+        self.0.coulomb_friction()
     }
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.0.inverse_dynamics(q, qd, qdd, tau);

@@ -151,6 +151,11 @@ impl InverseDynamics for WithPayload<'_> {
         self.inner.symmetric_inertia()
     }
 
+    /// The model's: a payload is a rigid body, without friction.
+    fn coulomb_friction(&self) -> Option<super::CoulombFriction<'_>> {
+        self.inner.coulomb_friction()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.inner.inverse_dynamics(q, qd, qdd, tau);
         let n = self.dh.len();

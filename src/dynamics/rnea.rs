@@ -356,6 +356,11 @@ impl InverseDynamics for RigidBodyModel {
         true
     }
 
+    /// Each joint's `Fc sign(qd)`.
+    fn coulomb_friction(&self) -> Option<super::CoulombFriction<'_>> {
+        Some(super::CoulombFriction::Diagonal(&self.coulomb))
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.torque(q, qd, qdd, tau);
     }

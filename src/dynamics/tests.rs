@@ -380,3 +380,135 @@ fn the_default_batch_is_the_states_one_by_one() {
         n - 1
     );
 }
+
+/// Torques of one state through `dynamics`.
+fn torque_of(dynamics: &dyn InverseDynamics, q: &[f64], qd: &[f64], qdd: &[f64]) -> Vec<f64> {
+    let mut tau = vec![0.0; q.len()];
+    dynamics.inverse_dynamics(q, qd, qdd, &mut tau);
+    tau
+}
+
+/// The largest change of any joint's torque between two states.
+fn largest_change(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Checks [`ReversalRamp`] on `dynamics` (whose Coulomb friction jumps by at least `jump` N*m
+/// at a reversal of joint `k`) at random states: outside the band and at rest the torques are
+/// the dynamics' own, to the bit; inside it they are continuous across the reversal and at the
+/// band's edges; a batch is its states one by one.
+fn check_ramp(robot: &Robot, dynamics: &dyn InverseDynamics, jump: f64) {
+    let n = robot.dof();
+    let band = vec![0.05; n];
+    let ramped = ReversalRamp::new(dynamics, &band);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let eps = 1e-9;
+    for _ in 0..50 {
+        let (q, mut qd, qdd) = random_state(robot, &mut rng);
+        let k = rng.random_range(0..n);
+        // Outside every band: the dynamics' own torques.
+        for v in qd.iter_mut() {
+            *v = v.signum() * (v.abs() + 0.05);
+        }
+        assert_eq!(
+            torque_of(&ramped, &q, &qd, &qdd),
+            torque_of(dynamics, &q, &qd, &qdd)
+        );
+        // Across the reversal of joint k: the dynamics jump, the ramp does not.
+        let mut at = |v: f64| {
+            qd[k] = v;
+            (
+                torque_of(dynamics, &q, &qd, &qdd),
+                torque_of(&ramped, &q, &qd, &qdd),
+            )
+        };
+        let ((raw_lo, ramp_lo), (raw_hi, ramp_hi)) = (at(-eps), at(eps));
+        assert!(
+            largest_change(&raw_lo, &raw_hi) >= jump,
+            "no step to remove"
+        );
+        assert!(largest_change(&ramp_lo, &ramp_hi) < 1e-6);
+        // At rest in joint k: no Coulomb torque either way.
+        let (raw, ramp) = at(0.0);
+        assert_eq!(raw, ramp);
+        // At the band's edges: continuous, and the dynamics' own just outside.
+        for edge in [-0.05, 0.05] {
+            let ((_, inside), (outside_raw, outside)) = (at(edge * (1.0 - 1e-9)), at(edge));
+            assert_eq!(outside, outside_raw);
+            assert!(largest_change(&inside, &outside) < 1e-6);
+        }
+        // A batch of states near the reversal is its states one by one.
+        let speeds = [-0.04, -0.01, 0.0, 0.02, 0.07];
+        let mut batch = [vec![0.0; n * 5], vec![0.0; n * 5], vec![0.0; n * 5]];
+        let mut one_by_one = vec![0.0; n * 5];
+        for (s, &v) in speeds.iter().enumerate() {
+            qd[k] = v;
+            let tau = torque_of(&ramped, &q, &qd, &qdd);
+            for i in 0..n {
+                batch[0][i * 5 + s] = q[i];
+                batch[1][i * 5 + s] = qd[i];
+                batch[2][i * 5 + s] = qdd[i];
+                one_by_one[i * 5 + s] = tau[i];
+            }
+        }
+        let mut tau = vec![0.0; n * 5];
+        let states = StateBatch::new(n, 5, &batch[0], &batch[1], &batch[2]);
+        ramped.inverse_dynamics_batch(states, &mut tau, &mut Vec::new());
+        assert!(largest_change(&tau, &one_by_one) < 1e-9);
+    }
+}
+
+#[test]
+fn the_reversal_ramp_removes_the_known_dynamics_friction_step() {
+    let (robot, model) = reference();
+    let Some(CoulombFriction::Diagonal(coulomb)) = model.coulomb_friction() else {
+        panic!("known dynamics declare their joint friction");
+    };
+    let smallest = coulomb.iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(smallest > 0.0, "the reference robot has Coulomb friction");
+    check_ramp(&robot, &model, 1.9 * smallest);
+}
+
+#[test]
+fn the_reversal_ramp_removes_the_shipped_models_friction_step() {
+    let (robot, _) = reference();
+    let doc = crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap();
+    assert!(
+        doc.coulomb_friction().is_some(),
+        "the shipped model has a friction extension"
+    );
+    // Its friction matrix's rows: the smallest step any joint's reversal makes somewhere.
+    check_ramp(&robot, &doc, 1e-3);
+}
+
+/// A dynamics that declares no Coulomb friction passes through the ramp unchanged.
+#[test]
+fn the_reversal_ramp_leaves_undeclared_friction_alone() {
+    struct Undeclared<'a>(&'a RigidBodyModel);
+    impl InverseDynamics for Undeclared<'_> {
+        fn dof(&self) -> usize {
+            self.0.dof()
+        }
+        fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+            self.0.inverse_dynamics(q, qd, qdd, tau);
+        }
+    }
+    let (robot, model) = reference();
+    let undeclared = Undeclared(&model);
+    let ramped = ReversalRamp::new(&undeclared, &vec![0.5; robot.dof()]);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    for _ in 0..20 {
+        let (q, qd, qdd) = random_state(&robot, &mut rng);
+        let qd: Vec<f64> = qd.iter().map(|v| 0.01 * v).collect();
+        assert_eq!(
+            torque_of(&ramped, &q, &qd, &qdd),
+            torque_of(&model, &q, &qd, &qdd)
+        );
+    }
+}

@@ -12,7 +12,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{CoulombFriction, Domain, InverseDynamics, StateBatch};
 use crate::energy::{EnergyModel, PowerModel};
 use crate::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::robot::Robot;
@@ -106,6 +106,55 @@ pub struct FamilyComparison {
     pub energy_model: EnergyModel,
     pub moves: Vec<MoveComparison>,
     pub summary: Vec<DegreeSummary>,
+}
+
+/// Dynamics planned as `dynamics` but fenced like the identified model `fence`: its data's
+/// domain, and a black box's default policy (`auto` keeps the plan inside that domain).
+///
+/// For comparing a model's plans with the best plan the *same* fence allows on the known
+/// dynamics: a plan from a black-box model keeps to its data by default, so its distance from
+/// an unfenced known-dynamics plan mixes the model's error with the fence's cost.
+pub struct FencedLike<'a> {
+    pub dynamics: &'a dyn InverseDynamics,
+    pub fence: &'a dyn InverseDynamics,
+}
+
+impl InverseDynamics for FencedLike<'_> {
+    fn dof(&self) -> usize {
+        self.dynamics.dof()
+    }
+    fn domain(&self) -> Option<&dyn Domain> {
+        self.fence.domain()
+    }
+    fn physical_away_from_data(&self) -> bool {
+        self.fence.physical_away_from_data()
+    }
+    fn symmetric_inertia(&self) -> bool {
+        self.dynamics.symmetric_inertia()
+    }
+    fn coulomb_friction(&self) -> Option<CoulombFriction<'_>> {
+        self.dynamics.coulomb_friction()
+    }
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.dynamics.inverse_dynamics(q, qd, qdd, tau);
+    }
+    fn inverse_dynamics_batch(
+        &self,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.dynamics.inverse_dynamics_batch(states, tau, scratch);
+    }
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.dynamics
+            .inverse_dynamics_batch_ranking(states, tau, scratch);
+    }
 }
 
 /// How every plan of a comparison is made.

@@ -210,6 +210,10 @@ impl InverseDynamics for ModelDocument {
         self.model.as_dynamics().symmetric_inertia()
     }
 
+    fn coulomb_friction(&self) -> Option<crate::dynamics::CoulombFriction<'_>> {
+        self.model.as_dynamics().coulomb_friction()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }

@@ -153,7 +153,7 @@ impl Default for OptimizerSpec {
             seed: 0,
             mu: 1.03,
             polish: true,
-            refine_iterations: 64,
+            refine_iterations: 100,
         }
     }
 }

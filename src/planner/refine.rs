@@ -6,7 +6,9 @@
 //! 2. Search: L-BFGS ([`crate::optim::lbfgs`]) over all `n x free` coefficients at once, on
 //!    [`ShapeObjective`] (its gradient the chain rule through the states at the quadrature
 //!    nodes, the dynamics differenced in state space): `|tau|` smoothed below 1 % of each
-//!    joint's mean power, kinematic limits and torque ratings as quadratic penalties, in three
+//!    joint's mean power, Coulomb friction ramped across a band around zero velocity
+//!    ([`ReversalRamp`], [`REVERSAL_BAND`]: the rule's fixed nodes would see a step wherever a
+//!    reversal crosses one), kinematic limits and torque ratings as quadratic penalties, in three
 //!    stages of rising stiffness (a soft penalty finds the basin in a well-conditioned
 //!    problem, the stiff ones settle on the binding limits). Measured on the T1 move over 5 s
 //!    with known dynamics, degree 8: one stiff stage gained 3 % over the quartic in 40
@@ -26,6 +28,7 @@ use std::sync::atomic::AtomicBool;
 
 use super::objective::{Integrand, ShapeObjective, Smoothing};
 use super::{JointRatings, PlanError};
+use crate::dynamics::ReversalRamp;
 use crate::energy::{self, Quadrature};
 use crate::optim::lbfgs::{self, LbfgsSettings};
 use crate::trajectory::{Family, PolyFamily, RestToRest, Trajectory};
@@ -42,6 +45,29 @@ pub(super) const SMOOTHING: f64 = 0.01;
 pub(super) const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)];
 /// Bisection steps of the pull-back towards the start.
 const PULL_BACK_STEPS: usize = 16;
+
+/// Half-width of the band the searches ramp Coulomb friction across ([`ReversalRamp`]), as a
+/// fraction of the move's largest mean joint speed `max_j |q1_j - q0_j| / tf`. Measured on 60
+/// random moves of the reference robot (`bench-families --moves 10 --degrees 8`, seeds 1 to 6,
+/// 100 iterations; README, "Richer trajectory families"), the shipped model's plans kept inside
+/// its data against the known dynamics' plans inside the same fence: with no ramp 13 of them
+/// more than 2 % above, with bands of 0.2, 0.5, 1 and 2 one, one, none and one; the total true
+/// energy of the model's 60 plans fell by 2.2 %, 2.7 %, 2.9 % and 2.8 %. A wide band smooths the whole
+/// landscape, not only the steps: friction is a slope instead of a step over most of a slow
+/// joint's motion, and the search only ranks with it (each result is scored exactly).
+pub(super) const REVERSAL_BAND: f64 = 1.0;
+
+/// Per joint the half-width of the band ([`REVERSAL_BAND`]) of a motion from `q0` to `q1`
+/// over `tf` seconds, rad/s.
+pub(super) fn reversal_band(q0: &[f64], q1: &[f64], tf: f64) -> Vec<f64> {
+    let speed = q0
+        .iter()
+        .zip(q1)
+        .map(|(a, b)| (b - a).abs())
+        .fold(0.0, f64::max)
+        / tf;
+    vec![REVERSAL_BAND * speed; q0.len()]
+}
 
 /// The refined trajectory and how the search went.
 pub(super) struct Refined {
@@ -99,16 +125,20 @@ pub(super) fn refine<'a>(
         .collect();
     // Penalty continuation: a soft penalty first (a well-conditioned problem that finds the
     // basin), then stiffer ones from the previous result, each with fresh curvature memory.
+    let ramped = ReversalRamp::new(plain.dynamics, &reversal_band(&q0, &q1, tf));
     let stages = STAGES.iter().map(|&(weight, share)| {
         let penalty = weight * e0.total_j.max(1e-9);
         let objective = ShapeObjective::new(
-            integrand(
-                Quadrature::composite(PANELS, POINTS),
-                Some(Smoothing {
-                    power_eps: power_eps.clone(),
-                    penalty,
-                }),
-            ),
+            Integrand {
+                dynamics: &ramped,
+                ..integrand(
+                    Quadrature::composite(PANELS, POINTS),
+                    Some(Smoothing {
+                        power_eps: power_eps.clone(),
+                        penalty,
+                    }),
+                )
+            },
             family,
             &q0,
             &q1,

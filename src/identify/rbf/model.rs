@@ -518,6 +518,12 @@ impl InverseDynamics for RbfModel {
         true
     }
 
+    /// The friction extension's `sum_k F_ik sign(qd_k)`, when the model has one.
+    fn coulomb_friction(&self) -> Option<crate::dynamics::CoulombFriction<'_>> {
+        (!self.p.friction.is_empty())
+            .then_some(crate::dynamics::CoulombFriction::Matrix(&self.p.friction))
+    }
+
     fn inverse_dynamics_batch(
         &self,
         states: StateBatch<'_>,

@@ -9,10 +9,10 @@ use rayon::prelude::*;
 use super::super::objective::{
     Integrand, PhaseBounds, Smoothing, along_slopes, through_states, with_scratch,
 };
-use super::super::refine::SMOOTHING;
+use super::super::refine::{SMOOTHING, reversal_band};
 use super::super::{Assessment, JointRatings, LIMIT_TOL, PlanError, assess};
 use super::{CycleRequest, FlyByReport, Span, Stop, invalid};
-use crate::dynamics::InverseDynamics;
+use crate::dynamics::{InverseDynamics, ReversalRamp};
 use crate::energy::{self, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::Objective;
@@ -31,7 +31,7 @@ const MARGIN: f64 = 1e-2;
 /// search's start.
 const START_FRACTIONS: [f64; 3] = [0.0, 0.5, 1.0];
 /// The fly-by search gets this many times `optimizer.refine_iterations` gradient iterations
-/// (256 at the default): it moves more coordinates than a single move's refinement.
+/// (400 at the default): it moves more coordinates than a single move's refinement.
 const FLY_BY_ITERATIONS_FACTOR: usize = 4;
 /// The fly-by search's continuation, per stage: the weight of the squared relative limit
 /// excess and of the squared acceleration jumps at the fly-by points (in units of the stop
@@ -885,6 +885,19 @@ pub(super) fn fly_by_search(
                 .collect()
         })
         .collect();
+    // Each segment's reversals ramped as in a single move's refinement.
+    let ramps: Vec<ReversalRamp<'_>> = stops
+        .iter()
+        .zip(models)
+        .map(|(s, model)| {
+            let t = &s.trajectory;
+            let ends = |at: f64| -> Vec<f64> { t.joints.iter().map(|j| j.position(at)).collect() };
+            ReversalRamp::new(
+                model.as_ref(),
+                &reversal_band(&ends(0.0), &ends(t.duration), t.duration),
+            )
+        })
+        .collect();
     let budget_iterations = (req.optimizer.refine_iterations * FLY_BY_ITERATIONS_FACTOR).max(1);
     let mut best: Option<(Vec<f64>, Checked, f64)> = None;
     let stages = FLY_BY_STAGES.iter().map(|&(weight, jump, share)| {
@@ -892,7 +905,7 @@ pub(super) fn fly_by_search(
         let stage_layout = if jump.is_some() { &layout } else { &tied };
         let integrands = (0..m)
             .map(|k| Integrand {
-                dynamics: models[k].as_ref(),
+                dynamics: &ramps[k],
                 power,
                 tau_max: &tau_max,
                 time_weight: 0.0,

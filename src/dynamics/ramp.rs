@@ -1,0 +1,127 @@
+//! Reversals ramped: a dynamics' Coulomb friction `sign(qd)` replaced by a ramp across a band
+//! around zero velocity, for the gradient searches.
+//!
+//! Coulomb friction `Fc sign(qd)` jumps where a joint reverses, in the known dynamics and in an
+//! identified model's friction extension alike. The true energy integral is continuous in the
+//! motion (the jump only moves), but a search's rule with fixed nodes sees the energy jump
+//! whenever a reversal crosses a node. Measured on the reference robot (README, "Richer
+//! trajectory families"): degree-8 refinements from the shipped model, kept inside its data,
+//! ran into such steps; forward differences straddling one gave gradients of 5e6 J per unit
+//! where the value rose by 16, the line searches failed, and the searches stopped after 33 to
+//! 89 of 400 iterations, 2 % to 8 % of true energy above the known dynamics' plans, which the
+//! model itself rated lower.
+//!
+//! [`ReversalRamp`] adds to the torques of a dynamics that declares its Coulomb friction
+//! ([`InverseDynamics::coulomb_friction`]) the difference between `ramp(qd_k) = clamp(qd_k /
+//! band_k, -1, 1)` and `sign(qd_k)` times that friction: the torque becomes continuous in the
+//! state, equal to the dynamics' own wherever `|qd_k| >= band_k` and at rest (`ramp(0) =
+//! sign(0) = 0`), at no cost beyond the dynamics' own evaluation. A dynamics that declares no
+//! Coulomb friction (an MLP, whose friction is whatever its layers learnt) passes through
+//! unchanged.
+//!
+//! The searches only rank and differentiate with it: every plan is scored on the dynamics
+//! itself.
+
+use super::{CoulombFriction, Domain, InverseDynamics, StateBatch, sign};
+use crate::robot::MAX_JOINTS;
+
+/// See the [module docs](self).
+pub struct ReversalRamp<'a> {
+    inner: &'a dyn InverseDynamics,
+    /// Per joint the half-width of the band, rad/s (0: no band).
+    band: [f64; MAX_JOINTS],
+}
+
+impl<'a> ReversalRamp<'a> {
+    /// `inner` with joint `k`'s Coulomb friction ramped across `|qd_k| < band[k]` (rad/s; a
+    /// band that is not positive and finite is none).
+    ///
+    /// # Panics
+    ///
+    /// If `band` is not one value per joint of `inner` (a caller's bug).
+    pub fn new(inner: &'a dyn InverseDynamics, band: &[f64]) -> Self {
+        assert_eq!(band.len(), inner.dof(), "ReversalRamp: one band per joint");
+        let mut b = [0.0; MAX_JOINTS];
+        for (b, &w) in b.iter_mut().zip(band) {
+            *b = if w.is_finite() && w > 0.0 { w } else { 0.0 };
+        }
+        Self { inner, band: b }
+    }
+
+    /// Adds the ramp's change to the torques of `states` in `tau`.
+    fn ramp(&self, states: StateBatch<'_>, tau: &mut [f64]) {
+        let Some(friction) = self.inner.coulomb_friction() else {
+            return;
+        };
+        let (n, len) = (states.dof(), states.len());
+        for k in 0..n {
+            let band = self.band[k];
+            if band == 0.0 {
+                continue;
+            }
+            let [_, qd, _] = states.joint(k, 0, len);
+            for (s, &v) in qd.iter().enumerate() {
+                if v.abs() >= band {
+                    continue;
+                }
+                let change = v / band - sign(v);
+                for i in 0..n {
+                    let f = friction.coefficient(n, i, k);
+                    if f != 0.0 {
+                        tau[i * len + s] += f * change;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl InverseDynamics for ReversalRamp<'_> {
+    fn dof(&self) -> usize {
+        self.inner.dof()
+    }
+
+    fn domain(&self) -> Option<&dyn Domain> {
+        self.inner.domain()
+    }
+
+    fn physical_away_from_data(&self) -> bool {
+        self.inner.physical_away_from_data()
+    }
+
+    /// The ramp depends on the velocities only.
+    fn symmetric_inertia(&self) -> bool {
+        self.inner.symmetric_inertia()
+    }
+
+    /// Ramped already: none left to declare.
+    fn coulomb_friction(&self) -> Option<CoulombFriction<'_>> {
+        None
+    }
+
+    fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
+        self.inner.inverse_dynamics(q, qd, qdd, tau);
+        self.ramp(StateBatch::one(q, qd, qdd), tau);
+    }
+
+    fn inverse_dynamics_batch(
+        &self,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.inner.inverse_dynamics_batch(states, tau, scratch);
+        self.ramp(states, tau);
+    }
+
+    fn inverse_dynamics_batch_ranking(
+        &self,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.inner
+            .inverse_dynamics_batch_ranking(states, tau, scratch);
+        self.ramp(states, tau);
+    }
+}
