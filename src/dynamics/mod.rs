@@ -346,4 +346,4 @@ impl InverseDynamics for Ranking<'_> {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -512,3 +512,50 @@ fn the_reversal_ramp_leaves_undeclared_friction_alone() {
         );
     }
 }
+
+/// The Coulomb friction `dynamics` declares ([`InverseDynamics::coulomb_friction`]) is the
+/// step its torques take where a joint reverses: at random states, for every joint `k`,
+/// `tau(qd_k = +eps) - tau(qd_k = -eps) = 2 F_ik` for every `i`, to within the smooth part's
+/// change over `2 eps`.
+pub(crate) fn assert_declared_friction_is_the_step(robot: &Robot, dynamics: &dyn InverseDynamics) {
+    let n = robot.dof();
+    let friction = dynamics
+        .coulomb_friction()
+        .expect("the dynamics declares its Coulomb friction");
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let eps = 1e-8;
+    let mut largest = 0.0f64;
+    for _ in 0..20 {
+        let (q, mut qd, qdd) = random_state(robot, &mut rng);
+        for k in 0..n {
+            let keep = qd[k];
+            qd[k] = eps;
+            let up = torque_of(dynamics, &q, &qd, &qdd);
+            qd[k] = -eps;
+            let down = torque_of(dynamics, &q, &qd, &qdd);
+            qd[k] = keep;
+            for i in 0..n {
+                let f = friction.coefficient(n, i, k);
+                largest = largest.max(f.abs());
+                let step = up[i] - down[i];
+                assert!(
+                    (step - 2.0 * f).abs() < 1e-5 * (1.0 + f.abs()),
+                    "joint {i}'s torque steps by {step} at joint {k}'s reversal, declared {}",
+                    2.0 * f
+                );
+            }
+        }
+    }
+    assert!(largest > 0.0, "the declared friction is not all zero");
+}
+
+#[test]
+fn declared_friction_is_the_step_of_the_known_dynamics_and_the_shipped_model() {
+    let (robot, model) = reference();
+    assert_declared_friction_is_the_step(&robot, &model);
+    let doc = crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap();
+    assert_declared_friction_is_the_step(&robot, &doc);
+}

@@ -121,6 +121,12 @@ impl InverseDynamics for GreyBoxModel {
         self.physical.symmetric_inertia() && self.residual.symmetric_inertia()
     }
 
+    /// The physical model's: the residual's friction extension, if it has one, is gated by a
+    /// weight of the state and so is no constant matrix; it stays a step.
+    fn coulomb_friction(&self) -> Option<crate::dynamics::CoulombFriction<'_>> {
+        self.physical.coulomb_friction()
+    }
+
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         let n = self.dof();
         let mut r = [0.0; MAX_JOINTS];

@@ -51,6 +51,8 @@ pub struct PhysicalModel {
     dh: Vec<DhConst>,
     links: Vec<LinkParams>,
     gravity: Vector3<f64>,
+    /// Each joint's identified Coulomb friction (the third joint term).
+    coulomb: Vec<f64>,
 }
 
 impl PartialEq for PhysicalModel {
@@ -104,6 +106,7 @@ impl TryFrom<PhysicalParams> for PhysicalModel {
                 .collect(),
             links: params.links.iter().map(LinkParams::from_vec10).collect(),
             gravity: Vector3::from(params.gravity),
+            coulomb: params.joint_terms.iter().map(|t| t[2]).collect(),
             params,
         })
     }
@@ -284,6 +287,11 @@ impl InverseDynamics for PhysicalModel {
     /// diagonal armature.
     fn symmetric_inertia(&self) -> bool {
         true
+    }
+
+    /// Each joint's identified `Fc sign(qd)`.
+    fn coulomb_friction(&self) -> Option<crate::dynamics::CoulombFriction<'_>> {
+        Some(crate::dynamics::CoulombFriction::Diagonal(&self.coulomb))
     }
 
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {

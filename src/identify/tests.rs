@@ -66,6 +66,7 @@ fn physical_identification_recovers_noise_free_torques() {
     let data = synthetic(&robot, 400, 2);
     let split = Split::new(&data.view(), 3).unwrap();
     let model = PhysicalModel::fit(&robot, &split.train.view()).unwrap();
+    crate::dynamics::tests::assert_declared_friction_is_the_step(&robot, &model);
     let metrics = Metrics::of(&model, &split, 0.0);
     assert!(
         metrics.test.rmse < 1e-6,
