@@ -48,8 +48,9 @@ pub struct FamiliesArgs {
     /// Refinement iterations (default: the planner's).
     #[arg(long)]
     refine_iterations: Option<usize>,
-    /// With --model or --fenced-like: whether plans may leave the model's coverage: auto (default: avoid for a
-    /// black-box model, allow for a physical or grey-box one), avoid or allow.
+    /// With --model or --fenced-like: whether plans may leave the model's coverage: auto
+    /// (default: avoid for a black-box model, allow for a physical or grey-box one), avoid or
+    /// allow.
     #[arg(long, value_name = "POLICY")]
     outside_model_domain: Option<String>,
     /// Print the full comparison as JSON instead of the table.

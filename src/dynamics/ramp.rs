@@ -13,8 +13,8 @@
 //!
 //! [`ReversalRamp`] adds to the torques of a dynamics that declares its Coulomb friction
 //! ([`InverseDynamics::coulomb_friction`]) the difference between `ramp(qd_k) = clamp(qd_k /
-//! band_k, -1, 1)` and `sign(qd_k)` times that friction: the torque becomes continuous in the
-//! state, equal to the dynamics' own wherever `|qd_k| >= band_k` and at rest (`ramp(0) =
+//! band, -1, 1)` and `sign(qd_k)` times that friction: the torque becomes continuous in the
+//! state, equal to the dynamics' own wherever `|qd_k| >= band` and at rest (`ramp(0) =
 //! sign(0) = 0`), at no cost beyond the dynamics' own evaluation. A dynamics that declares no
 //! Coulomb friction (an MLP, whose friction is whatever its layers learnt) passes through
 //! unchanged.
@@ -28,48 +28,44 @@ use crate::robot::MAX_JOINTS;
 /// See the [module docs](self).
 pub struct ReversalRamp<'a> {
     inner: &'a dyn InverseDynamics,
-    /// Per joint the half-width of the band, rad/s (0: no band).
-    band: [f64; MAX_JOINTS],
+    /// The inner dynamics' declared friction; `None`: nothing to ramp.
+    friction: Option<CoulombFriction<'a>>,
+    /// Half-width of the band, rad/s (0: no band).
+    band: f64,
 }
 
 impl<'a> ReversalRamp<'a> {
-    /// `inner` with joint `k`'s Coulomb friction ramped across `|qd_k| < band[k]` (rad/s; a
+    /// `inner` with every joint's Coulomb friction ramped across `|qd_k| < band` (rad/s; a
     /// band that is not positive and finite is none).
-    ///
-    /// # Panics
-    ///
-    /// If `band` is not one value per joint of `inner` (a caller's bug).
-    pub fn new(inner: &'a dyn InverseDynamics, band: &[f64]) -> Self {
-        assert_eq!(band.len(), inner.dof(), "ReversalRamp: one band per joint");
-        let mut b = [0.0; MAX_JOINTS];
-        for (b, &w) in b.iter_mut().zip(band) {
-            *b = if w.is_finite() && w > 0.0 { w } else { 0.0 };
+    pub fn new(inner: &'a dyn InverseDynamics, band: f64) -> Self {
+        Self {
+            inner,
+            friction: inner.coulomb_friction(),
+            band: if band.is_finite() && band > 0.0 {
+                band
+            } else {
+                0.0
+            },
         }
-        Self { inner, band: b }
     }
 
     /// Adds the ramp's change to the torques of `states` in `tau`.
     fn ramp(&self, states: StateBatch<'_>, tau: &mut [f64]) {
-        let Some(friction) = self.inner.coulomb_friction() else {
+        let Some(friction) = self.friction.filter(|_| self.band > 0.0) else {
             return;
         };
-        let (n, len) = (states.dof(), states.len());
+        let (n, len, band) = (states.dof(), states.len(), self.band);
         for k in 0..n {
-            let band = self.band[k];
-            if band == 0.0 {
-                continue;
+            // Column k of the friction: the torques joint k's reversal steps.
+            let mut column = [0.0; MAX_JOINTS];
+            for (i, f) in column[..n].iter_mut().enumerate() {
+                *f = friction.coefficient(n, i, k);
             }
             let [_, qd, _] = states.joint(k, 0, len);
-            for (s, &v) in qd.iter().enumerate() {
-                if v.abs() >= band {
-                    continue;
-                }
+            for (s, &v) in qd.iter().enumerate().filter(|(_, v)| v.abs() < band) {
                 let change = v / band - sign(v);
-                for i in 0..n {
-                    let f = friction.coefficient(n, i, k);
-                    if f != 0.0 {
-                        tau[i * len + s] += f * change;
-                    }
+                for (i, f) in column[..n].iter().enumerate() {
+                    tau[i * len + s] += f * change;
                 }
             }
         }

@@ -381,6 +381,14 @@ fn the_default_batch_is_the_states_one_by_one() {
     );
 }
 
+/// The shipped RBF model (`fixtures/models`).
+fn shipped_model() -> crate::identify::model::ModelDocument {
+    crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap()
+}
+
 /// Torques of one state through `dynamics`.
 fn torque_of(dynamics: &dyn InverseDynamics, q: &[f64], qd: &[f64], qdd: &[f64]) -> Vec<f64> {
     let mut tau = vec![0.0; q.len()];
@@ -402,8 +410,7 @@ fn largest_change(a: &[f64], b: &[f64]) -> f64 {
 /// band's edges; a batch is its states one by one.
 fn check_ramp(robot: &Robot, dynamics: &dyn InverseDynamics, jump: f64) {
     let n = robot.dof();
-    let band = vec![0.05; n];
-    let ramped = ReversalRamp::new(dynamics, &band);
+    let ramped = ReversalRamp::new(dynamics, 0.05);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let eps = 1e-9;
     for _ in 0..50 {
@@ -475,10 +482,7 @@ fn the_reversal_ramp_removes_the_known_dynamics_friction_step() {
 #[test]
 fn the_reversal_ramp_removes_the_shipped_models_friction_step() {
     let (robot, _) = reference();
-    let doc = crate::identify::model::ModelDocument::from_json(include_str!(
-        "../../fixtures/models/food-robot-6dof.json"
-    ))
-    .unwrap();
+    let doc = shipped_model();
     assert!(
         doc.coulomb_friction().is_some(),
         "the shipped model has a friction extension"
@@ -501,7 +505,7 @@ fn the_reversal_ramp_leaves_undeclared_friction_alone() {
     }
     let (robot, model) = reference();
     let undeclared = Undeclared(&model);
-    let ramped = ReversalRamp::new(&undeclared, &vec![0.5; robot.dof()]);
+    let ramped = ReversalRamp::new(&undeclared, 0.5);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     for _ in 0..20 {
         let (q, qd, qdd) = random_state(&robot, &mut rng);
@@ -553,9 +557,6 @@ pub(crate) fn assert_declared_friction_is_the_step(robot: &Robot, dynamics: &dyn
 fn declared_friction_is_the_step_of_the_known_dynamics_and_the_shipped_model() {
     let (robot, model) = reference();
     assert_declared_friction_is_the_step(&robot, &model);
-    let doc = crate::identify::model::ModelDocument::from_json(include_str!(
-        "../../fixtures/models/food-robot-6dof.json"
-    ))
-    .unwrap();
+    let doc = shipped_model();
     assert_declared_friction_is_the_step(&robot, &doc);
 }

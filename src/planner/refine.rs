@@ -51,22 +51,23 @@ const PULL_BACK_STEPS: usize = 16;
 /// random moves of the reference robot (`bench-families --moves 10 --degrees 8`, seeds 1 to 6,
 /// 100 iterations; README, "Richer trajectory families"), the shipped model's plans kept inside
 /// its data against the known dynamics' plans inside the same fence: with no ramp 13 of them
-/// more than 2 % above, with bands of 0.2, 0.5, 1 and 2 one, one, none and one; the total true
-/// energy of the model's 60 plans fell by 2.2 %, 2.7 %, 2.9 % and 2.8 %. A wide band smooths the whole
-/// landscape, not only the steps: friction is a slope instead of a step over most of a slow
-/// joint's motion, and the search only ranks with it (each result is scored exactly).
+/// more than 2 % above, with bands of 0.2, 0.5, 1 and 2 one, one, none and one; the total
+/// true energy of the model's 60 plans fell by 2.2 %, 2.7 %, 2.9 % and 2.8 %. A wide band
+/// smooths the whole landscape, not only the steps: friction is a slope instead of a step over
+/// most of a slow joint's motion, and the search only ranks with it (each result is scored
+/// exactly).
 pub(super) const REVERSAL_BAND: f64 = 1.0;
 
-/// Per joint the half-width of the band ([`REVERSAL_BAND`]) of a motion from `q0` to `q1`
-/// over `tf` seconds, rad/s.
-pub(super) fn reversal_band(q0: &[f64], q1: &[f64], tf: f64) -> Vec<f64> {
+/// The half-width of the band ([`REVERSAL_BAND`]) of a motion from `q0` to `q1` over `tf`
+/// seconds, rad/s.
+pub(super) fn reversal_band(q0: &[f64], q1: &[f64], tf: f64) -> f64 {
     let speed = q0
         .iter()
         .zip(q1)
         .map(|(a, b)| (b - a).abs())
         .fold(0.0, f64::max)
         / tf;
-    vec![REVERSAL_BAND * speed; q0.len()]
+    REVERSAL_BAND * speed
 }
 
 /// The refined trajectory and how the search went.
@@ -125,7 +126,7 @@ pub(super) fn refine<'a>(
         .collect();
     // Penalty continuation: a soft penalty first (a well-conditioned problem that finds the
     // basin), then stiffer ones from the previous result, each with fresh curvature memory.
-    let ramped = ReversalRamp::new(plain.dynamics, &reversal_band(&q0, &q1, tf));
+    let ramped = ReversalRamp::new(plain.dynamics, reversal_band(&q0, &q1, tf));
     let stages = STAGES.iter().map(|&(weight, share)| {
         let penalty = weight * e0.total_j.max(1e-9);
         let objective = ShapeObjective::new(

@@ -886,16 +886,11 @@ pub(super) fn fly_by_search(
         })
         .collect();
     // Each segment's reversals ramped as in a single move's refinement.
-    let ramps: Vec<ReversalRamp<'_>> = stops
-        .iter()
-        .zip(models)
-        .map(|(s, model)| {
-            let t = &s.trajectory;
-            let ends = |at: f64| -> Vec<f64> { t.joints.iter().map(|j| j.position(at)).collect() };
-            ReversalRamp::new(
-                model.as_ref(),
-                &reversal_band(&ends(0.0), &ends(t.duration), t.duration),
-            )
+    let ramps: Vec<ReversalRamp<'_>> = (0..m)
+        .map(|k| {
+            let (from, to) = (&req.waypoints[k].q, &req.waypoints[k + 1].q);
+            let band = reversal_band(from, to, stops[k].trajectory.duration);
+            ReversalRamp::new(models[k].as_ref(), band)
         })
         .collect();
     let budget_iterations = (req.optimizer.refine_iterations * FLY_BY_ITERATIONS_FACTOR).max(1);
