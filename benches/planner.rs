@@ -5,7 +5,7 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use jouleplan::dynamics::{InverseDynamics, RigidBodyModel, StateBatch};
+use jouleplan::dynamics::{InverseDynamics, RigidBodyModel, StateBatch, VelocityRows};
 use jouleplan::energy::EnergyModel;
 use jouleplan::identify::model::ModelDocument;
 use jouleplan::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanRequest};
@@ -102,6 +102,51 @@ fn model_evaluation(c: &mut Criterion) {
             b.iter(|| {
                 let states = StateBatch::new(n, len, &q, &qd, &qdd);
                 model.inverse_dynamics_batch_ranking(states, &mut tau, &mut scratch);
+                black_box(tau[0])
+            })
+        });
+    }
+    // A gradient's batch: a candidate at `nodes` nodes and 12 rows of differences, the 6
+    // velocity rows repeating the candidate's positions and accelerations, evaluated as a
+    // plain batch and with those rows declared.
+    for nodes in [12, 96] {
+        let (rows, len) = (13, 13 * nodes);
+        let (mut q, mut qd, mut qdd) = (vec![0.0; n * len], vec![0.0; n * len], vec![0.0; n * len]);
+        for r in 0..rows {
+            for m in 0..nodes {
+                let [a, b, c] = state(m);
+                let s = r * nodes + m;
+                for i in 0..n {
+                    let h = 1e-6 * (1.0 + s as f64 / len as f64);
+                    q[i * len + s] = a[i] + if (1..7).contains(&r) { h } else { 0.0 };
+                    qd[i * len + s] = b[i] + if r >= 7 { h } else { 0.0 };
+                    qdd[i * len + s] = c[i];
+                }
+            }
+        }
+        let velocity = VelocityRows {
+            group: nodes,
+            start: 7,
+            end: 13,
+        };
+        let mut tau = vec![0.0; n * len];
+        let mut scratch = Vec::new();
+        group.bench_function(format!("gradient_{nodes}_nodes_plain"), |b| {
+            b.iter(|| {
+                let states = StateBatch::new(n, len, &q, &qd, &qdd);
+                model.inverse_dynamics_batch(states, &mut tau, &mut scratch);
+                black_box(tau[0])
+            })
+        });
+        group.bench_function(format!("gradient_{nodes}_nodes_velocity_rows"), |b| {
+            b.iter(|| {
+                let states = StateBatch::new(n, len, &q, &qd, &qdd);
+                model.inverse_dynamics_batch_velocity_rows(
+                    states,
+                    velocity,
+                    &mut tau,
+                    &mut scratch,
+                );
                 black_box(tau[0])
             })
         });

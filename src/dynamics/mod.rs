@@ -148,6 +148,28 @@ pub trait InverseDynamics: Send + Sync {
     }
 
     /// The torques of a batch as [`inverse_dynamics_batch`](Self::inverse_dynamics_batch),
+    /// where some rows of states are known to repeat the positions and accelerations of the
+    /// first ([`VelocityRows`]: a gradient's velocity differences). An implementation whose
+    /// work is mostly in `q` (the RBF identifier's G and M networks) does that work once for
+    /// them; the torques are the same as the plain batch's. The default is
+    /// `inverse_dynamics_batch`, which ignores `rows`.
+    ///
+    /// # Panics
+    ///
+    /// As `inverse_dynamics_batch`, and (in debug builds) if the rows do not repeat row 0's
+    /// positions and accelerations exactly.
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        let _ = rows;
+        self.inverse_dynamics_batch(states, tau, scratch);
+    }
+
+    /// The torques of a batch as [`inverse_dynamics_batch`](Self::inverse_dynamics_batch),
     /// for ranking candidates in a gradient-free search: an implementation may trade the last
     /// digits and smoothness in the state for speed, so callers never difference it, and they
     /// evaluate their final choice with `inverse_dynamics_batch`. The RBF identifier evaluates
@@ -181,6 +203,51 @@ impl CoulombFriction<'_> {
             Self::Diagonal(d) if i == k => d[i],
             Self::Diagonal(_) => 0.0,
             Self::Matrix(m) => m[i * n + k],
+        }
+    }
+}
+
+/// Rows of a [`StateBatch`] that differ from its first row in their velocities only
+/// ([`InverseDynamics::inverse_dynamics_batch_velocity_rows`]): with the batch's states in rows
+/// of `group` (state `r * group + m` is row `r`'s `m`-th), every row `r` in `start..end` has
+/// the positions and accelerations of row 0, state by state, bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct VelocityRows {
+    /// States per row.
+    pub group: usize,
+    /// The first row that repeats row 0 (at least 1).
+    pub start: usize,
+    /// One past the last.
+    pub end: usize,
+}
+
+impl VelocityRows {
+    /// Whether these rows are a valid description of a batch of `len` states with at least
+    /// one repeating row: rows of `group > 0` states, `1 <= start < end`, inside the batch.
+    pub fn fits(&self, len: usize) -> bool {
+        self.group > 0
+            && 1 <= self.start
+            && self.start < self.end
+            && self.end.checked_mul(self.group).is_some_and(|e| e <= len)
+    }
+
+    /// Debug check that `states` hold what these rows claim.
+    pub fn debug_check(&self, states: &StateBatch<'_>) {
+        if cfg!(debug_assertions) && self.fits(states.len()) {
+            let len = states.len();
+            for i in 0..states.dof() {
+                let [q, _, qdd] = states.joint(i, 0, len);
+                for r in self.start..self.end {
+                    for m in 0..self.group {
+                        let s = r * self.group + m;
+                        debug_assert!(
+                            q[s].to_bits() == q[m].to_bits()
+                                && qdd[s].to_bits() == qdd[m].to_bits(),
+                            "velocity rows: state {s} does not repeat state {m}'s q and qdd"
+                        );
+                    }
+                }
+            }
         }
     }
 }
@@ -300,6 +367,15 @@ impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
         scratch: &mut Vec<f64>,
     ) {
         (**self).inverse_dynamics_batch(states, tau, scratch);
+    }
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        (**self).inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
     }
     fn inverse_dynamics_batch_ranking(
         &self,

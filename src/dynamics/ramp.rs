@@ -22,7 +22,7 @@
 //! The searches only rank and differentiate with it: every plan is scored on the dynamics
 //! itself.
 
-use super::{CoulombFriction, Domain, InverseDynamics, StateBatch, sign};
+use super::{CoulombFriction, Domain, InverseDynamics, StateBatch, VelocityRows, sign};
 use crate::robot::MAX_JOINTS;
 
 /// See the [module docs](self).
@@ -107,6 +107,18 @@ impl InverseDynamics for ReversalRamp<'_> {
         scratch: &mut Vec<f64>,
     ) {
         self.inner.inverse_dynamics_batch(states, tau, scratch);
+        self.ramp(states, tau);
+    }
+
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.inner
+            .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
         self.ramp(states, tau);
     }
 

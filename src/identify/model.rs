@@ -229,6 +229,18 @@ impl InverseDynamics for ModelDocument {
             .inverse_dynamics_batch(states, tau, scratch);
     }
 
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: crate::dynamics::VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.model
+            .as_dynamics()
+            .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
+    }
+
     fn inverse_dynamics_batch_ranking(
         &self,
         states: StateBatch<'_>,

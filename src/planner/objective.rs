@@ -28,7 +28,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use crate::dynamics::{InverseDynamics, StateBatch};
+use crate::dynamics::{InverseDynamics, StateBatch, VelocityRows};
 use crate::energy::{PowerModel, Quadrature};
 use crate::identify::rbf::BATCH_CHUNK;
 use crate::optim::Objective;
@@ -213,7 +213,9 @@ impl Integrand<'_> {
     /// accelerations take one more evaluation of the nodes instead of `n` rows: a node's part
     /// depends on them through the torques only, so its gradient in them is `J^T u` for the
     /// part's gradient `u` in the torques (exact) and `J = d tau / d qdd`, and `J^T u = J u`
-    /// is one difference along `u`.
+    /// is one difference along `u`. The velocity rows repeat the candidate's positions and
+    /// accelerations, and the batch says so ([`VelocityRows`]): the RBF model evaluates its G
+    /// and M networks, functions of `q` alone, once for them.
     ///
     /// Writes `grad[(o n + i) nodes + m]` (the derivative of node `m`'s part, J per unit of the
     /// state) and returns the candidate's smoothed power integrated over the phase, `sum_m w_m
@@ -259,8 +261,18 @@ impl Integrand<'_> {
             }
         }
         let states = StateBatch::new(n, len, &sc.q, &sc.qd, &sc.qdd);
-        self.dynamics
-            .inverse_dynamics_batch(states, &mut sc.tau[..n * len], &mut sc.model);
+        // The velocity rows repeat the candidate's positions and accelerations.
+        let velocity = VelocityRows {
+            group: nodes,
+            start: 1 + n,
+            end: 1 + 2 * n,
+        };
+        self.dynamics.inverse_dynamics_batch_velocity_rows(
+            states,
+            velocity,
+            &mut sc.tau[..n * len],
+            &mut sc.model,
+        );
         let excess = |i: usize, tau: f64, w: f64| {
             let e = self.relative_excess(i, tau);
             w * e * e

@@ -27,13 +27,19 @@
 //! would run on one core (a line search's single candidate) is split in two parts for two
 //! threads (`split_point`), each with its own part of `scratch`. No allocation once
 //! `scratch` has grown to one block's size.
+//!
+//! A batch whose rows repeat its first row's positions and accelerations with other
+//! velocities (a gradient's velocity differences, [`VelocityRows`]) runs steps 1 to 3, which
+//! read the positions alone, once on the first row's states, copies what steps 4 to 6 read of
+//! them into a block of every row's states, and runs steps 4 to 6 on that block
+//! (`RowsTorques`): the same arithmetic per state, so the same torques to the bit.
 
 use std::cell::RefCell;
 
 use super::activation::{Affine, Ctx, LayerPrep, transpose};
 use super::gemm::{Isa, Kernels, PAD, Vectorised, dispatch};
 use super::model::{Accuracy, Coriolis, Gravity, MAX_DOF, RbfModel, RbfParams, tri_len};
-use crate::dynamics::{StateBatch, sign};
+use crate::dynamics::{StateBatch, VelocityRows, sign};
 
 /// States per block: large enough for efficient products, small enough that a block's
 /// working set (about 4 KiB per state for the reference model) stays in the L2 cache.
@@ -364,6 +370,13 @@ impl<const WIDE: bool, const FMA: bool> Eval<'_, WIDE, FMA> {
     fn torques(&self, b: &mut Block<'_>) {
         self.gravity(b);
         self.mass(b);
+        self.motion(b);
+    }
+
+    /// Steps 4 to 6, the ones that read the velocities and accelerations (steps 2 and 3 read
+    /// the positions alone).
+    #[inline(always)]
+    fn motion(&self, b: &mut Block<'_>) {
         if self.model.p.coriolis == Coriolis::Christoffel {
             self.christoffel(b);
         }
@@ -548,10 +561,12 @@ impl<const WIDE: bool, const FMA: bool> Eval<'_, WIDE, FMA> {
     }
 }
 
-/// The torques of a batch, block by block (see [`RbfModel::predict`]).
+/// The torques of a batch's states `span.0 .. span.1`, block by block (see
+/// [`RbfModel::predict`]).
 struct Torques<'a> {
     model: &'a RbfModel,
     states: &'a StateBatch<'a>,
+    span: (usize, usize),
     tau: &'a mut [f64],
     scratch: &'a mut Vec<f64>,
     accuracy: Accuracy,
@@ -563,13 +578,13 @@ impl Vectorised for Torques<'_> {
     #[inline(always)]
     fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
         let (p, len) = (&self.model.p, self.states.len());
-        let need = Block::scratch_len(p, CHUNK.min(len));
+        let (mut s0, end) = self.span;
+        let need = Block::scratch_len(p, CHUNK.min(end - s0));
         if self.scratch.len() < need {
             self.scratch.resize(need, 0.0);
         }
-        let mut s0 = 0;
-        while s0 < len {
-            let s = CHUNK.min(len - s0);
+        while s0 < end {
+            let s = CHUNK.min(end - s0);
             let tau = &mut *self.tau;
             block(
                 isa,
@@ -612,6 +627,121 @@ fn block<const WIDE: bool, const FMA: bool>(
     eval.torques(&mut b);
     for i in 0..model.p.dof {
         write(i, b.col(b.out, i));
+    }
+}
+
+/// The torques of a batch with [`VelocityRows`], block by block (see
+/// [`RbfModel::predict_velocity_rows`]).
+struct RowsTorques<'a> {
+    model: &'a RbfModel,
+    states: &'a StateBatch<'a>,
+    rows: VelocityRows,
+    tau: &'a mut [f64],
+    scratch: &'a mut Vec<f64>,
+}
+
+impl Vectorised for RowsTorques<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<const WIDE: bool, const FMA: bool>(mut self, isa: Isa<WIDE, FMA>) {
+        let (p, rows) = (&self.model.p, self.rows);
+        let g = rows.group;
+        // Row 0's states per block of positions: the block of every row's copies of them is
+        // at most a block.
+        let per = (CHUNK / (1 + rows.end - rows.start)).clamp(1, g);
+        let need =
+            Block::scratch_len(p, per) + Block::scratch_len(p, per * (1 + rows.end - rows.start));
+        if self.scratch.len() < need {
+            self.scratch.resize(need, 0.0);
+        }
+        // Row 0 and the rows that repeat it, `per` of row 0's states at a time.
+        let mut m0 = 0;
+        while m0 < g {
+            let s = per.min(g - m0);
+            self.repeated_block(isa, (m0, s));
+            m0 += s;
+        }
+    }
+}
+
+impl RowsTorques<'_> {
+    /// States `m0 .. m0 + s` of row 0 and the same states of every row that repeats it:
+    /// steps 1 to 3 on row 0's `s` states, their results copied into a block that holds the
+    /// `s` states of every row one row after another (`x_q`, the positions' half of `[x_q,
+    /// x_v]`, the M layer's slopes, `M^` and `G^`: all that steps 4 to 6 read of the
+    /// positions), then steps 4 to 6 on that block. Every state's arithmetic is the plain
+    /// batch's.
+    #[inline(always)]
+    fn repeated_block<const WIDE: bool, const FMA: bool>(
+        &mut self,
+        isa: Isa<WIDE, FMA>,
+        (m0, s): (usize, usize),
+    ) {
+        let (model, states, rows) = (self.model, self.states, self.rows);
+        let p = &model.p;
+        let (n, len, copies) = (p.dof, states.len(), 1 + rows.end - rows.start);
+        let (a, rest) = self.scratch.split_at_mut(Block::scratch_len(p, s));
+        let mut pos = Block::carve(a, p, s);
+        let mut all = Block::carve(rest, p, s * copies);
+        let ctx = |ld| Ctx {
+            isa,
+            ld,
+            accuracy: model.accuracy,
+        };
+        let eval = Eval {
+            ctx: ctx(pos.ld),
+            model,
+        };
+        eval.load(&mut pos, states, m0);
+        eval.gravity(&mut pos);
+        eval.mass(&mut pos);
+        let row = |c: usize| if c == 0 { 0 } else { rows.start + c - 1 };
+        let (ldp, lda) = (pos.ld, all.ld);
+        let columns = |from: &[f64], to: &mut [f64], k: usize| {
+            for j in 0..k {
+                let src = &from[j * ldp..j * ldp + s];
+                let dst = &mut to[j * lda..(j + 1) * lda];
+                for c in 0..copies {
+                    dst[c * s..(c + 1) * s].copy_from_slice(src);
+                }
+                dst[copies * s..].fill(0.0);
+            }
+        };
+        let (nm_c, t) = (pos.slope_m.len() / ldp, tri_len(n));
+        columns(pos.xq, all.xq, n);
+        columns(pos.xc, all.xc, n);
+        columns(pos.slope_m, all.slope_m, nm_c);
+        columns(pos.up, all.up, t);
+        columns(pos.out, all.out, n);
+        for i in 0..n {
+            let sc = p.normalisation.qd_scale[i];
+            for c in 0..copies {
+                let [_, qd, qdd] = states.joint(i, row(c) * rows.group + m0, s);
+                let at = i * lda + c * s;
+                for (k, &v) in qd.iter().enumerate() {
+                    all.xc[(n + i) * lda + c * s + k] = v / sc;
+                }
+                all.qd[at..at + s].copy_from_slice(qd);
+                all.qdd[at..at + s].copy_from_slice(qdd);
+            }
+            let pad = i * lda + copies * s..(i + 1) * lda;
+            all.qd[pad.clone()].fill(0.0);
+            all.qdd[pad].fill(0.0);
+            all.xc[(n + i) * lda + copies * s..(n + i + 1) * lda].fill(0.0);
+        }
+        let eval = Eval {
+            ctx: ctx(lda),
+            model,
+        };
+        eval.motion(&mut all);
+        for c in 0..copies {
+            let s0 = row(c) * rows.group + m0;
+            for i in 0..n {
+                let from = &all.out[i * lda + c * s..i * lda + (c + 1) * s];
+                self.tau[i * len + s0..i * len + s0 + s].copy_from_slice(from);
+            }
+        }
     }
 }
 
@@ -762,9 +892,59 @@ impl RbfModel {
         let job = Torques {
             model: self,
             states,
+            span: (0, len),
             tau,
             scratch,
             accuracy,
+        };
+        dispatch(job, kernels);
+    }
+
+    /// [`predict`](Self::predict) of a batch whose `rows` repeat the positions and
+    /// accelerations of its first row ([`VelocityRows`]): the G and M networks (steps 2 and 3,
+    /// functions of `q` alone) are evaluated once for those rows. The torques are the plain
+    /// batch's, bit for bit: every state's arithmetic is the same.
+    ///
+    /// # Panics
+    ///
+    /// As `predict`, and if `rows` do not [fit](VelocityRows::fits) the batch.
+    pub(super) fn predict_velocity_rows(
+        &self,
+        states: &StateBatch<'_>,
+        rows: VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+        kernels: Kernels,
+    ) {
+        states.check(self.p.dof, tau);
+        assert!(
+            rows.fits(states.len()),
+            "velocity rows {rows:?} do not fit a batch of {} states",
+            states.len()
+        );
+        rows.debug_check(states);
+        // The states of no repeating row as a plain batch, each span its own job (one job
+        // for all would be too large for the compiler to inline the steps into).
+        let g = rows.group;
+        for span in [(g, rows.start * g), (rows.end * g, states.len())] {
+            if span.0 < span.1 {
+                let job = Torques {
+                    model: self,
+                    states,
+                    span,
+                    tau: &mut *tau,
+                    scratch: &mut *scratch,
+                    accuracy: self.accuracy,
+                };
+                dispatch(job, kernels);
+            }
+        }
+        let job = RowsTorques {
+            model: self,
+            states,
+            rows,
+            tau,
+            scratch,
         };
         dispatch(job, kernels);
     }

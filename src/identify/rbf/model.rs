@@ -533,6 +533,21 @@ impl InverseDynamics for RbfModel {
         self.predict(&states, tau, scratch, Kernels::Best);
     }
 
+    /// Row 0's G and M networks once for the rows that repeat it.
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: crate::dynamics::VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        if rows.fits(states.len()) {
+            self.predict_velocity_rows(&states, rows, tau, scratch, Kernels::Best);
+        } else {
+            self.predict(&states, tau, scratch, Kernels::Best);
+        }
+    }
+
     /// Gaussians in single precision ([`Accuracy::Single`]), whatever the model's accuracy.
     fn inverse_dynamics_batch_ranking(
         &self,

@@ -1,5 +1,6 @@
 //! Agreement of every path of the evaluation in every form of (8): the batch on any length and
-//! block position, the single state (the batch of one), the portable kernels, and `M^(q)`,
+//! block position, the single state (the batch of one), the portable kernels, `M^(q)` and
+//! batches with velocity rows,
 //! against the independent [`reference`](super::reference); and the shipped model's
 //! predictions against those it gave before the evaluation became one.
 
@@ -7,7 +8,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{fixture, reference};
-use crate::dynamics::{InverseDynamics, StateBatch};
+use crate::dynamics::{InverseDynamics, StateBatch, VelocityRows};
 use crate::identify::rbf::eval::CHUNK;
 use crate::identify::rbf::gemm::Kernels;
 use crate::identify::rbf::{
@@ -71,6 +72,111 @@ fn check(model: &RbfModel, len: usize) {
             }
         }
     }
+}
+
+/// A batch of 7 rows of `group` states whose rows 2 to 4 repeat row 0's positions and
+/// accelerations with other velocities (some zero): evaluated with those [`VelocityRows`], it
+/// gives the plain batch's torques to the bit, in the model's own accuracy and in full.
+fn velocity_rows_agree(model: &RbfModel, group: usize) {
+    let n = model.dof();
+    let (rows, len) = (
+        VelocityRows {
+            group,
+            start: 2,
+            end: 5,
+        },
+        7 * group,
+    );
+    let [mut q, mut qd, mut qdd] = states(n, len, 40 + group as u64);
+    for i in 0..n {
+        for r in rows.start..rows.end {
+            for m in 0..group {
+                let (to, from) = (i * len + r * group + m, i * len + m);
+                q[to] = q[from];
+                qdd[to] = qdd[from];
+                if (r + m) % 5 == 0 {
+                    qd[to] = 0.0;
+                }
+            }
+        }
+    }
+    let batch = StateBatch::new(n, len, &q, &qd, &qdd);
+    for model in [model.clone(), model.clone().with_accuracy(Accuracy::Full)] {
+        let (mut plain, mut shared) = (vec![f64::NAN; n * len], vec![f64::NAN; n * len]);
+        let mut scratch = Vec::new();
+        model.inverse_dynamics_batch(batch, &mut plain, &mut scratch);
+        model.inverse_dynamics_batch_velocity_rows(batch, rows, &mut shared, &mut scratch);
+        for (k, (a, b)) in shared.iter().zip(&plain).enumerate() {
+            assert_eq!(
+                a.to_bits(),
+                b.to_bits(),
+                "group {group}, entry {k}: {a} vs {b}"
+            );
+        }
+    }
+}
+
+#[test]
+fn velocity_rows_that_do_not_fit_are_a_plain_batch() {
+    let m = fixture();
+    let n = m.dof();
+    let [q, qd, qdd] = states(n, 10, 5);
+    let batch = StateBatch::new(n, 10, &q, &qd, &qdd);
+    let (mut plain, mut shared) = (vec![0.0; n * 10], vec![0.0; n * 10]);
+    let mut scratch = Vec::new();
+    m.inverse_dynamics_batch(batch, &mut plain, &mut scratch);
+    for rows in [
+        VelocityRows {
+            group: 0,
+            start: 1,
+            end: 2,
+        },
+        VelocityRows {
+            group: 5,
+            start: 0,
+            end: 1,
+        },
+        VelocityRows {
+            group: 5,
+            start: 1,
+            end: 1,
+        },
+        VelocityRows {
+            group: 4,
+            start: 1,
+            end: 3,
+        },
+    ] {
+        assert!(!rows.fits(10), "{rows:?}");
+        m.inverse_dynamics_batch_velocity_rows(batch, rows, &mut shared, &mut scratch);
+        assert_eq!(shared, plain, "{rows:?}");
+    }
+    assert!(
+        VelocityRows {
+            group: 5,
+            start: 1,
+            end: 2
+        }
+        .fits(10)
+    );
+}
+
+/// Rows that do not repeat row 0's positions are a caller's bug, caught in debug builds.
+#[cfg(debug_assertions)]
+#[test]
+#[should_panic(expected = "does not repeat")]
+fn velocity_rows_that_move_a_position_are_caught() {
+    let m = fixture();
+    let n = m.dof();
+    let [q, qd, qdd] = states(n, 10, 6);
+    let batch = StateBatch::new(n, 10, &q, &qd, &qdd);
+    let mut tau = vec![0.0; n * 10];
+    let rows = VelocityRows {
+        group: 5,
+        start: 1,
+        end: 2,
+    };
+    m.inverse_dynamics_batch_velocity_rows(batch, rows, &mut tau, &mut Vec::new());
 }
 
 fn lengths() -> [usize; 4] {
@@ -171,6 +277,7 @@ fn every_path_agrees_with_the_reference_in_every_form() {
                     for len in if forms == 0 { &lens[..] } else { &lens[..2] } {
                         check(&m, *len);
                     }
+                    velocity_rows_agree(&m, 9);
                     forms += 1;
                 }
             }
@@ -186,6 +293,9 @@ fn the_shipped_model_agrees_with_the_reference() {
     assert_eq!(m.params().coriolis, Coriolis::Christoffel);
     for len in [5, 36, 3 * CHUNK + 17] {
         check(&m, len);
+    }
+    for group in [1, 12, CHUNK + 3] {
+        velocity_rows_agree(&m, group);
     }
 }
 
