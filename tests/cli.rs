@@ -87,6 +87,48 @@ fn simulate_is_seeded() {
     assert_ne!(String::from_utf8(b.stdout).unwrap(), fixture);
 }
 
+/// `--safety` is the share of every joint's position range the excitation may use: 1 reaches
+/// the limits (the binding one per joint, up to the bounds' small slack), the default 0.9.
+#[test]
+fn simulate_safety_sets_how_much_of_the_ranges_the_excitation_uses() {
+    let robot: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ROBOT).unwrap()).unwrap();
+    let limits: Vec<(f64, f64)> = robot["joints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| (j["q_min"].as_f64().unwrap(), j["q_max"].as_f64().unwrap()))
+        .collect();
+    // Per joint, the largest |q - centre| of the record over the half range.
+    let reach = |safety: Option<&str>| -> Vec<f64> {
+        let mut args = vec!["simulate", "--robot", ROBOT, "--seed", "3"];
+        if let Some(k) = safety {
+            args.extend(["--safety", k]);
+        }
+        let out = jouleplan(&args, None);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let text = String::from_utf8(out.stdout).unwrap();
+        let mut reach = vec![0.0f64; limits.len()];
+        for line in text.lines().skip(1) {
+            let row: Vec<f64> = line.split(',').map(|v| v.parse().unwrap()).collect();
+            for (j, (lo, hi)) in limits.iter().enumerate() {
+                let x = (row[1 + j] - 0.5 * (lo + hi)).abs() / (0.5 * (hi - lo));
+                reach[j] = reach[j].max(x);
+            }
+        }
+        reach
+    };
+    let (default, full) = (reach(None), reach(Some("1")));
+    for (j, (d, f)) in default.iter().zip(&full).enumerate() {
+        assert!(*d <= 0.9 + 1e-9, "joint {j}: default reaches {d}");
+        assert!(
+            *f <= 1.0 + 1e-9 && f > d,
+            "joint {j}: --safety 1 reaches {f}, default {d}"
+        );
+    }
+    assert!(full.iter().any(|f| *f > 0.97), "{full:?}");
+}
+
 #[test]
 fn dynamics_rigid_drops_armature_and_friction() {
     let state = r#"{"q":[0,0.3,0,0,0.5,0],"qd":[0.5,0,0,0,0,0],"qdd":[0,0,0,0,0,0]}"#;
@@ -138,6 +180,14 @@ fn bad_input_exits_non_zero_naming_the_place() {
     let out = jouleplan(&["simulate", "--robot", ROBOT, "--period=-1"], None);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("period"), "{}", stderr(&out));
+
+    for kappa in ["1.5", "0", "NaN"] {
+        let out = jouleplan(&["simulate", "--robot", ROBOT, "--safety", kappa], None);
+        assert_eq!(out.status.code(), Some(2), "--safety {kappa}");
+        let msg = stderr(&out);
+        assert!(msg.contains("safety") && msg.contains("(0, 1]"), "{msg}");
+        assert_eq!(msg.lines().count(), 1, "one-line message: {msg}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -57,6 +57,10 @@ pub struct SimulateArgs {
     /// moves every joint through its range.
     #[arg(long, value_name = "SECONDS")]
     base_period: Option<f64>,
+    /// Share of every position range and rating the excitation may use, in (0, 1]: 1 reaches
+    /// each joint's limits and ratings, the default keeps a tenth of each in reserve.
+    #[arg(long, default_value_t = 0.9, value_name = "KAPPA")]
+    safety: f64,
     /// Record qd and qdd estimated from the (noisy) recorded positions, as a logger does,
     /// instead of the exact ones.
     #[arg(long)]
@@ -106,6 +110,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
         noise_q: args.noise_q,
         seed: args.seed,
         base_period: args.base_period,
+        safety: args.safety,
         estimate_derivatives: args.estimate_derivatives,
         derivative_window: args.derivative_window,
         stribeck: args.stribeck,

@@ -60,6 +60,9 @@ pub struct SimulateBody {
     /// record's length (default: a whole number of periods in the record).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub base_period_s: Option<f64>,
+    /// Share of every position range and rating the excitation may use, in (0, 1] (default
+    /// 0.9; 1 reaches each joint's limits and ratings).
+    pub safety: f64,
     /// Record qd and qdd estimated from the recorded (noisy) positions (default false).
     pub estimate_derivatives: bool,
     /// With `estimate_derivatives`: half-width in samples of a Savitzky-Golay estimate (0,
@@ -120,6 +123,7 @@ impl Default for SimulateBody {
             noise_q: c.noise_q,
             seed: c.seed,
             base_period_s: c.base_period,
+            safety: c.safety,
             estimate_derivatives: c.estimate_derivatives,
             derivative_window: c.derivative_window,
             stribeck: c.stribeck,
@@ -217,6 +221,7 @@ pub async fn simulate(
         noise_q: body.noise_q,
         seed: body.seed,
         base_period: body.base_period_s,
+        safety: body.safety,
         estimate_derivatives: body.estimate_derivatives,
         derivative_window: body.derivative_window,
         stribeck: body.stribeck,

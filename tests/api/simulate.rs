@@ -38,6 +38,27 @@ async fn json_by_default_and_the_same_as_the_cli() {
     assert!((parsed.t()[1] - 0.25).abs() < 1e-12);
 }
 
+/// `safety` is the simulation's: 1 gives the CLI's `--safety 1` dataset, not the default's.
+#[tokio::test]
+async fn safety_is_the_simulations() {
+    let app = TestApp::new();
+    let answer = app
+        .post_json(&uri(REF), &json!({"samples": 30, "seed": 4, "safety": 1.0}))
+        .await;
+    assert_eq!(answer.status, 200, "{}", answer.text());
+    let robot = Robot::from_json(FIXTURE).unwrap();
+    let config = |safety| SimulationConfig {
+        samples: 30,
+        seed: 4,
+        safety,
+        ..SimulationConfig::default()
+    };
+    let full = dataset::simulate_robot(&robot, &config(1.0)).unwrap();
+    assert_eq!(answer.text(), dataset::to_json(&full));
+    let default = dataset::simulate_robot(&robot, &config(0.9)).unwrap();
+    assert_ne!(answer.text(), dataset::to_json(&default));
+}
+
 #[tokio::test]
 async fn csv_on_request() {
     let app = TestApp::new();
@@ -87,6 +108,8 @@ async fn invalid_settings_are_422_naming_the_field() {
             json!({"harmonics": 18_446_744_073_709_551_614_u64}),
             "/harmonics",
         ),
+        (json!({"safety": 0.0}), "/safety"),
+        (json!({"safety": 1.5}), "/safety"),
         (json!({"format": "xml"}), "/format"),
         (json!({"samples": "many"}), "/samples"),
     ] {
