@@ -252,6 +252,37 @@ impl VelocityRows {
     }
 }
 
+/// Which batch evaluation a wrapper (a payload, a grey-box model's residual) asks of the
+/// dynamics it wraps.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum BatchKind {
+    /// [`InverseDynamics::inverse_dynamics_batch`].
+    Plain,
+    /// [`InverseDynamics::inverse_dynamics_batch_ranking`].
+    Ranking,
+    /// [`InverseDynamics::inverse_dynamics_batch_velocity_rows`].
+    VelocityRows(VelocityRows),
+}
+
+impl BatchKind {
+    /// The torques of `states` from `dynamics` by this evaluation.
+    pub(crate) fn run(
+        self,
+        dynamics: &dyn InverseDynamics,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        match self {
+            Self::Plain => dynamics.inverse_dynamics_batch(states, tau, scratch),
+            Self::Ranking => dynamics.inverse_dynamics_batch_ranking(states, tau, scratch),
+            Self::VelocityRows(rows) => {
+                dynamics.inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
+            }
+        }
+    }
+}
+
 /// `len` joint states of `dof` joints in joint-major layout: entry `(joint i, state s)` of
 /// `q`, `qd` and `qdd` is at `i * len + s` (rad, rad/s, rad/s^2). The input of
 /// [`InverseDynamics::inverse_dynamics_batch`]; one state's vectors are the batch of one.

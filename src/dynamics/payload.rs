@@ -20,7 +20,7 @@ use utoipa::ToSchema;
 
 use super::kinematics::DhConst;
 use super::rnea::{LinkParams, rnea};
-use super::{InverseDynamics, StateBatch, VelocityRows};
+use super::{BatchKind, InverseDynamics, StateBatch, VelocityRows};
 use crate::field::FieldPath;
 use crate::robot::{self, MAX_JOINTS, Robot, RobotError};
 
@@ -172,7 +172,7 @@ impl InverseDynamics for WithPayload<'_> {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(Inner::Plain, states, tau, scratch);
+        self.batch(BatchKind::Plain, states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_velocity_rows(
@@ -182,7 +182,7 @@ impl InverseDynamics for WithPayload<'_> {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(Inner::VelocityRows(rows), states, tau, scratch);
+        self.batch(BatchKind::VelocityRows(rows), states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_ranking(
@@ -191,30 +191,20 @@ impl InverseDynamics for WithPayload<'_> {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(Inner::Ranking, states, tau, scratch);
+        self.batch(BatchKind::Ranking, states, tau, scratch);
     }
 }
 
-/// Which of its batch evaluations [`WithPayload`] asks of the inner model.
-#[derive(Clone, Copy)]
-enum Inner {
-    Plain,
-    Ranking,
-    VelocityRows(VelocityRows),
-}
-
 impl WithPayload<'_> {
-    /// The batch: the inner model's (the evaluation `inner` names) plus the payload's.
-    fn batch(&self, inner: Inner, states: StateBatch<'_>, tau: &mut [f64], scratch: &mut Vec<f64>) {
-        match inner {
-            Inner::Plain => self.inner.inverse_dynamics_batch(states, tau, scratch),
-            Inner::Ranking => self
-                .inner
-                .inverse_dynamics_batch_ranking(states, tau, scratch),
-            Inner::VelocityRows(rows) => self
-                .inner
-                .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch),
-        }
+    /// The batch: the inner model's (by the evaluation `kind`) plus the payload's.
+    fn batch(
+        &self,
+        kind: BatchKind,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        kind.run(self.inner, states, tau, scratch);
         let (n, len) = (self.dh.len(), states.len());
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {

@@ -20,7 +20,7 @@ use super::coverage::Coverage;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, SampleSet, Samples};
-use crate::dynamics::{InverseDynamics, StateBatch};
+use crate::dynamics::{BatchKind, InverseDynamics, StateBatch, VelocityRows};
 use crate::robot::MAX_JOINTS;
 
 /// Fading of the residual networks away from the data.
@@ -144,7 +144,18 @@ impl InverseDynamics for GreyBoxModel {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(false, states, tau, scratch);
+        self.batch(BatchKind::Plain, states, tau, scratch);
+    }
+
+    /// The residual network's velocity rows share its positions' work.
+    fn inverse_dynamics_batch_velocity_rows(
+        &self,
+        states: StateBatch<'_>,
+        rows: VelocityRows,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.batch(BatchKind::VelocityRows(rows), states, tau, scratch);
     }
 
     fn inverse_dynamics_batch_ranking(
@@ -153,28 +164,23 @@ impl InverseDynamics for GreyBoxModel {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.batch(true, states, tau, scratch);
+        self.batch(BatchKind::Ranking, states, tau, scratch);
     }
 }
 
 impl GreyBoxModel {
-    /// The batch: the residual network's (its ranking evaluation if `ranking`), gated, plus
-    /// the physical model's.
+    /// The batch: the residual network's (by the evaluation `kind`), gated, plus the physical
+    /// model's.
     fn batch(
         &self,
-        ranking: bool,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
         let (n, len) = (self.dof(), states.len());
         states.check(n, tau);
-        if ranking {
-            self.residual
-                .inverse_dynamics_batch_ranking(states, tau, scratch);
-        } else {
-            self.residual.inverse_dynamics_batch(states, tau, scratch);
-        }
+        kind.run(&self.residual, states, tau, scratch);
         // The residual is done with the scratch: it now holds the gate's weights.
         if scratch.len() < len {
             scratch.resize(len, 0.0);

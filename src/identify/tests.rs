@@ -341,6 +341,33 @@ mod held_out {
                 assert!((batch[j * len + s] - a[j]).abs() <= 1e-9 * (1.0 + a[j].abs()));
             }
         }
+        // Rows 1 to 3 of 11 states each repeat row 0's positions and accelerations with the
+        // velocities of other states (some far, some near): declared as velocity rows, the
+        // gated residual's torques are the plain batch's to the bit.
+        let (group, rows) = (
+            11,
+            crate::dynamics::VelocityRows {
+                group: 11,
+                start: 1,
+                end: 4,
+            },
+        );
+        let mut moved = cols.clone();
+        for j in 0..6 {
+            for r in 1..4 {
+                for m in 0..group {
+                    moved[0][j * len + r * group + m] = cols[0][j * len + m];
+                    moved[2][j * len + r * group + m] = cols[2][j * len + m];
+                }
+            }
+        }
+        let states = StateBatch::new(6, len, &moved[0], &moved[1], &moved[2]);
+        let (mut plain, mut shared) = (vec![0.0; 6 * len], vec![f64::NAN; 6 * len]);
+        doc.inverse_dynamics_batch(states, &mut plain, &mut Vec::new());
+        doc.inverse_dynamics_batch_velocity_rows(states, rows, &mut shared, &mut Vec::new());
+        for (k, (x, y)) in shared.iter().zip(&plain).enumerate() {
+            assert_eq!(x.to_bits(), y.to_bits(), "entry {k}: {x} vs {y}");
+        }
     }
 
     #[test]
