@@ -13,6 +13,8 @@
 //! * [`woa`], [`iwoa`], [`cuckoo`]: the algorithms (their docs give the equations and every
 //!   reading of the references);
 //! * `random`: uniform and Box–Muller normal draws, the gamma function;
+//! * [`lbfgs`]: the gradient search of the planner's refinements, and [`whiten`]: the
+//!   coordinates it searches in;
 //! * [`testfns`]: Sphere, Griewank, Rastrigin, Rosenbrock, Ackley;
 //! * [`mod@bench`]: the paper's Figure 2 comparison.
 //!
@@ -33,6 +35,7 @@ pub mod lbfgs;
 pub mod problem;
 mod random;
 pub mod testfns;
+pub mod whiten;
 pub mod woa;
 
 #[cfg(test)]

@@ -3,7 +3,8 @@
 //!
 //! 1. Start: every joint's shape coefficients of the start trajectory (the quartic with
 //!    parameter `k` is the member with all coefficients `k tf^2 - 3Δ`; the quintic is all zeros).
-//! 2. Search: L-BFGS ([`crate::optim::lbfgs`]) over all `n x free` coefficients at once, on
+//! 2. Search: L-BFGS ([`crate::optim::lbfgs`]) over all `n x free` coefficients at once, in
+//!    whitened coordinates (below), on
 //!    [`ShapeObjective`] (its gradient the chain rule through the states at the quadrature
 //!    nodes, the dynamics differenced in state space): `|tau|` smoothed below 1 % of each
 //!    joint's mean power, Coulomb friction ramped across a band around zero velocity
@@ -20,6 +21,26 @@
 //!    every kinematic limit is convex in the coefficients at a fixed duration, so the feasible
 //!    part of the segment is an interval, and its end nearest the result is found by bisection.
 //!
+//! **Coordinates.** Neighbouring Bernstein functions overlap (every one is non-negative and
+//! spans the whole move), so in raw coefficients the objective has long narrow valleys along
+//! their differences (the Gram matrix below has a condition number of 13, 144, 1,700 and
+//! 21,000 at degrees 6, 8, 10 and 12 with velocity rest, 28 at degree 8 with acceleration
+//! rest), and the shape functions are small (with acceleration rest `w = s^3 r^3` peaks at
+//! 1/64), so a coefficient's unit moves the motion little. The search, which starts from a
+//! multiple of the identity as its curvature, spent its budget learning both. It searches
+//! instead in `z = L^T c` per joint,
+//! with `L L^T` the Gram matrix of the shape functions' phase velocities
+//! ([`PolyFamily::velocity_gram`], [`Whitening`]): a unit step in any direction changes the
+//! joint's velocity profile by the same L2 norm. Measured on 120 random moves of the reference
+//! robot (`bench-families --moves 10 --degrees 8`, seeds 1 to 12, the default 100 iterations;
+//! README, "Richer trajectory families"), the known dynamics' degree-8 plans used 5.0 % less
+//! true energy in total than in raw coefficients, and the shipped model's 4.7 % less (about
+//! what 400 iterations in raw coefficients reached), at the same solve time; the Gram
+//! matrices of the positions and of the accelerations, tried the same way, gained less or
+//! lost (positions: 3 moves of seed 1, all higher; accelerations: 2.8 % less in total). With
+//! acceleration rest the raw search had hardly left the quintic (T1 over 3 s, degree 8:
+//! 1378.4 J, the quintic 1421.7 J); whitened it reaches 920.1 J.
+//!
 //! The caller compares the result with the start under the exact energy model and the reporting
 //! rule and keeps the better one, so a plan in a richer family never uses more energy than the
 //! quartic optimum it started from.
@@ -31,6 +52,7 @@ use super::{JointRatings, PlanError};
 use crate::dynamics::ReversalRamp;
 use crate::energy::{self, Quadrature};
 use crate::optim::lbfgs::{self, LbfgsSettings};
+use crate::optim::whiten::Whitening;
 use crate::trajectory::{Family, PolyFamily, RestToRest, Trajectory};
 
 /// Panels and points of the rule the refinement integrates with: the swarm's 12 nodes. Measured
@@ -154,12 +176,23 @@ pub(super) fn refine<'a>(
         max_iterations: budget,
         ..LbfgsSettings::default()
     };
-    let searched = lbfgs::continuation(stages, &c0, &settings, cancel, |_| Ok::<_, PlanError>(()))?;
+    // Positive-definite in every family (`trajectory::shape`'s tests); no refinement otherwise.
+    let Some(whitening) = Whitening::new(&family.velocity_gram(), family.free()) else {
+        return Ok(None);
+    };
+    let stages = stages.map(|(objective, share)| (whitening.wrap(objective), share));
+    let searched = lbfgs::continuation(
+        stages,
+        &whitening.to_whitened(&c0),
+        &settings,
+        cancel,
+        |_| Ok::<_, PlanError>(()),
+    )?;
     if searched.cancelled {
         return Err(PlanError::Cancelled);
     }
     let (iterations, evaluations) = (searched.iterations, searched.evaluations);
-    let c1 = searched.x;
+    let c1 = whitening.from_whitened(&searched.x);
     // The pull-back goes towards the zero shape (the cubic; the quintic with acceleration
     // rest), which lies strictly inside the limits whenever the move is feasible at all: the
     // quartic optimum itself often sits on a limit, and a segment from a point on a limit to a

@@ -263,6 +263,47 @@ impl PolyFamily {
             .then(|| vec![k * tf * tf - 3.0 * (q1 - q0); self.free()])
     }
 
+    /// The Gram matrix of the shape functions' phase velocities, `G_ij = integral_0^1 W_i'(s)
+    /// W_j'(s) ds` (`free() x free()`, row-major, symmetric to the bit, positive-definite):
+    /// `c^T G c` is the squared L2 norm over the move of the velocity the shape term adds, in
+    /// `rad^2` per unit phase.
+    ///
+    /// Computed in closed form, with no quadrature and no cancelling monomial sums: with `N`
+    /// the degree, `p` the rest order and `m = free() - 1`, `W_j = C(m, j) / C(N, p + j)
+    /// B_{p+j,N}`, a Bernstein derivative is `B_{k,N}' = N (B_{k-1,N-1} - B_{k,N-1})`, and
+    /// `integral_0^1 B_{a,n} B_{b,n} = C(n, a) C(n, b) / ((2n + 1) C(2n, a + b))`.
+    ///
+    /// The refinement searches in coordinates in which this norm is Euclidean
+    /// (`planner::refine`): neighbouring Bernstein functions overlap, so raw coefficients make
+    /// long narrow valleys along their differences.
+    #[must_use]
+    pub fn velocity_gram(&self) -> Vec<f64> {
+        let (p, k, n) = (self.rest.order(), self.free(), self.degree);
+        // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
+        let product = |a: usize, b: usize| {
+            let d = n - 1;
+            if a > d || b > d {
+                return 0.0;
+            }
+            binomial(d, a) * binomial(d, b) / ((2 * d + 1) as f64 * binomial(2 * d, a + b))
+        };
+        // W_j' = scale_j (B_{p+j-1,N-1} - B_{p+j,N-1}), p >= 2 so p + j - 1 >= 0.
+        let scale = |j: usize| n as f64 * binomial(k - 1, j) / binomial(n, p + j);
+        let mut gram = vec![0.0; k * k];
+        for i in 0..k {
+            for j in i..k {
+                let (a, b) = (p + i, p + j);
+                let g = scale(i)
+                    * scale(j)
+                    * ((product(a - 1, b - 1) + product(a, b))
+                        - (product(a - 1, b) + product(a, b - 1)));
+                gram[i * k + j] = g;
+                gram[j * k + i] = g;
+            }
+        }
+        gram
+    }
+
     /// The member with shape coefficients `c` (`free()` of them, rad).
     ///
     /// # Errors
@@ -458,6 +499,37 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The Gram matrix against dense quadrature of the basis's own phase derivatives, and
+    /// symmetric positive-definite, in every family.
+    #[test]
+    fn the_velocity_gram_is_the_integral_of_the_basis_slopes_products() {
+        let quad = crate::energy::Quadrature::composite(200, 5);
+        for family in families() {
+            let k = family.free();
+            let gram = family.velocity_gram();
+            assert_eq!(gram.len(), k * k);
+            let mut dense = vec![0.0; k * k];
+            for (&s, &w) in quad.nodes.iter().zip(&quad.weights) {
+                let b = family.basis_at(s);
+                for i in 0..k {
+                    for j in 0..k {
+                        dense[i * k + j] += w * b.shape[i][1] * b.shape[j][1];
+                    }
+                }
+            }
+            let scale = gram.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            for (i, (g, d)) in gram.iter().zip(&dense).enumerate() {
+                assert!(
+                    (g - d).abs() <= 1e-12 * scale,
+                    "{family:?} entry {i}: {g} vs {d}"
+                );
+                assert_eq!(*g, gram[(i % k) * k + i / k], "{family:?}: not symmetric");
+            }
+            let m = nalgebra::DMatrix::from_row_slice(k, k, &gram);
+            assert!(m.cholesky().is_some(), "{family:?}: not positive-definite");
+        }
     }
 
     #[test]

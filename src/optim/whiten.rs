@@ -1,0 +1,302 @@
+//! Search coordinates in which a quadratic form is the Euclidean norm.
+//!
+//! A gradient search over coordinates `x` whose effects overlap (neighbouring Bernstein
+//! coefficients of a trajectory's shape, say) walks long narrow valleys along their
+//! differences: a quasi-Newton method starts from a multiple of the identity as its curvature
+//! and needs many iterations to learn the coupling. Given a symmetric positive-definite Gram
+//! matrix `G` of the coordinates' effects (`x^T G x` the squared size of what `x` does), the
+//! coordinates `z = L^T x` with `G = L L^T` (Cholesky) make that size `z^T z`: a unit step in
+//! any direction does as much, and the identity is the right first guess. This is the
+//! preconditioner of the richer families' refinement (`planner::refine`), where `G` is the
+//! Gram matrix of the shape functions' velocities and one block serves every joint.
+//!
+//! [`Whitening`] holds the map for a vector of equal blocks; [`Whitened`] is an [`Objective`]
+//! in the new coordinates over one in the old: it maps every point to `x = L^-T z` and every
+//! gradient to `g_z = L^-1 g_x` (the chain rule, exact: the map is linear), so the inner
+//! objective's batches and its own gradient (the planner's chain rule through the states)
+//! are used unchanged.
+
+use super::Objective;
+
+/// The linear map `z = L^T x` (and back) for vectors of equal blocks of size `k`, from a
+/// `k x k` Gram matrix `G = L L^T`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Whitening {
+    k: usize,
+    /// `L^T`, row-major (`z = L^T x`).
+    lt: Vec<f64>,
+    /// `L^-T`, row-major (`x = L^-T z`; its transpose maps gradients).
+    lt_inv: Vec<f64>,
+}
+
+/// `out = A v` for a row-major `k x k` matrix `a` (`transpose`: `A^T v`).
+fn apply(a: &[f64], k: usize, v: &[f64], out: &mut [f64], transpose: bool) {
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = (0..k)
+            .map(|j| if transpose { a[j * k + i] } else { a[i * k + j] } * v[j])
+            .sum();
+    }
+}
+
+impl Whitening {
+    /// The map of the Gram matrix `gram` (`k x k`, row-major); `None` if it is not symmetric
+    /// (to the bit) positive-definite, or not `k x k`, or not finite.
+    #[must_use]
+    pub fn new(gram: &[f64], k: usize) -> Option<Self> {
+        if k == 0 || gram.len() != k * k || gram.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let g = nalgebra::DMatrix::from_row_slice(k, k, gram);
+        if (0..k).any(|i| (0..i).any(|j| g[(i, j)] != g[(j, i)])) {
+            return None;
+        }
+        let lt = g.cholesky()?.l().transpose();
+        let lt_inv = lt.clone().try_inverse()?;
+        let row_major = |m: &nalgebra::DMatrix<f64>| {
+            (0..k)
+                .flat_map(|i| (0..k).map(move |j| (i, j)))
+                .map(|ij| m[ij])
+                .collect()
+        };
+        Some(Self {
+            k,
+            lt: row_major(&lt),
+            lt_inv: row_major(&lt_inv),
+        })
+    }
+
+    /// Block size.
+    #[must_use]
+    pub fn block(&self) -> usize {
+        self.k
+    }
+
+    /// `z = L^T x`, block by block (`x.len()` a multiple of the block size).
+    #[must_use]
+    pub fn to_whitened(&self, x: &[f64]) -> Vec<f64> {
+        let mut z = vec![0.0; x.len()];
+        for (xb, zb) in x.chunks_exact(self.k).zip(z.chunks_exact_mut(self.k)) {
+            apply(&self.lt, self.k, xb, zb, false);
+        }
+        z
+    }
+
+    /// `x = L^-T z`, block by block, into `x`.
+    pub fn from_whitened_into(&self, z: &[f64], x: &mut [f64]) {
+        for (zb, xb) in z.chunks_exact(self.k).zip(x.chunks_exact_mut(self.k)) {
+            apply(&self.lt_inv, self.k, zb, xb, false);
+        }
+    }
+
+    /// `x = L^-T z`, block by block.
+    #[must_use]
+    pub fn from_whitened(&self, z: &[f64]) -> Vec<f64> {
+        let mut x = vec![0.0; z.len()];
+        self.from_whitened_into(z, &mut x);
+        x
+    }
+
+    /// The gradient in the whitened coordinates of a function whose gradient in the original
+    /// ones is `gx`: `g_z = L^-1 g_x`, block by block, into `gz`.
+    pub fn gradient_to_whitened(&self, gx: &[f64], gz: &mut [f64]) {
+        for (gxb, gzb) in gx.chunks_exact(self.k).zip(gz.chunks_exact_mut(self.k)) {
+            apply(&self.lt_inv, self.k, gxb, gzb, true);
+        }
+    }
+
+    /// `inner` seen in the whitened coordinates.
+    #[must_use]
+    pub fn wrap<O: Objective>(&self, inner: O) -> Whitened<'_, O> {
+        Whitened { map: self, inner }
+    }
+}
+
+/// An objective in whitened coordinates over one in the original coordinates
+/// ([`Whitening::wrap`]).
+pub struct Whitened<'w, O> {
+    map: &'w Whitening,
+    inner: O,
+}
+
+impl<O: Objective> Objective for Whitened<'_, O> {
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+
+    fn value(&self, z: &[f64]) -> f64 {
+        self.inner.value(&self.map.from_whitened(z))
+    }
+
+    fn values(&self, zs: &[f64], out: &mut [f64]) {
+        self.inner.values(&self.map.from_whitened(zs), out);
+    }
+
+    /// The inner objective's gradient at `x = L^-T z`, mapped by the chain rule. The steps `h`
+    /// are passed on as they are (steps of the same relative size, which is what the inner
+    /// objective's differences need).
+    fn forward_gradient(&self, z: &[f64], fz: f64, h: &[f64], g: &mut [f64]) -> u64 {
+        let x = self.map.from_whitened(z);
+        let mut gx = vec![0.0; x.len()];
+        let cost = self.inner.forward_gradient(&x, fz, h, &mut gx);
+        self.map.gradient_to_whitened(&gx, g);
+        cost
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::lbfgs::{self, LbfgsSettings};
+
+    /// A 3 x 3 Gram matrix of strongly overlapping effects (condition number about 1e3).
+    const GRAM: [f64; 9] = [1.0, 0.95, 0.9, 0.95, 1.0, 0.95, 0.9, 0.95, 1.0];
+
+    fn dot(a: &[f64], b: &[f64]) -> f64 {
+        a.iter().zip(b).map(|(x, y)| x * y).sum()
+    }
+
+    fn gram_form(x: &[f64]) -> f64 {
+        x.chunks_exact(3)
+            .map(|b| {
+                let mut gb = [0.0; 3];
+                apply(&GRAM, 3, b, &mut gb, false);
+                dot(b, &gb)
+            })
+            .sum()
+    }
+
+    #[test]
+    fn the_map_is_invertible_and_makes_the_gram_form_euclidean() {
+        let w = Whitening::new(&GRAM, 3).unwrap();
+        let x = [0.3, -1.2, 2.0, 0.5, 0.0, -0.7];
+        let z = w.to_whitened(&x);
+        let back = w.from_whitened(&z);
+        for (a, b) in x.iter().zip(&back) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        assert!((gram_form(&x) - dot(&z, &z)).abs() < 1e-12 * gram_form(&x));
+    }
+
+    #[test]
+    fn only_symmetric_positive_definite_matrices_whiten() {
+        assert!(Whitening::new(&[1.0, 2.0, 2.0, 1.0], 2).is_none()); // indefinite
+        assert!(Whitening::new(&[1.0, 0.1, 0.0, 1.0], 2).is_none()); // not symmetric
+        assert!(Whitening::new(&[1.0, f64::NAN, f64::NAN, 1.0], 2).is_none());
+        assert!(Whitening::new(&[1.0, 0.0, 0.0], 2).is_none()); // not 2 x 2
+        assert!(Whitening::new(&[], 0).is_none());
+        assert!(Whitening::new(&[2.0, 0.5, 0.5, 1.0], 2).is_some());
+    }
+
+    /// `f(x) = 1/2 x^T A x - b^T x` for a block-diagonal `A` (the Gram matrix per block).
+    struct Quadratic {
+        b: Vec<f64>,
+    }
+
+    impl Objective for Quadratic {
+        fn dim(&self) -> usize {
+            self.b.len()
+        }
+        fn value(&self, x: &[f64]) -> f64 {
+            0.5 * gram_form(x) - dot(&self.b, x)
+        }
+    }
+
+    #[test]
+    fn values_and_gradients_are_the_inner_objectives_through_the_map() {
+        let w = Whitening::new(&GRAM, 3).unwrap();
+        let inner = Quadratic {
+            b: vec![1.0, -2.0, 0.5, 0.3, 0.2, -0.1],
+        };
+        let outer = w.wrap(&inner);
+        let z = [0.4, -0.3, 1.1, 0.0, 2.0, -0.5];
+        let x = w.from_whitened(&z);
+        assert_eq!(outer.value(&z), inner.value(&x));
+        let mut vals = [0.0; 2];
+        let rows: Vec<f64> = z.iter().chain(&x).copied().collect();
+        outer.values(&rows, &mut vals);
+        assert_eq!(vals[0], inner.value(&x));
+        // The chain-rule gradient against the whitened objective's own differences.
+        let h = [1e-7; 6];
+        let mut g = [0.0; 6];
+        let cost = outer.forward_gradient(&z, outer.value(&z), &h, &mut g);
+        assert_eq!(cost, 6);
+        let mut fd = [0.0; 6];
+        crate::optim::problem::forward_differences(&outer, &z, outer.value(&z), &h, &mut fd);
+        for (a, b) in g.iter().zip(&fd) {
+            assert!((a - b).abs() < 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+    }
+
+    /// On a quadratic whose Hessian is the Gram matrix the whitened search sees the identity:
+    /// L-BFGS is done in a step or two, where the raw coordinates take many more.
+    #[test]
+    fn whitening_by_the_hessian_makes_a_badly_conditioned_quadratic_easy() {
+        let inner = Quadratic {
+            b: vec![1.0, -2.0, 0.5, 0.3, 0.2, -0.1],
+        };
+        let w = Whitening::new(&GRAM, 3).unwrap();
+        let settings = LbfgsSettings {
+            max_iterations: 200,
+            tolerance: 1e-14,
+            first_step: 1.0,
+            ..LbfgsSettings::default()
+        };
+        let x0 = [0.0; 6];
+        let raw = lbfgs::minimize(&inner, &x0, None, &settings, None);
+        let outer = w.wrap(&inner);
+        let white = lbfgs::minimize(&outer, &w.to_whitened(&x0), None, &settings, None);
+        // The minimum: A x = b per block.
+        let a = nalgebra::DMatrix::from_row_slice(3, 3, &GRAM);
+        let best: f64 = inner
+            .b
+            .chunks_exact(3)
+            .map(|b| {
+                let b = nalgebra::DVector::from_row_slice(b);
+                let x = a.clone().lu().solve(&b).unwrap();
+                -0.5 * b.dot(&x)
+            })
+            .sum();
+        let gap = |v: f64| (v - best) / best.abs();
+        let first = lbfgs::minimize(
+            &outer,
+            &w.to_whitened(&x0),
+            None,
+            &LbfgsSettings {
+                max_iterations: 2,
+                ..settings
+            },
+            None,
+        );
+        assert!(
+            gap(first.value) < 1e-6,
+            "whitened, 2 iterations: gap {}",
+            gap(first.value)
+        );
+        assert!(
+            gap(white.value) < 1e-9,
+            "whitened: gap {}",
+            gap(white.value)
+        );
+        let raw_two = lbfgs::minimize(
+            &inner,
+            &x0,
+            None,
+            &LbfgsSettings {
+                max_iterations: 2,
+                ..settings
+            },
+            None,
+        );
+        assert!(
+            gap(raw_two.value) > 1e-3,
+            "raw, 2 iterations: gap {}",
+            gap(raw_two.value)
+        );
+        assert!(
+            raw.iterations > white.iterations,
+            "raw {} iterations, whitened {}",
+            raw.iterations,
+            white.iterations
+        );
+    }
+}
