@@ -8,9 +8,10 @@
 //! coordinates `z = L^T x` with `G = L L^T` (Cholesky) make that size `z^T z`: a unit step in
 //! any direction does as much, and the identity is the right first guess. This is the
 //! preconditioner of the richer families' refinement (`planner::refine`), where `G` is the
-//! Gram matrix of the shape functions' velocities and one block serves every joint.
+//! Gram matrix of the shape functions' velocities, one block per joint.
 //!
-//! [`Whitening`] holds the map for a vector of equal blocks; [`Whitened`] is an [`Objective`]
+//! [`Whitening`] holds the map for a vector of blocks (each with its own Gram matrix, the
+//! coordinates in none unchanged); [`Whitened`] is an [`Objective`]
 //! in the new coordinates over one in the old: it maps every point to `x = L^-T z` and every
 //! gradient to `g_z = L^-1 g_x` (the chain rule, exact: the map is linear), so the inner
 //! objective's batches and its own gradient (the planner's chain rule through the states)
@@ -18,15 +19,24 @@
 
 use super::Objective;
 
-/// The linear map `z = L^T x` (and back) for vectors of equal blocks of size `k`, from a
-/// `k x k` Gram matrix `G = L L^T`.
+/// One block of a [`Whitening`]: `k` coordinates from `at`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Whitening {
+struct Block {
+    at: usize,
     k: usize,
     /// `L^T`, row-major (`z = L^T x`).
     lt: Vec<f64>,
     /// `L^-T`, row-major (`x = L^-T z`; its transpose maps gradients).
     lt_inv: Vec<f64>,
+}
+
+/// The linear map `z = L^T x` (and back) on vectors of `dim` coordinates, block by block: each
+/// block is `k` consecutive coordinates with its own `k x k` Gram matrix `G = L L^T`, and the
+/// coordinates in no block are left as they are.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Whitening {
+    dim: usize,
+    blocks: Vec<Block>,
 }
 
 /// `out = A v` for a row-major `k x k` matrix `a` (`transpose`: `A^T v`).
@@ -38,11 +48,8 @@ fn apply(a: &[f64], k: usize, v: &[f64], out: &mut [f64], transpose: bool) {
     }
 }
 
-impl Whitening {
-    /// The map of the Gram matrix `gram` (`k x k`, row-major); `None` if it is not symmetric
-    /// (to the bit) positive-definite, or not `k x k`, or not finite.
-    #[must_use]
-    pub fn new(gram: &[f64], k: usize) -> Option<Self> {
+impl Block {
+    fn new(at: usize, gram: &[f64], k: usize) -> Option<Self> {
         if k == 0 || gram.len() != k * k || gram.iter().any(|v| !v.is_finite()) {
             return None;
         }
@@ -59,49 +66,100 @@ impl Whitening {
                 .collect()
         };
         Some(Self {
+            at,
             k,
             lt: row_major(&lt),
             lt_inv: row_major(&lt_inv),
         })
     }
 
-    /// Block size.
+    fn range(&self) -> std::ops::Range<usize> {
+        self.at..self.at + self.k
+    }
+}
+
+impl Whitening {
+    /// The map on `dim` coordinates with one block per `(at, gram, k)`: `k` coordinates from
+    /// `at`, their Gram matrix `gram` (`k x k`, row-major). `None` if a Gram matrix is not
+    /// symmetric (to the bit) positive-definite, not `k x k` or not finite, or if blocks
+    /// overlap or leave `0..dim`.
     #[must_use]
-    pub fn block(&self) -> usize {
-        self.k
+    pub fn new<'g>(
+        dim: usize,
+        blocks: impl IntoIterator<Item = (usize, &'g [f64], usize)>,
+    ) -> Option<Self> {
+        let mut out: Vec<Block> = Vec::new();
+        for (at, gram, k) in blocks {
+            let b = Block::new(at, gram, k)?;
+            if b.range().end > dim
+                || out
+                    .iter()
+                    .any(|o| o.range().start < b.range().end && b.range().start < o.range().end)
+            {
+                return None;
+            }
+            out.push(b);
+        }
+        Some(Self { dim, blocks: out })
     }
 
-    /// `z = L^T x`, block by block (`x.len()` a multiple of the block size).
+    /// The identity on `dim` coordinates (no blocks).
+    #[must_use]
+    pub fn identity(dim: usize) -> Self {
+        Self {
+            dim,
+            blocks: Vec::new(),
+        }
+    }
+
+    /// The map on `count` consecutive blocks of `k` coordinates that share one Gram matrix.
+    #[must_use]
+    pub fn repeated(gram: &[f64], k: usize, count: usize) -> Option<Self> {
+        Self::new(count * k, (0..count).map(|i| (i * k, gram, k)))
+    }
+
+    /// Number of coordinates.
+    #[must_use]
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// `z = L^T x` (`x`: one point, or rows of `dim` coordinates).
     #[must_use]
     pub fn to_whitened(&self, x: &[f64]) -> Vec<f64> {
-        let mut z = vec![0.0; x.len()];
-        for (xb, zb) in x.chunks_exact(self.k).zip(z.chunks_exact_mut(self.k)) {
-            apply(&self.lt, self.k, xb, zb, false);
-        }
-        z
+        self.map(x, |b| &b.lt, false)
     }
 
-    /// `x = L^-T z`, block by block, into `x`.
-    pub fn from_whitened_into(&self, z: &[f64], x: &mut [f64]) {
-        for (zb, xb) in z.chunks_exact(self.k).zip(x.chunks_exact_mut(self.k)) {
-            apply(&self.lt_inv, self.k, zb, xb, false);
-        }
-    }
-
-    /// `x = L^-T z`, block by block.
+    /// `x = L^-T z` (`z`: one point, or rows of `dim` coordinates).
     #[must_use]
     pub fn from_whitened(&self, z: &[f64]) -> Vec<f64> {
-        let mut x = vec![0.0; z.len()];
-        self.from_whitened_into(z, &mut x);
-        x
+        self.map(z, |b| &b.lt_inv, false)
     }
 
     /// The gradient in the whitened coordinates of a function whose gradient in the original
-    /// ones is `gx`: `g_z = L^-1 g_x`, block by block, into `gz`.
-    pub fn gradient_to_whitened(&self, gx: &[f64], gz: &mut [f64]) {
-        for (gxb, gzb) in gx.chunks_exact(self.k).zip(gz.chunks_exact_mut(self.k)) {
-            apply(&self.lt_inv, self.k, gxb, gzb, true);
+    /// ones is `gx`: `g_z = L^-1 g_x`.
+    #[must_use]
+    pub fn gradient_to_whitened(&self, gx: &[f64]) -> Vec<f64> {
+        self.map(gx, |b| &b.lt_inv, true)
+    }
+
+    fn map(&self, v: &[f64], matrix: impl Fn(&Block) -> &[f64], transpose: bool) -> Vec<f64> {
+        let mut out = v.to_vec();
+        if self.dim == 0 {
+            return out;
         }
+        for (row, o) in v.chunks_exact(self.dim).zip(out.chunks_exact_mut(self.dim)) {
+            for b in &self.blocks {
+                apply(
+                    matrix(b),
+                    b.k,
+                    &row[b.range()],
+                    &mut o[b.range()],
+                    transpose,
+                );
+            }
+        }
+        out
     }
 
     /// `inner` seen in the whitened coordinates.
@@ -138,7 +196,7 @@ impl<O: Objective> Objective for Whitened<'_, O> {
         let x = self.map.from_whitened(z);
         let mut gx = vec![0.0; x.len()];
         let cost = self.inner.forward_gradient(&x, fz, h, &mut gx);
-        self.map.gradient_to_whitened(&gx, g);
+        g.copy_from_slice(&self.map.gradient_to_whitened(&gx));
         cost
     }
 }
@@ -167,7 +225,7 @@ mod tests {
 
     #[test]
     fn the_map_is_invertible_and_makes_the_gram_form_euclidean() {
-        let w = Whitening::new(&GRAM, 3).unwrap();
+        let w = Whitening::repeated(&GRAM, 3, 2).unwrap();
         let x = [0.3, -1.2, 2.0, 0.5, 0.0, -0.7];
         let z = w.to_whitened(&x);
         let back = w.from_whitened(&z);
@@ -179,12 +237,38 @@ mod tests {
 
     #[test]
     fn only_symmetric_positive_definite_matrices_whiten() {
-        assert!(Whitening::new(&[1.0, 2.0, 2.0, 1.0], 2).is_none()); // indefinite
-        assert!(Whitening::new(&[1.0, 0.1, 0.0, 1.0], 2).is_none()); // not symmetric
-        assert!(Whitening::new(&[1.0, f64::NAN, f64::NAN, 1.0], 2).is_none());
-        assert!(Whitening::new(&[1.0, 0.0, 0.0], 2).is_none()); // not 2 x 2
-        assert!(Whitening::new(&[], 0).is_none());
-        assert!(Whitening::new(&[2.0, 0.5, 0.5, 1.0], 2).is_some());
+        let one = |g: &[f64], k| Whitening::repeated(g, k, 1);
+        assert!(one(&[1.0, 2.0, 2.0, 1.0], 2).is_none()); // indefinite
+        assert!(one(&[1.0, 0.1, 0.0, 1.0], 2).is_none()); // not symmetric
+        assert!(one(&[1.0, f64::NAN, f64::NAN, 1.0], 2).is_none());
+        assert!(one(&[1.0, 0.0, 0.0], 2).is_none()); // not 2 x 2
+        assert!(one(&[], 0).is_none());
+        assert!(one(&[2.0, 0.5, 0.5, 1.0], 2).is_some());
+    }
+
+    /// Blocks anywhere in the vector, the other coordinates unchanged; overlapping blocks or
+    /// blocks past the end are refused.
+    #[test]
+    fn blocks_at_offsets_leave_the_other_coordinates_alone() {
+        let g2 = [2.0, 0.5, 0.5, 1.0];
+        let w = Whitening::new(8, [(1, &GRAM[..], 3), (5, &g2[..], 2)]).unwrap();
+        let x = [0.1, 0.3, -1.2, 2.0, 0.7, 0.5, -0.4, 9.0];
+        let z = w.to_whitened(&x);
+        for i in [0, 4, 7] {
+            assert_eq!(z[i], x[i]);
+        }
+        assert_ne!(z[1..4], x[1..4]);
+        assert_ne!(z[5..7], x[5..7]);
+        // Two rows at once are each row on its own.
+        let rows: Vec<f64> = x.iter().chain(&z).copied().collect();
+        let both = w.from_whitened(&rows);
+        assert_eq!(both[..8], w.from_whitened(&x)[..]);
+        for (a, b) in both[8..].iter().zip(&x) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        assert!(Whitening::new(8, [(1, &GRAM[..], 3), (3, &g2[..], 2)]).is_none());
+        assert!(Whitening::new(8, [(7, &g2[..], 2)]).is_none());
+        assert_eq!(Whitening::identity(4).to_whitened(&x[..4]), x[..4]);
     }
 
     /// `f(x) = 1/2 x^T A x - b^T x` for a block-diagonal `A` (the Gram matrix per block).
@@ -203,7 +287,7 @@ mod tests {
 
     #[test]
     fn values_and_gradients_are_the_inner_objectives_through_the_map() {
-        let w = Whitening::new(&GRAM, 3).unwrap();
+        let w = Whitening::repeated(&GRAM, 3, 2).unwrap();
         let inner = Quadratic {
             b: vec![1.0, -2.0, 0.5, 0.3, 0.2, -0.1],
         };
@@ -234,7 +318,7 @@ mod tests {
         let inner = Quadratic {
             b: vec![1.0, -2.0, 0.5, 0.3, 0.2, -0.1],
         };
-        let w = Whitening::new(&GRAM, 3).unwrap();
+        let w = Whitening::repeated(&GRAM, 3, 2).unwrap();
         let settings = LbfgsSettings {
             max_iterations: 200,
             tolerance: 1e-14,

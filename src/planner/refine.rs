@@ -176,10 +176,9 @@ pub(super) fn refine<'a>(
         max_iterations: budget,
         ..LbfgsSettings::default()
     };
-    // Positive-definite in every family (`trajectory::shape`'s tests); no refinement otherwise.
-    let Some(whitening) = Whitening::new(&family.velocity_gram(), family.free()) else {
-        return Ok(None);
-    };
+    // Positive-definite in every family (`trajectory::shape`'s tests); raw otherwise.
+    let whitening = Whitening::repeated(&family.velocity_gram(), family.free(), start.dof())
+        .unwrap_or_else(|| Whitening::identity(c0.len()));
     let stages = stages.map(|(objective, share)| (whitening.wrap(objective), share));
     let searched = lbfgs::continuation(
         stages,
