@@ -417,6 +417,25 @@ fn acceleration_rest_pins_end_accelerations() {
     assert!(p.energy_j <= p.baselines.quintic.assessment.energy_j * (1.0 + 1e-12));
 }
 
+/// The refinement in whitened coordinates (`planner::refine`) leaves the quintic with
+/// acceleration rest: on T1 at 3 s, degree 8, known dynamics, 35 % below the quintic, where the
+/// search in raw Bernstein coefficients (whose acceleration-rest shape functions peak at 1/64)
+/// got 3 %.
+#[test]
+fn the_acceleration_rest_refinement_leaves_the_quintic() {
+    let (robot, model) = setup();
+    let mut req = request(DurationSpec::Fixed(3.0));
+    req.sample_period_s = None;
+    req.family = family(8, RestToRest::Acceleration);
+    let p = plan(&robot, &model, &req, None).unwrap();
+    let quintic = p.baselines.quintic.assessment.energy_j;
+    assert!(
+        p.energy_j < 0.8 * quintic,
+        "{} J against the quintic's {quintic} J",
+        p.energy_j
+    );
+}
+
 #[test]
 fn bad_family_settings_name_the_field() {
     let spec = |degree: Option<usize>, rest: Option<&str>| PlanSpec {
