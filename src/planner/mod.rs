@@ -508,6 +508,15 @@ impl Plan {
     }
 }
 
+/// How far beyond a start, goal or waypoint outside a model's data the data fence reaches, as
+/// a fraction of the data's range of that joint ([`JointRatings::within_points`]). A motion
+/// that rests exactly on a fence edge must leave it with its acceleration pointing inward to
+/// the last bit: the shipped pick-and-place cycle's fly-by search from the shipped model ended
+/// 4e-9 rad past such an edge (the place waypoint of joint 1, outside the data) in every stage
+/// and was rejected. A ten-thousandth of the range (about 0.2 mrad) is far inside what the
+/// data's coverage means and far outside such round-off.
+pub const POINT_MARGIN: f64 = 1e-4;
+
 /// The most output samples a plan or cycle document may hold: samples every
 /// `sample_period_s` (or, without one, every `control_period_s`) over the longest move time of
 /// a plan or the takt of a cycle. The service declares it in its API document; a controller
@@ -600,7 +609,8 @@ impl JointRatings {
     }
 
     /// [`within`](Self::within), widened to take in every one of `points` (a cycle's
-    /// waypoints).
+    /// waypoints). A point outside the data's range widens it to [`POINT_MARGIN`] of that
+    /// range beyond the point, so that a motion resting there is not held on a knife edge.
     pub fn within_points(&self, ranges: &DomainRanges<'_>, points: &[&[f64]]) -> Self {
         let limits = self
             .limits
@@ -608,10 +618,17 @@ impl JointRatings {
             .enumerate()
             .map(|(j, l)| {
                 let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
-                let (a, b) = points
-                    .iter()
-                    .filter_map(|p| p.get(j).copied())
-                    .fold((lo, hi), |(a, b), x| (a.min(x), b.max(x)));
+                let margin = POINT_MARGIN * (hi - lo);
+                let (a, b) =
+                    points
+                        .iter()
+                        .filter_map(|p| p.get(j).copied())
+                        .fold((lo, hi), |(a, b), x| {
+                            (
+                                if x < lo { a.min(x - margin) } else { a },
+                                if x > hi { b.max(x + margin) } else { b },
+                            )
+                        });
                 let magnitude = |r: &[[f64; 2]]| r.get(j).map(|[lo, hi]| lo.abs().max(hi.abs()));
                 let tighter = |rating: Option<f64>, data: Option<f64>| match (rating, data) {
                     (Some(r), Some(d)) => Some(r.min(d)),

@@ -1213,3 +1213,39 @@ fn torque_peaks_are_found_between_the_nodes() {
         "{worst_before} {worst_assessed}"
     );
 }
+
+/// The data fence takes in a point outside the data with a margin of `POINT_MARGIN` of the
+/// data's range beyond it (so a motion resting there is not on a knife edge), leaves a point
+/// inside the data as it is, and never reaches past the robot's own limits.
+#[test]
+fn the_data_fence_takes_in_outside_points_with_a_margin() {
+    let (robot, _) = setup();
+    let own = JointRatings::of(&robot);
+    let n = own.limits.len();
+    let mut q = vec![[-0.2, 0.4]; n];
+    q[5] = [own.limits[5].q_min, 0.4];
+    let qd = vec![[-1.0, 1.0]; n];
+    let qdd = vec![[-5.0, 5.0]; n];
+    let ranges = crate::dynamics::DomainRanges {
+        q: &q,
+        qd: &qd,
+        qdd: &qdd,
+    };
+    let mut start = vec![0.0; n];
+    let mut goal = vec![0.1; n];
+    start[0] = -0.3; // below the data
+    goal[1] = 0.5; // above it
+    start[5] = own.limits[5].q_min; // on the robot's own limit and the data's edge
+    let fenced = own.within(&ranges, &start, &goal);
+    let margin = POINT_MARGIN * 0.6;
+    assert_eq!(fenced.limits[0].q_min, -0.3 - margin);
+    assert_eq!(fenced.limits[0].q_max, 0.4);
+    assert_eq!(fenced.limits[1].q_max, 0.5 + margin);
+    assert_eq!(fenced.limits[2].q_min, -0.2);
+    assert_eq!(fenced.limits[2].q_max, 0.4);
+    assert_eq!(fenced.limits[5].q_min, own.limits[5].q_min);
+    assert_eq!(
+        fenced.limits[3].qd_max,
+        Some(1.0f64.min(own.limits[3].qd_max.unwrap_or(1.0)))
+    );
+}
