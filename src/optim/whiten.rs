@@ -320,15 +320,21 @@ mod tests {
         };
         let w = Whitening::repeated(&GRAM, 3, 2).unwrap();
         let settings = LbfgsSettings {
-            max_iterations: 200,
             tolerance: 1e-14,
             first_step: 1.0,
             ..LbfgsSettings::default()
         };
-        let x0 = [0.0; 6];
-        let raw = lbfgs::minimize(&inner, &x0, None, &settings, None);
-        let outer = w.wrap(&inner);
-        let white = lbfgs::minimize(&outer, &w.to_whitened(&x0), None, &settings, None);
+        let run = |objective: &dyn Objective, x0: &[f64], max_iterations: usize| {
+            let settings = LbfgsSettings {
+                max_iterations,
+                ..settings
+            };
+            lbfgs::minimize(objective, x0, None, &settings, None)
+        };
+        let (x0, outer) = ([0.0; 6], w.wrap(&inner));
+        let z0 = w.to_whitened(&x0);
+        let (raw, white) = (run(&inner, &x0, 200), run(&outer, &z0, 200));
+        let (raw_two, white_two) = (run(&inner, &x0, 2), run(&outer, &z0, 2));
         // The minimum: A x = b per block.
         let a = nalgebra::DMatrix::from_row_slice(3, 3, &GRAM);
         let best: f64 = inner
@@ -341,36 +347,16 @@ mod tests {
             })
             .sum();
         let gap = |v: f64| (v - best) / best.abs();
-        let first = lbfgs::minimize(
-            &outer,
-            &w.to_whitened(&x0),
-            None,
-            &LbfgsSettings {
-                max_iterations: 2,
-                ..settings
-            },
-            None,
-        );
-        assert!(
-            gap(first.value) < 1e-6,
-            "whitened, 2 iterations: gap {}",
-            gap(first.value)
-        );
-        assert!(
-            gap(white.value) < 1e-9,
-            "whitened: gap {}",
-            gap(white.value)
-        );
-        let raw_two = lbfgs::minimize(
-            &inner,
-            &x0,
-            None,
-            &LbfgsSettings {
-                max_iterations: 2,
-                ..settings
-            },
-            None,
-        );
+        for (name, result, bound) in [
+            ("whitened, 2 iterations", &white_two, 1e-6),
+            ("whitened", &white, 1e-9),
+        ] {
+            assert!(
+                gap(result.value) < bound,
+                "{name}: gap {}",
+                gap(result.value)
+            );
+        }
         assert!(
             gap(raw_two.value) > 1e-3,
             "raw, 2 iterations: gap {}",
