@@ -171,37 +171,6 @@ fn shape_monomials(p: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
     out
 }
 
-/// The Gram matrix `integral_0^1 W_i' W_j' ds` of the `k` shape functions `W_j = C(k - 1, j)
-/// s^(p0 + j) (1 - s)^(N - p0 - j)` of degree `N` (`p0 >= 1`), in closed form
-/// ([`PolyFamily::velocity_gram`]).
-fn bernstein_velocity_gram(degree: usize, p0: usize, k: usize) -> Vec<f64> {
-    let n = degree;
-    // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
-    let product = |a: usize, b: usize| {
-        let d = n - 1;
-        if a > d || b > d {
-            return 0.0;
-        }
-        binomial(d, a) * binomial(d, b) / ((2 * d + 1) as f64 * binomial(2 * d, a + b))
-    };
-    // W_j = C(k-1, j) / C(N, p0 + j) B_{p0+j,N}, so W_j' = scale_j (B_{p0+j-1,N-1} -
-    // B_{p0+j,N-1}).
-    let scale = |j: usize| n as f64 * binomial(k - 1, j) / binomial(n, p0 + j);
-    let mut gram = vec![0.0; k * k];
-    for i in 0..k {
-        for j in i..k {
-            let (a, b) = (p0 + i, p0 + j);
-            let g = scale(i)
-                * scale(j)
-                * ((product(a - 1, b - 1) + product(a, b))
-                    - (product(a - 1, b) + product(a, b - 1)));
-            gram[i * k + j] = g;
-            gram[j * k + i] = g;
-        }
-    }
-    gram
-}
-
 /// Value and first three derivatives of the polynomial `a` (lowest power first) at `s`.
 pub(super) fn derivatives(a: &[f64], s: f64) -> [f64; 4] {
     let mut d = [0.0; 4];
@@ -309,7 +278,31 @@ impl PolyFamily {
     /// long narrow valleys along their differences.
     #[must_use]
     pub fn velocity_gram(&self) -> Vec<f64> {
-        bernstein_velocity_gram(self.degree, self.rest.order(), self.free())
+        let (n, p, k) = (self.degree, self.rest.order(), self.free());
+        // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
+        let product = |a: usize, b: usize| {
+            let d = n - 1;
+            if a > d || b > d {
+                return 0.0;
+            }
+            binomial(d, a) * binomial(d, b) / ((2 * d + 1) as f64 * binomial(2 * d, a + b))
+        };
+        // W_j = C(m, j) / C(N, p + j) B_{p+j,N}, so W_j' = scale_j (B_{p+j-1,N-1} -
+        // B_{p+j,N-1}) (p >= 2, so p + j - 1 >= 0).
+        let scale = |j: usize| n as f64 * binomial(k - 1, j) / binomial(n, p + j);
+        let mut gram = vec![0.0; k * k];
+        for i in 0..k {
+            for j in i..k {
+                let (a, b) = (p + i, p + j);
+                let g = scale(i)
+                    * scale(j)
+                    * ((product(a - 1, b - 1) + product(a, b))
+                        - (product(a - 1, b) + product(a, b - 1)));
+                gram[i * k + j] = g;
+                gram[j * k + i] = g;
+            }
+        }
+        gram
     }
 
     /// The member with shape coefficients `c` (`free()` of them, rad).
