@@ -113,27 +113,35 @@ pub trait InverseDynamics: Send + Sync {
     /// [`dof`](Self::dof)). Must not allocate: it is the planner's inner loop.
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]);
 
-    /// Joint torques for a batch of states ([`StateBatch`]: joint-major, entry `(joint i,
-    /// state s)` at `i * len + s`), written into `tau` in the same layout (at least `dof() *
-    /// len` values). `scratch` is working memory the implementation may grow; passing the same
-    /// buffer again makes repeated calls allocation-free.
+    /// Joint torques for a batch of states by the evaluation `kind`: the one batch method an
+    /// implementation overrides, and the one a wrapper (a payload, a friction ramp, a grey-box
+    /// model's residual) forwards, `kind` and all. The three named batch methods below call it
+    /// and are not overridden.
     ///
-    /// The default evaluates the states one by one. Models whose evaluation is a sequence of
-    /// dense products (the RBF identifier) override it to evaluate the whole batch as matrix
-    /// products. Results must not depend on `len` or on a state's position in the batch beyond
-    /// floating-point reassociation inside one state's sums.
+    /// States are a [`StateBatch`] (joint-major, entry `(joint i, state s)` at `i * len + s`);
+    /// the torques go into `tau` in the same layout (at least `dof() * len` values). `scratch`
+    /// is working memory the implementation may grow; passing the same buffer again makes
+    /// repeated calls allocation-free. Results must not depend on `len` or on a state's
+    /// position in the batch beyond floating-point reassociation inside one state's sums.
+    ///
+    /// The default evaluates the states one by one with
+    /// [`inverse_dynamics`](Self::inverse_dynamics), whatever the kind. Models whose evaluation
+    /// is a sequence of dense products (the RBF identifier) override it to evaluate the whole
+    /// batch as matrix products, and use what each kind allows (see [`BatchKind`]).
     ///
     /// # Panics
     ///
     /// If the states are not of this model's joints or `tau` is shorter than theirs (a
-    /// caller's bug, as for slices).
-    fn inverse_dynamics_batch(
+    /// caller's bug, as for slices), and (in debug builds) if the rows of a
+    /// [`BatchKind::VelocityRows`] do not repeat row 0's positions and accelerations exactly.
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let _ = scratch;
+        let _ = (kind, scratch);
         let (n, len) = (self.dof(), states.len());
         states.check(n, tau);
         let mut state = [[0.0; crate::robot::MAX_JOINTS]; 4];
@@ -147,17 +155,20 @@ pub trait InverseDynamics: Send + Sync {
         }
     }
 
-    /// The torques of a batch as [`inverse_dynamics_batch`](Self::inverse_dynamics_batch),
-    /// where some rows of states are known to repeat the positions and accelerations of the
-    /// first ([`VelocityRows`]: a gradient's velocity differences). An implementation whose
-    /// work is mostly in `q` (the RBF identifier's G and M networks) does that work once for
-    /// them; the torques are the same as the plain batch's. The default is
-    /// `inverse_dynamics_batch`, which ignores `rows`.
-    ///
-    /// # Panics
-    ///
-    /// As `inverse_dynamics_batch`, and (in debug builds) if the rows do not repeat row 0's
-    /// positions and accelerations exactly.
+    /// Joint torques for a batch of states, exactly: [`evaluate_batch`](Self::evaluate_batch)
+    /// with [`BatchKind::Plain`].
+    fn inverse_dynamics_batch(
+        &self,
+        states: StateBatch<'_>,
+        tau: &mut [f64],
+        scratch: &mut Vec<f64>,
+    ) {
+        self.evaluate_batch(BatchKind::Plain, states, tau, scratch);
+    }
+
+    /// The torques of a batch whose rows repeat the positions and accelerations of the first
+    /// (a gradient's velocity differences): [`evaluate_batch`](Self::evaluate_batch) with
+    /// [`BatchKind::VelocityRows`].
     fn inverse_dynamics_batch_velocity_rows(
         &self,
         states: StateBatch<'_>,
@@ -165,23 +176,18 @@ pub trait InverseDynamics: Send + Sync {
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        let _ = rows;
-        self.inverse_dynamics_batch(states, tau, scratch);
+        self.evaluate_batch(BatchKind::VelocityRows(rows), states, tau, scratch);
     }
 
-    /// The torques of a batch as [`inverse_dynamics_batch`](Self::inverse_dynamics_batch),
-    /// for ranking candidates in a gradient-free search: an implementation may trade the last
-    /// digits and smoothness in the state for speed, so callers never difference it, and they
-    /// evaluate their final choice with `inverse_dynamics_batch`. The RBF identifier evaluates
-    /// its Gaussians in single precision here (about 2e-5 of `1 + |tau|`, a hundredth of its
-    /// test error); the default is `inverse_dynamics_batch`.
+    /// The torques of a batch for ranking candidates in a gradient-free search:
+    /// [`evaluate_batch`](Self::evaluate_batch) with [`BatchKind::Ranking`].
     fn inverse_dynamics_batch_ranking(
         &self,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.inverse_dynamics_batch(states, tau, scratch);
+        self.evaluate_batch(BatchKind::Ranking, states, tau, scratch);
     }
 }
 
@@ -252,35 +258,24 @@ impl VelocityRows {
     }
 }
 
-/// Which batch evaluation a wrapper (a payload, a grey-box model's residual) asks of the
-/// dynamics it wraps.
-#[derive(Debug, Clone, Copy)]
-pub(crate) enum BatchKind {
-    /// [`InverseDynamics::inverse_dynamics_batch`].
+/// Which evaluation a batch asks for ([`InverseDynamics::evaluate_batch`]). Every kind gives
+/// the same torques up to what its own entry allows; an implementation may ignore the kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchKind {
+    /// The model's torques, to the last digit: for results, and for objectives that are
+    /// differenced.
     Plain,
-    /// [`InverseDynamics::inverse_dynamics_batch_ranking`].
+    /// For ranking candidates in a gradient-free search: an implementation may trade the last
+    /// digits and smoothness in the state for speed, so callers never difference it, and they
+    /// evaluate their final choice with [`Plain`](Self::Plain). The RBF identifier evaluates its
+    /// Gaussians in single precision here (about 2e-5 of `1 + |tau|`, a hundredth of its test
+    /// error).
     Ranking,
-    /// [`InverseDynamics::inverse_dynamics_batch_velocity_rows`].
+    /// The same torques as [`Plain`](Self::Plain), where some rows of states are known to repeat
+    /// the positions and accelerations of the first ([`VelocityRows`]: a gradient's velocity
+    /// differences). An implementation whose work is mostly in `q` (the RBF identifier's G and
+    /// M networks) does that work once for them.
     VelocityRows(VelocityRows),
-}
-
-impl BatchKind {
-    /// The torques of `states` from `dynamics` by this evaluation.
-    pub(crate) fn run(
-        self,
-        dynamics: &dyn InverseDynamics,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        match self {
-            Self::Plain => dynamics.inverse_dynamics_batch(states, tau, scratch),
-            Self::Ranking => dynamics.inverse_dynamics_batch_ranking(states, tau, scratch),
-            Self::VelocityRows(rows) => {
-                dynamics.inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
-            }
-        }
-    }
 }
 
 /// `len` joint states of `dof` joints in joint-major layout: entry `(joint i, state s)` of
@@ -391,30 +386,14 @@ impl<T: InverseDynamics + ?Sized> InverseDynamics for &T {
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         (**self).inverse_dynamics(q, qd, qdd, tau);
     }
-    fn inverse_dynamics_batch(
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        (**self).inverse_dynamics_batch(states, tau, scratch);
-    }
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        (**self).inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
-    }
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        (**self).inverse_dynamics_batch_ranking(states, tau, scratch);
+        (**self).evaluate_batch(kind, states, tau, scratch);
     }
 }
 
@@ -442,13 +421,17 @@ impl InverseDynamics for Ranking<'_> {
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.0.inverse_dynamics(q, qd, qdd, tau);
     }
-    fn inverse_dynamics_batch(
+    /// Every kind is the wrapped model's [`BatchKind::Ranking`].
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.0.inverse_dynamics_batch_ranking(states, tau, scratch);
+        let _ = kind;
+        self.0
+            .evaluate_batch(BatchKind::Ranking, states, tau, scratch);
     }
 }
 

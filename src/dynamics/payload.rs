@@ -20,7 +20,7 @@ use utoipa::ToSchema;
 
 use super::kinematics::DhConst;
 use super::rnea::{LinkParams, rnea};
-use super::{BatchKind, InverseDynamics, StateBatch, VelocityRows};
+use super::{BatchKind, InverseDynamics, StateBatch};
 use crate::field::FieldPath;
 use crate::robot::{self, MAX_JOINTS, Robot, RobotError};
 
@@ -166,45 +166,15 @@ impl InverseDynamics for WithPayload<'_> {
         }
     }
 
-    fn inverse_dynamics_batch(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::Plain, states, tau, scratch);
-    }
-
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::VelocityRows(rows), states, tau, scratch);
-    }
-
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::Ranking, states, tau, scratch);
-    }
-}
-
-impl WithPayload<'_> {
-    /// The batch: the inner model's (by the evaluation `kind`) plus the payload's.
-    fn batch(
+    /// The inner model's batch (by the evaluation `kind`) plus the payload's.
+    fn evaluate_batch(
         &self,
         kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        kind.run(self.inner, states, tau, scratch);
+        self.inner.evaluate_batch(kind, states, tau, scratch);
         let (n, len) = (self.dh.len(), states.len());
         let mut state = [[0.0; MAX_JOINTS]; 4];
         for s in 0..len {

@@ -22,7 +22,7 @@
 //! The searches only rank and differentiate with it: every plan is scored on the dynamics
 //! itself.
 
-use super::{CoulombFriction, Domain, InverseDynamics, StateBatch, VelocityRows, sign};
+use super::{BatchKind, CoulombFriction, Domain, InverseDynamics, StateBatch, sign};
 use crate::robot::MAX_JOINTS;
 
 /// See the [module docs](self).
@@ -100,36 +100,14 @@ impl InverseDynamics for ReversalRamp<'_> {
         self.ramp(StateBatch::one(q, qd, qdd), tau);
     }
 
-    fn inverse_dynamics_batch(
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.inner.inverse_dynamics_batch(states, tau, scratch);
-        self.ramp(states, tau);
-    }
-
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.inner
-            .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
-        self.ramp(states, tau);
-    }
-
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.inner
-            .inverse_dynamics_batch_ranking(states, tau, scratch);
+        self.inner.evaluate_batch(kind, states, tau, scratch);
         self.ramp(states, tau);
     }
 }

@@ -12,7 +12,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::dynamics::{CoulombFriction, Domain, InverseDynamics, StateBatch};
+use crate::dynamics::{BatchKind, CoulombFriction, Domain, InverseDynamics, StateBatch};
 use crate::energy::{EnergyModel, PowerModel};
 use crate::planner::{self, DomainPolicy, DurationSpec, OptimizerSpec, PlanError, PlanRequest};
 use crate::robot::Robot;
@@ -138,32 +138,14 @@ impl InverseDynamics for FencedLike<'_> {
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
         self.dynamics.inverse_dynamics(q, qd, qdd, tau);
     }
-    fn inverse_dynamics_batch(
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.dynamics.inverse_dynamics_batch(states, tau, scratch);
-    }
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: crate::dynamics::VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.dynamics
-            .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
-    }
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.dynamics
-            .inverse_dynamics_batch_ranking(states, tau, scratch);
+        self.dynamics.evaluate_batch(kind, states, tau, scratch);
     }
 }
 

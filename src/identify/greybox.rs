@@ -20,7 +20,7 @@ use super::coverage::Coverage;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, SampleSet, Samples};
-use crate::dynamics::{BatchKind, InverseDynamics, StateBatch, VelocityRows};
+use crate::dynamics::{BatchKind, InverseDynamics, StateBatch};
 use crate::robot::MAX_JOINTS;
 
 /// Fading of the residual networks away from the data.
@@ -138,40 +138,9 @@ impl InverseDynamics for GreyBoxModel {
         }
     }
 
-    fn inverse_dynamics_batch(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::Plain, states, tau, scratch);
-    }
-
-    /// The residual network's velocity rows share its positions' work.
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::VelocityRows(rows), states, tau, scratch);
-    }
-
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.batch(BatchKind::Ranking, states, tau, scratch);
-    }
-}
-
-impl GreyBoxModel {
-    /// The batch: the residual network's (by the evaluation `kind`), gated, plus the physical
-    /// model's.
-    fn batch(
+    /// The residual network's batch (by the evaluation `kind`: its velocity rows share its
+    /// positions' work), gated, plus the physical model's.
+    fn evaluate_batch(
         &self,
         kind: BatchKind,
         states: StateBatch<'_>,
@@ -180,7 +149,7 @@ impl GreyBoxModel {
     ) {
         let (n, len) = (self.dof(), states.len());
         states.check(n, tau);
-        kind.run(&self.residual, states, tau, scratch);
+        self.residual.evaluate_batch(kind, states, tau, scratch);
         // The residual is done with the scratch: it now holds the gate's weights.
         if scratch.len() < len {
             scratch.resize(len, 0.0);

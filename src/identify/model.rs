@@ -19,7 +19,7 @@ use super::mlp::MlpModel;
 use super::physical::PhysicalModel;
 use super::rbf::RbfModel;
 use super::{IdentifyError, Metrics};
-use crate::dynamics::{InverseDynamics, StateBatch};
+use crate::dynamics::{BatchKind, InverseDynamics, StateBatch};
 
 /// The value of the document's `format` field.
 pub const FORMAT: &str = "jouleplan-model";
@@ -218,37 +218,15 @@ impl InverseDynamics for ModelDocument {
         self.model.as_dynamics().inverse_dynamics(q, qd, qdd, tau);
     }
 
-    fn inverse_dynamics_batch(
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
         self.model
             .as_dynamics()
-            .inverse_dynamics_batch(states, tau, scratch);
-    }
-
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: crate::dynamics::VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.model
-            .as_dynamics()
-            .inverse_dynamics_batch_velocity_rows(states, rows, tau, scratch);
-    }
-
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.model
-            .as_dynamics()
-            .inverse_dynamics_batch_ranking(states, tau, scratch);
+            .evaluate_batch(kind, states, tau, scratch);
     }
 }

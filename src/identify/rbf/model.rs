@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::eval::Prepared;
 use super::fastmath;
 use super::gemm::Kernels;
-use crate::dynamics::{InverseDynamics, StateBatch};
+use crate::dynamics::{BatchKind, InverseDynamics, StateBatch};
 use crate::identify::IdentifyError;
 
 /// Most neurons one network may have (prediction uses fixed stack buffers of this size).
@@ -524,38 +524,27 @@ impl InverseDynamics for RbfModel {
             .then_some(crate::dynamics::CoulombFriction::Matrix(&self.p.friction))
     }
 
-    fn inverse_dynamics_batch(
+    /// The velocity rows' G and M networks once, for the rows that repeat row 0; the ranking
+    /// kind's Gaussians in single precision ([`Accuracy::Single`]), whatever the model's
+    /// accuracy.
+    fn evaluate_batch(
         &self,
+        kind: BatchKind,
         states: StateBatch<'_>,
         tau: &mut [f64],
         scratch: &mut Vec<f64>,
     ) {
-        self.predict(&states, tau, scratch, Kernels::Best);
-    }
-
-    /// Row 0's G and M networks once for the rows that repeat it.
-    fn inverse_dynamics_batch_velocity_rows(
-        &self,
-        states: StateBatch<'_>,
-        rows: crate::dynamics::VelocityRows,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        if rows.fits(states.len()) {
-            self.predict_velocity_rows(&states, rows, tau, scratch, Kernels::Best);
-        } else {
-            self.predict(&states, tau, scratch, Kernels::Best);
+        match kind {
+            BatchKind::VelocityRows(rows) if rows.fits(states.len()) => {
+                self.predict_velocity_rows(&states, rows, tau, scratch, Kernels::Best);
+            }
+            BatchKind::Plain | BatchKind::VelocityRows(_) => {
+                self.predict(&states, tau, scratch, Kernels::Best);
+            }
+            BatchKind::Ranking => {
+                self.predict_with(&states, tau, scratch, Kernels::Best, Accuracy::Single);
+            }
         }
-    }
-
-    /// Gaussians in single precision ([`Accuracy::Single`]), whatever the model's accuracy.
-    fn inverse_dynamics_batch_ranking(
-        &self,
-        states: StateBatch<'_>,
-        tau: &mut [f64],
-        scratch: &mut Vec<f64>,
-    ) {
-        self.predict_with(&states, tau, scratch, Kernels::Best, Accuracy::Single);
     }
 
     fn inverse_dynamics(&self, q: &[f64], qd: &[f64], qdd: &[f64], tau: &mut [f64]) {
