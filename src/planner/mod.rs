@@ -191,8 +191,9 @@ pub enum DomainPolicy {
     #[default]
     Auto,
     /// Keep the plan inside the per-joint ranges of `q` and `qd` (the inputs the models are
-    /// nonlinear in) the training data covered, widened to take in the start and goal, as hard
-    /// limits exactly like the robot's own ratings, whenever the move is feasible within them;
+    /// nonlinear in) the training data covered, widened to take in the start and goal (and a
+    /// ten-thousandth of the range beyond one outside the data), as hard limits exactly like
+    /// the robot's own ratings, whenever the move is feasible within them;
     /// otherwise plan within the robot's ratings and say so.
     Avoid,
     /// Plan within the robot's ratings only; the plan reports how far it left the data.
@@ -1656,8 +1657,9 @@ pub struct PlanSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_period_s: Option<f64>,
     /// For a model that carries its training data's coverage: `avoid` keeps the plan inside
-    /// the data's per-joint ranges of q and qd (widened to the start and goal) as hard limits
-    /// when the move is feasible within them; `allow` plans within the robot's ratings only;
+    /// the data's per-joint ranges of q and qd (widened to take in the start and goal, with a
+    /// ten-thousandth of the range beyond one outside the data) as hard limits when the move is
+    /// feasible within them; `allow` plans within the robot's ratings only;
     /// `auto` (default) is `avoid` for a black-box model (`iwoa-rbf`, `woa-rbf`, `bp`) and
     /// `allow` for `grey-box` and `physical`, which are the physical model away from the data.
     /// `model_domain` in the plan says which was applied and where the plan went

@@ -99,7 +99,8 @@ pub struct CycleSpec {
     pub sample_period_s: Option<f64>,
     /// `auto` (default), `avoid` or `allow`: whether the cycle may leave the model's training
     /// data coverage, as for a plan (`avoid` keeps every segment inside the data's ranges of q
-    /// and qd, widened to take in the waypoints, when the cycle is feasible within them).
+    /// and qd, widened to take in the waypoints with a ten-thousandth of the range beyond one
+    /// outside the data, when the cycle is feasible within them).
     #[schema(value_type = Option<DomainPolicy>)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outside_model_domain: Option<String>,
