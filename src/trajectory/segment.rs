@@ -25,7 +25,7 @@
 use super::error::TrajectoryError;
 use super::poly::JointPolynomial;
 use super::roots::MAX_COEFFS;
-use super::shape::{MAX_DEGREE, MAX_FREE, binomial, derivatives};
+use super::shape::{MAX_DEGREE, MAX_FREE, bernstein_velocity_gram, binomial, derivatives};
 
 /// The data at one end of a segment: position, velocity and acceleration (the acceleration is
 /// used only at an end of order 3).
@@ -203,6 +203,15 @@ impl SegmentFamily {
         self.degree + 1 - self.start_order - self.end_order
     }
 
+    /// The Gram matrix of the shape functions' phase velocities, `G_ij = integral_0^1 W_i'(s)
+    /// W_j'(s) ds` (`free() x free()`, row-major, symmetric to the bit, positive-definite), in
+    /// closed form as [`PolyFamily::velocity_gram`](super::PolyFamily::velocity_gram)'s: the
+    /// fly-by search whitens every segment's shape coordinates with it.
+    #[must_use]
+    pub fn velocity_gram(&self) -> Vec<f64> {
+        bernstein_velocity_gram(self.degree, self.start_order, self.free())
+    }
+
     /// The basis at phase `s`.
     #[must_use]
     pub fn basis_at(&self, s: f64) -> SegmentBasis {
@@ -312,6 +321,7 @@ impl SegmentFamily {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::trajectory::test_util::assert_velocity_gram;
     use crate::trajectory::{PolyFamily, RestToRest};
 
     fn ends() -> (EndState, EndState) {
@@ -397,6 +407,20 @@ mod tests {
         assert!(SegmentFamily::new(4, false, true).is_err());
         assert!(SegmentFamily::new(13, false, false).is_err());
         assert_eq!(SegmentFamily::new(6, true, true).unwrap().free(), 1);
+    }
+
+    #[test]
+    fn the_velocity_gram_is_the_integral_of_the_basis_slopes_products() {
+        for degree in 4..=MAX_DEGREE {
+            for (sa, ea) in [(false, false), (false, true), (true, false), (true, true)] {
+                let Ok(f) = SegmentFamily::new(degree, sa, ea) else {
+                    continue;
+                };
+                assert_velocity_gram(&format!("{f:?}"), &f.velocity_gram(), f.free(), |s, j| {
+                    f.basis_at(s).shape[j][1]
+                });
+            }
+        }
     }
 
     #[test]

@@ -159,6 +159,41 @@ pub(super) fn binomial(n: usize, k: usize) -> f64 {
     (0..k).fold(1.0, |acc, i| acc * (n - i) as f64 / (i + 1) as f64)
 }
 
+/// The Gram matrix `G_ij = integral_0^1 W_i'(s) W_j'(s) ds` (`k x k`, row-major, symmetric to
+/// the bit) of the shape functions `W_j = C(m, j) s^(p + j) (1 - s)^(N - p - j)`, `j < k = m +
+/// 1`, of a degree-`N` family whose start fixes `p >= 2` derivatives: those of
+/// [`PolyFamily`] (`p` its rest order) and of `SegmentFamily` (`p` its start order).
+///
+/// Closed form, with no quadrature and no cancelling monomial sums: `W_j = C(m, j) / C(N, p +
+/// j) B_{p+j,N}`, a Bernstein derivative is `B_{i,N}' = N (B_{i-1,N-1} - B_{i,N-1})`, and
+/// `integral_0^1 B_{a,n} B_{b,n} = C(n, a) C(n, b) / ((2n + 1) C(2n, a + b))`.
+pub(super) fn bernstein_velocity_gram(n: usize, p: usize, k: usize) -> Vec<f64> {
+    debug_assert!(p >= 2 && k >= 1 && p + k <= n + 1);
+    // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
+    let product = |a: usize, b: usize| {
+        let d = n - 1;
+        if a > d || b > d {
+            return 0.0;
+        }
+        binomial(d, a) * binomial(d, b) / ((2 * d + 1) as f64 * binomial(2 * d, a + b))
+    };
+    // W_j' = scale_j (B_{p+j-1,N-1} - B_{p+j,N-1}) (p >= 2, so p + j - 1 >= 0).
+    let scale = |j: usize| n as f64 * binomial(k - 1, j) / binomial(n, p + j);
+    let mut gram = vec![0.0; k * k];
+    for i in 0..k {
+        for j in i..k {
+            let (a, b) = (p + i, p + j);
+            let g = scale(i)
+                * scale(j)
+                * ((product(a - 1, b - 1) + product(a, b))
+                    - (product(a - 1, b) + product(a, b - 1)));
+            gram[i * k + j] = g;
+            gram[j * k + i] = g;
+        }
+    }
+    gram
+}
+
 /// Monomial coefficients (lowest power first) of `C(m, j) s^(p + j) (1 - s)^(p + m - j)`.
 fn shape_monomials(p: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
     let mut out = [0.0; MAX_COEFFS];
@@ -268,41 +303,14 @@ impl PolyFamily {
     /// `c^T G c` is the squared L2 norm over the move of the velocity the shape term adds, in
     /// `rad^2` per unit phase.
     ///
-    /// Computed in closed form, with no quadrature and no cancelling monomial sums: with `N`
-    /// the degree, `p` the rest order and `m = free() - 1`, `W_j = C(m, j) / C(N, p + j)
-    /// B_{p+j,N}`, a Bernstein derivative is `B_{k,N}' = N (B_{k-1,N-1} - B_{k,N-1})`, and
-    /// `integral_0^1 B_{a,n} B_{b,n} = C(n, a) C(n, b) / ((2n + 1) C(2n, a + b))`.
+    /// Computed in closed form ([`bernstein_velocity_gram`]), with no quadrature.
     ///
     /// The refinement searches in coordinates in which this norm is Euclidean
     /// (`planner::refine`): neighbouring Bernstein functions overlap, so raw coefficients make
     /// long narrow valleys along their differences.
     #[must_use]
     pub fn velocity_gram(&self) -> Vec<f64> {
-        let (n, p, k) = (self.degree, self.rest.order(), self.free());
-        // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
-        let product = |a: usize, b: usize| {
-            let d = n - 1;
-            if a > d || b > d {
-                return 0.0;
-            }
-            binomial(d, a) * binomial(d, b) / ((2 * d + 1) as f64 * binomial(2 * d, a + b))
-        };
-        // W_j = C(m, j) / C(N, p + j) B_{p+j,N}, so W_j' = scale_j (B_{p+j-1,N-1} -
-        // B_{p+j,N-1}) (p >= 2, so p + j - 1 >= 0).
-        let scale = |j: usize| n as f64 * binomial(k - 1, j) / binomial(n, p + j);
-        let mut gram = vec![0.0; k * k];
-        for i in 0..k {
-            for j in i..k {
-                let (a, b) = (p + i, p + j);
-                let g = scale(i)
-                    * scale(j)
-                    * ((product(a - 1, b - 1) + product(a, b))
-                        - (product(a - 1, b) + product(a, b - 1)));
-                gram[i * k + j] = g;
-                gram[j * k + i] = g;
-            }
-        }
-        gram
+        bernstein_velocity_gram(self.degree, self.rest.order(), self.free())
     }
 
     /// The member with shape coefficients `c` (`free()` of them, rad).
@@ -488,7 +496,7 @@ impl Anchored {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trajectory::test_util::Rng;
+    use crate::trajectory::test_util::{Rng, assert_velocity_gram};
     use crate::trajectory::{JointPolynomial, roots};
 
     fn families() -> Vec<PolyFamily> {
@@ -506,30 +514,13 @@ mod tests {
     /// symmetric positive-definite, in every family.
     #[test]
     fn the_velocity_gram_is_the_integral_of_the_basis_slopes_products() {
-        let quad = crate::energy::Quadrature::composite(200, 5);
         for family in families() {
-            let k = family.free();
-            let gram = family.velocity_gram();
-            assert_eq!(gram.len(), k * k);
-            let mut dense = vec![0.0; k * k];
-            for (&s, &w) in quad.nodes.iter().zip(&quad.weights) {
-                let b = family.basis_at(s);
-                for i in 0..k {
-                    for j in 0..k {
-                        dense[i * k + j] += w * b.shape[i][1] * b.shape[j][1];
-                    }
-                }
-            }
-            let scale = gram.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            for (i, (g, d)) in gram.iter().zip(&dense).enumerate() {
-                assert!(
-                    (g - d).abs() <= 1e-12 * scale,
-                    "{family:?} entry {i}: {g} vs {d}"
-                );
-                assert_eq!(*g, gram[(i % k) * k + i / k], "{family:?}: not symmetric");
-            }
-            let m = nalgebra::DMatrix::from_row_slice(k, k, &gram);
-            assert!(m.cholesky().is_some(), "{family:?}: not positive-definite");
+            assert_velocity_gram(
+                &format!("{family:?}"),
+                &family.velocity_gram(),
+                family.free(),
+                |s, j| family.basis_at(s).shape[j][1],
+            );
         }
     }
 

@@ -1,5 +1,5 @@
-//! Helpers of the tests: deterministic pseudo-random numbers (SplitMix64; no external API)
-//! and a quartic of chosen shape.
+//! Helpers of the tests: deterministic pseudo-random numbers (SplitMix64; no external API),
+//! a quartic of chosen shape and the check of a closed-form velocity Gram matrix.
 
 use super::Trajectory;
 
@@ -12,6 +12,38 @@ pub(crate) fn leaning_quartic(q0: &[f64], q1: &[f64], tf: f64, lean: f64) -> Tra
         .map(|(a, b)| lean * (b - a) / (tf * tf))
         .collect();
     Trajectory::quartic(q0, q1, &k, tf).expect("a valid quartic")
+}
+
+/// Asserts that `gram` (`k x k`, row-major) is `integral_0^1 W_i'(s) W_j'(s) ds` to 1e-12 of
+/// its largest entry, against a dense Gauss-Legendre rule (200 panels of 5 points, exact for
+/// these polynomials up to round-off), symmetric to the bit and positive-definite; `slope(s, j)`
+/// is `W_j'(s)`.
+pub(crate) fn assert_velocity_gram(
+    what: &str,
+    gram: &[f64],
+    k: usize,
+    slope: impl Fn(f64, usize) -> f64,
+) {
+    assert_eq!(gram.len(), k * k, "{what}");
+    let quad = crate::energy::Quadrature::composite(200, 5);
+    let mut dense = vec![0.0; k * k];
+    for (&s, &w) in quad.nodes.iter().zip(&quad.weights) {
+        for i in 0..k {
+            for j in 0..k {
+                dense[i * k + j] += w * slope(s, i) * slope(s, j);
+            }
+        }
+    }
+    let scale = gram.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    for (i, (g, d)) in gram.iter().zip(&dense).enumerate() {
+        assert!(
+            (g - d).abs() <= 1e-12 * scale,
+            "{what} entry {i}: {g} vs {d}"
+        );
+        assert_eq!(*g, gram[(i % k) * k + i / k], "{what}: not symmetric");
+    }
+    let m = nalgebra::DMatrix::from_row_slice(k, k, gram);
+    assert!(m.cholesky().is_some(), "{what}: not positive-definite");
 }
 
 pub(crate) struct Rng(u64);

@@ -17,6 +17,7 @@ use crate::energy::{self, PowerModel, Quadrature};
 use crate::field::FieldPath;
 use crate::optim::Objective;
 use crate::optim::lbfgs::{self, LbfgsSettings};
+use crate::optim::whiten::Whitening;
 use crate::robot::{MAX_JOINTS, Robot};
 use crate::trajectory::{self, EndState, RestToRest, SegmentBasis, SegmentFamily, Trajectory};
 
@@ -27,6 +28,11 @@ const PULL_BACK_STEPS: usize = 16;
 /// The fly-by search's penalties start this fraction inside every limit, so that its result
 /// passes the exact check without a pull-back (the penalty looks at a finite set of phases).
 const MARGIN: f64 = 1e-2;
+/// Length of the fly-by search's first step, in its (whitened) coordinates. Measured on the
+/// shipped pick-and-place cycle at 7 takts of 9.5 to 13 s from the shipped model, the total
+/// energy was within 0.3 % for first steps of 0.001 to 0.01, and 0.5 to 0.6 % above 0.005's at
+/// 0.02 and 0.1; on 6 other cycles 0.005 and 0.02 were within 0.02 % (README, "Work cycles").
+const FIRST_STEP: f64 = 0.005;
 /// Fractions of the spline velocity through the neighbouring waypoints tried as the fly-by
 /// search's start.
 const START_FRACTIONS: [f64; 3] = [0.0, 0.5, 1.0];
@@ -924,25 +930,50 @@ pub(super) fn fly_by_search(
         (objective, share)
     });
     let settings = LbfgsSettings {
-        first_step: 0.02,
+        first_step: FIRST_STEP,
         max_iterations: budget_iterations,
         ..LbfgsSettings::default()
     };
+    // Every segment's shape coordinates whitened per joint as in a single move's refinement
+    // (`refine`, "Coordinates"); durations and fly-by coordinates, already in units of the
+    // ratings, as they are.
+    let grams: Vec<Vec<f64>> = layout
+        .families
+        .iter()
+        .map(SegmentFamily::velocity_gram)
+        .collect();
+    let whitening = Whitening::new(
+        dim,
+        layout.families.iter().enumerate().flat_map(|(k, f)| {
+            let (at, gram, free) = (layout.shape_var[k], &grams[k], f.free());
+            (0..n).map(move |i| (at + i * free, gram.as_slice(), free))
+        }),
+    )
+    .unwrap_or_else(|| Whitening::identity(dim));
+    let stages = stages.map(|(objective, share)| (whitening.wrap(objective), share));
     // The least-energy feasible point of any stage is the answer (a stiffer stage can only
     // trade energy for feasibility).
-    let searched = lbfgs::continuation(stages, &x0, &settings, cancel, |stage| {
-        if let Some(r) = check(&stage.x)? {
-            let e: f64 = r.1.iter().map(|a| a.energy_j).sum();
-            if best.as_ref().is_none_or(|(_, _, be)| e < *be) {
-                best = Some((stage.x.clone(), r, e));
+    let searched = lbfgs::continuation(
+        stages,
+        &whitening.to_whitened(&x0),
+        &settings,
+        cancel,
+        |stage| {
+            let x = whitening.from_whitened(&stage.x);
+            if let Some(r) = check(&x)? {
+                let e: f64 = r.1.iter().map(|a| a.energy_j).sum();
+                if best.as_ref().is_none_or(|(_, _, be)| e < *be) {
+                    best = Some((x, r, e));
+                }
             }
-        }
-        Ok::<_, PlanError>(())
-    })?;
+            Ok::<_, PlanError>(())
+        },
+    )?;
     if searched.cancelled {
         return Err(PlanError::Cancelled);
     }
-    let (iterations, evaluations, x) = (searched.iterations, searched.evaluations, searched.x);
+    let (iterations, evaluations) = (searched.iterations, searched.evaluations);
+    let x = whitening.from_whitened(&searched.x);
     let (kept, xf, (trajectories, assessments)) = match (best, fallback) {
         (Some((x, r, _)), _) => (1.0, x, r),
         (None, Some(from)) => pull_back(&from, &x)?.ok_or_else(no_fly_by)?,

@@ -38,7 +38,11 @@
 //!    kept, and if none passes, the last is pulled back towards a feasible C2 start along the
 //!    segment between them. Each segment's part of the objective depends only on its own
 //!    coordinates, so the gradient's forward differences evaluate each segment at its own
-//!    perturbations only ([`crate::optim::Objective::forward_gradient`]).
+//!    perturbations only ([`crate::optim::Objective::forward_gradient`]). Every segment's
+//!    shape coefficients are searched in whitened coordinates per joint, as in a plan's
+//!    refinement ([`SegmentFamily::velocity_gram`](crate::trajectory::SegmentFamily::velocity_gram),
+//!    [`crate::optim::whiten`]); measured on 13 cycles of degree 6 (README, "Work cycles"),
+//!    that cut the total energy by 2.4 % (known dynamics) and 1.8 % (the shipped model).
 //! 3. **Payloads** on segments ([`crate::dynamics::Payload`], `tau = model + tau_payload`): each
 //!    segment is evaluated with its own dynamics.
 //!
