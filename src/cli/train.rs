@@ -1,10 +1,9 @@
 //! `jouleplan train` and `jouleplan predict`: identification from a dataset file.
 
-use std::io::{BufRead, BufWriter, IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use clap::Args;
-use serde::Deserialize;
 
 use super::{CliError, io};
 use crate::dataset;
@@ -238,53 +237,17 @@ pub struct PredictArgs {
     model: PathBuf,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct StateLine {
-    q: Vec<f64>,
-    qd: Vec<f64>,
-    qdd: Vec<f64>,
-    #[serde(default, rename = "t")]
-    _t: Option<f64>,
-    #[serde(default, rename = "tau")]
-    _tau: Option<Vec<f64>>,
-}
-
 pub fn predict(args: &PredictArgs) -> Result<(), CliError> {
     let text = io::read_text(&args.model)?;
     let model = ModelDocument::from_json(&text)
         .map_err(|e| CliError::input(format!("{}: {e}", args.model.display())))?;
     let n = model.dof();
-    let mut out = BufWriter::new(std::io::stdout().lock());
     let mut tau = vec![0.0; n];
-    for (index, line) in std::io::stdin().lock().lines().enumerate() {
-        let number = index + 1;
-        let line =
-            line.map_err(|e| CliError::other(format!("line {number}: cannot read stdin: {e}")))?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let s: StateLine = serde_json::from_str(&line)
-            .map_err(|e| CliError::input(format!("line {number}: {e}")))?;
-        for (name, v) in [("q", &s.q), ("qd", &s.qd), ("qdd", &s.qdd)] {
-            if v.len() != n {
-                return Err(CliError::input(format!(
-                    "line {number}: {name} has {} entries, the model has {n} joints",
-                    v.len()
-                )));
-            }
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(CliError::input(format!(
-                    "line {number}: {name}[{i}] is not finite"
-                )));
-            }
-        }
+    io::answer_state_lines(n, "the model", |s| {
         model.inverse_dynamics(&s.q, &s.qd, &s.qdd, &mut tau);
-        let line = match &model.coverage {
+        match &model.coverage {
             None => serde_json::json!({ "tau": tau }),
             Some(c) => serde_json::json!({ "tau": tau, "coverage": c.check(&s.q, &s.qd, &s.qdd) }),
-        };
-        writeln!(out, "{line}").map_err(CliError::other)?;
-    }
-    out.flush().map_err(CliError::other)
+        }
+    })
 }
