@@ -34,22 +34,22 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "FILE")]
     robot: PathBuf,
     /// Number of samples.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = SimulationConfig::default().samples)]
     samples: usize,
     /// Sampling period, s.
-    #[arg(long, default_value_t = 0.25)]
+    #[arg(long, default_value_t = SimulationConfig::default().period)]
     period: f64,
     /// Harmonics of the excitation per joint.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = SimulationConfig::default().harmonics)]
     harmonics: usize,
     /// Standard deviation of Gaussian torque noise, N*m.
-    #[arg(long, default_value_t = 0.0, value_name = "SIGMA")]
+    #[arg(long, default_value_t = SimulationConfig::default().noise_tau, value_name = "SIGMA")]
     noise_tau: f64,
     /// Standard deviation of Gaussian noise on the recorded positions, rad.
-    #[arg(long, default_value_t = 0.0, value_name = "SIGMA")]
+    #[arg(long, default_value_t = SimulationConfig::default().noise_q, value_name = "SIGMA")]
     noise_q: f64,
     /// Seed of every random choice.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = SimulationConfig::default().seed)]
     seed: u64,
     /// Base period of the excitation, s (joint 1's; the others in fixed ratios), whatever the
     /// record's length. Default: a whole number of periods in the record (so a short record
@@ -59,7 +59,7 @@ pub struct SimulateArgs {
     base_period: Option<f64>,
     /// Share of every position range and rating the excitation may use, in (0, 1]: 1 reaches
     /// each joint's limits and ratings, the default keeps a tenth of each in reserve.
-    #[arg(long, default_value_t = 0.9, value_name = "KAPPA")]
+    #[arg(long, default_value_t = SimulationConfig::default().safety, value_name = "KAPPA")]
     safety: f64,
     /// Record qd and qdd estimated from the (noisy) recorded positions, as a logger does,
     /// instead of the exact ones.
@@ -67,30 +67,31 @@ pub struct SimulateArgs {
     estimate_derivatives: bool,
     /// With --estimate-derivatives: half-width in samples of a Savitzky-Golay (local quadratic)
     /// estimate; 0 = three-point finite differences of the raw positions.
-    #[arg(long, default_value_t = 0, value_name = "SAMPLES")]
+    #[arg(long, default_value_t = SimulationConfig::default().derivative_window, value_name = "SAMPLES")]
     derivative_window: usize,
     /// Unmodelled Stribeck friction added to every joint's torque, N*m (the break-away excess
     /// over Coulomb friction, `S exp(-(qd/vs)^2) sign(qd)`).
-    #[arg(long, default_value_t = 0.0, value_name = "N*m")]
+    #[arg(long, default_value_t = SimulationConfig::default().stribeck, value_name = "N*m")]
     stribeck: f64,
     /// Velocity over which the Stribeck excess decays, rad/s.
-    #[arg(long, default_value_t = 0.05, value_name = "RAD/S")]
+    #[arg(long, default_value_t = SimulationConfig::default().stribeck_velocity, value_name = "RAD/S")]
     stribeck_velocity: f64,
     /// A production-like log instead of the Fourier excitation: the robot repeats a cycle of
     /// cubic moves between taught points, with dwells and per-visit jitter.
     #[arg(long)]
     cycle: bool,
     /// Taught points of --cycle.
-    #[arg(long, default_value_t = 4, value_name = "N")]
+    #[arg(long, default_value_t = CycleConfig::default().points, value_name = "N")]
     cycle_points: usize,
-    /// Move durations of --cycle, s: shortest,longest (lengthened to respect the ratings).
+    /// Move durations of --cycle, s: shortest,longest (lengthened to respect the ratings;
+    /// the default is `CycleConfig::default()`'s, a test holds them equal).
     #[arg(long, default_value = "1.5,2.5", value_name = "MIN,MAX", value_parser = parse_pair)]
     cycle_move: (f64, f64),
-    /// Dwell durations of --cycle, s: shortest,longest.
+    /// Dwell durations of --cycle, s: shortest,longest (as for --cycle-move).
     #[arg(long, default_value = "0.2,1.0", value_name = "MIN,MAX", value_parser = parse_pair)]
     cycle_dwell: (f64, f64),
     /// Per-visit jitter of --cycle (standard deviation per joint), rad.
-    #[arg(long, default_value_t = 0.03, value_name = "RAD")]
+    #[arg(long, default_value_t = CycleConfig::default().jitter, value_name = "RAD")]
     cycle_jitter: f64,
     /// Output format (default: from the output file's extension, `.json` or `.jsonl`, else CSV).
     #[arg(long, value_enum)]
@@ -102,7 +103,21 @@ pub struct SimulateArgs {
 
 pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
     let robot = io::load_robot(&args.robot)?;
-    let config = SimulationConfig {
+    let data = dataset::simulate_robot(&robot, &config(args)).map_err(CliError::input)?;
+    let format = args
+        .format
+        .unwrap_or_else(|| format_for(args.output.as_deref()));
+    let text = match format {
+        SimFormat::Csv => dataset::to_csv(&data),
+        SimFormat::Json => dataset::to_json(&data),
+        SimFormat::Jsonl => to_json_lines(&data),
+    };
+    io::write_output(args.output.as_deref(), &text)
+}
+
+/// The simulation the arguments ask for.
+fn config(args: &SimulateArgs) -> SimulationConfig {
+    SimulationConfig {
         samples: args.samples,
         period: args.period,
         harmonics: args.harmonics,
@@ -124,17 +139,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), CliError> {
             jitter: args.cycle_jitter,
         }),
         ..SimulationConfig::default()
-    };
-    let data = dataset::simulate_robot(&robot, &config).map_err(CliError::input)?;
-    let format = args
-        .format
-        .unwrap_or_else(|| format_for(args.output.as_deref()));
-    let text = match format {
-        SimFormat::Csv => dataset::to_csv(&data),
-        SimFormat::Json => dataset::to_json(&data),
-        SimFormat::Jsonl => to_json_lines(&data),
-    };
-    io::write_output(args.output.as_deref(), &text)
+    }
 }
 
 /// `MIN,MAX`, two finite numbers.
@@ -181,7 +186,33 @@ fn to_json_lines(data: &Dataset) -> String {
 mod tests {
     use std::path::Path;
 
+    use clap::Parser;
+
     use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: SimulateArgs,
+    }
+
+    /// Every flag left out is the library's default, `--cycle` included.
+    #[test]
+    fn the_flags_defaults_are_the_librarys() {
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["simulate", "--robot", "r.json"];
+            argv.extend_from_slice(extra);
+            config(&Cli::try_parse_from(argv).unwrap().args)
+        };
+        assert_eq!(parse(&[]), SimulationConfig::default());
+        assert_eq!(
+            parse(&["--cycle"]),
+            SimulationConfig {
+                cycle: Some(CycleConfig::default()),
+                ..SimulationConfig::default()
+            }
+        );
+    }
 
     #[test]
     fn the_output_extension_picks_the_format() {
