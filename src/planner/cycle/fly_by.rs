@@ -53,13 +53,19 @@ const FLY_BY_STAGES: [(f64, Option<f64>, f64); 4] = [
 /// Every segment's trajectory and assessment of a candidate that passed the exact check.
 type Checked = (Vec<Trajectory>, Vec<Assessment>);
 
-/// The result of the fly-by search.
+/// The result of the fly-by search: how it went, and the motion if it found one.
 pub(super) struct FlyBy {
+    /// `None` if no candidate passed the exact check (the report's `reason` says so).
+    pub(super) motion: Option<FlyByMotion>,
+    pub(super) report: FlyByReport,
+}
+
+/// A fly-by motion that passed the exact check.
+pub(super) struct FlyByMotion {
     pub(super) trajectories: Vec<Trajectory>,
     pub(super) assessments: Vec<Assessment>,
     /// Per waypoint, per joint: position, velocity, acceleration.
     pub(super) ends: Vec<Vec<EndState>>,
-    pub(super) report: FlyByReport,
 }
 
 /// Where each quantity lives in a fly-by candidate.
@@ -822,12 +828,6 @@ pub(super) fn fly_by_search(
                 None => Ok(check(from)?.map(|r| (0.0, from.to_vec(), r))),
             }
         };
-    let no_fly_by = || PlanError::Infeasible {
-        reason: "no fly-by motion through the waypoints within the ratings was found from the \
-                 stop plan; try stop: true at the fly-by points or a longer takt"
-            .into(),
-        shortest_duration_s: None,
-    };
     // The search starts from the least-energy start within the limits (its jumps free); the
     // C2 point to fall back on is that start with its jumps tied if it is feasible, else the
     // feasible point nearest it from the plain Hermite motions (every shape coefficient zero:
@@ -974,14 +974,11 @@ pub(super) fn fly_by_search(
     }
     let (iterations, evaluations) = (searched.iterations, searched.evaluations);
     let x = whitening.from_whitened(&searched.x);
-    let (kept, xf, (trajectories, assessments)) = match (best, fallback) {
-        (Some((x, r, _)), _) => (1.0, x, r),
-        (None, Some(from)) => pull_back(&from, &x)?.ok_or_else(no_fly_by)?,
-        (None, None) => return Err(no_fly_by()),
+    let found = match (best, fallback) {
+        (Some((x, r, _)), _) => Some((1.0, x, r)),
+        (None, Some(from)) => pull_back(&from, &x)?,
+        (None, None) => None,
     };
-    let ends = (0..=m)
-        .map(|w| (0..n).map(|i| tied.end(&xf, w, i, Side::Leave)).collect())
-        .collect();
     let start_energy_j = match layout.trajectories(&x0) {
         Some(trajs) => {
             let mut total = 0.0;
@@ -992,19 +989,41 @@ pub(super) fn fly_by_search(
         }
         None => f64::NAN,
     };
+    let report = FlyByReport {
+        accepted: false,
+        reason: None,
+        energy_j: None,
+        iterations,
+        evaluations,
+        coordinates: dim,
+        start_energy_j,
+        kept_fraction: 0.0,
+    };
+    let Some((kept, xf, (trajectories, assessments))) = found else {
+        return Ok(FlyBy {
+            motion: None,
+            report: FlyByReport {
+                reason: Some(
+                    "no fly-by motion through the waypoints within the ratings was found from \
+                     the stop plan; try stop: true at the fly-by points or a longer takt"
+                        .into(),
+                ),
+                ..report
+            },
+        });
+    };
+    let ends = (0..=m)
+        .map(|w| (0..n).map(|i| tied.end(&xf, w, i, Side::Leave)).collect())
+        .collect();
     Ok(FlyBy {
-        trajectories,
-        assessments,
-        ends,
+        motion: Some(FlyByMotion {
+            trajectories,
+            assessments,
+            ends,
+        }),
         report: FlyByReport {
-            accepted: false,
-            reason: None,
-            energy_j: None,
-            iterations,
-            evaluations,
-            coordinates: dim,
-            start_energy_j,
             kept_fraction: kept,
+            ..report
         },
     })
 }

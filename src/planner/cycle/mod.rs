@@ -77,7 +77,7 @@ pub use branches::{
     BranchCandidate, CycleBranchReport, CycleTask, MAX_BRANCHES_PER_WAYPOINT, NOMINAL_MARGIN,
     WaypointBranches, plan_cycle_task,
 };
-use fly_by::{FlyByProblem, fly_by_search};
+use fly_by::{FlyBy, FlyByProblem, fly_by_search};
 pub use spec::{CycleSpec, PayloadRef, SegmentSpec, WaypointSpec};
 
 /// Waypoints of a cycle, at least and at most.
@@ -212,6 +212,8 @@ pub struct FlyByReport {
     /// Predicted energy of the fly-by motion's segments, J (absent if none was found).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub energy_j: Option<f64>,
+    /// L-BFGS iterations and objective evaluations the search spent, whether or not it found a
+    /// motion (0 if it did not run).
     pub iterations: usize,
     pub evaluations: u64,
     /// Coordinates searched together.
@@ -219,7 +221,8 @@ pub struct FlyByReport {
     /// Energy of the search's start (the stop plan's path, fitted with zero fly-by
     /// velocities), J.
     pub start_energy_j: f64,
-    /// Scale of the search's step from the start that the exact limit check kept (1: all).
+    /// Scale of the search's step from the start that the exact limit check kept (1: all; 0
+    /// when no motion passed the check).
     pub kept_fraction: f64,
 }
 
@@ -822,38 +825,44 @@ fn plan_cycle_within(
             spans: &spans,
             budget,
         };
-        match fly_by_search(&problem, &stops, cancel) {
-            Ok(mut outcome) => {
-                evaluations += outcome.report.evaluations;
-                let energy: f64 = outcome.assessments.iter().map(|a| a.energy_j).sum();
-                outcome.report.energy_j = Some(energy);
+        let (motion, mut report) = match fly_by_search(&problem, &stops, cancel) {
+            Ok(FlyBy { motion, report }) => (motion, report),
+            Err(PlanError::Infeasible { reason, .. }) => (
+                None,
+                FlyByReport {
+                    reason: Some(reason),
+                    ..FlyByReport::default()
+                },
+            ),
+            Err(e) => return Err(e),
+        };
+        evaluations += report.evaluations;
+        match motion {
+            Some(motion) => {
+                let energy: f64 = motion.assessments.iter().map(|a| a.energy_j).sum();
+                report.energy_j = Some(energy);
                 if energy < stop_energy {
-                    outcome.report.accepted = true;
+                    report.accepted = true;
                     (
-                        outcome.trajectories,
-                        outcome.assessments,
-                        outcome.ends,
-                        Some(outcome.report),
+                        motion.trajectories,
+                        motion.assessments,
+                        motion.ends,
+                        Some(report),
                     )
                 } else {
-                    outcome.report.reason = Some(format!(
+                    report.reason = Some(format!(
                         "stopping at every waypoint uses less energy ({stop_energy:.3} J for the \
                          segments against {energy:.3} J passing through)"
                     ));
                     let (t, a, e) = stopping();
-                    (t, a, e, Some(outcome.report))
+                    (t, a, e, Some(report))
                 }
             }
-            Err(PlanError::Infeasible { reason, .. }) => {
+            // The report says why.
+            None => {
                 let (t, a, e) = stopping();
-                let report = FlyByReport {
-                    accepted: false,
-                    reason: Some(reason),
-                    ..FlyByReport::default()
-                };
                 (t, a, e, Some(report))
             }
-            Err(e) => return Err(e),
         }
     } else {
         let (t, a, e) = stopping();

@@ -228,6 +228,36 @@ fn the_whitened_fly_by_search_saves_a_tenth_against_stopping() {
     assert!(saving >= 10.0, "{saving} % against stopping");
 }
 
+/// A fly-by search that finds no motion within the ratings (here: a takt a hair above the
+/// shortest one that stopping allows, and a budget of 16 iterations) stops at every point,
+/// says why, and still reports the work it did.
+#[test]
+fn a_fly_by_search_that_finds_nothing_reports_its_work() {
+    let (robot, model) = setup();
+    let mut req = through_the_middle(EnergyModel::Paper);
+    req.cycle_time_s = Some(1.72);
+    req.optimizer.refine_iterations = 4;
+    let cycle = plan_cycle(&robot, &model, &req, None).unwrap();
+    let report = cycle.solver.fly_by.as_ref().unwrap();
+    assert!(!report.accepted, "{report:?}");
+    assert!(
+        report
+            .reason
+            .as_deref()
+            .is_some_and(|r| r.starts_with("no fly-by motion")),
+        "{report:?}"
+    );
+    assert!(report.energy_j.is_none() && report.kept_fraction == 0.0);
+    assert!(
+        report.iterations > 0 && report.evaluations > 0 && report.coordinates > 0,
+        "{report:?}"
+    );
+    assert!(report.start_energy_j.is_finite() && report.start_energy_j > 0.0);
+    assert!(cycle.solver.evaluations >= report.evaluations);
+    assert_eq!(cycle.energy_j, cycle.baselines.stop_optimal_split.energy_j);
+    assert!(cycle.waypoints[1].qd.iter().all(|v| *v == 0.0));
+}
+
 #[test]
 fn a_fly_by_that_saves_nothing_stops_and_says_why() {
     let (robot, model) = setup();
