@@ -164,9 +164,7 @@ pub(super) fn binomial(n: usize, k: usize) -> f64 {
 /// 1`, of a degree-`N` family whose start fixes `p >= 2` derivatives: those of
 /// [`PolyFamily`] (`p` its rest order) and of `SegmentFamily` (`p` its start order).
 ///
-/// Closed form, with no quadrature and no cancelling monomial sums: `W_j = C(m, j) / C(N, p +
-/// j) B_{p+j,N}`, a Bernstein derivative is `B_{i,N}' = N (B_{i-1,N-1} - B_{i,N-1})`, and
-/// `integral_0^1 B_{a,n} B_{b,n} = C(n, a) C(n, b) / ((2n + 1) C(2n, a + b))`.
+/// The closed form is [`PolyFamily::velocity_gram`]'s, with `p` for the rest order.
 pub(super) fn bernstein_velocity_gram(n: usize, p: usize, k: usize) -> Vec<f64> {
     debug_assert!(p >= 2 && k >= 1 && p + k <= n + 1);
     // integral_0^1 B_{a,n-1} B_{b,n-1}, zero where an index leaves 0..=n-1.
@@ -303,7 +301,10 @@ impl PolyFamily {
     /// `c^T G c` is the squared L2 norm over the move of the velocity the shape term adds, in
     /// `rad^2` per unit phase.
     ///
-    /// Computed in closed form ([`bernstein_velocity_gram`]), with no quadrature.
+    /// Computed in closed form, with no quadrature and no cancelling monomial sums: with `N`
+    /// the degree, `p` the rest order and `m = free() - 1`, `W_j = C(m, j) / C(N, p + j)
+    /// B_{p+j,N}`, a Bernstein derivative is `B_{k,N}' = N (B_{k-1,N-1} - B_{k,N-1})`, and
+    /// `integral_0^1 B_{a,n} B_{b,n} = C(n, a) C(n, b) / ((2n + 1) C(2n, a + b))`.
     ///
     /// The refinement searches in coordinates in which this norm is Euclidean
     /// (`planner::refine`): neighbouring Bernstein functions overlap, so raw coefficients make
