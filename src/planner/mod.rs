@@ -619,17 +619,13 @@ impl JointRatings {
             .enumerate()
             .map(|(j, l)| {
                 let [lo, hi] = ranges.q.get(j).copied().unwrap_or([l.q_min, l.q_max]);
+                let (first, last) = points
+                    .iter()
+                    .filter_map(|p| p.get(j).copied())
+                    .fold((lo, hi), |(a, b), x| (a.min(x), b.max(x)));
                 let margin = POINT_MARGIN * (hi - lo);
-                let (a, b) =
-                    points
-                        .iter()
-                        .filter_map(|p| p.get(j).copied())
-                        .fold((lo, hi), |(a, b), x| {
-                            (
-                                if x < lo { a.min(x - margin) } else { a },
-                                if x > hi { b.max(x + margin) } else { b },
-                            )
-                        });
+                let a = if first < lo { first - margin } else { lo };
+                let b = if last > hi { last + margin } else { hi };
                 let magnitude = |r: &[[f64; 2]]| r.get(j).map(|[lo, hi]| lo.abs().max(hi.abs()));
                 let tighter = |rating: Option<f64>, data: Option<f64>| match (rating, data) {
                     (Some(r), Some(d)) => Some(r.min(d)),

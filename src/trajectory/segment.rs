@@ -25,7 +25,7 @@
 use super::error::TrajectoryError;
 use super::poly::JointPolynomial;
 use super::roots::MAX_COEFFS;
-use super::shape::{MAX_DEGREE, MAX_FREE, bernstein_velocity_gram, binomial, derivatives};
+use super::shape::{MAX_DEGREE, MAX_FREE, bernstein_velocity_gram, derivatives, shape_monomials};
 
 /// The data at one end of a segment: position, velocity and acceleration (the acceleration is
 /// used only at an end of order 3).
@@ -69,18 +69,6 @@ fn hermite(p0: usize, p1: usize) -> [&'static [f64]; 5] {
             &[0.0, 0.0, 0.0, 0.5, -1.0, 0.5],
         ],
     }
-}
-
-/// Monomial coefficients (lowest power first) of `C(m, j) s^(p0 + j) (1 - s)^(p1 + m - j)`.
-fn shape_monomials(p0: usize, p1: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
-    let mut out = [0.0; MAX_COEFFS];
-    let lead = binomial(m, j);
-    let tail = p1 + m - j;
-    for l in 0..=tail {
-        let sign = if l.is_multiple_of(2) { 1.0 } else { -1.0 };
-        out[p0 + j + l] = lead * sign * binomial(tail, l);
-    }
-    out
 }
 
 /// A family of segments: one degree, one order at each end.

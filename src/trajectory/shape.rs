@@ -192,14 +192,16 @@ pub(super) fn bernstein_velocity_gram(n: usize, p: usize, k: usize) -> Vec<f64> 
     gram
 }
 
-/// Monomial coefficients (lowest power first) of `C(m, j) s^(p + j) (1 - s)^(p + m - j)`.
-fn shape_monomials(p: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
+/// Monomial coefficients (lowest power first) of `C(m, j) s^(p0 + j) (1 - s)^(p1 + m - j)`:
+/// shape function `j` of a family whose start fixes `p0` derivatives and whose end fixes `p1`
+/// ([`PolyFamily`]: both its rest order; `SegmentFamily`: its two end orders).
+pub(super) fn shape_monomials(p0: usize, p1: usize, m: usize, j: usize) -> [f64; MAX_COEFFS] {
     let mut out = [0.0; MAX_COEFFS];
     let lead = binomial(m, j);
-    let tail = p + m - j;
+    let tail = p1 + m - j;
     for l in 0..=tail {
         let sign = if l.is_multiple_of(2) { 1.0 } else { -1.0 };
-        out[p + j + l] = lead * sign * binomial(tail, l);
+        out[p0 + j + l] = lead * sign * binomial(tail, l);
     }
     out
 }
@@ -278,7 +280,7 @@ impl PolyFamily {
         let m = self.free() - 1;
         let mut shape = [[0.0; 4]; MAX_FREE];
         for (j, out) in shape.iter_mut().enumerate().take(m + 1) {
-            *out = derivatives(&shape_monomials(p, m, j)[..=self.degree], s);
+            *out = derivatives(&shape_monomials(p, p, m, j)[..=self.degree], s);
         }
         ShapeBasis {
             base: derivatives(self.rest.base(), s),
@@ -361,8 +363,8 @@ impl PolyFamily {
             b[k] -= delta * pk;
         }
         for (j, &cj) in c.iter().enumerate() {
-            let wa = shape_monomials(p, m, j);
-            let wb = shape_monomials(p, m, m - j);
+            let wa = shape_monomials(p, p, m, j);
+            let wb = shape_monomials(p, p, m, m - j);
             for k in 0..=self.degree {
                 a[k] += cj * wa[k];
                 b[k] += cj * wb[k];
