@@ -242,6 +242,61 @@ fn plan_with_a_duration_range_as_documented() {
     );
 }
 
+/// `--refine-iterations` sets the richer family's refinement budget, 0 keeping the quartic
+/// optimum; a budget beyond the planner's cap is refused naming the field.
+#[test]
+fn plan_takes_the_refinement_budget() {
+    let plan = |budget: &str| {
+        jouleplan(
+            &[
+                "plan",
+                "--robot",
+                ROBOT,
+                "--known-dynamics",
+                "--start",
+                "0,0.2,-0.8,-0.5,0.3,-1.0",
+                "--goal",
+                "1.2,1.0,0,0.6,1.2,1.5",
+                "--duration",
+                "3",
+                "--population",
+                "8",
+                "--iterations",
+                "5",
+                "--polynomial-degree",
+                "8",
+                "--refine-iterations",
+                budget,
+            ],
+            None,
+        )
+    };
+    let report = |out: &Output| -> (f64, serde_json::Value) {
+        assert!(out.status.success(), "{}", stderr(out));
+        let plan: serde_json::Value = serde_json::from_slice(&out.stdout).expect("plan JSON");
+        (
+            plan["energy_j"].as_f64().expect("energy_j"),
+            plan["solver"]["refinement"].clone(),
+        )
+    };
+    let (kept, none) = report(&plan("0"));
+    assert_eq!(none["iterations"], 0, "{none}");
+    assert_eq!(none["accepted"], false, "{none}");
+    assert_eq!(none["start_energy_j"].as_f64(), Some(kept), "{none}");
+    let (refined, some) = report(&plan("12"));
+    let iterations = some["iterations"].as_u64().expect("iterations");
+    assert!((1..=14).contains(&iterations), "{some}");
+    assert!(refined < kept, "{refined} J refined against {kept} J kept");
+
+    let out = plan("20000");
+    assert_eq!(out.status.code(), Some(2));
+    let msg = stderr(&out);
+    assert!(
+        msg.contains("refine_iterations") && msg.contains("20000"),
+        "{msg}"
+    );
+}
+
 #[test]
 fn fk_and_ik_round_trip_through_json_lines() {
     let qs = [

@@ -51,7 +51,7 @@ enum Command {
     Simulate(simulate::SimulateArgs),
     Train(train::TrainArgs),
     Predict(train::PredictArgs),
-    Plan(plan::PlanArgs),
+    Plan(Box<plan::PlanArgs>),
     Cycle(cycle::CycleArgs),
     Evaluate(plan::EvaluateArgs),
     BenchOptimizers(bench::BenchArgs),

@@ -90,6 +90,10 @@ pub struct PlanArgs {
     /// Skip the refinement after the swarm (pair grid and coordinate polish).
     #[arg(long)]
     no_polish: bool,
+    /// Gradient iterations of the refinement in a richer family (--polynomial-degree above
+    /// 4); 0 keeps the quartic optimum (default: the planner's).
+    #[arg(long, value_name = "N")]
+    refine_iterations: Option<usize>,
     /// Include samples of t, q, qd, qdd, tau, power every this many seconds.
     #[arg(long, value_name = "S")]
     sample_period: Option<f64>,
@@ -165,6 +169,7 @@ pub fn run(args: &PlanArgs) -> Result<(), CliError> {
             iterations: args.iterations.unwrap_or(defaults.iterations),
             seed: args.seed,
             polish: !args.no_polish,
+            refine_iterations: args.refine_iterations.unwrap_or(defaults.refine_iterations),
             ..defaults
         },
         sample_period_s: args.sample_period,

@@ -985,9 +985,9 @@ pub(super) fn fly_by_search(
             for (k, t) in trajs.iter().enumerate() {
                 total += energy::reported(t, models[k].as_ref(), power)?.total_j;
             }
-            total
+            Some(total)
         }
-        None => f64::NAN,
+        None => None,
     };
     let report = FlyByReport {
         accepted: false,

@@ -219,8 +219,10 @@ pub struct FlyByReport {
     /// Coordinates searched together.
     pub coordinates: usize,
     /// Energy of the search's start (the stop plan's path, fitted with zero fly-by
-    /// velocities), J.
-    pub start_energy_j: f64,
+    /// velocities), J (absent if the start is not a motion, which the search's own start
+    /// never is in practice).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_energy_j: Option<f64>,
     /// Scale of the search's step from the start that the exact limit check kept (1: all; 0
     /// when no motion passed the check).
     pub kept_fraction: f64,
@@ -825,17 +827,9 @@ fn plan_cycle_within(
             spans: &spans,
             budget,
         };
-        let (motion, mut report) = match fly_by_search(&problem, &stops, cancel) {
-            Ok(FlyBy { motion, report }) => (motion, report),
-            Err(PlanError::Infeasible { reason, .. }) => (
-                None,
-                FlyByReport {
-                    reason: Some(reason),
-                    ..FlyByReport::default()
-                },
-            ),
-            Err(e) => return Err(e),
-        };
+        // A search that finds no motion reports it (and its work) in `report`; an error is
+        // the request's or the model's, not the fly-by motion's.
+        let FlyBy { motion, mut report } = fly_by_search(&problem, &stops, cancel)?;
         evaluations += report.evaluations;
         match motion {
             Some(motion) => {

@@ -252,7 +252,11 @@ fn a_fly_by_search_that_finds_nothing_reports_its_work() {
         report.iterations > 0 && report.evaluations > 0 && report.coordinates > 0,
         "{report:?}"
     );
-    assert!(report.start_energy_j.is_finite() && report.start_energy_j > 0.0);
+    assert!(
+        report
+            .start_energy_j
+            .is_some_and(|e| e.is_finite() && e > 0.0)
+    );
     assert!(cycle.solver.evaluations >= report.evaluations);
     assert_eq!(cycle.energy_j, cycle.baselines.stop_optimal_split.energy_j);
     assert!(cycle.waypoints[1].qd.iter().all(|v| *v == 0.0));
