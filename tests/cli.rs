@@ -297,6 +297,55 @@ fn plan_takes_the_refinement_budget() {
     );
 }
 
+/// `bench-families --rest-to-rest acceleration` plans the richer degrees with zero end
+/// accelerations too and keeps the paper's quartic as the first column.
+#[test]
+fn bench_families_compares_acceleration_rest() {
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "bench-families",
+            "--robot",
+            ROBOT,
+            "--moves",
+            "1",
+            "--refine-iterations",
+            "8",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        jouleplan(&args, None)
+    };
+    let out = run(&["--degrees", "6", "--rest-to-rest", "acceleration"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let c: serde_json::Value = serde_json::from_slice(&out.stdout).expect("comparison JSON");
+    let results = c["moves"][0]["results"].as_array().expect("results");
+    let rests: Vec<&str> = results
+        .iter()
+        .map(|r| r["rest_to_rest"].as_str().expect("rest_to_rest"))
+        .collect();
+    assert_eq!(rests, ["velocity", "acceleration"]);
+    assert_eq!(results[1]["polynomial_degree"], 6);
+    for r in results {
+        assert_eq!(r["within_limits_true"], true, "{r}");
+        assert!(r["true_energy_j"].as_f64().is_some_and(|e| e > 0.0), "{r}");
+    }
+
+    let out = run(&["--degrees", "5", "--rest-to-rest", "acceleration"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("polynomial_degree"),
+        "{}",
+        stderr(&out)
+    );
+    let out = run(&["--rest-to-rest", "jerk"]);
+    assert_eq!(out.status.code(), Some(2));
+    let msg = stderr(&out);
+    assert!(
+        msg.contains("--rest-to-rest") && msg.contains("acceleration"),
+        "{msg}"
+    );
+}
+
 #[test]
 fn fk_and_ik_round_trip_through_json_lines() {
     let qs = [

@@ -10,6 +10,7 @@ use crate::energy::EnergyModel;
 use crate::experiment::families;
 use crate::identify::model::ModelDocument;
 use crate::planner::{DomainPolicy, OptimizerSpec};
+use crate::trajectory::RestToRest;
 
 /// Plans random moves of a robot with known dynamics in the quartic family and in richer
 /// degree-N families, scores every plan on the true dynamics and prints a Markdown table of
@@ -48,6 +49,11 @@ pub struct FamiliesArgs {
     /// Refinement iterations (default: the planner's).
     #[arg(long)]
     refine_iterations: Option<usize>,
+    /// End conditions of the richer degrees: velocity (zero end velocities, the default) or
+    /// acceleration (zero end velocities and accelerations; degrees 6 to 12). The quartic
+    /// column is always the paper's.
+    #[arg(long, value_name = "REST", default_value = "velocity")]
+    rest_to_rest: String,
     /// With --model or --fenced-like: whether plans may leave the model's coverage: auto
     /// (default: avoid for a black-box model, allow for a physical or grey-box one), avoid or
     /// allow.
@@ -116,6 +122,12 @@ pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
         })
         .transpose()?
         .unwrap_or_default();
+    let rest_to_rest = RestToRest::parse(&args.rest_to_rest).ok_or_else(|| {
+        CliError::input(format!(
+            "--rest-to-rest {:?}: expected velocity or acceleration",
+            args.rest_to_rest
+        ))
+    })?;
     let moves = families::random_moves(&robot, args.moves, (lo, hi), args.seed);
     let comparison = families::compare(
         &robot,
@@ -127,6 +139,7 @@ pub fn run(args: &FamiliesArgs) -> Result<(), CliError> {
             energy_model,
             optimizer,
             outside_model_domain,
+            rest_to_rest,
         },
     )
     .map_err(CliError::input)?;

@@ -63,6 +63,9 @@ pub fn random_moves(robot: &Robot, count: usize, range_s: (f64, f64), seed: u64)
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FamilyResult {
     pub polynomial_degree: usize,
+    /// End conditions: the quartic's are always `velocity`, the richer degrees' the
+    /// comparison's.
+    pub rest_to_rest: RestToRest,
     pub duration_s: f64,
     /// Energy the planning dynamics predicts, J.
     pub predicted_energy_j: f64,
@@ -155,10 +158,12 @@ pub struct PlanSettings {
     pub energy_model: EnergyModel,
     pub optimizer: OptimizerSpec,
     pub outside_model_domain: DomainPolicy,
+    /// End conditions of the richer degrees (the quartic's are zero end velocities).
+    pub rest_to_rest: RestToRest,
 }
 
-/// Plans every move with the quartic and each of `degrees` (velocity rest) on `planning`,
-/// scores them on `truth`.
+/// Plans every move with the quartic and each of `degrees` (with `settings.rest_to_rest`) on
+/// `planning`, scores them on `truth`.
 ///
 /// # Errors
 /// A plan that fails ([`PlanError`]), naming nothing more than the planner does.
@@ -174,6 +179,7 @@ pub fn compare(
         energy_model,
         optimizer,
         outside_model_domain,
+        rest_to_rest,
     } = settings;
     let power = PowerModel::new(robot, energy_model)?;
     let mut all_degrees = vec![4];
@@ -183,11 +189,15 @@ pub fn compare(
     for m in moves {
         let mut results: Vec<FamilyResult> = Vec::new();
         for &degree in &all_degrees {
-            let family =
-                PolyFamily::new(degree, RestToRest::Velocity).map_err(|e| PlanError::Invalid {
-                    field: crate::field::FieldPath::key("polynomial_degree"),
-                    reason: e.to_string(),
-                })?;
+            let rest = if degree == 4 {
+                RestToRest::Velocity
+            } else {
+                rest_to_rest
+            };
+            let family = PolyFamily::new(degree, rest).map_err(|e| PlanError::Invalid {
+                field: crate::field::FieldPath::key("polynomial_degree"),
+                reason: e.to_string(),
+            })?;
             let request = PlanRequest {
                 start: m.start.clone(),
                 goal: m.goal.clone(),
@@ -223,6 +233,7 @@ pub fn compare(
             let quartic_j = results.first().map_or(real.energy_j, |q| q.true_energy_j);
             results.push(FamilyResult {
                 polynomial_degree: degree,
+                rest_to_rest: rest,
                 duration_s: plan.duration_s,
                 predicted_energy_j: plan.energy_j,
                 true_energy_j: real.energy_j,
@@ -286,8 +297,17 @@ pub fn render_markdown(c: &FamilyComparison) -> String {
         return String::new();
     };
     let degrees: Vec<usize> = first.results.iter().map(|r| r.polynomial_degree).collect();
+    let acceleration_rest = first
+        .results
+        .iter()
+        .any(|r| r.rest_to_rest == RestToRest::Acceleration);
+    let rest = if acceleration_rest {
+        ", the richer degrees with zero end accelerations too"
+    } else {
+        ""
+    };
     let mut md = format!(
-        "Energy model `{}`; true energy, J (saving against the quartic optimum).\n\n| move | T, s |",
+        "Energy model `{}`{rest}; true energy, J (saving against the quartic optimum).\n\n| move | T, s |",
         c.energy_model.name()
     );
     for d in &degrees {

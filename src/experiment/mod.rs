@@ -31,8 +31,8 @@ use crate::planner::{
 };
 use crate::plot::{self, Panel, Series};
 use crate::robot::Robot;
-use crate::trajectory::PolyFamily;
 use crate::trajectory::Trajectory;
+use crate::trajectory::{PolyFamily, RestToRest};
 
 /// Errors of the experiment.
 #[derive(Debug, Error)]
@@ -394,6 +394,7 @@ pub fn run(
                 ..config.planner
             },
             outside_model_domain: DomainPolicy::default(),
+            rest_to_rest: RestToRest::Velocity,
         },
     )
     .map_err(|source| ExperimentError::Plan {

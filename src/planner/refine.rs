@@ -68,13 +68,23 @@ pub(super) const STAGES: [(f64, f64); 3] = [(1e2, 0.5), (1e4, 0.25), (1e6, 0.25)
 /// Bisection steps of the pull-back towards the start.
 const PULL_BACK_STEPS: usize = 16;
 /// Length of the search's first step, in its whitened coordinates, per unit of
-/// `1 + sum_j |q1_j - q0_j|`. Measured on 120 random moves of the reference robot
-/// (`bench-families --moves 10 --degrees 8`, seeds 1 to 12, 100 iterations; README, "Richer
-/// trajectory families"), known dynamics: 0.02 (the step chosen for raw coefficients) 157,269.9 J
-/// in total, 0.05 +1.4 %, 0.01 -0.8 %, 0.005 -1.1 %, 0.002 -1.1 % at a longer solve time; and
-/// at 0.005 a grey-box model right along every plan came within 2 % of the known-dynamics plan
-/// on all 120 moves, against 111 at 0.02 (the searches ended in the same optimum more often).
-const FIRST_STEP: f64 = 0.005;
+/// `1 + sum_j |q1_j - q0_j|`, by the family's end conditions. Measured with known dynamics
+/// (README, "Richer trajectory families"):
+/// - zero end velocities, 120 random moves of the reference robot (`bench-families --moves 10
+///   --degrees 8`, seeds 1 to 12, 100 iterations): 0.02 (the step chosen for raw coefficients)
+///   157,269.9 J in total, 0.05 +1.4 %, 0.01 -0.8 %, 0.005 -1.1 %, 0.002 -1.1 % at a longer
+///   solve time; at 0.005 a grey-box model right along every plan came within 2 % of the
+///   known-dynamics plan on all 120 moves, against 111 at 0.02 (the searches end in the same
+///   optimum more often);
+/// - zero end velocities and accelerations, 60 moves (`--rest-to-rest acceleration --degrees
+///   6,8,10`, seeds 1 to 6): 0.005 was 1.1 %, 1.1 % and 3.0 % above 0.02 at degrees 6, 8 and
+///   10, and 0.01, 0.05 and 0.1 within -0.2 % to +1.1 % of it, so it keeps 0.02.
+fn first_step(rest: RestToRest) -> f64 {
+    match rest {
+        RestToRest::Velocity => 0.005,
+        RestToRest::Acceleration => 0.02,
+    }
+}
 
 /// Half-width of the band the searches ramp Coulomb friction across ([`ReversalRamp`]), as a
 /// fraction of the move's largest mean joint speed `max_j |q1_j - q0_j| / tf`. Measured on 60
@@ -180,7 +190,7 @@ pub(super) fn refine<'a>(
         (objective, share)
     });
     let settings = LbfgsSettings {
-        first_step: FIRST_STEP
+        first_step: first_step(family.rest())
             * (1.0 + q0.iter().zip(&q1).map(|(a, b)| (b - a).abs()).sum::<f64>()),
         max_iterations: budget,
         ..LbfgsSettings::default()
