@@ -400,6 +400,13 @@ pub struct PlanSample {
 /// An energy-optimal plan.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Plan {
+    /// Joint positions the move starts from and ends at, rad (for a pose, those of the
+    /// inverse-kinematics branch chosen). Absent from plans stored before they were reported;
+    /// the polynomials give them at `t = 0` and `t = duration_s`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub start: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub goal: Vec<f64>,
     pub duration_s: f64,
     /// Degree of the trajectory family (4: the paper's quartic).
     #[serde(default = "quartic_degree")]
@@ -925,6 +932,8 @@ fn plan_within(
         .domain()
         .map(|d| domain_report(&[&best], d, limits.policy, within_ranges));
     Ok(Plan {
+        start: req.start.clone(),
+        goal: req.goal.clone(),
         duration_s: tf,
         polynomial_degree: req.family.degree(),
         rest_to_rest: req.family.rest(),

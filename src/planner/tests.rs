@@ -34,6 +34,8 @@ fn plan_meets_boundary_conditions_and_limits() {
     let (robot, model) = setup();
     let req = request(DurationSpec::Fixed(3.0));
     let plan = plan(&robot, &model, &req, None).unwrap();
+    // The document names its ends, which its polynomials meet.
+    assert_eq!((&plan.start, &plan.goal), (&req.start, &req.goal));
     let traj = plan.trajectory().unwrap();
     let (mut q, mut qd, mut qdd) = (vec![0.0; 6], vec![0.0; 6], vec![0.0; 6]);
     traj.eval(0.0, &mut q, &mut qd, &mut qdd).unwrap();

@@ -23,6 +23,15 @@ async fn the_readme_request_works_on_a_fresh_store() {
     assert_eq!(plan["dynamics"], "model");
     assert_eq!(plan["model_version"], 1);
     assert_eq!(plan["duration_s"], 3.0);
+    let joints = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(joints(&plan["start"]), joints(&body["start"]));
+    assert_eq!(joints(&plan["goal"]), joints(&body["goal"]));
     assert_eq!(plan["solver"]["algorithm"], "iwoa");
     assert_eq!(
         plan["solver"]["population"],
@@ -915,6 +924,9 @@ async fn a_pose_goal_is_planned_on_every_branch_and_the_least_energy_one_chosen(
         .map(|b| b["energy_j"].as_f64().unwrap())
         .fold(f64::INFINITY, f64::min);
     assert_eq!(plan["energy_j"].as_f64().unwrap(), least);
+    // The document's ends are the start asked for and the chosen branch's joint vector.
+    assert_eq!(plan["start"], body["start"]);
+    assert_eq!(plan["goal"], compared[chosen]["goal"]);
     for b in compared {
         assert_eq!(b["start"], body["start"]);
         assert_eq!(b["goal"].as_array().unwrap().len(), 6);
