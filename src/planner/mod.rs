@@ -363,8 +363,10 @@ pub struct RefinementReport {
     /// Whether the refined member was kept (false: the start was better or the refinement found
     /// no member within the limits).
     pub accepted: bool,
-    /// Scale of the search's result, towards the zero shape (the cubic; the quintic with
-    /// acceleration rest), that the exact limit check kept (1: the search's result itself).
+    /// Scale of the step towards the search's result that the exact limit check kept, from
+    /// the feasible anchor whose pull-back was best (the zero shape, i.e. the cubic or, with
+    /// acceleration rest, the quintic; the start; or an earlier stage's result); 1: the
+    /// search's result itself.
     pub kept_fraction: f64,
 }
 
@@ -1202,27 +1204,38 @@ pub(super) fn search_beside<R: Send>(
                 o.refine_iterations,
                 cancel,
             )?
-            .map(|r| {
-                let a = assess(robot, dynamics, power, &r.trajectory);
-                (r, a)
-            });
+            .map(|r| -> Result<_, PlanError> {
+                // The candidate within every limit with the least energy, exactly.
+                let mut best: Option<(Trajectory, Assessment, f64)> = None;
+                for (t, kept) in r.candidates {
+                    let a = assess(robot, dynamics, power, &t)?;
+                    if a.within_limits && best.as_ref().is_none_or(|b| a.energy_j < b.1.energy_j) {
+                        best = Some((t, a, kept));
+                    }
+                }
+                Ok((r.iterations, r.evaluations, best))
+            })
+            .transpose()?;
             let start_energy_j = start_assessment.energy_j;
             match refined {
-                Some((r, Ok(a))) if a.within_limits && a.energy_j < start_energy_j => {
+                Some((iterations, evaluations, Some((t, a, kept))))
+                    if a.energy_j < start_energy_j =>
+                {
                     let report = RefinementReport {
-                        iterations: r.iterations,
-                        evaluations: r.evaluations,
+                        iterations,
+                        evaluations,
                         start_energy_j,
                         improvement_percent: 100.0 * (start_energy_j - a.energy_j) / start_energy_j,
                         accepted: true,
-                        kept_fraction: r.kept,
+                        kept_fraction: kept,
                     };
-                    (r.trajectory, a, Some(report))
+                    (t, a, Some(report))
                 }
-                Some((_, Err(e))) => return Err(e),
                 other => {
-                    let (iterations, evaluations, kept_fraction) =
-                        other.map_or((0, 0, 0.0), |(r, _)| (r.iterations, r.evaluations, r.kept));
+                    let (iterations, evaluations, kept_fraction) = other
+                        .map_or((0, 0, 0.0), |(i, e, best)| {
+                            (i, e, best.map_or(0.0, |(_, _, kept)| kept))
+                        });
                     let report = RefinementReport {
                         iterations,
                         evaluations,

@@ -17,9 +17,11 @@
 //! 3. Exact check: the result's position, velocity, acceleration (and jerk) extrema come from
 //!    real-root isolation; if any limit is broken (the penalty lets the search lean a little
 //!    past a binding limit, and the penalty looks at 97 phases only), the result is pulled back
-//!    along the segment towards the zero shape (the cubic, or the quintic), which is feasible:
-//!    every kinematic limit is convex in the coefficients at a fixed duration, so the feasible
-//!    part of the segment is an interval, and its end nearest the result is found by bisection.
+//!    along the segment from each feasible anchor (the zero shape, the cubic or the quintic,
+//!    which is feasible whenever the move is; the start; the earlier stages' results): every
+//!    kinematic limit is convex in the coefficients at a fixed duration, so the feasible part
+//!    of such a segment is an interval, and its end nearest the result is found by bisection.
+//!    The caller scores the candidates exactly and keeps the best.
 //!
 //! **Coordinates.** Neighbouring Bernstein functions overlap (every one is non-negative and
 //! spans the whole move), so in raw coefficients the objective has long narrow valleys along
@@ -110,13 +112,15 @@ pub(super) fn reversal_band(q0: &[f64], q1: &[f64], tf: f64) -> f64 {
     REVERSAL_BAND * speed
 }
 
-/// The refined trajectory and how the search went.
+/// The refinement's members within the kinematic limits and how the search went.
 pub(super) struct Refined {
-    pub trajectory: Trajectory,
+    /// The search's result alone if it is within the limits; otherwise its pull-back from
+    /// each anchor, with the scale of the step from the anchor towards the result that the
+    /// limits allowed (1: the result itself). The caller scores them exactly and keeps the
+    /// best.
+    pub candidates: Vec<(Trajectory, f64)>,
     pub iterations: usize,
     pub evaluations: u64,
-    /// Scale of the search's result towards the zero shape that the limits allowed (1: all).
-    pub kept: f64,
 }
 
 /// The shape coefficients of `start` in `family` (joint after joint).
@@ -199,49 +203,81 @@ pub(super) fn refine<'a>(
     let whitening = Whitening::repeated(&family.velocity_gram(), family.free(), start.dof())
         .unwrap_or_else(|| Whitening::identity(c0.len()));
     let stages = stages.map(|(objective, share)| (whitening.wrap(objective), share));
+    // Every stage's result, for the anchors of the pull-back below.
+    let mut stage_results: Vec<Vec<f64>> = Vec::new();
     let searched = lbfgs::continuation(
         stages,
         &whitening.to_whitened(&c0),
         &settings,
         cancel,
-        |_| Ok::<_, PlanError>(()),
+        |stage| {
+            stage_results.push(whitening.from_whitened(&stage.x));
+            Ok::<_, PlanError>(())
+        },
     )?;
     if searched.cancelled {
         return Err(PlanError::Cancelled);
     }
     let (iterations, evaluations) = (searched.iterations, searched.evaluations);
     let c1 = whitening.from_whitened(&searched.x);
-    // The pull-back goes towards the zero shape (the cubic; the quintic with acceleration
-    // rest), which lies strictly inside the limits whenever the move is feasible at all: the
-    // quartic optimum itself often sits on a limit, and a segment from a point on a limit to a
-    // point just past it may hold no other feasible point.
-    let member = |lambda: f64| {
-        let c: Vec<f64> = c1.iter().map(|b| lambda * b).collect();
-        Trajectory::member(&family, &q0, &q1, &c, tf).ok()
-    };
-    let feasible = |t: &Trajectory| ratings.kinematics_respected(t);
-    let (trajectory, kept) = match member(1.0) {
-        Some(t) if feasible(&t) => (t, 1.0),
-        _ => {
-            let (mut lo, mut hi) = (0.0, 1.0);
-            for _ in 0..PULL_BACK_STEPS {
-                let mid = 0.5 * (lo + hi);
-                if member(mid).is_some_and(|t| feasible(&t)) {
+    let member = |c: &[f64]| Trajectory::member(&family, &q0, &q1, c, tf).ok();
+    let feasible = |c: &[f64]| member(c).filter(|t| ratings.kinematics_respected(t));
+    if let Some(t) = feasible(&c1) {
+        return Ok(Some(Refined {
+            candidates: vec![(t, 1.0)],
+            iterations,
+            evaluations,
+        }));
+    }
+    // The result breaks a limit (the penalty lets the search lean a little past a binding
+    // one): pull it back along the segment from each feasible anchor, by bisection (every
+    // kinematic limit is convex in the coefficients, so the feasible part of a segment from a
+    // feasible point is an interval). The anchors: the zero shape (the cubic; the quintic with
+    // acceleration rest), strictly inside the limits whenever the move is feasible at all; the
+    // start, which often sits on a limit; and every earlier stage's result inside the limits.
+    // The zero shape alone can keep little: where the cubic passes close to a limit (a move
+    // ending at the edge of a model's data fence) the segment from it leaves the limits early,
+    // and one such move of the shipped cycle kept 0.78 of its result and 0.1 % of its 15 %
+    // gain.
+    let mut anchors = vec![vec![0.0; c1.len()], c0.clone()];
+    anchors.extend(
+        stage_results
+            .iter()
+            .take(stage_results.len().saturating_sub(1))
+            .cloned(),
+    );
+    let mut candidates = Vec::new();
+    for anchor in &anchors {
+        let Some(at_anchor) = feasible(anchor) else {
+            continue;
+        };
+        let blend = |lambda: f64| -> Vec<f64> {
+            anchor
+                .iter()
+                .zip(&c1)
+                .map(|(a, b)| a + lambda * (b - a))
+                .collect()
+        };
+        let (mut lo, mut hi) = (0.0, 1.0);
+        let mut kept = at_anchor;
+        for _ in 0..PULL_BACK_STEPS {
+            let mid = 0.5 * (lo + hi);
+            match feasible(&blend(mid)) {
+                Some(t) => {
                     lo = mid;
-                } else {
-                    hi = mid;
+                    kept = t;
                 }
-            }
-            match member(lo) {
-                Some(t) if feasible(&t) => (t, lo),
-                _ => return Ok(None),
+                None => hi = mid,
             }
         }
-    };
+        candidates.push((kept, lo));
+    }
+    if candidates.is_empty() {
+        return Ok(None);
+    }
     Ok(Some(Refined {
-        trajectory,
+        candidates,
         iterations,
         evaluations,
-        kept,
     }))
 }
