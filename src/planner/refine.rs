@@ -247,7 +247,11 @@ pub(super) fn refine<'a>(
             .cloned(),
     );
     let mut candidates = Vec::new();
-    for anchor in &anchors {
+    for (i, anchor) in anchors.iter().enumerate() {
+        // With acceleration rest the start is the zero shape.
+        if anchors[..i].contains(anchor) {
+            continue;
+        }
         let Some(at_anchor) = feasible(anchor) else {
             continue;
         };
