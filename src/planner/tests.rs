@@ -301,6 +301,39 @@ fn the_degree_8_refinement_improves_a_plan_from_the_shipped_model() {
     );
 }
 
+/// A refinement result past a limit is pulled back from the anchor that keeps most of it. The
+/// shipped pick-and-place cycle's last segment (from the place waypoint home, at the duration
+/// its 12 s degree-8 cycle gives it), planned from the shipped model inside its data: the move
+/// ends at the edge of the data fence, where the cubic has almost no room, so the pull-back
+/// from the cubic alone kept 0.78 of the result and 0.13 % of its gain; from the best anchor it
+/// keeps 13 %.
+#[test]
+fn a_refinement_past_a_fence_edge_keeps_its_gain() {
+    let (robot, _) = setup();
+    let model = crate::identify::model::ModelDocument::from_json(include_str!(
+        "../../fixtures/models/food-robot-6dof.json"
+    ))
+    .unwrap();
+    let mut req = request(DurationSpec::Fixed(3.737_500_000_000_000_3));
+    req.optimizer = OptimizerSpec::default();
+    req.start = vec![-0.5, 0.9, -0.2, -0.1, 0.7, -0.4];
+    req.goal = vec![0.0, 0.3, -0.6, 0.0, 0.4, 0.0];
+    req.sample_period_s = None;
+    req.family = PolyFamily::new(8, RestToRest::Velocity).unwrap();
+    let planned = plan(&robot, &model, &req, None).unwrap();
+    let refinement = planned.solver.refinement.as_ref().unwrap();
+    assert!(refinement.accepted, "{refinement:?}");
+    assert!(
+        refinement.kept_fraction < 1.0,
+        "the case is a pull-back: {refinement:?}"
+    );
+    assert!(
+        refinement.improvement_percent > 10.0,
+        "the refinement gained only {} %",
+        refinement.improvement_percent
+    );
+}
+
 /// Two basins, at (0, 0, c) with value 0.1 and at (1, 1, c) with value 0: from the first no
 /// single coordinate can move without a loss, so the coordinate polish stays, while the pair
 /// grid finds the second (a point of its grid) and never makes anything worse.
