@@ -381,8 +381,8 @@ fn the_default_batch_is_the_states_one_by_one() {
     );
 }
 
-/// The shipped RBF model (`fixtures/models`).
-fn shipped_model() -> crate::identify::model::ModelDocument {
+/// The shipped RBF model (`fixtures/models`); the planner's tests plan from it too.
+pub(crate) fn shipped_model() -> crate::identify::model::ModelDocument {
     crate::identify::model::ModelDocument::from_json(include_str!(
         "../../fixtures/models/food-robot-6dof.json"
     ))

@@ -239,13 +239,10 @@ pub(super) fn refine<'a>(
     // ending at the edge of a model's data fence) the segment from it leaves the limits early,
     // and one such move of the shipped cycle kept 0.78 of its result and 0.1 % of its 15 %
     // gain.
+    // The last stage's result is the search's result itself.
+    stage_results.pop();
     let mut anchors = vec![vec![0.0; c1.len()], c0.clone()];
-    anchors.extend(
-        stage_results
-            .iter()
-            .take(stage_results.len().saturating_sub(1))
-            .cloned(),
-    );
+    anchors.extend(stage_results);
     let mut candidates = Vec::new();
     for (i, anchor) in anchors.iter().enumerate() {
         // With acceleration rest the start is the zero shape.

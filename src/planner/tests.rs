@@ -254,10 +254,7 @@ fn reported_energy_agrees_with_dense_integration() {
 #[test]
 fn the_plan_does_not_depend_on_the_thread_count() {
     let (robot, _) = setup();
-    let model = crate::identify::model::ModelDocument::from_json(include_str!(
-        "../../fixtures/models/food-robot-6dof.json"
-    ))
-    .unwrap();
+    let model = crate::dynamics::tests::shipped_model();
     for duration in [DurationSpec::Fixed(3.0), DurationSpec::Range(1.0, 8.0)] {
         let req = request(duration);
         let on = |threads: usize| {
@@ -283,10 +280,7 @@ fn the_plan_does_not_depend_on_the_thread_count() {
 #[test]
 fn the_degree_8_refinement_improves_a_plan_from_the_shipped_model() {
     let (robot, _) = setup();
-    let model = crate::identify::model::ModelDocument::from_json(include_str!(
-        "../../fixtures/models/food-robot-6dof.json"
-    ))
-    .unwrap();
+    let model = crate::dynamics::tests::shipped_model();
     let mut req = request(DurationSpec::Fixed(3.0));
     req.sample_period_s = None;
     req.outside_model_domain = DomainPolicy::Allow;
@@ -310,10 +304,7 @@ fn the_degree_8_refinement_improves_a_plan_from_the_shipped_model() {
 #[test]
 fn a_refinement_past_a_fence_edge_keeps_its_gain() {
     let (robot, _) = setup();
-    let model = crate::identify::model::ModelDocument::from_json(include_str!(
-        "../../fixtures/models/food-robot-6dof.json"
-    ))
-    .unwrap();
+    let model = crate::dynamics::tests::shipped_model();
     let mut req = request(DurationSpec::Fixed(3.737_500_000_000_000_3));
     req.optimizer = OptimizerSpec::default();
     req.start = vec![-0.5, 0.9, -0.2, -0.1, 0.7, -0.4];
