@@ -97,7 +97,7 @@ fn model_evaluation(c: &mut Criterion) {
                 black_box(tau[0])
             })
         });
-        // The search's ranking evaluation (single-precision Gaussians).
+        // The search's ranking evaluation (single precision).
         group.bench_function(format!("batch_{len}_states_ranking"), |b| {
             b.iter(|| {
                 let states = StateBatch::new(n, len, &q, &qd, &qdd);

@@ -267,8 +267,8 @@ pub enum BatchKind {
     Plain,
     /// For ranking candidates in a gradient-free search: an implementation may trade the last
     /// digits and smoothness in the state for speed, so callers never difference it, and they
-    /// evaluate their final choice with [`Plain`](Self::Plain). The RBF identifier evaluates its
-    /// Gaussians in single precision here (about 2e-5 of `1 + |tau|`, a hundredth of its test
+    /// evaluate their final choice with [`Plain`](Self::Plain). The RBF identifier evaluates in
+    /// single precision here, every step (about 1e-4 of `1 + |tau|`, an eighth of its test
     /// error).
     Ranking,
     /// The same torques as [`Plain`](Self::Plain), where some rows of states are known to repeat

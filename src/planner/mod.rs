@@ -1097,7 +1097,7 @@ pub(super) fn search_beside<R: Send>(
         smooth,
     };
     // The swarm, the pair grid and both sweeps rank candidates without differencing, on the
-    // model's ranking evaluation (single-precision kernels for the RBF identifier); the
+    // model's ranking evaluation (single precision for the RBF identifier); the
     // refinement and every reported figure use the full evaluation.
     let ranking = crate::dynamics::Ranking(dynamics);
     let ranked = |panels, points| {

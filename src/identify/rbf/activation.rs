@@ -6,13 +6,15 @@
 //! [`PAD`](super::gemm::PAD)); column `d` of an input block is input `d` of every state.
 //! Squared distances come from one matrix product, `|x'|^2 + |c'|^2 - 2 x' c'^T` (primes:
 //! scaled by the input weights): on inputs normalised to about [-1, 1] this loses at most a few
-//! 1e-15 absolutely to cancellation (clamped at zero), far below any model's error and the same
-//! for every state. The kernel is fixed per neuron, so the element-wise loops run over all
+//! 1e-15 absolutely to cancellation in double precision (about 1e-6 in single; clamped at
+//! zero), far below any model's error and the same for every state. The layers are written
+//! once for both precisions ([`Real`]); their constants are built in double precision and
+//! rounded ([`LayerPrep::cast`]). The kernel is fixed per neuron, so the element-wise loops run over all
 //! states of a column and vectorise ([`fastmath`] is branch-free).
 
 use super::fastmath;
-use super::gemm::{Isa, gemm};
-use super::model::{Accuracy, HiddenLayer, Kernel};
+use super::gemm::{Isa, Real, gemm};
+use super::model::{HiddenLayer, Kernel};
 
 /// The product kernels and the rows of a block: every product of a block goes through it.
 #[derive(Debug, Clone, Copy)]
@@ -20,48 +22,21 @@ pub(super) struct Ctx<const WIDE: bool, const FMA: bool> {
     pub isa: Isa<WIDE, FMA>,
     /// Rows per column (the states, padded).
     pub ld: usize,
-    /// How the kernels are evaluated.
-    pub accuracy: Accuracy,
 }
 
 impl<const WIDE: bool, const FMA: bool> Ctx<WIDE, FMA> {
     /// `c = a b` for `a` of `k` columns and `b` a `k x m` row-major constant.
     #[inline(always)]
-    pub fn gemm(self, c: &mut [f64], a: &[f64], b: &[f64], k: usize, m: usize) {
+    pub fn gemm<T: Real>(self, c: &mut [T], a: &[T], b: &[T], k: usize, m: usize) {
         gemm(self.isa, c, a, b, self.ld, k, m);
-    }
-
-    /// `col = e^(-s/2)` for `s = max(col + n + cn, 0) inv`, in single precision
-    /// ([`fastmath::single`]): on 16 lanes with AVX-512, 8 with AVX2, else as the compiler
-    /// vectorises it.
-    #[inline(always)]
-    fn gaussians(self, col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
-        #[cfg(target_arch = "x86_64")]
-        if WIDE {
-            // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; columns are `ld` long, a
-            // multiple of 8, and so is `n`.
-            unsafe { fastmath::single::gaussians_avx512(col, &n[..col.len()], cn, inv) };
-            return;
-        }
-        #[cfg(target_arch = "x86_64")]
-        if FMA {
-            // SAFETY: `Isa<_, true>` proves AVX2 and FMA; columns are `ld` long, a multiple
-            // of 8, and so is `n`.
-            unsafe { fastmath::single::gaussians_avx2(col, &n[..col.len()], cn, inv) };
-            return;
-        }
-        for (o, n) in col.iter_mut().zip(n) {
-            let s = ((*o + n + cn).max(0.0) * inv) as f32;
-            *o = f64::from(fastmath::single::exp(-0.5 * s));
-        }
     }
 }
 
 /// `offset_d + scale * (...)`: how [`LayerPrep::contract_gradients`] lands in its output.
 #[derive(Debug, Clone, Copy)]
-pub(super) struct Affine<'a> {
-    pub scale: f64,
-    pub offset: &'a [f64],
+pub(super) struct Affine<'a, T> {
+    pub scale: T,
+    pub offset: &'a [T],
 }
 
 /// Constants of one hidden layer for blocks of states, computed when a model (or a structure
@@ -71,47 +46,47 @@ pub(super) struct Affine<'a> {
 /// [`Run`]s of consecutive neurons sharing one weight vector (the chain form's groups), each
 /// over the inputs of nonzero weight only.
 #[derive(Debug, Clone, PartialEq)]
-pub(super) struct LayerPrep {
+pub(super) struct LayerPrep<T = f64> {
     pub dim: usize,
     pub neurons: usize,
     /// `1 / sigma_j^2`.
-    inv_s2: Vec<f64>,
+    inv_s2: Vec<T>,
     kernels: Vec<Kernel>,
     /// The layer's input weights (ones if it has none; unused with weights per neuron).
-    w: Vec<f64>,
+    w: Vec<T>,
     /// `wh_d = w_d^2 / half_d`: the activation gradient with respect to `q_d` is
     /// `grad_jd = f_j wh_d (x_d - c_jd)` (`f_j = 2 psi_j' / sigma_j^2`, the chain rule
     /// through the input weights and the normalisation).
-    wh: Vec<f64>,
+    wh: Vec<T>,
     /// `-2 w_d c_jd` (weighted centres), `dim x neurons` row-major: the right factor of the
     /// distance product.
-    cw_t: Vec<f64>,
+    cw_t: Vec<T>,
     /// `|c'_j|^2`.
-    cn: Vec<f64>,
+    cn: Vec<T>,
     /// The centres, `neurons x dim` and `dim x neurons` row-major.
-    centres: Vec<f64>,
-    centres_t: Vec<f64>,
+    centres: Vec<T>,
+    centres_t: Vec<T>,
     /// `w_jd^2 / half_d` of every neuron, `neurons x dim` row-major.
-    grad_scale: Vec<f64>,
+    grad_scale: Vec<T>,
     /// Per neuron: the runs (empty otherwise).
-    runs: Vec<Run>,
+    runs: Vec<Run<T>>,
 }
 
 /// Neurons `j0..j1` of a layer with weights per neuron that share one weight vector.
 #[derive(Debug, Clone, PartialEq)]
-struct Run {
+struct Run<T = f64> {
     j0: usize,
     j1: usize,
     /// The inputs of nonzero weight, their weights and `w_d^2 / half_d`.
     dims: Vec<usize>,
-    w: Vec<f64>,
-    wh: Vec<f64>,
+    w: Vec<T>,
+    wh: Vec<T>,
     /// `-2 w_d c_jd` over `dims`, `k x len` row-major, and `|c'_j|^2`.
-    cw_t: Vec<f64>,
-    cn: Vec<f64>,
+    cw_t: Vec<T>,
+    cn: Vec<T>,
     /// The centres over `dims`, `len x k` and `k x len` row-major.
-    c: Vec<f64>,
-    c_t: Vec<f64>,
+    c: Vec<T>,
+    c_t: Vec<T>,
 }
 
 /// `f a^T` of a row-major `rows x cols` matrix, row-major `cols x rows`.
@@ -220,6 +195,55 @@ impl LayerPrep {
         prep
     }
 
+    /// The same constants rounded to the precision `U`.
+    pub fn cast<U: Real>(&self) -> LayerPrep<U> {
+        let c = |v: &[f64]| v.iter().map(|&x| U::of(x)).collect::<Vec<U>>();
+        LayerPrep {
+            dim: self.dim,
+            neurons: self.neurons,
+            inv_s2: c(&self.inv_s2),
+            kernels: self.kernels.clone(),
+            w: c(&self.w),
+            wh: c(&self.wh),
+            cw_t: c(&self.cw_t),
+            cn: c(&self.cn),
+            centres: c(&self.centres),
+            centres_t: c(&self.centres_t),
+            grad_scale: c(&self.grad_scale),
+            runs: self
+                .runs
+                .iter()
+                .map(|r| Run {
+                    j0: r.j0,
+                    j1: r.j1,
+                    dims: r.dims.clone(),
+                    w: c(&r.w),
+                    wh: c(&r.wh),
+                    cw_t: c(&r.cw_t),
+                    cn: c(&r.cn),
+                    c: c(&r.c),
+                    c_t: c(&r.c_t),
+                })
+                .collect(),
+        }
+    }
+
+    /// Neuron `j`'s gradient with respect to the positions, `grad_jd = f_j (w_jd^2 / half_d)
+    /// (x_d - c_jd)`, into `out[..dim]`, for its slope factor `f` and inputs `x(d)`.
+    #[inline]
+    pub fn gradient(&self, j: usize, f: f64, x: impl Fn(usize) -> f64, out: &mut [f64]) {
+        let dim = self.dim;
+        let (scale, c) = (
+            &self.grad_scale[j * dim..(j + 1) * dim],
+            &self.centres[j * dim..(j + 1) * dim],
+        );
+        for d in 0..dim {
+            out[d] = f * scale[d] * (x(d) - c[d]);
+        }
+    }
+}
+
+impl<T: Real> LayerPrep<T> {
     fn per_neuron(&self) -> bool {
         !self.runs.is_empty()
     }
@@ -232,19 +256,19 @@ impl LayerPrep {
     pub fn activations<const WIDE: bool, const FMA: bool>(
         &self,
         ctx: Ctx<WIDE, FMA>,
-        x: &[f64],
-        act: &mut [f64],
-        xw: &mut [f64],
-        mut slope: Option<&mut [f64]>,
+        x: &[T],
+        act: &mut [T],
+        xw: &mut [T],
+        mut slope: Option<&mut [T]>,
     ) {
         let (dim, nn, ld) = (self.dim, self.neurons, ctx.ld);
         let xw = &mut xw[..(dim + 1) * ld];
         let (xw, xn) = xw.split_at_mut(dim * ld);
-        act[..ld].fill(1.0);
+        act[..ld].fill(T::ONE);
         if self.per_neuron() {
             for run in &self.runs {
                 let k = run.dims.len();
-                xn.fill(0.0);
+                xn.fill(T::ZERO);
                 for (i, (&d, &w)) in run.dims.iter().zip(&run.w).enumerate() {
                     for ((o, n), &xv) in xw[i * ld..(i + 1) * ld]
                         .iter_mut()
@@ -259,13 +283,13 @@ impl LayerPrep {
                 if k > 0 {
                     ctx.gemm(cols, &xw[..k * ld], &run.cw_t, k, run.j1 - run.j0);
                 } else {
-                    cols.fill(0.0);
+                    cols.fill(T::ZERO);
                 }
                 self.finish(ctx, run.j0, &run.cn, act, xn, slope.as_deref_mut());
             }
             return;
         }
-        xn.fill(0.0);
+        xn.fill(T::ZERO);
         for (d, &w) in self.w.iter().enumerate() {
             for ((o, n), &xv) in xw[d * ld..(d + 1) * ld]
                 .iter_mut()
@@ -283,54 +307,60 @@ impl LayerPrep {
     /// Turns the distance products of neurons `j0 .. j0 + cn.len()` (columns `1 + j` of `act`)
     /// into activations, and their slopes' gradient factors into `slope` if given.
     ///
-    /// With [`Accuracy::Single`] the Gaussians (most neurons of a trained model) are
-    /// evaluated in single precision, the other kernels as with [`Accuracy::Full`].
+    /// In single precision the Gaussians (most neurons of a trained model) have their own
+    /// vector kernels ([`Real::gaussians`]); the other kernels are evaluated in double
+    /// precision and rounded.
     #[inline(always)]
     fn finish<const WIDE: bool, const FMA: bool>(
         &self,
         ctx: Ctx<WIDE, FMA>,
         j0: usize,
-        cn: &[f64],
-        act: &mut [f64],
-        xn: &[f64],
-        mut slope: Option<&mut [f64]>,
+        cn: &[T],
+        act: &mut [T],
+        xn: &[T],
+        mut slope: Option<&mut [T]>,
     ) {
         let ld = ctx.ld;
         for (j, &cn) in (j0..).zip(cn) {
             let col = &mut act[(1 + j) * ld..(2 + j) * ld];
             let inv = self.inv_s2[j];
             let kernel = self.kernels[j];
-            if ctx.accuracy == Accuracy::Single && kernel == Kernel::Gaussian {
-                ctx.gaussians(col, xn, cn, inv);
+            if T::SINGLE && kernel == Kernel::Gaussian {
+                T::gaussians(ctx.isa, col, xn, cn, inv);
                 // psi' = -psi / 2, so 2 psi' / sigma^2 = -psi inv.
                 if let Some(slope) = slope.as_deref_mut() {
-                    for (f, a) in slope[j * ld..(j + 1) * ld].iter_mut().zip(col.iter()) {
-                        *f = -inv * a;
+                    let minus = T::ZERO - inv;
+                    for (f, &a) in slope[j * ld..(j + 1) * ld].iter_mut().zip(col.iter()) {
+                        *f = minus * a;
                     }
                 }
                 continue;
             }
-            for (o, n) in col.iter_mut().zip(xn.iter()) {
-                *o = (*o + n + cn).max(0.0) * inv;
+            for (o, &n) in col.iter_mut().zip(xn.iter()) {
+                *o = (*o + n + cn).max(T::ZERO) * inv;
             }
             match slope.as_deref_mut() {
                 None => match kernel {
-                    Kernel::Gaussian => col.iter_mut().for_each(|o| *o = fastmath::exp(-0.5 * *o)),
+                    Kernel::Gaussian => col
+                        .iter_mut()
+                        .for_each(|o| *o = T::of(fastmath::exp(-0.5 * o.f64()))),
                     Kernel::InverseMultiquadric => col
                         .iter_mut()
-                        .for_each(|o| *o = fastmath::inv_sqrt(1.0 + *o)),
-                    Kernel::InverseQuadratic => col.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o)),
+                        .for_each(|o| *o = T::of(fastmath::inv_sqrt(1.0 + o.f64()))),
+                    Kernel::InverseQuadratic => col
+                        .iter_mut()
+                        .for_each(|o| *o = T::of(1.0 / (1.0 + o.f64()))),
                 },
                 Some(slope) => {
                     let f = &mut slope[j * ld..(j + 1) * ld];
-                    let two = 2.0 * inv;
+                    let two = T::of(2.0) * inv;
                     // One loop per kernel, so that each vectorises on its own.
                     macro_rules! with_slope {
                         ($k:expr) => {
                             for (o, fo) in col.iter_mut().zip(f.iter_mut()) {
-                                let (a, sl) = $k.eval_with_slope(*o);
-                                *o = a;
-                                *fo = two * sl;
+                                let (a, sl) = $k.eval_with_slope(o.f64());
+                                *o = T::of(a);
+                                *fo = two * T::of(sl);
                             }
                         };
                     }
@@ -344,20 +374,6 @@ impl LayerPrep {
         }
     }
 
-    /// Neuron `j`'s gradient with respect to the positions, `grad_jd = f_j (w_jd^2 / half_d)
-    /// (x_d - c_jd)`, into `out[..dim]`, for its slope factor `f` and inputs `x(d)`.
-    #[inline]
-    pub fn gradient(&self, j: usize, f: f64, x: impl Fn(usize) -> f64, out: &mut [f64]) {
-        let dim = self.dim;
-        let (scale, c) = (
-            &self.grad_scale[j * dim..(j + 1) * dim],
-            &self.centres[j * dim..(j + 1) * dim],
-        );
-        for d in 0..dim {
-            out[d] = f * scale[d] * (x(d) - c[d]);
-        }
-    }
-
     /// `dst_d = offset_d + scale sum_j k_j grad_jd` for `g_j = k_j f_j` (column j of `g`), as
     /// `offset_d + scale wh_d (x_d sg - (g C)_d)` with `sg = sum_j g_j`: one product with the
     /// layer's centres instead of every gradient. With weights per neuron the same run by run
@@ -366,17 +382,17 @@ impl LayerPrep {
     pub fn contract_gradients<const WIDE: bool, const FMA: bool>(
         &self,
         ctx: Ctx<WIDE, FMA>,
-        x: &[f64],
-        g: &[f64],
-        to: Affine<'_>,
-        dst: &mut [f64],
-        tmp: &mut [f64],
+        x: &[T],
+        g: &[T],
+        to: Affine<'_, T>,
+        dst: &mut [T],
+        tmp: &mut [T],
     ) {
         let (n, ld) = (self.dim, ctx.ld);
-        let column_sum = |cols: &[f64], sum: &mut [f64]| {
-            sum.fill(0.0);
+        let column_sum = |cols: &[T], sum: &mut [T]| {
+            sum.fill(T::ZERO);
             for col in cols.chunks_exact(ld) {
-                for (s, v) in sum.iter_mut().zip(col) {
+                for (s, &v) in sum.iter_mut().zip(col) {
                     *s += v;
                 }
             }
@@ -397,7 +413,7 @@ impl LayerPrep {
                 for (i, (&d, &wh)) in run.dims.iter().zip(&run.wh).enumerate() {
                     let f = to.scale * wh;
                     let x = &x[d * ld..(d + 1) * ld];
-                    for (((o, x), s), tv) in dst[d * ld..(d + 1) * ld]
+                    for (((o, &x), &s), &tv) in dst[d * ld..(d + 1) * ld]
                         .iter_mut()
                         .zip(x)
                         .zip(sgr.iter())
@@ -415,7 +431,7 @@ impl LayerPrep {
         for d in 0..n {
             let (f, o0) = (to.scale * self.wh[d], to.offset[d]);
             let x = &x[d * ld..(d + 1) * ld];
-            for ((o, x), sg) in dst[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter()) {
+            for ((o, &x), &sg) in dst[d * ld..(d + 1) * ld].iter_mut().zip(x).zip(sg.iter()) {
                 *o = o0 + f * (x * sg - *o);
             }
         }
@@ -428,20 +444,20 @@ impl LayerPrep {
     pub fn time_derivatives<const WIDE: bool, const FMA: bool>(
         &self,
         ctx: Ctx<WIDE, FMA>,
-        x: &[f64],
-        qd: &[f64],
-        f: &[f64],
-        adot: &mut [f64],
-        tmp: &mut [f64],
+        x: &[T],
+        qd: &[T],
+        f: &[T],
+        adot: &mut [T],
+        tmp: &mut [T],
     ) {
         let ld = ctx.ld;
-        adot[..ld].fill(0.0);
+        adot[..ld].fill(T::ZERO);
         // `V` over the inputs `dims` (weights `wh`) into `v`, `V . x` into `u`.
-        let load = |dims: &mut dyn Iterator<Item = (usize, f64)>, v: &mut [f64], u: &mut [f64]| {
-            u.fill(0.0);
+        let load = |dims: &mut dyn Iterator<Item = (usize, T)>, v: &mut [T], u: &mut [T]| {
+            u.fill(T::ZERO);
             for (i, (d, wh)) in dims.enumerate() {
                 let vd = &mut v[i * ld..(i + 1) * ld];
-                for (((vd, u), qd), x) in vd
+                for (((vd, u), &qd), &x) in vd
                     .iter_mut()
                     .zip(u.iter_mut())
                     .zip(&qd[d * ld..(d + 1) * ld])
@@ -452,10 +468,10 @@ impl LayerPrep {
                 }
             }
         };
-        let finish = |j0: usize, cols: &mut [f64], u: &[f64]| {
+        let finish = |j0: usize, cols: &mut [T], u: &[T]| {
             for (jj, cj) in cols.chunks_exact_mut(ld).enumerate() {
                 let f = &f[(j0 + jj) * ld..(j0 + jj + 1) * ld];
-                for ((a, f), u) in cj.iter_mut().zip(f).zip(u) {
+                for ((a, &f), &u) in cj.iter_mut().zip(f).zip(u) {
                     *a = f * (u - *a);
                 }
             }
@@ -465,7 +481,7 @@ impl LayerPrep {
                 let (k, len) = (run.dims.len(), run.j1 - run.j0);
                 let cols = &mut adot[(1 + run.j0) * ld..(1 + run.j1) * ld];
                 if k == 0 {
-                    cols.fill(0.0);
+                    cols.fill(T::ZERO);
                     continue;
                 }
                 let (v, u) = tmp[..(k + 1) * ld].split_at_mut(k * ld);

@@ -77,14 +77,32 @@ pub fn inv_sqrt(x: f64) -> f64 {
     y
 }
 
+/// `col = e^(-s/2)` for `s = max(col + n + cn, 0) inv` in double precision, as the kernels'
+/// loops compute it (`n` at least as long as `col`).
+#[inline(always)]
+pub fn gaussians<const WIDE: bool, const FMA: bool>(
+    _isa: super::gemm::Isa<WIDE, FMA>,
+    col: &mut [f64],
+    n: &[f64],
+    cn: f64,
+    inv: f64,
+) {
+    for (o, n) in col.iter_mut().zip(n) {
+        *o = exp(-0.5 * ((*o + n + cn).max(0.0) * inv));
+    }
+}
+
 /// Single-precision kernels: the Gaussian's `exp` in `f32` arithmetic, on 16 lanes with AVX-512
-/// and 8 with AVX2.
+/// and 8 with AVX2, for the single-precision evaluation
+/// ([`Accuracy::Single`](crate::identify::rbf::Accuracy::Single)).
 ///
 /// A model's own error (about 1 % of the torque) is some 1e5 times the `f32` round-off of an
-/// activation (about 1e-7 relative); the output weights are applied in `f64`, so the
-/// predictions move by round-off of that order times the weights' sum of magnitudes (about
-/// 2e-5 of the torque on the shipped model, bounded in the tests).
+/// activation (about 1e-7 relative); the distances before it and the output weights after it
+/// are in `f32` too, so the predictions move by round-off of that order times the weights'
+/// sum of magnitudes (about 1e-4 of `1 + |tau|` on the shipped model, bounded in the tests).
 pub mod single {
+    use crate::identify::rbf::gemm::{Isa, Real};
+
     /// `log2 e` and `ln 2` split for the range reduction (Cephes' `expf`: `C1` has few bits,
     /// so `k C1` is exact for the `k` that occur).
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
@@ -120,31 +138,66 @@ pub mod single {
     }
 
     /// The kernels' Gaussian `psi = e^(-s/2)` of `s = max(d + n + cn, 0) inv` for a column of
-    /// distance products `d` (in place) and the inputs' squared norms `n`, 16 lanes at a time.
+    /// distance products `d` (in place) and the inputs' squared norms `n`: on 16 lanes with
+    /// AVX-512, 8 with AVX2, else one by one ([`exp`]; the vector paths fuse the multiply-adds,
+    /// so the paths agree to round-off).
+    ///
+    /// # Panics
+    ///
+    /// If `n` is shorter than `col` or, on the vector paths, `col.len()` is not a multiple of
+    /// 16 (the single-precision blocks' row padding).
+    #[inline(always)]
+    pub fn gaussians<const WIDE: bool, const FMA: bool>(
+        _isa: Isa<WIDE, FMA>,
+        col: &mut [f32],
+        n: &[f32],
+        cn: f32,
+        inv: f32,
+    ) {
+        let n = &n[..col.len()];
+        #[cfg(target_arch = "x86_64")]
+        if WIDE || FMA {
+            assert!(col.len().is_multiple_of(<f32 as Real>::PAD));
+            // SAFETY: `Isa<true, _>` proves AVX-512F and FMA, `Isa<_, true>` AVX2 and FMA;
+            // both slices hold `col.len()` values, a multiple of 16.
+            unsafe {
+                if WIDE {
+                    gaussians_avx512(col, n, cn, inv);
+                } else {
+                    gaussians_avx2(col, n, cn, inv);
+                }
+            }
+            return;
+        }
+        for (o, n) in col.iter_mut().zip(n) {
+            *o = exp(-0.5 * ((*o + n + cn).max(0.0) * inv));
+        }
+    }
+
+    /// [`gaussians`] on AVX-512, 16 lanes at a time.
     ///
     /// # Safety
     ///
-    /// The CPU supports AVX-512F and FMA; `col.len()` is a multiple of 8 and `n` at least as
-    /// long.
+    /// The CPU supports AVX-512F and FMA; `col.len()` is a multiple of 16 and `n` as long.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
-    pub(crate) unsafe fn gaussians_avx512(col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
+    unsafe fn gaussians_avx512(col: &mut [f32], n: &[f32], cn: f32, inv: f32) {
         use std::arch::x86_64::*;
         let len = col.len();
-        debug_assert!(len.is_multiple_of(8) && n.len() >= len);
         let (o, n) = (col.as_mut_ptr(), n.as_ptr());
-        // SAFETY (whole body): offsets stay below `len`, a multiple of 8 (the caller's).
+        // SAFETY (whole body): offsets stay below `len`, a multiple of 16 (the caller's).
         unsafe {
-            let (vcn, vinv, zero) = (_mm512_set1_pd(cn), _mm512_set1_pd(inv), _mm512_setzero_pd());
-            let s = |i: usize| {
-                let d = _mm512_add_pd(
-                    _mm512_add_pd(_mm512_loadu_pd(o.add(i)), _mm512_loadu_pd(n.add(i))),
+            let (vcn, vinv, zero) = (_mm512_set1_ps(cn), _mm512_set1_ps(inv), _mm512_setzero_ps());
+            let mut i = 0;
+            while i < len {
+                let d = _mm512_add_ps(
+                    _mm512_add_ps(_mm512_loadu_ps(o.add(i)), _mm512_loadu_ps(n.add(i))),
                     vcn,
                 );
-                _mm512_cvtpd_ps(_mm512_mul_pd(_mm512_max_pd(d, zero), vinv))
-            };
-            let exp = |s: __m512| {
-                let x = _mm512_mul_ps(s, _mm512_set1_ps(-0.5));
+                let x = _mm512_mul_ps(
+                    _mm512_mul_ps(_mm512_max_ps(d, zero), vinv),
+                    _mm512_set1_ps(-0.5),
+                );
                 let x = _mm512_min_ps(
                     _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
                     _mm512_set1_ps(88.0),
@@ -162,58 +215,37 @@ pub mod single {
                     _mm512_set1_ps(1.0),
                 );
                 let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
-                _mm512_mul_ps(e, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits)))
-            };
-            let halves = |e: __m512| {
-                let lo = _mm512_castps512_ps256(e);
-                let hi =
-                    _mm256_castsi256_ps(_mm512_extracti64x4_epi64::<1>(_mm512_castps_si512(e)));
-                (_mm512_cvtps_pd(lo), _mm512_cvtps_pd(hi))
-            };
-            let mut i = 0;
-            while i + 16 <= len {
-                let (a, b) = (s(i), s(i + 8));
-                let both = _mm512_inserti64x4::<1>(
-                    _mm512_castsi256_si512(_mm256_castps_si256(a)),
-                    _mm256_castps_si256(b),
-                );
-                let (lo, hi) = halves(exp(_mm512_castsi512_ps(both)));
-                _mm512_storeu_pd(o.add(i), lo);
-                _mm512_storeu_pd(o.add(i + 8), hi);
+                let e = _mm512_mul_ps(e, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits)));
+                _mm512_storeu_ps(o.add(i), e);
                 i += 16;
-            }
-            if i < len {
-                let (lo, _) = halves(exp(_mm512_castps256_ps512(s(i))));
-                _mm512_storeu_pd(o.add(i), lo);
             }
         }
     }
 
-    /// [`gaussians_avx512`] on AVX2: eight single-precision lanes, two vectors of four
-    /// doubles each way.
+    /// [`gaussians`] on AVX2, 8 lanes at a time.
     ///
     /// # Safety
     ///
-    /// The CPU supports AVX2 and FMA; `col.len()` is a multiple of 8 and `n` at least as long.
+    /// The CPU supports AVX2 and FMA; `col.len()` is a multiple of 8 and `n` as long.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) unsafe fn gaussians_avx2(col: &mut [f64], n: &[f64], cn: f64, inv: f64) {
+    unsafe fn gaussians_avx2(col: &mut [f32], n: &[f32], cn: f32, inv: f32) {
         use std::arch::x86_64::*;
         let len = col.len();
-        debug_assert!(len.is_multiple_of(8) && n.len() >= len);
         let (o, n) = (col.as_mut_ptr(), n.as_ptr());
         // SAFETY (whole body): offsets stay below `len`, a multiple of 8 (the caller's).
         unsafe {
-            let (vcn, vinv, zero) = (_mm256_set1_pd(cn), _mm256_set1_pd(inv), _mm256_setzero_pd());
-            let s = |i: usize| {
-                let d = _mm256_add_pd(
-                    _mm256_add_pd(_mm256_loadu_pd(o.add(i)), _mm256_loadu_pd(n.add(i))),
+            let (vcn, vinv, zero) = (_mm256_set1_ps(cn), _mm256_set1_ps(inv), _mm256_setzero_ps());
+            let mut i = 0;
+            while i < len {
+                let d = _mm256_add_ps(
+                    _mm256_add_ps(_mm256_loadu_ps(o.add(i)), _mm256_loadu_ps(n.add(i))),
                     vcn,
                 );
-                _mm256_cvtpd_ps(_mm256_mul_pd(_mm256_max_pd(d, zero), vinv))
-            };
-            let exp = |s: __m256| {
-                let x = _mm256_mul_ps(s, _mm256_set1_ps(-0.5));
+                let x = _mm256_mul_ps(
+                    _mm256_mul_ps(_mm256_max_ps(d, zero), vinv),
+                    _mm256_set1_ps(-0.5),
+                );
                 let x = _mm256_min_ps(
                     _mm256_max_ps(x, _mm256_set1_ps(-87.0)),
                     _mm256_set1_ps(88.0),
@@ -231,14 +263,8 @@ pub mod single {
                     _mm256_set1_ps(1.0),
                 );
                 let bits = _mm256_add_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(127));
-                _mm256_mul_ps(e, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)))
-            };
-            let mut i = 0;
-            while i < len {
-                let both = _mm256_set_m128(s(i + 4), s(i));
-                let e = exp(both);
-                _mm256_storeu_pd(o.add(i), _mm256_cvtps_pd(_mm256_castps256_ps128(e)));
-                _mm256_storeu_pd(o.add(i + 4), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(e)));
+                let e = _mm256_mul_ps(e, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)));
+                _mm256_storeu_ps(o.add(i), e);
                 i += 8;
             }
         }
@@ -286,6 +312,68 @@ mod tests {
         assert!(worst <= 4, "worst error {worst} ulp");
         assert_eq!(inv_sqrt(1.0), 1.0);
         assert_eq!(inv_sqrt(4.0), 0.5);
+    }
+
+    /// The single-precision Gaussians on every kernel the CPU has against the portable loop
+    /// and against double precision, on distance products with negative round-off too.
+    #[test]
+    fn single_precision_gaussians_agree_on_every_path() {
+        use crate::identify::rbf::gemm::Isa;
+        let len = 64;
+        let d: Vec<f32> = (0..len).map(|i| -0.37 * i as f32 + 0.011).collect();
+        let n: Vec<f32> = (0..len).map(|i| 0.29 * i as f32).collect();
+        let (cn, inv) = (0.8f32, 1.7f32);
+        let want: Vec<f64> = d
+            .iter()
+            .zip(&n)
+            .map(|(&d, &n)| {
+                let s = (f64::from(d) + f64::from(n) + f64::from(cn)).max(0.0) * f64::from(inv);
+                (-0.5 * s).exp()
+            })
+            .collect();
+        let mut runs = Vec::new();
+        let mut col = d.clone();
+        single::gaussians(Isa::PORTABLE, &mut col, &n, cn, inv);
+        runs.push(col);
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::arch::is_x86_feature_detected!("fma");
+            if fma && std::arch::is_x86_feature_detected!("avx512f") {
+                let mut col = d.clone();
+                // SAFETY: the CPU has AVX-512F and FMA (checked above).
+                single::gaussians(
+                    unsafe { Isa::<true, true>::assume() },
+                    &mut col,
+                    &n,
+                    cn,
+                    inv,
+                );
+                runs.push(col);
+            }
+            if fma && std::arch::is_x86_feature_detected!("avx2") {
+                let mut col = d.clone();
+                // SAFETY: the CPU has AVX2 and FMA (checked above).
+                single::gaussians(
+                    unsafe { Isa::<false, true>::assume() },
+                    &mut col,
+                    &n,
+                    cn,
+                    inv,
+                );
+                runs.push(col);
+            }
+        }
+        for col in &runs {
+            for (k, (&g, &w)) in col.iter().zip(&want).enumerate() {
+                let err = (f64::from(g) - w).abs();
+                assert!(err <= 1e-6 * w + 1e-30, "{k}: {g} against {w}");
+            }
+        }
+        // Where `d + n + cn` is negative (the distance product's round-off, here from state 11
+        // on) the squared distance is clamped at zero: `psi = 1` exactly, on every path.
+        for col in &runs {
+            assert!(col[11..].iter().all(|&g| g == 1.0), "{:?}", &col[11..]);
+        }
     }
 
     #[test]

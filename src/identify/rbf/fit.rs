@@ -13,8 +13,8 @@ use super::linalg::{
     View, cholesky_lower, cholesky_solve, gemm_strided, gram_lower, syrk_lower, tr_mul_fast, view,
 };
 use super::model::{
-    Accuracy, Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams,
-    Structure, chain_allows, tri_index, tri_len, tri_pairs,
+    Coriolis, Gravity, HiddenLayer, MAX_DOF, Normalisation, RbfModel, RbfParams, Structure,
+    chain_allows, tri_index, tri_len, tri_pairs,
 };
 use crate::dynamics::sign;
 use crate::identify::{IdentifyError, Samples};
@@ -112,11 +112,7 @@ impl Vectorised for LayerJob<'_> {
 
     #[inline(always)]
     fn run<const WIDE: bool, const FMA: bool>(self, isa: Isa<WIDE, FMA>) {
-        let ctx = Ctx {
-            isa,
-            ld: self.ld,
-            accuracy: Accuracy::Full,
-        };
+        let ctx = Ctx { isa, ld: self.ld };
         self.layer
             .activations(ctx, self.x, self.act, self.xw, self.slope);
     }

@@ -13,8 +13,158 @@
 //! The vector kernels use fused multiply-adds, the portable loop does not: results differ
 //! between the two in the last bits, deterministically on a given CPU.
 
-/// Row padding the products need: `ld` is a multiple of it.
+use super::fastmath;
+
+/// Row padding the double-precision products need: `ld` is a multiple of it
+/// ([`Real::PAD`] of each precision).
 pub const PAD: usize = 8;
+
+/// The two precisions of the evaluation: `f64` for everything that reports or differences
+/// torques, `f32` (16 lanes with AVX-512, 8 with AVX2) for ranking candidates
+/// ([`Accuracy::Single`](super::Accuracy::Single)). The layers and the model's steps are
+/// written once over this trait.
+pub trait Real:
+    Copy
+    + Default
+    + PartialOrd
+    + std::fmt::Debug
+    + Send
+    + Sync
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::MulAssign
+    + 'static
+{
+    /// Row padding: `ld` is a multiple of it (the widest vector's lanes in this precision).
+    const PAD: usize;
+    const ZERO: Self;
+    const ONE: Self;
+    /// `x` rounded to this precision.
+    fn of(x: f64) -> Self;
+    /// The value as a double (exact).
+    fn f64(self) -> f64;
+    fn max(self, other: Self) -> Self;
+    /// Whether this is the single precision, whose Gaussians have their own kernels.
+    const SINGLE: bool;
+    /// `col = e^(-s/2)` for `s = max(col + n + cn, 0) inv`, element by element, in this
+    /// precision (`col.len()` a multiple of [`PAD`](Self::PAD), `n` at least as long).
+    fn gaussians<const WIDE: bool, const FMA: bool>(
+        isa: Isa<WIDE, FMA>,
+        col: &mut [Self],
+        n: &[Self],
+        cn: Self,
+        inv: Self,
+    );
+    /// `c = a b` on the kernels of `isa` (see [`gemm`]).
+    ///
+    /// # Safety
+    ///
+    /// The operands hold [`gemm`]'s shapes, which it checks.
+    unsafe fn product<const WIDE: bool, const FMA: bool>(
+        isa: Isa<WIDE, FMA>,
+        c: *mut Self,
+        a: *const Self,
+        b: *const Self,
+        shape: (usize, usize, usize),
+    );
+}
+
+/// [`Real`] for one precision: its padding and its two vector kernels.
+macro_rules! real {
+    ($t:ty, $pad:expr, $single:expr, $gaussians:path, $avx512:ident, $avx2:ident) => {
+        impl Real for $t {
+            const PAD: usize = $pad;
+            const SINGLE: bool = $single;
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            #[inline(always)]
+            fn of(x: f64) -> Self {
+                x as $t
+            }
+            #[inline(always)]
+            fn f64(self) -> f64 {
+                f64::from(self)
+            }
+            #[inline(always)]
+            fn max(self, other: Self) -> Self {
+                <$t>::max(self, other)
+            }
+            #[inline(always)]
+            fn gaussians<const WIDE: bool, const FMA: bool>(
+                isa: Isa<WIDE, FMA>,
+                col: &mut [Self],
+                n: &[Self],
+                cn: Self,
+                inv: Self,
+            ) {
+                $gaussians(isa, col, n, cn, inv)
+            }
+            #[inline(always)]
+            unsafe fn product<const WIDE: bool, const FMA: bool>(
+                _isa: Isa<WIDE, FMA>,
+                c: *mut Self,
+                a: *const Self,
+                b: *const Self,
+                (ld, k, m): (usize, usize, usize),
+            ) {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if WIDE {
+                        // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; the caller's shapes.
+                        unsafe { x86::$avx512(c, a, b, ld, k, m) };
+                        return;
+                    }
+                    if FMA {
+                        // SAFETY: `Isa<false, true>` proves AVX2 and FMA; the caller's shapes.
+                        unsafe { x86::$avx2(c, a, b, ld, k, m) };
+                        return;
+                    }
+                }
+                // SAFETY: the caller's shapes.
+                unsafe { portable(c, a, b, ld, k, m) }
+            }
+        }
+    };
+}
+
+real!(f64, PAD, false, fastmath::gaussians, gemm_avx512, gemm_avx2);
+real!(
+    f32,
+    16,
+    true,
+    fastmath::single::gaussians,
+    gemm_avx512_f32,
+    gemm_avx2_f32
+);
+
+/// Portable: column by column, each an accumulation of scaled columns of `a` (a CPU without
+/// AVX2 and FMA, or not x86-64).
+///
+/// # Safety
+///
+/// `c`, `a` and `b` hold `ld * m`, `ld * k` and `k * m` values.
+unsafe fn portable<T: Real>(c: *mut T, a: *const T, b: *const T, ld: usize, k: usize, m: usize) {
+    // SAFETY: the caller's lengths.
+    let (c, a, b) = unsafe {
+        (
+            std::slice::from_raw_parts_mut(c, ld * m),
+            std::slice::from_raw_parts(a, ld * k),
+            std::slice::from_raw_parts(b, k * m),
+        )
+    };
+    for (j, cj) in c.chunks_exact_mut(ld).enumerate() {
+        cj.fill(T::ZERO);
+        for (l, al) in a.chunks_exact(ld).enumerate() {
+            let w = b[l * m + j];
+            for (o, &x) in cj.iter_mut().zip(al) {
+                *o += x * w;
+            }
+        }
+    }
+}
 
 /// Proof that the CPU has what the `(WIDE, FMA)` kernels need: AVX-512F and FMA for `WIDE`,
 /// AVX2 and FMA for `FMA` alone, nothing for the portable `(false, false)`.
@@ -94,49 +244,27 @@ unsafe fn run_avx2<J: Vectorised>(job: J) -> J::Output {
 }
 
 /// `c = a b`: `a` is `ld x k` and `c` is `ld x m`, both column-major with leading dimension
-/// `ld` (a multiple of [`PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of 16
-/// states by 8 columns in 16 of its 32 vector registers), otherwise `FMA` uses AVX2 (8 states
-/// by 6 columns: 12 accumulators, two loads and a broadcast fill 15 of its 16 registers, and
-/// the common `m` of 6 is one tile); with neither, portable code.
+/// `ld` (a multiple of [`Real::PAD`]); `b` is `k x m` row-major. `WIDE` uses AVX-512 (tiles of
+/// 16 double or 32 single-precision states by 8 columns in 16 of its 32 vector registers),
+/// otherwise `FMA` uses AVX2 (8 or 16 states by 6 columns: 12 accumulators, two loads and a
+/// broadcast fill 15 of its 16 registers, and the common `m` of 6 is one tile); with neither,
+/// portable code.
 #[inline(always)]
-pub fn gemm<const WIDE: bool, const FMA: bool>(
-    _isa: Isa<WIDE, FMA>,
-    c: &mut [f64],
-    a: &[f64],
-    b: &[f64],
+pub fn gemm<T: Real, const WIDE: bool, const FMA: bool>(
+    isa: Isa<WIDE, FMA>,
+    c: &mut [T],
+    a: &[T],
+    b: &[T],
     ld: usize,
     k: usize,
     m: usize,
 ) {
     assert!(
-        ld.is_multiple_of(PAD) && a.len() >= ld * k && b.len() >= k * m && c.len() >= ld * m,
+        ld.is_multiple_of(T::PAD) && a.len() >= ld * k && b.len() >= k * m && c.len() >= ld * m,
         "gemm: operands do not match the shapes"
     );
-    #[cfg(target_arch = "x86_64")]
-    {
-        let (c, a, b) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
-        if WIDE {
-            // SAFETY: `Isa<true, _>` proves AVX-512F and FMA; the shapes were checked above.
-            unsafe { x86::gemm_avx512(c, a, b, ld, k, m) };
-            return;
-        }
-        if FMA {
-            // SAFETY: `Isa<false, true>` proves AVX2 and FMA; the shapes were checked above.
-            unsafe { x86::gemm_avx2(c, a, b, ld, k, m) };
-            return;
-        }
-    }
-    // Portable: column by column, each an accumulation of scaled columns of `a` (a CPU without
-    // AVX2 and FMA, or not x86-64).
-    for (j, cj) in c[..ld * m].chunks_exact_mut(ld).enumerate() {
-        cj.fill(0.0);
-        for (l, al) in a[..ld * k].chunks_exact(ld).enumerate() {
-            let w = b[l * m + j];
-            for (o, x) in cj.iter_mut().zip(al) {
-                *o += x * w;
-            }
-        }
-    }
+    // SAFETY: the shapes were checked above.
+    unsafe { T::product(isa, c.as_mut_ptr(), a.as_ptr(), b.as_ptr(), (ld, k, m)) }
 }
 
 /// Register tiles with explicit vectors: left to itself the compiler vectorises the tile's
@@ -146,14 +274,14 @@ mod x86 {
     use std::arch::x86_64::*;
 
     macro_rules! simd_gemm {
-        ($gemm:ident, $tile:ident, $feature:literal, $v:ty, $lanes:literal, $nr:literal,
+        ($gemm:ident, $tile:ident, $feature:literal, $t:ty, $v:ty, $lanes:literal, $nr:literal,
          $zero:ident, $load:ident, $splat:ident, $fma:ident, $store:ident) => {
             /// One tile: `VECS * lanes` rows at `c`, `a`, by `NR` columns at `c`, `b`.
             #[inline(always)]
             unsafe fn $tile<const VECS: usize, const NR: usize>(
-                c: *mut f64,
-                a: *const f64,
-                b: *const f64,
+                c: *mut $t,
+                a: *const $t,
+                b: *const $t,
                 ld: usize,
                 k: usize,
                 m: usize,
@@ -180,12 +308,12 @@ mod x86 {
                 }
             }
 
-            /// See [`super::gemm`]; `ld` is a multiple of [`super::PAD`].
+            /// See [`super::gemm`]; `ld` is a multiple of the lanes.
             #[target_feature(enable = $feature)]
             pub(super) unsafe fn $gemm(
-                c: *mut f64,
-                a: *const f64,
-                b: *const f64,
+                c: *mut $t,
+                a: *const $t,
+                b: *const $t,
                 ld: usize,
                 k: usize,
                 m: usize,
@@ -240,6 +368,7 @@ mod x86 {
         gemm_avx512,
         tile_avx512,
         "avx512f,fma",
+        f64,
         __m512d,
         8,
         8,
@@ -253,6 +382,7 @@ mod x86 {
         gemm_avx2,
         tile_avx2,
         "avx2,fma",
+        f64,
         __m256d,
         4,
         6,
@@ -262,22 +392,46 @@ mod x86 {
         _mm256_fmadd_pd,
         _mm256_storeu_pd
     );
+    simd_gemm!(
+        gemm_avx512_f32,
+        tile_avx512_f32,
+        "avx512f,fma",
+        f32,
+        __m512,
+        16,
+        8,
+        _mm512_setzero_ps,
+        _mm512_loadu_ps,
+        _mm512_set1_ps,
+        _mm512_fmadd_ps,
+        _mm512_storeu_ps
+    );
+    simd_gemm!(
+        gemm_avx2_f32,
+        tile_avx2_f32,
+        "avx2,fma",
+        f32,
+        __m256,
+        8,
+        6,
+        _mm256_setzero_ps,
+        _mm256_loadu_ps,
+        _mm256_set1_ps,
+        _mm256_fmadd_ps,
+        _mm256_storeu_ps
+    );
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Against the textbook triple loop, for every tile remainder and both tilings.
-    #[test]
-    fn products_match_the_definition() {
-        for (ld, k, m) in [
-            (8, 1, 1),
-            (16, 7, 21),
-            (24, 13, 6),
-            (128, 97, 21),
-            (40, 5, 36),
-        ] {
+    /// Against the textbook triple loop (in double precision), for every tile remainder and
+    /// both tilings, in both precisions (`tol` relative).
+    fn products_in<T: Real>(tol: f64) {
+        // One and two vectors per panel and their remainders, in each precision's lanes.
+        for (rows, k, m) in [(1, 1, 1), (2, 7, 21), (3, 13, 6), (16, 97, 21), (5, 5, 36)] {
+            let ld = rows * T::PAD;
             let a: Vec<f64> = (0..ld * k)
                 .map(|i| ((i * 37 % 101) as f64) / 50.0 - 1.0)
                 .collect();
@@ -290,6 +444,10 @@ mod tests {
                     want[j * ld + s] = (0..k).map(|l| a[l * ld + s] * b[l * m + j]).sum();
                 }
             }
+            let (a, b): (Vec<T>, Vec<T>) = (
+                a.iter().map(|&x| T::of(x)).collect(),
+                b.iter().map(|&x| T::of(x)).collect(),
+            );
             let mut kinds = vec![(false, false)];
             #[cfg(target_arch = "x86_64")]
             {
@@ -302,7 +460,7 @@ mod tests {
                 }
             }
             for kind in kinds {
-                let mut got = vec![f64::NAN; ld * m];
+                let mut got = vec![T::of(f64::NAN); ld * m];
                 // SAFETY: each kind was pushed above only if the CPU has its features.
                 match kind {
                     (true, _) => gemm(
@@ -325,13 +483,22 @@ mod tests {
                     ),
                     (false, false) => gemm(Isa::PORTABLE, &mut got, &a, &b, ld, k, m),
                 }
-                for (g, w) in got.iter().zip(&want) {
+                // The sum of magnitudes bounds the round-off of a dot product.
+                for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+                    let g = g.f64();
+                    let scale = 1.0 + k as f64 * 2.3;
                     assert!(
-                        (g - w).abs() <= 1e-12 * (1.0 + w.abs()),
-                        "{ld}x{k}x{m}: {g} vs {w}"
+                        (g - w).abs() <= tol * scale,
+                        "{kind:?} {ld}x{k}x{m} at {j}: {g} vs {w}"
                     );
                 }
             }
         }
+    }
+
+    #[test]
+    fn products_match_the_definition() {
+        products_in::<f64>(1e-13);
+        products_in::<f32>(4e-7);
     }
 }

@@ -161,11 +161,13 @@ pub enum Accuracy {
     /// reference the tests hold the evaluation to, 1e-12).
     #[default]
     Full,
-    /// Gaussians in single precision (about 1e-7 relative per activation), the rest and all
-    /// products in double. The output weights cancel (sums of magnitudes about a hundred
-    /// times the torque), so predictions move by up to about 2e-5 of `1 + |tau|`: on the
-    /// shipped model at most about 1e-3 N*m, a hundredth of its test RMSE (tested), but not
-    /// smoothly, so finite differences of it are noise. Opt-in ([`RbfModel::with_accuracy`]).
+    /// Every step in single precision (`f32` blocks, 16 lanes with AVX-512): distances,
+    /// kernels, slopes and products, with the inputs rounded on the way in and the torques
+    /// widened on the way out. Predictions move by up to about 1e-4 of `1 + |tau|` (on the
+    /// shipped model's reference states; tested), an eighth of its test RMSE, but not
+    /// smoothly, so finite differences of it are noise. Opt-in ([`RbfModel::with_accuracy`]);
+    /// the planner's ranking evaluation ([`BatchKind::Ranking`](crate::dynamics::BatchKind))
+    /// uses it whatever the model's accuracy.
     Single,
 }
 
@@ -348,8 +350,9 @@ pub struct RbfModel {
     pub(super) p: RbfParams,
     /// Upper-triangle index `p(i, k)` for every `(i, k)`, row-major `n x n`.
     pub(super) tri: Vec<usize>,
-    /// Per-layer constants of the batched evaluation.
+    /// Per-layer constants of the batched evaluation, and the same in single precision.
     pub(super) prep: Prepared,
+    pub(super) single: Prepared<f32>,
     /// How predictions evaluate the kernels (not part of the document).
     pub(super) accuracy: Accuracy,
 }
@@ -423,9 +426,11 @@ impl TryFrom<RbfParams> for RbfModel {
         if weights.into_iter().any(|w| !w.is_finite()) {
             return Err(IdentifyError::Invalid("a weight is not finite".into()));
         }
+        let prep = Prepared::new(&p);
         Ok(Self {
             tri: tri_index(n),
-            prep: Prepared::new(&p),
+            single: prep.cast(),
+            prep,
             accuracy: Accuracy::default(),
             p,
         })
@@ -525,7 +530,7 @@ impl InverseDynamics for RbfModel {
     }
 
     /// The velocity rows' G and M networks once, for the rows that repeat row 0; the ranking
-    /// kind's Gaussians in single precision ([`Accuracy::Single`]), whatever the model's
+    /// kind in single precision ([`Accuracy::Single`]), whatever the model's
     /// accuracy.
     fn evaluate_batch(
         &self,

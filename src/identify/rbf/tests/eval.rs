@@ -76,7 +76,8 @@ fn check(model: &RbfModel, len: usize) {
 
 /// A batch of 7 rows of `group` states whose rows 2 to 4 repeat row 0's positions and
 /// accelerations with other velocities (some zero): evaluated with those [`VelocityRows`], it
-/// gives the plain batch's torques to the bit, in the model's own accuracy and in full.
+/// gives the plain batch's torques to the bit, in the model's own accuracy and in both
+/// precisions.
 fn velocity_rows_agree(model: &RbfModel, group: usize) {
     let n = model.dof();
     let (rows, len) = (
@@ -101,7 +102,11 @@ fn velocity_rows_agree(model: &RbfModel, group: usize) {
         }
     }
     let batch = StateBatch::new(n, len, &q, &qd, &qdd);
-    for model in [model.clone(), model.clone().with_accuracy(Accuracy::Full)] {
+    for model in [
+        model.clone(),
+        model.clone().with_accuracy(Accuracy::Full),
+        model.clone().with_accuracy(Accuracy::Single),
+    ] {
         let (mut plain, mut shared) = (vec![f64::NAN; n * len], vec![f64::NAN; n * len]);
         let mut scratch = Vec::new();
         model.inverse_dynamics_batch(batch, &mut plain, &mut scratch);
@@ -357,10 +362,10 @@ fn the_shipped_model_predicts_what_it_predicted_before() {
         full <= 1e-12,
         "full precision: largest relative change {full:e}"
     );
-    // Single-precision Gaussians: at most about 1e-3 N*m here, a hundredth of the model's own
-    // test RMSE (0.08 N*m, 0.8 % of the torque's spread).
+    // Single precision (every step in f32): 1.0e-4 of `1 + |tau|` here, about 1e-2 N*m, an
+    // eighth of the model's own test RMSE (0.08 N*m, 0.8 % of the torque's spread).
     assert!(
-        single <= 5e-5,
+        single <= 2e-4,
         "single precision: largest relative change {single:e}"
     );
     assert!(single > 1e-12, "the single-precision path was taken");
@@ -450,8 +455,8 @@ fn single_states_are_repeatable_on_a_shared_scratch() {
     assert_eq!(a, b);
 }
 
-/// Single-precision Gaussians: the vector lanes (AVX-512 or AVX2) and the portable code against
-/// each other and against full precision, on the shipped model and the forms' variants.
+/// Single precision: the vector lanes (AVX-512 or AVX2) and the portable code against each other
+/// and against full precision, on the shipped model and the forms' variants.
 #[test]
 fn single_precision_kernels_stay_within_their_bound() {
     for coriolis in [Coriolis::Christoffel, Coriolis::Network] {
@@ -479,13 +484,14 @@ fn single_precision_kernels_stay_within_their_bound() {
                 .map(|(a, b)| (a - b).abs() / (1.0 + b.abs()))
                 .fold(0.0f64, f64::max)
         };
-        assert!(rel(&best, &exact) <= 5e-5, "{:e}", rel(&best, &exact));
+        // Measured: at most 5.9e-5 (vector lanes against full precision).
+        assert!(rel(&best, &exact) <= 1e-4, "{:e}", rel(&best, &exact));
         assert!(
-            rel(&portable, &exact) <= 5e-5,
+            rel(&portable, &exact) <= 1e-4,
             "{:e}",
             rel(&portable, &exact)
         );
-        assert!(rel(&best, &portable) <= 5e-5, "{:e}", rel(&best, &portable));
+        assert!(rel(&best, &portable) <= 1e-4, "{:e}", rel(&best, &portable));
     }
 }
 

@@ -118,7 +118,6 @@ fn layer_gradient_matches_finite_differences() {
         let ctx = Ctx {
             isa: Isa::PORTABLE,
             ld,
-            accuracy: crate::identify::rbf::Accuracy::Full,
         };
         // One state in a block of `ld` rows (the rest zeros).
         let column = |v: &[f64]| -> Vec<f64> {
