@@ -174,101 +174,99 @@ pub mod single {
         }
     }
 
-    /// [`gaussians`] on AVX-512, 16 lanes at a time.
-    ///
-    /// # Safety
-    ///
-    /// The CPU supports AVX-512F and FMA; `col.len()` is a multiple of 16 and `n` as long.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,fma")]
-    unsafe fn gaussians_avx512(col: &mut [f32], n: &[f32], cn: f32, inv: f32) {
-        use std::arch::x86_64::*;
-        let len = col.len();
-        let (o, n) = (col.as_mut_ptr(), n.as_ptr());
-        // SAFETY (whole body): offsets stay below `len`, a multiple of 16 (the caller's).
-        unsafe {
-            let (vcn, vinv, zero) = (_mm512_set1_ps(cn), _mm512_set1_ps(inv), _mm512_setzero_ps());
-            let mut i = 0;
-            while i < len {
-                let d = _mm512_add_ps(
-                    _mm512_add_ps(_mm512_loadu_ps(o.add(i)), _mm512_loadu_ps(n.add(i))),
-                    vcn,
-                );
-                let x = _mm512_mul_ps(
-                    _mm512_mul_ps(_mm512_max_ps(d, zero), vinv),
-                    _mm512_set1_ps(-0.5),
-                );
-                let x = _mm512_min_ps(
-                    _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
-                    _mm512_set1_ps(88.0),
-                );
-                let t = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2_E), _mm512_set1_ps(ROUNDER));
-                let k = _mm512_sub_ps(t, _mm512_set1_ps(ROUNDER));
-                let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(C1), x);
-                let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(C2), r);
-                let mut p = _mm512_set1_ps(P[0]);
-                for c in &P[1..] {
-                    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(*c));
+    /// A vector kernel of [`gaussians`]: `$lanes` values at a time with the intrinsics of
+    /// one vector type (`$v`, `$vi` its integer twin).
+    macro_rules! simd_gaussians {
+        ($name:ident, $feature:literal, $width:literal, $v:ident, $vi:ident, $lanes:literal,
+         $set1:ident, $zero:ident, $load:ident, $store:ident, $add:ident, $sub:ident,
+         $mul:ident, $max:ident, $min:ident, $fmadd:ident, $fnmadd:ident, $set1i:ident,
+         $addi:ident, $slli:ident, $tosi:ident, $tops:ident) => {
+            #[doc = concat!("[`gaussians`] on ", $width, ", ", $lanes, " lanes at a time.")]
+            ///
+            /// # Safety
+            ///
+            #[doc = concat!("The CPU supports ", $width, " and FMA; `col.len()` is a multiple of ", $lanes, " and `n` as long.")]
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = $feature)]
+            unsafe fn $name(col: &mut [f32], n: &[f32], cn: f32, inv: f32) {
+                use std::arch::x86_64::*;
+                let len = col.len();
+                let (o, n) = (col.as_mut_ptr(), n.as_ptr());
+                // SAFETY (whole body): offsets stay below `len`, a multiple of the lanes (the
+                // caller's).
+                unsafe {
+                    let (vcn, vinv, zero) = ($set1(cn), $set1(inv), $zero());
+                    let mut i = 0;
+                    while i < len {
+                        let d: $v = $add($add($load(o.add(i)), $load(n.add(i))), vcn);
+                        let x = $mul($mul($max(d, zero), vinv), $set1(-0.5));
+                        let x = $min($max(x, $set1(-87.0)), $set1(88.0));
+                        let t = $fmadd(x, $set1(LOG2_E), $set1(ROUNDER));
+                        let k = $sub(t, $set1(ROUNDER));
+                        let r = $fnmadd(k, $set1(C1), x);
+                        let r = $fnmadd(k, $set1(C2), r);
+                        let mut p = $set1(P[0]);
+                        for c in &P[1..] {
+                            p = $fmadd(p, r, $set1(*c));
+                        }
+                        let e = $add($fmadd(p, $mul(r, r), r), $set1(1.0));
+                        let bits: $vi = $addi($tosi(t), $set1i(127));
+                        $store(o.add(i), $mul(e, $tops($slli::<23>(bits))));
+                        i += $lanes;
+                    }
                 }
-                let e = _mm512_add_ps(
-                    _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r),
-                    _mm512_set1_ps(1.0),
-                );
-                let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
-                let e = _mm512_mul_ps(e, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits)));
-                _mm512_storeu_ps(o.add(i), e);
-                i += 16;
             }
-        }
+        };
     }
 
-    /// [`gaussians`] on AVX2, 8 lanes at a time.
-    ///
-    /// # Safety
-    ///
-    /// The CPU supports AVX2 and FMA; `col.len()` is a multiple of 8 and `n` as long.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gaussians_avx2(col: &mut [f32], n: &[f32], cn: f32, inv: f32) {
-        use std::arch::x86_64::*;
-        let len = col.len();
-        let (o, n) = (col.as_mut_ptr(), n.as_ptr());
-        // SAFETY (whole body): offsets stay below `len`, a multiple of 8 (the caller's).
-        unsafe {
-            let (vcn, vinv, zero) = (_mm256_set1_ps(cn), _mm256_set1_ps(inv), _mm256_setzero_ps());
-            let mut i = 0;
-            while i < len {
-                let d = _mm256_add_ps(
-                    _mm256_add_ps(_mm256_loadu_ps(o.add(i)), _mm256_loadu_ps(n.add(i))),
-                    vcn,
-                );
-                let x = _mm256_mul_ps(
-                    _mm256_mul_ps(_mm256_max_ps(d, zero), vinv),
-                    _mm256_set1_ps(-0.5),
-                );
-                let x = _mm256_min_ps(
-                    _mm256_max_ps(x, _mm256_set1_ps(-87.0)),
-                    _mm256_set1_ps(88.0),
-                );
-                let t = _mm256_fmadd_ps(x, _mm256_set1_ps(LOG2_E), _mm256_set1_ps(ROUNDER));
-                let k = _mm256_sub_ps(t, _mm256_set1_ps(ROUNDER));
-                let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(C1), x);
-                let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(C2), r);
-                let mut p = _mm256_set1_ps(P[0]);
-                for c in &P[1..] {
-                    p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(*c));
-                }
-                let e = _mm256_add_ps(
-                    _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r),
-                    _mm256_set1_ps(1.0),
-                );
-                let bits = _mm256_add_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(127));
-                let e = _mm256_mul_ps(e, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)));
-                _mm256_storeu_ps(o.add(i), e);
-                i += 8;
-            }
-        }
-    }
+    simd_gaussians!(
+        gaussians_avx512,
+        "avx512f,fma",
+        "AVX-512F",
+        __m512,
+        __m512i,
+        16,
+        _mm512_set1_ps,
+        _mm512_setzero_ps,
+        _mm512_loadu_ps,
+        _mm512_storeu_ps,
+        _mm512_add_ps,
+        _mm512_sub_ps,
+        _mm512_mul_ps,
+        _mm512_max_ps,
+        _mm512_min_ps,
+        _mm512_fmadd_ps,
+        _mm512_fnmadd_ps,
+        _mm512_set1_epi32,
+        _mm512_add_epi32,
+        _mm512_slli_epi32,
+        _mm512_castps_si512,
+        _mm512_castsi512_ps
+    );
+    simd_gaussians!(
+        gaussians_avx2,
+        "avx2,fma",
+        "AVX2",
+        __m256,
+        __m256i,
+        8,
+        _mm256_set1_ps,
+        _mm256_setzero_ps,
+        _mm256_loadu_ps,
+        _mm256_storeu_ps,
+        _mm256_add_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps,
+        _mm256_max_ps,
+        _mm256_min_ps,
+        _mm256_fmadd_ps,
+        _mm256_fnmadd_ps,
+        _mm256_set1_epi32,
+        _mm256_add_epi32,
+        _mm256_slli_epi32,
+        _mm256_castps_si256,
+        _mm256_castsi256_ps
+    );
 }
 
 #[cfg(test)]
